@@ -1,0 +1,97 @@
+//! `indoor-geonet warp`: novel-view synthesis from files.
+
+use std::path::PathBuf;
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+
+use crate::error::{Error, Result};
+use crate::geometry::{Intrinsics, WarpOptions, inverse_warp, pose_vec_to_matrix};
+use crate::io::{DepthMap, RgbImage, read_depth, read_rgb, write_gray, write_rgb};
+
+/// Arguments of `indoor-geonet warp`.
+#[derive(Debug, clap::Args)]
+pub struct WarpArgs {
+    /// The neighbour (source) image S, PNG or JPEG.
+    #[arg(long)]
+    pub source: PathBuf,
+    /// The reference view's depth D: float32 `.npy` [H, W] in metres, or a 16-bit PNG
+    /// (see --depth-scale). 0 or non-finite = no depth (written black and invalid).
+    #[arg(long)]
+    pub depth: PathBuf,
+    /// Units per metre of a 16-bit PNG depth map (1000 = millimetres, 5000 = TUM RGB-D).
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f64,
+    /// The relative pose T_{r->s} (reference camera to source camera) as
+    /// "tx ty tz rx ry rz": metres and radians, R = Rx Ry Rz.
+    #[arg(long, allow_hyphen_values = true)]
+    pub pose: String,
+    /// The reference intrinsics "fx fy cx cy" in pixels of the depth map (the source
+    /// image is assumed to come from the same camera).
+    #[arg(long)]
+    pub intrinsics: String,
+    /// Where to write the synthesised reference view (8-bit RGB PNG, size of D; invalid
+    /// pixels black).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write the validity mask (8-bit PNG, 255 valid, 0 invalid).
+    #[arg(long)]
+    pub mask: Option<PathBuf>,
+}
+
+/// Parses a pose vector "tx ty tz rx ry rz".
+pub fn parse_pose(text: &str, field: &str) -> Result<[f64; 6]> {
+    let v = crate::geometry::intrinsics_parse_numbers(text, field)?;
+    <[f64; 6]>::try_from(v.as_slice())
+        .map_err(|_| Error::invalid(field, format!("expected 6 numbers \"tx ty tz rx ry rz\", found {}: {text:?}", v.len())))
+}
+
+/// Synthesises the reference view from `source` (the neighbour image), the reference
+/// depth and `src_from_ref`, on the CPU backend.
+///
+/// Returns the synthesised image (planar RGB in [0, 1], `[3, H, W]` of the depth map,
+/// black where invalid) and the validity mask (`[H, W]`, 1 valid). Pixels without depth
+/// (0 or non-finite) are invalid.
+pub fn synthesize_view(source: &RgbImage, depth: &DepthMap, src_from_ref: &[f64; 6], k: &Intrinsics) -> (Vec<f32>, Vec<f32>) {
+    let device = Device::default();
+    let (h, w) = (depth.height, depth.width);
+    let has_depth: Vec<f32> = depth.data_m.iter().map(|&d| if d.is_finite() && d > 0.0 { 1.0 } else { 0.0 }).collect();
+    // Pixels without depth get a dummy depth of 1 m; they are masked out below.
+    let depth_filled: Vec<f32> = depth.data_m.iter().zip(&has_depth).map(|(&d, &v)| if v > 0.0 { d } else { 1.0 }).collect();
+    let src = Tensor::<4>::from_data(TensorData::new(source.data.clone(), [1, 3, source.height, source.width]), &device);
+    let depth_t = Tensor::<4>::from_data(TensorData::new(depth_filled, [1, 1, h, w]), &device);
+    let m = pose_vec_to_matrix(src_from_ref);
+    let pose: Vec<f64> = m.transpose().as_slice().to_vec();
+    let pose = Tensor::<3>::from_data(TensorData::new(pose, [1, 4, 4]), (&device, DType::F32));
+    let kt = k.to_tensor(1, &device, DType::F32);
+    let warped = inverse_warp(src, depth_t, pose, kt, WarpOptions::default());
+    let has_depth_t = Tensor::<4>::from_data(TensorData::new(has_depth, [1, 1, h, w]), &device);
+    let valid = warped.valid * has_depth_t;
+    let image = warped.image * valid.clone();
+    let to_vec = |t: Tensor<4>| t.into_data().try_into_vec_as::<f32>().expect("float tensor data");
+    (to_vec(image), to_vec(valid))
+}
+
+/// Runs `indoor-geonet warp`.
+pub fn run(args: &WarpArgs) -> Result<()> {
+    let k = Intrinsics::parse(&args.intrinsics, "--intrinsics")?;
+    let pose = parse_pose(&args.pose, "--pose")?;
+    let source = read_rgb(&args.source)?;
+    let depth = read_depth(&args.depth, args.depth_scale)?;
+    if source.width < 2 || source.height < 2 {
+        return Err(Error::format(&args.source, format!("the source image must be at least 2x2, found {}x{}", source.width, source.height)));
+    }
+    let (image, valid) = synthesize_view(&source, &depth, &pose, &k);
+    write_rgb(&args.out, &image, depth.width, depth.height)?;
+    if let Some(mask) = &args.mask {
+        write_gray(mask, &valid, depth.width, depth.height)?;
+    }
+    let n_valid = valid.iter().filter(|&&v| v > 0.5).count();
+    eprintln!(
+        "wrote {} ({}x{}, {:.1}% of pixels valid)",
+        args.out.display(),
+        depth.width,
+        depth.height,
+        100.0 * n_valid as f64 / valid.len() as f64
+    );
+    Ok(())
+}

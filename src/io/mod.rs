@@ -1,0 +1,10 @@
+//! File codecs: images, depth maps, atomic writes. Units are converted here and nowhere
+//! else: depth leaves this module in metres.
+
+mod atomic;
+mod depth;
+mod image;
+
+pub use atomic::write_atomic;
+pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, write_depth_npy, write_depth_png};
+pub use image::{RgbImage, read_rgb, write_gray, write_rgb};

@@ -1,0 +1,20 @@
+//! indoor-geonet: depth and camera motion from indoor video.
+//!
+//! An implementation of *Indoor GeoNet: Weakly Supervised Hybrid Learning for Depth and
+//! Pose Estimation* on [burn]: GeoNet's DepthNet and PoseNet trained through rigid view
+//! synthesis, with weak supervision from RGB-D ground truth. The method is pinned down in
+//! the project's SPEC; the conventions (axes, units, transform directions) are stated
+//! once in [`geometry`].
+
+#![deny(missing_docs)]
+
+pub mod cli;
+pub mod error;
+pub mod geometry;
+pub mod io;
+pub mod loss;
+
+#[cfg(test)]
+pub(crate) mod test_util;
+
+pub use error::{Error, Result};
