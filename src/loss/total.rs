@@ -173,3 +173,132 @@ fn per_neighbour_masked_mean(values: Tensor<4>, mask: Tensor<4>, n_groups: usize
     let counts = mask.reshape([n_groups, per * h * w]).sum_dim(1).clamp_min(1.0);
     (sums / counts).mean()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Intrinsics, pose_vec_to_transform};
+    use crate::loss::flow_consistency;
+    use crate::test_util::{PlaneScene, check_gradient, cpu, tensor, to_vec};
+    use burn::tensor::{DType, Device};
+
+    const H: usize = 12;
+    const W: usize = 16;
+    const POSES: [[f64; 6]; 2] = [[-0.08, 0.02, -0.05, 0.01, -0.02, 0.005], [0.1, -0.01, 0.06, -0.01, 0.015, 0.0]];
+
+    fn k() -> Intrinsics {
+        Intrinsics::new(14.0, 14.0, 7.5, 5.5)
+    }
+
+    /// A 3-frame snippet of the plane scene: frames 0 and 2 are the neighbours.
+    fn snippet(dev: &Device) -> (ScaleBatch, Vec<Tensor<3>>) {
+        let scene = PlaneScene::new(k(), 2.0);
+        let views = [POSES[0], [0.0; 6], POSES[1]];
+        let mut frames = Vec::new();
+        let mut disps = Vec::new();
+        for pose in &views {
+            let (img, depth) = scene.render(pose, H, W);
+            assert!(depth.iter().all(|&d| d > 0.0));
+            frames.push(tensor(&img, [1, 3, H, W], dev));
+            disps.push(tensor(&depth.iter().map(|d| 1.0 / d).collect::<Vec<_>>(), [1, 1, H, W], dev));
+        }
+        let poses = POSES.iter().map(|p| pose_vec_to_transform(tensor(p, [1, 6], dev))).collect();
+        let batch = ScaleBatch { frames, disps, intrinsics: k().to_tensor(1, dev, DType::F64), depth_gt: None };
+        (batch, poses)
+    }
+
+    #[test]
+    fn rigid_scene_with_true_depth_and_pose_is_consistent() {
+        let dev = cpu();
+        let (s, poses) = snippet(&dev);
+        for (n, pose) in [(0usize, &poses[0]), (2, &poses[1])] {
+            let depth_ref = s.disps[1].clone().recip();
+            let depth_src = s.disps[n].clone().recip();
+            let fwd = inverse_warp(s.frames[n].clone(), depth_ref, pose.clone(), s.intrinsics.clone(), WarpOptions::default());
+            let bwd = inverse_warp(s.frames[1].clone(), depth_src, invert_transform(pose.clone()), s.intrinsics.clone(), WarpOptions::default());
+            let c = flow_consistency(fwd.flow, bwd.flow, 0, 3.0, 0.05);
+            let valid = to_vec(fwd.valid);
+            let mask = to_vec(c.non_occluded);
+            let err = to_vec(c.error_px);
+            let mut n_valid = 0;
+            for i in 0..H * W {
+                if valid[i] > 0.0 {
+                    n_valid += 1;
+                    assert_eq!(mask[i], 1.0, "pixel {i} flagged occluded");
+                    // Bilinear reading of the (projective, so not quite linear) backward flow: tiny residual.
+                    assert!(err[i] < 1e-3, "pixel {i}: |delta| = {}", err[i]);
+                }
+            }
+            assert!(n_valid > H * W / 2);
+        }
+    }
+
+    #[test]
+    fn true_geometry_gives_low_loss_and_wrong_pose_a_higher_one() {
+        let dev = cpu();
+        let (s, poses) = snippet(&dev);
+        let config = LossConfig::default();
+        let good = total_loss(std::slice::from_ref(&s), &poses, &config);
+        let good_p = to_vec(good.photometric.clone())[0];
+        let good_c = to_vec(good.consistency.clone())[0];
+        assert!(good_c < 1e-3, "consistency {good_c}");
+        assert_eq!(to_vec(good.supervision.clone())[0], 0.0);
+        let wrong: Vec<_> = POSES.iter().map(|_| pose_vec_to_transform(tensor(&[0.0; 6], [1, 6], &dev))).collect();
+        let bad = total_loss(std::slice::from_ref(&s), &wrong, &config);
+        let bad_p = to_vec(bad.photometric)[0];
+        assert!(good_p < 0.3 * bad_p, "photometric with true pose {good_p}, identity pose {bad_p}");
+        // The total is the weighted sum of the terms.
+        let t = |x: Tensor<1>| to_vec(x)[0];
+        let expect = t(good.photometric.clone()) + 0.5 * t(good.smoothness.clone()) + 0.2 * t(good.consistency.clone());
+        assert!((t(good.total) - expect).abs() < 1e-12);
+    }
+
+    #[test]
+    fn supervision_enters_the_total_with_its_weight() {
+        let dev = cpu();
+        let (mut s, poses) = snippet(&dev);
+        // Ground truth twice the true depth, with a hole per frame.
+        s.depth_gt = Some(s.disps.iter().map(|d| {
+            let mut v = to_vec(d.clone().recip().mul_scalar(2.0));
+            v[5] = 0.0;
+            tensor(&v, [1, 1, H, W], &dev)
+        }).collect());
+        let terms = total_loss(std::slice::from_ref(&s), &poses, &LossConfig::default());
+        let rmse: f64 = {
+            let mut se = 0.0;
+            let mut n = 0;
+            for d in &s.disps {
+                for (i, v) in to_vec(d.clone().recip()).iter().enumerate() {
+                    if i != 5 {
+                        se += v * v;
+                        n += 1;
+                    }
+                }
+            }
+            (se / n as f64).sqrt()
+        };
+        let got = to_vec(terms.supervision)[0];
+        assert!((got - 3.0 * rmse).abs() < 1e-9, "{got} vs {}", 3.0 * rmse);
+    }
+
+    #[test]
+    fn total_gradient_matches_finite_differences() {
+        let dev = cpu();
+        let (s, poses) = snippet(&dev);
+        let reference_disp = to_vec(s.disps[1].clone());
+        // Perturb the reference disparity a little so the photometric term is not at a kink.
+        let start: Vec<f64> = reference_disp.iter().enumerate().map(|(i, d)| d * (1.0 + 0.03 * ((i % 5) as f64 - 2.0))).collect();
+        check_gradient(&start, [1, 1, H, W], |d| {
+            let device = d.device();
+            let mv = |t: &Tensor<4>| t.clone().to_device(&device);
+            let batch = ScaleBatch {
+                frames: s.frames.iter().map(mv).collect(),
+                disps: vec![mv(&s.disps[0]), d, mv(&s.disps[2])],
+                intrinsics: s.intrinsics.clone().to_device(&device),
+                depth_gt: Some(s.disps.iter().map(|x| mv(x).recip().mul_scalar(1.1)).collect()),
+            };
+            let poses: Vec<_> = poses.iter().map(|p| p.clone().to_device(&device)).collect();
+            total_loss(&[batch], &poses, &LossConfig::default()).total
+        }, 1e-6, 1e-4);
+    }
+}
