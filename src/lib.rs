@@ -13,6 +13,7 @@ pub mod error;
 pub mod geometry;
 pub mod io;
 pub mod loss;
+pub mod model;
 
 #[cfg(test)]
 pub(crate) mod test_util;

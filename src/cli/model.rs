@@ -1,0 +1,118 @@
+//! `indoor-geonet model`: inspect and initialise checkpoints.
+
+use std::path::PathBuf;
+
+use burn::tensor::Device;
+
+use crate::error::Result;
+use crate::model::{CheckpointMeta, EncoderKind, ModelConfig, count_parameters, import_torchvision_encoder, load_checkpoint, save_checkpoint, summarize};
+
+/// Arguments of `indoor-geonet model`.
+#[derive(Debug, clap::Args)]
+pub struct ModelArgs {
+    /// What to do.
+    #[command(subcommand)]
+    pub action: ModelAction,
+}
+
+/// The architecture options shared by `model summary` and `model init`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ArchArgs {
+    /// DepthNet's encoder: resnet50 (the paper's), resnet34, resnet18 or tiny.
+    #[arg(long, default_value = "resnet50")]
+    pub encoder: EncoderKind,
+    /// Frames per snippet (3 or 5).
+    #[arg(long, default_value_t = 5)]
+    pub seq_len: usize,
+    /// Input height, pixels (even, >= 32).
+    #[arg(long, default_value_t = 144)]
+    pub height: usize,
+    /// Input width, pixels (even, >= 32).
+    #[arg(long, default_value_t = 256)]
+    pub width: usize,
+}
+
+impl ArchArgs {
+    /// The model configuration these options describe.
+    pub fn config(&self) -> Result<ModelConfig> {
+        let mut c = ModelConfig::new(self.encoder);
+        c.seq_len = self.seq_len;
+        c.height = self.height;
+        c.width = self.width;
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// `model` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum ModelAction {
+    /// Print each network's layers, output shapes and parameter counts, for a checkpoint
+    /// or for a configuration.
+    Summary {
+        /// A checkpoint to describe (its own configuration is used).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// The architecture, when no checkpoint is given.
+        #[command(flatten)]
+        arch: ArchArgs,
+    },
+    /// Write a freshly initialised checkpoint, optionally with torchvision (e.g.
+    /// ImageNet) weights imported into the encoder.
+    Init {
+        /// The architecture.
+        #[command(flatten)]
+        arch: ArchArgs,
+        /// A torchvision ResNet state dict (.pth or .safetensors) matching --encoder.
+        #[arg(long)]
+        imagenet: Option<PathBuf>,
+        /// Where to write the checkpoint (.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// Runs `indoor-geonet model`.
+pub fn run(args: &ModelArgs) -> Result<()> {
+    let device = Device::default();
+    match &args.action {
+        ModelAction::Summary { checkpoint, arch } => {
+            let (model, config, header) = match checkpoint {
+                Some(path) => {
+                    let (model, meta) = load_checkpoint(path, &device, None)?;
+                    let header = format!("checkpoint {} (mode {}, step {})", path.display(), meta.training_mode, meta.step);
+                    (model, meta.model, header)
+                }
+                None => {
+                    let config = arch.config()?;
+                    (config.init(&device), config, "configuration".to_string())
+                }
+            };
+            println!("{header}: encoder {}, input {}x{} (HxW), {} frames per snippet", config.depth.encoder, config.height, config.width, config.seq_len);
+            println!("{:<22} {:>24} {:>12}", "layer", "output [B,C,H,W]", "parameters");
+            for row in summarize(&model, &config, &device) {
+                println!("{:<22} {:>24} {:>12}", row.name, format!("{:?}", row.output), row.params);
+            }
+            println!(
+                "DepthNet: {} parameters (encoder {}), PoseNet: {} parameters",
+                count_parameters(&model.depth),
+                count_parameters(&model.depth.encoder),
+                count_parameters(&model.pose)
+            );
+            Ok(())
+        }
+        ModelAction::Init { arch, imagenet, out } => {
+            let config = arch.config()?;
+            let mut model = config.init(&device);
+            let mut mode = "init";
+            if let Some(path) = imagenet {
+                let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
+                eprintln!("imported {}: {report}", path.display());
+                mode = "init-imagenet";
+            }
+            save_checkpoint(out, &model, &CheckpointMeta::new(config, mode, 0))?;
+            eprintln!("wrote {}", out.display());
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,117 @@
+//! Checkpoints: both networks and their configuration in one safetensors file.
+
+use std::path::Path;
+
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+
+use super::{GeoNetModel, ModelConfig};
+use crate::error::{Error, Result};
+
+/// The `format` field of every indoor-geonet checkpoint.
+pub const CHECKPOINT_FORMAT: &str = "indoor-geonet-checkpoint-v1";
+/// The safetensors metadata key holding [`CheckpointMeta`] as JSON.
+const META_KEY: &str = "indoor_geonet";
+
+/// The metadata header of a checkpoint.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CheckpointMeta {
+    /// Always [`CHECKPOINT_FORMAT`].
+    pub format: String,
+    /// The architecture (encoder, input size, snippet length).
+    pub model: ModelConfig,
+    /// How the weights were obtained: `init`, `unsup`, `wsup`, ...
+    pub training_mode: String,
+    /// Optimisation steps taken.
+    pub step: u64,
+}
+
+impl CheckpointMeta {
+    /// Metadata for a model of configuration `model`.
+    pub fn new(model: ModelConfig, training_mode: impl Into<String>, step: u64) -> Self {
+        Self { format: CHECKPOINT_FORMAT.to_string(), model, training_mode: training_mode.into(), step }
+    }
+}
+
+/// Writes `model` and `meta` to `path` atomically (temporary file + rename).
+pub fn save_checkpoint(path: &Path, model: &GeoNetModel, meta: &CheckpointMeta) -> Result<()> {
+    let json = serde_json::to_string(meta).expect("checkpoint metadata serialises");
+    let mut store = SafetensorsStore::from_bytes(None).skip_enum_variants(true).metadata(META_KEY, json);
+    model.save_into(&mut store).map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
+    let bytes = store.get_bytes().map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
+    crate::io::write_atomic(path, |w| w.write_all(&bytes))
+}
+
+/// Reads only the metadata header of a checkpoint.
+pub fn read_checkpoint_meta(path: &Path) -> Result<CheckpointMeta> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    meta_from_bytes(path, &bytes)
+}
+
+fn meta_from_bytes(path: &Path, bytes: &[u8]) -> Result<CheckpointMeta> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated safetensors): {e}")))?;
+    let json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or_else(|| Error::format(path, format!("a safetensors file without the {META_KEY:?} header: not an indoor-geonet checkpoint")))?;
+    let meta: CheckpointMeta =
+        serde_json::from_str(json).map_err(|e| Error::format(path, format!("unreadable checkpoint header: {e}")))?;
+    if meta.format != CHECKPOINT_FORMAT {
+        return Err(Error::format(path, format!("checkpoint format {:?}, this build reads {CHECKPOINT_FORMAT:?}", meta.format)));
+    }
+    Ok(meta)
+}
+
+/// Loads a checkpoint onto `device`. With `expected`, a checkpoint of another
+/// architecture is refused with a message that names each differing field.
+pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConfig>) -> Result<(GeoNetModel, CheckpointMeta)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let meta = meta_from_bytes(path, &bytes)?;
+    if let Some(expected) = expected {
+        let diffs = config_differences(expected, &meta.model);
+        if !diffs.is_empty() {
+            return Err(Error::format(path, format!("checkpoint of another architecture: {}", diffs.join("; "))));
+        }
+    }
+    meta.model.validate().map_err(|e| Error::format(path, e.to_string()))?;
+    let mut model = meta.model.init(device);
+    let mut store = SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
+    let result = model
+        .load_from(&mut store)
+        .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated): {e}")))?;
+    if !result.errors.is_empty() || !result.missing.is_empty() {
+        let missing: Vec<&str> = result.missing.iter().map(|(p, _)| p.as_str()).take(5).collect();
+        return Err(Error::format(
+            path,
+            format!("checkpoint does not match its own header: {} errors, missing tensors {:?}{}", result.errors.len(), missing, if result.errors.is_empty() { String::new() } else { format!(", first error: {}", result.errors[0]) }),
+        ));
+    }
+    Ok((model, meta))
+}
+
+/// Human-readable differences between two model configurations (`field: a vs b`).
+pub(crate) fn config_differences(expected: &ModelConfig, found: &ModelConfig) -> Vec<String> {
+    let a = serde_json::to_value(expected).expect("config serialises");
+    let b = serde_json::to_value(found).expect("config serialises");
+    let mut out = Vec::new();
+    diff_values("", &a, &b, &mut out);
+    out
+}
+
+fn diff_values(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            for (k, va) in x {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                match y.get(k) {
+                    Some(vb) => diff_values(&key, va, vb, out),
+                    None => out.push(format!("{key}: expected {va}, missing")),
+                }
+            }
+        }
+        _ if a != b => out.push(format!("{prefix}: expected {a}, checkpoint has {b}")),
+        _ => {}
+    }
+}

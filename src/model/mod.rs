@@ -1,0 +1,102 @@
+//! The networks of Indoor GeoNet (GeoNet layout, SPEC "Networks"): DepthNet (ResNet
+//! encoder + multi-scale disparity decoder) and PoseNet, their checkpoints and the
+//! import of torchvision ResNet weights.
+
+mod checkpoint;
+mod depth_net;
+mod import;
+mod layers;
+mod pose_net;
+mod resnet;
+mod summary;
+
+pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, read_checkpoint_meta, save_checkpoint};
+pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
+pub use import::{ImportReport, import_torchvision_encoder};
+pub use layers::{ConvBnRelu, fold_batch_norm};
+pub use pose_net::{POSE_CHANNELS, POSE_KERNELS, POSE_OUTPUT_SCALE, PoseNet, PoseNetConfig};
+pub use resnet::{BasicBlock, Block, Bottleneck, Downsample, EncoderKind, ResNetEncoder, ResNetSpec};
+pub use summary::{LayerSummary, summarize};
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+/// Everything needed to rebuild the two networks: saved in every checkpoint, so that
+/// no one re-types the encoder, input size or snippet length.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// DepthNet's configuration.
+    pub depth: DepthNetConfig,
+    /// Frames per snippet N (3 or 5).
+    pub seq_len: usize,
+    /// Input height the model is trained for, pixels (paper: 144).
+    pub height: usize,
+    /// Input width the model is trained for, pixels (paper: 256).
+    pub width: usize,
+}
+
+impl ModelConfig {
+    /// The paper's model for `encoder`: 5-frame snippets at 144x256.
+    pub fn new(encoder: EncoderKind) -> Self {
+        Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256 }
+    }
+
+    /// Checks the sizes: N in {3, 5}, H and W even and at least 32 (PoseNet's seven
+    /// stride-2 convs and DepthNet's H/32 features need them).
+    pub fn validate(&self) -> crate::Result<()> {
+        if self.seq_len != 3 && self.seq_len != 5 {
+            return Err(crate::Error::invalid("seq_len", format!("must be 3 or 5, found {}", self.seq_len)));
+        }
+        for (name, v) in [("height", self.height), ("width", self.width)] {
+            if v < 32 || v % 2 != 0 {
+                return Err(crate::Error::invalid(name, format!("must be even and at least 32, found {v}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds both networks with random weights.
+    pub fn init(&self, device: &Device) -> GeoNetModel {
+        GeoNetModel { depth: self.depth.init(device), pose: PoseNetConfig { seq_len: self.seq_len }.init(device) }
+    }
+}
+
+/// DepthNet and PoseNet together, as trained and checkpointed.
+#[derive(Module, Debug)]
+pub struct GeoNetModel {
+    /// The depth network, run on every frame.
+    pub depth: DepthNet,
+    /// The pose network, run on the snippet.
+    pub pose: PoseNet,
+}
+
+impl GeoNetModel {
+    /// Both networks with batch norms folded into their convolutions (inference only).
+    pub fn fold(&self) -> Self {
+        Self { depth: self.depth.fold(), pose: self.pose.fold() }
+    }
+
+    /// Depth in metres (model units) at full resolution: `1 / disp` of scale 0.
+    ///
+    /// # Shapes
+    /// - `images`: `[batch, 3, H, W]` in [-1, 1]; output `[batch, 1, H, W]`
+    pub fn predict_depth(&self, images: Tensor<4>) -> Tensor<4> {
+        let disp = self.depth.forward(images).swap_remove(0);
+        crate::geometry::disp_to_depth(disp)
+    }
+}
+
+/// Learnable parameters of a module: every float tensor except batch-norm running
+/// statistics (which burn's `num_params` also counts, and torchvision does not).
+pub fn count_parameters(module: &impl burn::store::ModuleSnapshot) -> usize {
+    module
+        .collect(None, None, true)
+        .iter()
+        .filter(|t| !(t.name.ends_with("running_mean") || t.name.ends_with("running_var")))
+        .map(|t| t.shape.num_elements())
+        .sum()
+}
+
+#[cfg(test)]
+mod tests;

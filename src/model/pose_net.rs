@@ -1,0 +1,97 @@
+//! PoseNet: relative camera motion of a snippet (GeoNet layout).
+
+use burn::module::Module;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{Device, Tensor};
+
+use super::layers::{ConvBnRelu, conv};
+
+/// Output channels of PoseNet's seven stride-2 convolutions (GeoNet).
+pub const POSE_CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];
+/// Kernel sizes of PoseNet's seven convolutions (GeoNet).
+pub const POSE_KERNELS: [usize; 7] = [7, 5, 3, 3, 3, 3, 3];
+/// The scale applied to PoseNet's raw output (GeoNet: 0.01), keeping initial poses small.
+pub const POSE_OUTPUT_SCALE: f64 = 0.01;
+
+/// Configuration of [`PoseNet`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseNetConfig {
+    /// Frames per snippet N (3 or 5; the paper: 5).
+    pub seq_len: usize,
+}
+
+impl PoseNetConfig {
+    /// Builds PoseNet with random weights.
+    ///
+    /// # Panics
+    /// If `seq_len` is not 3 or 5.
+    pub fn init(&self, device: &Device) -> PoseNet {
+        assert!(self.seq_len == 3 || self.seq_len == 5, "PoseNet takes snippets of 3 or 5 frames, got {}", self.seq_len);
+        let mut channels = 3 * self.seq_len;
+        let convs = POSE_CHANNELS
+            .iter()
+            .zip(POSE_KERNELS)
+            .map(|(&c, k)| {
+                let unit = ConvBnRelu::new(channels, c, k, 2, device);
+                channels = c;
+                unit
+            })
+            .collect();
+        PoseNet { convs, pred: conv(channels, 6 * (self.seq_len - 1), 1, 1, true, device), seq_len: self.seq_len }
+    }
+}
+
+/// PoseNet (SPEC "Networks"): seven stride-2 conv + BN + ReLU units, a 1x1 conv to
+/// 6(N-1) channels, spatial mean, times 0.01.
+#[derive(Module, Debug)]
+pub struct PoseNet {
+    /// The seven stride-2 units.
+    pub convs: Vec<ConvBnRelu>,
+    /// The 1x1 prediction conv.
+    pub pred: Conv2d,
+    /// Frames per snippet.
+    pub seq_len: usize,
+}
+
+impl PoseNet {
+    /// Relative poses of the neighbours.
+    ///
+    /// # Shapes
+    /// - `reference`: `[batch, 3, H, W]`; `neighbours`: N-1 tensors `[batch, 3, H, W]` in
+    ///   snippet order (without the reference), images in [-1, 1]
+    /// - output: `[batch, N-1, 6]`, `[tx, ty, tz, rx, ry, rz]` of each `src_from_ref`
+    ///   (metres in the model's units, radians)
+    pub fn forward(&self, reference: Tensor<4>, neighbours: &[Tensor<4>]) -> Tensor<3> {
+        assert_eq!(neighbours.len() + 1, self.seq_len, "PoseNet was built for {} frames", self.seq_len);
+        let mut stacked = vec![reference];
+        stacked.extend(neighbours.iter().cloned());
+        self.forward_stacked(Tensor::cat(stacked, 1))
+    }
+
+    /// [`PoseNet::forward`] on the snippet already stacked on channels (reference first).
+    ///
+    /// # Shapes
+    /// - `snippet`: `[batch, 3N, H, W]`; output `[batch, N-1, 6]`
+    pub fn forward_stacked(&self, snippet: Tensor<4>) -> Tensor<3> {
+        let [batch, _, _, _] = snippet.dims();
+        let x = self.convs.iter().fold(snippet, |x, unit| unit.forward(x));
+        let x = self.pred.forward(x);
+        x.mean_dims(&[2, 3]).reshape([batch, self.seq_len - 1, 6]).mul_scalar(POSE_OUTPUT_SCALE)
+    }
+
+    /// Calls `trace(name, output)` after every layer, for `model summary`.
+    pub fn trace(&self, snippet: Tensor<4>, trace: &mut dyn FnMut(&str, &Tensor<4>)) {
+        let mut x = snippet;
+        for (i, unit) in self.convs.iter().enumerate() {
+            x = unit.forward(x);
+            trace(&format!("convs.{i}"), &x);
+        }
+        trace("pred", &self.pred.forward(x));
+    }
+
+    /// The same network with batch norms folded into the convolutions.
+    pub fn fold(&self) -> Self {
+        Self { convs: self.convs.iter().map(ConvBnRelu::fold).collect(), pred: self.pred.clone(), seq_len: self.seq_len }
+    }
+}

@@ -1,0 +1,65 @@
+//! Layer-by-layer summaries of the networks (`indoor-geonet model summary`).
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+use super::{GeoNetModel, ModelConfig, count_parameters};
+
+/// One line of a summary: a named layer (or group), its output shape for the
+/// configured input, and its parameter count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LayerSummary {
+    /// `depth.` or `pose.` followed by the layer path.
+    pub name: String,
+    /// Output shape `[batch, C, H, W]` for a batch of one at the configured size.
+    pub output: [usize; 4],
+    /// Parameters of this layer alone (0 for encoder feature taps, which count the
+    /// whole encoder stage that produced them).
+    pub params: usize,
+}
+
+/// Runs both networks on zeros of the configured size and lists every layer.
+pub fn summarize(model: &GeoNetModel, config: &ModelConfig, device: &Device) -> Vec<LayerSummary> {
+    let model = model.valid();
+    let mut rows = Vec::new();
+    let depth = &model.depth;
+    let enc = &depth.encoder;
+    let stage_params = |name: &str| -> usize {
+        match name {
+            "encoder.x0" => count_parameters(&enc.conv1) + count_parameters(&enc.bn1),
+            "encoder.x1" => count_parameters(&enc.layer1),
+            "encoder.x2" => count_parameters(&enc.layer2),
+            "encoder.x3" => count_parameters(&enc.layer3),
+            "encoder.x4" => count_parameters(&enc.layer4),
+            "upconv5" => count_parameters(&depth.upconv5),
+            "iconv5" => count_parameters(&depth.iconv5),
+            "upconv4" => count_parameters(&depth.upconv4),
+            "iconv4" => count_parameters(&depth.iconv4),
+            "disp4" => count_parameters(&depth.disp4),
+            "upconv3" => count_parameters(&depth.upconv3),
+            "iconv3" => count_parameters(&depth.iconv3),
+            "disp3" => count_parameters(&depth.disp3),
+            "upconv2" => count_parameters(&depth.upconv2),
+            "iconv2" => count_parameters(&depth.iconv2),
+            "disp2" => count_parameters(&depth.disp2),
+            "upconv1" => count_parameters(&depth.upconv1),
+            "iconv1" => count_parameters(&depth.iconv1),
+            "disp1" => count_parameters(&depth.disp1),
+            _ => 0,
+        }
+    };
+    let input = Tensor::<4>::zeros([1, 3, config.height, config.width], device);
+    depth.forward_traced(input, &mut |name, t| {
+        rows.push(LayerSummary { name: format!("depth.{name}"), output: t.dims(), params: stage_params(name) });
+    });
+    let snippet = Tensor::<4>::zeros([1, 3 * config.seq_len, config.height, config.width], device);
+    let pose = &model.pose;
+    pose.trace(snippet, &mut |name, t| {
+        let params = match name.strip_prefix("convs.").and_then(|i| i.parse::<usize>().ok()) {
+            Some(i) => count_parameters(&pose.convs[i]),
+            None => count_parameters(&pose.pred),
+        };
+        rows.push(LayerSummary { name: format!("pose.{name}"), output: t.dims(), params });
+    });
+    rows
+}

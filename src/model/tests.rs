@@ -1,0 +1,223 @@
+//! Tests of the networks, checkpoints and weight import.
+
+use burn::module::Module;
+use burn::tensor::{Distribution, Tensor, TensorData};
+
+use super::*;
+use crate::test_util::{assert_close_slices, cpu, to_vec};
+
+fn random_images(batch: usize, h: usize, w: usize) -> Tensor<4> {
+    Tensor::<4>::random([batch, 3, h, w], Distribution::Uniform(-1.0, 1.0), &cpu())
+}
+
+#[test]
+fn depth_net_shapes_at_several_sizes() {
+    let dev = cpu();
+    let net = DepthNetConfig::new(EncoderKind::Tiny).init(&dev).valid();
+    for (h, w) in [(144, 256), (128, 416), (192, 640), (150, 250)] {
+        let disps = net.forward(random_images(2, h, w));
+        assert_eq!(disps.len(), NUM_SCALES);
+        for (k, d) in disps.iter().enumerate() {
+            assert_eq!(d.dims(), [2, 1, h >> k, w >> k], "scale {k} at {h}x{w}");
+            for v in to_vec(d.clone()) {
+                assert!(v > 0.01 && v < 5.01, "disparity {v} outside (0.01, 5.01)");
+            }
+        }
+    }
+}
+
+#[test]
+fn resnet50_depth_net_runs_at_the_paper_size() {
+    let dev = cpu();
+    let net = DepthNetConfig::new(EncoderKind::Resnet50).init(&dev).valid();
+    let disps = net.forward(random_images(1, 144, 256));
+    assert_eq!(disps[0].dims(), [1, 1, 144, 256]);
+    assert_eq!(disps[3].dims(), [1, 1, 18, 32]);
+}
+
+/// Decoder parameters computed by hand from the layer list: a 3x3 conv without bias
+/// plus batch norm has `9 c_in c_out + 2 c_out`; a disparity head `9 c_in + 1`.
+fn decoder_params(f: [usize; 5], w: [usize; 5]) -> usize {
+    let unit = |cin: usize, cout: usize| 9 * cin * cout + 2 * cout;
+    let head = |cin: usize| 9 * cin + 1;
+    unit(f[4], w[0]) + unit(w[0] + f[3], w[0])
+        + unit(w[0], w[1]) + unit(w[1] + f[2], w[1]) + head(w[1])
+        + unit(w[1], w[2]) + unit(w[2] + f[1] + 1, w[2]) + head(w[2])
+        + unit(w[2], w[3]) + unit(w[3] + f[0] + 1, w[3]) + head(w[3])
+        + unit(w[3], w[4]) + unit(w[4] + 1, w[4]) + head(w[4])
+}
+
+#[test]
+fn parameter_counts() {
+    let dev = cpu();
+    let cfg = DepthNetConfig::new(EncoderKind::Resnet50);
+    let net = cfg.init(&dev);
+    let f = EncoderKind::Resnet50.spec().feature_channels();
+    assert_eq!(f, [64, 256, 512, 1024, 2048]);
+    assert_eq!(count_parameters(&net), 23_508_032 + decoder_params(f, cfg.decoder_widths));
+    // PoseNet: seven conv + BN units and the 1x1 prediction with bias.
+    for n in [3usize, 5] {
+        let pose = PoseNetConfig { seq_len: n }.init(&dev);
+        let mut cin = 3 * n;
+        let mut expect = 0;
+        for (c, k) in POSE_CHANNELS.iter().zip(POSE_KERNELS) {
+            expect += k * k * cin * c + 2 * c;
+            cin = *c;
+        }
+        expect += cin * 6 * (n - 1) + 6 * (n - 1);
+        assert_eq!(count_parameters(&pose), expect, "N = {n}");
+    }
+}
+
+#[test]
+fn pose_net_shapes_for_both_snippet_lengths() {
+    let dev = cpu();
+    for n in [3usize, 5] {
+        let pose = PoseNetConfig { seq_len: n }.init(&dev).valid();
+        let frames: Vec<_> = (0..n).map(|_| random_images(2, 144, 256)).collect();
+        let out = pose.forward(frames[n / 2].clone(), &[&frames[..n / 2], &frames[n / 2 + 1..]].concat());
+        assert_eq!(out.dims(), [2, n - 1, 6]);
+        // The 0.01 output scale keeps untrained poses small.
+        assert!(to_vec(out).iter().all(|v| v.abs() < 0.5));
+    }
+}
+
+#[test]
+fn folded_networks_equal_unfolded_in_inference() {
+    let ad = cpu().autodiff();
+    let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96 };
+    let model = config.init(&ad);
+    // Move the batch-norm running statistics away from their initial values.
+    for _ in 0..2 {
+        let x = Tensor::<4>::random([2, 3, 64, 96], Distribution::Normal(0.3, 1.5), &ad);
+        let _ = model.depth.forward(x.clone());
+        let _ = model.pose.forward_stacked(Tensor::cat(vec![x.clone(), x.clone(), x], 1));
+    }
+    let eval = model.valid();
+    let folded = eval.fold();
+    let x = random_images(1, 64, 96);
+    for (a, b) in eval.depth.forward(x.clone()).into_iter().zip(folded.depth.forward(x.clone())) {
+        assert_close_slices(&to_vec(b), &to_vec(a), 1e-4);
+    }
+    let s = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x], 1);
+    assert_close_slices(&to_vec(folded.pose.forward_stacked(s.clone())), &to_vec(eval.pose.forward_stacked(s)), 1e-4);
+}
+
+fn small_config() -> ModelConfig {
+    ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96 }
+}
+
+#[test]
+fn checkpoint_round_trip_gives_identical_outputs() {
+    let dev = cpu();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let model = small_config().init(&dev);
+    save_checkpoint(&path, &model, &CheckpointMeta::new(small_config(), "init", 7)).unwrap();
+    let (back, meta) = load_checkpoint(&path, &dev, Some(&small_config())).unwrap();
+    assert_eq!(meta.step, 7);
+    assert_eq!(meta.model, small_config());
+    assert_eq!(read_checkpoint_meta(&path).unwrap(), meta);
+    let x = random_images(1, 64, 96);
+    let a = to_vec(model.valid().depth.forward(x.clone()).swap_remove(0));
+    let b = to_vec(back.valid().depth.forward(x.clone()).swap_remove(0));
+    assert_eq!(a, b);
+    let s = Tensor::cat(vec![x.clone(), x.clone(), x], 1);
+    assert_eq!(to_vec(model.valid().pose.forward_stacked(s.clone())), to_vec(back.valid().pose.forward_stacked(s)));
+}
+
+#[test]
+fn corrupt_truncated_and_foreign_checkpoints_are_refused() {
+    let dev = cpu();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    save_checkpoint(&path, &small_config().init(&dev), &CheckpointMeta::new(small_config(), "init", 0)).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+
+    let truncated = dir.path().join("truncated.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let e = load_checkpoint(&truncated, &dev, None).unwrap_err().to_string();
+    assert!(e.contains("truncated.safetensors") && e.contains("corrupt or truncated"), "{e}");
+
+    let garbage = dir.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"definitely not a checkpoint").unwrap();
+    let e = load_checkpoint(&garbage, &dev, None).unwrap_err().to_string();
+    assert!(e.contains("garbage.safetensors"), "{e}");
+
+    let mut other = small_config();
+    other.seq_len = 5;
+    other.depth.encoder = EncoderKind::Resnet18;
+    let e = load_checkpoint(&path, &dev, Some(&other)).unwrap_err().to_string();
+    assert!(e.contains("another architecture") && e.contains("seq_len") && e.contains("depth.encoder"), "{e}");
+
+    let e = load_checkpoint(&dir.path().join("absent.safetensors"), &dev, None).unwrap_err().to_string();
+    assert!(e.contains("absent.safetensors"), "{e}");
+}
+
+/// Reads the named float32 tensors of a safetensors file.
+fn read_reference(path: &std::path::Path) -> std::collections::HashMap<String, (Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            let data = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            (name, (view.shape().to_vec(), data))
+        })
+        .collect()
+}
+
+fn check_import(name: &str, spec: ResNetSpec) {
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let dev = cpu();
+    let mut encoder = spec.init(&dev);
+    let report = import_torchvision_encoder(&mut encoder, &fixtures.join(format!("resnet_{name}_state.safetensors"))).unwrap();
+    assert!(report.missing.is_empty(), "{name}: missing {:?}", report.missing);
+    assert!(report.unused.iter().any(|u| u.starts_with("fc.")), "{name}: fc should be unused: {report}");
+    assert!(!report.loaded.is_empty());
+    let reference = read_reference(&fixtures.join(format!("resnet_{name}_reference.safetensors")));
+    let (shape, input) = &reference["input"];
+    let x = Tensor::<4>::from_data(TensorData::new(input.clone(), [shape[0], shape[1], shape[2], shape[3]]), &dev);
+    let features = encoder.valid().forward(x);
+    for (i, f) in features.into_iter().enumerate() {
+        let (shape, expect) = &reference[&format!("x{i}")];
+        assert_eq!(f.dims().to_vec(), *shape, "{name}: x{i} shape");
+        let got = to_vec(f);
+        let scale = expect.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+        for (j, (a, b)) in got.iter().zip(expect).enumerate() {
+            assert!((a - *b as f64).abs() <= 1e-4 * scale.max(1.0), "{name}: x{i}[{j}] = {a}, reference {b}");
+        }
+    }
+}
+
+#[test]
+fn torchvision_import_reproduces_the_numpy_reference_basic_blocks() {
+    check_import("basic", EncoderKind::Tiny.spec());
+}
+
+#[test]
+fn torchvision_import_reproduces_the_numpy_reference_bottlenecks() {
+    check_import("bottleneck", ResNetSpec { bottleneck: true, blocks: [1, 2, 1, 1], stem: 16, widths: [8, 16, 32, 32] });
+}
+
+#[test]
+fn import_of_the_wrong_architecture_is_refused() {
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let mut encoder = EncoderKind::Resnet18.spec().init(&cpu());
+    let e = import_torchvision_encoder(&mut encoder, &fixtures.join("resnet_basic_state.safetensors")).unwrap_err().to_string();
+    assert!(e.contains("resnet_basic_state.safetensors") && e.contains("do not fit"), "{e}");
+}
+
+#[test]
+fn summary_lists_every_layer_with_shapes() {
+    let dev = cpu();
+    let config = ModelConfig::new(EncoderKind::Tiny);
+    let model = config.init(&dev);
+    let rows = summarize(&model, &config, &dev);
+    let find = |n: &str| rows.iter().find(|r| r.name == n).unwrap_or_else(|| panic!("{n} missing"));
+    assert_eq!(find("depth.encoder.x4").output, [1, 128, 5, 8]);
+    assert_eq!(find("depth.disp1").output, [1, 1, 144, 256]);
+    assert_eq!(find("pose.pred").output, [1, 24, 2, 2]);
+    let total: usize = rows.iter().map(|r| r.params).sum();
+    assert_eq!(total, count_parameters(&model));
+}

@@ -1,0 +1,49 @@
+//! End-to-end tests of `indoor-geonet model`.
+
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+}
+
+#[test]
+fn init_then_summary_of_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("tiny.safetensors");
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/resnet_basic_state.safetensors");
+    let out = bin()
+        .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "64", "--width", "96", "--imagenet"])
+        .arg(&fixture)
+        .arg("--out")
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("loaded") && stderr.contains("0 missing"), "{stderr}");
+    let out = bin().args(["model", "summary", "--checkpoint"]).arg(&ckpt).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("encoder tiny") && stdout.contains("init-imagenet"), "{stdout}");
+    assert!(stdout.contains("depth.disp1") && stdout.contains("[1, 1, 64, 96]"), "{stdout}");
+    assert!(stdout.contains("pose.pred") && stdout.contains("[1, 12, 1, 1]"), "{stdout}");
+}
+
+#[test]
+fn summary_of_the_paper_configuration() {
+    let out = bin().args(["model", "summary", "--encoder", "resnet50"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("encoder 23508032"), "{stdout}");
+    assert!(stdout.contains("[1, 2048, 5, 8]"), "{stdout}");
+}
+
+#[test]
+fn bad_options_are_reported() {
+    let out = bin().args(["model", "summary", "--encoder", "vgg"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("resnet50"));
+    let out = bin().args(["model", "summary", "--encoder", "tiny", "--seq-len", "4"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("seq_len"));
+}
