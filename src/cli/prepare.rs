@@ -1,0 +1,199 @@
+//! `indoor-geonet prepare`: recordings to GeoNet / SfMLearner training snippets.
+
+use std::path::{Path, PathBuf};
+
+use crate::data::{FolderOptions, FolderReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+
+/// The dataset formats `prepare` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InputFormat {
+    /// Detect per input: `rgb.txt` means TUM, `frame-*.color.*` means 7-Scenes, else a
+    /// plain image folder; a folder of such folders is read as several sequences.
+    Auto,
+    /// TUM RGB-D layout (also what `indoor-geonet synth` writes).
+    Tum,
+    /// Microsoft 7-Scenes layout.
+    #[value(name = "7scenes")]
+    SevenScenes,
+    /// A plain folder of ordered images (see --depth-dir, --poses).
+    Folder,
+}
+
+/// Arguments of `indoor-geonet prepare`.
+#[derive(Debug, clap::Args)]
+pub struct PrepareArgs {
+    /// A recording folder, or a folder of recording folders; repeat for more.
+    #[arg(long, required = true)]
+    pub input: Vec<PathBuf>,
+    /// The dataset format of the inputs.
+    #[arg(long, value_enum, default_value_t = InputFormat::Auto)]
+    pub format: InputFormat,
+    /// Output folder for the snippets, train.txt, val.txt and snippets.json. Re-running
+    /// with the same settings resumes: complete snippets are not rewritten.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames per snippet: 3 or 5 (paper: 5).
+    #[arg(long, default_value_t = 5)]
+    pub snippet_len: usize,
+    /// Source frames between consecutive frames of a snippet (7-Scenes at 30 Hz: 5-10).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Source frames between the reference frames of consecutive snippets.
+    #[arg(long, default_value_t = 1)]
+    pub step: usize,
+    /// Output frame height, pixels.
+    #[arg(long, default_value_t = 144)]
+    pub height: usize,
+    /// Output frame width, pixels.
+    #[arg(long, default_value_t = 256)]
+    pub width: usize,
+    /// Fraction of each sequence's snippets, from its end, listed in val.txt.
+    #[arg(long, default_value_t = 0.1)]
+    pub val_fraction: f64,
+    /// Put these sequences (by output name) entirely in val.txt; repeat or comma-separate.
+    #[arg(long, value_delimiter = ',')]
+    pub val_sequence: Vec<String>,
+    /// Drop static snippets (by pose when all poses are known, else photometrically).
+    #[arg(long)]
+    pub drop_static: bool,
+    /// Photometric static test: mean |reference - neighbour| in [0, 1] units below this.
+    #[arg(long, default_value_t = 0.01)]
+    pub static_max_diff: f64,
+    /// Pose static test: every neighbour closer than this to the reference, metres ...
+    #[arg(long, default_value_t = 0.01)]
+    pub static_max_translation_m: f64,
+    /// ... and rotated by less than this, degrees.
+    #[arg(long, default_value_t = 0.5)]
+    pub static_max_rotation_deg: f64,
+    /// Intrinsics "fx fy cx cy" of the input images, pixels; overrides calibration files
+    /// and dataset defaults.
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    /// Folder format: folder of depth maps matched to the images by file stem (16-bit PNG
+    /// or float32 .npy in metres).
+    #[arg(long)]
+    pub depth_dir: Option<PathBuf>,
+    /// Folder format: units per metre of 16-bit depth PNGs (1000 = millimetres).
+    #[arg(long, default_value_t = 1000.0)]
+    pub depth_scale: f64,
+    /// Folder format: camera-to-world poses, one line per image (TUM line, 3x4 or 4x4
+    /// row-major).
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
+    /// Folder format: frame rate for the timestamps, Hz.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+}
+
+/// The format of one recording folder, or `None` if it holds none directly.
+fn detect(dir: &Path) -> Option<InputFormat> {
+    if dir.join("rgb.txt").is_file() {
+        return Some(InputFormat::Tum);
+    }
+    let entries = std::fs::read_dir(dir).ok()?;
+    let mut images = false;
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_ascii_lowercase();
+        if name.starts_with("frame-") && name.contains(".color.") {
+            return Some(InputFormat::SevenScenes);
+        }
+        images |= [".png", ".jpg", ".jpeg"].iter().any(|x| name.ends_with(x));
+    }
+    images.then_some(InputFormat::Folder)
+}
+
+fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
+    Ok(match format {
+        InputFormat::Tum => Box::new(TumReader::open(dir, k)?),
+        InputFormat::SevenScenes => Box::new(SevenScenesReader::open(dir, k)?),
+        InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&FolderOptions {
+            images: dir.to_path_buf(),
+            depth_dir: args.depth_dir.clone(),
+            depth_units_per_m: args.depth_scale,
+            poses: args.poses.clone(),
+            intrinsics: k,
+            fps: args.fps,
+        })?),
+    })
+}
+
+/// Opens every input as one or more sequences.
+pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
+    let k = args.intrinsics.as_deref().map(|t| Intrinsics::parse(t, "--intrinsics")).transpose()?;
+    if args.input.len() > 1 && (args.depth_dir.is_some() || args.poses.is_some()) {
+        return Err(Error::invalid("--depth-dir/--poses", "apply to a single --input folder"));
+    }
+    let mut readers = Vec::new();
+    for dir in &args.input {
+        let direct = match args.format {
+            InputFormat::Auto => detect(dir),
+            f => {
+                let found = detect(dir);
+                if found.is_some() || f == InputFormat::Folder { Some(f) } else { None }
+            }
+        };
+        if let Some(format) = direct {
+            readers.push(open_one(dir, format, args, k)?);
+            continue;
+        }
+        // A folder of recordings (e.g. a 7-Scenes scene with seq-01, seq-02, ...).
+        let mut subs: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| Error::io(dir, e))?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_dir() && detect(p).is_some())
+            .collect();
+        subs.sort();
+        if subs.is_empty() {
+            return Err(Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), images, or folders of those"));
+        }
+        for sub in subs {
+            let format = if args.format == InputFormat::Auto { detect(&sub).expect("detected above") } else { args.format };
+            readers.push(open_one(&sub, format, args, k)?);
+        }
+    }
+    Ok(readers)
+}
+
+/// Runs `indoor-geonet prepare`.
+pub fn run(args: &PrepareArgs) -> Result<()> {
+    let start = std::time::Instant::now();
+    let readers = open_inputs(args)?;
+    let config = PrepareConfig {
+        out: args.out.clone(),
+        snippet_len: args.snippet_len,
+        stride: args.stride,
+        step: args.step,
+        height: args.height,
+        width: args.width,
+        val_fraction: args.val_fraction,
+        val_sequences: args.val_sequence.clone(),
+        drop_static: args.drop_static,
+        static_max_diff: args.static_max_diff,
+        static_max_translation_m: args.static_max_translation_m,
+        static_max_rotation_deg: args.static_max_rotation_deg,
+        progress: true,
+    };
+    let s = prepare(&readers, &config)?;
+    eprintln!(
+        "prepared {} sequence(s) into {} in {:.1} s: {} snippets written, {} already complete, {} dropped as static, \
+         {} dropped for bad frames ({} bad frames skipped), {} dropped at the train/val boundary; \
+         train {}, val {}; {} with depth, {} with poses",
+        s.sequences,
+        args.out.display(),
+        start.elapsed().as_secs_f64(),
+        s.written,
+        s.existing,
+        s.dropped_static,
+        s.dropped_bad_frames,
+        s.bad_frames,
+        s.dropped_split_gap,
+        s.train,
+        s.val,
+        s.with_depth,
+        s.with_poses
+    );
+    Ok(())
+}

@@ -1,0 +1,383 @@
+//! Batches of snippets for training: shuffled by seed, decoded and augmented in
+//! parallel (rayon) on a background thread that stays a bounded number of batches
+//! ahead of the training step.
+
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::thread::JoinHandle;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use nalgebra::Matrix4;
+use rayon::prelude::*;
+
+use super::resize::{crop_planar, resize_depth_valid_mean, resize_rgb_area};
+use super::rng::SplitMix64;
+use super::snippet::{Snippet, SnippetDataset};
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+
+/// GeoNet's data augmentation (SPEC "Training defaults"; off by default in the authors'
+/// code). Drawn once per sample, the same for all its frames.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Augmentation {
+    /// Largest random up-scaling before cropping back to the original size; x and y
+    /// scales are drawn independently in [1, max_scale] (GeoNet: 1.15).
+    pub max_scale: f64,
+    /// Probability of the photometric changes below (GeoNet: 0.5).
+    pub colour_prob: f64,
+    /// Gamma range, `I^gamma` on [0, 1] images (GeoNet: 0.8-1.2).
+    pub gamma: (f64, f64),
+    /// Brightness factor range (GeoNet: 0.5-2.0).
+    pub brightness: (f64, f64),
+    /// Per-channel colour factor range (GeoNet: 0.8-1.2).
+    pub colour: (f64, f64),
+}
+
+impl Default for Augmentation {
+    fn default() -> Self {
+        Self { max_scale: 1.15, colour_prob: 0.5, gamma: (0.8, 1.2), brightness: (0.5, 2.0), colour: (0.8, 1.2) }
+    }
+}
+
+/// Options of [`Loader`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoaderConfig {
+    /// Samples per batch (paper: 4).
+    pub batch_size: usize,
+    /// Shuffle the samples every epoch.
+    pub shuffle: bool,
+    /// Seed of the shuffles and augmentations: a (seed, epoch) pair always gives the
+    /// same batches.
+    pub seed: u64,
+    /// Augmentation, or `None` for none.
+    pub augment: Option<Augmentation>,
+    /// Drop the last incomplete batch of an epoch.
+    pub drop_last: bool,
+    /// Batches decoded ahead of the consumer.
+    pub prefetch: usize,
+    /// Resize every frame to `(height, width)` (intrinsics scaled), e.g. for data
+    /// prepared at another size; `None` keeps the stored size.
+    pub resize_to: Option<(usize, usize)>,
+}
+
+impl LoaderConfig {
+    /// Shuffled batches of `batch_size` with seed 0, no augmentation, incomplete last
+    /// batch dropped, 4 batches of prefetch.
+    pub fn new(batch_size: usize) -> Self {
+        Self { batch_size, shuffle: true, seed: 0, augment: None, drop_last: true, prefetch: 4, resize_to: None }
+    }
+}
+
+/// A batch of snippets on the host.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    /// Samples, B.
+    pub batch_size: usize,
+    /// Frames per sample, N.
+    pub snippet_len: usize,
+    /// Frame height, pixels.
+    pub height: usize,
+    /// Frame width, pixels.
+    pub width: usize,
+    /// Images `[B, N, 3, H, W]` in [-1, 1], frames in time order (reference in the middle).
+    pub frames: Vec<f32>,
+    /// Intrinsics of each sample's frames as they are in `frames` (after augmentation).
+    pub intrinsics: Vec<Intrinsics>,
+    /// Ground-truth depth `[B, N, H, W]`, metres, 0 = none; `None` when no sample has any.
+    pub depth_m: Option<Vec<f32>>,
+    /// Per sample, the N camera-to-world poses when known.
+    pub world_from_cam: Vec<Option<Vec<Matrix4<f64>>>>,
+    /// Per sample, `(seq, id)`.
+    pub ids: Vec<(String, String)>,
+}
+
+/// A batch as burn tensors (f32).
+#[derive(Debug, Clone)]
+pub struct BatchTensors {
+    /// `[B, N, 3, H, W]` in [-1, 1].
+    pub frames: Tensor<5>,
+    /// `[B, 3, 3]`, K of each sample.
+    pub intrinsics: Tensor<3>,
+    /// `[B, N, H, W]` metres, 0 = none.
+    pub depth_m: Option<Tensor<4>>,
+    /// `[B, N, H, W]`, 1 where `depth_m` is valid (> 0), else 0.
+    pub depth_valid: Option<Tensor<4>>,
+}
+
+impl Batch {
+    /// 1 where the ground-truth depth is valid (finite, > 0), `[B, N, H, W]`.
+    pub fn depth_valid(&self) -> Option<Vec<f32>> {
+        self.depth_m.as_ref().map(|d| d.iter().map(|&v| if v.is_finite() && v > 0.0 { 1.0 } else { 0.0 }).collect())
+    }
+
+    /// The ground-truth `src_from_ref` of each neighbour of sample `b`, in snippet order
+    /// without the reference (see [`super::snippet::src_from_ref`]), when known.
+    pub fn src_from_ref(&self, b: usize) -> Option<Vec<Matrix4<f64>>> {
+        self.world_from_cam[b].as_deref().map(super::snippet::src_from_ref)
+    }
+
+    /// The batch as tensors on `device`.
+    pub fn to_tensors(&self, device: &Device) -> BatchTensors {
+        let (b, n, h, w) = (self.batch_size, self.snippet_len, self.height, self.width);
+        let frames = Tensor::<5>::from_data(TensorData::new(self.frames.clone(), [b, n, 3, h, w]), device);
+        let k: Vec<f32> = self.intrinsics.iter().flat_map(|k| k.to_row_major().map(|v| v as f32)).collect();
+        let intrinsics = Tensor::<3>::from_data(TensorData::new(k, [b, 3, 3]), device);
+        let depth_m = self.depth_m.as_ref().map(|d| Tensor::<4>::from_data(TensorData::new(d.clone(), [b, n, h, w]), device));
+        let depth_valid = self.depth_valid().map(|v| Tensor::<4>::from_data(TensorData::new(v, [b, n, h, w]), device));
+        BatchTensors { frames, intrinsics, depth_m, depth_valid }
+    }
+}
+
+/// Turns a [`SnippetDataset`] into batches.
+#[derive(Debug, Clone)]
+pub struct Loader {
+    dataset: Arc<SnippetDataset>,
+    config: LoaderConfig,
+}
+
+impl Loader {
+    /// A loader over `dataset`. Errors: a batch size of 0, or larger than the dataset
+    /// with `drop_last`.
+    pub fn new(dataset: SnippetDataset, config: LoaderConfig) -> Result<Self> {
+        if config.batch_size == 0 {
+            return Err(Error::invalid("batch_size", "must be at least 1"));
+        }
+        if config.drop_last && config.batch_size > dataset.len() {
+            return Err(Error::invalid("batch_size", format!("{} is larger than the {} snippets of the dataset", config.batch_size, dataset.len())));
+        }
+        Ok(Self { dataset: Arc::new(dataset), config })
+    }
+
+    /// The dataset.
+    pub fn dataset(&self) -> &SnippetDataset {
+        &self.dataset
+    }
+
+    /// Batches in one epoch.
+    pub fn batches_per_epoch(&self) -> usize {
+        let (n, b) = (self.dataset.len(), self.config.batch_size);
+        if self.config.drop_last { n / b } else { n.div_ceil(b) }
+    }
+
+    /// The dataset indices of epoch `epoch`, in batch order.
+    pub fn epoch_order(&self, epoch: u64) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.dataset.len()).collect();
+        if self.config.shuffle {
+            SplitMix64::derive(self.config.seed, &[epoch]).shuffle(&mut order);
+        }
+        order
+    }
+
+    /// Decodes batch `index` of epoch `epoch` on the calling thread (samples in
+    /// parallel with rayon).
+    pub fn load_batch(&self, epoch: u64, index: usize) -> Result<Batch> {
+        let order = self.epoch_order(epoch);
+        let b = self.config.batch_size;
+        let indices = &order[index * b..((index + 1) * b).min(order.len())];
+        build_batch(&self.dataset, &self.config, epoch, indices)
+    }
+
+    /// The batches of epoch `epoch`, decoded on a background thread up to
+    /// `config.prefetch` batches ahead. The iterator stops after the first error.
+    pub fn epoch(&self, epoch: u64) -> BatchIter {
+        let (tx, rx): (SyncSender<Result<Batch>>, Receiver<Result<Batch>>) = sync_channel(self.config.prefetch.max(1));
+        let dataset = Arc::clone(&self.dataset);
+        let config = self.config.clone();
+        let order = self.epoch_order(epoch);
+        let n_batches = self.batches_per_epoch();
+        let handle = std::thread::Builder::new()
+            .name("indoor-geonet-loader".into())
+            .spawn(move || {
+                let b = config.batch_size;
+                for k in 0..n_batches {
+                    let indices = &order[k * b..((k + 1) * b).min(order.len())];
+                    let batch = build_batch(&dataset, &config, epoch, indices);
+                    let failed = batch.is_err();
+                    if tx.send(batch).is_err() || failed {
+                        break;
+                    }
+                }
+            })
+            .expect("spawn the loader thread");
+        BatchIter { rx: Some(rx), handle: Some(handle), done: false }
+    }
+}
+
+/// The batches of one epoch (see [`Loader::epoch`]).
+#[derive(Debug)]
+pub struct BatchIter {
+    rx: Option<Receiver<Result<Batch>>>,
+    handle: Option<JoinHandle<()>>,
+    done: bool,
+}
+
+impl Iterator for BatchIter {
+    type Item = Result<Batch>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        match self.rx.as_ref().and_then(|rx| rx.recv().ok()) {
+            Some(Ok(b)) => Some(Ok(b)),
+            Some(Err(e)) => {
+                self.done = true;
+                Some(Err(e))
+            }
+            None => {
+                self.done = true;
+                None
+            }
+        }
+    }
+}
+
+impl Drop for BatchIter {
+    fn drop(&mut self) {
+        // Dropping the receiver makes the producer's next send fail, so it stops.
+        self.rx = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// One decoded, augmented sample.
+struct Sample {
+    frames: Vec<f32>,
+    intrinsics: Intrinsics,
+    depth_m: Option<Vec<f32>>,
+    poses: Option<Vec<Matrix4<f64>>>,
+    id: (String, String),
+    size: (usize, usize),
+}
+
+fn build_batch(dataset: &SnippetDataset, config: &LoaderConfig, epoch: u64, indices: &[usize]) -> Result<Batch> {
+    let samples: Vec<Sample> = indices
+        .par_iter()
+        .map(|&i| {
+            let snippet = dataset.load(i)?;
+            let mut rng = SplitMix64::derive(config.seed, &[epoch, i as u64, 1]);
+            Ok(prepare_sample(snippet, config, &mut rng))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let n = dataset.snippet_len();
+    let (h, w) = samples[0].size;
+    for (s, &i) in samples.iter().zip(indices) {
+        if s.size != (h, w) {
+            let (seq, id) = &dataset.entries()[i];
+            return Err(Error::invalid(
+                "batch",
+                format!("snippet {seq} {id} has frames of {}x{} but {} {} has {w}x{h}; set LoaderConfig::resize_to", s.size.1, s.size.0, samples[0].id.0, samples[0].id.1),
+            ));
+        }
+    }
+    let any_depth = samples.iter().any(|s| s.depth_m.is_some());
+    let depth_m = any_depth.then(|| {
+        let mut out = Vec::with_capacity(samples.len() * n * h * w);
+        for s in &samples {
+            match &s.depth_m {
+                Some(d) => out.extend_from_slice(d),
+                None => out.resize(out.len() + n * h * w, 0.0),
+            }
+        }
+        out
+    });
+    let mut frames = Vec::with_capacity(samples.len() * n * 3 * h * w);
+    for s in &samples {
+        frames.extend_from_slice(&s.frames);
+    }
+    Ok(Batch {
+        batch_size: samples.len(),
+        snippet_len: n,
+        height: h,
+        width: w,
+        frames,
+        intrinsics: samples.iter().map(|s| s.intrinsics).collect(),
+        depth_m,
+        world_from_cam: samples.iter().map(|s| s.poses.clone()).collect(),
+        ids: samples.into_iter().map(|s| s.id).collect(),
+    })
+}
+
+/// Resizes (when asked), augments (when asked) and maps a snippet to [-1, 1].
+fn prepare_sample(snippet: Snippet, config: &LoaderConfig, rng: &mut SplitMix64) -> Sample {
+    let n = snippet.len();
+    let (mut h, mut w) = (snippet.height, snippet.width);
+    let mut k = snippet.intrinsics;
+    let mut frames = snippet.frames;
+    let mut depth = snippet.depth_m;
+    let resize_all = |frames: &[f32], depth: Option<&Vec<f32>>, w0: usize, h0: usize, w1: usize, h1: usize| {
+        let mut f = Vec::with_capacity(n * 3 * w1 * h1);
+        for fr in frames.chunks(3 * w0 * h0) {
+            f.extend_from_slice(&resize_rgb_area(fr, 3, w0, h0, w1, h1));
+        }
+        let d = depth.map(|d| {
+            let mut out = Vec::with_capacity(n * w1 * h1);
+            for dm in d.chunks(w0 * h0) {
+                out.extend_from_slice(&resize_depth_valid_mean(dm, w0, h0, w1, h1));
+            }
+            out
+        });
+        (f, d)
+    };
+    let crop_all = |data: &[f32], channels: usize, w1: usize, h1: usize, x0: usize, y0: usize, w: usize, h: usize| {
+        let mut out = Vec::with_capacity(n * channels * w * h);
+        for fr in data.chunks(channels * w1 * h1) {
+            out.extend_from_slice(&crop_planar(fr, channels, w1, h1, x0, y0, w, h));
+        }
+        out
+    };
+    if let Some((th, tw)) = config.resize_to {
+        if (th, tw) != (h, w) {
+            k = k.resized(tw as f64 / w as f64, th as f64 / h as f64);
+            (frames, depth) = resize_all(&frames, depth.as_ref(), w, h, tw, th);
+            (h, w) = (th, tw);
+        }
+    }
+    if let Some(aug) = &config.augment {
+        // Random scale then crop back (SfMLearner / GeoNet `random_scaling` + `random_cropping`).
+        let sx = rng.uniform(1.0, aug.max_scale.max(1.0));
+        let sy = rng.uniform(1.0, aug.max_scale.max(1.0));
+        let (w1, h1) = (((w as f64 * sx) as usize).max(w), ((h as f64 * sy) as usize).max(h));
+        let x0 = rng.below(w1 - w + 1);
+        let y0 = rng.below(h1 - h + 1);
+        if (w1, h1) != (w, h) {
+            let (f, d) = resize_all(&frames, depth.as_ref(), w, h, w1, h1);
+            frames = crop_all(&f, 3, w1, h1, x0, y0, w, h);
+            depth = d.map(|d| crop_all(&d, 1, w1, h1, x0, y0, w, h));
+            k = k.resized(w1 as f64 / w as f64, h1 as f64 / h as f64).cropped(x0 as f64, y0 as f64);
+        }
+        // Photometric changes (GeoNet `augment_image_pair`): gamma, brightness, colour.
+        if rng.next_f64() < aug.colour_prob {
+            let gamma = rng.uniform(aug.gamma.0, aug.gamma.1) as f32;
+            let brightness = rng.uniform(aug.brightness.0, aug.brightness.1) as f32;
+            let colour: [f32; 3] = std::array::from_fn(|_| rng.uniform(aug.colour.0, aug.colour.1) as f32);
+            // x^gamma through a table with linear interpolation (powf per pixel is slow).
+            const LUT: usize = 1024;
+            let table: Vec<f32> = (0..=LUT).map(|k| (k as f32 / LUT as f32).powf(gamma)).collect();
+            let plane = h * w;
+            for (p, chunk) in frames.chunks_mut(plane).enumerate() {
+                let gain = brightness * colour[p % 3];
+                for v in chunk {
+                    let x = v.clamp(0.0, 1.0) * LUT as f32;
+                    let k = (x as usize).min(LUT - 1);
+                    let g = table[k] + (table[k + 1] - table[k]) * (x - k as f32);
+                    *v = (g * gain).clamp(0.0, 1.0);
+                }
+            }
+        }
+    }
+    for v in &mut frames {
+        *v = *v * 2.0 - 1.0;
+    }
+    debug_assert_eq!(frames.len(), n * 3 * h * w);
+    Sample {
+        frames,
+        intrinsics: k,
+        depth_m: depth,
+        poses: snippet.poses.map(|p| p.into_iter().map(|(_, m)| m).collect()),
+        id: (snippet.seq, snippet.id),
+        size: (h, w),
+    }
+}

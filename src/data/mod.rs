@@ -1,0 +1,41 @@
+//! Datasets: recordings behind one reader trait, training snippets, batching with
+//! augmentation, and a procedural indoor-scene renderer with exact ground truth.
+//!
+//! # Pipeline
+//! 1. A [`SequenceReader`] turns one recording (TUM RGB-D, 7-Scenes, a plain folder, or
+//!    the output of [`synth`]) into a [`Sequence`]: frames with timestamps, file paths,
+//!    optional camera-to-world poses, and the intrinsics of the stored images.
+//!    [`SequenceReader::load_frame`] decodes one [`Frame`] (RGB in [0, 1], depth in metres).
+//! 2. [`prepare`] cuts sequences into snippets of N = 3 or 5 frames, resizes them
+//!    (intrinsics scaled with [`Intrinsics::resized`](crate::geometry::Intrinsics::resized)),
+//!    and writes the GeoNet / SfMLearner snippet layout (see [`snippet`]).
+//! 3. [`SnippetDataset`] reads that layout (also when written by GeoNet's or the Indoor
+//!    GeoNet authors' scripts) and [`Loader`] turns it into shuffled, augmented
+//!    [`Batch`]es, decoded in parallel on a background thread ahead of training.
+//!
+//! # Conventions
+//! Those of [`crate::geometry`]: camera x right, y down, z forward; pixel centre (row i,
+//! column j) at x = j, y = i; transforms named `dst_from_src`; depth is the camera z
+//! coordinate in metres, 0 = no measurement. Poses of recordings are `world_from_cam`
+//! (camera-to-world, the TUM and 7-Scenes convention).
+
+mod folder;
+mod loader;
+mod prepare;
+mod reader;
+mod resize;
+mod rng;
+mod seven_scenes;
+pub mod snippet;
+pub mod synth;
+mod tum;
+
+pub use folder::{FolderOptions, FolderReader};
+pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
+pub use prepare::{PrepareConfig, PrepareSummary, prepare};
+pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, parse_pose_line, read_calibration};
+pub use resize::{resize_depth_valid_mean, resize_rgb_area};
+pub use rng::SplitMix64;
+pub use seven_scenes::{SEVEN_SCENES_INTRINSICS, SevenScenesReader};
+pub use snippet::{Snippet, SnippetDataset, SnippetMeta};
+pub use tum::{TumReader, tum_default_intrinsics};

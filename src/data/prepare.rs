@@ -1,0 +1,416 @@
+//! `prepare`: recordings to training snippets in the GeoNet / SfMLearner layout.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use nalgebra::Matrix4;
+use rayon::prelude::*;
+
+use super::reader::SequenceReader;
+use super::resize::{resize_depth_valid_mean, resize_rgb_area};
+use super::snippet::{META_FILE, SNIPPET_DEPTH_UNITS_PER_M, Snippet, SnippetMeta, is_written, rigid_inverse, write_snippet};
+use crate::error::{Error, Result};
+use crate::io::write_atomic;
+
+/// What `_pose.txt` files hold (recorded in `snippets.json`).
+const POSE_CONVENTION: &str = "N camera-to-world poses (world_from_cam) as TUM lines: timestamp tx ty tz qx qy qz qw";
+
+/// Options of [`prepare`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PrepareConfig {
+    /// The output folder.
+    pub out: PathBuf,
+    /// Frames per snippet, N: 3 or 5 (paper: 5).
+    pub snippet_len: usize,
+    /// Source frames between consecutive frames of a snippet (1 = consecutive).
+    pub stride: usize,
+    /// Source frames between the reference frames of consecutive snippets (1 = every
+    /// frame is a reference once, as SfMLearner does).
+    pub step: usize,
+    /// Output frame height, pixels (paper: 144).
+    pub height: usize,
+    /// Output frame width, pixels (paper: 256).
+    pub width: usize,
+    /// Fraction of each sequence's snippets, taken from its end, that go to `val.txt`;
+    /// training snippets sharing frames with them are dropped.
+    pub val_fraction: f64,
+    /// Sequences (by name) that go to `val.txt` entirely.
+    pub val_sequences: Vec<String>,
+    /// Drop static snippets (see `static_*`).
+    pub drop_static: bool,
+    /// Photometric test, used when some pose is unknown: a snippet is static when the
+    /// mean absolute difference between the reference and its neighbours (RGB in [0, 1],
+    /// after resizing) is below this.
+    pub static_max_diff: f64,
+    /// Pose test, used when all poses are known: a snippet is static when every
+    /// neighbour is within this distance of the reference camera, metres...
+    pub static_max_translation_m: f64,
+    /// ... and within this rotation angle of it, degrees.
+    pub static_max_rotation_deg: f64,
+    /// Show an indicatif progress bar (on a terminal).
+    pub progress: bool,
+}
+
+impl PrepareConfig {
+    /// The defaults: 5-frame snippets of consecutive frames at 144x256 (paper), every
+    /// frame a reference, 10% validation, static snippets kept.
+    pub fn new(out: impl Into<PathBuf>) -> Self {
+        Self {
+            out: out.into(),
+            snippet_len: 5,
+            stride: 1,
+            step: 1,
+            height: 144,
+            width: 256,
+            val_fraction: 0.1,
+            val_sequences: Vec::new(),
+            drop_static: false,
+            static_max_diff: 0.01,
+            static_max_translation_m: 0.01,
+            static_max_rotation_deg: 0.5,
+            progress: false,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.snippet_len != 3 && self.snippet_len != 5 {
+            return Err(Error::invalid("--snippet-len", format!("must be 3 or 5, found {}", self.snippet_len)));
+        }
+        if self.stride == 0 || self.step == 0 {
+            return Err(Error::invalid("--stride/--step", "must be at least 1"));
+        }
+        if self.height < 2 || self.width < 2 {
+            return Err(Error::invalid("--height/--width", format!("must be at least 2, found {}x{}", self.width, self.height)));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return Err(Error::invalid("--val-fraction", format!("must be in [0, 1), found {}", self.val_fraction)));
+        }
+        Ok(())
+    }
+}
+
+/// Counts of what [`prepare`] did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PrepareSummary {
+    /// Sequences processed.
+    pub sequences: usize,
+    /// Snippets written by this run.
+    pub written: usize,
+    /// Snippets found complete from an earlier run (resumed, not rewritten).
+    pub existing: usize,
+    /// Snippets dropped as static.
+    pub dropped_static: usize,
+    /// Snippets dropped because one of their frames was bad.
+    pub dropped_bad_frames: usize,
+    /// Training snippets dropped because they share frames with validation snippets.
+    pub dropped_split_gap: usize,
+    /// Frames skipped: missing, truncated or unreadable files, or a size other than the
+    /// sequence's first frame.
+    pub bad_frames: usize,
+    /// Snippets listed in `train.txt`.
+    pub train: usize,
+    /// Snippets listed in `val.txt`.
+    pub val: usize,
+    /// Snippets with ground-truth depth.
+    pub with_depth: usize,
+    /// Snippets with ground-truth poses.
+    pub with_poses: usize,
+    /// One message per skipped frame.
+    pub warnings: Vec<String>,
+}
+
+/// A frame decoded and resized to the output size.
+struct PreparedFrame {
+    rgb: Vec<f32>,
+    depth_m: Option<Vec<f32>>,
+    timestamp_s: f64,
+    world_from_cam: Option<Matrix4<f64>>,
+}
+
+/// Snippets per decoding chunk (bounds memory: each chunk's frames are held at once).
+const CHUNK: usize = 64;
+
+/// Cuts every sequence into snippets and writes them under `config.out` (layout in
+/// [`super::snippet`]), with `train.txt`, `val.txt` and `snippets.json`.
+///
+/// Resumable: snippets already complete are listed without being rewritten. Every file
+/// is written atomically. A bad frame (missing, truncated or unreadable image or depth,
+/// a size mismatch) is skipped with a warning, the snippets that need it are dropped,
+/// and both are counted in the summary. Errors: invalid options, an output folder
+/// prepared with other settings, a sequence with no readable frame, I/O errors on the
+/// output.
+pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> Result<PrepareSummary> {
+    config.validate()?;
+    let out = &config.out;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let meta = SnippetMeta {
+        snippet_len: config.snippet_len,
+        height: config.height,
+        width: config.width,
+        stride: config.stride,
+        depth_units_per_m: SNIPPET_DEPTH_UNITS_PER_M,
+        pose_convention: POSE_CONVENTION.into(),
+    };
+    let meta_path = out.join(META_FILE);
+    if meta_path.exists() {
+        let text = std::fs::read_to_string(&meta_path).map_err(|e| Error::io(&meta_path, e))?;
+        let old: SnippetMeta = serde_json::from_str(&text).map_err(|e| Error::format_at(&meta_path, e.line(), e.to_string()))?;
+        if old != meta {
+            return Err(Error::format(&meta_path, format!("this folder was prepared with other settings ({old:?}); use a new --out or the same settings")));
+        }
+    } else {
+        let text = serde_json::to_string_pretty(&meta).expect("metadata serialises");
+        write_atomic(&meta_path, |f| f.write_all(text.as_bytes()))?;
+    }
+
+    let total: usize = readers.iter().map(|r| candidates(r.sequence().frames.len(), config).len()).sum();
+    let bar = if config.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} snippets ({eta})")
+            .expect("progress template")
+            .progress_chars("=> "),
+    );
+    let mut summary = PrepareSummary::default();
+    let mut lists: BTreeMap<&'static str, Vec<(String, String)>> = BTreeMap::new();
+    let mut used_names = HashSet::new();
+    for reader in readers {
+        let mut name = reader.sequence().name.clone();
+        let mut k = 2;
+        while !used_names.insert(name.clone()) {
+            name = format!("{}_{k}", reader.sequence().name);
+            k += 1;
+        }
+        bar.set_message(name.clone());
+        prepare_sequence(reader.as_ref(), &name, config, &bar, &mut summary, &mut lists)?;
+        summary.sequences += 1;
+    }
+    bar.finish_and_clear();
+    for split in ["train", "val"] {
+        let mut entries = lists.remove(split).unwrap_or_default();
+        entries.sort();
+        let text: String = entries.iter().map(|(s, i)| format!("{s} {i}\n")).collect();
+        write_atomic(&out.join(format!("{split}.txt")), |f| f.write_all(text.as_bytes()))?;
+        if split == "train" { summary.train = entries.len() } else { summary.val = entries.len() }
+    }
+    Ok(summary)
+}
+
+/// The reference frame indices of all candidate snippets of a sequence of `len` frames.
+fn candidates(len: usize, config: &PrepareConfig) -> Vec<usize> {
+    let half = config.snippet_len / 2 * config.stride;
+    if len < 2 * half + 1 {
+        return Vec::new();
+    }
+    (half..len - half).step_by(config.step).collect()
+}
+
+fn prepare_sequence(
+    reader: &dyn SequenceReader,
+    name: &str,
+    config: &PrepareConfig,
+    bar: &indicatif::ProgressBar,
+    summary: &mut PrepareSummary,
+    lists: &mut BTreeMap<&'static str, Vec<(String, String)>>,
+) -> Result<()> {
+    let seq = reader.sequence();
+    let half = config.snippet_len / 2 * config.stride;
+    let refs = candidates(seq.frames.len(), config);
+    if refs.is_empty() {
+        let msg = format!("sequence {name}: {} frames are too few for one snippet of {} frames at stride {}", seq.frames.len(), config.snippet_len, config.stride);
+        warn(bar, summary, msg);
+        return Ok(());
+    }
+    // Split: the last val_fraction of the snippets go to val; training snippets must end
+    // before the first validation frame.
+    let mut split: Vec<Option<&'static str>> = vec![Some("train"); refs.len()];
+    if config.val_sequences.iter().any(|s| s == name || *s == seq.name) {
+        split.iter_mut().for_each(|s| *s = Some("val"));
+    } else if config.val_fraction > 0.0 {
+        let n_val = ((refs.len() as f64 * config.val_fraction).ceil() as usize).min(refs.len());
+        let first_val = refs.len() - n_val;
+        let cut = refs[first_val] - half;
+        for (k, r) in refs.iter().enumerate() {
+            if k >= first_val {
+                split[k] = Some("val");
+            } else if r + half >= cut {
+                split[k] = None;
+                summary.dropped_split_gap += 1;
+            }
+        }
+    }
+    // The size every frame must have: that of the first frame whose header reads.
+    let size = seq.frames.iter().find_map(|f| image::image_dimensions(&f.rgb_path).ok());
+    let Some((w0, h0)) = size.map(|(w, h)| (w as usize, h as usize)) else {
+        return Err(Error::format(&seq.frames[0].rgb_path, format!("sequence {name}: no frame of this sequence can be read")));
+    };
+    let k_out = seq.intrinsics.resized(config.width as f64 / w0 as f64, config.height as f64 / h0 as f64);
+
+    let mut cache: HashMap<usize, Option<PreparedFrame>> = HashMap::new();
+    let id_of = |r: usize| format!("{r:06}");
+    let work: Vec<(usize, &'static str)> = refs.iter().zip(&split).filter_map(|(r, s)| s.map(|s| (*r, s))).collect();
+    for chunk in work.chunks(CHUNK) {
+        let mut todo = Vec::new();
+        for &(r, s) in chunk {
+            if is_written(&config.out, name, &id_of(r)) {
+                summary.existing += 1;
+                lists.entry(s).or_default().push((name.to_string(), id_of(r)));
+                bar.inc(1);
+            } else {
+                todo.push((r, s));
+            }
+        }
+        if todo.is_empty() {
+            continue;
+        }
+        // Decode the frames this chunk needs that are not cached yet.
+        let lowest = todo[0].0 - half;
+        cache.retain(|&i, _| i >= lowest);
+        let needed: Vec<usize> = {
+            let mut set: Vec<usize> = todo.iter().flat_map(|&(r, _)| (0..config.snippet_len).map(move |k| r - half + k * config.stride)).collect();
+            set.sort_unstable();
+            set.dedup();
+            set.retain(|i| !cache.contains_key(i));
+            set
+        };
+        let warnings = Mutex::new(Vec::new());
+        let decoded: Vec<(usize, Option<PreparedFrame>)> = needed
+            .par_iter()
+            .map(|&i| match load_resized(reader, i, (w0, h0), config) {
+                Ok(f) => (i, Some(f)),
+                Err(e) => {
+                    warnings.lock().expect("warnings lock").push((i, format!("skipped frame {i} of {name}: {e}")));
+                    (i, None)
+                }
+            })
+            .collect();
+        let mut warnings = warnings.into_inner().expect("warnings lock");
+        warnings.sort();
+        for (_, w) in warnings {
+            summary.bad_frames += 1;
+            warn(bar, summary, w);
+        }
+        cache.extend(decoded);
+        // Assemble, test and write the snippets in parallel.
+        let results: Vec<Result<Outcome>> = todo
+            .par_iter()
+            .map(|&(r, _)| {
+                let frames: Option<Vec<&PreparedFrame>> =
+                    (0..config.snippet_len).map(|k| cache.get(&(r - half + k * config.stride)).and_then(|f| f.as_ref())).collect();
+                let Some(frames) = frames else { return Ok(Outcome::BadFrame) };
+                if config.drop_static && is_static(&frames, config) {
+                    return Ok(Outcome::Static);
+                }
+                let n = frames.len();
+                let any_depth = frames.iter().any(|f| f.depth_m.is_some());
+                let plane = config.height * config.width;
+                let depth_m = any_depth.then(|| {
+                    frames.iter().flat_map(|f| f.depth_m.clone().unwrap_or_else(|| vec![0.0; plane])).collect::<Vec<f32>>()
+                });
+                let poses: Option<Vec<(f64, Matrix4<f64>)>> = frames.iter().map(|f| f.world_from_cam.map(|m| (f.timestamp_s, m))).collect();
+                let snippet = Snippet {
+                    seq: name.to_string(),
+                    id: id_of(r),
+                    height: config.height,
+                    width: config.width,
+                    frames: frames.iter().flat_map(|f| f.rgb.iter().copied()).collect(),
+                    intrinsics: k_out,
+                    depth_m,
+                    poses,
+                };
+                debug_assert_eq!(snippet.len(), n);
+                write_snippet(&config.out, &snippet)?;
+                Ok(Outcome::Written { depth: snippet.depth_m.is_some(), poses: snippet.poses.is_some() })
+            })
+            .collect();
+        for (&(r, s), res) in todo.iter().zip(results) {
+            match res? {
+                Outcome::BadFrame => summary.dropped_bad_frames += 1,
+                Outcome::Static => summary.dropped_static += 1,
+                Outcome::Written { depth, poses } => {
+                    summary.written += 1;
+                    summary.with_depth += depth as usize;
+                    summary.with_poses += poses as usize;
+                    lists.entry(s).or_default().push((name.to_string(), id_of(r)));
+                }
+            }
+            bar.inc(1);
+        }
+    }
+    Ok(())
+}
+
+enum Outcome {
+    BadFrame,
+    Static,
+    Written { depth: bool, poses: bool },
+}
+
+fn warn(bar: &indicatif::ProgressBar, summary: &mut PrepareSummary, message: String) {
+    if bar.is_hidden() {
+        eprintln!("warning: {message}");
+    } else {
+        bar.println(format!("warning: {message}"));
+    }
+    summary.warnings.push(message);
+}
+
+/// Decodes frame `i` and resizes it to the output size; a size other than `expected`
+/// is an error.
+fn load_resized(reader: &dyn SequenceReader, i: usize, expected: (usize, usize), config: &PrepareConfig) -> Result<PreparedFrame> {
+    let frame = reader.load_frame(i)?;
+    let entry = &reader.sequence().frames[i];
+    if (frame.rgb.width, frame.rgb.height) != expected {
+        return Err(Error::format(
+            &entry.rgb_path,
+            format!("image is {}x{} but the sequence's first frame is {}x{}", frame.rgb.width, frame.rgb.height, expected.0, expected.1),
+        ));
+    }
+    let (w0, h0) = expected;
+    let rgb = resize_rgb_area(&frame.rgb.data, 3, w0, h0, config.width, config.height);
+    let depth_m = frame.depth.map(|d| resize_depth_valid_mean(&d.data_m, d.width, d.height, config.width, config.height));
+    Ok(PreparedFrame { rgb, depth_m, timestamp_s: frame.timestamp_s, world_from_cam: frame.world_from_cam })
+}
+
+/// Whether a snippet barely moves: by its poses when all are known, else photometrically.
+fn is_static(frames: &[&PreparedFrame], config: &PrepareConfig) -> bool {
+    let r = frames.len() / 2;
+    let poses: Option<Vec<Matrix4<f64>>> = frames.iter().map(|f| f.world_from_cam).collect();
+    if let Some(poses) = poses {
+        let world_from_ref = poses[r];
+        return poses.iter().all(|world_from_src| {
+            let rel = rigid_inverse(world_from_src) * world_from_ref;
+            let t = rel.fixed_view::<3, 1>(0, 3).norm();
+            let trace = rel[(0, 0)] + rel[(1, 1)] + rel[(2, 2)];
+            let angle_deg = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+            t < config.static_max_translation_m && angle_deg < config.static_max_rotation_deg
+        });
+    }
+    let reference = &frames[r].rgb;
+    let diff: f64 = frames
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| *k != r)
+        .map(|(_, f)| f.rgb.iter().zip(reference).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / reference.len() as f64)
+        .sum::<f64>()
+        / (frames.len() - 1) as f64;
+    diff < config.static_max_diff
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn candidates_cover_the_sequence() {
+        let mut c = PrepareConfig::new("x");
+        c.snippet_len = 3;
+        assert_eq!(candidates(5, &c), vec![1, 2, 3]);
+        c.stride = 2;
+        assert_eq!(candidates(5, &c), vec![2]);
+        c.step = 2;
+        c.snippet_len = 5;
+        assert_eq!(candidates(12, &c), vec![4, 6]);
+        assert!(candidates(3, &c).is_empty());
+    }
+}

@@ -1,0 +1,275 @@
+//! The reader trait shared by every dataset, and the text parsers they share.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix4, Quaternion, UnitQuaternion, Vector3};
+
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+use crate::io::{DepthMap, RgbImage, read_depth_npy, read_depth_png, read_rgb};
+
+/// How a recording stores depth in 16-bit PNGs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthFormat {
+    /// Units per metre of the raw 16-bit values (TUM RGB-D: 5000; 7-Scenes: 1000).
+    pub units_per_m: f64,
+    /// Raw values that mean "no measurement" besides 0 (7-Scenes: 65535).
+    pub invalid_raw: Vec<u16>,
+}
+
+impl DepthFormat {
+    /// Depth in millimetres with only 0 invalid.
+    pub fn millimetres() -> Self {
+        Self { units_per_m: 1000.0, invalid_raw: Vec::new() }
+    }
+}
+
+/// One frame of a recording as listed by its index files, before decoding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameEntry {
+    /// Capture time, seconds (the recording's clock; only differences matter).
+    pub timestamp_s: f64,
+    /// The colour image (PNG or JPEG).
+    pub rgb_path: PathBuf,
+    /// The depth map registered to the colour image, if any: a 16-bit PNG (see
+    /// [`DepthFormat`]) or a float32 `.npy` in metres.
+    pub depth_path: Option<PathBuf>,
+    /// Camera-to-world pose (`world_from_cam`, metres), if known.
+    pub world_from_cam: Option<Matrix4<f64>>,
+}
+
+/// A recording: an ordered list of frames from one camera.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sequence {
+    /// A short name used for the output folder of its snippets (no path separators).
+    pub name: String,
+    /// Intrinsics of the stored colour images, pixels.
+    pub intrinsics: Intrinsics,
+    /// How depth PNGs encode metres.
+    pub depth_format: DepthFormat,
+    /// Frames in time order.
+    pub frames: Vec<FrameEntry>,
+}
+
+/// A decoded frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Capture time, seconds.
+    pub timestamp_s: f64,
+    /// The colour image, planar RGB in [0, 1].
+    pub rgb: RgbImage,
+    /// Depth in metres (camera z), same size as `rgb`; 0 = no measurement.
+    pub depth: Option<DepthMap>,
+    /// Camera-to-world pose, if known.
+    pub world_from_cam: Option<Matrix4<f64>>,
+}
+
+/// A dataset reader: lists the frames of one recording and decodes them.
+///
+/// Implementors only have to build the [`Sequence`]; [`load_frame`](Self::load_frame)
+/// has a default that decodes the listed files. New datasets slot in by implementing
+/// this trait (see [`super::TumReader`], [`super::SevenScenesReader`],
+/// [`super::FolderReader`]).
+pub trait SequenceReader: Send + Sync {
+    /// The recording's frames, intrinsics and depth encoding.
+    fn sequence(&self) -> &Sequence;
+
+    /// Decodes frame `index`: colour in [0, 1], depth in metres with invalid raw values
+    /// set to 0. Errors name the file: missing, truncated or undecodable images, and a
+    /// depth map whose size differs from the colour image.
+    ///
+    /// Panics if `index` is out of range (a programming error).
+    fn load_frame(&self, index: usize) -> Result<Frame> {
+        let seq = self.sequence();
+        let entry = &seq.frames[index];
+        let rgb = read_rgb(&entry.rgb_path)?;
+        let depth = match &entry.depth_path {
+            None => None,
+            Some(path) => {
+                let depth = decode_depth(path, &seq.depth_format)?;
+                if (depth.width, depth.height) != (rgb.width, rgb.height) {
+                    return Err(Error::format(
+                        path,
+                        format!(
+                            "depth map is {}x{} but its colour image {} is {}x{}",
+                            depth.width,
+                            depth.height,
+                            entry.rgb_path.display(),
+                            rgb.width,
+                            rgb.height
+                        ),
+                    ));
+                }
+                Some(depth)
+            }
+        };
+        Ok(Frame { timestamp_s: entry.timestamp_s, rgb, depth, world_from_cam: entry.world_from_cam })
+    }
+}
+
+/// Decodes a depth file by extension: `.npy` (float metres) or a 16-bit PNG in `format`.
+pub(crate) fn decode_depth(path: &Path, format: &DepthFormat) -> Result<DepthMap> {
+    let is_npy = path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("npy"));
+    if is_npy {
+        return read_depth_npy(path);
+    }
+    let mut depth = read_depth_png(path, format.units_per_m)?;
+    if !format.invalid_raw.is_empty() {
+        for d in &mut depth.data_m {
+            let raw = (*d as f64 * format.units_per_m).round();
+            if format.invalid_raw.iter().any(|&v| v as f64 == raw) {
+                *d = 0.0;
+            }
+        }
+    }
+    Ok(depth)
+}
+
+/// The non-blank, non-comment (`#`) lines of a text file with their 1-based numbers.
+pub(crate) fn read_text_lines(path: &Path) -> Result<Vec<(usize, String)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    Ok(text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.trim().to_string()))
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+        .collect())
+}
+
+/// Parses whitespace- or comma-separated finite numbers of line `line` of `path`.
+pub(crate) fn parse_numbers_at(text: &str, path: &Path, line: usize) -> Result<Vec<f64>> {
+    text.split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|s| !s.is_empty())
+        .map(|s| match s.parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(v),
+            _ => Err(Error::format_at(path, line, format!("{s:?} is not a finite number"))),
+        })
+        .collect()
+}
+
+/// Parses a TUM trajectory line `timestamp tx ty tz qx qy qz qw` (seconds, metres, unit
+/// quaternion of the camera-to-world rotation) into the timestamp and `world_from_cam`.
+///
+/// `path` and `line` (1-based) only label errors: not 8 numbers, a non-finite value,
+/// or a quaternion whose norm is not close to 1.
+pub fn parse_pose_line(text: &str, path: &Path, line: usize) -> Result<(f64, Matrix4<f64>)> {
+    let v = parse_numbers_at(text, path, line)?;
+    if v.len() != 8 {
+        return Err(Error::format_at(path, line, format!("expected 8 numbers \"timestamp tx ty tz qx qy qz qw\", found {}", v.len())));
+    }
+    let q = Quaternion::new(v[7], v[4], v[5], v[6]);
+    let norm = q.norm();
+    if !(0.9..=1.1).contains(&norm) {
+        return Err(Error::format_at(path, line, format!("the quaternion (qx qy qz qw) has norm {norm:.4}, expected 1")));
+    }
+    let rot = UnitQuaternion::from_quaternion(q);
+    let m = pose_matrix(&rot, &Vector3::new(v[1], v[2], v[3]));
+    Ok((v[0], m))
+}
+
+/// `[[R, t], [0, 1]]` from a rotation and a translation.
+pub(crate) fn pose_matrix(rot: &UnitQuaternion<f64>, t: &Vector3<f64>) -> Matrix4<f64> {
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.to_rotation_matrix().matrix());
+    m.fixed_view_mut::<3, 1>(0, 3).copy_from(t);
+    m
+}
+
+/// Formats a camera-to-world pose as a TUM line `timestamp tx ty tz qx qy qz qw`.
+pub(crate) fn format_pose_line(timestamp_s: f64, world_from_cam: &Matrix4<f64>) -> String {
+    let r: nalgebra::Matrix3<f64> = world_from_cam.fixed_view::<3, 3>(0, 0).into_owned();
+    let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix(&r));
+    let t = world_from_cam.fixed_view::<3, 1>(0, 3);
+    format!(
+        "{timestamp_s:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
+        t[0], t[1], t[2], q.i, q.j, q.k, q.w
+    )
+}
+
+/// Reads intrinsics from a calibration file: the numbers of its non-comment lines are
+/// either `fx fy cx cy` (the project's `calibration.txt`) or the 9 entries of K
+/// row-major (e.g. 7-Scenes' `camera-intrinsics.txt`, GeoNet's `_cam.txt`), in pixels.
+pub fn read_calibration(path: &Path) -> Result<Intrinsics> {
+    let lines = read_text_lines(path)?;
+    let mut values = Vec::new();
+    for (n, text) in &lines {
+        values.extend(parse_numbers_at(text, path, *n)?);
+    }
+    let first = lines.first().map(|(n, _)| *n).unwrap_or(1);
+    let k = match values.len() {
+        4 => Intrinsics::new(values[0], values[1], values[2], values[3]),
+        9 => {
+            if values[1] != 0.0 || values[3] != 0.0 || values[6] != 0.0 || values[7] != 0.0 || values[8] != 1.0 {
+                return Err(Error::format_at(path, first, format!("expected a pinhole K [[fx,0,cx],[0,fy,cy],[0,0,1]], found {values:?}")));
+            }
+            Intrinsics::new(values[0], values[4], values[2], values[5])
+        }
+        n => {
+            return Err(Error::format_at(path, first, format!("expected 4 numbers \"fx fy cx cy\" or the 9 entries of K, found {n}")));
+        }
+    };
+    if !(k.fx > 0.0 && k.fy > 0.0) {
+        return Err(Error::format_at(path, first, format!("focal lengths must be positive, found fx={} fy={}", k.fx, k.fy)));
+    }
+    Ok(k)
+}
+
+/// A folder name usable as a sequence name: the last path component, with anything but
+/// ASCII letters, digits, `-`, `_` and `.` replaced by `_`.
+pub(crate) fn sequence_name(dir: &Path) -> String {
+    let canonical = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let raw = canonical.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "seq".into());
+    let name: String = raw.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+    if name.is_empty() || name.starts_with('.') { format!("seq{name}") } else { name }
+}
+
+/// Fails with a clear error when `dir` is not a readable directory.
+pub(crate) fn require_dir(dir: &Path) -> Result<()> {
+    match std::fs::metadata(dir) {
+        Ok(m) if m.is_dir() => Ok(()),
+        Ok(_) => Err(Error::format(dir, "expected a directory")),
+        Err(e) => Err(Error::io(dir, e)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_lines_round_trip() {
+        let rot = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3);
+        let m = pose_matrix(&rot, &Vector3::new(1.0, -2.0, 0.5));
+        let line = format_pose_line(12.5, &m);
+        let (t, back) = parse_pose_line(&line, Path::new("gt.txt"), 1).unwrap();
+        assert_eq!(t, 12.5);
+        assert!((back - m).norm() < 1e-8);
+    }
+
+    #[test]
+    fn bad_pose_lines_name_file_and_line() {
+        let p = Path::new("groundtruth.txt");
+        let e = parse_pose_line("1 2 3 4 0 0 0", p, 7).unwrap_err().to_string();
+        assert!(e.starts_with("groundtruth.txt:7:") && e.contains("found 7"), "{e}");
+        let e = parse_pose_line("1 2 3 4 0 0 x 1", p, 3).unwrap_err().to_string();
+        assert!(e.starts_with("groundtruth.txt:3:") && e.contains("\"x\""), "{e}");
+        let e = parse_pose_line("1 2 3 4 0 0 0 0", p, 2).unwrap_err().to_string();
+        assert!(e.contains("norm"), "{e}");
+    }
+
+    #[test]
+    fn calibration_accepts_four_numbers_or_k() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("calibration.txt");
+        std::fs::write(&a, "# fx fy cx cy\n100 110 63.5 47.5\n").unwrap();
+        assert_eq!(read_calibration(&a).unwrap(), Intrinsics::new(100.0, 110.0, 63.5, 47.5));
+        let b = dir.path().join("k.txt");
+        std::fs::write(&b, "585 0 320\n0 585 240\n0 0 1\n").unwrap();
+        assert_eq!(read_calibration(&b).unwrap(), Intrinsics::new(585.0, 585.0, 320.0, 240.0));
+        std::fs::write(&b, "585 0 320\n0 585\n").unwrap();
+        let e = read_calibration(&b).unwrap_err().to_string();
+        assert!(e.contains("k.txt:1") && e.contains("found 5"), "{e}");
+        std::fs::write(&b, "585 0 320 nan\n").unwrap();
+        assert!(read_calibration(&b).unwrap_err().to_string().contains("k.txt:1"));
+    }
+}

@@ -1,0 +1,172 @@
+//! Microsoft 7-Scenes recordings.
+//!
+//! Layout of a sequence folder (e.g. `redkitchen/seq-01/`), per frame `frame-XXXXXX`:
+//! - `frame-XXXXXX.color.png` (or `.jpg`): 640x480 colour;
+//! - `frame-XXXXXX.depth.png` (optional): 16-bit, millimetres, 0 and 65535 = no depth;
+//! - `frame-XXXXXX.pose.txt` (optional): 4x4 camera-to-world matrix, row-major, metres
+//!   (a matrix with non-finite entries is read as "pose unknown").
+//!
+//! Intrinsics: given explicitly, else `camera-intrinsics.txt` (3x3 K) when present, else
+//! fx = fy = 585, cx = 320, cy = 240 (the dataset's published values). Frames are 30 Hz:
+//! the timestamp of frame `XXXXXX` is `XXXXXX / 30` seconds.
+
+use std::path::Path;
+
+use nalgebra::Matrix4;
+
+use super::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, read_calibration, read_text_lines, require_dir, sequence_name};
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+
+/// The 7-Scenes intrinsics (fx = fy = 585, cx = 320, cy = 240 pixels, 640x480).
+pub const SEVEN_SCENES_INTRINSICS: Intrinsics = Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0 };
+
+/// Frame rate of the Kinect recordings, Hz.
+const SEVEN_SCENES_FPS: f64 = 30.0;
+
+/// Reader of one 7-Scenes sequence folder.
+#[derive(Debug, Clone)]
+pub struct SevenScenesReader {
+    sequence: Sequence,
+}
+
+impl SevenScenesReader {
+    /// Opens the sequence in `dir` (see the module docs for the layout and the
+    /// intrinsics' precedence). Errors: no `frame-*.color.*` files, a malformed pose file
+    /// (named with its line).
+    pub fn open(dir: &Path, intrinsics: Option<Intrinsics>) -> Result<Self> {
+        require_dir(dir)?;
+        let mut frames = Vec::new();
+        for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+            let entry = entry.map_err(|e| Error::io(dir, e))?;
+            let file = entry.file_name().to_string_lossy().into_owned();
+            let Some(index) = color_frame_index(&file) else { continue };
+            let stem = format!("frame-{}", &file["frame-".len()..file.find('.').unwrap_or(file.len())]);
+            let depth = dir.join(format!("{stem}.depth.png"));
+            let pose = dir.join(format!("{stem}.pose.txt"));
+            frames.push((
+                index,
+                FrameEntry {
+                    timestamp_s: index as f64 / SEVEN_SCENES_FPS,
+                    rgb_path: entry.path(),
+                    depth_path: depth.exists().then_some(depth),
+                    world_from_cam: if pose.exists() { read_pose_matrix(&pose)? } else { None },
+                },
+            ));
+        }
+        if frames.is_empty() {
+            return Err(Error::format(dir, "no 7-Scenes frames (frame-XXXXXX.color.png or .jpg) in this folder"));
+        }
+        frames.sort_by_key(|(i, _)| *i);
+        let calib = dir.join("camera-intrinsics.txt");
+        let intrinsics = match intrinsics {
+            Some(k) => k,
+            None if calib.exists() => read_calibration(&calib)?,
+            None => SEVEN_SCENES_INTRINSICS,
+        };
+        let mut name = sequence_name(dir);
+        if name.starts_with("seq") {
+            // `chess/seq-01` and `office/seq-01` must not collide.
+            if let Some(parent) = dir.canonicalize().ok().and_then(|d| d.parent().map(sequence_name)) {
+                name = format!("{parent}_{name}");
+            }
+        }
+        Ok(Self {
+            sequence: Sequence {
+                name,
+                intrinsics,
+                depth_format: DepthFormat { units_per_m: 1000.0, invalid_raw: vec![65535] },
+                frames: frames.into_iter().map(|(_, f)| f).collect(),
+            },
+        })
+    }
+}
+
+impl SequenceReader for SevenScenesReader {
+    fn sequence(&self) -> &Sequence {
+        &self.sequence
+    }
+}
+
+/// The frame number of `frame-XXXXXX.color.{png,jpg,jpeg}`.
+fn color_frame_index(file: &str) -> Option<u64> {
+    let rest = file.strip_prefix("frame-")?;
+    let (digits, ext) = rest.split_once(".color.")?;
+    if !["png", "jpg", "jpeg"].contains(&ext.to_ascii_lowercase().as_str()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+/// Reads a 4x4 row-major matrix (16 numbers over any number of lines). Non-finite
+/// entries (`inf`, `nan`, as in frames with lost tracking) give `None`.
+pub(crate) fn read_pose_matrix(path: &Path) -> Result<Option<Matrix4<f64>>> {
+    let mut values = Vec::with_capacity(16);
+    let lines = read_text_lines(path)?;
+    for (n, text) in &lines {
+        for token in text.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()) {
+            let v: f64 = token.parse().map_err(|_| Error::format_at(path, *n, format!("{token:?} is not a number")))?;
+            values.push(v);
+        }
+        if values.len() > 16 {
+            return Err(Error::format_at(path, *n, "more than 16 numbers: expected a 4x4 matrix"));
+        }
+    }
+    let last = lines.last().map(|(n, _)| *n).unwrap_or(1);
+    if values.len() != 16 {
+        return Err(Error::format_at(path, last, format!("expected a 4x4 matrix (16 numbers), found {}", values.len())));
+    }
+    if values.iter().any(|v| !v.is_finite()) {
+        return Ok(None);
+    }
+    let m = Matrix4::from_row_slice(&values);
+    check_rigid(&m).map_err(|msg| Error::format_at(path, last, msg))?;
+    Ok(Some(m))
+}
+
+/// Checks that a 4x4 matrix is a rigid transform (bottom row 0 0 0 1, rotation
+/// orthonormal to 1e-2).
+pub(crate) fn check_rigid(m: &Matrix4<f64>) -> std::result::Result<(), String> {
+    let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
+    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs()) > 1e-6 {
+        return Err(format!("the last row of a rigid transform must be 0 0 0 1, found {bottom:?}"));
+    }
+    let r = m.fixed_view::<3, 3>(0, 0);
+    let err = (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max();
+    if err > 1e-2 {
+        return Err(format!("the rotation part is not orthonormal (|R^T R - I| = {err:.3})"));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_names() {
+        assert_eq!(color_frame_index("frame-000012.color.png"), Some(12));
+        assert_eq!(color_frame_index("frame-000012.color.JPG"), Some(12));
+        assert_eq!(color_frame_index("frame-000012.depth.png"), None);
+        assert_eq!(color_frame_index("frame-x.color.png"), None);
+    }
+
+    #[test]
+    fn pose_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("frame-000000.pose.txt");
+        std::fs::write(&p, "1 0 0 1\n0 1 0 2\n0 0 1 3\n0 0 0 1\n").unwrap();
+        let m = read_pose_matrix(&p).unwrap().unwrap();
+        assert_eq!((m[(0, 3)], m[(1, 3)], m[(2, 3)]), (1.0, 2.0, 3.0));
+        std::fs::write(&p, "-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n0 0 0 1\n").unwrap();
+        assert!(read_pose_matrix(&p).unwrap().is_none());
+        std::fs::write(&p, "1 0 0 1\n0 1 0 2\n0 0 1 3\n").unwrap();
+        let e = read_pose_matrix(&p).unwrap_err().to_string();
+        assert!(e.contains("frame-000000.pose.txt:3") && e.contains("found 12"), "{e}");
+        std::fs::write(&p, "1 0 0 1\n0 1 0 2\n0 0 1 abc\n0 0 0 1\n").unwrap();
+        let e = read_pose_matrix(&p).unwrap_err().to_string();
+        assert!(e.contains("pose.txt:3") && e.contains("abc"), "{e}");
+        std::fs::write(&p, "2 0 0 1\n0 1 0 2\n0 0 1 3\n0 0 0 1\n").unwrap();
+        assert!(read_pose_matrix(&p).unwrap_err().to_string().contains("orthonormal"));
+    }
+}

@@ -1,0 +1,512 @@
+//! End-to-end tests of the data layer: `synth`, the readers, `prepare` and the loader.
+//! Every fixture is written to a temporary folder by the test itself.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use indoor_geonet::data::snippet::{SnippetPaths, rigid_inverse, src_from_ref};
+use indoor_geonet::data::{
+    Augmentation, FolderOptions, FolderReader, Loader, LoaderConfig, SequenceReader, SevenScenesReader, SnippetDataset, TumReader,
+};
+use indoor_geonet::geometry::{Intrinsics, WarpOptions, inverse_warp};
+use indoor_geonet::io::{DepthMap, read_depth_png, read_rgb, write_depth_png, write_rgb};
+use nalgebra::{Matrix4, Vector3};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("run indoor-geonet")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[track_caller]
+fn run_ok(args: &[&str]) -> String {
+    let o = run(args);
+    assert!(o.status.success(), "indoor-geonet {args:?} failed: {}", stderr(&o));
+    stderr(&o)
+}
+
+#[track_caller]
+fn run_err(args: &[&str]) -> String {
+    let o = run(args);
+    assert_eq!(o.status.code(), Some(2), "indoor-geonet {args:?} should fail: {}", stderr(&o));
+    stderr(&o)
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// Renders a tiny synthetic sequence with the CLI.
+fn synth(out: &Path, scene: &str, seed: u64, frames: usize) {
+    run_ok(&["synth", "--out", p(out), "--frames", &frames.to_string(), "--width", "64", "--height", "48", "--seed", &seed.to_string(), "--scene", scene]);
+}
+
+fn rgb_files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir.join("rgb")).unwrap().map(|e| e.unwrap().path()).collect();
+    v.sort();
+    v
+}
+
+fn pose_tensor(m: &Matrix4<f64>, dev: &Device) -> Tensor<3> {
+    let rows: Vec<f64> = m.transpose().as_slice().to_vec();
+    Tensor::from_data(TensorData::new(rows, [1, 4, 4]), (dev, DType::F32))
+}
+
+/// Mean absolute error (RGB in [0, 1]) of warping frame `src` into frame `reference`
+/// over the valid, non-occluded pixels, and the number of those pixels.
+fn warp_error(reference: &indoor_geonet::data::Frame, src: &indoor_geonet::data::Frame, src_from_ref: &Matrix4<f64>, k: &Intrinsics) -> (f64, usize) {
+    let dev = Device::default();
+    let (w, h) = (reference.rgb.width, reference.rgb.height);
+    let depth_ref = reference.depth.as_ref().unwrap();
+    let depth_src = src.depth.as_ref().unwrap();
+    let src_t = Tensor::<4>::from_data(TensorData::new(src.rgb.data.clone(), [1, 3, h, w]), &dev);
+    let depth_t = Tensor::<4>::from_data(TensorData::new(depth_ref.data_m.clone(), [1, 1, h, w]), &dev);
+    let out = inverse_warp(src_t, depth_t, pose_tensor(src_from_ref, &dev), k.to_tensor(1, &dev, DType::F32), WarpOptions::default());
+    let img: Vec<f32> = out.image.into_data().try_into_vec_as::<f32>().unwrap();
+    let valid: Vec<f32> = out.valid.into_data().try_into_vec_as::<f32>().unwrap();
+    // Occlusion test on the host: the point must be what the source camera sees, i.e.
+    // its depth in the source camera agrees with the source depth map around it.
+    let k_inv = k.matrix().try_inverse().unwrap();
+    let (mut err, mut count) = (0.0, 0);
+    for i in 0..h {
+        for j in 0..w {
+            let idx = i * w + j;
+            let d = depth_ref.data_m[idx] as f64;
+            if valid[idx] < 0.5 || d <= 0.0 {
+                continue;
+            }
+            let p_ref = k_inv * Vector3::new(j as f64, i as f64, 1.0) * d;
+            let p_src = src_from_ref.fixed_view::<3, 3>(0, 0) * p_ref + src_from_ref.fixed_view::<3, 1>(0, 3);
+            let pix = k.matrix() * p_src / p_src.z;
+            let (x0, y0) = (pix.x.floor().max(0.0) as usize, pix.y.floor().max(0.0) as usize);
+            let (fx, fy) = (pix.x - x0 as f64, pix.y - y0 as f64);
+            let at = |x: usize, y: usize| depth_src.data_m[y.min(h - 1) * w + x.min(w - 1)] as f64;
+            let ds = at(x0, y0) * (1.0 - fx) * (1.0 - fy) + at(x0 + 1, y0) * fx * (1.0 - fy) + at(x0, y0 + 1) * (1.0 - fx) * fy + at(x0 + 1, y0 + 1) * fx * fy;
+            if (ds - p_src.z).abs() > 0.01 * p_src.z {
+                continue;
+            }
+            for c in 0..3 {
+                err += (img[c * w * h + idx] - reference.rgb.data[c * w * h + idx]).abs() as f64;
+            }
+            count += 1;
+        }
+    }
+    (err / (3 * count.max(1)) as f64, count)
+}
+
+/// The key test: frames written by `synth` and read back by the TUM reader agree with
+/// the project's own warp: renderer, file formats, poses and intrinsics are consistent.
+#[test]
+fn synthetic_views_warp_into_each_other_with_the_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    for (scene, seed) in [("corridor", 3), ("room", 1)] {
+        let out = dir.path().join(scene);
+        synth(&out, scene, seed, 10);
+        let reader = TumReader::open(&out, None).unwrap();
+        let seq = reader.sequence();
+        assert_eq!(seq.frames.len(), 10);
+        let k = seq.intrinsics;
+        assert!(seq.frames.iter().all(|f| f.depth_path.is_some() && f.world_from_cam.is_some()));
+        for (r, s) in [(4, 7), (5, 1), (2, 9)] {
+            let fr = reader.load_frame(r).unwrap();
+            let fs = reader.load_frame(s).unwrap();
+            let d = &fr.depth.as_ref().unwrap().data_m;
+            assert!(d.iter().all(|&v| v > 0.3 && v < 11.0), "{scene}: depth out of range");
+            let rel = rigid_inverse(&fs.world_from_cam.unwrap()) * fr.world_from_cam.unwrap();
+            let (gt_err, n) = warp_error(&fr, &fs, &rel, &k);
+            let (id_err, _) = warp_error(&fr, &fs, &Matrix4::identity(), &k);
+            eprintln!("{scene} {r}<-{s}: ground-truth pose error {gt_err:.4} on {n} px, identity {id_err:.4}");
+            assert!(n > 64 * 48 / 3, "{scene} {r}<-{s}: only {n} non-occluded pixels");
+            assert!(gt_err < 0.03, "{scene} {r}<-{s}: mean abs error {gt_err} with the true pose");
+            assert!(id_err > 2.0 * gt_err, "{scene} {r}<-{s}: identity {id_err} vs true pose {gt_err}");
+        }
+    }
+}
+
+#[test]
+fn synth_is_deterministic_and_writes_the_tum_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    synth(&a, "room", 7, 3);
+    synth(&b, "room", 7, 3);
+    for name in ["rgb.txt", "depth.txt", "groundtruth.txt", "calibration.txt"] {
+        assert_eq!(std::fs::read(a.join(name)).unwrap(), std::fs::read(b.join(name)).unwrap(), "{name}");
+    }
+    for (x, y) in rgb_files(&a).iter().zip(rgb_files(&b)) {
+        assert_eq!(std::fs::read(x).unwrap(), std::fs::read(y).unwrap());
+    }
+    let depth = read_depth_png(&a.join("depth/0.000000.png"), 5000.0).unwrap();
+    assert_eq!((depth.width, depth.height), (64, 48));
+    let calib = std::fs::read_to_string(a.join("calibration.txt")).unwrap();
+    let k: Vec<f64> = calib.split_whitespace().map(|v| v.parse().unwrap()).collect();
+    assert_eq!(k.len(), 4);
+    assert_eq!((k[2], k[3]), (31.5, 23.5));
+    let gt = std::fs::read_to_string(a.join("groundtruth.txt")).unwrap();
+    assert_eq!(gt.lines().filter(|l| !l.starts_with('#')).count(), 3);
+    let e = run_err(&["synth", "--out", p(&dir.path().join("c")), "--scene", "garden"]);
+    assert!(e.contains("garden"), "{e}");
+}
+
+/// A tiny TUM folder: 3 colour frames, depth 10 ms off (one 30 ms off: no depth), poses
+/// at other times (interpolated), calibration.
+fn write_tum_fixture(dir: &Path) {
+    std::fs::create_dir_all(dir.join("rgb")).unwrap();
+    std::fs::create_dir_all(dir.join("depth")).unwrap();
+    let (w, h) = (8, 6);
+    for (k, t) in ["1.000000", "1.100000", "1.200000"].iter().enumerate() {
+        write_rgb(&dir.join(format!("rgb/{t}.png")), &vec![0.1 * k as f32; 3 * w * h], w, h).unwrap();
+    }
+    for t in ["1.010000", "1.090000", "1.230000"] {
+        let d = DepthMap { width: w, height: h, data_m: vec![2.0; w * h] };
+        write_depth_png(&dir.join(format!("depth/{t}.png")), &d, 5000.0).unwrap();
+    }
+    std::fs::write(dir.join("rgb.txt"), "# color images\n1.000000 rgb/1.000000.png\n1.100000 rgb/1.100000.png\n1.200000 rgb/1.200000.png\n").unwrap();
+    std::fs::write(dir.join("depth.txt"), "# depth\n1.010000 depth/1.010000.png\n1.090000 depth/1.090000.png\n1.230000 depth/1.230000.png\n").unwrap();
+    std::fs::write(dir.join("groundtruth.txt"), "# timestamp tx ty tz qx qy qz qw\n0.995 0 0 0 0 0 0 1\n1.005 1 0 0 0 0 0 1\n1.095 2 0 0 0 0 0 1\n").unwrap();
+    std::fs::write(dir.join("calibration.txt"), "10 11 3.5 2.5\n").unwrap();
+}
+
+#[test]
+fn tum_reader_associates_depth_and_poses_by_time() {
+    let dir = tempfile::tempdir().unwrap();
+    write_tum_fixture(dir.path());
+    let reader = TumReader::open(dir.path(), None).unwrap();
+    let seq = reader.sequence();
+    assert_eq!(seq.intrinsics, Intrinsics::new(10.0, 11.0, 3.5, 2.5));
+    assert_eq!(seq.frames.len(), 3);
+    assert!(seq.frames[0].depth_path.as_ref().unwrap().ends_with("depth/1.010000.png"));
+    assert!(seq.frames[1].depth_path.as_ref().unwrap().ends_with("depth/1.090000.png"));
+    assert!(seq.frames[2].depth_path.is_none(), "30 ms away is beyond the 20 ms tolerance");
+    // Pose at t = 1.0: halfway between 0.995 (x=0) and 1.005 (x=1).
+    assert!((seq.frames[0].world_from_cam.unwrap()[(0, 3)] - 0.5).abs() < 1e-9);
+    assert!((seq.frames[1].world_from_cam.unwrap()[(0, 3)] - 2.0).abs() < 1e-9);
+    assert!(seq.frames[2].world_from_cam.is_none());
+    let f = reader.load_frame(1).unwrap();
+    assert!(f.depth.unwrap().data_m.iter().all(|&d| (d - 2.0).abs() < 1e-6));
+    assert!((f.rgb.data[0] - 0.1).abs() < 1.0 / 255.0);
+    // Intrinsics from the command line win.
+    let k = Intrinsics::new(1.0, 2.0, 3.0, 4.0);
+    assert_eq!(TumReader::open(dir.path(), Some(k)).unwrap().sequence().intrinsics, k);
+}
+
+#[test]
+fn tum_reader_reports_malformed_files_with_their_line() {
+    let dir = tempfile::tempdir().unwrap();
+    write_tum_fixture(dir.path());
+    std::fs::write(dir.path().join("calibration.txt"), "10 11 3.5\n").unwrap();
+    let e = TumReader::open(dir.path(), None).unwrap_err().to_string();
+    assert!(e.contains("calibration.txt:1") && e.contains("found 3"), "{e}");
+    std::fs::write(dir.path().join("calibration.txt"), "10 11 3.5 2.5\n").unwrap();
+    std::fs::write(dir.path().join("groundtruth.txt"), "# header\n0.995 0 0 0 0 0 0 1\n1.005 1 0 0 0 0 1\n").unwrap();
+    let e = TumReader::open(dir.path(), None).unwrap_err().to_string();
+    assert!(e.contains("groundtruth.txt:3") && e.contains("found 7"), "{e}");
+    std::fs::write(dir.path().join("groundtruth.txt"), "").unwrap();
+    std::fs::write(dir.path().join("rgb.txt"), "1.0 rgb/1.000000.png\nabc rgb/x.png\n").unwrap();
+    let e = TumReader::open(dir.path(), None).unwrap_err().to_string();
+    assert!(e.contains("rgb.txt:2") && e.contains("abc"), "{e}");
+    std::fs::write(dir.path().join("rgb.txt"), "# nothing\n").unwrap();
+    let e = TumReader::open(dir.path(), None).unwrap_err().to_string();
+    assert!(e.contains("rgb.txt") && e.contains("no frames"), "{e}");
+    // Through the CLI: exit status 2 and the file and line in the message.
+    std::fs::write(dir.path().join("rgb.txt"), "1.0 rgb/1.000000.png\n1.1 rgb/1.100000.png 7\n").unwrap();
+    let e = run_err(&["prepare", "--input", p(dir.path()), "--out", p(&dir.path().join("out")), "--snippet-len", "3"]);
+    assert!(e.contains("rgb.txt:2"), "{e}");
+}
+
+fn write_seven_scenes_fixture(dir: &Path, frames: usize) {
+    std::fs::create_dir_all(dir).unwrap();
+    let (w, h) = (8, 6);
+    for k in 0..frames {
+        write_rgb(&dir.join(format!("frame-{k:06}.color.png")), &vec![0.5; 3 * w * h], w, h).unwrap();
+        let mut d = vec![1.5f32; w * h];
+        d[0] = 0.0;
+        d[1] = 65.535; // raw 65535: invalid in 7-Scenes
+        write_depth_png(&dir.join(format!("frame-{k:06}.depth.png")), &DepthMap { width: w, height: h, data_m: d }, 1000.0).unwrap();
+        std::fs::write(dir.join(format!("frame-{k:06}.pose.txt")), format!("1 0 0 {}\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", 0.1 * k as f64)).unwrap();
+    }
+}
+
+#[test]
+fn seven_scenes_reader_reads_depth_poses_and_default_intrinsics() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq_dir = dir.path().join("chess/seq-01");
+    write_seven_scenes_fixture(&seq_dir, 4);
+    let reader = SevenScenesReader::open(&seq_dir, None).unwrap();
+    let seq = reader.sequence();
+    assert_eq!(seq.name, "chess_seq-01");
+    assert_eq!(seq.intrinsics, Intrinsics::new(585.0, 585.0, 320.0, 240.0));
+    assert_eq!(seq.frames.len(), 4);
+    assert!((seq.frames[3].timestamp_s - 0.1).abs() < 1e-12);
+    assert!((seq.frames[2].world_from_cam.unwrap()[(0, 3)] - 0.2).abs() < 1e-12);
+    let f = reader.load_frame(1).unwrap();
+    let d = f.depth.unwrap().data_m;
+    assert_eq!((d[0], d[1]), (0.0, 0.0), "0 and 65535 are no depth");
+    assert!((d[2] - 1.5).abs() < 1e-6);
+    // A malformed pose file names its line; a folder without frames is refused.
+    std::fs::write(seq_dir.join("frame-000002.pose.txt"), "1 0 0 0\n0 1 0 0\n0 0 1\n0 0 0 1\n").unwrap();
+    let e = SevenScenesReader::open(&seq_dir, None).unwrap_err().to_string();
+    assert!(e.contains("frame-000002.pose.txt:4") && e.contains("found 15"), "{e}");
+    let e = SevenScenesReader::open(dir.path(), None).unwrap_err().to_string();
+    assert!(e.contains("no 7-Scenes frames"), "{e}");
+}
+
+fn redkitchen() -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/7scenes-redkitchen");
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("note: {} is absent; skipping the real 7-Scenes checks", dir.display());
+        None
+    }
+}
+
+#[test]
+fn seven_scenes_sample_reads_and_prepares() {
+    let Some(dir) = redkitchen() else { return };
+    let reader = SevenScenesReader::open(&dir, None).unwrap();
+    let seq = reader.sequence();
+    assert_eq!(seq.frames.len(), 300);
+    assert_eq!(seq.intrinsics, Intrinsics::new(585.0, 585.0, 320.0, 240.0));
+    assert!(seq.frames.iter().all(|f| f.depth_path.is_some() && f.world_from_cam.is_some()));
+    let f = reader.load_frame(0).unwrap();
+    assert_eq!((f.rgb.width, f.rgb.height), (640, 480));
+    let mut valid: Vec<f32> = f.depth.unwrap().data_m.into_iter().filter(|&d| d > 0.0).collect();
+    let fraction = valid.len() as f64 / (640.0 * 480.0);
+    valid.sort_by(f32::total_cmp);
+    let median = valid[valid.len() / 2];
+    assert!(fraction > 0.6 && median > 1.0 && median < 3.5, "valid {fraction}, median {median} m");
+    let m = seq.frames[0].world_from_cam.unwrap();
+    assert!((m[(0, 0)] - 0.9093129).abs() < 1e-6 && (m[(2, 3)] - 0.29656917).abs() < 1e-6);
+    // prepare: stride 5, a few snippets only.
+    let out = tempfile::tempdir().unwrap();
+    let log = run_ok(&["prepare", "--input", p(&dir), "--format", "7scenes", "--out", p(out.path()), "--snippet-len", "3", "--stride", "5", "--step", "40", "--val-fraction", "0"]);
+    // References 5, 45, ..., 285.
+    assert!(log.contains("8 snippets written"), "{log}");
+    let ds = SnippetDataset::open(out.path(), "train", None).unwrap();
+    let s = ds.load(0).unwrap();
+    assert_eq!((s.width, s.height, s.len()), (256, 144, 3));
+    assert!((s.intrinsics.fx - 585.0 * 0.4).abs() < 1e-9 && (s.intrinsics.fy - 585.0 * 0.3).abs() < 1e-9);
+    assert!(s.depth_m.as_ref().unwrap().iter().filter(|&&d| d > 0.0).count() > 3 * 256 * 144 / 2);
+    assert_eq!(s.poses.as_ref().unwrap().len(), 3);
+}
+
+#[test]
+fn folder_reader_orders_images_and_matches_depth_and_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("images");
+    let depth = dir.path().join("depth");
+    std::fs::create_dir_all(&images).unwrap();
+    std::fs::create_dir_all(&depth).unwrap();
+    for (k, name) in ["img10", "img2", "img1"].iter().enumerate() {
+        write_rgb(&images.join(format!("{name}.png")), &vec![0.2 * k as f32; 3 * 4 * 3], 4, 3).unwrap();
+    }
+    write_depth_png(&depth.join("img2.png"), &DepthMap { width: 4, height: 3, data_m: vec![3.0; 12] }, 1000.0).unwrap();
+    let poses = dir.path().join("poses.txt");
+    std::fs::write(&poses, "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 1 0 1 0 0 0 0 1 0\n1 0 0 2 0 1 0 0 0 0 1 0\n").unwrap();
+    let mut opts = FolderOptions::new(&images);
+    opts.depth_dir = Some(depth.clone());
+    opts.poses = Some(poses.clone());
+    opts.intrinsics = Some(Intrinsics::new(4.0, 4.0, 1.5, 1.0));
+    let reader = FolderReader::open(&opts).unwrap();
+    let seq = reader.sequence();
+    let names: Vec<String> = seq.frames.iter().map(|f| f.rgb_path.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    assert_eq!(names, ["img1.png", "img2.png", "img10.png"]);
+    assert!(seq.frames[0].depth_path.is_none() && seq.frames[1].depth_path.is_some());
+    assert!((seq.frames[2].world_from_cam.unwrap()[(0, 3)] - 2.0).abs() < 1e-12);
+    assert!((seq.frames[1].timestamp_s - 1.0 / 30.0).abs() < 1e-12);
+    let d = reader.load_frame(1).unwrap().depth.unwrap();
+    assert!((d.data_m[5] - 3.0).abs() < 1e-6);
+    // Bad input: a pose count that differs, a malformed pose line, no intrinsics, an empty folder.
+    std::fs::write(&poses, "1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
+    let e = FolderReader::open(&opts).unwrap_err().to_string();
+    assert!(e.contains("poses.txt") && e.contains("1 poses") && e.contains("3 images"), "{e}");
+    std::fs::write(&poses, "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 1 0 1 0\n1 0 0 2 0 1 0 0 0 0 1 0\n").unwrap();
+    let e = FolderReader::open(&opts).unwrap_err().to_string();
+    assert!(e.contains("poses.txt:2"), "{e}");
+    opts.poses = None;
+    opts.intrinsics = None;
+    let e = FolderReader::open(&opts).unwrap_err().to_string();
+    assert!(e.contains("no intrinsics"), "{e}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = run_err(&["prepare", "--format", "folder", "--input", p(&empty), "--out", p(&dir.path().join("out")), "--intrinsics", "4 4 1.5 1"]);
+    assert!(e.contains("empty") && e.contains("no images"), "{e}");
+}
+
+fn lines(path: &Path) -> Vec<String> {
+    std::fs::read_to_string(path).unwrap().lines().map(str::to_string).collect()
+}
+
+#[test]
+fn prepare_round_trip_resume_and_loader() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    synth(&src, "corridor", 3, 10);
+    let out = dir.path().join("snippets");
+    let args = ["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32", "--val-fraction", "0.25"];
+    let log = run_ok(&args);
+    // 8 candidates (refs 1..=8): the last 2 go to val; refs 5 and 6 share frames with
+    // the first val snippet (ref 7, frames 6-8) and are dropped.
+    assert!(log.contains("6 snippets written") && log.contains("2 dropped at the train/val boundary") && log.contains("train 4, val 2"), "{log}");
+    let name = "syn";
+    assert_eq!(lines(&out.join("train.txt")), ["syn 000001", "syn 000002", "syn 000003", "syn 000004"]);
+    assert_eq!(lines(&out.join("val.txt")), ["syn 000007", "syn 000008"]);
+    let paths = SnippetPaths::new(&out, name, "000004");
+    let strip = read_rgb(&paths.image).unwrap();
+    assert_eq!((strip.width, strip.height), (96, 24));
+    let cam = std::fs::read_to_string(&paths.cam).unwrap();
+    assert_eq!(cam.trim().split(',').count(), 9);
+    // Intrinsics scaled with the exact footprint mapping (64x48 -> 32x24).
+    let reader = TumReader::open(&src, None).unwrap();
+    let k = reader.sequence().intrinsics.resized(0.5, 0.5);
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    assert_eq!(ds.len(), 4);
+    let s = ds.load(3).unwrap();
+    assert_eq!((s.seq.as_str(), s.id.as_str()), ("syn", "000004"));
+    assert_eq!(s.intrinsics, k);
+    // Frames are the 2x2 means of the source frames 3, 4, 5; depth likewise; poses as in the file.
+    for (n, f) in [3usize, 4, 5].iter().enumerate() {
+        let frame = reader.load_frame(*f).unwrap();
+        let (rgb, depth) = (frame.rgb, frame.depth.unwrap());
+        for (c, i, j) in [(0, 0, 0), (1, 10, 17), (2, 23, 31)] {
+            let mean = (0..4).map(|q| rgb.data[c * 64 * 48 + (2 * i + q / 2) * 64 + 2 * j + q % 2]).sum::<f32>() / 4.0;
+            let got = s.frames[((n * 3 + c) * 24 + i) * 32 + j];
+            assert!((got - mean).abs() <= 0.6 / 255.0, "frame {f} c{c} ({i},{j}): {got} vs {mean}");
+            let dmean = (0..4).map(|q| depth.data_m[(2 * i + q / 2) * 64 + 2 * j + q % 2]).sum::<f32>() / 4.0;
+            let dgot = s.depth_m.as_ref().unwrap()[(n * 24 + i) * 32 + j];
+            assert!((dgot - dmean).abs() < 1.5e-3, "depth {dgot} vs {dmean}");
+        }
+        let pose = s.poses.as_ref().unwrap()[n].1;
+        assert!((pose - frame.world_from_cam.unwrap()).norm() < 1e-6);
+    }
+    assert_eq!(src_from_ref(&s.poses.as_ref().unwrap().iter().map(|p| p.1).collect::<Vec<_>>()).len(), 2);
+
+    // Resume: nothing rewritten; a removed snippet is written again.
+    let log = run_ok(&args);
+    assert!(log.contains("0 snippets written, 6 already complete"), "{log}");
+    std::fs::remove_file(&paths.image).unwrap();
+    let log = run_ok(&args);
+    assert!(log.contains("1 snippets written, 5 already complete"), "{log}");
+    // Other settings into the same folder are refused.
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "5"]);
+    assert!(e.contains("snippets.json") && e.contains("other settings"), "{e}");
+
+    // Loader: shapes, determinism, augmentation, tensors.
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    let mut cfg = LoaderConfig::new(2);
+    cfg.seed = 5;
+    let loader = Loader::new(ds.clone(), cfg.clone()).unwrap();
+    assert_eq!(loader.batches_per_epoch(), 2);
+    let batches: Vec<_> = loader.epoch(0).map(|b| b.unwrap()).collect();
+    assert_eq!(batches.len(), 2);
+    let b = &batches[0];
+    assert_eq!((b.batch_size, b.snippet_len, b.height, b.width), (2, 3, 24, 32));
+    assert_eq!(b.frames.len(), 2 * 3 * 3 * 24 * 32);
+    assert!(b.frames.iter().all(|v| (-1.0..=1.0).contains(v)));
+    assert_eq!(b.depth_m.as_ref().unwrap().len(), 2 * 3 * 24 * 32);
+    assert!(b.src_from_ref(0).is_some());
+    let again: Vec<_> = Loader::new(ds.clone(), cfg.clone()).unwrap().epoch(0).map(|b| b.unwrap()).collect();
+    assert_eq!(batches, again, "same seed and epoch, same batches");
+    let other: Vec<_> = loader.epoch(1).map(|b| b.unwrap().ids).collect::<Vec<_>>();
+    let all_ids = |bs: &[Vec<(String, String)>]| { let mut v: Vec<_> = bs.iter().flatten().cloned().collect(); v.sort(); v };
+    assert_eq!(all_ids(&other).len(), 4);
+    let t = b.to_tensors(&Device::default());
+    assert_eq!(t.frames.dims(), [2, 3, 3, 24, 32]);
+    assert_eq!(t.intrinsics.dims(), [2, 3, 3]);
+    assert_eq!(t.depth_valid.unwrap().dims(), [2, 3, 24, 32]);
+    let mut aug = cfg.clone();
+    aug.augment = Some(Augmentation { colour_prob: 1.0, ..Augmentation::default() });
+    let augmented = Loader::new(ds.clone(), aug).unwrap().load_batch(0, 0).unwrap();
+    assert_eq!(augmented.ids, b.ids);
+    assert_eq!(augmented.frames.len(), b.frames.len());
+    assert_ne!(augmented.frames, b.frames);
+    for (ka, kb) in augmented.intrinsics.iter().zip(&b.intrinsics) {
+        assert!(ka.fx >= kb.fx && ka.fx <= kb.fx * 1.16 && ka.fy >= kb.fy && ka.fy <= kb.fy * 1.16, "{ka:?} vs {kb:?}");
+    }
+    // A missing snippet file is an error naming it.
+    std::fs::remove_file(SnippetPaths::new(&out, name, "000002").cam).unwrap();
+    let mut plain = LoaderConfig::new(4);
+    plain.shuffle = false;
+    let err = Loader::new(ds, plain).unwrap().epoch(0).next().unwrap().unwrap_err().to_string();
+    assert!(err.contains("000002_cam.txt"), "{err}");
+}
+
+#[test]
+fn prepare_skips_bad_frames_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    synth(&src, "room", 4, 10);
+    let files = rgb_files(&src);
+    std::fs::remove_file(&files[2]).unwrap(); // missing
+    let bytes = std::fs::read(&files[5]).unwrap();
+    std::fs::write(&files[5], &bytes[..bytes.len() / 2]).unwrap(); // truncated
+    write_rgb(&files[8], &vec![0.5; 3 * 32 * 20], 32, 20).unwrap(); // another size
+    let out = dir.path().join("out");
+    let log = run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32", "--val-fraction", "0"]);
+    assert!(log.contains("warning: skipped frame 2") && log.contains(&files[2].file_name().unwrap().to_string_lossy().to_string()), "{log}");
+    assert!(log.contains("warning: skipped frame 5"), "{log}");
+    assert!(log.contains("warning: skipped frame 8") && log.contains("is 32x20"), "{log}");
+    // Snippet r uses frames r-1, r, r+1 (r = 1..=8): every one touches frame 2, 5 or 8.
+    assert!(log.contains("3 bad frames skipped"), "{log}");
+    assert!(log.contains("0 snippets written") && log.contains("8 dropped for bad frames"), "{log}");
+}
+
+#[test]
+fn prepare_drops_static_snippets() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("still");
+    std::fs::create_dir_all(&src).unwrap();
+    // Five identical images and two that differ: only the snippet spanning the change moves.
+    for k in 0..7 {
+        let v = if k < 5 { 0.4 } else { 0.8 };
+        write_rgb(&src.join(format!("{k:03}.png")), &vec![v; 3 * 8 * 6], 8, 6).unwrap();
+    }
+    let out = dir.path().join("out");
+    let log = run_ok(&["prepare", "--format", "folder", "--input", p(&src), "--out", p(&out), "--intrinsics", "8 8 3.5 2.5", "--snippet-len", "3", "--height", "6", "--width", "8", "--val-fraction", "0", "--drop-static"]);
+    assert!(log.contains("3 dropped as static") && log.contains("2 snippets written"), "{log}");
+    assert_eq!(lines(&out.join("train.txt")), ["still 000004", "still 000005"]);
+}
+
+#[test]
+fn relative_pose_convention_matches_the_warp() {
+    // src_from_ref = inverse(world_from_src) * world_from_ref maps reference-camera
+    // points into the source camera.
+    let mut world_from_ref = Matrix4::identity();
+    world_from_ref[(2, 3)] = 1.0;
+    let mut world_from_src = Matrix4::identity();
+    world_from_src[(2, 3)] = 1.5;
+    let rel = src_from_ref(&[world_from_src, world_from_ref, world_from_src]);
+    // A point 2 m in front of the reference camera is 1.5 m in front of the source.
+    let p = rel[0] * nalgebra::Vector4::new(0.0, 0.0, 2.0, 1.0);
+    assert!((p.z - 1.5).abs() < 1e-12);
+}
+
+
+/// Loader throughput at the paper's size (run with `--ignored --nocapture`): 300
+/// synthetic frames prepared at 144x256, N = 5, batches of 4 with augmentation.
+#[test]
+#[ignore]
+fn loader_throughput() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    run_ok(&["synth", "--out", p(&src), "--frames", "300", "--samples", "1"]);
+    let out = dir.path().join("prepared");
+    let t0 = std::time::Instant::now();
+    run_ok(&["prepare", "--input", p(&src), "--out", p(&out)]);
+    eprintln!("prepare: {:.2} s", t0.elapsed().as_secs_f64());
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    let mut cfg = LoaderConfig::new(4);
+    cfg.augment = Some(Augmentation::default());
+    let loader = Loader::new(ds, cfg).unwrap();
+    let t0 = std::time::Instant::now();
+    let n: usize = loader.epoch(0).map(|b| b.unwrap().batch_size).sum();
+    let s = t0.elapsed().as_secs_f64();
+    eprintln!("loader: {n} snippets in {s:.2} s = {:.0} snippets/s", n as f64 / s);
+}
