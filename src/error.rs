@@ -36,6 +36,14 @@ pub enum Error {
         /// What was found and what was expected.
         message: String,
     },
+    /// Training stopped because a loss term or gradient became non-finite.
+    #[error("training stopped at step {step}: {message}")]
+    Diverged {
+        /// The step that failed (1-based).
+        step: u64,
+        /// Which term or gradient, and which batch.
+        message: String,
+    },
     /// A command-line value or configuration field is invalid.
     #[error("invalid {field}: {message}")]
     Invalid {

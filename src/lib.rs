@@ -9,11 +9,16 @@
 #![deny(missing_docs)]
 
 pub mod cli;
+pub mod data;
+pub mod demo;
 pub mod error;
+pub mod eval;
 pub mod geometry;
+pub mod infer;
 pub mod io;
 pub mod loss;
 pub mod model;
+pub mod train;
 
 #[cfg(test)]
 pub(crate) mod test_util;

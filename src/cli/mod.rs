@@ -3,13 +3,19 @@
 //! Each subcommand lives in its own file with its arguments (documented once, where
 //! they are defined) and a `run` function; the binary only parses and reports errors.
 
+mod demo;
 mod model;
+mod prepare;
+mod synth;
+mod train;
 mod warp;
 
 use clap::{Parser, Subcommand};
 
 pub use model::{ArchArgs, ModelAction, ModelArgs};
-pub use warp::{WarpArgs, synthesize_view};
+pub use prepare::{InputFormat, PrepareArgs};
+pub use synth::SynthArgs;
+pub use warp::WarpArgs;
 
 /// Depth and camera motion from indoor video (Indoor GeoNet).
 #[derive(Debug, Parser)]
@@ -28,12 +34,27 @@ pub enum Command {
     Warp(WarpArgs),
     /// Inspect networks and checkpoints, or write a freshly initialised checkpoint.
     Model(ModelArgs),
+    /// Render a synthetic indoor sequence (corridor or room) with exact depth, poses and
+    /// intrinsics, in the TUM RGB-D layout.
+    Synth(SynthArgs),
+    /// Cut recordings (TUM RGB-D, 7-Scenes, image folders) into training snippets in the
+    /// GeoNet / SfMLearner layout.
+    Prepare(PrepareArgs),
+    /// Train DepthNet and PoseNet (unsupervised or weakly supervised) on prepared snippets.
+    Train(train::TrainArgs),
+    /// The main job on built-in data: synthesise indoor sequences, train an unsupervised
+    /// and a weakly supervised model, evaluate both, write a report.
+    Demo(demo::DemoArgs),
 }
 
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> crate::Result<()> {
     match cli.command {
         Command::Warp(args) => warp::run(&args),
+        Command::Synth(args) => synth::run(&args),
+        Command::Prepare(args) => prepare::run(&args),
         Command::Model(args) => model::run(&args),
+        Command::Train(args) => train::run(&args),
+        Command::Demo(args) => demo::run(&args),
     }
 }

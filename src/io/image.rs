@@ -65,6 +65,16 @@ pub fn write_gray(path: &Path, values: &[f32], width: usize, height: usize) -> R
     write_png(path, &bytes, width, height, image::ExtendedColorType::L8)
 }
 
+/// Writes interleaved 8-bit pixels (`channels` = 1 grey, 3 RGB) as a PNG, atomically.
+pub fn write_png_bytes(path: &Path, bytes: &[u8], width: usize, height: usize, channels: usize) -> Result<()> {
+    let color = match channels {
+        1 => image::ExtendedColorType::L8,
+        3 => image::ExtendedColorType::Rgb8,
+        _ => panic!("write_png_bytes: {channels} channels"),
+    };
+    write_png(path, bytes, width, height, color)
+}
+
 pub(crate) fn write_png(path: &Path, bytes: &[u8], width: usize, height: usize, color: image::ExtendedColorType) -> Result<()> {
     use image::ImageEncoder;
     let mut encoded = Vec::new();

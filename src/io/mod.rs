@@ -2,9 +2,11 @@
 //! else: depth leaves this module in metres.
 
 mod atomic;
+mod colormap;
 mod depth;
 mod image;
 
 pub use atomic::write_atomic;
+pub use colormap::{ColourMap, colourize_depth};
 pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, write_depth_npy, write_depth_png};
-pub use image::{RgbImage, read_rgb, write_gray, write_rgb};
+pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};

@@ -1,0 +1,45 @@
+//! `indoor-geonet train`: train DepthNet and PoseNet.
+
+use std::path::PathBuf;
+
+use crate::error::Result;
+use crate::train::{TrainConfig, TrainInvocation, train};
+
+/// Arguments of `indoor-geonet train`.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// The run's TOML configuration (every field optional; see --print-config).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a configuration field, e.g. `--set mode=wsup --set optim.lr=1e-4`
+    /// (repeatable; dotted keys, TOML values).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Print the full configuration (defaults, file and overrides merged) and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// Continue from the newest complete checkpoint in `<out_dir>/checkpoints`.
+    #[arg(long)]
+    pub resume: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Runs `indoor-geonet train`.
+pub fn run(args: &TrainArgs) -> Result<()> {
+    let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    if args.print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    let outcome = train(&config, &TrainInvocation { resume: args.resume, progress: !args.quiet })?;
+    eprintln!("trained {} steps; model: {}", outcome.steps, outcome.model_path.display());
+    if let Some(best) = &outcome.best_path {
+        eprintln!("best by validation: {}", best.display());
+    }
+    if let Some(v) = &outcome.last_validation {
+        eprintln!("last validation: {}", serde_json::to_string(v).expect("serialises"));
+    }
+    Ok(())
+}

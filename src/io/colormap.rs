@@ -1,0 +1,49 @@
+//! Colour-mapped depth pictures.
+
+use serde::{Deserialize, Serialize};
+
+/// A perceptual colour map for depth pictures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum ColourMap {
+    /// Matplotlib's magma (near = dark).
+    #[default]
+    Magma,
+    /// Google's turbo (near = blue).
+    Turbo,
+}
+
+/// Maps depths to interleaved RGB bytes: `lo_m` and `hi_m` span the map, on inverse
+/// depth so that near structure gets most of the colours; pixels without depth (0 or
+/// non-finite) are black.
+pub fn colourize_depth(depth_m: &[f32], lo_m: f32, hi_m: f32, map: ColourMap) -> Vec<u8> {
+    let gradient = match map {
+        ColourMap::Magma => colorous::MAGMA,
+        ColourMap::Turbo => colorous::TURBO,
+    };
+    let (inv_lo, inv_hi) = (1.0 / hi_m.max(1e-6), 1.0 / lo_m.max(1e-6));
+    depth_m
+        .iter()
+        .flat_map(|&d| {
+            if !(d.is_finite() && d > 0.0) {
+                return [0, 0, 0];
+            }
+            let t = ((1.0 / d - inv_lo) / (inv_hi - inv_lo).max(1e-12)).clamp(0.0, 1.0);
+            let c = gradient.eval_continuous(t as f64);
+            [c.r, c.g, c.b]
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn holes_are_black_and_near_differs_from_far() {
+        let px = colourize_depth(&[0.0, 0.5, 10.0, f32::NAN], 0.5, 10.0, ColourMap::Magma);
+        assert_eq!(&px[0..3], &[0, 0, 0]);
+        assert_eq!(&px[9..12], &[0, 0, 0]);
+        assert_ne!(&px[3..6], &px[6..9]);
+    }
+}

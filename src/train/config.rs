@@ -1,0 +1,275 @@
+//! The training configuration: every option, with the paper's values as defaults.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::loss::LossConfig;
+use crate::model::{EncoderKind, ModelConfig};
+
+/// Training with or without ground-truth depth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainMode {
+    /// Unsupervised (lambda_W = 0): view synthesis only (IndoorGeoNet-UnSup).
+    #[default]
+    Unsup,
+    /// Weakly supervised: view synthesis plus L_W on valid ground-truth pixels
+    /// (IndoorGeoNet-WSup).
+    Wsup,
+}
+
+impl TrainMode {
+    /// `unsup` or `wsup`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            TrainMode::Unsup => "unsup",
+            TrainMode::Wsup => "wsup",
+        }
+    }
+}
+
+/// Adam's settings (SPEC "Training defaults"; no weight decay).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Learning rate (paper: 2e-4).
+    pub lr: f64,
+    /// Adam beta1 (paper: 0.9).
+    pub beta1: f32,
+    /// Adam beta2 (paper: 0.999).
+    pub beta2: f32,
+    /// Adam epsilon (PyTorch/TensorFlow: 1e-8; burn's default 1e-5 is not used).
+    pub epsilon: f32,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8 }
+    }
+}
+
+/// The architecture options of a run (see [`ModelConfig`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelOptions {
+    /// DepthNet encoder (paper: resnet50).
+    pub encoder: EncoderKind,
+    /// Frames per snippet (paper: 5).
+    pub seq_len: usize,
+    /// Input height (paper: 144).
+    pub height: usize,
+    /// Input width (paper: 256).
+    pub width: usize,
+}
+
+impl Default for ModelOptions {
+    fn default() -> Self {
+        Self { encoder: EncoderKind::Resnet50, seq_len: 5, height: 144, width: 256 }
+    }
+}
+
+impl ModelOptions {
+    /// The full model configuration.
+    pub fn model_config(&self) -> ModelConfig {
+        let mut c = ModelConfig::new(self.encoder);
+        c.seq_len = self.seq_len;
+        c.height = self.height;
+        c.width = self.width;
+        c
+    }
+}
+
+/// Everything `indoor-geonet train` does, in one TOML file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// `unsup` or `wsup` (sets lambda_W to 0 or to `loss.supervision_weight`).
+    pub mode: TrainMode,
+    /// A prepared snippet dataset (`indoor-geonet prepare` output, or GeoNet's format).
+    pub data: PathBuf,
+    /// The run directory: config, log, loss curve and checkpoints go here.
+    pub out_dir: PathBuf,
+    /// Seed of weight initialisation and data order.
+    pub seed: u64,
+    /// Worker threads for the tensor backend and data loading (0 = all cores).
+    pub threads: usize,
+    /// Samples per batch (paper: 4).
+    pub batch_size: usize,
+    /// Passes over the training split (paper: 20).
+    pub epochs: usize,
+    /// Stop after this many steps instead (0 = run all epochs).
+    pub max_steps: u64,
+    /// GeoNet's augmentation (random scale and crop, colour jitter); the authors'
+    /// code trains without it.
+    pub augment: bool,
+    /// Log the loss terms every this many steps.
+    pub log_every: u64,
+    /// Write a checkpoint every this many steps (and at the end).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept besides the best one.
+    pub keep_last: usize,
+    /// Validate every this many steps (0 = once per epoch).
+    pub validate_every: u64,
+    /// Validation samples used (0 = the whole validation split).
+    pub max_val_samples: usize,
+    /// Initialise both networks from this checkpoint (e.g. the unsupervised model the
+    /// weakly supervised one starts from, as in the paper).
+    pub init_from: Option<PathBuf>,
+    /// Import a torchvision ResNet state dict (e.g. ImageNet weights) into the encoder.
+    pub imagenet: Option<PathBuf>,
+    /// Architecture.
+    pub model: ModelOptions,
+    /// Loss weights and options.
+    pub loss: LossConfig,
+    /// Optimiser.
+    pub optim: OptimConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            mode: TrainMode::Unsup,
+            data: PathBuf::from("data/prepared"),
+            out_dir: PathBuf::from("runs/unsup"),
+            seed: 0,
+            threads: 0,
+            batch_size: 4,
+            epochs: 20,
+            max_steps: 0,
+            augment: false,
+            log_every: 10,
+            checkpoint_every: 500,
+            keep_last: 3,
+            validate_every: 0,
+            max_val_samples: 0,
+            init_from: None,
+            imagenet: None,
+            model: ModelOptions::default(),
+            loss: LossConfig::default(),
+            optim: OptimConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a TOML file (missing fields take their defaults), then applies `key=value`
+    /// overrides (dotted keys, TOML values; bare words are taken as strings).
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let mut value = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
+                text.parse::<toml::Table>().map_err(|e| Error::format(p, format!("invalid TOML: {e}")))?
+            }
+            None => toml::Table::new(),
+        };
+        for o in overrides {
+            apply_override(&mut value, o)?;
+        }
+        let config: TrainConfig = toml::Value::Table(value).try_into().map_err(|e: toml::de::Error| {
+            let place = path.map(|p| p.display().to_string()).unwrap_or_else(|| "--set".into());
+            Error::invalid(place, e.message().to_string())
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The full configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Checks values that TOML types cannot.
+    pub fn validate(&self) -> Result<()> {
+        self.model.model_config().validate()?;
+        let positive = [("batch_size", self.batch_size as u64), ("log_every", self.log_every), ("checkpoint_every", self.checkpoint_every)];
+        for (name, v) in positive {
+            if v == 0 {
+                return Err(Error::invalid(name, "must be at least 1"));
+            }
+        }
+        if self.epochs == 0 && self.max_steps == 0 {
+            return Err(Error::invalid("epochs", "set epochs or max_steps"));
+        }
+        if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) {
+            return Err(Error::invalid("optim.lr", format!("must be positive, found {}", self.optim.lr)));
+        }
+        Ok(())
+    }
+
+    /// The loss configuration with lambda_W set by the mode.
+    pub fn effective_loss(&self) -> LossConfig {
+        let mut l = self.loss.clone();
+        if self.mode == TrainMode::Unsup {
+            l.supervision_weight = 0.0;
+        }
+        l
+    }
+}
+
+fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
+    let (key, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| Error::invalid("--set", format!("expected key=value, found {assignment:?}")))?;
+    let key = key.trim();
+    let raw = raw.trim();
+    let value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").expect("parsed key"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut node = table;
+    for part in &parts[..parts.len() - 1] {
+        node = node
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .ok_or_else(|| Error::invalid("--set", format!("{part:?} in {key:?} is not a table")))?;
+    }
+    node.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers() {
+        let c = TrainConfig::default();
+        assert_eq!((c.batch_size, c.epochs, c.model.seq_len, c.model.height, c.model.width), (4, 20, 5, 144, 256));
+        assert_eq!(c.optim, OptimConfig { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8 });
+        assert_eq!(c.loss.smoothness_weight, 0.5);
+        assert_eq!(c.loss.consistency_weight, 0.2);
+        assert_eq!(c.effective_loss().supervision_weight, 0.0);
+    }
+
+    #[test]
+    fn printed_config_parses_back() {
+        let c = TrainConfig::default();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, c.to_toml()).unwrap();
+        assert_eq!(TrainConfig::load(Some(&p), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn overrides_and_errors() {
+        let c = TrainConfig::load(None, &["mode=wsup".into(), "model.encoder=tiny".into(), "optim.lr=1e-3".into(), "loss.consistency=false".into(), "data=/tmp/x".into()]).unwrap();
+        assert_eq!(c.mode, TrainMode::Wsup);
+        assert_eq!(c.model.encoder, EncoderKind::Tiny);
+        assert_eq!(c.optim.lr, 1e-3);
+        assert!(!c.loss.consistency);
+        assert_eq!(c.data, PathBuf::from("/tmp/x"));
+        let e = TrainConfig::load(None, &["optim.learning_rate=1".into()]).unwrap_err().to_string();
+        assert!(e.contains("learning_rate"), "{e}");
+        let e = TrainConfig::load(None, &["model.seq_len=4".into()]).unwrap_err().to_string();
+        assert!(e.contains("seq_len"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bad.toml");
+        std::fs::write(&p, "batch_size = [").unwrap();
+        let e = TrainConfig::load(Some(&p), &[]).unwrap_err().to_string();
+        assert!(e.contains("bad.toml"), "{e}");
+    }
+}

@@ -1,0 +1,240 @@
+//! Training DepthNet and PoseNet jointly through rigid view synthesis, with or without
+//! weak depth supervision (SPEC "Training defaults").
+//!
+//! A run directory holds `config.toml` (the full configuration, written before step 1),
+//! `log.jsonl` (every logged step and validation), `loss.png` (the loss curves,
+//! refreshed at each validation), `checkpoints/` (resumable checkpoints, see
+//! [`run_state`]), `best.safetensors` (best validation score) and `model.safetensors`
+//! (the final model).
+
+mod config;
+mod log;
+pub mod run_state;
+mod step;
+mod validate;
+
+pub use config::{ModelOptions, OptimConfig, TrainConfig, TrainMode};
+pub use log::{RunLog, write_curve_png};
+pub use step::{Prediction, TrainBatch, batch_losses, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction, predict};
+pub use validate::{Validation, validate};
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Tensor};
+use serde_json::json;
+
+use crate::data::{Augmentation, Batch, Loader, LoaderConfig, SnippetDataset};
+use crate::error::{Error, Result};
+use crate::model::{CheckpointMeta, import_torchvision_encoder, load_checkpoint, save_checkpoint};
+use run_state::{RunPosition, load_latest, prune, save_run_checkpoint};
+
+/// What a finished run left behind.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    /// The final model, `<out_dir>/model.safetensors`.
+    pub model_path: PathBuf,
+    /// The best model by validation score, when validation ran.
+    pub best_path: Option<PathBuf>,
+    /// Steps taken in total (including those before a resume).
+    pub steps: u64,
+    /// The last validation.
+    pub last_validation: Option<Validation>,
+}
+
+/// Options of one invocation that are not part of the run's configuration.
+#[derive(Debug, Clone, Default)]
+pub struct TrainInvocation {
+    /// Continue from the newest complete checkpoint in `<out_dir>/checkpoints`.
+    pub resume: bool,
+    /// Draw a progress bar on standard error.
+    pub progress: bool,
+}
+
+/// The host batch on the training device; ground truth only in weakly supervised mode.
+fn to_device(batch: &Batch, config: &TrainConfig, device: &Device) -> TrainBatch {
+    let depth = if config.mode == TrainMode::Wsup { batch.depth_m.as_deref() } else { None };
+    TrainBatch::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, depth, device)
+}
+
+/// Runs (or resumes) a training run.
+pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<TrainOutcome> {
+    config.validate()?;
+    if config.threads > 0 {
+        // Fails only when the global pool already exists (e.g. a second run in-process).
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(config.threads).build_global();
+    }
+    let out = &config.out_dir;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let config_path = out.join("config.toml");
+    crate::io::write_atomic(&config_path, |w| w.write_all(config.to_toml().as_bytes()))?;
+    let ckpt_dir = out.join("checkpoints");
+
+    let model_config = config.model.model_config();
+    let (h, w) = (model_config.height, model_config.width);
+    let n = model_config.seq_len;
+    let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
+    if train_set.is_empty() {
+        return Err(Error::format(config.data.join("train.txt"), "the training split is empty"));
+    }
+    let val_set = SnippetDataset::open(&config.data, "val", Some(n)).ok().filter(|d| !d.is_empty());
+    let mut loader_config = LoaderConfig::new(config.batch_size);
+    loader_config.seed = config.seed;
+    loader_config.augment = config.augment.then(Augmentation::default);
+    loader_config.resize_to = Some((h, w));
+    let loader = Loader::new(train_set, loader_config.clone())?;
+    let val_loader = match val_set {
+        Some(v) => {
+            let mut c = loader_config.clone();
+            c.shuffle = false;
+            c.augment = None;
+            c.drop_last = false;
+            c.batch_size = config.batch_size.min(v.len());
+            Some(Loader::new(v, c)?)
+        }
+        None => {
+            eprintln!("note: {} has no val.txt split: validation is skipped", config.data.display());
+            None
+        }
+    };
+
+    let device = Device::default().autodiff();
+    device.seed(config.seed);
+    let mut model = model_config.init(&device);
+    if let Some(path) = &config.init_from {
+        model = load_checkpoint(path, &device, Some(&model_config))?.0;
+        eprintln!("initialised from {}", path.display());
+    }
+    if let Some(path) = &config.imagenet {
+        let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
+        eprintln!("imported {}: {report}", path.display());
+    }
+    let adam = AdamConfig::new().with_beta_1(config.optim.beta1).with_beta_2(config.optim.beta2).with_epsilon(config.optim.epsilon);
+    let mut optim = adam.init();
+    let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };
+    if invocation.resume {
+        match load_latest(&ckpt_dir, model.clone(), optim.clone())? {
+            Some((m, o, p)) => {
+                eprintln!("resuming from step {} (epoch {}, batch {})", p.step, p.epoch + 1, p.batch_in_epoch);
+                (model, optim, position) = (m, o, p);
+            }
+            None => eprintln!("note: no checkpoint in {} to resume from: starting at step 0", ckpt_dir.display()),
+        }
+    }
+
+    let per_epoch = loader.batches_per_epoch() as u64;
+    let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
+    let loss_config = config.effective_loss();
+    let mut log = RunLog::open(&out.join("log.jsonl"))?;
+    let bar = invocation.progress.then(|| {
+        let bar = indicatif::ProgressBar::new(total_steps);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} step {pos}/{len} eta {eta} {msg}")
+                .expect("progress template"),
+        );
+        bar.set_position(position.step);
+        bar
+    });
+    let meta = |step: u64| CheckpointMeta::new(model_config.clone(), config.mode.name(), step);
+    let mut curves: [Vec<(f64, f64)>; 3] = Default::default();
+    let mut last_validation = None;
+    let mut best_path = out.join("best.safetensors").exists().then(|| out.join("best.safetensors"));
+    let started = Instant::now();
+    let mut samples_since = 0usize;
+    let mut since = Instant::now();
+
+    'epochs: while position.step < total_steps {
+        let epoch = position.epoch;
+        let skip = position.batch_in_epoch;
+        for (k, batch) in loader.epoch(epoch).enumerate().skip(skip) {
+            let batch = batch?;
+            let tb = to_device(&batch, config, &device);
+            let terms = batch_losses(&model, &tb, &loss_config);
+            let values: Vec<f64> = Tensor::cat(
+                vec![terms.total.clone(), terms.photometric.clone(), terms.smoothness.clone(), terms.consistency.clone(), terms.supervision.clone()],
+                0,
+            )
+            .into_data()
+            .try_into_vec_as::<f64>()
+            .expect("float data");
+            let names = ["total", "photometric", "smoothness", "consistency", "supervision"];
+            let ids = || batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
+            if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
+                return Err(Error::Diverged { step: position.step + 1, message: format!("the {} loss is {} on batch [{}]; weights left as they were", names[bad], values[bad], ids()) });
+            }
+            let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+            let grad_sq = gradient_sq_norm(&model, &grads);
+            if !grad_sq.is_finite() {
+                return Err(Error::Diverged { step: position.step + 1, message: format!("a gradient is non-finite on batch [{}]; weights left as they were", ids()) });
+            }
+            model = optim.step(config.optim.lr, model, grads);
+            position.step += 1;
+            position.batch_in_epoch = k + 1;
+            samples_since += batch.batch_size;
+            curves[0].push((position.step as f64, values[0]));
+            curves[1].push((position.step as f64, values[1]));
+
+            if position.step % config.log_every == 0 || position.step == total_steps {
+                let rate = samples_since as f64 / since.elapsed().as_secs_f64().max(1e-9);
+                log.write(&json!({
+                    "kind": "train", "step": position.step, "epoch": epoch + 1,
+                    "total": values[0], "photometric": values[1], "smoothness": values[2],
+                    "consistency": values[3], "supervision": values[4],
+                    "grad_norm": grad_sq.sqrt(), "samples_per_s": rate,
+                    "elapsed_s": started.elapsed().as_secs_f64(),
+                }))?;
+                if let Some(bar) = &bar {
+                    bar.set_message(format!("epoch {} loss {:.4} (P {:.4} D {:.4} C {:.4} W {:.4}) {:.2} samples/s", epoch + 1, values[0], values[1], values[2], values[3], values[4], rate));
+                }
+                samples_since = 0;
+                since = Instant::now();
+            }
+            if let Some(bar) = &bar {
+                bar.set_position(position.step);
+            }
+            let end_of_epoch = k + 1 == per_epoch as usize;
+            let validate_now = match config.validate_every {
+                0 => end_of_epoch,
+                every => position.step % every == 0,
+            } || position.step == total_steps;
+            if validate_now && let Some(vl) = &val_loader {
+                let v = validate(&model.valid(), vl, &loss_config, &Device::default(), config.max_val_samples)?;
+                log.write(&json!({"kind": "validation", "step": position.step, "epoch": epoch + 1, "validation": v}))?;
+                curves[2].push((position.step as f64, v.photometric));
+                let series = [([40, 90, 200], curves[0].clone()), ([230, 120, 30], curves[1].clone()), ([30, 160, 60], curves[2].clone())];
+                write_curve_png(&out.join("loss.png"), &series, 640, 360)?;
+                if position.best_score.is_none_or(|b| v.score(config.mode) < b) {
+                    position.best_score = Some(v.score(config.mode));
+                    let p = out.join("best.safetensors");
+                    save_checkpoint(&p, &model.valid(), &meta(position.step))?;
+                    best_path = Some(p);
+                }
+                last_validation = Some(v);
+            }
+            if end_of_epoch {
+                position.epoch += 1;
+                position.batch_in_epoch = 0;
+            }
+            if position.step % config.checkpoint_every == 0 || position.step == total_steps {
+                save_run_checkpoint(&ckpt_dir, &model, &optim, &meta(position.step), &position)?;
+                prune(&ckpt_dir, config.keep_last.max(1));
+            }
+            if position.step >= total_steps {
+                break 'epochs;
+            }
+        }
+        if position.batch_in_epoch != 0 {
+            // The loader's epoch ended early (incomplete last batch dropped).
+            position.epoch += 1;
+            position.batch_in_epoch = 0;
+        }
+    }
+    if let Some(bar) = bar {
+        bar.finish();
+    }
+    let model_path = out.join("model.safetensors");
+    save_checkpoint(&model_path, &model.valid(), &meta(position.step))?;
+    Ok(TrainOutcome { model_path, best_path, steps: position.step, last_validation })
+}

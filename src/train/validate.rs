@@ -1,0 +1,67 @@
+//! Validation on the held-out split, on the non-autodiff copy of the model.
+
+use burn::tensor::Device;
+
+use super::step::{losses_of_prediction, predict};
+use crate::data::Loader;
+use crate::error::Result;
+use crate::eval::{BatchScores, DepthEvalOptions, batch_to_device, score_batch};
+use crate::loss::LossConfig;
+use crate::model::GeoNetModel;
+
+/// Validation scores (means over the validation samples).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Validation {
+    /// Samples evaluated.
+    pub count: usize,
+    /// The photometric term L_P summed over scales.
+    pub photometric: f64,
+    /// Reference-frame depth RMSE in metres, unscaled (where ground truth exists).
+    pub depth_rmse: Option<f64>,
+    /// Reference-frame depth RMSE after per-image median scaling.
+    pub depth_rmse_median_scaled: Option<f64>,
+    /// Snippet ATE (SfMLearner), where ground-truth poses exist.
+    pub pose_ate: Option<f64>,
+}
+
+impl Validation {
+    /// The score checkpoints are ranked by (lower is better): for weakly supervised
+    /// runs the depth RMSE where ground truth exists, else (and always for unsupervised
+    /// runs, which must not select on ground truth) the photometric error.
+    pub fn score(&self, mode: super::TrainMode) -> f64 {
+        match mode {
+            super::TrainMode::Wsup => self.depth_rmse.unwrap_or(self.photometric),
+            super::TrainMode::Unsup => self.photometric,
+        }
+    }
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// Evaluates `model` (an inference copy: `model.valid()`) on every batch of `loader`'s
+/// epoch 0 (or the first `max_samples` samples).
+pub fn validate(model: &GeoNetModel, loader: &Loader, loss: &LossConfig, device: &Device, max_samples: usize) -> Result<Validation> {
+    let mut photometric = Vec::new();
+    let mut scores = BatchScores::default();
+    let mut count = 0;
+    for batch in loader.epoch(0) {
+        let batch = batch?;
+        let tb = batch_to_device(&batch, device);
+        let prediction = predict(model, &tb.frames);
+        photometric.push(losses_of_prediction(&prediction, &tb, loss).photometric.into_scalar::<f64>());
+        scores.extend(score_batch(&prediction, &batch, &DepthEvalOptions::default()));
+        count += batch.batch_size;
+        if max_samples > 0 && count >= max_samples {
+            break;
+        }
+    }
+    Ok(Validation {
+        count,
+        photometric: mean(&photometric).unwrap_or(f64::NAN),
+        depth_rmse: mean(&scores.metric.iter().map(|m| m.rmse).collect::<Vec<_>>()),
+        depth_rmse_median_scaled: mean(&scores.median_scaled.iter().map(|m| m.rmse).collect::<Vec<_>>()),
+        pose_ate: mean(&scores.ate),
+    })
+}

@@ -1,0 +1,53 @@
+//! Fixtures shared by the end-to-end tests: tiny synthetic datasets and fast training
+//! configurations.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
+use indoor_geonet::data::{PrepareConfig, SequenceReader, TumReader, prepare};
+use indoor_geonet::model::EncoderKind;
+use indoor_geonet::train::TrainConfig;
+
+/// Frame size of the test datasets (the smallest the networks take comfortably).
+pub const H: usize = 48;
+/// Frame width of the test datasets.
+pub const W: usize = 64;
+
+/// Renders `frames` synthetic frames per scene and prepares 3-frame snippets at HxW.
+pub fn tiny_dataset(dir: &Path, frames: usize) -> PathBuf {
+    let mut readers: Vec<Box<dyn SequenceReader>> = Vec::new();
+    for (i, scene) in [SceneKind::Corridor, SceneKind::Room].into_iter().enumerate() {
+        let seq_dir = dir.join(format!("seq{i}"));
+        let config = SynthConfig { frames, width: 2 * W, height: 2 * H, seed: i as u64 + 1, scene, samples: 1, ..Default::default() };
+        SynthSequence::new(config).unwrap().write_tum(&seq_dir, false).unwrap();
+        readers.push(Box::new(TumReader::open(&seq_dir, None).unwrap()));
+    }
+    let out = dir.join("prepared");
+    let mut p = PrepareConfig::new(&out);
+    p.snippet_len = 3;
+    p.stride = 2;
+    p.height = H;
+    p.width = W;
+    p.val_fraction = 0.15;
+    prepare(&readers, &p).unwrap();
+    out
+}
+
+/// A fast configuration: tiny encoder, 3-frame snippets at HxW, lr 1e-3.
+pub fn fast_config(data: &Path, out: &Path, steps: u64) -> TrainConfig {
+    let mut c = TrainConfig::default();
+    c.data = data.to_path_buf();
+    c.out_dir = out.to_path_buf();
+    c.model.encoder = EncoderKind::Tiny;
+    c.model.seq_len = 3;
+    c.model.height = H;
+    c.model.width = W;
+    c.max_steps = steps;
+    c.log_every = 5;
+    c.checkpoint_every = 1000;
+    c.optim.lr = 1e-3;
+    c.threads = 2;
+    c
+}

@@ -1,0 +1,40 @@
+//! End-to-end test of `indoor-geonet demo` with a very short schedule: every stage runs
+//! and the report, metrics and figures are written (the full demo's results are in the
+//! README).
+
+use std::process::Command;
+
+#[test]
+fn demo_writes_report_metrics_and_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let run = || {
+        Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+            .args(["demo", "--quiet", "--unsup-steps", "6", "--wsup-steps", "6", "--frames", "40", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let result = run();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    for model in ["unsup", "wsup"] {
+        for key in ["depth_rmse", "depth_rmse_median_scaled", "pose_ate"] {
+            let v = metrics["models"][model][key].as_f64().unwrap_or_else(|| panic!("{model}.{key} missing"));
+            assert!(v.is_finite() && v >= 0.0, "{model}.{key} = {v}");
+        }
+    }
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("IndoorGeoNet-UnSup") && report.contains("IndoorGeoNet-WSup"));
+    for line in report.lines().filter(|l| l.contains("](figures/")) {
+        for name in line.split("](figures/").skip(1).map(|s| s.split(')').next().unwrap()) {
+            let img = image::open(out.join("figures").join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!((img.width(), img.height()), (64, 48), "{name}");
+        }
+    }
+    // Re-running resumes every stage instead of starting over.
+    let again = run();
+    assert!(again.status.success());
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    assert!(stdout.contains("IndoorGeoNet-WSup"), "{stdout}");
+}

@@ -1,0 +1,70 @@
+//! Interrupted training resumes exactly: same step counter, optimizer state restored,
+//! and a half-written checkpoint is never loaded.
+
+mod common;
+
+use burn::tensor::Device;
+use indoor_geonet::model::load_checkpoint;
+use indoor_geonet::train::run_state::{checkpoint_paths, complete_checkpoints};
+use indoor_geonet::train::{TrainInvocation, train};
+
+fn weights(path: &std::path::Path) -> Vec<f32> {
+    load_checkpoint(path, &Device::default(), None).unwrap();
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
+    names.sort();
+    names
+        .iter()
+        .flat_map(|n| st.tensor(n).unwrap().data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>())
+        .collect()
+}
+
+#[test]
+fn resume_continues_where_the_run_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::tiny_dataset(dir.path(), 30);
+
+    // One uninterrupted run of 8 steps.
+    let mut straight = common::fast_config(&data, &dir.path().join("straight"), 8);
+    straight.checkpoint_every = 4;
+    straight.validate_every = 100;
+    let a = train(&straight, &TrainInvocation::default()).unwrap();
+
+    // The same run stopped after 4 steps, then resumed to 8.
+    let mut first = straight.clone();
+    first.out_dir = dir.path().join("resumed");
+    first.max_steps = 4;
+    train(&first, &TrainInvocation::default()).unwrap();
+    let ckpt = first.out_dir.join("checkpoints");
+    assert_eq!(complete_checkpoints(&ckpt), vec![4]);
+
+    // A newer checkpoint left half-written (no .json marker, a truncated record) must
+    // be ignored.
+    let [m, r, o, _] = checkpoint_paths(&ckpt, 6);
+    std::fs::copy(checkpoint_paths(&ckpt, 4)[0].clone(), &m).unwrap();
+    std::fs::write(&r, b"truncated").unwrap();
+    std::fs::write(&o, b"truncated").unwrap();
+    assert_eq!(complete_checkpoints(&ckpt), vec![4]);
+
+    let mut second = first.clone();
+    second.max_steps = 8;
+    let b = train(&second, &TrainInvocation { resume: true, progress: false }).unwrap();
+    assert_eq!(b.steps, 8);
+
+    // The log continues the step counter.
+    let log = std::fs::read_to_string(first.out_dir.join("log.jsonl")).unwrap();
+    let steps: Vec<u64> = log
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"train\""))
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, vec![4, 5, 8]);
+
+    // Same data order and the Adam moments restored: the same weights as the
+    // uninterrupted run.
+    let (wa, wb) = (weights(&a.model_path), weights(&b.model_path));
+    assert_eq!(wa.len(), wb.len());
+    let max_diff = wa.iter().zip(&wb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert!(max_diff < 1e-4, "resumed weights differ from the uninterrupted run by {max_diff}");
+}

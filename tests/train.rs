@@ -1,0 +1,101 @@
+//! End-to-end training tests on tiny synthetic datasets.
+
+mod common;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use indoor_geonet::data::{Loader, LoaderConfig, SnippetDataset};
+use indoor_geonet::model::load_checkpoint;
+use indoor_geonet::train::{TrainBatch, TrainInvocation, TrainMode, Validation, predict, train, validate};
+
+use common::{fast_config, tiny_dataset};
+
+fn val_loader(data: &std::path::Path) -> Loader {
+    let set = SnippetDataset::open(data, "val", Some(3)).unwrap();
+    let mut c = LoaderConfig::new(4);
+    c.shuffle = false;
+    c.drop_last = false;
+    Loader::new(set, c).unwrap()
+}
+
+/// Validation of a checkpoint (or of an untrained model with `None`).
+fn validation_of(path: Option<&std::path::Path>, config: &indoor_geonet::train::TrainConfig) -> Validation {
+    let dev = Device::default();
+    let model = match path {
+        Some(p) => load_checkpoint(p, &dev, None).unwrap().0,
+        None => {
+            dev.seed(config.seed);
+            config.model.model_config().init(&dev)
+        }
+    };
+    validate(&model.valid(), &val_loader(&config.data), &config.effective_loss(), &dev, 0).unwrap()
+}
+
+/// median(gt) / median(pred) of the reference frames of the validation split.
+fn median_ratio(path: &std::path::Path, data: &std::path::Path) -> f64 {
+    let dev = Device::default();
+    let model = load_checkpoint(path, &dev, None).unwrap().0.valid();
+    let (mut preds, mut gts) = (Vec::new(), Vec::new());
+    for batch in val_loader(data).epoch(0) {
+        let batch = batch.unwrap();
+        let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
+        let tb = TrainBatch::from_host(&batch.frames, [b, n, 3, h, w], &batch.intrinsics, None, &dev);
+        let p = predict(&model, &tb.frames);
+        let depth: Vec<f32> = p.disps[0][n / 2].clone().recip().into_data().try_into_vec_as::<f32>().unwrap();
+        let gt = batch.depth_m.as_ref().unwrap();
+        for s in 0..b {
+            for i in 0..h * w {
+                let g = gt[(s * n + n / 2) * h * w + i];
+                if g > 0.0 {
+                    gts.push(g as f64);
+                    preds.push(depth[s * h * w + i] as f64);
+                }
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    median(&mut gts) / median(&mut preds)
+}
+
+#[test]
+fn unsupervised_then_weakly_supervised_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(dir.path(), 80);
+
+    // Unsupervised: the photometric error falls well below the untrained network's.
+    let unsup = fast_config(&data, &dir.path().join("unsup"), 60);
+    let untrained = validation_of(None, &unsup);
+    let out = train(&unsup, &TrainInvocation::default()).unwrap();
+    let trained = validation_of(Some(&out.model_path), &unsup);
+    assert_eq!(out.steps, 60);
+    assert!(trained.photometric < 0.85 * untrained.photometric, "photometric {} vs untrained {}", trained.photometric, untrained.photometric);
+    for f in ["config.toml", "log.jsonl", "loss.png", "model.safetensors", "best.safetensors"] {
+        assert!(unsup.out_dir.join(f).exists(), "{f} missing");
+    }
+    let log = std::fs::read_to_string(unsup.out_dir.join("log.jsonl")).unwrap();
+    assert!(log.lines().any(|l| l.contains("\"kind\":\"validation\"")));
+    assert_eq!(log.lines().filter(|l| l.contains("\"kind\":\"train\"")).count(), 12);
+
+    // Weakly supervised from the unsupervised checkpoint: metric depth, far below the
+    // untrained network's error, and median(gt) / median(pred) close to 1.
+    let mut wsup = fast_config(&data, &dir.path().join("wsup"), 120);
+    wsup.mode = TrainMode::Wsup;
+    // Moving the disparity heads to metric scale in 120 Adam steps needs a larger step.
+    wsup.optim.lr = 3e-3;
+    wsup.init_from = Some(out.model_path.clone());
+    let out_w = train(&wsup, &TrainInvocation::default()).unwrap();
+    let trained_w = validation_of(Some(&out_w.model_path), &wsup);
+    let (rmse_w, rmse_0) = (trained_w.depth_rmse.unwrap(), untrained.depth_rmse.unwrap());
+    assert!(rmse_w < 0.5 * rmse_0, "wsup depth rmse {rmse_w} vs untrained {rmse_0}");
+    let ratio_w = median_ratio(&out_w.model_path, &data);
+    let ratio_u = median_ratio(&out.model_path, &data);
+    assert!((ratio_w - 1.0).abs() < 0.3, "wsup median ratio {ratio_w} (unsup: {ratio_u})");
+    eprintln!(
+        "photometric: untrained {:.4}, unsup {:.4}; depth rmse: untrained {rmse_0:.3}, unsup {:.3}, wsup {rmse_w:.3}; median ratio unsup {ratio_u:.3}, wsup {ratio_w:.3}",
+        untrained.photometric, trained.photometric, trained.depth_rmse.unwrap()
+    );
+    assert!(trained_w.depth_rmse.unwrap() < trained.depth_rmse.unwrap());
+}
