@@ -4,6 +4,7 @@
 //! they are defined) and a `run` function; the binary only parses and reports errors.
 
 mod demo;
+mod eval;
 mod model;
 mod prepare;
 mod synth;
@@ -45,6 +46,8 @@ pub enum Command {
     /// The main job on built-in data: synthesise indoor sequences, train an unsupervised
     /// and a weakly supervised model, evaluate both, write a report.
     Demo(demo::DemoArgs),
+    /// Score depth maps (Eigen metrics) or snippet trajectories (ATE) stored in files.
+    Eval(eval::EvalArgs),
 }
 
 /// Runs a parsed command line.
@@ -56,5 +59,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Model(args) => model::run(&args),
         Command::Train(args) => train::run(&args),
         Command::Demo(args) => demo::run(&args),
+        Command::Eval(args) => eval::run(&args),
     }
 }

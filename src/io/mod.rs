@@ -8,5 +8,5 @@ mod image;
 
 pub use atomic::write_atomic;
 pub use colormap::{ColourMap, colourize_depth};
-pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, write_depth_npy, write_depth_png};
+pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy, write_depth_png};
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};

@@ -1,0 +1,103 @@
+//! `indoor-geonet eval`: score depth maps and trajectories.
+
+use std::path::PathBuf;
+
+use serde_json::json;
+
+use crate::error::Result;
+use crate::eval::{Crop, DepthEvalOptions, evaluate_depth_files, evaluate_pose_files, read_depth_stack};
+
+/// Arguments of `indoor-geonet eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// What to evaluate.
+    #[command(subcommand)]
+    pub what: EvalWhat,
+}
+
+/// How predictions are scaled before scoring.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Scaling {
+    /// Metric predictions, scored as they are.
+    None,
+    /// Each prediction multiplied by median(gt) / median(pred) over its valid pixels.
+    Median,
+}
+
+/// `eval` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum EvalWhat {
+    /// Depth metrics (abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3), per image then
+    /// averaged.
+    Depth {
+        /// Predictions: float32 .npy [N,H,W] or [H,W] in metres, or a folder of 16-bit PNGs.
+        #[arg(long)]
+        pred: PathBuf,
+        /// Ground truth, in the same forms (0 / NaN = no depth).
+        #[arg(long)]
+        gt: PathBuf,
+        /// Scaling of the predictions.
+        #[arg(long, value_enum, default_value = "none")]
+        scaling: Scaling,
+        /// Ground truth above this counts, metres.
+        #[arg(long, default_value_t = 0.1)]
+        min_depth: f64,
+        /// Ground truth below this counts, metres (predictions are clamped to the range).
+        #[arg(long, default_value_t = 10.0)]
+        max_depth: f64,
+        /// Evaluation crop.
+        #[arg(long, value_enum, default_value = "none")]
+        crop: Crop,
+        /// Units per metre of PNG depth maps (both sides).
+        #[arg(long, default_value_t = 1000.0)]
+        png_scale: f64,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// SfMLearner's snippet ATE over folders of TUM trajectory files paired by name.
+    Pose {
+        /// Predicted snippet trajectories (`timestamp tx ty tz qx qy qz qw` per line).
+        #[arg(long)]
+        pred: PathBuf,
+        /// Ground-truth trajectories of the same names.
+        #[arg(long)]
+        gt: PathBuf,
+        /// Print `{"ate_mean", "ate_std", "count"}` as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Runs `indoor-geonet eval`.
+pub fn run(args: &EvalArgs) -> Result<()> {
+    match &args.what {
+        EvalWhat::Depth { pred, gt, scaling, min_depth, max_depth, crop, png_scale, json } => {
+            if !(min_depth < max_depth) {
+                return Err(crate::Error::invalid("--min-depth/--max-depth", format!("need min < max, found {min_depth} and {max_depth}")));
+            }
+            let p = read_depth_stack(pred, *png_scale)?;
+            let g = read_depth_stack(gt, *png_scale)?;
+            let options = DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: *scaling == Scaling::Median };
+            let r = evaluate_depth_files(&p, &g, &options, *crop, pred)?;
+            let m = r.metrics;
+            if *json {
+                println!("{}", json!({"abs_rel": m.abs_rel, "sq_rel": m.sq_rel, "rmse": m.rmse, "rmse_log": m.rmse_log, "a1": m.a1, "a2": m.a2, "a3": m.a3, "count": r.count}));
+            } else {
+                println!("{:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3");
+                println!("{:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4}", m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3);
+                println!("{} images", r.count);
+            }
+            Ok(())
+        }
+        EvalWhat::Pose { pred, gt, json } => {
+            let r = evaluate_pose_files(pred, gt)?;
+            if *json {
+                println!("{}", json!({"ate_mean": r.ate_mean, "ate_std": r.ate_std, "count": r.count}));
+            } else {
+                println!("snippet ATE {:.4} +- {:.4} m over {} snippets; mean rotation error {:.3} deg", r.ate_mean, r.ate_std, r.count, r.rot_err_deg);
+            }
+            Ok(())
+        }
+    }
+}

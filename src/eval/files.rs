@@ -1,0 +1,223 @@
+//! Evaluation of depth maps and trajectories stored in files, so that any method's
+//! outputs can be scored (`indoor-geonet eval depth|pose`).
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Matrix4;
+
+use super::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt};
+use crate::error::{Error, Result};
+use crate::io::{read_depth_png, read_npy_f32};
+
+/// Evaluation crops, as fractions of the image (rows, then columns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Crop {
+    /// The whole image.
+    #[default]
+    None,
+    /// Garg et al.'s KITTI crop: rows 0.4081-0.9919, columns 0.0359-0.9641.
+    Garg,
+    /// Eigen et al.'s NYU crop: rows 45-471, columns 41-601 of 480x640, scaled.
+    EigenNyu,
+}
+
+impl Crop {
+    /// The kept window `(row0, row1, col0, col1)` (half-open) of an `h x w` image.
+    pub fn window(&self, h: usize, w: usize) -> (usize, usize, usize, usize) {
+        let f = |a: f64, n: usize| ((a * n as f64) as usize).min(n);
+        match self {
+            Crop::None => (0, h, 0, w),
+            Crop::Garg => (f(0.408_108_11, h), f(0.991_891_89, h), f(0.035_947_71, w), f(0.964_052_29, w)),
+            Crop::EigenNyu => (f(45.0 / 480.0, h), f(471.0 / 480.0, h), f(41.0 / 640.0, w), f(601.0 / 640.0, w)),
+        }
+    }
+}
+
+/// A stack of depth maps `[N, H, W]` in metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthStack {
+    /// Images N.
+    pub count: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// Width, pixels.
+    pub width: usize,
+    /// Row-major `[N, H, W]`, metres.
+    pub data_m: Vec<f32>,
+    /// Where each image came from, for messages.
+    pub sources: Vec<String>,
+}
+
+/// Reads depth maps: a float `.npy` of shape `[N, H, W]` or `[H, W]` in metres, or a
+/// folder of 16-bit PNGs (`png_units_per_m` units per metre) in name order.
+pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack> {
+    if path.is_dir() {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| Error::io(path, e))?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(Error::format(path, "the folder holds no .png depth maps"));
+        }
+        let mut stack = DepthStack { count: 0, height: 0, width: 0, data_m: Vec::new(), sources: Vec::new() };
+        for f in files {
+            let d = read_depth_png(&f, png_units_per_m)?;
+            if stack.count > 0 && (d.height, d.width) != (stack.height, stack.width) {
+                return Err(Error::format(&f, format!("{}x{} differs from the first map's {}x{}", d.width, d.height, stack.width, stack.height)));
+            }
+            stack.height = d.height;
+            stack.width = d.width;
+            stack.count += 1;
+            stack.data_m.extend(d.data_m);
+            stack.sources.push(f.display().to_string());
+        }
+        return Ok(stack);
+    }
+    let (shape, data_m) = read_npy_f32(path)?;
+    let (count, height, width) = match shape.as_slice() {
+        [h, w] => (1, *h, *w),
+        [n, h, w] => (*n, *h, *w),
+        _ => return Err(Error::format(path, format!("expected an array of shape [N, H, W] or [H, W], found {shape:?}"))),
+    };
+    if count == 0 || height == 0 || width == 0 {
+        return Err(Error::format(path, format!("the array is empty (shape {shape:?})")));
+    }
+    let sources = (0..count).map(|i| format!("{}[{i}]", path.display())).collect();
+    Ok(DepthStack { count, height, width, data_m, sources })
+}
+
+/// Bilinear resize (half-pixel centres) of one depth map, for predictions of another size.
+fn resize_bilinear(src: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
+    let mut out = vec![0f32; oh * ow];
+    for i in 0..oh {
+        let y = ((i as f64 + 0.5) * h as f64 / oh as f64 - 0.5).clamp(0.0, (h - 1) as f64);
+        let (y0, fy) = (y.floor() as usize, y - y.floor());
+        let y1 = (y0 + 1).min(h - 1);
+        for j in 0..ow {
+            let x = ((j as f64 + 0.5) * w as f64 / ow as f64 - 0.5).clamp(0.0, (w - 1) as f64);
+            let (x0, fx) = (x.floor() as usize, x - x.floor());
+            let x1 = (x0 + 1).min(w - 1);
+            let v = |r: usize, c: usize| src[r * w + c] as f64;
+            out[i * ow + j] = ((v(y0, x0) * (1.0 - fx) + v(y0, x1) * fx) * (1.0 - fy) + (v(y1, x0) * (1.0 - fx) + v(y1, x1) * fx) * fy) as f32;
+        }
+    }
+    out
+}
+
+/// The result of [`evaluate_depth_files`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthFileReport {
+    /// Mean of the per-image metrics.
+    pub metrics: DepthMetrics,
+    /// Images with at least one valid pixel (the others are skipped).
+    pub count: usize,
+}
+
+/// Scores predictions against ground truth image by image (predictions of another
+/// size are bilinearly resized to the ground truth's), within `crop`.
+pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthEvalOptions, crop: Crop, pred_path: &Path) -> Result<DepthFileReport> {
+    if pred.count != gt.count {
+        return Err(Error::format(pred_path, format!("{} predictions for {} ground-truth maps", pred.count, gt.count)));
+    }
+    let (h, w) = (gt.height, gt.width);
+    let (r0, r1, c0, c1) = crop.window(h, w);
+    let mut per_image = Vec::new();
+    for i in 0..gt.count {
+        let p = &pred.data_m[i * pred.height * pred.width..(i + 1) * pred.height * pred.width];
+        if p.iter().all(|v| !v.is_finite()) {
+            return Err(Error::format(pred_path, format!("prediction {} has no finite value", pred.sources[i])));
+        }
+        let p = if (pred.height, pred.width) == (h, w) { p.to_vec() } else { resize_bilinear(p, pred.height, pred.width, h, w) };
+        let g = &gt.data_m[i * h * w..(i + 1) * h * w];
+        let (mut pc, mut gc) = (Vec::new(), Vec::new());
+        for r in r0..r1 {
+            pc.extend_from_slice(&p[r * w + c0..r * w + c1]);
+            gc.extend_from_slice(&g[r * w + c0..r * w + c1]);
+        }
+        if let Some(m) = depth_metrics(&pc, &gc, options) {
+            per_image.push(m);
+        }
+    }
+    let metrics = mean_metrics(&per_image).ok_or_else(|| Error::format(pred_path, "no image has a valid ground-truth pixel within the depth range and crop"))?;
+    Ok(DepthFileReport { metrics, count: per_image.len() })
+}
+
+/// Reads a TUM trajectory file (`timestamp tx ty tz qx qy qz qw` per line, `#` comments).
+pub fn read_tum_trajectory(path: &Path) -> Result<Vec<(f64, Matrix4<f64>)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let t = line.trim();
+        if t.is_empty() || t.starts_with('#') {
+            continue;
+        }
+        out.push(crate::data::parse_pose_line(t, path, i + 1)?);
+    }
+    if out.is_empty() {
+        return Err(Error::format(path, "the trajectory file has no poses"));
+    }
+    Ok(out)
+}
+
+/// The snippet pose scores of [`evaluate_pose_files`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PoseFileReport {
+    /// Mean snippet ATE.
+    pub ate_mean: f64,
+    /// Population standard deviation of the snippet ATE.
+    pub ate_std: f64,
+    /// Snippets scored.
+    pub count: usize,
+    /// Mean rotation error of each frame relative to the first, degrees.
+    pub rot_err_deg: f64,
+}
+
+/// Pairs the TUM files of two folders by file name and scores each snippet with
+/// SfMLearner's ATE (positions relative to the first frame, prediction scaled).
+pub fn evaluate_pose_files(pred_dir: &Path, gt_dir: &Path) -> Result<PoseFileReport> {
+    let list = |d: &Path| -> Result<Vec<String>> {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .map_err(|e| Error::io(d, e))?
+            .flatten()
+            .filter(|e| e.path().is_file())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .filter(|n| !n.starts_with('.'))
+            .collect();
+        v.sort();
+        Ok(v)
+    };
+    let (pred_files, gt_files) = (list(pred_dir)?, list(gt_dir)?);
+    if pred_files.is_empty() {
+        return Err(Error::format(pred_dir, "no trajectory files"));
+    }
+    if let Some(unpaired) = pred_files.iter().find(|n| !gt_files.contains(n)) {
+        return Err(Error::format(pred_dir.join(unpaired), format!("no ground truth of the same name in {}", gt_dir.display())));
+    }
+    let (mut ates, mut rot) = (Vec::new(), Vec::new());
+    for name in &pred_files {
+        let (pp, gp) = (pred_dir.join(name), gt_dir.join(name));
+        let pred = read_tum_trajectory(&pp)?;
+        let gt = read_tum_trajectory(&gp)?;
+        if pred.len() != gt.len() {
+            return Err(Error::format(&pp, format!("{} poses, the ground truth has {}", pred.len(), gt.len())));
+        }
+        let pm: Vec<Matrix4<f64>> = pred.iter().map(|p| p.1).collect();
+        let gm: Vec<Matrix4<f64>> = gt.iter().map(|p| p.1).collect();
+        ates.push(snippet_ate(&snippet_positions_from_gt(&pm), &snippet_positions_from_gt(&gm)));
+        let (p0, g0) = (pm[0].try_inverse().expect("rigid"), gm[0].try_inverse().expect("rigid"));
+        for (p, g) in pm.iter().zip(&gm).skip(1) {
+            let rel = (g0 * g).fixed_view::<3, 3>(0, 0).transpose() * (p0 * p).fixed_view::<3, 3>(0, 0);
+            let cos = ((rel.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+            rot.push(cos.acos().to_degrees());
+        }
+    }
+    let n = ates.len() as f64;
+    let mean = ates.iter().sum::<f64>() / n;
+    let std = (ates.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let rot_err_deg = if rot.is_empty() { 0.0 } else { rot.iter().sum::<f64>() / rot.len() as f64 };
+    Ok(PoseFileReport { ate_mean: mean, ate_std: std, count: ates.len(), rot_err_deg })
+}

@@ -1,0 +1,117 @@
+//! End-to-end tests of `indoor-geonet eval depth|pose` against values computed by hand.
+
+use std::path::Path;
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+}
+
+fn write_npy(path: &Path, shape: &[u64], values: &[f32]) {
+    use npyz::WriterBuilder;
+    let mut bytes = Vec::new();
+    let mut w = npyz::WriteOptions::new().default_dtype().shape(shape).writer(&mut bytes).begin_nd().unwrap();
+    w.extend(values.iter().copied()).unwrap();
+    w.finish().unwrap();
+    std::fs::write(path, bytes).unwrap();
+}
+
+fn eval_json(args: &[&str]) -> serde_json::Value {
+    let out = bin().args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn depth_metrics_with_holes_nans_and_out_of_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let (p, g) = (dir.path().join("pred.npy"), dir.path().join("gt.npy"));
+    // Image 0: valid pairs (2, 1) and (2, 4); a hole, a NaN, one beyond 10 m.
+    // Image 1: valid pairs (3, 3) and (1, 2); the rest invalid.
+    write_npy(&p, &[2, 1, 5], &[2.0, 2.0, 1.0, 3.0, 1.0, 3.0, 1.0, 5.0, 5.0, 5.0]);
+    write_npy(&g, &[2, 1, 5], &[1.0, 4.0, 0.0, f32::NAN, 20.0, 3.0, 2.0, 0.05, f32::INFINITY, 0.0]);
+    let v = eval_json(&["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--json"]);
+    let keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    assert_eq!(keys.len(), 8, "{keys:?}");
+    // By hand: image 0 abs_rel (1 + 0.5)/2 = 0.75, image 1 (0 + 0.5)/2 = 0.25 -> 0.5.
+    let close = |k: &str, x: f64| assert!((v[k].as_f64().unwrap() - x).abs() < 1e-6, "{k}: {} vs {x}", v[k]);
+    close("abs_rel", 0.5);
+    // sq_rel: image 0 (1/1 + 4/4)/2 = 1, image 1 (0 + 1/2)/2 = 0.25 -> 0.625.
+    close("sq_rel", 0.625);
+    // rmse: image 0 sqrt(2.5), image 1 sqrt(0.5).
+    close("rmse", (2.5f64.sqrt() + 0.5f64.sqrt()) / 2.0);
+    close("rmse_log", ((2f64.ln().powi(2) * 2.0 / 2.0).sqrt() + (2f64.ln().powi(2) / 2.0).sqrt()) / 2.0);
+    // a1: image 0 none (ratios 2, 2), image 1 one of two (ratios 1, 2).
+    close("a1", 0.25);
+    close("a3", 0.25);
+    assert_eq!(v["count"], 2);
+
+    // Median scaling: image 0 medians gt 2.5, pred 2 -> x1.25; image 1 gt 2.5, pred 2 -> x1.25.
+    let v = eval_json(&["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--scaling", "median", "--json"]);
+    let abs_rel0 = (1.5 / 1.0 + 1.5 / 4.0) / 2.0;
+    let abs_rel1 = ((3.75f64 - 3.0).abs() / 3.0 + (1.25f64 - 2.0).abs() / 2.0) / 2.0;
+    assert!((v["abs_rel"].as_f64().unwrap() - (abs_rel0 + abs_rel1) / 2.0).abs() < 1e-6, "{v}");
+}
+
+#[test]
+fn depth_predictions_of_another_size_and_png_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt_dir = dir.path().join("gt");
+    std::fs::create_dir(&gt_dir).unwrap();
+    let gt = indoor_geonet::io::DepthMap { width: 8, height: 4, data_m: vec![2.0; 32] };
+    indoor_geonet::io::write_depth_png(&gt_dir.join("0000.png"), &gt, 1000.0).unwrap();
+    // A constant 4 m prediction at half resolution: abs_rel = 1 after resizing.
+    let p = dir.path().join("pred.npy");
+    write_npy(&p, &[2, 4], &[4.0; 8]);
+    let v = eval_json(&["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", gt_dir.to_str().unwrap(), "--json"]);
+    assert!((v["abs_rel"].as_f64().unwrap() - 1.0).abs() < 1e-6, "{v}");
+    assert_eq!(v["count"], 1);
+}
+
+#[test]
+fn depth_bad_input_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let (p, g) = (dir.path().join("pred.npy"), dir.path().join("gt.npy"));
+    write_npy(&p, &[3, 2, 2], &[1.0; 12]);
+    write_npy(&g, &[2, 2, 2], &[1.0; 8]);
+    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("3 predictions for 2"), "{}", String::from_utf8_lossy(&out.stderr));
+    write_npy(&p, &[2, 2, 2], &[f32::NAN; 8]);
+    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no finite value"));
+    write_npy(&p, &[0, 2, 2], &[]);
+    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("empty"));
+}
+
+fn write_tum(path: &Path, positions: &[[f64; 3]]) {
+    let text: String = positions.iter().enumerate().map(|(i, p)| format!("{} {} {} {} 0 0 0 1\n", i as f64 * 0.1, p[0], p[1], p[2])).collect();
+    std::fs::write(path, text).unwrap();
+}
+
+#[test]
+fn pose_ate_of_scaled_copies_is_zero_and_known_cases_match() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pd, gd) = (dir.path().join("pred"), dir.path().join("gt"));
+    std::fs::create_dir_all(&pd).unwrap();
+    std::fs::create_dir_all(&gd).unwrap();
+    let gt = [[0.0, 0.0, 0.0], [0.1, 0.0, 0.2], [0.2, 0.0, 0.4], [0.3, 0.1, 0.6], [0.4, 0.1, 0.8]];
+    write_tum(&gd.join("a.txt"), &gt);
+    write_tum(&pd.join("a.txt"), &gt.map(|p| [p[0] * 3.0 + 1.0, p[1] * 3.0 + 1.0, p[2] * 3.0 + 1.0]));
+    let v = eval_json(&["eval", "pose", "--pred", pd.to_str().unwrap(), "--gt", gd.to_str().unwrap(), "--json"]);
+    assert!(v["ate_mean"].as_f64().unwrap() < 1e-9, "{v}");
+    // A second snippet with a prediction that does not move: s = 0, ATE = |gt| / n.
+    write_tum(&gd.join("b.txt"), &gt);
+    write_tum(&pd.join("b.txt"), &[[0.0; 3]; 5]);
+    let v = eval_json(&["eval", "pose", "--pred", pd.to_str().unwrap(), "--gt", gd.to_str().unwrap(), "--json"]);
+    let b: f64 = gt.iter().map(|p| p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sum::<f64>().sqrt() / 5.0;
+    assert_eq!(v["count"], 2);
+    assert!((v["ate_mean"].as_f64().unwrap() - b / 2.0).abs() < 1e-9, "{v}");
+    assert!((v["ate_std"].as_f64().unwrap() - b / 2.0).abs() < 1e-9, "{v}");
+    // Unpaired files are refused by name.
+    write_tum(&pd.join("c.txt"), &gt);
+    let out = bin().args(["eval", "pose", "--pred", pd.to_str().unwrap(), "--gt", gd.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("c.txt"));
+}
