@@ -6,6 +6,7 @@
 mod demo;
 mod eval;
 mod model;
+mod predict;
 mod prepare;
 mod synth;
 mod train;
@@ -48,6 +49,8 @@ pub enum Command {
     Demo(demo::DemoArgs),
     /// Score depth maps (Eigen metrics) or snippet trajectories (ATE) stored in files.
     Eval(eval::EvalArgs),
+    /// Depth maps (.npy, 16-bit PNG, colour-mapped PNG) and point clouds (PLY) from images.
+    Predict(predict::PredictArgs),
 }
 
 /// Runs a parsed command line.
@@ -60,5 +63,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Train(args) => train::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Predict(args) => predict::run(&args),
     }
 }

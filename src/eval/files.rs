@@ -90,24 +90,6 @@ pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack>
     Ok(DepthStack { count, height, width, data_m, sources })
 }
 
-/// Bilinear resize (half-pixel centres) of one depth map, for predictions of another size.
-fn resize_bilinear(src: &[f32], h: usize, w: usize, oh: usize, ow: usize) -> Vec<f32> {
-    let mut out = vec![0f32; oh * ow];
-    for i in 0..oh {
-        let y = ((i as f64 + 0.5) * h as f64 / oh as f64 - 0.5).clamp(0.0, (h - 1) as f64);
-        let (y0, fy) = (y.floor() as usize, y - y.floor());
-        let y1 = (y0 + 1).min(h - 1);
-        for j in 0..ow {
-            let x = ((j as f64 + 0.5) * w as f64 / ow as f64 - 0.5).clamp(0.0, (w - 1) as f64);
-            let (x0, fx) = (x.floor() as usize, x - x.floor());
-            let x1 = (x0 + 1).min(w - 1);
-            let v = |r: usize, c: usize| src[r * w + c] as f64;
-            out[i * ow + j] = ((v(y0, x0) * (1.0 - fx) + v(y0, x1) * fx) * (1.0 - fy) + (v(y1, x0) * (1.0 - fx) + v(y1, x1) * fx) * fy) as f32;
-        }
-    }
-    out
-}
-
 /// The result of [`evaluate_depth_files`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthFileReport {
@@ -118,7 +100,8 @@ pub struct DepthFileReport {
 }
 
 /// Scores predictions against ground truth image by image (predictions of another
-/// size are bilinearly resized to the ground truth's), within `crop`.
+/// size are resized to the ground truth's: area when shrinking, linear when
+/// enlarging), within `crop`.
 pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthEvalOptions, crop: Crop, pred_path: &Path) -> Result<DepthFileReport> {
     if pred.count != gt.count {
         return Err(Error::format(pred_path, format!("{} predictions for {} ground-truth maps", pred.count, gt.count)));
@@ -131,7 +114,7 @@ pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthE
         if p.iter().all(|v| !v.is_finite()) {
             return Err(Error::format(pred_path, format!("prediction {} has no finite value", pred.sources[i])));
         }
-        let p = if (pred.height, pred.width) == (h, w) { p.to_vec() } else { resize_bilinear(p, pred.height, pred.width, h, w) };
+        let p = if (pred.height, pred.width) == (h, w) { p.to_vec() } else { crate::data::resize_rgb_area(p, 1, pred.width, pred.height, w, h) };
         let g = &gt.data_m[i * h * w..(i + 1) * h * w];
         let (mut pc, mut gc) = (Vec::new(), Vec::new());
         for r in r0..r1 {

@@ -1,0 +1,134 @@
+//! `indoor-geonet predict`: depth maps and point clouds from images.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::data::resize_rgb_area;
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+use crate::io::{ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
+use crate::model::load_checkpoint;
+
+/// What `predict` writes for each image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Output {
+    /// `<name>.npy`: float32 [H, W], metres.
+    Npy,
+    /// `<name>_depth.png`: 16-bit, millimetres.
+    Png16,
+    /// `<name>_color.png`: colour-mapped depth.
+    Color,
+    /// `<name>.ply`: coloured point cloud in the camera frame (needs --intrinsics, else
+    /// a 60-degree horizontal field of view is assumed).
+    Ply,
+}
+
+/// Arguments of `indoor-geonet predict`.
+#[derive(Debug, clap::Args)]
+pub struct PredictArgs {
+    /// The model.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// An image (PNG/JPEG) or a folder of images.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Outputs to write (comma-separated).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Output::Npy, Output::Color])]
+    pub outputs: Vec<Output>,
+    /// Colour map of `color` outputs.
+    #[arg(long, value_enum, default_value = "magma")]
+    pub colormap: ColourMap,
+    /// Intrinsics "fx fy cx cy" of the input images, for point clouds.
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    /// Depth range of the colour map and of point clouds, metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub max_depth: f32,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
+    if input.is_file() {
+        return Ok(vec![input.to_path_buf()]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(input)
+        .map_err(|e| Error::io(input, e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(Error::format(input, "no .png/.jpg images here"));
+    }
+    Ok(files)
+}
+
+/// Runs `indoor-geonet predict`.
+pub fn run(args: &PredictArgs) -> Result<()> {
+    let device = Device::default();
+    let (model, meta) = load_checkpoint(&args.checkpoint, &device, None)?;
+    let model = model.valid().fold();
+    let (mh, mw) = (meta.model.height, meta.model.width);
+    let k_given = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;
+    let images = list_images(&args.input)?;
+    std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
+    let bar = (!args.quiet).then(|| indicatif::ProgressBar::new(images.len() as u64));
+    for path in &images {
+        let img = read_rgb(path)?;
+        let (h, w) = (img.height, img.width);
+        let input: Vec<f32> = resize_rgb_area(&img.data, 3, w, h, mw, mh).iter().map(|v| v * 2.0 - 1.0).collect();
+        let x = Tensor::<4>::from_data(TensorData::new(input, [1, 3, mh, mw]), &device);
+        let depth_small: Vec<f32> = model.predict_depth(x).into_data().try_into_vec_as::<f32>().expect("float data");
+        let depth = DepthMap { width: w, height: h, data_m: resize_rgb_area(&depth_small, 1, mw, mh, w, h) };
+        let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "image".into());
+        for output in &args.outputs {
+            match output {
+                Output::Npy => write_depth_npy(&args.out.join(format!("{stem}.npy")), &depth)?,
+                Output::Png16 => write_depth_png(&args.out.join(format!("{stem}_depth.png")), &depth, 1000.0)?,
+                Output::Color => {
+                    let lo = depth.data_m.iter().copied().fold(f32::MAX, f32::min).max(0.05);
+                    let rgb = colourize_depth(&depth.data_m, lo, args.max_depth.max(lo + 0.1), args.colormap);
+                    write_png_bytes(&args.out.join(format!("{stem}_color.png")), &rgb, w, h, 3)?;
+                }
+                Output::Ply => {
+                    let k = k_given.unwrap_or_else(|| {
+                        let f = w as f64 / 2.0 / (30f64.to_radians()).tan();
+                        Intrinsics::new(f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0)
+                    });
+                    let n = w * h;
+                    let (mut pts, mut cols) = (Vec::with_capacity(n), Vec::with_capacity(n));
+                    for i in 0..h {
+                        for j in 0..w {
+                            let d = depth.data_m[i * w + j];
+                            if !(d.is_finite() && d > 0.0 && d <= args.max_depth) {
+                                continue;
+                            }
+                            let x = ((j as f64 - k.cx) / k.fx) as f32 * d;
+                            let y = ((i as f64 - k.cy) / k.fy) as f32 * d;
+                            pts.push([x, y, d]);
+                            let c = |ch: usize| (img.data[ch * n + i * w + j] * 255.0).round().clamp(0.0, 255.0) as u8;
+                            cols.push([c(0), c(1), c(2)]);
+                        }
+                    }
+                    write_ply(&args.out.join(format!("{stem}.ply")), &pts, &cols)?;
+                }
+            }
+        }
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish();
+    }
+    eprintln!("wrote depth for {} image(s) to {}", images.len(), args.out.display());
+    Ok(())
+}

@@ -1,0 +1,54 @@
+//! End-to-end test of `indoor-geonet predict` on a model trained for a few steps.
+
+mod common;
+
+use std::process::Command;
+
+use indoor_geonet::io::{read_depth_npy, read_depth_png, read_rgb, write_rgb};
+use indoor_geonet::train::{TrainInvocation, train};
+
+#[test]
+fn predict_writes_every_output_at_the_input_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::tiny_dataset(dir.path(), 20);
+    let model = train(&common::fast_config(&data, &dir.path().join("run"), 3), &TrainInvocation::default()).unwrap().model_path;
+    let images = dir.path().join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let (w, h) = (80, 60);
+    for k in 0..2 {
+        let planar: Vec<f32> = (0..3 * w * h).map(|i| ((i * (7 + k)) % 255) as f32 / 255.0).collect();
+        write_rgb(&images.join(format!("frame{k}.png")), &planar, w, h).unwrap();
+    }
+    let out = dir.path().join("out");
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["predict", "--quiet", "--outputs", "npy,png16,color,ply", "--intrinsics", "60 60 39.5 29.5", "--checkpoint"])
+        .arg(&model)
+        .arg("--input")
+        .arg(&images)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    for k in 0..2 {
+        let npy = read_depth_npy(&out.join(format!("frame{k}.npy"))).unwrap();
+        assert_eq!((npy.width, npy.height), (w, h));
+        assert!(npy.data_m.iter().all(|d| d.is_finite() && *d > 0.0 && *d <= 100.0 + 1e-3));
+        let png = read_depth_png(&out.join(format!("frame{k}_depth.png")), 1000.0).unwrap();
+        for (a, b) in png.data_m.iter().zip(&npy.data_m) {
+            assert!((a - b.min(65.535)).abs() < 1e-3, "{a} vs {b}");
+        }
+        let colour = read_rgb(&out.join(format!("frame{k}_color.png"))).unwrap();
+        assert_eq!((colour.width, colour.height), (w, h));
+        let ply = std::fs::read(out.join(format!("frame{k}.ply"))).unwrap();
+        let text = String::from_utf8_lossy(&ply);
+        let n: usize = text.lines().find_map(|l| l.strip_prefix("element vertex ")).unwrap().trim().parse().unwrap();
+        let expect = npy.data_m.iter().filter(|d| **d <= 10.0).count();
+        assert_eq!(n, expect);
+        let end = text.find("end_header\n").unwrap() + 11;
+        assert_eq!(ply.len() - end, 15 * n);
+    }
+    let missing = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["predict", "--checkpoint"]).arg(&model).arg("--input").arg(dir.path().join("nothing")).arg("--out").arg(&out).output().unwrap();
+    assert_eq!(missing.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("nothing"));
+}
