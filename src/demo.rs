@@ -185,6 +185,8 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let figures = out.join("figures");
     std::fs::create_dir_all(&figures).map_err(|e| Error::io(&figures, e))?;
     let figure_rows = write_figures(&loader, &unsup_model, &wsup_model, &figures, &device)?;
+    write_montage(&figures, &figure_rows, &[0, 1, 2, 3], &figures.join("figure1.png"))?;
+    write_montage(&figures, &figure_rows, &[0, 4, 5, 6], &figures.join("figure2.png"))?;
 
     let metrics = json!({"models": {"unsup": su, "wsup": sw}});
     let metrics_path = out.join("metrics.json");
@@ -251,6 +253,32 @@ fn write_figures(loader: &Loader, unsup: &GeoNetModel, wsup: &GeoNetModel, dir: 
     Ok(rows)
 }
 
+/// Tiles the images `columns` of each row into one picture, each scaled up 3x (nearest).
+fn write_montage(dir: &Path, rows: &[[String; 7]], columns: &[usize], out: &Path) -> Result<()> {
+    const SCALE: usize = 3;
+    const GAP: usize = 4;
+    let first = crate::io::read_rgb(&dir.join(&rows[0][0]))?;
+    let (tw, th) = (first.width * SCALE, first.height * SCALE);
+    let (w, h) = (columns.len() * (tw + GAP) - GAP, rows.len() * (th + GAP) - GAP);
+    let mut bytes = vec![255u8; w * h * 3];
+    for (r, row) in rows.iter().enumerate() {
+        for (c, &col) in columns.iter().enumerate() {
+            let img = crate::io::read_rgb(&dir.join(&row[col]))?;
+            let n = img.width * img.height;
+            for y in 0..th {
+                for x in 0..tw {
+                    let src = (y / SCALE) * img.width + x / SCALE;
+                    let dst = ((r * (th + GAP) + y) * w + c * (tw + GAP) + x) * 3;
+                    for ch in 0..3 {
+                        bytes[dst + ch] = (img.data[ch * n + src] * 255.0).round() as u8;
+                    }
+                }
+            }
+        }
+    }
+    write_png_bytes(out, &bytes, w, h, 3)
+}
+
 fn median(v: &mut [f32]) -> f32 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -288,12 +316,12 @@ fn report_markdown(
     }
     s.push_str(&format!("\n{} reference frames with depth, {} snippets with poses; depth capped to 0.1-10 m.\n\n", eval_u.depth_count, eval_u.pose_count));
     s.push_str("## Figure 1: input, ground-truth depth, each model's depth (median-scaled to the ground truth for display)\n\n");
-    s.push_str("| input | ground truth | UnSup | WSup |\n|---|---|---|---|\n");
+    s.push_str("![Figure 1](figures/figure1.png)\n\n| input | ground truth | UnSup | WSup |\n|---|---|---|---|\n");
     for r in figures {
         s.push_str(&format!("| ![](figures/{}) | ![](figures/{}) | ![](figures/{}) | ![](figures/{}) |\n", r[0], r[1], r[2], r[3]));
     }
     s.push_str("\n## Figure 2: the neighbour frame and the reference view each model synthesises from it\n\n");
-    s.push_str("| reference | neighbour | UnSup synthesis | WSup synthesis |\n|---|---|---|---|\n");
+    s.push_str("![Figure 2](figures/figure2.png)\n\n| reference | neighbour | UnSup synthesis | WSup synthesis |\n|---|---|---|---|\n");
     for r in figures {
         s.push_str(&format!("| ![](figures/{}) | ![](figures/{}) | ![](figures/{}) | ![](figures/{}) |\n", r[0], r[4], r[5], r[6]));
     }

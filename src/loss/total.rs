@@ -32,6 +32,9 @@ pub struct LossConfig {
     pub supervision: SupervisionVariant,
     /// View-synthesis validity options.
     pub warp: WarpOptions,
+    /// Pyramid scales the loss sums over, finest first (paper: 4, the most DepthNet
+    /// predicts).
+    pub num_scales: usize,
 }
 
 impl Default for LossConfig {
@@ -47,6 +50,7 @@ impl Default for LossConfig {
             consistency_beta: 0.05,
             supervision: SupervisionVariant::Metric,
             warp: WarpOptions::default(),
+            num_scales: 4,
         }
     }
 }

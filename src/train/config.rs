@@ -192,6 +192,9 @@ impl TrainConfig {
         if self.epochs == 0 && self.max_steps == 0 {
             return Err(Error::invalid("epochs", "set epochs or max_steps"));
         }
+        if !(1..=crate::model::NUM_SCALES).contains(&self.loss.num_scales) {
+            return Err(Error::invalid("loss.num_scales", format!("must be 1 to {}, found {}", crate::model::NUM_SCALES, self.loss.num_scales)));
+        }
         if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) {
             return Err(Error::invalid("optim.lr", format!("must be positive, found {}", self.optim.lr)));
         }

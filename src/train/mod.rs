@@ -59,6 +59,52 @@ fn to_device(batch: &Batch, config: &TrainConfig, device: &Device) -> TrainBatch
     TrainBatch::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, depth, device)
 }
 
+/// The logged values of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepValues {
+    /// total, photometric, smoothness, consistency, supervision.
+    pub terms: [f64; 5],
+    /// L2 norm of all parameter gradients.
+    pub grad_norm: f64,
+}
+
+/// Names of [`StepValues::terms`].
+pub const TERM_NAMES: [&str; 5] = ["total", "photometric", "smoothness", "consistency", "supervision"];
+
+/// One optimisation step: losses, backward, a finiteness check of every term and
+/// gradient, then Adam. On a non-finite value the step stops with
+/// [`Error::Diverged`] naming the term (or the gradient) and `batch_ids`, before the
+/// weights change (the model is consumed either way; a run then ends).
+pub fn optimisation_step(
+    model: crate::model::GeoNetModel,
+    optim: &mut burn::optim::ModuleOptimizer,
+    batch: &TrainBatch,
+    loss: &crate::loss::LossConfig,
+    lr: f64,
+    step: u64,
+    batch_ids: &str,
+) -> Result<(crate::model::GeoNetModel, StepValues)> {
+    let terms = batch_losses(&model, batch, loss);
+    let values: Vec<f64> = Tensor::cat(
+        vec![terms.total.clone(), terms.photometric.clone(), terms.smoothness.clone(), terms.consistency.clone(), terms.supervision.clone()],
+        0,
+    )
+    .into_data()
+    .try_into_vec_as::<f64>()
+    .expect("float data");
+    // Name the individual term that failed first; the total only when none did.
+    if let Some(bad) = (1..5).chain([0]).find(|&i| !values[i].is_finite()) {
+        return Err(Error::Diverged { step, message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], values[bad]) });
+    }
+    let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+    let grad_sq = gradient_sq_norm(&model, &grads);
+    if !grad_sq.is_finite() {
+        return Err(Error::Diverged { step, message: format!("a gradient is non-finite on batch [{batch_ids}]; weights left as they were") });
+    }
+    let model = optim.step(lr, model, grads);
+    Ok((model, StepValues { terms: values.try_into().expect("5 terms"), grad_norm: grad_sq.sqrt() }))
+}
+
 /// Runs (or resumes) a training run.
 pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<TrainOutcome> {
     config.validate()?;
@@ -151,25 +197,11 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         for (k, batch) in loader.epoch(epoch).enumerate().skip(skip) {
             let batch = batch?;
             let tb = to_device(&batch, config, &device);
-            let terms = batch_losses(&model, &tb, &loss_config);
-            let values: Vec<f64> = Tensor::cat(
-                vec![terms.total.clone(), terms.photometric.clone(), terms.smoothness.clone(), terms.consistency.clone(), terms.supervision.clone()],
-                0,
-            )
-            .into_data()
-            .try_into_vec_as::<f64>()
-            .expect("float data");
-            let names = ["total", "photometric", "smoothness", "consistency", "supervision"];
-            let ids = || batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
-            if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
-                return Err(Error::Diverged { step: position.step + 1, message: format!("the {} loss is {} on batch [{}]; weights left as they were", names[bad], values[bad], ids()) });
-            }
-            let grads = GradientsParams::from_grads(terms.total.backward(), &model);
-            let grad_sq = gradient_sq_norm(&model, &grads);
-            if !grad_sq.is_finite() {
-                return Err(Error::Diverged { step: position.step + 1, message: format!("a gradient is non-finite on batch [{}]; weights left as they were", ids()) });
-            }
-            model = optim.step(config.optim.lr, model, grads);
+            let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
+            let (next, values) = optimisation_step(model, &mut optim, &tb, &loss_config, config.optim.lr, position.step + 1, &ids)?;
+            model = next;
+            let grad_norm = values.grad_norm;
+            let values = values.terms;
             position.step += 1;
             position.batch_in_epoch = k + 1;
             samples_since += batch.batch_size;
@@ -182,7 +214,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                     "kind": "train", "step": position.step, "epoch": epoch + 1,
                     "total": values[0], "photometric": values[1], "smoothness": values[2],
                     "consistency": values[3], "supervision": values[4],
-                    "grad_norm": grad_sq.sqrt(), "samples_per_s": rate,
+                    "grad_norm": grad_norm, "samples_per_s": rate,
                     "elapsed_s": started.elapsed().as_secs_f64(),
                 }))?;
                 if let Some(bar) = &bar {
@@ -237,4 +269,30 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let model_path = out.join("model.safetensors");
     save_checkpoint(&model_path, &model.valid(), &meta(position.step))?;
     Ok(TrainOutcome { model_path, best_path, steps: position.step, last_validation })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Intrinsics;
+    use crate::model::{EncoderKind, ModelConfig};
+
+    #[test]
+    fn a_non_finite_loss_stops_the_step_and_names_the_term() {
+        let device = Device::default().autodiff();
+        let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let model = config.init(&device);
+        let mut optim = AdamConfig::new().init();
+        let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];
+        frames[5] = f32::NAN;
+        let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
+        let batch = TrainBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
+        let err = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 7, "seq/000001").unwrap_err().to_string();
+        assert!(err.contains("step 7") && err.contains("photometric") && err.contains("seq/000001"), "{err}");
+        // A clean batch steps normally.
+        let model = config.init(&device);
+        let batch = TrainBatch::from_host(&vec![0.1f32; 3 * 3 * 32 * 32], [1, 3, 3, 32, 32], &k, None, &device);
+        let (_, values) = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 1, "x").unwrap();
+        assert!(values.terms.iter().all(|v| v.is_finite()));
+    }
 }

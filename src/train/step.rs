@@ -102,7 +102,7 @@ pub fn batch_losses(model: &GeoNetModel, batch: &TrainBatch, config: &LossConfig
 /// [`batch_losses`] for an existing prediction.
 pub fn losses_of_prediction(prediction: &Prediction, batch: &TrainBatch, config: &LossConfig) -> LossTerms {
     let [_, _, h, w] = batch.frames[0].dims();
-    let scales: Vec<ScaleBatch> = (0..NUM_SCALES)
+    let scales: Vec<ScaleBatch> = (0..config.num_scales.clamp(1, NUM_SCALES))
         .map(|k| {
             let size = [h >> k, w >> k];
             let resize = |t: &Tensor<4>| if k == 0 { t.clone() } else { adaptive_avg_pool2d(t.clone(), size) };
