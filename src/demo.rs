@@ -211,7 +211,8 @@ fn frame_image(batch: &Batch, s: usize, f: usize) -> RgbImage {
 /// per row.
 fn write_figures(loader: &Loader, unsup: &GeoNetModel, wsup: &GeoNetModel, dir: &Path, device: &Device) -> Result<Vec<[String; 7]>> {
     let mut rows = Vec::new();
-    for (k, batch) in loader.epoch(0).enumerate().step_by(3).take(3) {
+    let spread = (loader.batches_per_epoch() / 3).max(1);
+    for (k, batch) in loader.epoch(0).enumerate().step_by(spread).take(3) {
         let batch = batch?;
         let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
         let r = n / 2;
