@@ -29,7 +29,12 @@ fn demo_writes_report_metrics_and_figures() {
     for line in report.lines().filter(|l| l.contains("](figures/")) {
         for name in line.split("](figures/").skip(1).map(|s| s.split(')').next().unwrap()) {
             let img = image::open(out.join("figures").join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
-            assert_eq!((img.width(), img.height()), (64, 48), "{name}");
+            if name.starts_with("figure") {
+                // Montages: 4 panels of 3x-scaled 64x48 images per row, 3 rows.
+                assert_eq!((img.width(), img.height()), (4 * 192 + 12, 3 * 144 + 8), "{name}");
+            } else {
+                assert_eq!((img.width(), img.height()), (64, 48), "{name}");
+            }
         }
     }
     // Re-running resumes every stage instead of starting over.
