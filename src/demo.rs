@@ -19,7 +19,7 @@ use crate::eval::{DepthEvalOptions, SnippetEvaluation, batch_to_device, evaluate
 use crate::geometry::Intrinsics;
 use crate::infer::synthesize_view;
 use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, write_png_bytes, write_rgb};
-use crate::model::{EncoderKind, GeoNetModel, load_checkpoint};
+use crate::model::{GeoNetModel, load_checkpoint};
 use crate::train::{TrainConfig, TrainInvocation, TrainMode, predict, train};
 
 /// Options of the demo; the defaults take a few minutes on 2 CPU cores.
@@ -45,7 +45,7 @@ impl Default for DemoOptions {
     }
 }
 
-/// Snippet size of the demo: 3 frames at 48x64 with the tiny encoder.
+/// Snippet size of the demo ([`TrainConfig::small`]): 3 frames at 48x64.
 const H: usize = 48;
 const W: usize = 64;
 
@@ -108,20 +108,16 @@ fn prepare_split(sequences: &[PathBuf], out: &Path, all_val: bool, progress: boo
 }
 
 fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64) -> TrainConfig {
-    let mut c = TrainConfig::default();
+    let mut c = TrainConfig::small(data, out, steps);
     c.mode = mode;
-    c.data = data.to_path_buf();
-    c.out_dir = out.to_path_buf();
-    c.model.encoder = EncoderKind::Tiny;
-    c.model.seq_len = 3;
-    c.model.height = H;
-    c.model.width = W;
-    c.max_steps = steps;
     c.log_every = 10;
     c.checkpoint_every = 50;
     c.validate_every = (steps / 6).max(1);
-    // Short schedules need larger steps than the paper's 2e-4 over 20 epochs.
-    c.optim.lr = if mode == TrainMode::Wsup { 3e-3 } else { 1e-3 };
+    // Moving the disparity heads to metric scale within a short schedule needs a
+    // larger step still.
+    if mode == TrainMode::Wsup {
+        c.optim.lr = 3e-3;
+    }
     c
 }
 
@@ -316,6 +312,13 @@ fn report_markdown(
         ));
     }
     s.push_str(&format!("\n{} reference frames with depth, {} snippets with poses; depth capped to 0.1-10 m.\n\n", eval_u.depth_count, eval_u.pose_count));
+    s.push_str("## Table 2: novel view synthesis on the held-out sequences\n\n");
+    s.push_str("Each neighbour warped into its reference frame with the model's depth and pose; over the valid pixels.\n\n");
+    s.push_str("| model | reconstruction RMSE (0-255) | SSIM |\n|---|---|---|\n");
+    for (name, e) in [("IndoorGeoNet-UnSup", eval_u), ("IndoorGeoNet-WSup", eval_w)] {
+        s.push_str(&format!("| {name} | {:.2} | {:.4} |\n", e.recon_rmse, e.recon_ssim));
+    }
+    s.push('\n');
     s.push_str("## Figure 1: input, ground-truth depth, each model's depth (median-scaled to the ground truth for display)\n\n");
     s.push_str("![Figure 1](figures/figure1.png)\n\n| input | ground truth | UnSup | WSup |\n|---|---|---|---|\n");
     for r in figures {

@@ -55,6 +55,29 @@ pub enum EvalWhat {
         #[arg(long)]
         json: bool,
     },
+    /// Run a checkpoint on a prepared snippet dataset and score it: depth (metric and
+    /// median-scaled), snippet ATE, and novel-view reconstruction RMSE / SSIM (the
+    /// paper's Tables 1 and 2).
+    Model {
+        /// The model.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// A prepared snippet dataset (`indoor-geonet prepare` output).
+        #[arg(long)]
+        data: PathBuf,
+        /// Which split (`train` or `val`).
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Ground truth above this counts, metres.
+        #[arg(long, default_value_t = 0.1)]
+        min_depth: f64,
+        /// Ground truth below this counts, metres.
+        #[arg(long, default_value_t = 10.0)]
+        max_depth: f64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// SfMLearner's snippet ATE over folders of TUM trajectory files paired by name.
     Pose {
         /// Predicted snippet trajectories (`timestamp tx ty tz qx qy qz qw` per line).
@@ -87,6 +110,37 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 println!("{:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3");
                 println!("{:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4}", m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3);
                 println!("{} images", r.count);
+            }
+            Ok(())
+        }
+        EvalWhat::Model { checkpoint, data, split, min_depth, max_depth, json } => {
+            let device = burn::tensor::Device::default();
+            let (model, meta) = crate::model::load_checkpoint(checkpoint, &device, None)?;
+            let set = crate::data::SnippetDataset::open(data, split, Some(meta.model.seq_len))?;
+            if set.is_empty() {
+                return Err(crate::Error::format(data.join(format!("{split}.txt")), "the split is empty"));
+            }
+            let mut lc = crate::data::LoaderConfig::new(4);
+            lc.shuffle = false;
+            lc.drop_last = false;
+            lc.resize_to = Some((meta.model.height, meta.model.width));
+            let loader = crate::data::Loader::new(set, lc)?;
+            let options = DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: false };
+            use burn::module::Module;
+            let e = crate::eval::evaluate_snippets(&model.valid(), &loader, &options, &device)?;
+            if *json {
+                println!("{}", serde_json::to_string(&e).expect("serialises"));
+            } else {
+                for (name, m) in [("metric", e.depth_metric), ("median-scaled", e.depth_median_scaled)] {
+                    if let Some(m) = m {
+                        println!("depth ({name}): abs_rel {:.4} sq_rel {:.4} rmse {:.4} rmse_log {:.4} a1 {:.4} a2 {:.4} a3 {:.4}", m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3);
+                    }
+                }
+                println!("{} frames with depth, {} snippets with poses", e.depth_count, e.pose_count);
+                if let (Some(m), Some(s)) = (e.ate_mean, e.ate_std) {
+                    println!("snippet ATE {m:.4} +- {s:.4} m");
+                }
+                println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
             }
             Ok(())
         }

@@ -1,11 +1,13 @@
 //! Evaluating a model on a prepared snippet dataset: depth metrics on every reference
 //! frame with ground truth, and snippet ATE where ground-truth poses exist.
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 
 use super::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred};
 use crate::data::{Batch, Loader};
 use crate::error::Result;
+use crate::geometry::{WarpOptions, inverse_warp};
+use crate::loss::ssim;
 use crate::model::GeoNetModel;
 use crate::train::{Prediction, TrainBatch, predict};
 
@@ -24,6 +26,12 @@ pub struct SnippetEvaluation {
     pub ate_mean: Option<f64>,
     /// Standard deviation (population) of the snippet ATE.
     pub ate_std: Option<f64>,
+    /// Novel view synthesis (the paper's Table 2): RMSE in 0-255 intensity units between
+    /// each reference frame and its neighbours warped into it by the model's depth and
+    /// pose, over the valid pixels; mean over snippets.
+    pub recon_rmse: f64,
+    /// SSIM (3x3 windows, on [0, 1] images) between the same pairs, over the valid pixels.
+    pub recon_ssim: f64,
 }
 
 /// Per-sample scores of one batch.
@@ -35,6 +43,10 @@ pub struct BatchScores {
     pub median_scaled: Vec<DepthMetrics>,
     /// Snippet ATE of each sample with ground-truth poses.
     pub ate: Vec<f64>,
+    /// Reconstruction RMSE (0-255) of each sample, mean over its neighbours.
+    pub recon_rmse: Vec<f64>,
+    /// Reconstruction SSIM of each sample, mean over its neighbours.
+    pub recon_ssim: Vec<f64>,
 }
 
 impl BatchScores {
@@ -43,6 +55,8 @@ impl BatchScores {
         self.metric.extend(other.metric);
         self.median_scaled.extend(other.median_scaled);
         self.ate.extend(other.ate);
+        self.recon_rmse.extend(other.recon_rmse);
+        self.recon_ssim.extend(other.recon_ssim);
     }
 }
 
@@ -80,6 +94,34 @@ pub fn score_batch(prediction: &Prediction, batch: &Batch, options: &DepthEvalOp
     scores
 }
 
+/// Reconstruction RMSE (0-255) and SSIM of each sample: every neighbour warped into the
+/// reference with the predicted reference depth and pose (SPEC "Evaluation", Table 2),
+/// compared over the valid pixels, averaged over the neighbours.
+pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Vec<f64>, Vec<f64>) {
+    let n = batch.frames.len();
+    let r = n / 2;
+    let [b, _, _, _] = batch.frames[0].dims();
+    let depth_ref = prediction.disps[0][r].clone().recip();
+    let to_unit = |t: Tensor<4>| t.add_scalar(1.0).mul_scalar(0.5);
+    let (mut rmse, mut ssim_acc) = (vec![0.0; b], vec![0.0; b]);
+    for (i, src) in (0..n).filter(|&i| i != r).enumerate() {
+        let warped = inverse_warp(batch.frames[src].clone(), depth_ref.clone(), prediction.src_from_ref[i].clone(), batch.intrinsics.clone(), WarpOptions::default());
+        let (target, synth) = (to_unit(batch.frames[r].clone()), to_unit(warped.image));
+        let valid = warped.valid;
+        let count = valid.clone().sum_dims(&[1, 2, 3]).clamp_min(1.0);
+        let diff = (target.clone() - synth.clone()).mul_scalar(255.0);
+        let se = (diff.clone() * diff * valid.clone()).sum_dims(&[1, 2, 3]) / count.clone().mul_scalar(3.0);
+        let ss = (ssim(target, synth).mean_dim(1) * valid).sum_dims(&[1, 2, 3]) / count;
+        let se: Vec<f64> = se.into_data().try_into_vec_as::<f64>().expect("float data");
+        let ss: Vec<f64> = ss.into_data().try_into_vec_as::<f64>().expect("float data");
+        for s in 0..b {
+            rmse[s] += se[s].sqrt() / (n - 1) as f64;
+            ssim_acc[s] += ss[s] / (n - 1) as f64;
+        }
+    }
+    (rmse, ssim_acc)
+}
+
 /// The batch on `device`, with its ground-truth depth when it has any.
 pub fn batch_to_device(batch: &Batch, device: &Device) -> TrainBatch {
     TrainBatch::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, batch.depth_m.as_deref(), device)
@@ -103,8 +145,14 @@ impl SnippetEvaluation {
             pose_count: ates.len(),
             ate_mean,
             ate_std,
+            recon_rmse: mean_or_nan(&scores.recon_rmse),
+            recon_ssim: mean_or_nan(&scores.recon_ssim),
         }
     }
+}
+
+fn mean_or_nan(v: &[f64]) -> f64 {
+    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
 }
 
 /// Runs `model` (an inference copy) over every batch of `loader`'s epoch 0.
@@ -112,8 +160,11 @@ pub fn evaluate_snippets(model: &GeoNetModel, loader: &Loader, options: &DepthEv
     let mut scores = BatchScores::default();
     for batch in loader.epoch(0) {
         let batch = batch?;
-        let p = predict(model, &batch_to_device(&batch, device).frames);
-        scores.extend(score_batch(&p, &batch, options));
+        let tb = batch_to_device(&batch, device);
+        let p = predict(model, &tb.frames);
+        let mut s = score_batch(&p, &batch, options);
+        (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
+        scores.extend(s);
     }
     Ok(SnippetEvaluation::from_scores(&scores))
 }

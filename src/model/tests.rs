@@ -167,11 +167,11 @@ fn read_reference(path: &std::path::Path) -> std::collections::HashMap<String, (
         .collect()
 }
 
-fn check_import(name: &str, spec: ResNetSpec) {
+fn check_import(name: &str, spec: ResNetSpec, extension: &str) {
     let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
     let dev = cpu();
     let mut encoder = spec.init(&dev);
-    let report = import_torchvision_encoder(&mut encoder, &fixtures.join(format!("resnet_{name}_state.safetensors"))).unwrap();
+    let report = import_torchvision_encoder(&mut encoder, &fixtures.join(format!("resnet_{name}_state.{extension}"))).unwrap();
     assert!(report.missing.is_empty(), "{name}: missing {:?}", report.missing);
     assert!(report.unused.iter().any(|u| u.starts_with("fc.")), "{name}: fc should be unused: {report}");
     assert!(!report.loaded.is_empty());
@@ -192,12 +192,18 @@ fn check_import(name: &str, spec: ResNetSpec) {
 
 #[test]
 fn torchvision_import_reproduces_the_numpy_reference_basic_blocks() {
-    check_import("basic", EncoderKind::Tiny.spec());
+    check_import("basic", EncoderKind::Tiny.spec(), "safetensors");
+}
+
+#[test]
+fn torchvision_import_of_a_pytorch_pth_file() {
+    // The same state dict as a torch.save zip (scripts/make_pth_fixture.py).
+    check_import("basic", EncoderKind::Tiny.spec(), "pth");
 }
 
 #[test]
 fn torchvision_import_reproduces_the_numpy_reference_bottlenecks() {
-    check_import("bottleneck", ResNetSpec { bottleneck: true, blocks: [1, 2, 1, 1], stem: 16, widths: [8, 16, 32, 32] });
+    check_import("bottleneck", ResNetSpec { bottleneck: true, blocks: [1, 2, 1, 1], stem: 16, widths: [8, 16, 32, 32] }, "safetensors");
 }
 
 #[test]

@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use indoor_geonet::data::{PrepareConfig, SequenceReader, TumReader, prepare};
-use indoor_geonet::model::EncoderKind;
 use indoor_geonet::train::TrainConfig;
 
 /// Frame size of the test datasets (the smallest the networks take comfortably).
@@ -35,19 +34,10 @@ pub fn tiny_dataset(dir: &Path, frames: usize) -> PathBuf {
     out
 }
 
-/// A fast configuration: tiny encoder, 3-frame snippets at HxW, lr 1e-3.
+/// A fast configuration: [`TrainConfig::small`] on 2 threads.
 pub fn fast_config(data: &Path, out: &Path, steps: u64) -> TrainConfig {
-    let mut c = TrainConfig::default();
-    c.data = data.to_path_buf();
-    c.out_dir = out.to_path_buf();
-    c.model.encoder = EncoderKind::Tiny;
-    c.model.seq_len = 3;
-    c.model.height = H;
-    c.model.width = W;
-    c.max_steps = steps;
-    c.log_every = 5;
+    let mut c = TrainConfig::small(data, out, steps);
     c.checkpoint_every = 1000;
-    c.optim.lr = 1e-3;
     c.threads = 2;
     c
 }
