@@ -6,6 +6,7 @@
 mod demo;
 mod eval;
 mod model;
+mod odometry;
 mod predict;
 mod prepare;
 mod synth;
@@ -51,6 +52,9 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Depth maps (.npy, 16-bit PNG, colour-mapped PNG) and point clouds (PLY) from images.
     Predict(predict::PredictArgs),
+    /// A camera trajectory from a frame sequence by chaining PoseNet's relative poses
+    /// (TUM and KITTI formats, a top-down plot, ATE/RPE against ground truth).
+    Odometry(odometry::OdometryArgs),
 }
 
 /// Runs a parsed command line.
@@ -64,5 +68,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Demo(args) => demo::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Predict(args) => predict::run(&args),
+        Command::Odometry(args) => odometry::run(&args),
     }
 }

@@ -105,17 +105,28 @@ fn detect(dir: &Path) -> Option<InputFormat> {
 }
 
 fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
+    let folder = FolderOptions {
+        images: dir.to_path_buf(),
+        depth_dir: args.depth_dir.clone(),
+        depth_units_per_m: args.depth_scale,
+        poses: args.poses.clone(),
+        intrinsics: k,
+        fps: args.fps,
+    };
+    open_recording(dir, format, k, folder)
+}
+
+/// Opens one recording folder as `format` (`Auto` detects it); `folder` holds the
+/// options of the plain-folder format.
+pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, folder: FolderOptions) -> Result<Box<dyn SequenceReader>> {
+    let format = match format {
+        InputFormat::Auto => detect(dir).ok_or_else(|| Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes) or images"))?,
+        f => f,
+    };
     Ok(match format {
         InputFormat::Tum => Box::new(TumReader::open(dir, k)?),
         InputFormat::SevenScenes => Box::new(SevenScenesReader::open(dir, k)?),
-        InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&FolderOptions {
-            images: dir.to_path_buf(),
-            depth_dir: args.depth_dir.clone(),
-            depth_units_per_m: args.depth_scale,
-            poses: args.poses.clone(),
-            intrinsics: k,
-            fps: args.fps,
-        })?),
+        InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
 }
 

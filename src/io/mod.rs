@@ -5,6 +5,7 @@ mod atomic;
 mod colormap;
 mod depth;
 mod image;
+mod plot;
 mod ply;
 
 pub use atomic::write_atomic;
@@ -12,3 +13,4 @@ pub use colormap::{ColourMap, colourize_depth};
 pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy, write_depth_png};
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
 pub use ply::write_ply;
+pub use plot::write_curve_png;

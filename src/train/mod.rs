@@ -14,7 +14,7 @@ mod step;
 mod validate;
 
 pub use config::{ModelOptions, OptimConfig, TrainConfig, TrainMode};
-pub use log::{RunLog, write_curve_png};
+pub use log::RunLog;
 pub use step::{Prediction, TrainBatch, batch_losses, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction, predict};
 pub use validate::{Validation, validate};
 
@@ -236,7 +236,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 log.write(&json!({"kind": "validation", "step": position.step, "epoch": epoch + 1, "validation": v}))?;
                 curves[2].push((position.step as f64, v.photometric));
                 let series = [([40, 90, 200], curves[0].clone()), ([230, 120, 30], curves[1].clone()), ([30, 160, 60], curves[2].clone())];
-                write_curve_png(&out.join("loss.png"), &series, 640, 360)?;
+                crate::io::write_curve_png(&out.join("loss.png"), &series, 640, 360, false)?;
                 if position.best_score.is_none_or(|b| v.score(config.mode) < b) {
                     position.best_score = Some(v.score(config.mode));
                     let p = out.join("best.safetensors");

@@ -1,0 +1,135 @@
+//! `indoor-geonet odometry`: a camera trajectory from a frame sequence by chaining the
+//! poses PoseNet predicts.
+
+use std::path::PathBuf;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use nalgebra::{Matrix4, Rotation3, UnitQuaternion};
+use rayon::prelude::*;
+use serde_json::json;
+
+use super::prepare::{InputFormat, open_recording};
+use crate::data::{FolderOptions, resize_rgb_area};
+use crate::error::{Error, Result};
+use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
+use crate::geometry::{Intrinsics, pose_vec_to_matrix};
+use crate::io::write_curve_png;
+use crate::model::load_checkpoint;
+
+/// Arguments of `indoor-geonet odometry`.
+#[derive(Debug, clap::Args)]
+pub struct OdometryArgs {
+    /// The model.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// One recording: a TUM RGB-D or 7-Scenes folder, or a folder of images.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// The recording's format.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub format: InputFormat,
+    /// Source frames between consecutive frames of a snippet (as in training).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Output folder: trajectory.tum, trajectory.kitti, trajectory.png (and metrics.json
+    /// when the recording has ground-truth poses).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn tum_line(t: f64, m: &Matrix4<f64>) -> String {
+    let r = Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
+    let q = UnitQuaternion::from_rotation_matrix(&r);
+    format!("{t:.6} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}\n", m[(0, 3)], m[(1, 3)], m[(2, 3)], q.i, q.j, q.k, q.w)
+}
+
+fn kitti_line(m: &Matrix4<f64>) -> String {
+    let v: Vec<String> = (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| format!("{:.9e}", m[(r, c)])).collect();
+    v.join(" ") + "\n"
+}
+
+/// Runs `indoor-geonet odometry`.
+pub fn run(args: &OdometryArgs) -> Result<()> {
+    if args.stride == 0 {
+        return Err(Error::invalid("--stride", "must be at least 1"));
+    }
+    let device = Device::default();
+    let (model, meta) = load_checkpoint(&args.checkpoint, &device, None)?;
+    let model = model.valid().fold();
+    let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
+    let r = n / 2;
+    let folder = FolderOptions::new(&args.input);
+    let reader = open_recording(&args.input, args.format, None::<Intrinsics>, folder)?;
+    let seq = reader.sequence();
+    let s = args.stride;
+    let count = seq.frames.len();
+    if count < (n - 1) * s + 1 {
+        return Err(Error::format(&args.input, format!("{count} frames: at least {} are needed for {n}-frame snippets with stride {s}", (n - 1) * s + 1)));
+    }
+    // Every s-th frame, resized to the model's input, decoded in parallel.
+    let indices: Vec<usize> = (0..count).step_by(s).collect();
+    let frames: Vec<Vec<f32>> = indices
+        .par_iter()
+        .map(|&i| {
+            let f = reader.load_frame(i)?;
+            Ok(resize_rgb_area(&f.rgb.data, 3, f.rgb.width, f.rgb.height, w, h).iter().map(|v| v * 2.0 - 1.0).collect())
+        })
+        .collect::<Result<_>>()?;
+    // Snippets centred on frames[r..len-r]; each gives T_{t -> t+s}.
+    let centres: Vec<usize> = (r..frames.len() - r).collect();
+    let mut steps: Vec<Matrix4<f64>> = Vec::with_capacity(centres.len());
+    for chunk in centres.chunks(8) {
+        let b = chunk.len();
+        let mut data = Vec::with_capacity(b * 3 * n * h * w);
+        for &c in chunk {
+            data.extend_from_slice(&frames[c]);
+            for k in (c - r..=c + r).filter(|&k| k != c) {
+                data.extend_from_slice(&frames[k]);
+            }
+        }
+        let x = Tensor::<4>::from_data(TensorData::new(data, [b, 3 * n, h, w]), &device);
+        let poses: Vec<f64> = model.pose.forward_stacked(x).into_data().try_into_vec_as::<f64>().expect("float data");
+        for i in 0..b {
+            let v: [f64; 6] = poses[(i * (n - 1) + r) * 6..(i * (n - 1) + r + 1) * 6].try_into().expect("6 values");
+            steps.push(pose_vec_to_matrix(&v));
+        }
+    }
+    // world_from_cam of frames[r], frames[r+1], ...: the first is the identity, then
+    // world_from_{t+s} = world_from_t * inverse(T_{t -> t+s}).
+    let mut trajectory = vec![Matrix4::identity()];
+    for step in &steps {
+        let last = *trajectory.last().expect("non-empty");
+        trajectory.push(last * step.try_inverse().expect("rigid transforms are invertible"));
+    }
+    let frame_ids: Vec<usize> = (r..r + trajectory.len()).map(|k| indices[k]).collect();
+    std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
+    let tum: String = frame_ids.iter().zip(&trajectory).map(|(&i, m)| tum_line(seq.frames[i].timestamp_s, m)).collect();
+    let kitti: String = trajectory.iter().map(kitti_line).collect();
+    crate::io::write_atomic(&args.out.join("trajectory.tum"), |f| f.write_all(tum.as_bytes()))?;
+    crate::io::write_atomic(&args.out.join("trajectory.kitti"), |f| f.write_all(kitti.as_bytes()))?;
+
+    // Top-down view: x and z of the first camera's frame (y points down).
+    let top = |m: &[Matrix4<f64>]| positions(m).iter().map(|p| (p.x, -p.z)).collect::<Vec<_>>();
+    let gt: Option<Vec<Matrix4<f64>>> = frame_ids.iter().map(|&i| seq.frames[i].world_from_cam).collect();
+    let mut series = vec![];
+    if let Some(gt) = &gt {
+        // Ground truth relative to the first frame, and the prediction aligned to it.
+        let first_inv = gt[0].try_inverse().expect("rigid");
+        let gt_rel: Vec<Matrix4<f64>> = gt.iter().map(|m| first_inv * m).collect();
+        let (ate, align) = absolute_trajectory_error(&trajectory, &gt_rel, true);
+        let (rpe_t, rpe_r) = relative_pose_error(&trajectory, &gt_rel, 1, align.scale);
+        let aligned: Vec<(f64, f64)> = positions(&trajectory).iter().map(|p| align.apply(p)).map(|p| (p.x, -p.z)).collect();
+        series.push(([30, 160, 60], top(&gt_rel)));
+        series.push(([200, 50, 40], aligned));
+        let metrics = json!({"frames": trajectory.len(), "ate_rmse_sim3": ate, "scale": align.scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r});
+        crate::io::write_atomic(&args.out.join("metrics.json"), |f| f.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
+        println!("ATE (sim(3) aligned) {ate:.4} m, RPE {rpe_t:.4} m / {rpe_r:.3} deg per step, scale {:.3}, {} poses", align.scale, trajectory.len());
+    } else {
+        series.push(([200, 50, 40], top(&trajectory)));
+        println!("{} poses (no ground truth to compare with)", trajectory.len());
+    }
+    write_curve_png(&args.out.join("trajectory.png"), &series, 480, 480, true)?;
+    eprintln!("wrote {}/trajectory.{{tum,kitti,png}}", args.out.display());
+    Ok(())
+}

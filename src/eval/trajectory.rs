@@ -1,0 +1,157 @@
+//! Full-trajectory visual-odometry metrics: Umeyama alignment, ATE and RPE
+//! (Sturm et al.'s TUM RGB-D benchmark definitions).
+
+use nalgebra::{Matrix3, Matrix4, Vector3};
+
+/// A similarity (or rigid, `scale = 1`) transform `p -> scale * R p + t`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Similarity {
+    /// Scale factor.
+    pub scale: f64,
+    /// Rotation.
+    pub rotation: Matrix3<f64>,
+    /// Translation.
+    pub translation: Vector3<f64>,
+}
+
+impl Similarity {
+    /// Applies the transform to a point.
+    pub fn apply(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * p * self.scale + self.translation
+    }
+}
+
+/// Umeyama's least-squares alignment of `src` onto `dst` (Umeyama 1991): the
+/// similarity (`with_scale`, sim(3)) or rigid motion (SE(3)) minimising
+/// `sum |dst_i - (s R src_i + t)|^2`. Needs at least 3 non-collinear points for a unique
+/// rotation; degenerate inputs still give a finite answer.
+pub fn umeyama(src: &[Vector3<f64>], dst: &[Vector3<f64>], with_scale: bool) -> Similarity {
+    assert_eq!(src.len(), dst.len(), "umeyama: point counts differ");
+    assert!(!src.is_empty(), "umeyama: no points");
+    let n = src.len() as f64;
+    let mu_s = src.iter().sum::<Vector3<f64>>() / n;
+    let mu_d = dst.iter().sum::<Vector3<f64>>() / n;
+    let mut cov = Matrix3::zeros();
+    let mut var_s = 0.0;
+    for (s, d) in src.iter().zip(dst) {
+        let (a, b) = (s - mu_s, d - mu_d);
+        cov += b * a.transpose();
+        var_s += a.norm_squared();
+    }
+    cov /= n;
+    var_s /= n;
+    let svd = cov.svd(true, true);
+    let (u, v_t) = (svd.u.expect("U"), svd.v_t.expect("V^T"));
+    let mut sign = Matrix3::identity();
+    if (u.determinant() * v_t.determinant()) < 0.0 {
+        sign[(2, 2)] = -1.0;
+    }
+    let rotation = u * sign * v_t;
+    let scale = if with_scale && var_s > 0.0 { (svd.singular_values.component_mul(&sign.diagonal())).sum() / var_s } else { 1.0 };
+    let translation = mu_d - rotation * mu_s * scale;
+    Similarity { scale, rotation, translation }
+}
+
+/// Positions of camera-to-world poses.
+pub fn positions(world_from_cam: &[Matrix4<f64>]) -> Vec<Vector3<f64>> {
+    world_from_cam.iter().map(|m| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)])).collect()
+}
+
+/// Absolute trajectory error: RMSE of the camera positions after aligning the
+/// prediction to the ground truth with [`umeyama`] (sim(3) with `with_scale`, for
+/// monocular predictions of unknown scale; SE(3) otherwise). Returns the RMSE and the
+/// alignment.
+pub fn absolute_trajectory_error(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], with_scale: bool) -> (f64, Similarity) {
+    let (p, g) = (positions(pred), positions(gt));
+    let align = umeyama(&p, &g, with_scale);
+    let se: f64 = p.iter().zip(&g).map(|(a, b)| (align.apply(a) - b).norm_squared()).sum();
+    ((se / p.len() as f64).sqrt(), align)
+}
+
+/// Relative pose error over a frame distance `delta`: RMSE of the translation (in
+/// ground-truth units, the prediction's translations multiplied by `scale`) and mean
+/// of the rotation angle (degrees) of `(gt_i^-1 gt_{i+d})^-1 (pred_i^-1 pred_{i+d})`.
+pub fn relative_pose_error(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], delta: usize, scale: f64) -> (f64, f64) {
+    assert_eq!(pred.len(), gt.len(), "trajectories differ in length");
+    let inv = |m: &Matrix4<f64>| m.try_inverse().expect("rigid transforms are invertible");
+    let (mut se, mut rot, mut n) = (0.0, 0.0, 0usize);
+    for i in 0..pred.len().saturating_sub(delta) {
+        let mut dp = inv(&pred[i]) * pred[i + delta];
+        for r in 0..3 {
+            dp[(r, 3)] *= scale;
+        }
+        let dg = inv(&gt[i]) * gt[i + delta];
+        let e = inv(&dg) * dp;
+        se += Vector3::new(e[(0, 3)], e[(1, 3)], e[(2, 3)]).norm_squared();
+        let cos = ((e.fixed_view::<3, 3>(0, 0).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+        rot += cos.acos().to_degrees();
+        n += 1;
+    }
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    ((se / n as f64).sqrt(), rot / n as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose_vec_to_matrix;
+
+    fn trajectory() -> Vec<Matrix4<f64>> {
+        (0..12).map(|i| {
+            let t = i as f64 * 0.3;
+            pose_vec_to_matrix(&[t.sin(), 0.1 * t, t, 0.05 * t, 0.3 * t.sin(), 0.02 * t])
+        }).collect()
+    }
+
+    #[test]
+    fn umeyama_recovers_a_known_similarity() {
+        let src: Vec<Vector3<f64>> = positions(&trajectory());
+        let r = crate::geometry::euler_to_rotation(0.3, -0.7, 1.1);
+        let truth = Similarity { scale: 2.5, rotation: r, translation: Vector3::new(1.0, -2.0, 0.5) };
+        let dst: Vec<_> = src.iter().map(|p| truth.apply(p)).collect();
+        let est = umeyama(&src, &dst, true);
+        assert!((est.scale - 2.5).abs() < 1e-9);
+        assert!((est.rotation - r).norm() < 1e-9);
+        assert!((est.translation - truth.translation).norm() < 1e-9);
+        // Rigid alignment keeps scale 1.
+        assert_eq!(umeyama(&src, &dst, false).scale, 1.0);
+    }
+
+    #[test]
+    fn a_scaled_rotated_copy_has_zero_ate_and_rpe() {
+        let gt = trajectory();
+        let world_from_other = pose_vec_to_matrix(&[3.0, 1.0, -2.0, 0.2, 0.4, -0.6]);
+        let s = 0.4;
+        let pred: Vec<Matrix4<f64>> = gt
+            .iter()
+            .map(|m| {
+                let mut p = world_from_other * m;
+                for r in 0..3 {
+                    p[(r, 3)] *= s;
+                }
+                p
+            })
+            .collect();
+        let (ate, align) = absolute_trajectory_error(&pred, &gt, true);
+        assert!(ate < 1e-9, "{ate}");
+        assert!((align.scale - 1.0 / s).abs() < 1e-9);
+        // With SE(3) only, the wrong scale shows.
+        assert!(absolute_trajectory_error(&pred, &gt, false).0 > 0.1);
+        // Scaling positions about the world origin scales relative translations too.
+        let (t, r) = relative_pose_error(&pred, &gt, 1, 1.0 / s);
+        assert!(t < 1e-9 && r < 1e-6, "{t} {r}");
+    }
+
+    #[test]
+    fn rpe_of_a_known_drift() {
+        // Prediction moves 1.1 m where the ground truth moves 1 m along z each frame.
+        let gt: Vec<Matrix4<f64>> = (0..5).map(|i| pose_vec_to_matrix(&[0.0, 0.0, i as f64, 0.0, 0.0, 0.0])).collect();
+        let pred: Vec<Matrix4<f64>> = (0..5).map(|i| pose_vec_to_matrix(&[0.0, 0.0, 1.1 * i as f64, 0.0, 0.0, 0.0])).collect();
+        let (t, r) = relative_pose_error(&pred, &gt, 1, 1.0);
+        assert!((t - 0.1).abs() < 1e-12 && r.abs() < 1e-9);
+        let (t2, _) = relative_pose_error(&pred, &gt, 2, 1.0);
+        assert!((t2 - 0.2).abs() < 1e-12);
+    }
+}
