@@ -13,14 +13,12 @@ use burn::tensor::Device;
 use serde_json::json;
 
 use crate::data::synth::{SceneKind, SynthConfig, SynthSequence};
-use crate::data::{Batch, Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
+use crate::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
 use crate::error::{Error, Result};
-use crate::eval::{DepthEvalOptions, SnippetEvaluation, batch_to_device, evaluate_snippets};
-use crate::geometry::Intrinsics;
-use crate::infer::synthesize_view;
-use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, write_png_bytes, write_rgb};
-use crate::model::{GeoNetModel, load_checkpoint};
-use crate::train::{TrainConfig, TrainInvocation, TrainMode, predict, train};
+use crate::eval::{DepthEvalOptions, SnippetEvaluation, evaluate_snippets};
+use crate::report;
+use crate::model::load_checkpoint;
+use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
 
 /// Options of the demo; the defaults take a few minutes on 2 CPU cores.
 #[derive(Debug, Clone)]
@@ -178,157 +176,22 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, &device)?;
     let (su, sw) = (scores(&eval_u)?, scores(&eval_w)?);
 
-    let figures = out.join("figures");
-    std::fs::create_dir_all(&figures).map_err(|e| Error::io(&figures, e))?;
-    let figure_rows = write_figures(&loader, &unsup_model, &wsup_model, &figures, &device)?;
-    write_montage(&figures, &figure_rows, &[0, 1, 2, 3], &figures.join("figure1.png"))?;
-    write_montage(&figures, &figure_rows, &[0, 4, 5, 6], &figures.join("figure2.png"))?;
+    let models = [("IndoorGeoNet-UnSup", &unsup_model), ("IndoorGeoNet-WSup", &wsup_model)];
+    let section = report::build_section("held-out synthetic sequences", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
 
     let metrics = json!({"models": {"unsup": su, "wsup": sw}});
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
-    let report = out.join("report.md");
-    let text = report_markdown(options, &eval_u, &eval_w, &su, &sw, &figure_rows, &unsup_path, &wsup_path, out);
-    crate::io::write_atomic(&report, |w| w.write_all(text.as_bytes()))?;
+    let rel = |p: &Path| p.strip_prefix(out).unwrap_or(p).display().to_string();
+    let intro = format!(
+        "Two synthetic training sequences (a corridor and a room, {} frames each) and two held-out ones ({} frames each), \
+         3-frame snippets at {W}x{H}, tiny encoder. IndoorGeoNet-UnSup: {} unsupervised steps; IndoorGeoNet-WSup: initialised \
+         from it, {} weakly supervised steps. Models evaluated: `{}` and `{}` (best by validation on the training sequences' split). \
+         Training logs: `runs/*/log.jsonl`, loss curves: `runs/*/loss.png`.",
+        options.train_frames, options.heldout_frames, options.unsup_steps, options.wsup_steps, rel(&unsup_path), rel(&wsup_path)
+    );
+    let report = report::write_report(out, "indoor-geonet demo report", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
     Ok(DemoOutcome { report, metrics: metrics_path, unsup: su, wsup: sw })
 }
 
-/// Planar [-1, 1] frame `f` of sample `s` of a batch as an image in [0, 1].
-fn frame_image(batch: &Batch, s: usize, f: usize) -> RgbImage {
-    let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
-    let start = (s * n + f) * 3 * h * w;
-    let data = batch.frames[start..start + 3 * h * w].iter().map(|v| (v + 1.0) * 0.5).collect();
-    RgbImage { width: w, height: h, data }
-}
-
-/// Writes Figure 1 (input, ground truth, each model's depth) and Figure 2 (each
-/// model's synthesised reference view) for the first samples; returns the file names
-/// per row.
-fn write_figures(loader: &Loader, unsup: &GeoNetModel, wsup: &GeoNetModel, dir: &Path, device: &Device) -> Result<Vec<[String; 7]>> {
-    let mut rows = Vec::new();
-    let spread = (loader.batches_per_epoch() / 3).max(1);
-    for (k, batch) in loader.epoch(0).enumerate().step_by(spread).take(3) {
-        let batch = batch?;
-        let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
-        let r = n / 2;
-        let gt = batch.depth_m.as_ref().map(|d| d[r * h * w..(r + 1) * h * w].to_vec()).unwrap_or_else(|| vec![0.0; h * w]);
-        let valid: Vec<f32> = gt.iter().copied().filter(|d| *d > 0.0).collect();
-        let lo = valid.iter().copied().fold(f32::MAX, f32::min).min(10.0);
-        let hi = valid.iter().copied().fold(0f32, f32::max).max(lo + 0.1);
-        let name = |what: &str| format!("sample{k}_{what}.png");
-        let reference = frame_image(&batch, 0, r);
-        write_rgb(&dir.join(name("input")), &reference.data, w, h)?;
-        write_png_bytes(&dir.join(name("gt_depth")), &colourize_depth(&gt, lo, hi, ColourMap::Magma), w, h, 3)?;
-        let tb = batch_to_device(&batch, device);
-        let mut row = vec![name("input"), name("gt_depth")];
-        let k_ref: Intrinsics = batch.intrinsics[0];
-        let neighbour = frame_image(&batch, 0, 0);
-        let mut views = Vec::new();
-        for (label, model) in [("unsup", unsup), ("wsup", wsup)] {
-            let p = predict(model, &tb.frames);
-            let depth: Vec<f32> = p.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
-            let depth = depth[..h * w].to_vec();
-            // Shown median-scaled to the ground truth, so both use one colour scale.
-            let mut pd: Vec<f32> = gt.iter().zip(&depth).filter(|(g, _)| **g > 0.0).map(|(_, d)| *d).collect();
-            let mut gd = valid.clone();
-            let scale = if pd.is_empty() { 1.0 } else { median(&mut gd) / median(&mut pd) };
-            let shown: Vec<f32> = depth.iter().map(|d| d * scale).collect();
-            write_png_bytes(&dir.join(name(&format!("{label}_depth"))), &colourize_depth(&shown, lo, hi, ColourMap::Magma), w, h, 3)?;
-            row.push(name(&format!("{label}_depth")));
-            let pose: Vec<f64> = p.pose_vecs.clone().slice([0..1, 0..1, 0..6]).into_data().try_into_vec_as::<f64>().expect("float data");
-            let pose: [f64; 6] = pose.try_into().expect("6 values");
-            let (img, _) = synthesize_view(&neighbour, &DepthMap { width: w, height: h, data_m: depth }, &pose, &k_ref);
-            write_rgb(&dir.join(name(&format!("{label}_synth"))), &img, w, h)?;
-            views.push(name(&format!("{label}_synth")));
-        }
-        write_rgb(&dir.join(name("neighbour")), &neighbour.data, w, h)?;
-        row.push(name("neighbour"));
-        row.extend(views);
-        rows.push(row.try_into().expect("7 images"));
-    }
-    Ok(rows)
-}
-
-/// Tiles the images `columns` of each row into one picture, each scaled up 3x (nearest).
-fn write_montage(dir: &Path, rows: &[[String; 7]], columns: &[usize], out: &Path) -> Result<()> {
-    const SCALE: usize = 3;
-    const GAP: usize = 4;
-    let first = crate::io::read_rgb(&dir.join(&rows[0][0]))?;
-    let (tw, th) = (first.width * SCALE, first.height * SCALE);
-    let (w, h) = (columns.len() * (tw + GAP) - GAP, rows.len() * (th + GAP) - GAP);
-    let mut bytes = vec![255u8; w * h * 3];
-    for (r, row) in rows.iter().enumerate() {
-        for (c, &col) in columns.iter().enumerate() {
-            let img = crate::io::read_rgb(&dir.join(&row[col]))?;
-            let n = img.width * img.height;
-            for y in 0..th {
-                for x in 0..tw {
-                    let src = (y / SCALE) * img.width + x / SCALE;
-                    let dst = ((r * (th + GAP) + y) * w + c * (tw + GAP) + x) * 3;
-                    for ch in 0..3 {
-                        bytes[dst + ch] = (img.data[ch * n + src] * 255.0).round() as u8;
-                    }
-                }
-            }
-        }
-    }
-    write_png_bytes(out, &bytes, w, h, 3)
-}
-
-fn median(v: &mut [f32]) -> f32 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
-#[allow(clippy::too_many_arguments)]
-fn report_markdown(
-    options: &DemoOptions,
-    eval_u: &SnippetEvaluation,
-    eval_w: &SnippetEvaluation,
-    su: &DemoScores,
-    sw: &DemoScores,
-    figures: &[[String; 7]],
-    unsup_path: &Path,
-    wsup_path: &Path,
-    out: &Path,
-) -> String {
-    let rel = |p: &Path| p.strip_prefix(out).unwrap_or(p).display().to_string();
-    let mut s = String::new();
-    s.push_str("# indoor-geonet demo report\n\n");
-    s.push_str(&format!(
-        "Two synthetic training sequences (a corridor and a room, {} frames each) and two held-out ones ({} frames each), \
-         3-frame snippets at {W}x{H}, tiny encoder. IndoorGeoNet-UnSup: {} unsupervised steps; IndoorGeoNet-WSup: initialised \
-         from it, {} weakly supervised steps. Models evaluated: `{}` and `{}` (best by validation on the training sequences' split).\n\n",
-        options.train_frames, options.heldout_frames, options.unsup_steps, options.wsup_steps, rel(unsup_path), rel(wsup_path)
-    ));
-    s.push_str("## Table 1: depth and pose on the held-out sequences\n\n");
-    s.push_str("| model | depth RMSE (m) | depth RMSE, median-scaled (m) | abs_rel (median-scaled) | delta<1.25 (median-scaled) | pose ATE (m) | ATE std |\n|---|---|---|---|---|---|---|\n");
-    for (name, e, sc) in [("IndoorGeoNet-UnSup", eval_u, su), ("IndoorGeoNet-WSup", eval_w, sw)] {
-        let m = e.depth_median_scaled.unwrap_or_default();
-        s.push_str(&format!(
-            "| {name} | {:.3} | {:.3} | {:.3} | {:.3} | {:.4} | {:.4} |\n",
-            sc.depth_rmse, sc.depth_rmse_median_scaled, m.abs_rel, m.a1, sc.pose_ate, e.ate_std.unwrap_or(f64::NAN)
-        ));
-    }
-    s.push_str(&format!("\n{} reference frames with depth, {} snippets with poses; depth capped to 0.1-10 m.\n\n", eval_u.depth_count, eval_u.pose_count));
-    s.push_str("## Table 2: novel view synthesis on the held-out sequences\n\n");
-    s.push_str("Each neighbour warped into its reference frame with the model's depth and pose; over the valid pixels.\n\n");
-    s.push_str("| model | reconstruction RMSE (0-255) | SSIM |\n|---|---|---|\n");
-    for (name, e) in [("IndoorGeoNet-UnSup", eval_u), ("IndoorGeoNet-WSup", eval_w)] {
-        s.push_str(&format!("| {name} | {:.2} | {:.4} |\n", e.recon_rmse, e.recon_ssim));
-    }
-    s.push('\n');
-    s.push_str("## Figure 1: input, ground-truth depth, each model's depth (median-scaled to the ground truth for display)\n\n");
-    s.push_str("![Figure 1](figures/figure1.png)\n\n| input | ground truth | UnSup | WSup |\n|---|---|---|---|\n");
-    for r in figures {
-        s.push_str(&format!("| ![](figures/{}) | ![](figures/{}) | ![](figures/{}) | ![](figures/{}) |\n", r[0], r[1], r[2], r[3]));
-    }
-    s.push_str("\n## Figure 2: the neighbour frame and the reference view each model synthesises from it\n\n");
-    s.push_str("![Figure 2](figures/figure2.png)\n\n| reference | neighbour | UnSup synthesis | WSup synthesis |\n|---|---|---|---|\n");
-    for r in figures {
-        s.push_str(&format!("| ![](figures/{}) | ![](figures/{}) | ![](figures/{}) | ![](figures/{}) |\n", r[0], r[4], r[5], r[6]));
-    }
-    s.push_str("\nTraining logs: `runs/*/log.jsonl`, loss curves: `runs/*/loss.png`.\n");
-    s
-}

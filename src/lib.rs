@@ -18,6 +18,7 @@ pub mod infer;
 pub mod io;
 pub mod loss;
 pub mod model;
+pub mod report;
 pub mod train;
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ mod eval;
 mod model;
 mod odometry;
 mod predict;
+mod report;
 mod prepare;
 mod synth;
 mod train;
@@ -55,6 +56,9 @@ pub enum Command {
     /// A camera trajectory from a frame sequence by chaining PoseNet's relative poses
     /// (TUM and KITTI formats, a top-down plot, ATE/RPE against ground truth).
     Odometry(odometry::OdometryArgs),
+    /// Several checkpoints on several datasets: Markdown and HTML laid out like the paper
+    /// (Tables 1 and 2, Figures 1 and 2).
+    Report(report::ReportArgs),
 }
 
 /// Runs a parsed command line.
@@ -69,5 +73,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Eval(args) => eval::run(&args),
         Command::Predict(args) => predict::run(&args),
         Command::Odometry(args) => odometry::run(&args),
+        Command::Report(args) => report::run(&args),
     }
 }

@@ -1,0 +1,259 @@
+//! Reports laid out like the paper: Table 1 (depth and pose per dataset), Table 2
+//! (novel view synthesis), Figure 1 (input, ground-truth depth, each model's depth) and
+//! Figure 2 (each model's synthesised views), as Markdown and HTML with the images
+//! beside them.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+
+use crate::data::{Batch, Loader};
+use crate::error::{Error, Result};
+use crate::eval::{SnippetEvaluation, batch_to_device};
+use crate::infer::synthesize_view;
+use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb};
+use crate::model::GeoNetModel;
+use crate::train::predict;
+
+/// The images of one figure row (file names relative to the report's `figures/`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FigureRow {
+    /// The reference frame.
+    pub input: String,
+    /// Its ground-truth depth (black where there is none).
+    pub gt_depth: String,
+    /// Each model's depth, median-scaled to the ground truth for display.
+    pub depths: Vec<String>,
+    /// The first neighbour frame.
+    pub neighbour: String,
+    /// The reference synthesised from the neighbour by each model.
+    pub synths: Vec<String>,
+}
+
+/// One dataset's part of a report.
+#[derive(Debug, Clone)]
+pub struct ReportSection {
+    /// The dataset's name.
+    pub dataset: String,
+    /// Each model's name and scores on it.
+    pub evaluations: Vec<(String, SnippetEvaluation)>,
+    /// Figure rows (a few samples spread over the dataset).
+    pub figures: Vec<FigureRow>,
+    /// The montage of Figure 1 (file name in `figures/`).
+    pub figure1: String,
+    /// The montage of Figure 2.
+    pub figure2: String,
+}
+
+/// Planar [-1, 1] frame `f` of sample `s` of a batch as an image in [0, 1].
+fn frame_image(batch: &Batch, s: usize, f: usize) -> RgbImage {
+    let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
+    let start = (s * n + f) * 3 * h * w;
+    let data = batch.frames[start..start + 3 * h * w].iter().map(|v| (v + 1.0) * 0.5).collect();
+    RgbImage { width: w, height: h, data }
+}
+
+fn median(v: &mut [f32]) -> f32 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn slug(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
+}
+
+/// Writes the figure images of three samples spread over `loader`'s data into `dir`,
+/// names prefixed with `prefix`.
+pub fn write_figures(loader: &Loader, models: &[(&str, &GeoNetModel)], dir: &Path, prefix: &str, device: &Device) -> Result<Vec<FigureRow>> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut rows = Vec::new();
+    let spread = (loader.batches_per_epoch() / 3).max(1);
+    for (k, batch) in loader.epoch(0).enumerate().step_by(spread).take(3) {
+        let batch = batch?;
+        let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
+        let r = n / 2;
+        let gt = batch.depth_m.as_ref().map(|d| d[r * h * w..(r + 1) * h * w].to_vec()).unwrap_or_else(|| vec![0.0; h * w]);
+        let valid: Vec<f32> = gt.iter().copied().filter(|d| *d > 0.0).collect();
+        let lo = valid.iter().copied().fold(f32::MAX, f32::min).clamp(0.05, 10.0);
+        let hi = valid.iter().copied().fold(0f32, f32::max).max(lo + 0.1);
+        let name = |what: &str| format!("{prefix}sample{k}_{what}.png");
+        let reference = frame_image(&batch, 0, r);
+        let neighbour = frame_image(&batch, 0, 0);
+        write_rgb(&dir.join(name("input")), &reference.data, w, h)?;
+        write_rgb(&dir.join(name("neighbour")), &neighbour.data, w, h)?;
+        write_png_bytes(&dir.join(name("gt_depth")), &colourize_depth(&gt, lo, hi, ColourMap::Magma), w, h, 3)?;
+        let tb = batch_to_device(&batch, device);
+        let mut row = FigureRow { input: name("input"), gt_depth: name("gt_depth"), depths: vec![], neighbour: name("neighbour"), synths: vec![] };
+        for (label, model) in models {
+            let label = slug(label);
+            let p = predict(model, &tb.frames);
+            let depth: Vec<f32> = p.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
+            let depth = depth[..h * w].to_vec();
+            let mut pd: Vec<f32> = gt.iter().zip(&depth).filter(|(g, _)| **g > 0.0).map(|(_, d)| *d).collect();
+            let mut gd = valid.clone();
+            let scale = if pd.is_empty() { 1.0 } else { median(&mut gd) / median(&mut pd) };
+            let shown: Vec<f32> = depth.iter().map(|d| d * scale).collect();
+            let (lo_p, hi_p) = if valid.is_empty() { (0.05, 10.0) } else { (lo, hi) };
+            write_png_bytes(&dir.join(name(&format!("{label}_depth"))), &colourize_depth(&shown, lo_p, hi_p, ColourMap::Magma), w, h, 3)?;
+            row.depths.push(name(&format!("{label}_depth")));
+            let pose: Vec<f64> = p.pose_vecs.clone().slice([0..1, 0..1, 0..6]).into_data().try_into_vec_as::<f64>().expect("float data");
+            let pose: [f64; 6] = pose.try_into().expect("6 values");
+            let (img, _) = synthesize_view(&neighbour, &DepthMap { width: w, height: h, data_m: depth }, &pose, &batch.intrinsics[0]);
+            write_rgb(&dir.join(name(&format!("{label}_synth"))), &img, w, h)?;
+            row.synths.push(name(&format!("{label}_synth")));
+        }
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
+/// Tiles images (rows of file names in `dir`) into one picture, each scaled up 3x.
+pub fn write_montage(dir: &Path, rows: &[Vec<String>], out: &Path) -> Result<()> {
+    const SCALE: usize = 3;
+    const GAP: usize = 4;
+    let first = read_rgb(&dir.join(&rows[0][0]))?;
+    let (tw, th) = (first.width * SCALE, first.height * SCALE);
+    let cols = rows.iter().map(|r| r.len()).max().unwrap_or(1);
+    let (w, h) = (cols * (tw + GAP) - GAP, rows.len() * (th + GAP) - GAP);
+    let mut bytes = vec![255u8; w * h * 3];
+    for (r, row) in rows.iter().enumerate() {
+        for (c, file) in row.iter().enumerate() {
+            let img = read_rgb(&dir.join(file))?;
+            let n = img.width * img.height;
+            for y in 0..th.min(img.height * SCALE) {
+                for x in 0..tw.min(img.width * SCALE) {
+                    let src = (y / SCALE) * img.width + x / SCALE;
+                    let dst = ((r * (th + GAP) + y) * w + c * (tw + GAP) + x) * 3;
+                    for ch in 0..3 {
+                        bytes[dst + ch] = (img.data[ch * n + src] * 255.0).round() as u8;
+                    }
+                }
+            }
+        }
+    }
+    write_png_bytes(out, &bytes, w, h, 3)
+}
+
+/// Evaluated models on one dataset with its figures written into `<out>/figures/`.
+pub fn build_section(
+    dataset: &str,
+    loader: &Loader,
+    models: &[(&str, &GeoNetModel)],
+    evaluations: &[SnippetEvaluation],
+    out: &Path,
+    prefix: &str,
+    device: &Device,
+) -> Result<ReportSection> {
+    let dir = out.join("figures");
+    let figures = write_figures(loader, models, &dir, prefix, device)?;
+    let fig1: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.gt_depth.clone()], f.depths.clone()].concat()).collect();
+    let fig2: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.neighbour.clone()], f.synths.clone()].concat()).collect();
+    let (figure1, figure2) = (format!("{prefix}figure1.png"), format!("{prefix}figure2.png"));
+    write_montage(&dir, &fig1, &dir.join(&figure1))?;
+    write_montage(&dir, &fig2, &dir.join(&figure2))?;
+    Ok(ReportSection {
+        dataset: dataset.to_string(),
+        evaluations: models.iter().map(|(n, _)| n.to_string()).zip(evaluations.iter().cloned()).collect(),
+        figures,
+        figure1,
+        figure2,
+    })
+}
+
+fn fmt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "-".to_string(),
+    }
+}
+
+/// The tables of a section as (header, rows) pairs: Table 1 then Table 2.
+fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2] {
+    let t1 = section
+        .evaluations
+        .iter()
+        .map(|(name, e)| {
+            vec![
+                name.clone(),
+                fmt(e.depth_metric.map(|m| m.rmse), 3),
+                fmt(e.depth_median_scaled.map(|m| m.rmse), 3),
+                fmt(e.depth_median_scaled.map(|m| m.abs_rel), 3),
+                fmt(e.depth_median_scaled.map(|m| m.a1), 3),
+                fmt(e.ate_mean, 4),
+                fmt(e.ate_std, 4),
+            ]
+        })
+        .collect();
+    let t2 = section.evaluations.iter().map(|(name, e)| vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4)]).collect();
+    [
+        (vec!["model", "depth RMSE (m)", "depth RMSE, median-scaled (m)", "abs_rel (median-scaled)", "delta<1.25 (median-scaled)", "pose ATE (m)", "ATE std"], t1),
+        (vec!["model", "reconstruction RMSE (0-255)", "SSIM"], t2),
+    ]
+}
+
+/// Renders the report as Markdown.
+pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> String {
+    let mut s = format!("# {title}\n\n{intro}\n\n");
+    for sec in sections {
+        let [t1, t2] = tables(sec);
+        let table = |s: &mut String, (header, rows): (Vec<&str>, Vec<Vec<String>>)| {
+            s.push_str(&format!("| {} |\n|{}\n", header.join(" | "), "---|".repeat(header.len())));
+            for r in rows {
+                s.push_str(&format!("| {} |\n", r.join(" | ")));
+            }
+            s.push('\n');
+        };
+        s.push_str(&format!("## {}\n\n### Table 1: depth and pose\n\n", sec.dataset));
+        table(&mut s, t1);
+        let e = &sec.evaluations[0].1;
+        s.push_str(&format!("{} reference frames with depth, {} snippets with poses; depth capped to 0.1-10 m.\n\n", e.depth_count, e.pose_count));
+        s.push_str("### Table 2: novel view synthesis\n\nEach neighbour warped into its reference frame with the model's depth and pose; over the valid pixels.\n\n");
+        table(&mut s, t2);
+        let names: Vec<&str> = sec.evaluations.iter().map(|(n, _)| n.as_str()).collect();
+        s.push_str(&format!("### Figure 1: input, ground truth, {} (depth median-scaled to the ground truth for display)\n\n![Figure 1](figures/{})\n\n", names.join(", "), sec.figure1));
+        s.push_str(&format!("### Figure 2: reference, neighbour, the reference synthesised by {}\n\n![Figure 2](figures/{})\n\n", names.join(", "), sec.figure2));
+    }
+    s
+}
+
+fn html_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+/// Renders the report as a self-contained HTML page (images referenced from `figures/`).
+pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> String {
+    let mut s = format!(
+        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{t}</title>\n<style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}img{{max-width:100%;image-rendering:pixelated}}</style></head><body>\n<h1>{t}</h1>\n<p>{i}</p>\n",
+        t = html_escape(title),
+        i = html_escape(intro)
+    );
+    for sec in sections {
+        s.push_str(&format!("<h2>{}</h2>\n", html_escape(&sec.dataset)));
+        for (caption, (header, rows)) in ["Table 1: depth and pose", "Table 2: novel view synthesis"].iter().zip(tables(sec)) {
+            s.push_str(&format!("<h3>{caption}</h3>\n<table><tr>"));
+            for h in header {
+                s.push_str(&format!("<th>{}</th>", html_escape(h)));
+            }
+            s.push_str("</tr>\n");
+            for r in rows {
+                s.push_str("<tr>");
+                for c in r {
+                    s.push_str(&format!("<td>{}</td>", html_escape(&c)));
+                }
+                s.push_str("</tr>\n");
+            }
+            s.push_str("</table>\n");
+        }
+        s.push_str(&format!("<h3>Figure 1</h3><img src=\"figures/{}\" alt=\"Figure 1\">\n<h3>Figure 2</h3><img src=\"figures/{}\" alt=\"Figure 2\">\n", sec.figure1, sec.figure2));
+    }
+    s.push_str("</body></html>\n");
+    s
+}
+
+/// Writes `<out>/report.md` and `<out>/report.html` atomically; returns the Markdown path.
+pub fn write_report(out: &Path, title: &str, intro: &str, sections: &[ReportSection]) -> Result<PathBuf> {
+    let md = out.join("report.md");
+    crate::io::write_atomic(&md, |w| w.write_all(render_markdown(title, intro, sections).as_bytes()))?;
+    crate::io::write_atomic(&out.join("report.html"), |w| w.write_all(render_html(title, intro, sections).as_bytes()))?;
+    Ok(md)
+}
