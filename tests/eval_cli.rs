@@ -115,3 +115,41 @@ fn pose_ate_of_scaled_copies_is_zero_and_known_cases_match() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("c.txt"));
 }
+
+#[test]
+fn trajectory_ate_and_rpe_after_alignment() {
+    use indoor_geonet::geometry::pose_vec_to_matrix;
+    let dir = tempfile::tempdir().unwrap();
+    let line = |t: f64, m: &nalgebra::Matrix4<f64>| {
+        let r = nalgebra::Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
+        let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+        format!("{t:.6} {} {} {} {} {} {} {}\n", m[(0, 3)], m[(1, 3)], m[(2, 3)], q.i, q.j, q.k, q.w)
+    };
+    let gt: Vec<_> = (0..10).map(|i| pose_vec_to_matrix(&[0.3 * (i as f64).sin(), 0.05 * i as f64, 0.2 * i as f64, 0.0, 0.1 * i as f64, 0.0])).collect();
+    let other = pose_vec_to_matrix(&[1.0, -1.0, 2.0, 0.3, -0.2, 0.5]);
+    let (mut gt_text, mut pred_text) = (String::new(), String::new());
+    for (i, m) in gt.iter().enumerate() {
+        let mut p = other * m;
+        for r in 0..3 {
+            p[(r, 3)] *= 0.5;
+        }
+        gt_text.push_str(&line(i as f64 * 0.1, m));
+        // Timestamps 5 ms apart still pair.
+        pred_text.push_str(&line(i as f64 * 0.1 + 0.005, &p));
+    }
+    let (pf, gf) = (dir.path().join("pred.txt"), dir.path().join("gt.txt"));
+    std::fs::write(&pf, pred_text).unwrap();
+    std::fs::write(&gf, gt_text).unwrap();
+    let v = eval_json(&["eval", "trajectory", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap(), "--json"]);
+    assert_eq!(v["count"], 10);
+    assert!(v["ate_rmse"].as_f64().unwrap() < 1e-5, "{v}");
+    assert!((v["scale"].as_f64().unwrap() - 2.0).abs() < 1e-5, "{v}");
+    assert!(v["rpe_trans_rmse"].as_f64().unwrap() < 1e-5 && v["rpe_rot_deg"].as_f64().unwrap() < 1e-3, "{v}");
+    let v = eval_json(&["eval", "trajectory", "--se3", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap(), "--json"]);
+    assert!(v["ate_rmse"].as_f64().unwrap() > 0.05, "SE(3) cannot undo the scale: {v}");
+    // Nothing pairs within 20 ms: a clear error.
+    std::fs::write(&pf, line(100.0, &gt[0])).unwrap();
+    let out = bin().args(["eval", "trajectory", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("within 20 ms"));
+}

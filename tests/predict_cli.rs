@@ -52,3 +52,47 @@ fn predict_writes_every_output_at_the_input_size() {
     assert_eq!(missing.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nothing"));
 }
+
+#[test]
+fn predict_decodes_videos_with_ffmpeg_and_says_when_it_is_missing() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::tiny_dataset(dir.path(), 20);
+    let model = train(&common::fast_config(&data, &dir.path().join("run"), 2), &TrainInvocation::default()).unwrap().model_path;
+    let video = dir.path().join("walk.mp4");
+    std::fs::write(&video, b"not decoded by the stand-in").unwrap();
+    let frame = dir.path().join("frame.png");
+    write_rgb(&frame, &vec![0.5; 3 * 40 * 30], 40, 30).unwrap();
+    // A stand-in ffmpeg: checks the frame-step filter, writes three frames to the pattern.
+    let bin_dir = dir.path().join("bin");
+    std::fs::create_dir_all(&bin_dir).unwrap();
+    let script = format!(
+        "#!/bin/sh\nfor last; do :; done\ncase \"$*\" in *'mod(n\\,5)'*) ;; *) echo \"unexpected: $*\" >&2; exit 1;; esac\nfor i in 1 2 3; do cp '{}' \"$(printf \"$last\" $i)\"; done\n",
+        frame.display()
+    );
+    let fake = bin_dir.join("ffmpeg");
+    std::fs::write(&fake, script).unwrap();
+    std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let run = |path: &str| {
+        Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+            .env("PATH", path)
+            .args(["predict", "--quiet", "--frame-step", "5", "--checkpoint"])
+            .arg(&model)
+            .arg("--input")
+            .arg(&video)
+            .arg("--out")
+            .arg(dir.path().join("out"))
+            .output()
+            .unwrap()
+    };
+    let ok = run(&format!("{}:/usr/bin:/bin", bin_dir.display()));
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    for i in 1..=3 {
+        let d = read_depth_npy(&dir.path().join(format!("out/frame{i:06}.npy"))).unwrap();
+        assert_eq!((d.width, d.height), (40, 30));
+    }
+    let missing = run(dir.path().join("empty").to_str().unwrap());
+    assert_eq!(missing.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&missing.stderr);
+    assert!(stderr.contains("ffmpeg") && stderr.contains("walk.mp4"), "{stderr}");
+}

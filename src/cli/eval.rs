@@ -24,6 +24,46 @@ pub enum Scaling {
     Median,
 }
 
+/// Options of `eval model` and `eval recon`.
+#[derive(Debug, clap::Args)]
+pub struct ModelEvalArgs {
+    /// The model.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// A prepared snippet dataset (`indoor-geonet prepare` output).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Which split (`train` or `val`).
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Ground truth above this counts, metres.
+    #[arg(long, default_value_t = 0.1)]
+    pub min_depth: f64,
+    /// Ground truth below this counts, metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub max_depth: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn evaluate_model(a: &ModelEvalArgs) -> Result<crate::eval::SnippetEvaluation> {
+    use burn::module::Module;
+    let device = burn::tensor::Device::default();
+    let (model, meta) = crate::model::load_checkpoint(&a.checkpoint, &device, None)?;
+    let set = crate::data::SnippetDataset::open(&a.data, &a.split, Some(meta.model.seq_len))?;
+    if set.is_empty() {
+        return Err(crate::Error::format(a.data.join(format!("{}.txt", a.split)), "the split is empty"));
+    }
+    let mut lc = crate::data::LoaderConfig::new(4);
+    lc.shuffle = false;
+    lc.drop_last = false;
+    lc.resize_to = Some((meta.model.height, meta.model.width));
+    let loader = crate::data::Loader::new(set, lc)?;
+    let options = DepthEvalOptions { min_depth_m: a.min_depth, max_depth_m: a.max_depth, median_scaling: false };
+    crate::eval::evaluate_snippets(&model.valid(), &loader, &options, &device)
+}
+
 /// `eval` subcommands.
 #[derive(Debug, clap::Subcommand)]
 pub enum EvalWhat {
@@ -58,22 +98,24 @@ pub enum EvalWhat {
     /// Run a checkpoint on a prepared snippet dataset and score it: depth (metric and
     /// median-scaled), snippet ATE, and novel-view reconstruction RMSE / SSIM (the
     /// paper's Tables 1 and 2).
-    Model {
-        /// The model.
+    Model(ModelEvalArgs),
+    /// The paper's Table 2 alone: reconstruction RMSE (0-255) and SSIM between each
+    /// reference frame and its neighbours warped into it by the model.
+    Recon(ModelEvalArgs),
+    /// Full-trajectory ATE (after Umeyama alignment) and RPE of a TUM trajectory.
+    Trajectory {
+        /// The predicted trajectory (TUM format, camera-to-world).
         #[arg(long)]
-        checkpoint: PathBuf,
-        /// A prepared snippet dataset (`indoor-geonet prepare` output).
+        pred: PathBuf,
+        /// The ground truth (TUM format); poses are paired by nearest timestamp within 20 ms.
         #[arg(long)]
-        data: PathBuf,
-        /// Which split (`train` or `val`).
-        #[arg(long, default_value = "val")]
-        split: String,
-        /// Ground truth above this counts, metres.
-        #[arg(long, default_value_t = 0.1)]
-        min_depth: f64,
-        /// Ground truth below this counts, metres.
-        #[arg(long, default_value_t = 10.0)]
-        max_depth: f64,
+        gt: PathBuf,
+        /// Rigid SE(3) alignment (metric predictions) instead of sim(3).
+        #[arg(long)]
+        se3: bool,
+        /// Frame distance of the RPE.
+        #[arg(long, default_value_t = 1)]
+        delta: usize,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -113,22 +155,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             }
             Ok(())
         }
-        EvalWhat::Model { checkpoint, data, split, min_depth, max_depth, json } => {
-            let device = burn::tensor::Device::default();
-            let (model, meta) = crate::model::load_checkpoint(checkpoint, &device, None)?;
-            let set = crate::data::SnippetDataset::open(data, split, Some(meta.model.seq_len))?;
-            if set.is_empty() {
-                return Err(crate::Error::format(data.join(format!("{split}.txt")), "the split is empty"));
-            }
-            let mut lc = crate::data::LoaderConfig::new(4);
-            lc.shuffle = false;
-            lc.drop_last = false;
-            lc.resize_to = Some((meta.model.height, meta.model.width));
-            let loader = crate::data::Loader::new(set, lc)?;
-            let options = DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: false };
-            use burn::module::Module;
-            let e = crate::eval::evaluate_snippets(&model.valid(), &loader, &options, &device)?;
-            if *json {
+        EvalWhat::Model(a) => {
+            let e = evaluate_model(a)?;
+            if a.json {
                 println!("{}", serde_json::to_string(&e).expect("serialises"));
             } else {
                 for (name, m) in [("metric", e.depth_metric), ("median-scaled", e.depth_median_scaled)] {
@@ -141,6 +170,38 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                     println!("snippet ATE {m:.4} +- {s:.4} m");
                 }
                 println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
+            }
+            Ok(())
+        }
+        EvalWhat::Recon(a) => {
+            let e = evaluate_model(a)?;
+            if a.json {
+                println!("{}", json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim}));
+            } else {
+                println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
+            }
+            Ok(())
+        }
+        EvalWhat::Trajectory { pred, gt, se3, delta, json } => {
+            let p = crate::eval::read_tum_trajectory(pred)?;
+            let g = crate::eval::read_tum_trajectory(gt)?;
+            let (mut pm, mut gm) = (Vec::new(), Vec::new());
+            for (t, m) in &p {
+                let nearest = g.iter().min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs())).expect("non-empty");
+                if (nearest.0 - t).abs() <= 0.02 {
+                    pm.push(*m);
+                    gm.push(nearest.1);
+                }
+            }
+            if pm.len() < 3 {
+                return Err(crate::Error::format(pred, format!("only {} poses pair with the ground truth within 20 ms; at least 3 are needed", pm.len())));
+            }
+            let (ate, align) = crate::eval::absolute_trajectory_error(&pm, &gm, !*se3);
+            let (rpe_t, rpe_r) = crate::eval::relative_pose_error(&pm, &gm, *delta, align.scale);
+            if *json {
+                println!("{}", json!({"ate_rmse": ate, "scale": align.scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r, "count": pm.len()}));
+            } else {
+                println!("ATE {ate:.4} m ({} alignment, scale {:.4}), RPE {rpe_t:.4} m / {rpe_r:.3} deg at delta {delta}, {} poses", if *se3 { "SE(3)" } else { "sim(3)" }, align.scale, pm.len());
             }
             Ok(())
         }

@@ -31,9 +31,14 @@ pub struct PredictArgs {
     /// The model.
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// An image (PNG/JPEG) or a folder of images.
+    /// An image (PNG/JPEG), a folder of images, or a video (.mp4, .avi, .mov, .mkv,
+    /// .webm; decoded by an `ffmpeg` executable on the PATH).
     #[arg(long)]
     pub input: PathBuf,
+    /// Video input: keep every this many-th frame (the authors keep every 5th of RSM
+    /// Hallway).
+    #[arg(long, default_value_t = 1)]
+    pub frame_step: usize,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -46,12 +51,41 @@ pub struct PredictArgs {
     /// Intrinsics "fx fy cx cy" of the input images, for point clouds.
     #[arg(long)]
     pub intrinsics: Option<String>,
-    /// Depth range of the colour map and of point clouds, metres.
+    /// Largest depth shown by the colour map and kept in point clouds, metres.
     #[arg(long, default_value_t = 10.0)]
     pub max_depth: f32,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+}
+
+const VIDEO_EXTENSIONS: [&str; 5] = ["mp4", "avi", "mov", "mkv", "webm"];
+
+fn is_video(path: &Path) -> bool {
+    path.extension().and_then(|e| e.to_str()).is_some_and(|e| VIDEO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// Decodes every `step`-th frame of a video into PNGs in `dir` with the `ffmpeg`
+/// executable (no Rust crate decodes the common codecs without system libraries).
+pub fn extract_video_frames(video: &Path, step: usize, dir: &Path) -> Result<Vec<PathBuf>> {
+    if !video.is_file() {
+        return Err(Error::io(video, std::io::Error::new(std::io::ErrorKind::NotFound, "no such video")));
+    }
+    let filter = format!("select=not(mod(n\\,{step}))");
+    let output = std::process::Command::new("ffmpeg")
+        .args(["-nostdin", "-loglevel", "error", "-i"])
+        .arg(video)
+        .args(["-vf", &filter, "-vsync", "vfr"])
+        .arg(dir.join("%06d.png"))
+        .output()
+        .map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => Error::format(video, "decoding video needs an `ffmpeg` executable on the PATH (e.g. `apt-get install ffmpeg`); or pass a folder of frames"),
+            _ => Error::io(video, e),
+        })?;
+    if !output.status.success() {
+        return Err(Error::format(video, format!("ffmpeg failed: {}", String::from_utf8_lossy(&output.stderr).trim())));
+    }
+    list_images(dir).map_err(|_| Error::format(video, "ffmpeg decoded no frames"))
 }
 
 fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
@@ -78,7 +112,17 @@ pub fn run(args: &PredictArgs) -> Result<()> {
     let model = model.valid().fold();
     let (mh, mw) = (meta.model.height, meta.model.width);
     let k_given = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;
-    let images = list_images(&args.input)?;
+    if args.frame_step == 0 {
+        return Err(Error::invalid("--frame-step", "must be at least 1"));
+    }
+    let frames_dir = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+    let images = if is_video(&args.input) {
+        let frames = extract_video_frames(&args.input, args.frame_step, frames_dir.path())?;
+        eprintln!("decoded {} frames of {}", frames.len(), args.input.display());
+        frames
+    } else {
+        list_images(&args.input)?
+    };
     std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
     let bar = (!args.quiet).then(|| indicatif::ProgressBar::new(images.len() as u64));
     for path in &images {
@@ -89,13 +133,19 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         let depth_small: Vec<f32> = model.predict_depth(x).into_data().try_into_vec_as::<f32>().expect("float data");
         let depth = DepthMap { width: w, height: h, data_m: resize_rgb_area(&depth_small, 1, mw, mh, w, h) };
         let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "image".into());
+        let stem = if is_video(&args.input) { format!("frame{stem}") } else { stem };
         for output in &args.outputs {
             match output {
                 Output::Npy => write_depth_npy(&args.out.join(format!("{stem}.npy")), &depth)?,
                 Output::Png16 => write_depth_png(&args.out.join(format!("{stem}_depth.png")), &depth, 1000.0)?,
                 Output::Color => {
-                    let lo = depth.data_m.iter().copied().fold(f32::MAX, f32::min).max(0.05);
-                    let rgb = colourize_depth(&depth.data_m, lo, args.max_depth.max(lo + 0.1), args.colormap);
+                    // The image's own 2nd-98th percentile range (capped at --max-depth).
+                    let mut sorted: Vec<f32> = depth.data_m.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();
+                    sorted.sort_by(|a, b| a.total_cmp(b));
+                    let pick = |q: f64| sorted.get(((sorted.len().saturating_sub(1)) as f64 * q) as usize).copied().unwrap_or(1.0);
+                    let hi = pick(0.98).min(args.max_depth);
+                    let lo = pick(0.02).min(hi - 0.01).max(0.01);
+                    let rgb = colourize_depth(&depth.data_m, lo, hi, args.colormap);
                     write_png_bytes(&args.out.join(format!("{stem}_color.png")), &rgb, w, h, 3)?;
                 }
                 Output::Ply => {
