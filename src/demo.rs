@@ -167,10 +167,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
     let wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
     let heldout = SnippetDataset::open(&heldout_data, "val", Some(3))?;
-    let mut lc = LoaderConfig::new(4);
-    lc.shuffle = false;
-    lc.drop_last = false;
-    let loader = Loader::new(heldout, lc)?;
+    let loader = Loader::new(heldout, LoaderConfig::in_order(4, None))?;
     let options_eval = DepthEvalOptions::default();
     let eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, &device)?;
     let eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, &device)?;

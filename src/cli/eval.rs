@@ -55,10 +55,7 @@ fn evaluate_model(a: &ModelEvalArgs) -> Result<crate::eval::SnippetEvaluation> {
     if set.is_empty() {
         return Err(crate::Error::format(a.data.join(format!("{}.txt", a.split)), "the split is empty"));
     }
-    let mut lc = crate::data::LoaderConfig::new(4);
-    lc.shuffle = false;
-    lc.drop_last = false;
-    lc.resize_to = Some((meta.model.height, meta.model.width));
+    let lc = crate::data::LoaderConfig::in_order(4, Some((meta.model.height, meta.model.width)));
     let loader = crate::data::Loader::new(set, lc)?;
     let options = DepthEvalOptions { min_depth_m: a.min_depth, max_depth_m: a.max_depth, median_scaling: false };
     crate::eval::evaluate_snippets(&model.valid(), &loader, &options, &device)

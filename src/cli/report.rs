@@ -63,10 +63,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
         if set.is_empty() {
             return Err(Error::format(dir.join(format!("{}.txt", args.split)), "the split is empty"));
         }
-        let mut lc = LoaderConfig::new(4);
-        lc.shuffle = false;
-        lc.drop_last = false;
-        lc.resize_to = Some((first.height, first.width));
+        let lc = LoaderConfig::in_order(4, Some((first.height, first.width)));
         let loader = Loader::new(set, lc)?;
         let evals = named.iter().map(|(_, m)| evaluate_snippets(m, &loader, &DepthEvalOptions::default(), &device)).collect::<Result<Vec<_>>>()?;
         eprintln!("evaluated {} model(s) on {name}", named.len());

@@ -66,6 +66,12 @@ impl LoaderConfig {
     pub fn new(batch_size: usize) -> Self {
         Self { batch_size, shuffle: true, seed: 0, augment: None, drop_last: true, prefetch: 4, resize_to: None }
     }
+
+    /// For evaluation: every sample once, in dataset order, no augmentation, frames
+    /// resized to `size` (height, width) when given.
+    pub fn in_order(batch_size: usize, size: Option<(usize, usize)>) -> Self {
+        Self { shuffle: false, drop_last: false, resize_to: size, ..Self::new(batch_size) }
+    }
 }
 
 /// A batch of snippets on the host.

@@ -133,11 +133,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let loader = Loader::new(train_set, loader_config.clone())?;
     let val_loader = match val_set {
         Some(v) => {
-            let mut c = loader_config.clone();
-            c.shuffle = false;
-            c.augment = None;
-            c.drop_last = false;
-            c.batch_size = config.batch_size.min(v.len());
+            let c = LoaderConfig::in_order(config.batch_size.min(v.len()), Some((h, w)));
             Some(Loader::new(v, c)?)
         }
         None => {
