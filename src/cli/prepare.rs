@@ -2,15 +2,16 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::data::{FolderOptions, FolderReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
+use crate::data::{FolderOptions, FolderReader, KittiOdometryReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
 /// The dataset formats `prepare` reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum InputFormat {
-    /// Detect per input: `rgb.txt` means TUM, `frame-*.color.*` means 7-Scenes, else a
-    /// plain image folder; a folder of such folders is read as several sequences.
+    /// Detect per input: `rgb.txt` means TUM, `frame-*.color.*` means 7-Scenes,
+    /// `calib.txt` + `times.txt` + `image_2/` means KITTI odometry, else a plain image
+    /// folder; a folder of such folders is read as several sequences.
     Auto,
     /// TUM RGB-D layout (also what `indoor-geonet synth` writes).
     Tum,
@@ -19,6 +20,10 @@ pub enum InputFormat {
     SevenScenes,
     /// A plain folder of ordered images (see --depth-dir, --poses).
     Folder,
+    /// KITTI odometry: a `sequences/XX` folder (calib.txt, times.txt, image_2/), poses
+    /// from `../../poses/XX.txt` when present.
+    #[value(name = "kitti-odometry")]
+    KittiOdometry,
 }
 
 /// Arguments of `indoor-geonet prepare`.
@@ -92,6 +97,9 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     if dir.join("rgb.txt").is_file() {
         return Some(InputFormat::Tum);
     }
+    if dir.join("calib.txt").is_file() && dir.join("times.txt").is_file() && dir.join("image_2").is_dir() {
+        return Some(InputFormat::KittiOdometry);
+    }
     let entries = std::fs::read_dir(dir).ok()?;
     let mut images = false;
     for e in entries.flatten() {
@@ -126,6 +134,11 @@ pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, fo
     Ok(match format {
         InputFormat::Tum => Box::new(TumReader::open(dir, k)?),
         InputFormat::SevenScenes => Box::new(SevenScenesReader::open(dir, k)?),
+        InputFormat::KittiOdometry => {
+            let seq = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            let root = dir.parent().and_then(Path::parent).ok_or_else(|| Error::format(dir, "expected <root>/sequences/XX"))?;
+            Box::new(KittiOdometryReader::open(root, &seq)?)
+        }
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
 }

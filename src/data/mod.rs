@@ -20,6 +20,7 @@
 //! (camera-to-world, the TUM and 7-Scenes convention).
 
 mod folder;
+mod kitti_odometry;
 mod loader;
 mod prepare;
 mod reader;
@@ -31,6 +32,7 @@ pub mod synth;
 mod tum;
 
 pub use folder::{FolderOptions, FolderReader};
+pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use prepare::{PrepareConfig, PrepareSummary, prepare};
 pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, parse_pose_line, read_calibration};

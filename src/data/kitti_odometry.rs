@@ -1,0 +1,193 @@
+//! KITTI odometry: `sequences/XX/image_2/%06d.png`, `sequences/XX/calib.txt` (P2 gives
+//! the left colour camera's intrinsics), `sequences/XX/times.txt` (seconds), and
+//! `poses/XX.txt` (12 numbers a line: the 3x4 `[R|t]` camera-to-world of camera 0,
+//! row-major) for sequences 00-10.
+//!
+//! Poses are of camera 0 (the left grey camera); the rectified camera 2 differs from it
+//! by a translation only, `t = K^-1 P2[:, 3]` (`P2 = K [I | t]`), so the pose of camera
+//! 2 is `world_from_cam0 * cam0_from_cam2` with `cam0_from_cam2 = [I | -t]`.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Matrix4;
+
+use super::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader};
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+
+/// The standard KITTI odometry split of the sequences with ground truth: 00-08 train.
+pub const KITTI_ODOMETRY_TRAIN: [&str; 9] = ["00", "01", "02", "03", "04", "05", "06", "07", "08"];
+/// ... and 09-10 test (GeoNet's and SfMLearner's pose evaluation).
+pub const KITTI_ODOMETRY_TEST: [&str; 2] = ["09", "10"];
+
+/// Reads one KITTI odometry sequence (its colour camera 2).
+#[derive(Debug, Clone)]
+pub struct KittiOdometryReader {
+    sequence: Sequence,
+}
+
+fn numbers(text: &str, path: &Path, line: usize) -> Result<Vec<f64>> {
+    text.split_whitespace()
+        .map(|s| s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, line, format!("{s:?} is not a finite number"))))
+        .collect()
+}
+
+/// Parses a KITTI pose line (12 numbers, 3x4 row-major) into a 4x4 matrix.
+pub fn parse_kitti_pose(text: &str, path: &Path, line: usize) -> Result<Matrix4<f64>> {
+    let v = numbers(text, path, line)?;
+    if v.len() != 12 {
+        return Err(Error::format_at(path, line, format!("expected 12 numbers (3x4 [R|t] row-major), found {}", v.len())));
+    }
+    let mut m = Matrix4::identity();
+    for r in 0..3 {
+        for c in 0..4 {
+            m[(r, c)] = v[r * 4 + c];
+        }
+    }
+    Ok(m)
+}
+
+/// Reads `P2` of a KITTI odometry `calib.txt`: the intrinsics and `t = K^-1 P2[:, 3]`
+/// (metres), the translation of `cam2_from_cam0`.
+pub fn read_kitti_odometry_calib(path: &Path) -> Result<(Intrinsics, [f64; 3])> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    for (i, line) in text.lines().enumerate() {
+        if let Some(rest) = line.trim().strip_prefix("P2:") {
+            let v = numbers(rest, path, i + 1)?;
+            if v.len() != 12 {
+                return Err(Error::format_at(path, i + 1, format!("P2 needs 12 numbers (3x4 projection), found {}", v.len())));
+            }
+            let (fx, fy) = (v[0], v[5]);
+            if !(fx > 0.0 && fy > 0.0) {
+                return Err(Error::format_at(path, i + 1, format!("P2 has non-positive focal lengths {fx}, {fy}")));
+            }
+            let (cx, cy) = (v[2], v[6]);
+            let tz = v[11];
+            return Ok((Intrinsics::new(fx, fy, cx, cy), [(v[3] - cx * tz) / fx, (v[7] - cy * tz) / fy, tz]));
+        }
+    }
+    Err(Error::format(path, "no \"P2:\" line"))
+}
+
+impl KittiOdometryReader {
+    /// Opens `root/sequences/<seq>` (the KITTI odometry root holds `sequences/` and
+    /// `poses/`; poses are optional, as for sequences 11-21).
+    pub fn open(root: &Path, seq: &str) -> Result<Self> {
+        let dir = root.join("sequences").join(seq);
+        let (intrinsics, t) = read_kitti_odometry_calib(&dir.join("calib.txt"))?;
+        let times_path = dir.join("times.txt");
+        let times_text = std::fs::read_to_string(&times_path).map_err(|e| Error::io(&times_path, e))?;
+        let mut times = Vec::new();
+        for (i, line) in times_text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let v = numbers(line, &times_path, i + 1)?;
+            if v.len() != 1 {
+                return Err(Error::format_at(&times_path, i + 1, "expected one timestamp in seconds"));
+            }
+            if times.last().is_some_and(|&t: &f64| v[0] < t) {
+                return Err(Error::format_at(&times_path, i + 1, "timestamps go backwards"));
+            }
+            times.push(v[0]);
+        }
+        if times.is_empty() {
+            return Err(Error::format(&times_path, "no timestamps"));
+        }
+        let pose_path = root.join("poses").join(format!("{seq}.txt"));
+        let poses = if pose_path.exists() {
+            let text = std::fs::read_to_string(&pose_path).map_err(|e| Error::io(&pose_path, e))?;
+            let poses: Vec<Matrix4<f64>> = text
+                .lines()
+                .enumerate()
+                .filter(|(_, l)| !l.trim().is_empty())
+                .map(|(i, l)| parse_kitti_pose(l, &pose_path, i + 1))
+                .collect::<Result<_>>()?;
+            if poses.len() != times.len() {
+                return Err(Error::format(&pose_path, format!("{} poses for {} timestamps in {}", poses.len(), times.len(), times_path.display())));
+            }
+            Some(poses)
+        } else {
+            None
+        };
+        let mut cam0_from_cam2 = Matrix4::identity();
+        for r in 0..3 {
+            cam0_from_cam2[(r, 3)] = -t[r];
+        }
+        let image = |i: usize| -> PathBuf { dir.join("image_2").join(format!("{i:06}.png")) };
+        let frames = times
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| FrameEntry {
+                timestamp_s: t,
+                rgb_path: image(i),
+                depth_path: None,
+                world_from_cam: poses.as_ref().map(|p| p[i] * cam0_from_cam2),
+            })
+            .collect();
+        Ok(Self { sequence: Sequence { name: format!("kitti_odometry_{seq}"), intrinsics, depth_format: DepthFormat::millimetres(), frames } })
+    }
+}
+
+impl SequenceReader for KittiOdometryReader {
+    fn sequence(&self) -> &Sequence {
+        &self.sequence
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CALIB: &str = "P0: 718.856 0 607.1928 0 0 718.856 185.2157 0 0 0 1 0\nP1: 718.856 0 607.1928 -386.1448 0 718.856 185.2157 0 0 0 1 0\nP2: 718.856 0 607.1928 45.38225 0 718.856 185.2157 -0.1130887 0 0 1 0.003779761\n";
+
+    fn fixture(dir: &Path, poses: &str, times: &str) {
+        let seq = dir.join("sequences/09");
+        std::fs::create_dir_all(seq.join("image_2")).unwrap();
+        std::fs::create_dir_all(dir.join("poses")).unwrap();
+        std::fs::write(seq.join("calib.txt"), CALIB).unwrap();
+        std::fs::write(seq.join("times.txt"), times).unwrap();
+        std::fs::write(dir.join("poses/09.txt"), poses).unwrap();
+        for i in 0..2 {
+            crate::io::write_rgb(&seq.join(format!("image_2/{i:06}.png")), &[0.5; 3 * 4 * 2], 4, 2).unwrap();
+        }
+    }
+
+    #[test]
+    fn reads_calibration_times_and_poses() {
+        let dir = tempfile::tempdir().unwrap();
+        fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0.5 0 1 0 0 0 0 1 1.5\n", "0.000000e+00\n1.037359e-01\n");
+        let r = KittiOdometryReader::open(dir.path(), "09").unwrap();
+        let s = r.sequence();
+        assert_eq!(s.intrinsics, Intrinsics::new(718.856, 718.856, 607.1928, 185.2157));
+        assert_eq!(s.frames.len(), 2);
+        assert!((s.frames[1].timestamp_s - 0.1037359).abs() < 1e-12);
+        // P2 = K [I | t]: t = K^-1 (45.38225, -0.1130887, 0.003779761); camera 2 is at -t
+        // in camera 0's frame (about 6 cm to its left).
+        let tz = 0.003779761;
+        let tx = (45.38225 - 607.1928 * tz) / 718.856;
+        let p1 = s.frames[1].world_from_cam.unwrap();
+        assert!((p1[(0, 3)] - (0.5 - tx)).abs() < 1e-12);
+        assert!((p1[(2, 3)] - (1.5 - tz)).abs() < 1e-12);
+        let f = r.load_frame(1).unwrap();
+        assert_eq!((f.rgb.width, f.rgb.height), (4, 2));
+        assert_eq!(s.name, "kitti_odometry_09");
+    }
+
+    #[test]
+    fn malformed_files_name_the_line() {
+        let dir = tempfile::tempdir().unwrap();
+        fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0.5 0 1 0 0 0 0 1\n", "0\n0.1\n");
+        let e = KittiOdometryReader::open(dir.path(), "09").unwrap_err().to_string();
+        assert!(e.contains("09.txt:2") && e.contains("12 numbers"), "{e}");
+        fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n", "0\n0.1\n");
+        let e = KittiOdometryReader::open(dir.path(), "09").unwrap_err().to_string();
+        assert!(e.contains("1 poses for 2 timestamps"), "{e}");
+        fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 0\n", "0.2\n0.1\n");
+        let e = KittiOdometryReader::open(dir.path(), "09").unwrap_err().to_string();
+        assert!(e.contains("times.txt:2") && e.contains("backwards"), "{e}");
+        std::fs::write(dir.path().join("sequences/09/calib.txt"), "P0: 1 2 3\n").unwrap();
+        let e = KittiOdometryReader::open(dir.path(), "09").unwrap_err().to_string();
+        assert!(e.contains("calib.txt") && e.contains("P2"), "{e}");
+    }
+}
