@@ -430,6 +430,10 @@ fn prepare_round_trip_resume_and_loader() {
     for (ka, kb) in augmented.intrinsics.iter().zip(&b.intrinsics) {
         assert!(ka.fx >= kb.fx && ka.fx <= kb.fx * 1.16 && ka.fy >= kb.fy && ka.fy <= kb.fy * 1.16, "{ka:?} vs {kb:?}");
     }
+    // GeoNet draws the random scale and crop once per batch.
+    let ratio = |i: usize| (augmented.intrinsics[i].fx / b.intrinsics[i].fx, augmented.intrinsics[i].cx - b.intrinsics[i].cx * augmented.intrinsics[i].fx / b.intrinsics[i].fx);
+    let (r0, r1) = (ratio(0), ratio(1));
+    assert!((r0.0 - r1.0).abs() < 1e-12 && (r0.1 - r1.1).abs() < 1e-9, "{r0:?} vs {r1:?}");
     // A missing snippet file is an error naming it.
     std::fs::remove_file(SnippetPaths::new(&out, name, "000002").cam).unwrap();
     let mut plain = LoaderConfig::new(4);

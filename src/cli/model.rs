@@ -102,7 +102,8 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             Ok(())
         }
         ModelAction::Init { arch, imagenet, out } => {
-            let config = arch.config()?;
+            let mut config = arch.config()?;
+            config.depth.imagenet_input = imagenet.is_some();
             let mut model = config.init(&device);
             let mut mode = "init";
             if let Some(path) = imagenet {

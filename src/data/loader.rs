@@ -259,12 +259,19 @@ struct Sample {
 }
 
 fn build_batch(dataset: &SnippetDataset, config: &LoaderConfig, epoch: u64, indices: &[usize]) -> Result<Batch> {
+    // The random scale and crop are drawn once per batch (GeoNet), the colour changes per
+    // sample.
+    let mut batch_rng = SplitMix64::derive(config.seed, &[epoch, indices.first().copied().unwrap_or(0) as u64, 2]);
+    let scale_crop = config.augment.as_ref().map(|aug| {
+        let m = aug.max_scale.max(1.0);
+        [batch_rng.uniform(1.0, m), batch_rng.uniform(1.0, m), batch_rng.next_f64(), batch_rng.next_f64()]
+    });
     let samples: Vec<Sample> = indices
         .par_iter()
         .map(|&i| {
             let snippet = dataset.load(i)?;
             let mut rng = SplitMix64::derive(config.seed, &[epoch, i as u64, 1]);
-            Ok(prepare_sample(snippet, config, &mut rng))
+            Ok(prepare_sample(snippet, config, scale_crop, &mut rng))
         })
         .collect::<Result<Vec<_>>>()?;
     let n = dataset.snippet_len();
@@ -307,7 +314,8 @@ fn build_batch(dataset: &SnippetDataset, config: &LoaderConfig, epoch: u64, indi
 }
 
 /// Resizes (when asked), augments (when asked) and maps a snippet to [-1, 1].
-fn prepare_sample(snippet: Snippet, config: &LoaderConfig, rng: &mut SplitMix64) -> Sample {
+/// `scale_crop`: the batch's `[sx, sy, crop u, crop v]` when augmenting.
+fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f64; 4]>, rng: &mut SplitMix64) -> Sample {
     let n = snippet.len();
     let (mut h, mut w) = (snippet.height, snippet.width);
     let mut k = snippet.intrinsics;
@@ -343,11 +351,10 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, rng: &mut SplitMix64)
     }
     if let Some(aug) = &config.augment {
         // Random scale then crop back (SfMLearner / GeoNet `random_scaling` + `random_cropping`).
-        let sx = rng.uniform(1.0, aug.max_scale.max(1.0));
-        let sy = rng.uniform(1.0, aug.max_scale.max(1.0));
+        let [sx, sy, ux, uy] = scale_crop.expect("drawn when augmenting");
         let (w1, h1) = (((w as f64 * sx) as usize).max(w), ((h as f64 * sy) as usize).max(h));
-        let x0 = rng.below(w1 - w + 1);
-        let y0 = rng.below(h1 - h + 1);
+        let x0 = ((ux * (w1 - w + 1) as f64) as usize).min(w1 - w);
+        let y0 = ((uy * (h1 - h + 1) as f64) as usize).min(h1 - h);
         if (w1, h1) != (w, h) {
             let (f, d) = resize_all(&frames, depth.as_ref(), w, h, w1, h1);
             frames = crop_all(&f, 3, w1, h1, x0, y0, w, h);

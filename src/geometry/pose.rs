@@ -42,9 +42,11 @@ pub fn rotation_to_euler(r: &Matrix3<f64>) -> (f64, f64, f64) {
 }
 
 /// The 4x4 rigid transform of a pose vector `[tx, ty, tz, rx, ry, rz]`
-/// (metres, radians): `[[R, t], [0, 1]]`.
+/// (metres, radians): `[[R, t], [0, 1]]`. Angles are clamped to [-pi, pi] first, as in
+/// [`pose_vec_to_transform`] (GeoNet).
 pub fn pose_vec_to_matrix(pose: &[f64; 6]) -> Matrix4<f64> {
-    let r = euler_to_rotation(pose[3], pose[4], pose[5]);
+    let a = |v: f64| v.clamp(-PI, PI);
+    let r = euler_to_rotation(a(pose[3]), a(pose[4]), a(pose[5]));
     let mut m = Matrix4::identity();
     m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
     m.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(pose[0], pose[1], pose[2]));

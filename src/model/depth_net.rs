@@ -25,6 +25,11 @@ pub struct DepthNetConfig {
     /// `b` in `disp = a * sigmoid(x) + b`, the smallest disparity (GeoNet: 0.01, i.e. at
     /// most 100 m).
     pub min_disp: f64,
+    /// Feed the encoder ImageNet-normalised images (`((x + 1) / 2 - mean) / std`) instead
+    /// of [-1, 1] ones: set when torchvision ImageNet weights are imported (SPEC
+    /// "Networks"). PoseNet and the losses always see [-1, 1].
+    #[serde(default)]
+    pub imagenet_input: bool,
 }
 
 impl DepthNetConfig {
@@ -34,7 +39,7 @@ impl DepthNetConfig {
             EncoderKind::Tiny => [64, 32, 16, 16, 8],
             _ => [256, 128, 64, 32, 16],
         };
-        Self { encoder, decoder_widths, disp_scale: 5.0, min_disp: 0.01 }
+        Self { encoder, decoder_widths, disp_scale: 5.0, min_disp: 0.01, imagenet_input: false }
     }
 
     /// Builds DepthNet with random weights.
@@ -61,9 +66,14 @@ impl DepthNetConfig {
             disp1: head(w[4]),
             disp_scale: self.disp_scale,
             min_disp: self.min_disp,
+            imagenet_input: self.imagenet_input,
         }
     }
 }
+
+/// ImageNet channel means and standard deviations (torchvision).
+const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
 
 /// DepthNet (SPEC "Networks"): encoder features x0..x4, then at each resolution an
 /// upconv (nearest 2x upsample + 3x3 conv), resized to the skip's size when sizes are
@@ -105,6 +115,8 @@ pub struct DepthNet {
     pub disp_scale: f64,
     /// `b` of the disparity heads.
     pub min_disp: f64,
+    /// Whether the encoder takes ImageNet-normalised input.
+    pub imagenet_input: bool,
 }
 
 impl DepthNet {
@@ -122,6 +134,13 @@ impl DepthNet {
     /// (used by `model summary`).
     pub fn forward_traced(&self, images: Tensor<4>, trace: &mut dyn FnMut(&str, &Tensor<4>)) -> Vec<Tensor<4>> {
         let [_, _, h, w] = images.dims();
+        let images = if self.imagenet_input {
+            let (device, dtype) = (images.device(), images.dtype());
+            let stat = |v: [f64; 3]| Tensor::<4>::from_data(burn::tensor::TensorData::new(v.to_vec(), [1, 3, 1, 1]), (&device, dtype));
+            (images.add_scalar(1.0).mul_scalar(0.5) - stat(IMAGENET_MEAN)) / stat(IMAGENET_STD)
+        } else {
+            images
+        };
         let [x0, x1, x2, x3, x4] = self.encoder.forward(images);
         for (name, x) in [("encoder.x0", &x0), ("encoder.x1", &x1), ("encoder.x2", &x2), ("encoder.x3", &x3), ("encoder.x4", &x4)] {
             trace(name, x);
@@ -175,6 +194,7 @@ impl DepthNet {
             disp1: self.disp1.clone(),
             disp_scale: self.disp_scale,
             min_disp: self.min_disp,
+            imagenet_input: self.imagenet_input,
         }
     }
 }

@@ -227,3 +227,20 @@ fn summary_lists_every_layer_with_shapes() {
     let total: usize = rows.iter().map(|r| r.params).sum();
     assert_eq!(total, count_parameters(&model));
 }
+
+#[test]
+fn imagenet_input_normalises_inside_depth_net() {
+    let dev = cpu();
+    let mut config = DepthNetConfig::new(EncoderKind::Tiny);
+    config.imagenet_input = true;
+    let net = config.init(&dev).valid();
+    let x = random_images(1, 64, 96);
+    let with_flag = to_vec(net.forward(x.clone()).swap_remove(0));
+    // The same weights without the flag, fed the normalised images by hand.
+    let mut plain = net.clone();
+    plain.imagenet_input = false;
+    let mean = Tensor::<4>::from_data(TensorData::new(vec![0.485f32, 0.456, 0.406], [1, 3, 1, 1]), &dev);
+    let std = Tensor::<4>::from_data(TensorData::new(vec![0.229f32, 0.224, 0.225], [1, 3, 1, 1]), &dev);
+    let by_hand = to_vec(plain.forward((x.add_scalar(1.0).mul_scalar(0.5) - mean) / std).swap_remove(0));
+    assert_close_slices(&with_flag, &by_hand, 1e-5);
+}

@@ -118,7 +118,14 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     crate::io::write_atomic(&config_path, |w| w.write_all(config.to_toml().as_bytes()))?;
     let ckpt_dir = out.join("checkpoints");
 
-    let model_config = config.model.model_config();
+    let mut model_config = config.model.model_config();
+    // ImageNet weights expect ImageNet-normalised input; a run initialised from such a
+    // model keeps its input normalisation.
+    model_config.depth.imagenet_input = config.imagenet.is_some()
+        || match &config.init_from {
+            Some(p) => crate::model::read_checkpoint_meta(p)?.model.depth.imagenet_input,
+            None => false,
+        };
     let (h, w) = (model_config.height, model_config.width);
     let n = model_config.seq_len;
     let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
