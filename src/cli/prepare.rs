@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::data::{FolderOptions, FolderReader, KittiOdometryReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
+use crate::data::{FolderOptions, FolderReader, KittiOdometryReader, KittiRawReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
@@ -10,7 +10,8 @@ use crate::geometry::Intrinsics;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum InputFormat {
     /// Detect per input: `rgb.txt` means TUM, `frame-*.color.*` means 7-Scenes,
-    /// `calib.txt` + `times.txt` + `image_2/` means KITTI odometry, else a plain image
+    /// `calib.txt` + `times.txt` + `image_2/` means KITTI odometry, `image_02/data/`
+    /// means KITTI raw, else a plain image
     /// folder; a folder of such folders is read as several sequences.
     Auto,
     /// TUM RGB-D layout (also what `indoor-geonet synth` writes).
@@ -24,6 +25,10 @@ pub enum InputFormat {
     /// from `../../poses/XX.txt` when present.
     #[value(name = "kitti-odometry")]
     KittiOdometry,
+    /// KITTI raw: a `<date>/<date>_drive_NNNN_sync` folder (image_02/, velodyne_points/;
+    /// calibration in the date folder); depth from the velodyne scans.
+    #[value(name = "kitti-raw")]
+    KittiRaw,
 }
 
 /// Arguments of `indoor-geonet prepare`.
@@ -100,6 +105,9 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     if dir.join("calib.txt").is_file() && dir.join("times.txt").is_file() && dir.join("image_2").is_dir() {
         return Some(InputFormat::KittiOdometry);
     }
+    if dir.join("image_02/data").is_dir() {
+        return Some(InputFormat::KittiRaw);
+    }
     let entries = std::fs::read_dir(dir).ok()?;
     let mut images = false;
     for e in entries.flatten() {
@@ -139,6 +147,7 @@ pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, fo
             let root = dir.parent().and_then(Path::parent).ok_or_else(|| Error::format(dir, "expected <root>/sequences/XX"))?;
             Box::new(KittiOdometryReader::open(root, &seq)?)
         }
+        InputFormat::KittiRaw => Box::new(KittiRawReader::open(dir)?),
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
 }

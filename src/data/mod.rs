@@ -21,6 +21,7 @@
 
 mod folder;
 mod kitti_odometry;
+mod kitti_raw;
 mod loader;
 mod prepare;
 mod reader;
@@ -32,6 +33,7 @@ pub mod synth;
 mod tum;
 
 pub use folder::{FolderOptions, FolderReader};
+pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
 pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use prepare::{PrepareConfig, PrepareSummary, prepare};
