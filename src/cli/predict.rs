@@ -8,7 +8,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use crate::data::resize_rgb_area;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
-use crate::io::{ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
+use crate::io::{extract_video_frames, is_video, ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
 use crate::model::load_checkpoint;
 
 /// What `predict` writes for each image.
@@ -57,35 +57,6 @@ pub struct PredictArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
-}
-
-const VIDEO_EXTENSIONS: [&str; 5] = ["mp4", "avi", "mov", "mkv", "webm"];
-
-fn is_video(path: &Path) -> bool {
-    path.extension().and_then(|e| e.to_str()).is_some_and(|e| VIDEO_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
-}
-
-/// Decodes every `step`-th frame of a video into PNGs in `dir` with the `ffmpeg`
-/// executable (no Rust crate decodes the common codecs without system libraries).
-pub fn extract_video_frames(video: &Path, step: usize, dir: &Path) -> Result<Vec<PathBuf>> {
-    if !video.is_file() {
-        return Err(Error::io(video, std::io::Error::new(std::io::ErrorKind::NotFound, "no such video")));
-    }
-    let filter = format!("select=not(mod(n\\,{step}))");
-    let output = std::process::Command::new("ffmpeg")
-        .args(["-nostdin", "-loglevel", "error", "-i"])
-        .arg(video)
-        .args(["-vf", &filter, "-vsync", "vfr"])
-        .arg(dir.join("%06d.png"))
-        .output()
-        .map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => Error::format(video, "decoding video needs an `ffmpeg` executable on the PATH (e.g. `apt-get install ffmpeg`); or pass a folder of frames"),
-            _ => Error::io(video, e),
-        })?;
-    if !output.status.success() {
-        return Err(Error::format(video, format!("ffmpeg failed: {}", String::from_utf8_lossy(&output.stderr).trim())));
-    }
-    list_images(dir).map_err(|_| Error::format(video, "ffmpeg decoded no frames"))
 }
 
 fn list_images(input: &Path) -> Result<Vec<PathBuf>> {

@@ -29,6 +29,11 @@ pub enum InputFormat {
     /// calibration in the date folder); depth from the velodyne scans.
     #[value(name = "kitti-raw")]
     KittiRaw,
+    /// Video files (a file, or every video below a folder, e.g. RSM Hallway's
+    /// `C1..C6/videos/<n>/*.mp4`), decoded by ffmpeg every `--frame-step` frames into
+    /// `<out>/frames/`; intrinsics from `--intrinsics` or a `calibration.txt` next to the
+    /// video or in a folder above it.
+    Video,
 }
 
 /// Arguments of `indoor-geonet prepare`.
@@ -92,9 +97,58 @@ pub struct PrepareArgs {
     /// row-major).
     #[arg(long)]
     pub poses: Option<PathBuf>,
-    /// Folder format: frame rate for the timestamps, Hz.
+    /// Folder and video formats: frame rate for the timestamps, Hz (of the video, before
+    /// --frame-step).
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
+    /// Video format: keep every this many-th frame (the authors keep every 5th of RSM
+    /// Hallway).
+    #[arg(long, default_value_t = 5)]
+    pub frame_step: usize,
+}
+
+/// Videos below `dir` (up to 4 folders deep), sorted.
+fn find_videos(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let mut paths: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
+    paths.sort();
+    for p in paths {
+        if p.is_dir() && depth < 4 {
+            find_videos(&p, depth + 1, out);
+        } else if p.is_file() && crate::io::is_video(&p) {
+            out.push(p);
+        }
+    }
+}
+
+/// Decodes a video into `<out>/frames/<name>/` (once: a `.complete` marker records a
+/// finished decode) and reads the frames as a plain folder.
+fn open_video(video: &Path, root: &Path, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
+    if args.frame_step == 0 {
+        return Err(Error::invalid("--frame-step", "must be at least 1"));
+    }
+    let rel = video.strip_prefix(root).unwrap_or(video);
+    let name: String = rel.with_extension("").to_string_lossy().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    let frames = args.out.join("frames").join(&name);
+    let marker = frames.join(".complete");
+    if !marker.exists() {
+        let _ = std::fs::remove_dir_all(&frames);
+        std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
+        crate::io::extract_video_frames(video, args.frame_step, &frames)?;
+        std::fs::write(&marker, b"").map_err(|e| Error::io(&marker, e))?;
+    }
+    let k = match k {
+        Some(k) => k,
+        None => {
+            let found = video.ancestors().skip(1).take(5).map(|d| d.join("calibration.txt")).find(|p| p.is_file());
+            match found {
+                Some(p) => crate::data::read_calibration(&p)?,
+                None => return Err(Error::format(video, "no intrinsics: put a calibration.txt (\"fx fy cx cy\") next to the video or above it, or pass --intrinsics")),
+            }
+        }
+    };
+    let folder = FolderOptions { images: frames, depth_dir: None, depth_units_per_m: 1000.0, poses: None, intrinsics: Some(k), fps: args.fps / args.frame_step as f64 };
+    Ok(Box::new(FolderReader::open(&folder)?))
 }
 
 /// The format of one recording folder, or `None` if it holds none directly.
@@ -148,6 +202,7 @@ pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, fo
             Box::new(KittiOdometryReader::open(root, &seq)?)
         }
         InputFormat::KittiRaw => Box::new(KittiRawReader::open(dir)?),
+        InputFormat::Video => return Err(Error::invalid("--format", "video inputs are opened by open_inputs")),
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
 }
@@ -160,6 +215,22 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
     }
     let mut readers = Vec::new();
     for dir in &args.input {
+        if args.format == InputFormat::Video || crate::io::is_video(dir) {
+            let mut videos = Vec::new();
+            if dir.is_file() {
+                videos.push(dir.clone());
+            } else {
+                find_videos(dir, 0, &mut videos);
+            }
+            if videos.is_empty() {
+                return Err(Error::format(dir, format!("no videos ({}) here", crate::io::VIDEO_EXTENSIONS.join(", "))));
+            }
+            let root = if dir.is_file() { dir.parent().unwrap_or(dir) } else { dir.as_path() };
+            for v in videos {
+                readers.push(open_video(&v, root, args, k)?);
+            }
+            continue;
+        }
         let direct = match args.format {
             InputFormat::Auto => detect(dir),
             f => {
@@ -180,7 +251,15 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
             .collect();
         subs.sort();
         if subs.is_empty() {
-            return Err(Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), images, or folders of those"));
+            let mut videos = Vec::new();
+            find_videos(dir, 0, &mut videos);
+            if !videos.is_empty() {
+                for v in videos {
+                    readers.push(open_video(&v, dir, args, k)?);
+                }
+                continue;
+            }
+            return Err(Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), KITTI folders, images, videos, or folders of those"));
         }
         for sub in subs {
             let format = if args.format == InputFormat::Auto { detect(&sub).expect("detected above") } else { args.format };

@@ -7,6 +7,7 @@ mod depth;
 mod image;
 mod plot;
 mod ply;
+mod video;
 
 pub use atomic::write_atomic;
 pub use colormap::{ColourMap, colourize_depth};
@@ -14,3 +15,4 @@ pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, read_npy_f
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
 pub use ply::write_ply;
 pub use plot::write_curve_png;
+pub use video::{VIDEO_EXTENSIONS, extract_video_frames, is_video};
