@@ -45,12 +45,48 @@ fn depth_metrics_with_holes_nans_and_out_of_range() {
     close("a1", 0.25);
     close("a3", 0.25);
     assert_eq!(v["count"], 2);
+    let expect = mean_of(&[metrics_by_hand(&[(2.0, 1.0), (2.0, 4.0)]), metrics_by_hand(&[(3.0, 3.0), (1.0, 2.0)])]);
+    for (k, x) in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"].iter().zip(expect) {
+        assert!((v[*k].as_f64().unwrap() - x).abs() < 1e-6, "{k}: {} vs {x}", v[*k]);
+    }
 
-    // Median scaling: image 0 medians gt 2.5, pred 2 -> x1.25; image 1 gt 2.5, pred 2 -> x1.25.
+    // Median scaling: both images have median gt 2.5 and median pred 2 -> x1.25, so the
+    // valid pairs become (2.5, 1), (2.5, 4) and (3.75, 3), (1.25, 2).
     let v = eval_json(&["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--scaling", "median", "--json"]);
-    let abs_rel0 = (1.5 / 1.0 + 1.5 / 4.0) / 2.0;
-    let abs_rel1 = ((3.75f64 - 3.0).abs() / 3.0 + (1.25f64 - 2.0).abs() / 2.0) / 2.0;
-    assert!((v["abs_rel"].as_f64().unwrap() - (abs_rel0 + abs_rel1) / 2.0).abs() < 1e-6, "{v}");
+    let expect = mean_of(&[metrics_by_hand(&[(2.5, 1.0), (2.5, 4.0)]), metrics_by_hand(&[(3.75, 3.0), (1.25, 2.0)])]);
+    for (k, x) in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"].iter().zip(expect) {
+        assert!((v[*k].as_f64().unwrap() - x).abs() < 1e-6, "{k}: {} vs {x}", v[*k]);
+    }
+}
+
+/// The seven metrics of one image's (pred, gt) pairs, written out independently of the
+/// library: abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3.
+fn metrics_by_hand(pairs: &[(f64, f64)]) -> [f64; 7] {
+    let n = pairs.len() as f64;
+    let mut m = [0.0; 7];
+    for &(p, g) in pairs {
+        m[0] += (p - g).abs() / g / n;
+        m[1] += (p - g) * (p - g) / g / n;
+        m[2] += (p - g) * (p - g) / n;
+        m[3] += (p.ln() - g.ln()).powi(2) / n;
+        let ratio = if p / g > g / p { p / g } else { g / p };
+        m[4] += if ratio < 1.25 { 1.0 / n } else { 0.0 };
+        m[5] += if ratio < 1.5625 { 1.0 / n } else { 0.0 };
+        m[6] += if ratio < 1.953125 { 1.0 / n } else { 0.0 };
+    }
+    m[2] = m[2].sqrt();
+    m[3] = m[3].sqrt();
+    m
+}
+
+fn mean_of(images: &[[f64; 7]]) -> [f64; 7] {
+    let mut out = [0.0; 7];
+    for im in images {
+        for k in 0..7 {
+            out[k] += im[k] / images.len() as f64;
+        }
+    }
+    out
 }
 
 #[test]
