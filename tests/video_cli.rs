@@ -53,3 +53,45 @@ fn prepare_decodes_rsm_hallway_videos_every_fifth_frame() {
     let again = run();
     assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
 }
+
+/// With a real ffmpeg on the PATH (skipped when there is none): encode synthetic frames
+/// to an MP4, then `predict` and `prepare` decode it.
+#[test]
+fn real_ffmpeg_round_trip_when_available() {
+    let has_ffmpeg = Command::new("ffmpeg").arg("-version").output().map(|o| o.status.success()).unwrap_or(false);
+    if !has_ffmpeg {
+        eprintln!("skipped: no ffmpeg on the PATH");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    for i in 0..20 {
+        let planar: Vec<f32> = (0..3 * 64 * 48).map(|p| (((p % (64 * 48)) % 64 + i * 2) % 64) as f32 / 64.0).collect();
+        indoor_geonet::io::write_rgb(&frames.join(format!("{i:03}.png")), &planar, 64, 48).unwrap();
+    }
+    let video = dir.path().join("seq/videos/1/clip.mp4");
+    std::fs::create_dir_all(video.parent().unwrap()).unwrap();
+    let enc = Command::new("ffmpeg")
+        .args(["-nostdin", "-loglevel", "error", "-framerate", "10", "-i"])
+        .arg(frames.join("%03d.png"))
+        .args(["-c:v", "mpeg4", "-q:v", "2"])
+        .arg(&video)
+        .output()
+        .unwrap();
+    assert!(enc.status.success(), "{}", String::from_utf8_lossy(&enc.stderr));
+    std::fs::write(dir.path().join("seq/calibration.txt"), "50 50 31.5 23.5\n").unwrap();
+    let out = dir.path().join("prepared");
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["prepare", "--snippet-len", "3", "--height", "48", "--width", "64", "--val-fraction", "0", "--frame-step", "2", "--input"])
+        .arg(dir.path().join("seq"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    // 20 frames, every 2nd kept: 10 frames, 8 snippets of 3.
+    let decoded = std::fs::read_dir(out.join("frames/videos_1_clip")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png")).count();
+    assert_eq!(decoded, 10);
+    assert_eq!(std::fs::read_to_string(out.join("train.txt")).unwrap().lines().count(), 8);
+}
