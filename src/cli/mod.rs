@@ -3,6 +3,7 @@
 //! Each subcommand lives in its own file with its arguments (documented once, where
 //! they are defined) and a `run` function; the binary only parses and reports errors.
 
+mod bench;
 mod demo;
 mod eval;
 mod model;
@@ -59,6 +60,8 @@ pub enum Command {
     /// Several checkpoints on several datasets: Markdown and HTML laid out like the paper
     /// (Tables 1 and 2, Figures 1 and 2).
     Report(report::ReportArgs),
+    /// Time the benchmark cases (inference, loss layer, training step) with peak memory.
+    Bench(bench::BenchArgs),
 }
 
 /// Runs a parsed command line.
@@ -74,5 +77,6 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Predict(args) => predict::run(&args),
         Command::Odometry(args) => odometry::run(&args),
         Command::Report(args) => report::run(&args),
+        Command::Bench(args) => bench::run(&args),
     }
 }

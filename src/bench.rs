@@ -1,0 +1,134 @@
+//! Benchmarks (`indoor-geonet bench`): the cases issue 8 measures against PyTorch, timed
+//! on this build. Each case runs in a child process of its own so that its peak memory
+//! (`VmHWM` of /proc/self/status, Linux) is its own.
+
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::AdamConfig;
+use burn::tensor::{Device, Distribution, Tensor};
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
+use crate::loss::{LossConfig, ScaleBatch, total_loss};
+use crate::model::{EncoderKind, ModelConfig};
+use crate::train::{TrainBatch, intrinsics_at_scale, optimisation_step};
+
+/// The benchmark cases.
+pub const CASES: [&str; 7] = [
+    "depth_infer_resnet50_b1",
+    "depth_infer_resnet50_b4",
+    "depth_infer_tiny_b1",
+    "depth_infer_tiny_b4",
+    "loss_layer_fwd_bwd",
+    "train_step_resnet50_n5_b4",
+    "train_step_tiny_n3_b4",
+];
+
+/// One case's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchResult {
+    /// Case name.
+    pub case: String,
+    /// Median wall time of one iteration, seconds.
+    pub seconds: f64,
+    /// Iterations timed (after one warm-up).
+    pub iterations: usize,
+    /// Samples (images or snippets) per iteration.
+    pub samples: usize,
+    /// Peak resident memory of the process that ran the case, MiB (Linux), if known.
+    pub peak_mib: Option<f64>,
+    /// Worker threads of the CPU backend.
+    pub threads: usize,
+}
+
+fn peak_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn time(iterations: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..iterations)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    t[t.len() / 2]
+}
+
+fn snippet_batch(n: usize, b: usize, h: usize, w: usize, device: &Device) -> TrainBatch {
+    let frames: Vec<f32> = (0..b * n * 3 * h * w).map(|i| ((i * 2654435761usize) % 1000) as f32 / 500.0 - 1.0).collect();
+    let k = vec![Intrinsics::new(0.58 * w as f64, 1.92 * h as f64, w as f64 / 2.0, h as f64 / 2.0); b];
+    TrainBatch::from_host(&frames, [b, n, 3, h, w], &k, None, device)
+}
+
+/// Runs one case in this process.
+pub fn run_case(case: &str, iterations: usize) -> Result<BenchResult> {
+    let (h, w) = (144, 256);
+    let device = Device::default();
+    let (seconds, samples) = match case {
+        "depth_infer_resnet50_b1" | "depth_infer_resnet50_b4" | "depth_infer_tiny_b1" | "depth_infer_tiny_b4" => {
+            let encoder = if case.contains("resnet50") { EncoderKind::Resnet50 } else { EncoderKind::Tiny };
+            let b = if case.ends_with("b4") { 4 } else { 1 };
+            let model = ModelConfig::new(encoder).init(&device).valid().fold();
+            let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), &device);
+            (time(iterations, || drop(model.predict_depth(x.clone()).into_data())), b)
+        }
+        "loss_layer_fwd_bwd" => {
+            let ad = device.clone().autodiff();
+            let (n, b) = (5, 4);
+            let batch = snippet_batch(n, b, h, w, &ad);
+            let config = LossConfig::default();
+            let s = time(iterations, || {
+                let scales: Vec<ScaleBatch> = (0..4)
+                    .map(|k| {
+                        let size = [h >> k, w >> k];
+                        let frames: Vec<Tensor<4>> = batch.frames.iter().map(|f| if k == 0 { f.clone() } else { burn::tensor::module::adaptive_avg_pool2d(f.clone(), size) }).collect();
+                        let disps = (0..n).map(|_| Tensor::<4>::random([b, 1, size[0], size[1]], Distribution::Uniform(0.2, 1.0), &ad).require_grad()).collect();
+                        ScaleBatch { frames, disps, intrinsics: intrinsics_at_scale(batch.intrinsics.clone(), k), depth_gt: None }
+                    })
+                    .collect();
+                let poses: Vec<Tensor<3>> = (0..n - 1)
+                    .map(|_| crate::geometry::pose_vec_to_transform(Tensor::<2>::random([b, 6], Distribution::Uniform(-0.02, 0.02), &ad).require_grad()))
+                    .collect();
+                let terms = total_loss(&scales, &poses, &config);
+                drop(terms.total.backward());
+            });
+            (s, b)
+        }
+        "train_step_resnet50_n5_b4" | "train_step_tiny_n3_b4" => {
+            let ad = device.clone().autodiff();
+            let (encoder, n) = if case.contains("resnet50") { (EncoderKind::Resnet50, 5) } else { (EncoderKind::Tiny, 3) };
+            let mut config = ModelConfig::new(encoder);
+            config.seq_len = n;
+            let mut model = Some(config.init(&ad));
+            let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+            let batch = snippet_batch(n, 4, h, w, &ad);
+            let loss = LossConfig::default();
+            let mut failure = None;
+            let s = time(iterations, || {
+                let m = model.take().expect("model");
+                match optimisation_step(m.clone(), &mut optim, &batch, &loss, 2e-4, 1, "bench") {
+                    Ok((next, _)) => model = Some(next),
+                    Err(e) => {
+                        failure = Some(e);
+                        model = Some(m);
+                    }
+                }
+            });
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            (s, 4)
+        }
+        other => return Err(Error::invalid("--case", format!("unknown case {other:?}; expected one of {}", CASES.join(", ")))),
+    };
+    Ok(BenchResult { case: case.to_string(), seconds, iterations, samples, peak_mib: peak_mib(), threads: rayon::current_num_threads() })
+}

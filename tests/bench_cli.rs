@@ -1,0 +1,23 @@
+//! `indoor-geonet bench` runs a case in a child process and writes JSON (no timing is
+//! asserted: speed targets live in the benchmark itself).
+
+use std::process::Command;
+
+#[test]
+fn bench_writes_json_per_case() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench.json");
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["bench", "--cases", "depth_infer_tiny_b1", "--iterations", "1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(v[0]["case"], "depth_infer_tiny_b1");
+    assert!(v[0]["seconds"].as_f64().unwrap() > 0.0);
+    assert_eq!(v[0]["samples"], 1);
+    let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["bench", "--cases", "nope"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown case"));
+}
