@@ -63,17 +63,7 @@ fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
     if input.is_file() {
         return Ok(vec![input.to_path_buf()]);
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(input)
-        .map_err(|e| Error::io(input, e))?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")))
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        return Err(Error::format(input, "no .png/.jpg images here"));
-    }
-    Ok(files)
+    crate::io::list_files(input, &["png", "jpg", "jpeg"])
 }
 
 /// Runs `indoor-geonet predict`.

@@ -139,16 +139,7 @@ impl KittiRawReader {
         let date_dir = drive.parent().ok_or_else(|| Error::format(drive, "expected <date>/<date>_drive_NNNN_sync"))?;
         let calib = KittiRawCalib::read(date_dir)?;
         let image_dir = drive.join("image_02/data");
-        let mut images: Vec<PathBuf> = std::fs::read_dir(&image_dir)
-            .map_err(|e| Error::io(&image_dir, e))?
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
-            .collect();
-        images.sort();
-        if images.is_empty() {
-            return Err(Error::format(&image_dir, "no .png images"));
-        }
+        let images = crate::io::list_files(&image_dir, &["png"])?;
         let ts_path = drive.join("image_02/timestamps.txt");
         let times: Vec<f64> = if ts_path.exists() {
             let text = std::fs::read_to_string(&ts_path).map_err(|e| Error::io(&ts_path, e))?;

@@ -1,7 +1,7 @@
 //! Evaluation of depth maps and trajectories stored in files, so that any method's
 //! outputs can be scored (`indoor-geonet eval depth|pose`).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::Matrix4;
 
@@ -53,16 +53,7 @@ pub struct DepthStack {
 /// folder of 16-bit PNGs (`png_units_per_m` units per metre) in name order.
 pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack> {
     if path.is_dir() {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| Error::io(path, e))?
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
-            .collect();
-        files.sort();
-        if files.is_empty() {
-            return Err(Error::format(path, "the folder holds no .png depth maps"));
-        }
+        let files = crate::io::list_files(path, &["png"])?;
         let mut stack = DepthStack { count: 0, height: 0, width: 0, data_m: Vec::new(), sources: Vec::new() };
         for f in files {
             let d = read_depth_png(&f, png_units_per_m)?;

@@ -32,16 +32,6 @@ pub fn extract_video_frames(video: &Path, step: usize, dir: &Path) -> Result<Vec
     if !output.status.success() {
         return Err(Error::format(video, format!("ffmpeg failed: {}", String::from_utf8_lossy(&output.stderr).trim())));
     }
-    let mut frames: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| Error::io(dir, e))?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "png"))
-        .collect();
-    frames.sort();
-    if frames.is_empty() {
-        return Err(Error::format(video, "ffmpeg decoded no frames"));
-    }
-    Ok(frames)
+    super::list_files(dir, &["png"]).map_err(|_| Error::format(video, "ffmpeg decoded no frames"))
 }
 
