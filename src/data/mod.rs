@@ -23,6 +23,7 @@ mod folder;
 mod kitti_odometry;
 mod kitti_raw;
 mod loader;
+pub mod mobilergbd;
 mod prepare;
 mod reader;
 mod resize;
