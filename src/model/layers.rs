@@ -50,10 +50,8 @@ impl ConvBnRelu {
 
     /// The same unit with its batch norm (running statistics) folded into the conv.
     pub fn fold(&self) -> Self {
-        match &self.bn {
-            Some(bn) => Self { conv: fold_batch_norm(&self.conv, bn), bn: None },
-            None => self.clone(),
-        }
+        let (conv, bn) = fold_conv_bn(&self.conv, &self.bn);
+        Self { conv, bn }
     }
 }
 
@@ -81,6 +79,14 @@ pub fn fold_batch_norm(conv: &Conv2d, bn: &BatchNorm) -> Conv2d {
     folded.weight = Param::from_tensor(weight);
     folded.bias = Some(Param::from_tensor(bias));
     folded
+}
+
+/// A conv and its optional batch norm, folded: the folded conv and no batch norm.
+pub(crate) fn fold_conv_bn(conv: &Conv2d, bn: &Option<BatchNorm>) -> (Conv2d, Option<BatchNorm>) {
+    match bn {
+        Some(bn) => (fold_batch_norm(conv, bn), None),
+        None => (conv.clone(), None),
+    }
 }
 
 /// Nearest-neighbour resize of `x` to `[height, width]` (a no-op when already that size).

@@ -13,7 +13,7 @@ use burn::nn::PaddingConfig2d;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::{apply_bn, batch_norm, conv, fold_batch_norm};
+use super::layers::{apply_bn, batch_norm, conv, fold_conv_bn};
 
 /// Which encoder DepthNet uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -143,18 +143,8 @@ impl Downsample {
         apply_bn(self.conv.forward(x), self.bn.as_ref())
     }
     fn fold(&self) -> Self {
-        match &self.bn {
-            Some(bn) => Self { conv: fold_batch_norm(&self.conv, bn), bn: None },
-            None => self.clone(),
-        }
-    }
-}
-
-/// Folds an optional batch norm into its conv.
-fn fold_pair(conv: &Conv2d, bn: &Option<BatchNorm>) -> (Conv2d, Option<BatchNorm>) {
-    match bn {
-        Some(bn) => (fold_batch_norm(conv, bn), None),
-        None => (conv.clone(), None),
+        let (conv, bn) = fold_conv_bn(&self.conv, &self.bn);
+        Self { conv, bn }
     }
 }
 
@@ -198,8 +188,8 @@ impl BasicBlock {
     }
 
     fn fold(&self) -> Self {
-        let (conv1, bn1) = fold_pair(&self.conv1, &self.bn1);
-        let (conv2, bn2) = fold_pair(&self.conv2, &self.bn2);
+        let (conv1, bn1) = fold_conv_bn(&self.conv1, &self.bn1);
+        let (conv2, bn2) = fold_conv_bn(&self.conv2, &self.bn2);
         Self { conv1, bn1, conv2, bn2, downsample: self.downsample.as_ref().map(Downsample::fold) }
     }
 }
@@ -253,9 +243,9 @@ impl Bottleneck {
     }
 
     fn fold(&self) -> Self {
-        let (conv1, bn1) = fold_pair(&self.conv1, &self.bn1);
-        let (conv2, bn2) = fold_pair(&self.conv2, &self.bn2);
-        let (conv3, bn3) = fold_pair(&self.conv3, &self.bn3);
+        let (conv1, bn1) = fold_conv_bn(&self.conv1, &self.bn1);
+        let (conv2, bn2) = fold_conv_bn(&self.conv2, &self.bn2);
+        let (conv3, bn3) = fold_conv_bn(&self.conv3, &self.bn3);
         Self { conv1, bn1, conv2, bn2, conv3, bn3, downsample: self.downsample.as_ref().map(Downsample::fold) }
     }
 }
@@ -322,7 +312,7 @@ impl ResNetEncoder {
 
     /// The same encoder with every batch norm folded into its convolution (inference).
     pub fn fold(&self) -> Self {
-        let (conv1, bn1) = fold_pair(&self.conv1, &self.bn1);
+        let (conv1, bn1) = fold_conv_bn(&self.conv1, &self.bn1);
         let stage = |s: &[Block]| s.iter().map(Block::fold).collect();
         Self {
             conv1,
