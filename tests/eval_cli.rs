@@ -156,11 +156,7 @@ fn pose_ate_of_scaled_copies_is_zero_and_known_cases_match() {
 fn trajectory_ate_and_rpe_after_alignment() {
     use indoor_geonet::geometry::pose_vec_to_matrix;
     let dir = tempfile::tempdir().unwrap();
-    let line = |t: f64, m: &nalgebra::Matrix4<f64>| {
-        let r = nalgebra::Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
-        let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
-        format!("{t:.6} {} {} {} {} {} {} {}\n", m[(0, 3)], m[(1, 3)], m[(2, 3)], q.i, q.j, q.k, q.w)
-    };
+    let line = |t: f64, m: &nalgebra::Matrix4<f64>| indoor_geonet::data::format_pose_line(t, m) + "\n";
     let gt: Vec<_> = (0..10).map(|i| pose_vec_to_matrix(&[0.3 * (i as f64).sin(), 0.05 * i as f64, 0.2 * i as f64, 0.0, 0.1 * i as f64, 0.0])).collect();
     let other = pose_vec_to_matrix(&[1.0, -1.0, 2.0, 0.3, -0.2, 0.5]);
     let (mut gt_text, mut pred_text) = (String::new(), String::new());

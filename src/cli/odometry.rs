@@ -5,12 +5,12 @@ use std::path::PathBuf;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
-use nalgebra::{Matrix4, Rotation3, UnitQuaternion};
+use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde_json::json;
 
 use super::prepare::{InputFormat, open_recording};
-use crate::data::{FolderOptions, resize_rgb_area};
+use crate::data::{FolderOptions, format_pose_line, resize_rgb_area};
 use crate::error::{Error, Result};
 use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
 use crate::geometry::{Intrinsics, pose_vec_to_matrix};
@@ -36,12 +36,6 @@ pub struct OdometryArgs {
     /// when the recording has ground-truth poses).
     #[arg(long)]
     pub out: PathBuf,
-}
-
-fn tum_line(t: f64, m: &Matrix4<f64>) -> String {
-    let r = Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
-    let q = UnitQuaternion::from_rotation_matrix(&r);
-    format!("{t:.6} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}\n", m[(0, 3)], m[(1, 3)], m[(2, 3)], q.i, q.j, q.k, q.w)
 }
 
 fn kitti_line(m: &Matrix4<f64>) -> String {
@@ -104,7 +98,7 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     }
     let frame_ids: Vec<usize> = (r..r + trajectory.len()).map(|k| indices[k]).collect();
     std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
-    let tum: String = frame_ids.iter().zip(&trajectory).map(|(&i, m)| tum_line(seq.frames[i].timestamp_s, m)).collect();
+    let tum: String = frame_ids.iter().zip(&trajectory).map(|(&i, m)| format_pose_line(seq.frames[i].timestamp_s, m) + "\n").collect();
     let kitti: String = trajectory.iter().map(kitti_line).collect();
     crate::io::write_atomic(&args.out.join("trajectory.tum"), |f| f.write_all(tum.as_bytes()))?;
     crate::io::write_atomic(&args.out.join("trajectory.kitti"), |f| f.write_all(kitti.as_bytes()))?;

@@ -38,7 +38,7 @@ pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
 pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use prepare::{PrepareConfig, PrepareSummary, prepare};
-pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, parse_pose_line, read_calibration};
+pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
 pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;
 pub use seven_scenes::{SEVEN_SCENES_INTRINSICS, SevenScenesReader};

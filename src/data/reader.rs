@@ -176,7 +176,7 @@ pub(crate) fn pose_matrix(rot: &UnitQuaternion<f64>, t: &Vector3<f64>) -> Matrix
 }
 
 /// Formats a camera-to-world pose as a TUM line `timestamp tx ty tz qx qy qz qw`.
-pub(crate) fn format_pose_line(timestamp_s: f64, world_from_cam: &Matrix4<f64>) -> String {
+pub fn format_pose_line(timestamp_s: f64, world_from_cam: &Matrix4<f64>) -> String {
     let r: nalgebra::Matrix3<f64> = world_from_cam.fixed_view::<3, 3>(0, 0).into_owned();
     let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix(&r));
     let t = world_from_cam.fixed_view::<3, 1>(0, 3);
