@@ -9,11 +9,11 @@ use burn::tensor::Device;
 
 use crate::data::{Batch, Loader};
 use crate::error::{Error, Result};
-use crate::eval::{SnippetEvaluation, batch_to_device};
+use crate::eval::SnippetEvaluation;
 use crate::infer::synthesize_view;
 use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb};
 use crate::model::GeoNetModel;
-use crate::train::predict;
+use crate::train::{TrainBatch, predict};
 
 /// The images of one figure row (file names relative to the report's `figures/`).
 #[derive(Debug, Clone, PartialEq)]
@@ -82,7 +82,7 @@ pub fn write_figures(loader: &Loader, models: &[(&str, &GeoNetModel)], dir: &Pat
         write_rgb(&dir.join(name("input")), &reference.data, w, h)?;
         write_rgb(&dir.join(name("neighbour")), &neighbour.data, w, h)?;
         write_png_bytes(&dir.join(name("gt_depth")), &colourize_depth(&gt, lo, hi, ColourMap::Magma), w, h, 3)?;
-        let tb = batch_to_device(&batch, device);
+        let tb = TrainBatch::from_batch(&batch, true, device);
         let mut row = FigureRow { input: name("input"), gt_depth: name("gt_depth"), depths: vec![], neighbour: name("neighbour"), synths: vec![] };
         for (label, model) in models {
             let label = slug(label);

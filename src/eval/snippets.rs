@@ -122,10 +122,6 @@ pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Ve
     (rmse, ssim_acc)
 }
 
-/// The batch on `device`, with its ground-truth depth when it has any.
-pub fn batch_to_device(batch: &Batch, device: &Device) -> TrainBatch {
-    TrainBatch::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, batch.depth_m.as_deref(), device)
-}
 
 impl SnippetEvaluation {
     /// Summarises accumulated scores.
@@ -160,7 +156,7 @@ pub fn evaluate_snippets(model: &GeoNetModel, loader: &Loader, options: &DepthEv
     let mut scores = BatchScores::default();
     for batch in loader.epoch(0) {
         let batch = batch?;
-        let tb = batch_to_device(&batch, device);
+        let tb = TrainBatch::from_batch(&batch, true, device);
         let p = predict(model, &tb.frames);
         let mut s = score_batch(&p, &batch, options);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);

@@ -26,7 +26,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor};
 use serde_json::json;
 
-use crate::data::{Augmentation, Batch, Loader, LoaderConfig, SnippetDataset};
+use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::model::{CheckpointMeta, import_torchvision_encoder, load_checkpoint, save_checkpoint};
 use run_state::{RunPosition, load_latest, prune, save_run_checkpoint};
@@ -51,12 +51,6 @@ pub struct TrainInvocation {
     pub resume: bool,
     /// Draw a progress bar on standard error.
     pub progress: bool,
-}
-
-/// The host batch on the training device; ground truth only in weakly supervised mode.
-fn to_device(batch: &Batch, config: &TrainConfig, device: &Device) -> TrainBatch {
-    let depth = if config.mode == TrainMode::Wsup { batch.depth_m.as_deref() } else { None };
-    TrainBatch::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, depth, device)
 }
 
 /// The logged values of one step.
@@ -199,7 +193,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         let skip = position.batch_in_epoch;
         for (k, batch) in loader.epoch(epoch).enumerate().skip(skip) {
             let batch = batch?;
-            let tb = to_device(&batch, config, &device);
+            let tb = TrainBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
             let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
             let (next, values) = optimisation_step(model, &mut optim, &tb, &loss_config, config.optim.lr, position.step + 1, &ids)?;
             model = next;

@@ -53,6 +53,15 @@ impl TrainBatch {
     }
 }
 
+impl TrainBatch {
+    /// A loader batch on `device`; its ground-truth depth only `with_depth` (weakly
+    /// supervised training and evaluation, not unsupervised training).
+    pub fn from_batch(batch: &crate::data::Batch, with_depth: bool, device: &burn::tensor::Device) -> Self {
+        let depth = if with_depth { batch.depth_m.as_deref() } else { None };
+        Self::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, depth, device)
+    }
+}
+
 /// Scales batched intrinsics to pyramid scale `k` (fx, fy, cx, cy divided by 2^k).
 ///
 /// # Shapes

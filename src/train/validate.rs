@@ -5,7 +5,8 @@ use burn::tensor::Device;
 use super::step::{losses_of_prediction, predict};
 use crate::data::Loader;
 use crate::error::Result;
-use crate::eval::{BatchScores, DepthEvalOptions, batch_to_device, score_batch};
+use crate::eval::{BatchScores, DepthEvalOptions, score_batch};
+use super::step::TrainBatch;
 use crate::loss::LossConfig;
 use crate::model::GeoNetModel;
 
@@ -48,7 +49,7 @@ pub fn validate(model: &GeoNetModel, loader: &Loader, loss: &LossConfig, device:
     let mut count = 0;
     for batch in loader.epoch(0) {
         let batch = batch?;
-        let tb = batch_to_device(&batch, device);
+        let tb = TrainBatch::from_batch(&batch, true, device);
         let prediction = predict(model, &tb.frames);
         photometric.push(losses_of_prediction(&prediction, &tb, loss).photometric.into_scalar::<f64>());
         scores.extend(score_batch(&prediction, &batch, &DepthEvalOptions::default()));
