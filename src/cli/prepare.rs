@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::data::{FolderOptions, FolderReader, KittiOdometryReader, KittiRawReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
+use crate::data::{FolderOptions, FolderReader, KittiOdometryReader, KittiRawReader, MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
@@ -25,6 +25,11 @@ pub enum InputFormat {
     /// from `../../poses/XX.txt` when present.
     #[value(name = "kitti-odometry")]
     KittiOdometry,
+    /// MobileRGBD: a recording in the SDK layout (video/video.raw, depth/depth.raw with
+    /// their .timestamp files, robulab/Localization.timestamp) or a trajectory in the
+    /// extracted-PNG layout (video/*.png, depth/*.png, calib_cam.txt); calibration from
+    /// --calibration, a calibration.toml next to it, or the Kinect v2 defaults.
+    Mobilergbd,
     /// KITTI raw: a `<date>/<date>_drive_NNNN_sync` folder (image_02/, velodyne_points/;
     /// calibration in the date folder); depth from the velodyne scans.
     #[value(name = "kitti-raw")]
@@ -86,6 +91,10 @@ pub struct PrepareArgs {
     /// and dataset defaults.
     #[arg(long)]
     pub intrinsics: Option<String>,
+    /// MobileRGBD: the calibration TOML (intrinsics of both cameras, depth-to-colour
+    /// extrinsics, mounting on the robot; see the README).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
     /// Folder format: folder of depth maps matched to the images by file stem (16-bit PNG
     /// or float32 .npy in metres).
     #[arg(long)]
@@ -162,6 +171,9 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     if dir.join("image_02/data").is_dir() {
         return Some(InputFormat::KittiRaw);
     }
+    if crate::data::mobilergbd::is_mobilergbd_raw(dir) || crate::data::mobilergbd::is_mobilergbd_png(dir) {
+        return Some(InputFormat::Mobilergbd);
+    }
     let entries = std::fs::read_dir(dir).ok()?;
     let mut images = false;
     for e in entries.flatten() {
@@ -183,6 +195,9 @@ fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intri
         intrinsics: k,
         fps: args.fps,
     };
+    if format == InputFormat::Mobilergbd || (format == InputFormat::Auto && detect(dir) == Some(InputFormat::Mobilergbd)) {
+        return Ok(Box::new(MobileRgbdReader::open(dir, args.calibration.as_deref())?));
+    }
     open_recording(dir, format, k, folder)
 }
 
@@ -190,7 +205,7 @@ fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intri
 /// options of the plain-folder format.
 pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, folder: FolderOptions) -> Result<Box<dyn SequenceReader>> {
     let format = match format {
-        InputFormat::Auto => detect(dir).ok_or_else(|| Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes) or images"))?,
+        InputFormat::Auto => detect(dir).ok_or_else(|| Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), video/video.raw or calib_cam.txt (MobileRGBD), KITTI folders or images"))?,
         f => f,
     };
     Ok(match format {
@@ -202,6 +217,7 @@ pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, fo
             Box::new(KittiOdometryReader::open(root, &seq)?)
         }
         InputFormat::KittiRaw => Box::new(KittiRawReader::open(dir)?),
+        InputFormat::Mobilergbd => Box::new(MobileRgbdReader::open(dir, None)?),
         InputFormat::Video => return Err(Error::invalid("--format", "video inputs are opened by open_inputs")),
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
@@ -259,7 +275,7 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
                 }
                 continue;
             }
-            return Err(Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), KITTI folders, images, videos, or folders of those"));
+            return Err(Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), MobileRGBD or KITTI folders, images, videos, or folders of those"));
         }
         for sub in subs {
             let format = if args.format == InputFormat::Auto { detect(&sub).expect("detected above") } else { args.format };

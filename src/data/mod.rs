@@ -2,8 +2,8 @@
 //! augmentation, and a procedural indoor-scene renderer with exact ground truth.
 //!
 //! # Pipeline
-//! 1. A [`SequenceReader`] turns one recording (TUM RGB-D, 7-Scenes, a plain folder, or
-//!    the output of [`synth`]) into a [`Sequence`]: frames with timestamps, file paths,
+//! 1. A [`SequenceReader`] turns one recording (TUM RGB-D, 7-Scenes, MobileRGBD, KITTI
+//!    raw and odometry, a plain folder or decoded video, or the output of [`synth`]) into a [`Sequence`]: frames with timestamps, file paths,
 //!    optional camera-to-world poses, and the intrinsics of the stored images.
 //!    [`SequenceReader::load_frame`] decodes one [`Frame`] (RGB in [0, 1], depth in metres).
 //! 2. [`prepare`] cuts sequences into snippets of N = 3 or 5 frames, resizes them
@@ -35,6 +35,7 @@ mod tum;
 
 pub use folder::{FolderOptions, FolderReader};
 pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
+pub use mobilergbd::MobileRgbdReader;
 pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use prepare::{PrepareConfig, PrepareSummary, prepare};

@@ -240,8 +240,8 @@ fn prepare_sequence(
         }
     }
     // The size every frame must have: that of the first frame whose header reads.
-    let size = seq.frames.iter().find_map(|f| image::image_dimensions(&f.rgb_path).ok());
-    let Some((w0, h0)) = size.map(|(w, h)| (w as usize, h as usize)) else {
+    let size = (0..seq.frames.len()).find_map(|i| reader.image_size(i).ok());
+    let Some((w0, h0)) = size else {
         return Err(Error::format(&seq.frames[0].rgb_path, format!("sequence {name}: no frame of this sequence can be read")));
     };
     let k_out = seq.intrinsics.resized(config.width as f64 / w0 as f64, config.height as f64 / h0 as f64);

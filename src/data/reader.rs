@@ -74,6 +74,13 @@ pub trait SequenceReader: Send + Sync {
     /// The recording's frames, intrinsics and depth encoding.
     fn sequence(&self) -> &Sequence;
 
+    /// The size `(width, height)` of frame `index`'s colour image, pixels, without
+    /// decoding it (the default reads the image file's header).
+    fn image_size(&self, index: usize) -> Result<(usize, usize)> {
+        let path = &self.sequence().frames[index].rgb_path;
+        image::image_dimensions(path).map(|(w, h)| (w as usize, h as usize)).map_err(|e| Error::format(path, format!("cannot read the image header: {e}")))
+    }
+
     /// Decodes frame `index`: colour in [0, 1], depth in metres with invalid raw values
     /// set to 0. Errors name the file: missing, truncated or undecodable images, and a
     /// depth map whose size differs from the colour image.
