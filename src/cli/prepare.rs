@@ -1,8 +1,9 @@
 //! `indoor-geonet prepare`: recordings to GeoNet / SfMLearner training snippets.
 
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use crate::data::{FolderOptions, FolderReader, KittiOdometryReader, KittiRawReader, MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
+use crate::data::{FolderOptions, FolderReader, FrameSubset, read_frame_list, write_kitti_test_set, KittiOdometryReader, KittiRawReader, MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
@@ -110,6 +111,19 @@ pub struct PrepareArgs {
     /// --frame-step).
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
+    /// KITTI raw: instead of training snippets, write the evaluation set of these frames
+    /// (e.g. the Eigen test split's `test_files_eigen.txt`): `<out>/images/`, velodyne
+    /// ground truth in `<out>/gt/` (16-bit PNG, 256 units per metre) and
+    /// `<out>/test_files.txt`. `--input` is the KITTI raw root (the date folders).
+    #[arg(long)]
+    pub test_files: Option<PathBuf>,
+    /// Leave out every recording (drive) that has a frame in this list: the test drives
+    /// of the Eigen split are not trained on (SfMLearner's and GeoNet's protocol).
+    #[arg(long)]
+    pub exclude_drives_of: Option<PathBuf>,
+    /// Remove these frames before cutting snippets (SfMLearner's `static_frames.txt`).
+    #[arg(long)]
+    pub static_frames: Option<PathBuf>,
     /// Video format: keep every this many-th frame (the authors keep every 5th of RSM
     /// Hallway).
     #[arg(long, default_value_t = 5)]
@@ -285,10 +299,67 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
     Ok(readers)
 }
 
+/// Applies `--exclude-drives-of` and `--static-frames` to the opened recordings (matched
+/// by recording name, which for KITTI raw is the drive folder).
+fn apply_frame_lists(readers: Vec<Box<dyn SequenceReader>>, args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
+    let excluded: HashSet<String> = match &args.exclude_drives_of {
+        Some(p) => read_frame_list(p)?.into_iter().map(|f| f.drive).collect(),
+        None => HashSet::new(),
+    };
+    let mut static_frames: HashMap<String, HashSet<u64>> = HashMap::new();
+    if let Some(p) = &args.static_frames {
+        for f in read_frame_list(p)? {
+            static_frames.entry(f.drive).or_default().insert(f.frame);
+        }
+    }
+    let before = readers.len();
+    let mut out: Vec<Box<dyn SequenceReader>> = Vec::new();
+    let mut removed = 0;
+    for r in readers {
+        let name = r.sequence().name.clone();
+        if excluded.contains(&name) {
+            continue;
+        }
+        match static_frames.get(&name) {
+            Some(drop) => {
+                let subset = FrameSubset::without(r, drop);
+                removed += subset.removed();
+                out.push(Box::new(subset));
+            }
+            None => out.push(r),
+        }
+    }
+    if args.exclude_drives_of.is_some() {
+        eprintln!("left out {} of {before} recordings named in the test list", before - out.len());
+    }
+    if args.static_frames.is_some() {
+        eprintln!("removed {removed} static frames");
+    }
+    if out.is_empty() {
+        return Err(Error::invalid("--exclude-drives-of", "every input recording is a test drive: nothing left to prepare"));
+    }
+    Ok(out)
+}
+
 /// Runs `indoor-geonet prepare`.
 pub fn run(args: &PrepareArgs) -> Result<()> {
     let start = std::time::Instant::now();
-    let readers = open_inputs(args)?;
+    if let Some(list) = &args.test_files {
+        let [root] = args.input.as_slice() else {
+            return Err(Error::invalid("--input", "with --test-files, give one --input: the KITTI raw root holding the date folders"));
+        };
+        let frames = read_frame_list(list)?;
+        let n = write_kitti_test_set(root, &frames, &args.out, true)?;
+        eprintln!(
+            "wrote {n} test frames with velodyne ground truth into {} in {:.1} s; next:\n  \
+             indoor-geonet predict --checkpoint CKPT --input {0}/images --out PRED --outputs npy\n  \
+             indoor-geonet eval depth --pred PRED --gt {0}/gt --png-scale 256 --crop garg --scaling median --max-depth 80",
+            args.out.display(),
+            start.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
+    let readers = apply_frame_lists(open_inputs(args)?, args)?;
     let config = PrepareConfig {
         out: args.out.clone(),
         snippet_len: args.snippet_len,

@@ -20,8 +20,10 @@
 //! (camera-to-world, the TUM and 7-Scenes convention).
 
 mod folder;
+mod frame_list;
 mod kitti_odometry;
 mod kitti_raw;
+mod kitti_test_set;
 mod loader;
 pub mod mobilergbd;
 mod prepare;
@@ -34,7 +36,9 @@ pub mod synth;
 mod tum;
 
 pub use folder::{FolderOptions, FolderReader};
+pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
 pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
+pub use kitti_test_set::{KITTI_GT_UNITS_PER_M, write_kitti_test_set};
 pub use mobilergbd::MobileRgbdReader;
 pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};

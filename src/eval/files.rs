@@ -7,7 +7,7 @@ use nalgebra::Matrix4;
 
 use super::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt};
 use crate::error::{Error, Result};
-use crate::io::{read_depth_png, read_npy_f32};
+use crate::io::{DepthMap, read_depth_npy, read_depth_png, read_npy_f32};
 
 /// Evaluation crops, as fractions of the image (rows, then columns).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -34,39 +34,32 @@ impl Crop {
     }
 }
 
-/// A stack of depth maps `[N, H, W]` in metres.
+/// Depth maps in metres, one per image; sizes may differ between images (KITTI's
+/// dates do).
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthStack {
-    /// Images N.
-    pub count: usize,
-    /// Height, pixels.
-    pub height: usize,
-    /// Width, pixels.
-    pub width: usize,
-    /// Row-major `[N, H, W]`, metres.
-    pub data_m: Vec<f32>,
-    /// Where each image came from, for messages.
+    /// The maps, in order.
+    pub maps: Vec<DepthMap>,
+    /// Where each map came from, for messages.
     pub sources: Vec<String>,
 }
 
 /// Reads depth maps: a float `.npy` of shape `[N, H, W]` or `[H, W]` in metres, or a
-/// folder of 16-bit PNGs (`png_units_per_m` units per metre) in name order.
+/// folder of 16-bit PNGs (`png_units_per_m` units per metre) or of float32 `[H, W]`
+/// `.npy` files (what `predict --outputs npy` writes), in name order.
 pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack> {
     if path.is_dir() {
-        let files = crate::io::list_files(path, &["png"])?;
-        let mut stack = DepthStack { count: 0, height: 0, width: 0, data_m: Vec::new(), sources: Vec::new() };
-        for f in files {
-            let d = read_depth_png(&f, png_units_per_m)?;
-            if stack.count > 0 && (d.height, d.width) != (stack.height, stack.width) {
-                return Err(Error::format(&f, format!("{}x{} differs from the first map's {}x{}", d.width, d.height, stack.width, stack.height)));
-            }
-            stack.height = d.height;
-            stack.width = d.width;
-            stack.count += 1;
-            stack.data_m.extend(d.data_m);
-            stack.sources.push(f.display().to_string());
+        let files = crate::io::list_files(path, &["png", "npy"])?;
+        let has_npy = files.iter().any(|f| f.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy")));
+        let has_png = files.iter().any(|f| f.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")));
+        if has_npy && has_png {
+            return Err(Error::format(path, "holds both .png and .npy depth maps: keep one kind per folder"));
         }
-        return Ok(stack);
+        if files.is_empty() {
+            return Err(Error::format(path, "no .png or .npy depth maps here"));
+        }
+        let maps = files.iter().map(|f| if has_npy { read_depth_npy(f) } else { read_depth_png(f, png_units_per_m) }).collect::<Result<_>>()?;
+        return Ok(DepthStack { maps, sources: files.iter().map(|f| f.display().to_string()).collect() });
     }
     let (shape, data_m) = read_npy_f32(path)?;
     let (count, height, width) = match shape.as_slice() {
@@ -77,8 +70,9 @@ pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack>
     if count == 0 || height == 0 || width == 0 {
         return Err(Error::format(path, format!("the array is empty (shape {shape:?})")));
     }
+    let maps = data_m.chunks_exact(height * width).map(|c| DepthMap { width, height, data_m: c.to_vec() }).collect();
     let sources = (0..count).map(|i| format!("{}[{i}]", path.display())).collect();
-    Ok(DepthStack { count, height, width, data_m, sources })
+    Ok(DepthStack { maps, sources })
 }
 
 /// The result of [`evaluate_depth_files`].
@@ -94,19 +88,18 @@ pub struct DepthFileReport {
 /// size are resized to the ground truth's: area when shrinking, linear when
 /// enlarging), within `crop`.
 pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthEvalOptions, crop: Crop, pred_path: &Path) -> Result<DepthFileReport> {
-    if pred.count != gt.count {
-        return Err(Error::format(pred_path, format!("{} predictions for {} ground-truth maps", pred.count, gt.count)));
+    if pred.maps.len() != gt.maps.len() {
+        return Err(Error::format(pred_path, format!("{} predictions for {} ground-truth maps", pred.maps.len(), gt.maps.len())));
     }
-    let (h, w) = (gt.height, gt.width);
-    let (r0, r1, c0, c1) = crop.window(h, w);
     let mut per_image = Vec::new();
-    for i in 0..gt.count {
-        let p = &pred.data_m[i * pred.height * pred.width..(i + 1) * pred.height * pred.width];
-        if p.iter().all(|v| !v.is_finite()) {
+    for (i, (pm, gm)) in pred.maps.iter().zip(&gt.maps).enumerate() {
+        let (h, w) = (gm.height, gm.width);
+        let (r0, r1, c0, c1) = crop.window(h, w);
+        if pm.data_m.iter().all(|v| !v.is_finite()) {
             return Err(Error::format(pred_path, format!("prediction {} has no finite value", pred.sources[i])));
         }
-        let p = if (pred.height, pred.width) == (h, w) { p.to_vec() } else { crate::data::resize_rgb_area(p, 1, pred.width, pred.height, w, h) };
-        let g = &gt.data_m[i * h * w..(i + 1) * h * w];
+        let p = if (pm.height, pm.width) == (h, w) { pm.data_m.clone() } else { crate::data::resize_rgb_area(&pm.data_m, 1, pm.width, pm.height, w, h) };
+        let g = &gm.data_m;
         let (mut pc, mut gc) = (Vec::new(), Vec::new());
         for r in r0..r1 {
             pc.extend_from_slice(&p[r * w + c0..r * w + c1]);
