@@ -21,7 +21,7 @@ fn prepare_reads_a_kitti_odometry_sequence() {
     std::fs::write(root.join("poses/09.txt"), poses).unwrap();
     let out = dir.path().join("prepared");
     let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["prepare", "--snippet-len", "3", "--height", "16", "--width", "32", "--val-fraction", "0", "--input"])
+        .args(["prepare", "--snippet-len", "3", "--val-fraction", "0", "--input"])
         .arg(&seq)
         .arg("--out")
         .arg(&out)
@@ -33,8 +33,10 @@ fn prepare_reads_a_kitti_odometry_sequence() {
     assert!(train.lines().all(|l| l.starts_with("kitti_odometry_09 ")));
     let set = indoor_geonet::data::SnippetDataset::open(&out, "train", Some(3)).unwrap();
     let s = set.load(0).unwrap();
-    // Halved width: fx 40 -> 20; the poses of camera 2 move 0.8 m along z per frame.
-    assert!((s.intrinsics.fx - 20.0).abs() < 1e-9, "{:?}", s.intrinsics);
+    // KITTI's default size, 128x416 (GeoNet's): fx 40 * 416 / 64 = 260; the poses of
+    // camera 2 move 0.8 m along z per frame.
+    assert_eq!((s.height, s.width), (128, 416));
+    assert!((s.intrinsics.fx - 260.0).abs() < 1e-9, "{:?}", s.intrinsics);
     let poses = s.poses.unwrap();
     assert!(((poses[2].1[(2, 3)] - poses[0].1[(2, 3)]) - 1.6).abs() < 1e-9);
 }

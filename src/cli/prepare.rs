@@ -64,12 +64,13 @@ pub struct PrepareArgs {
     /// Source frames between the reference frames of consecutive snippets.
     #[arg(long, default_value_t = 1)]
     pub step: usize,
-    /// Output frame height, pixels.
-    #[arg(long, default_value_t = 144)]
-    pub height: usize,
-    /// Output frame width, pixels.
-    #[arg(long, default_value_t = 256)]
-    pub width: usize,
+    /// Output frame height, pixels (default 144; 128 when every input is KITTI, as
+    /// GeoNet prepares it).
+    #[arg(long)]
+    pub height: Option<usize>,
+    /// Output frame width, pixels (default 256; 416 when every input is KITTI).
+    #[arg(long)]
+    pub width: Option<usize>,
     /// Fraction of each sequence's snippets, from its end, listed in val.txt.
     #[arg(long, default_value_t = 0.1)]
     pub val_fraction: f64,
@@ -299,6 +300,20 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
     Ok(readers)
 }
 
+/// Whether an input is KITTI raw or odometry (a drive or sequence, or a folder of them).
+fn is_kitti(dir: &Path, format: InputFormat) -> bool {
+    let of = |d: &Path| match format {
+        InputFormat::Auto => detect(d),
+        f => Some(f),
+    };
+    let k = |f: Option<InputFormat>| matches!(f, Some(InputFormat::KittiRaw | InputFormat::KittiOdometry));
+    if detect(dir).is_some() || format != InputFormat::Auto {
+        return k(of(dir));
+    }
+    let subs: Vec<PathBuf> = std::fs::read_dir(dir).into_iter().flatten().flatten().map(|e| e.path()).filter(|p| p.is_dir() && detect(p).is_some()).collect();
+    !subs.is_empty() && subs.iter().all(|p| k(detect(p)))
+}
+
 /// Applies `--exclude-drives-of` and `--static-frames` to the opened recordings (matched
 /// by recording name, which for KITTI raw is the drive folder).
 fn apply_frame_lists(readers: Vec<Box<dyn SequenceReader>>, args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
@@ -360,13 +375,15 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         return Ok(());
     }
     let readers = apply_frame_lists(open_inputs(args)?, args)?;
+    let kitti = args.input.iter().all(|dir| is_kitti(dir, args.format));
+    let (height, width) = (args.height.unwrap_or(if kitti { 128 } else { 144 }), args.width.unwrap_or(if kitti { 416 } else { 256 }));
     let config = PrepareConfig {
         out: args.out.clone(),
         snippet_len: args.snippet_len,
         stride: args.stride,
         step: args.step,
-        height: args.height,
-        width: args.width,
+        height,
+        width,
         val_fraction: args.val_fraction,
         val_sequences: args.val_sequence.clone(),
         drop_static: args.drop_static,

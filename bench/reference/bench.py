@@ -1,0 +1,220 @@
+#!/usr/bin/env python3
+"""Times the cases of `indoor-geonet bench` (src/bench.rs) in PyTorch, each in a fresh
+subprocess so that its peak memory is its own.
+
+    python bench.py [--cases a,b] [--iterations 3] [--threads 2] [--out ref.json] [--data DIR]
+
+One warm-up, then the median of --iterations timed iterations (the sorted list's element
+len/2, as src/bench.rs takes it). Each case also reports its GFLOP per iteration as
+torch.utils.flop_counter.FlopCounterMode counts them (convolutions and matrix products,
+forward, plus backward for the loss and training cases; element-wise ops, pooling,
+interpolation and grid_sample are not counted), measured after the timing so that it does
+not change peak_mib.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+# The names of src/bench.rs CASES, plus data_loading (only with --data).
+CASES = [
+    "depth_infer_resnet50_b1",
+    "depth_infer_resnet50_b4",
+    "depth_infer_tiny_b1",
+    "depth_infer_tiny_b4",
+    "loss_layer_fwd_bwd",
+    "train_step_resnet50_n5_b4",
+    "train_step_tiny_n3_b4",
+]
+DATA_CASE = "data_loading"
+H, W = 144, 256
+
+
+def peak_mib():
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def rss_mib():
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def timed(iterations: int, f):
+    f()
+    t = []
+    for _ in range(iterations):
+        s = time.perf_counter()
+        f()
+        t.append(time.perf_counter() - s)
+    t.sort()
+    return t[len(t) // 2]
+
+
+def count_gflop(f) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as counter:
+        f()
+    return counter.get_total_flops() / 1e9
+
+
+def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn: bool, data_batches: int, workers: int, augment: bool):
+    import torch
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    sys.path.insert(0, HERE)
+    import geonet_ref as g
+
+    # Resident memory of the interpreter with torch imported, before the case builds anything.
+    extra = {"import_rss_mib": rss_mib()}
+    if case.startswith("depth_infer_"):
+        encoder = "resnet50" if "resnet50" in case else "tiny"
+        b = 4 if case.endswith("b4") else 1
+        model = g.GeoNetModel(encoder, 5, H, W).eval()
+        if fold_bn:
+            model.fold_()
+        x = torch.rand(b, 3, H, W) * 2.0 - 1.0
+
+        def step():
+            with torch.inference_mode():
+                model.predict_depth(x).numpy().copy()
+
+        seconds, samples = timed(iterations, step), b
+        peak = peak_mib()
+        gflop = count_gflop(step)
+        extra["bn_folded"] = fold_bn
+    elif case == "loss_layer_fwd_bwd":
+        n, b = 5, 4
+        frames, k_full = g.snippet_batch(n, b, H, W)
+        config = g.LossConfig()
+
+        def step():
+            scales = []
+            for k in range(4):
+                size = (H >> k, W >> k)
+                fr = [f if k == 0 else torch.nn.functional.adaptive_avg_pool2d(f, size) for f in frames]
+                disps = [(torch.rand(b, 1, *size) * 0.8 + 0.2).requires_grad_() for _ in range(n)]
+                scales.append(g.ScaleBatch(fr, disps, g.intrinsics_at_scale(k_full, k)))
+            poses = [g.pose_vec_to_transform((torch.rand(b, 6) * 0.04 - 0.02).requires_grad_()) for _ in range(n - 1)]
+            g.total_loss(scales, poses, config)["total"].backward()
+
+        seconds, samples = timed(iterations, step), b
+        peak = peak_mib()
+        gflop = count_gflop(step)
+    elif case in ("train_step_resnet50_n5_b4", "train_step_tiny_n3_b4"):
+        encoder, n = ("resnet50", 5) if "resnet50" in case else ("tiny", 3)
+        model = g.GeoNetModel(encoder, n, H, W).train()
+        optim = g.make_adam(model, 2e-4)
+        frames, k_full = g.snippet_batch(n, 4, H, W)
+        config = g.LossConfig()
+
+        def step():
+            g.optimisation_step(model, optim, frames, k_full, config)
+
+        seconds, samples = timed(iterations, step), 4
+        peak = peak_mib()
+
+        def fwd_bwd():
+            model.zero_grad(set_to_none=True)
+            g.batch_losses(model, frames, k_full, config)["total"].backward()
+
+        gflop = count_gflop(fwd_bwd)
+    elif case == DATA_CASE:
+        if not data:
+            raise SystemExit("data_loading needs --data DIR (a prepared snippet dataset)")
+        import snippet_data as sd
+        loader, ds = sd.make_loader(data, batch_size=4, workers=workers, augment=augment)
+        batches = len(ds) if data_batches <= 0 else min(data_batches, len(ds))
+        epoch = [0]
+
+        def step():
+            ds.set_epoch(epoch[0])
+            epoch[0] += 1
+            for i, batch in enumerate(loader):
+                batch["frames"].sum()
+                if i + 1 >= batches:
+                    break
+
+        seconds, samples = timed(iterations, step), batches * 4
+        peak = peak_mib()
+        gflop = 0.0
+        extra["peak_mib_worker"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+        extra["workers"] = workers
+        extra["augment"] = augment
+    else:
+        raise SystemExit(f"unknown case {case!r}; expected one of {', '.join(CASES + [DATA_CASE])}")
+    return {
+        "case": case,
+        "seconds": seconds,
+        "iterations": iterations,
+        "samples": samples,
+        "peak_mib": peak,
+        "threads": torch.get_num_threads(),
+        "gflop": gflop,
+        "torch_version": torch.__version__,
+        **extra,
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cases", default="", help="comma-separated cases (default: all; data_loading only with --data)")
+    p.add_argument("--iterations", type=int, default=3, help="timed iterations per case after one warm-up (median reported)")
+    p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (and OMP/MKL threads) of each case")
+    p.add_argument("--out", help="also write the results as JSON here")
+    p.add_argument("--data", help="a prepared snippet dataset (indoor-geonet prepare) for the data_loading case")
+    p.add_argument("--data-batches", type=int, default=0, help="data_loading: batches of 4 per iteration (0: the whole train split)")
+    p.add_argument("--workers", type=int, default=2, help="data_loading: DataLoader worker processes")
+    p.add_argument("--no-augment", action="store_true", help="data_loading: without GeoNet's augmentation")
+    p.add_argument("--fold-bn", action="store_true", help="depth_infer cases: fold batch norms into the convs first (as the Rust does)")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    iterations = max(1, args.iterations)
+    if args.child:
+        r = run_case(args.child, iterations, args.threads, args.data, args.fold_bn, args.data_batches, args.workers, not args.no_augment)
+        print(json.dumps(r))
+        return
+    cases = [c for c in args.cases.split(",") if c] or (CASES + ([DATA_CASE] if args.data else []))
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
+    results = []
+    print(f"{'case':<28} {'seconds':>10} {'samples/s':>12} {'peak MiB':>10} {'GFLOP':>9}", flush=True)
+    for case in cases:
+        cmd = [sys.executable, os.path.abspath(__file__), "--child", case, "--iterations", str(iterations), "--threads", str(args.threads),
+               "--data-batches", str(args.data_batches), "--workers", str(args.workers)]
+        if args.data:
+            cmd += ["--data", args.data]
+        if args.no_augment:
+            cmd.append("--no-augment")
+        if args.fold_bn:
+            cmd.append("--fold-bn")
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if out.returncode != 0:
+            sys.exit(f"case {case} failed:\n{out.stderr.strip()}")
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        print(f"{r['case']:<28} {r['seconds']:>10.4f} {r['samples'] / r['seconds']:>12.2f} {r['peak_mib']:>10.0f} {r['gflop']:>9.2f}", flush=True)
+        results.append(r)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+#!/usr/bin/env bash
+# One command: indoor-geonet's bench and the PyTorch reference on the same cases, then the
+# comparison table. See bench/reference/README.md.
+set -euo pipefail
+
+usage() {
+  cat <<'EOF'
+Usage: bench/reference/run.sh [--cases a,b] [--iterations N] [--threads T] [--out DIR] [--data DIR] [--check]
+
+Times the cases of `indoor-geonet bench` and of the PyTorch reference (bench/reference/bench.py)
+with the same cases, iterations and threads, and prints ours/PyTorch as a Markdown table.
+
+This script builds nothing: run `cargo build --release` first, or point INDOOR_GEONET at a
+built binary (default: target/release/indoor-geonet, relative to the repository root).
+
+  --cases a,b      cases to run (default: all cases of src/bench.rs, plus data_loading with --data)
+  --iterations N   timed iterations per case after one warm-up; the median is reported (default 3)
+  --threads T      worker threads: RAYON_NUM_THREADS for ours, torch.set_num_threads for PyTorch (default 2)
+  --out DIR        where ours.json, reference.json and compare.md go (default bench/reference/results)
+  --data DIR       a prepared snippet dataset (indoor-geonet prepare) for the data_loading case
+  --check          also run the full equality check (checkpoints, predict, odometry, warp, one training step)
+
+The PyTorch environment is bench/reference/.venv (created on first use with
+`pip install torch numpy safetensors pillow`, several GB; REFERENCE_VENV=DIR uses another).
+Before timing, the parameter counts and layer shapes of both implementations are compared
+(check_equal.py --counts-only); a mismatch aborts.
+EOF
+}
+
+HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+ROOT=$(cd "$HERE/../.." && pwd)
+CASES=""
+ITERATIONS=3
+THREADS=2
+OUT="$HERE/results"
+DATA=""
+CHECK=0
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --cases) CASES=$2; shift 2 ;;
+    --iterations) ITERATIONS=$2; shift 2 ;;
+    --threads) THREADS=$2; shift 2 ;;
+    --out) OUT=$2; shift 2 ;;
+    --data) DATA=$2; shift 2 ;;
+    --check) CHECK=1; shift ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "run.sh: unknown argument $1" >&2; usage >&2; exit 2 ;;
+  esac
+done
+
+BIN=${INDOOR_GEONET:-target/release/indoor-geonet}
+case "$BIN" in /*) ;; *) BIN="$ROOT/$BIN" ;; esac
+if [ ! -x "$BIN" ]; then
+  echo "run.sh: no indoor-geonet binary at $BIN: run \`cargo build --release\` first (or set INDOOR_GEONET)" >&2
+  exit 1
+fi
+mkdir -p "$OUT"
+OUT=$(cd "$OUT" && pwd)
+if [ -n "$DATA" ]; then DATA=$(cd "$DATA" && pwd); fi
+
+# The PyTorch environment.
+VENV=${REFERENCE_VENV:-$HERE/.venv}
+PY="$VENV/bin/python"
+if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, safetensors, PIL" 2>/dev/null; then
+  echo "creating the PyTorch environment in $VENV (pip install torch numpy safetensors pillow) ..." >&2
+  python3 -m venv "$VENV"
+  "$VENV/bin/pip" install --quiet --upgrade pip
+  "$VENV/bin/pip" install --quiet torch numpy safetensors pillow
+fi
+
+cd "$ROOT"
+
+# Same networks? (parameter counts and every layer's shape and count, several configurations)
+if ! "$PY" "$HERE/check_equal.py" --bin "$BIN" --counts-only; then
+  echo "run.sh: the PyTorch reference and indoor-geonet disagree on the networks: aborting" >&2
+  exit 1
+fi
+if [ "$CHECK" = 1 ]; then
+  "$PY" "$HERE/check_equal.py" --bin "$BIN"
+fi
+
+# The cases: what was asked, else the Rust list (read from its own error message for an
+# unknown case, so that new cases are picked up), plus data_loading with --data. Ours runs
+# only the cases it knows (the table shows "-" for the others).
+KNOWN=$("$BIN" bench --iterations 1 --cases __list__ 2>&1 | sed -n 's/.*expected one of \(.*\)$/\1/p' | tr -d ' ' | tail -n 1 || true)
+if [ -z "$KNOWN" ]; then
+  KNOWN="depth_infer_resnet50_b1,depth_infer_resnet50_b4,depth_infer_tiny_b1,depth_infer_tiny_b4,loss_layer_fwd_bwd,train_step_resnet50_n5_b4,train_step_tiny_n3_b4"
+fi
+if [ -z "$CASES" ]; then
+  CASES=$(echo "$KNOWN" | tr ',' '\n' | grep -v '^data_loading$' | paste -sd, -)
+  if [ -n "$DATA" ]; then CASES="$CASES,data_loading"; fi
+fi
+OURS_CASES=$(echo "$CASES" | tr ',' '\n' | grep -Fx -f <(echo "$KNOWN" | tr ',' '\n') | paste -sd, - || true)
+SKIPPED=$(echo "$CASES" | tr ',' '\n' | grep -vFx -f <(echo "$KNOWN" | tr ',' '\n') | paste -sd, - || true)
+if [ -n "$SKIPPED" ]; then echo "run.sh: indoor-geonet bench has no case(s) $SKIPPED: PyTorch only" >&2; fi
+
+OURS_DATA=()
+if [ -n "$DATA" ] && "$BIN" bench --help 2>&1 | grep -q -- '--data'; then OURS_DATA=(--data "$DATA"); fi
+REF_DATA=()
+if [ -n "$DATA" ]; then REF_DATA=(--data "$DATA"); fi
+
+busy() { pgrep -x rustc >/dev/null 2>&1 || pgrep -x cargo >/dev/null 2>&1; }
+NOTE=""
+if busy; then
+  echo "run.sh: warning: cargo/rustc is running: the timings will be taken under load" >&2
+  NOTE="Measured while cargo/rustc was running (under load)."
+fi
+
+echo "== indoor-geonet bench ($BIN), RAYON_NUM_THREADS=$THREADS, cases $OURS_CASES" >&2
+if [ -n "$OURS_CASES" ]; then
+  RAYON_NUM_THREADS=$THREADS "$BIN" bench --iterations "$ITERATIONS" --cases "$OURS_CASES" "${OURS_DATA[@]}" --out "$OUT/ours.json"
+else
+  echo "[]" > "$OUT/ours.json"
+fi
+echo "== PyTorch reference, $THREADS threads" >&2
+"$PY" "$HERE/bench.py" --iterations "$ITERATIONS" --threads "$THREADS" --cases "$CASES" "${REF_DATA[@]}" --out "$OUT/reference.json"
+if [ -z "$NOTE" ] && busy; then NOTE="cargo/rustc started while the benches ran (some cases under load)."; fi
+
+echo >&2
+"$PY" "$HERE/compare.py" "$OUT/ours.json" "$OUT/reference.json" --out "$OUT/compare.md" ${NOTE:+--note "$NOTE"}
+echo "(written to $OUT/compare.md)" >&2
