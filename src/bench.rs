@@ -9,6 +9,10 @@ use burn::optim::AdamConfig;
 use burn::tensor::{Device, Distribution, Tensor};
 use serde::Serialize;
 
+use std::path::Path;
+
+use crate::data::synth::{SynthConfig, SynthSequence};
+use crate::data::{Augmentation, Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::loss::{LossConfig, ScaleBatch, total_loss};
@@ -16,7 +20,7 @@ use crate::model::{EncoderKind, ModelConfig};
 use crate::train::{TrainBatch, intrinsics_at_scale, optimisation_step};
 
 /// The benchmark cases.
-pub const CASES: [&str; 7] = [
+pub const CASES: [&str; 8] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
@@ -24,6 +28,7 @@ pub const CASES: [&str; 7] = [
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
+    "data_loading",
 ];
 
 /// One case's result.
@@ -69,8 +74,24 @@ fn snippet_batch(n: usize, b: usize, h: usize, w: usize, device: &Device) -> Tra
     TrainBatch::from_host(&frames, [b, n, 3, h, w], &k, None, device)
 }
 
-/// Runs one case in this process.
-pub fn run_case(case: &str, iterations: usize) -> Result<BenchResult> {
+/// Snippets of the `data_loading` case: a prepared dataset (`--data`), else 5-frame
+/// snippets at 144x256 of a synthetic corridor written to a temporary folder.
+fn loading_dataset(data: Option<&Path>) -> Result<(SnippetDataset, Option<tempfile::TempDir>)> {
+    if let Some(dir) = data {
+        return Ok((SnippetDataset::open(dir, "train", None)?, None));
+    }
+    let tmp = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+    let seq = tmp.path().join("corridor");
+    SynthSequence::new(SynthConfig { frames: 60, width: 256, height: 144, ..Default::default() })?.write_tum(&seq, false)?;
+    let mut p = PrepareConfig::new(tmp.path().join("prepared"));
+    p.val_fraction = 0.0;
+    let readers: Vec<Box<dyn SequenceReader>> = vec![Box::new(TumReader::open(&seq, None)?)];
+    prepare(&readers, &p)?;
+    Ok((SnippetDataset::open(&tmp.path().join("prepared"), "train", None)?, Some(tmp)))
+}
+
+/// Runs one case in this process; `data` is the prepared dataset of `data_loading`.
+pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<BenchResult> {
     let (h, w) = (144, 256);
     let device = Device::default();
     let (seconds, samples) = match case {
@@ -127,6 +148,33 @@ pub fn run_case(case: &str, iterations: usize) -> Result<BenchResult> {
                 return Err(e);
             }
             (s, 4)
+        }
+        "data_loading" => {
+            // Batches of 4 decoded, augmented (GeoNet's scale/crop and colour changes) and
+            // collated by the background loader, consumed as fast as they come: the time
+            // per batch of a pass of 8 batches.
+            let (dataset, _tmp) = loading_dataset(data)?;
+            let mut config = LoaderConfig::new(4);
+            config.augment = Some(Augmentation::default());
+            let loader = Loader::new(dataset, config)?;
+            let batches = loader.batches_per_epoch().min(8);
+            if batches == 0 {
+                return Err(Error::invalid("--data", "the dataset has fewer than 4 training snippets"));
+            }
+            let mut epoch = 0;
+            let mut failure = None;
+            let s = time(iterations, || {
+                epoch += 1;
+                for b in loader.epoch(epoch).take(batches) {
+                    if let Err(e) = b {
+                        failure = Some(e);
+                    }
+                }
+            });
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            (s / batches as f64, 4)
         }
         other => return Err(Error::invalid("--case", format!("unknown case {other:?}; expected one of {}", CASES.join(", ")))),
     };

@@ -8,7 +8,7 @@ fn bench_writes_json_per_case() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench.json");
     let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["bench", "--cases", "depth_infer_tiny_b1", "--iterations", "1", "--out"])
+        .args(["bench", "--cases", "depth_infer_tiny_b1,data_loading", "--iterations", "1", "--out"])
         .arg(&out)
         .output()
         .unwrap();
@@ -17,6 +17,8 @@ fn bench_writes_json_per_case() {
     assert_eq!(v[0]["case"], "depth_infer_tiny_b1");
     assert!(v[0]["seconds"].as_f64().unwrap() > 0.0);
     assert_eq!(v[0]["samples"], 1);
+    assert_eq!(v[1]["case"], "data_loading");
+    assert!(v[1]["seconds"].as_f64().unwrap() > 0.0);
     let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["bench", "--cases", "nope"]).output().unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown case"));

@@ -17,6 +17,10 @@ pub struct BenchArgs {
     /// Also write the results as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// A prepared snippet dataset for `data_loading` (default: a synthetic corridor,
+    /// 5-frame snippets at 144x256, written to a temporary folder).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
     /// Run one case in this process and print its JSON (used by the parent run).
     #[arg(long, hide = true)]
     pub child: Option<String>,
@@ -25,7 +29,7 @@ pub struct BenchArgs {
 /// Runs `indoor-geonet bench`.
 pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(case) = &args.child {
-        println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1))?).expect("serialises"));
+        println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1), args.data.as_deref())?).expect("serialises"));
         return Ok(());
     }
     let cases: Vec<String> = if args.cases.is_empty() { CASES.iter().map(|c| c.to_string()).collect() } else { args.cases.clone() };
@@ -33,8 +37,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let mut results: Vec<BenchResult> = Vec::new();
     println!("{:<28} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
     for case in &cases {
-        let out = std::process::Command::new(&exe)
-            .args(["bench", "--iterations", &args.iterations.to_string(), "--child", case])
+        let mut child = std::process::Command::new(&exe);
+        child.args(["bench", "--iterations", &args.iterations.to_string(), "--child", case]);
+        if let Some(d) = &args.data {
+            child.arg("--data").arg(d);
+        }
+        let out = child
             .output()
             .map_err(|e| Error::io(&exe, e))?;
         if !out.status.success() {

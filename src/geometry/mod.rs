@@ -19,6 +19,7 @@
 mod intrinsics;
 mod pose;
 mod projection;
+pub mod sampler;
 mod warp;
 
 pub use intrinsics::Intrinsics;
@@ -28,7 +29,7 @@ pub use pose::{
     pose_vec_to_transform, rotation_to_euler,
 };
 pub use projection::{backproject, pixel_grid, project, rigid_flow};
-pub use warp::{InverseWarp, WarpOptions, bilinear_sample, in_image_mask, inverse_warp};
+pub use warp::{InverseWarp, WarpOptions, bilinear_sample, bilinear_sample_generic, in_image_mask, inverse_warp};
 
 use burn::tensor::Tensor;
 

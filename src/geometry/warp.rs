@@ -38,17 +38,37 @@ pub struct InverseWarp {
 /// Bilinearly samples `image` at pixel coordinates `pix` (x = column, y = row, pixel
 /// centres at integers); samples outside the image blend with zeros.
 ///
-/// Differentiable with respect to both `image` and `pix`.
+/// Differentiable with respect to both `image` and `pix`. On the CPU (flex) backend in
+/// f32 / f64 this runs the dedicated kernel of [`super::sampler`] (the
+/// environment variable `INDOOR_GEONET_GENERIC_SAMPLER=1` or
+/// [`super::sampler::force_generic`] selects the generic path, for comparisons); else
+/// [`bilinear_sample_generic`].
 ///
 /// # Shapes
 /// - `image`: `[batch, C, H_in, W_in]`
 /// - `pix`: `[batch, 2, H_out, W_out]`, channel 0 = x in [0, W_in-1], 1 = y in [0, H_in-1]
 /// - output: `[batch, C, H_out, W_out]`
 pub fn bilinear_sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
+    check_sample_shapes(&image, &pix);
+    if !super::sampler::generic_forced() && super::sampler::supported(&image, &pix) {
+        return super::sampler::sample(image, pix);
+    }
+    bilinear_sample_generic(image, pix)
+}
+
+fn check_sample_shapes(image: &Tensor<4>, pix: &Tensor<4>) {
     let [batch, _, h_in, w_in] = image.dims();
-    let [pb, two, h_out, w_out] = pix.dims();
+    let [pb, two, _, _] = pix.dims();
     assert!(pb == batch && two == 2, "pix must be [batch={batch}, 2, H, W], got {:?}", pix.dims());
     assert!(h_in > 1 && w_in > 1, "bilinear_sample needs an image of at least 2x2, got {h_in}x{w_in}");
+}
+
+/// [`bilinear_sample`] through burn's `grid_sample_2d` (any backend): the coordinates are
+/// normalised to [-1, 1] with `align_corners = true` and zero padding.
+pub fn bilinear_sample_generic(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
+    check_sample_shapes(&image, &pix);
+    let [batch, _, h_in, w_in] = image.dims();
+    let [_, _, h_out, w_out] = pix.dims();
     let x = pix.clone().slice([0..batch, 0..1, 0..h_out, 0..w_out]);
     let y = pix.slice([0..batch, 1..2, 0..h_out, 0..w_out]);
     let x_norm = x.mul_scalar(2.0 / (w_in - 1) as f64).sub_scalar(1.0);

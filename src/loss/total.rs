@@ -305,4 +305,30 @@ mod tests {
             total_loss(&[batch], &poses, &LossConfig::default()).total
         }, 1e-6, 1e-4);
     }
+
+    #[test]
+    fn dedicated_sampler_gives_the_generic_loss_and_gradients() {
+        let dev = cpu().autodiff();
+        let run = |generic: bool| {
+            crate::geometry::sampler::force_generic(Some(generic));
+            let (mut s, _) = snippet(&dev);
+            s.disps[1] = s.disps[1].clone().mul_scalar(1.05).detach().require_grad();
+            let pose_vecs: Vec<Tensor<2>> = POSES.iter().map(|p| tensor(p, [1, 6], &dev).require_grad()).collect();
+            let poses: Vec<_> = pose_vecs.iter().map(|p| pose_vec_to_transform(p.clone())).collect();
+            let terms = total_loss(std::slice::from_ref(&s), &poses, &LossConfig::default());
+            let total = to_vec(terms.total.clone())[0];
+            let grads = terms.total.backward();
+            let gd = to_vec(s.disps[1].grad(&grads).unwrap());
+            let gp: Vec<f64> = pose_vecs.iter().flat_map(|p| to_vec(p.grad(&grads).unwrap())).collect();
+            crate::geometry::sampler::force_generic(None);
+            (total, gd, gp)
+        };
+        let (t_fast, d_fast, p_fast) = run(false);
+        let (t_gen, d_gen, p_gen) = run(true);
+        assert!((t_fast - t_gen).abs() < 1e-12, "{t_fast} vs {t_gen}");
+        let max = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(max(&d_fast, &d_gen) < 1e-10, "disparity gradient {}", max(&d_fast, &d_gen));
+        assert!(max(&p_fast, &p_gen) < 1e-10, "pose gradient {}", max(&p_fast, &p_gen));
+        assert!(p_fast.iter().any(|g| g.abs() > 1e-4));
+    }
 }

@@ -1,0 +1,402 @@
+//! A dedicated differentiable bilinear sampler for the CPU (flex) backend.
+//!
+//! Written by hand because burn 0.22's `grid_sample_2d` on an autodiff device goes
+//! through a generic gather-based path whose forward is ~40x slower than PyTorch's
+//! `grid_sample` (BURN-NOTES), and view synthesis samples every neighbour at every scale
+//! twice per step. This op reads pixel coordinates directly (no normalisation, concat
+//! and permute), runs one pass over the raw slices with rayon, and has a hand-written
+//! backward for both the image and the coordinates. It is a burn backend extension for
+//! `Flex` and `Autodiff<Flex>`; other backends (wgpu, CUDA) and dtypes other than f32 /
+//! f64 keep the generic path, which it matches to rounding (tested).
+//!
+//! Semantics: those of `grid_sample_2d` with bilinear interpolation, zero padding and
+//! `align_corners = true`, in pixel units: the value at (x, y) blends the four pixels
+//! around it, a pixel outside the image reading 0; a non-finite coordinate reads 0 and
+//! passes no gradient.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Bytes, DType, Dispatch, DispatchDevice, Flex, Shape, backend_extension};
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+/// The sampler as a backend operation.
+#[backend_extension(Flex, Autodiff)]
+pub trait BilinearSampleBackend: burn::backend::Backend {
+    /// Samples `image` `[B, C, H_in, W_in]` at pixel coordinates `pix` `[B, 2, H_out,
+    /// W_out]` (channel 0 = x = column, 1 = y = row); output `[B, C, H_out, W_out]`.
+    fn bilinear_sample_pixels(image: FloatTensor<Self>, pix: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+/// Whether [`sample`] can run `image` and `pix`: both on the flex backend (with or
+/// without autodiff), f32 or f64.
+pub fn supported(image: &Tensor<4>, pix: &Tensor<4>) -> bool {
+    let flex = |d: &DispatchDevice| match d {
+        DispatchDevice::Flex(_) => true,
+        DispatchDevice::Autodiff(a) => matches!(**a, DispatchDevice::Flex(_)),
+        #[allow(unreachable_patterns)]
+        _ => false,
+    };
+    let dtype_ok = |t: &Tensor<4>| matches!(t.dtype(), burn::tensor::DType::F32 | burn::tensor::DType::F64);
+    flex(image.device().as_dispatch()) && dtype_ok(image) && image.dtype() == pix.dtype()
+}
+
+thread_local! {
+    static FORCE_GENERIC: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Makes [`crate::geometry::bilinear_sample`] on this thread take the generic
+/// `grid_sample_2d` path (`true`), the dedicated kernel where supported (`false`), or
+/// follow `INDOOR_GEONET_GENERIC_SAMPLER` (`None`, the default). For comparisons and
+/// tests.
+pub fn force_generic(generic: Option<bool>) {
+    FORCE_GENERIC.with(|f| f.set(generic));
+}
+
+/// Whether the generic path is selected for this thread (see [`force_generic`]).
+pub fn generic_forced() -> bool {
+    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| *ENV.get_or_init(|| std::env::var_os("INDOOR_GEONET_GENERIC_SAMPLER").is_some_and(|v| v != "0")))
+}
+
+/// Runs the dedicated sampler; call only where [`supported`] holds.
+pub fn sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as BilinearSampleBackend>::bilinear_sample_pixels(image.into_dispatch(), pix.into_dispatch()))
+}
+
+/// f32 and f64, the element types the kernels run on (arithmetic in f64).
+trait Real: Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod {
+    fn to_f64(self) -> f64;
+    fn from_f64(v: f64) -> Self;
+}
+
+impl Real for f32 {
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+}
+
+impl Real for f64 {
+    fn to_f64(self) -> f64 {
+        self
+    }
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+}
+
+/// The four taps of one sample: flat indices into an `h x w` plane (`None` outside) and
+/// weights, ordered (x0, y0), (x1, y0), (x0, y1), (x1, y1); plus the fractional parts.
+#[derive(Clone, Copy)]
+struct Taps {
+    idx: [Option<usize>; 4],
+    w: [f64; 4],
+    fx: f64,
+    fy: f64,
+}
+
+#[inline]
+fn taps(x: f64, y: f64, h: usize, w: usize) -> Option<Taps> {
+    // Outside (-1, W) x (-1, H) no tap is inside; this also rejects NaN and infinities.
+    if !(x > -1.0 && x < w as f64 && y > -1.0 && y < h as f64) {
+        return None;
+    }
+    let (x0, y0) = (x.floor(), y.floor());
+    let (fx, fy) = (x - x0, y - y0);
+    let (x0, y0) = (x0 as isize, y0 as isize);
+    let at = |xx: isize, yy: isize| (xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h).then(|| yy as usize * w + xx as usize);
+    Some(Taps {
+        idx: [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)],
+        w: [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy],
+        fx,
+        fy,
+    })
+}
+
+struct Dims {
+    b: usize,
+    c: usize,
+    h_in: usize,
+    w_in: usize,
+    h_out: usize,
+    w_out: usize,
+}
+
+fn dims(image: &FlexTensor, pix: &FlexTensor) -> Dims {
+    let s = image.layout().shape();
+    let p = pix.layout().shape();
+    assert!(s.num_dims() == 4 && p.num_dims() == 4 && p[0] == s[0] && p[1] == 2, "bilinear_sample_pixels: image [B, C, H, W] and pix [B, 2, H, W], got {s:?} and {p:?}");
+    Dims { b: s[0], c: s[1], h_in: s[2], w_in: s[3], h_out: p[2], w_out: p[3] }
+}
+
+fn new_tensor<T: Real>(data: Vec<T>, shape: [usize; 4], dtype: DType) -> FlexTensor {
+    FlexTensor::new(Bytes::from_elems(data), Layout::contiguous(Shape::new(shape)), dtype)
+}
+
+fn slice<T: Real>(t: &FlexTensor) -> &[T] {
+    t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")
+}
+
+fn forward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor) -> FlexTensor {
+    let d = dims(image, pix);
+    let (img, pix_s) = (slice::<T>(image), slice::<T>(pix));
+    let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
+    let mut out = vec![T::default(); d.b * d.c * plane_out];
+    out.par_chunks_mut(plane_out).enumerate().for_each(|(bc, dst)| {
+        let b = bc / d.c;
+        let src = &img[bc * plane_in..(bc + 1) * plane_in];
+        let (xs, ys) = (&pix_s[b * 2 * plane_out..(b * 2 + 1) * plane_out], &pix_s[(b * 2 + 1) * plane_out..(b * 2 + 2) * plane_out]);
+        for (p, v) in dst.iter_mut().enumerate() {
+            if let Some(t) = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in) {
+                let mut acc = 0.0;
+                for k in 0..4 {
+                    if let Some(i) = t.idx[k] {
+                        acc += t.w[k] * src[i].to_f64();
+                    }
+                }
+                *v = T::from_f64(acc);
+            }
+        }
+    });
+    new_tensor(out, [d.b, d.c, d.h_out, d.w_out], image.dtype())
+}
+
+/// d(out)/d(image): each output gradient spread onto the four taps, plane by plane (a
+/// plane of the image gradient is written only by outputs of the same plane: no races).
+fn grad_image_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTensor) -> FlexTensor {
+    let d = dims(image, pix);
+    let (pix_s, g) = (slice::<T>(pix), slice::<T>(grad));
+    let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
+    let mut out = vec![T::default(); d.b * d.c * plane_in];
+    out.par_chunks_mut(plane_in).enumerate().for_each(|(bc, dst)| {
+        let b = bc / d.c;
+        let gp = &g[bc * plane_out..(bc + 1) * plane_out];
+        let (xs, ys) = (&pix_s[b * 2 * plane_out..(b * 2 + 1) * plane_out], &pix_s[(b * 2 + 1) * plane_out..(b * 2 + 2) * plane_out]);
+        for p in 0..plane_out {
+            let gv = gp[p].to_f64();
+            if gv == 0.0 {
+                continue;
+            }
+            if let Some(t) = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in) {
+                for k in 0..4 {
+                    if let Some(i) = t.idx[k] {
+                        dst[i] = T::from_f64(dst[i].to_f64() + gv * t.w[k]);
+                    }
+                }
+            }
+        }
+    });
+    new_tensor(out, [d.b, d.c, d.h_in, d.w_in], image.dtype())
+}
+
+/// d(out)/d(pix): the interpolant's slope along x and y at each sample, summed over
+/// channels against the output gradient.
+fn grad_pix_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTensor) -> FlexTensor {
+    let d = dims(image, pix);
+    let (img, pix_s, g) = (slice::<T>(image), slice::<T>(pix), slice::<T>(grad));
+    let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
+    let mut out = vec![T::default(); d.b * 2 * plane_out];
+    out.par_chunks_mut(2 * plane_out).enumerate().for_each(|(b, dst)| {
+        let (gx, gy) = dst.split_at_mut(plane_out);
+        let (xs, ys) = (&pix_s[b * 2 * plane_out..(b * 2 + 1) * plane_out], &pix_s[(b * 2 + 1) * plane_out..(b * 2 + 2) * plane_out]);
+        for p in 0..plane_out {
+            let Some(t) = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in) else { continue };
+            let (mut sx, mut sy) = (0.0, 0.0);
+            for c in 0..d.c {
+                let bc = b * d.c + c;
+                let gv = g[bc * plane_out + p].to_f64();
+                if gv == 0.0 {
+                    continue;
+                }
+                let src = &img[bc * plane_in..(bc + 1) * plane_in];
+                let v = t.idx.map(|i| i.map_or(0.0, |i| src[i].to_f64()));
+                sx += gv * ((1.0 - t.fy) * (v[1] - v[0]) + t.fy * (v[3] - v[2]));
+                sy += gv * ((1.0 - t.fx) * (v[2] - v[0]) + t.fx * (v[3] - v[1]));
+            }
+            gx[p] = T::from_f64(sx);
+            gy[p] = T::from_f64(sy);
+        }
+    });
+    new_tensor(out, [d.b, 2, d.h_out, d.w_out], pix.dtype())
+}
+
+macro_rules! by_dtype {
+    ($f:ident, $dtype:expr, $($arg:expr),*) => {
+        match $dtype {
+            DType::F32 => $f::<f32>($($arg),*),
+            DType::F64 => $f::<f64>($($arg),*),
+            other => panic!("bilinear_sample_pixels supports f32 and f64, got {other:?} (callers check `supported`)"),
+        }
+    };
+}
+
+fn forward(image: FlexTensor, pix: FlexTensor) -> FlexTensor {
+    let (image, pix) = (image.to_contiguous(), pix.to_contiguous());
+    by_dtype!(forward_typed, image.dtype(), &image, &pix)
+}
+
+impl BilinearSampleBackend for Flex {
+    fn bilinear_sample_pixels(image: FlexTensor, pix: FlexTensor) -> FlexTensor {
+        forward(image, pix)
+    }
+}
+
+#[derive(Debug)]
+struct BilinearSampleBackward;
+
+impl Backward<Flex, 2> for BilinearSampleBackward {
+    /// The forward's inputs, contiguous (Arc clones of their storage).
+    type State = (FlexTensor, FlexTensor);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_image, node_pix] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node).to_contiguous();
+        let (image, pix) = ops.state;
+        let dtype = image.dtype();
+        if let Some(node) = node_image {
+            grads.register::<Flex>(node.id, by_dtype!(grad_image_typed, dtype, &image, &pix, &grad));
+        }
+        if let Some(node) = node_pix {
+            grads.register::<Flex>(node.id, by_dtype!(grad_pix_typed, dtype, &image, &pix, &grad));
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> BilinearSampleBackend for Autodiff<Flex, C> {
+    fn bilinear_sample_pixels(image: FloatTensor<Self>, pix: FloatTensor<Self>) -> FloatTensor<Self> {
+        match BilinearSampleBackward.prepare::<C>([image.node(), pix.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let image = image.primitive().to_contiguous();
+                let pix = pix.primitive().to_contiguous();
+                let out = forward(image.clone(), pix.clone());
+                prep.finish((image, pix), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(forward(image.into_primitive(), pix.into_primitive())),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_util::{cpu, tensor, to_vec};
+    use burn::tensor::DType::F64;
+    use burn::tensor::Distribution;
+
+    use crate::geometry::bilinear_sample_generic as reference;
+
+    /// Coordinates inside, on the border, outside, far outside and non-finite.
+    fn coordinates(b: usize, ho: usize, wo: usize, h: usize, w: usize, dev: &burn::tensor::Device) -> Tensor<4> {
+        let n = ho * wo;
+        let mut v = Vec::with_capacity(b * 2 * n);
+        for bi in 0..b {
+            for axis in 0..2 {
+                let size = if axis == 0 { w } else { h } as f64;
+                for p in 0..n {
+                    let u = ((p * 7919 + bi * 104729 + axis * 31) % 1000) as f64 / 1000.0;
+                    v.push(match p % 23 {
+                        0 => -0.5,
+                        1 => size - 1.0,
+                        2 => size - 0.5,
+                        3 => 1e9,
+                        _ => u * (size + 2.0) - 1.5,
+                    });
+                }
+            }
+        }
+        tensor(&v, [b, 2, ho, wo], dev)
+    }
+
+    #[test]
+    fn forward_matches_grid_sample() {
+        let dev = cpu();
+        let image = Tensor::<4>::random([2, 3, 9, 13], Distribution::Uniform(-1.0, 1.0), &dev).cast(burn::tensor::DType::F64);
+        let pix = coordinates(2, 7, 11, 9, 13, &dev);
+        assert!(supported(&image, &pix));
+        let (ours, theirs) = (to_vec(sample(image.clone(), pix.clone())), to_vec(reference(image, pix)));
+        let max = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(max < 1e-12, "max difference {max}");
+    }
+
+    #[test]
+    fn non_finite_coordinates_read_zero() {
+        let dev = cpu();
+        let image = tensor(&[1.0; 12], [1, 1, 3, 4], &dev);
+        let pix = tensor(&[f64::NAN, f64::INFINITY, 1.5, -f64::INFINITY, 1.0, f64::NAN], [1, 2, 1, 3], &dev);
+        assert_eq!(to_vec(sample(image, pix)), [0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn gradients_match_grid_sample_on_autodiff() {
+        let dev = cpu().autodiff();
+        let host = cpu();
+        let img0 = Tensor::<4>::random([2, 3, 9, 13], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
+        let pix0 = coordinates(2, 7, 11, 9, 13, &host);
+        let weights = Tensor::<4>::random([2, 3, 7, 11], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
+        let run = |fast: bool| {
+            let img = Tensor::<4>::from_data(img0.to_data(), (&dev, F64)).require_grad();
+            let pix = Tensor::<4>::from_data(pix0.to_data(), (&dev, F64)).require_grad();
+            let w = Tensor::<4>::from_data(weights.to_data(), (&dev, F64));
+            let out = if fast { sample(img.clone(), pix.clone()) } else { reference(img.clone(), pix.clone()) };
+            let grads = (out * w).sum().backward();
+            (to_vec(img.grad(&grads).unwrap()), to_vec(pix.grad(&grads).unwrap()))
+        };
+        let (gi, gp) = run(true);
+        let (ri, rp) = run(false);
+        let diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(diff(&gi, &ri) < 1e-12, "image gradient differs by {}", diff(&gi, &ri));
+        // grid_sample's coordinate gradient is taken through the normalisation; at the
+        // far-outside and exactly-on-the-last-pixel samples both give 0 or agree.
+        assert!(diff(&gp, &rp) < 1e-9, "coordinate gradient differs by {}", diff(&gp, &rp));
+        assert!(gp.iter().any(|v| v.abs() > 1e-3));
+    }
+
+    #[test]
+    fn coordinate_gradient_matches_finite_differences() {
+        let dev = cpu().autodiff();
+        let host = cpu();
+        let img = Tensor::<4>::random([1, 2, 5, 6], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
+        let base = [1.3, 4.6, -0.4, 2.2, 0.7, 3.9, 3.5, -0.6];
+        let f = |p: &[f64]| to_vec(sample(img.clone(), tensor(p, [1, 2, 2, 2], &host)).sum()).remove(0);
+        let pix = tensor(&base, [1, 2, 2, 2], &dev).require_grad();
+        let imgd = Tensor::<4>::from_data(img.to_data(), (&dev, F64));
+        let g = to_vec(sample(imgd, pix.clone()).sum().backward().pipe(|grads| pix.grad(&grads).unwrap()));
+        for k in 0..base.len() {
+            let (mut hi, mut lo) = (base, base);
+            hi[k] += 1e-6;
+            lo[k] -= 1e-6;
+            let fd = (f(&hi) - f(&lo)) / 2e-6;
+            assert!((fd - g[k]).abs() < 1e-6, "coordinate {k}: analytic {} vs numeric {fd}", g[k]);
+        }
+    }
+
+    trait Pipe: Sized {
+        fn pipe<R>(self, f: impl FnOnce(Self) -> R) -> R {
+            f(self)
+        }
+    }
+    impl<T> Pipe for T {}
+
+    #[test]
+    fn f32_matches_the_generic_path_at_training_size() {
+        let dev = cpu().autodiff();
+        let img = Tensor::<4>::random([4, 3, 36, 64], Distribution::Uniform(-1.0, 1.0), &dev).require_grad();
+        let base = Tensor::<4>::random([4, 2, 36, 64], Distribution::Uniform(-3.0, 66.0), &dev);
+        let run = |fast: bool| {
+            let pix = base.clone().detach().require_grad();
+            let out = if fast { sample(img.clone(), pix.clone()) } else { reference(img.clone(), pix.clone()) };
+            let grads = out.clone().powi_scalar(2).sum().backward();
+            (to_vec(out), to_vec(img.grad(&grads).unwrap()), to_vec(pix.grad(&grads).unwrap()))
+        };
+        let (a, b) = (run(true), run(false));
+        let diff = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        assert!(diff(&a.0, &b.0) < 1e-5 && diff(&a.1, &b.1) < 1e-4 && diff(&a.2, &b.2) < 1e-3, "{} {} {}", diff(&a.0, &b.0), diff(&a.1, &b.1), diff(&a.2, &b.2));
+    }
+}
