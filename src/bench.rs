@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::loss::{LossConfig, ScaleBatch, total_loss};
 use crate::model::{EncoderKind, ModelConfig};
-use crate::train::{TrainBatch, intrinsics_at_scale, optimisation_step};
+use crate::train::{FusedAdam, TrainBatch, intrinsics_at_scale, optimisation_step};
 
 /// The benchmark cases.
 pub const CASES: [&str; 8] = [
@@ -130,7 +130,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
             let mut config = ModelConfig::new(encoder);
             config.seq_len = n;
             let mut model = Some(config.init(&ad));
-            let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+            let mut optim = if std::env::var_os("INDOOR_GEONET_BURN_ADAM").is_some() { AdamConfig::new().with_epsilon(1e-8).init() } else { FusedAdam::new(0.9, 0.999, 1e-8).init() };
             let batch = snippet_batch(n, 4, h, w, &ad);
             let loss = LossConfig::default();
             let mut failure = None;

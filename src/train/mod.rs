@@ -7,12 +7,14 @@
 //! [`run_state`]), `best.safetensors` (best validation score) and `model.safetensors`
 //! (the final model).
 
+mod adam;
 mod config;
 mod log;
 pub mod run_state;
 mod step;
 mod validate;
 
+pub use adam::FusedAdam;
 pub use config::{ModelOptions, OptimConfig, TrainConfig, TrainMode};
 pub use log::RunLog;
 pub use step::{Prediction, TrainBatch, batch_losses, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction, predict};
@@ -22,7 +24,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use serde_json::json;
 
@@ -154,8 +156,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
         eprintln!("imported {}: {report}", path.display());
     }
-    let adam = AdamConfig::new().with_beta_1(config.optim.beta1).with_beta_2(config.optim.beta2).with_epsilon(config.optim.epsilon);
-    let mut optim = adam.init();
+    let mut optim = FusedAdam::new(config.optim.beta1, config.optim.beta2, config.optim.epsilon).init();
     let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };
     if invocation.resume {
         match load_latest(&ckpt_dir, model.clone(), optim.clone())? {
@@ -279,7 +280,7 @@ mod tests {
         let device = Device::default().autodiff();
         let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
         let model = config.init(&device);
-        let mut optim = AdamConfig::new().init();
+        let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
         let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];
         frames[5] = f32::NAN;
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
