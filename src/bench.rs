@@ -98,7 +98,10 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
         "depth_infer_resnet50_b1" | "depth_infer_resnet50_b4" | "depth_infer_tiny_b1" | "depth_infer_tiny_b4" => {
             let encoder = if case.contains("resnet50") { EncoderKind::Resnet50 } else { EncoderKind::Tiny };
             let b = if case.ends_with("b4") { 4 } else { 1 };
-            let model = ModelConfig::new(encoder).init(&device).valid().fold();
+            let model = ModelConfig::new(encoder).init(&device).valid();
+            // Batch norm folded into the convolutions, as `predict` runs it;
+            // INDOOR_GEONET_BENCH_NO_FOLD=1 times the unfolded network for comparison.
+            let model = if std::env::var_os("INDOOR_GEONET_BENCH_NO_FOLD").is_some() { model } else { model.fold() };
             let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), &device);
             (time(iterations, || drop(model.predict_depth(x.clone()).into_data())), b)
         }

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Times each optimisation of issue 8 against the path it replaced, on this machine:
+#   batch-norm folding (inference), the dedicated bilinear sampler (loss layer and
+#   training step), the fused Adam (training step), and, when a second binary built with
+#   `cargo build --release --no-default-features` is given as NO_X86_V4, the AVX-512 GEMM.
+# Usage: bench/optimisations.sh [ITERATIONS]   (after `cargo build --release`)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BIN=${INDOOR_GEONET:-target/release/indoor-geonet}
+ITER=${1:-3}
+export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+[ -x "$BIN" ] || { echo "no $BIN: run cargo build --release first (or set INDOOR_GEONET)" >&2; exit 2; }
+seconds() { # binary, case, env assignments...
+    local bin=$1 case=$2; shift 2
+    env "$@" "$bin" bench --cases "$case" --iterations "$ITER" --out /tmp/igt-opt.json >/dev/null
+    python3 -c 'import json,sys; print("%.4f" % json.load(open("/tmp/igt-opt.json"))[0]["seconds"])'
+}
+row() { # label, case, before-env, after-env
+    local before after
+    before=$(seconds "$BIN" "$2" $3)
+    after=$(seconds "$BIN" "$2" $4)
+    python3 -c "import sys; b,a=float('$before'),float('$after'); print(f'| $1 | \`$2\` | {b:.3f} s | {a:.3f} s | {b/a:.2f}x |')"
+}
+echo "| optimisation | case | before | after | speed-up |"
+echo "|---|---|---|---|---|"
+row "batch-norm folding" depth_infer_resnet50_b4 "INDOOR_GEONET_BENCH_NO_FOLD=1" "X=0"
+row "dedicated bilinear sampler" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_SAMPLER=1" "X=0"
+row "dedicated bilinear sampler" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_SAMPLER=1" "X=0"
+row "fused Adam" train_step_tiny_n3_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
+ITER=1 # the ResNet-50 step takes tens of seconds
+row "dedicated bilinear sampler" train_step_resnet50_n5_b4 "INDOOR_GEONET_GENERIC_SAMPLER=1" "X=0"
+row "fused Adam" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
+ITER=${1:-3}
+if [ -n "${NO_X86_V4:-}" ]; then
+    b=$(seconds "$NO_X86_V4" depth_infer_resnet50_b4 X=0)
+    a=$(seconds "$BIN" depth_infer_resnet50_b4 X=0)
+    python3 -c "b,a=$b,$a; print(f'| AVX-512 GEMM (x86-v4) | \`depth_infer_resnet50_b4\` | {b:.3f} s | {a:.3f} s | {b/a:.2f}x |')"
+fi
