@@ -20,7 +20,7 @@ use crate::model::{EncoderKind, ModelConfig};
 use crate::train::{FusedAdam, TrainBatch, intrinsics_at_scale, optimisation_step};
 
 /// The benchmark cases.
-pub const CASES: [&str; 8] = [
+pub const CASES: [&str; 9] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
@@ -28,6 +28,7 @@ pub const CASES: [&str; 8] = [
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
+    "adam_step_resnet50_n5",
     "data_loading",
 ];
 
@@ -90,6 +91,31 @@ fn loading_dataset(data: Option<&Path>) -> Result<(SnippetDataset, Option<tempfi
     Ok((SnippetDataset::open(&tmp.path().join("prepared"), "train", None)?, Some(tmp)))
 }
 
+/// The training optimizer (fused Adam); `INDOOR_GEONET_BURN_ADAM=1` selects burn's Adam
+/// for comparison.
+fn adam_for_bench() -> burn::optim::ModuleOptimizer {
+    if std::env::var_os("INDOOR_GEONET_BURN_ADAM").is_some() { AdamConfig::new().with_epsilon(1e-8).init() } else { FusedAdam::new(0.9, 0.999, 1e-8).init() }
+}
+
+/// A random gradient (on the non-autodiff `device`) for every trainable parameter.
+fn random_gradients(module: &impl Module, device: &Device) -> burn::optim::GradientsParams {
+    struct Collect<'a> {
+        grads: burn::optim::GradientsParams,
+        device: &'a Device,
+    }
+    impl burn::module::ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let value = param.val();
+            if value.is_require_grad() {
+                self.grads.register::<D>(param.id, Tensor::<D>::random(value.shape(), Distribution::Uniform(-1e-3, 1e-3), self.device));
+            }
+        }
+    }
+    let mut c = Collect { grads: burn::optim::GradientsParams::new(), device };
+    module.visit(&mut c);
+    c.grads
+}
+
 /// Runs one case in this process; `data` is the prepared dataset of `data_loading`.
 pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<BenchResult> {
     let (h, w) = (144, 256);
@@ -133,7 +159,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
             let mut config = ModelConfig::new(encoder);
             config.seq_len = n;
             let mut model = Some(config.init(&ad));
-            let mut optim = if std::env::var_os("INDOOR_GEONET_BURN_ADAM").is_some() { AdamConfig::new().with_epsilon(1e-8).init() } else { FusedAdam::new(0.9, 0.999, 1e-8).init() };
+            let mut optim = adam_for_bench();
             let batch = snippet_batch(n, 4, h, w, &ad);
             let loss = LossConfig::default();
             let mut failure = None;
@@ -151,6 +177,22 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
                 return Err(e);
             }
             (s, 4)
+        }
+        "adam_step_resnet50_n5" => {
+            // The optimizer update alone for every trainable parameter of the paper's
+            // model (DepthNet ResNet-50 + PoseNet N = 5, 34.1M), random gradients.
+            let ad = device.clone().autodiff();
+            let mut config = ModelConfig::new(EncoderKind::Resnet50);
+            config.seq_len = 5;
+            let mut model = Some(config.init(&ad));
+            let mut optim = adam_for_bench();
+            // Gradients drawn before timing (one set per iteration and the warm-up).
+            let mut pool: Vec<_> = (0..=iterations).map(|_| random_gradients(model.as_ref().expect("model"), &device)).collect();
+            let s = time(iterations, || {
+                let m = model.take().expect("model");
+                model = Some(optim.step(2e-4, m, pool.pop().expect("one gradient set per iteration")));
+            });
+            (s, 1)
         }
         "data_loading" => {
             // Batches of 4 decoded, augmented (GeoNet's scale/crop and colour changes) and
