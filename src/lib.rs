@@ -17,6 +17,7 @@ pub mod eval;
 pub mod geometry;
 pub mod infer;
 pub mod io;
+pub mod kernel;
 pub mod loss;
 pub mod model;
 pub mod report;

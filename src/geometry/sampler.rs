@@ -18,11 +18,13 @@ use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Bytes, DType, Dispatch, DispatchDevice, Flex, Shape, backend_extension};
+use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
+
+use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
 
 /// The sampler as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -35,61 +37,12 @@ pub trait BilinearSampleBackend: burn::backend::Backend {
 /// Whether [`sample`] can run `image` and `pix`: both on the flex backend (with or
 /// without autodiff), f32 or f64.
 pub fn supported(image: &Tensor<4>, pix: &Tensor<4>) -> bool {
-    let flex = |d: &DispatchDevice| match d {
-        DispatchDevice::Flex(_) => true,
-        DispatchDevice::Autodiff(a) => matches!(**a, DispatchDevice::Flex(_)),
-        #[allow(unreachable_patterns)]
-        _ => false,
-    };
-    let dtype_ok = |t: &Tensor<4>| matches!(t.dtype(), burn::tensor::DType::F32 | burn::tensor::DType::F64);
-    flex(image.device().as_dispatch()) && dtype_ok(image) && image.dtype() == pix.dtype()
-}
-
-thread_local! {
-    static FORCE_GENERIC: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
-}
-
-/// Makes [`crate::geometry::bilinear_sample`] on this thread take the generic
-/// `grid_sample_2d` path (`true`), the dedicated kernel where supported (`false`), or
-/// follow `INDOOR_GEONET_GENERIC_SAMPLER` (`None`, the default). For comparisons and
-/// tests.
-pub fn force_generic(generic: Option<bool>) {
-    FORCE_GENERIC.with(|f| f.set(generic));
-}
-
-/// Whether the generic path is selected for this thread (see [`force_generic`]).
-pub fn generic_forced() -> bool {
-    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| *ENV.get_or_init(|| std::env::var_os("INDOOR_GEONET_GENERIC_SAMPLER").is_some_and(|v| v != "0")))
+    runs_on_cpu_kernels(&[image, pix])
 }
 
 /// Runs the dedicated sampler; call only where [`supported`] holds.
 pub fn sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as BilinearSampleBackend>::bilinear_sample_pixels(image.into_dispatch(), pix.into_dispatch()))
-}
-
-/// f32 and f64, the element types the kernels run on (arithmetic in f64).
-trait Real: Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod {
-    fn to_f64(self) -> f64;
-    fn from_f64(v: f64) -> Self;
-}
-
-impl Real for f32 {
-    fn to_f64(self) -> f64 {
-        self as f64
-    }
-    fn from_f64(v: f64) -> Self {
-        v as f32
-    }
-}
-
-impl Real for f64 {
-    fn to_f64(self) -> f64 {
-        self
-    }
-    fn from_f64(v: f64) -> Self {
-        v
-    }
 }
 
 /// The four taps of one sample: flat indices into an `h x w` plane (`None` outside) and
@@ -134,14 +87,6 @@ fn dims(image: &FlexTensor, pix: &FlexTensor) -> Dims {
     let p = pix.layout().shape();
     assert!(s.num_dims() == 4 && p.num_dims() == 4 && p[0] == s[0] && p[1] == 2, "bilinear_sample_pixels: image [B, C, H, W] and pix [B, 2, H, W], got {s:?} and {p:?}");
     Dims { b: s[0], c: s[1], h_in: s[2], w_in: s[3], h_out: p[2], w_out: p[3] }
-}
-
-fn new_tensor<T: Real>(data: Vec<T>, shape: [usize; 4], dtype: DType) -> FlexTensor {
-    FlexTensor::new(Bytes::from_elems(data), Layout::contiguous(Shape::new(shape)), dtype)
-}
-
-fn slice<T: Real>(t: &FlexTensor) -> &[T] {
-    t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")
 }
 
 fn forward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor) -> FlexTensor {
@@ -225,16 +170,6 @@ fn grad_pix_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTens
         }
     });
     new_tensor(out, [d.b, 2, d.h_out, d.w_out], pix.dtype())
-}
-
-macro_rules! by_dtype {
-    ($f:ident, $dtype:expr, $($arg:expr),*) => {
-        match $dtype {
-            DType::F32 => $f::<f32>($($arg),*),
-            DType::F64 => $f::<f64>($($arg),*),
-            other => panic!("bilinear_sample_pixels supports f32 and f64, got {other:?} (callers check `supported`)"),
-        }
-    };
 }
 
 fn forward(image: FlexTensor, pix: FlexTensor) -> FlexTensor {

@@ -6,6 +6,7 @@
 //! and the Indoor GeoNet authors') and live in [`LossConfig`].
 
 mod consistency;
+pub mod mean_filter;
 mod photometric;
 mod smoothness;
 mod ssim;

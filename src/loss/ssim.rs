@@ -1,21 +1,14 @@
 //! Structural similarity with a 3x3 mean filter.
 
 use burn::tensor::Tensor;
-use burn::tensor::module::avg_pool2d;
-use burn::tensor::ops::AvgPoolOptions;
+
+use super::mean_filter::mean3x3;
 
 /// SSIM constant C1 = 0.01^2 (for images in a range of about 1; GeoNet's value, which it
 /// applies to [-1, 1] images).
 pub const SSIM_C1: f64 = 0.01 * 0.01;
 /// SSIM constant C2 = 0.03^2 (GeoNet).
 pub const SSIM_C2: f64 = 0.03 * 0.03;
-
-/// 3x3 mean filter, stride 1, same-size output; border windows average only the pixels
-/// inside the image (TensorFlow SAME pooling, PyTorch `count_include_pad=False`).
-fn mean3x3(x: Tensor<4>) -> Tensor<4> {
-    let options = AvgPoolOptions::new([3, 3]).with_stride([1, 1]).with_padding([1, 1]).with_count_include_pad(false);
-    avg_pool2d(x, options)
-}
 
 /// Per-pixel, per-channel SSIM of two images (SPEC "Losses"), in [-1, 1]; 1 where the
 /// 3x3 neighbourhoods are identical.

@@ -307,10 +307,10 @@ mod tests {
     }
 
     #[test]
-    fn dedicated_sampler_gives_the_generic_loss_and_gradients() {
+    fn dedicated_kernels_give_the_generic_loss_and_gradients() {
         let dev = cpu().autodiff();
         let run = |generic: bool| {
-            crate::geometry::sampler::force_generic(Some(generic));
+            crate::kernel::force_generic(Some(generic));
             let (mut s, _) = snippet(&dev);
             s.disps[1] = s.disps[1].clone().mul_scalar(1.05).detach().require_grad();
             let pose_vecs: Vec<Tensor<2>> = POSES.iter().map(|p| tensor(p, [1, 6], &dev).require_grad()).collect();
@@ -320,7 +320,7 @@ mod tests {
             let grads = terms.total.backward();
             let gd = to_vec(s.disps[1].grad(&grads).unwrap());
             let gp: Vec<f64> = pose_vecs.iter().flat_map(|p| to_vec(p.grad(&grads).unwrap())).collect();
-            crate::geometry::sampler::force_generic(None);
+            crate::kernel::force_generic(None);
             (total, gd, gp)
         };
         let (t_fast, d_fast, p_fast) = run(false);

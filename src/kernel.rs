@@ -1,0 +1,87 @@
+//! Plumbing shared by the project's hand-written CPU kernels (the bilinear sampler of
+//! [`crate::geometry::sampler`] and the 3x3 mean filter of [`crate::loss::mean_filter`]):
+//! which tensors they can run, raw f32 / f64 views of flex tensors, and new tensors from
+//! vectors. The kernels themselves are burn backend extensions for `Flex` and
+//! `Autodiff<Flex>`; every other backend keeps burn's generic operations.
+
+use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::{Bytes, DType, DispatchDevice, Shape};
+use burn::tensor::Tensor;
+
+/// Whether every tensor is on the flex backend (with or without autodiff) and all share
+/// one dtype, f32 or f64: the tensors the hand-written kernels run.
+pub fn runs_on_cpu_kernels<const D: usize>(tensors: &[&Tensor<D>]) -> bool {
+    let flex = |d: &DispatchDevice| match d {
+        DispatchDevice::Flex(_) => true,
+        DispatchDevice::Autodiff(a) => matches!(**a, DispatchDevice::Flex(_)),
+        #[allow(unreachable_patterns)]
+        _ => false,
+    };
+    let Some(first) = tensors.first() else { return false };
+    let dtype = first.dtype();
+    matches!(dtype, DType::F32 | DType::F64) && tensors.iter().all(|t| t.dtype() == dtype && flex(t.device().as_dispatch()))
+}
+
+thread_local! {
+    static FORCE_GENERIC: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Makes the operations with a dedicated CPU kernel (bilinear sampling, SSIM's mean
+/// filter) take burn's generic path on this thread (`true`), the dedicated kernel where
+/// supported (`false`), or follow the environment variable
+/// `INDOOR_GEONET_GENERIC_KERNELS=1` (`None`, the default). For comparisons and tests.
+pub fn force_generic(generic: Option<bool>) {
+    FORCE_GENERIC.with(|f| f.set(generic));
+}
+
+/// Whether the generic paths are selected for this thread (see [`force_generic`]).
+pub fn generic_forced() -> bool {
+    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| *ENV.get_or_init(|| std::env::var_os("INDOOR_GEONET_GENERIC_KERNELS").is_some_and(|v| v != "0")))
+}
+
+/// f32 and f64, the element types the kernels run on (their arithmetic is in f64).
+pub(crate) trait Real: Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod {
+    fn to_f64(self) -> f64;
+    fn from_f64(v: f64) -> Self;
+}
+
+impl Real for f32 {
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+}
+
+impl Real for f64 {
+    fn to_f64(self) -> f64 {
+        self
+    }
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+}
+
+/// A contiguous flex tensor of `shape` holding `data`.
+pub(crate) fn new_tensor<T: Real, const D: usize>(data: Vec<T>, shape: [usize; D], dtype: DType) -> FlexTensor {
+    FlexTensor::new(Bytes::from_elems(data), Layout::contiguous(Shape::new(shape)), dtype)
+}
+
+/// The elements of a contiguous flex tensor of element type `T`.
+pub(crate) fn slice<T: Real>(t: &FlexTensor) -> &[T] {
+    t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")
+}
+
+/// Calls `$f::<f32>` or `$f::<f64>` by `$dtype` (callers check `runs_on_cpu_kernels`).
+macro_rules! by_dtype {
+    ($f:ident, $dtype:expr, $($arg:expr),*) => {
+        match $dtype {
+            burn::backend::DType::F32 => $f::<f32>($($arg),*),
+            burn::backend::DType::F64 => $f::<f64>($($arg),*),
+            other => panic!("the CPU kernels support f32 and f64, got {other:?}"),
+        }
+    };
+}
+pub(crate) use by_dtype;
