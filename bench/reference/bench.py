@@ -24,7 +24,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-# The names of src/bench.rs CASES, plus data_loading (only with --data).
+# The names of src/bench.rs CASES (data_loading needs --data).
 CASES = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
@@ -33,6 +33,7 @@ CASES = [
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
+    "adam_step_resnet50_n5",
 ]
 DATA_CASE = "data_loading"
 H, W = 144, 256
@@ -58,6 +59,21 @@ def rss_mib():
     return None
 
 
+def worker_peak_mib(loader):
+    """Largest VmHWM among the DataLoader's (persistent) worker processes."""
+    it = getattr(loader, "_iterator", None)
+    best = None
+    for w in getattr(it, "_workers", []) or []:
+        try:
+            for line in open(f"/proc/{w.pid}/status"):
+                if line.startswith("VmHWM:"):
+                    v = int(line.split()[1]) / 1024.0
+                    best = v if best is None else max(best, v)
+        except OSError:
+            pass
+    return best
+
+
 def timed(iterations: int, f):
     f()
     t = []
@@ -76,7 +92,8 @@ def count_gflop(f) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn: bool, data_batches: int, workers: int, augment: bool):
+def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn: bool, data_batches: int, workers: int, augment: bool,
+             adam_impl: str = "default"):
     import torch
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -122,7 +139,8 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
     elif case in ("train_step_resnet50_n5_b4", "train_step_tiny_n3_b4"):
         encoder, n = ("resnet50", 5) if "resnet50" in case else ("tiny", 3)
         model = g.GeoNetModel(encoder, n, H, W).train()
-        optim = g.make_adam(model, 2e-4)
+        optim = g.make_adam(model, 2e-4, adam_impl)
+        extra["adam"] = adam_impl
         frames, k_full = g.snippet_batch(n, 4, H, W)
         config = g.LossConfig()
 
@@ -137,28 +155,50 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
             g.batch_losses(model, frames, k_full, config)["total"].backward()
 
         gflop = count_gflop(fwd_bwd)
+    elif case == "adam_step_resnet50_n5":
+        # The optimizer update alone for every trainable parameter of the paper's model
+        # (DepthNet ResNet-50 + PoseNet N = 5, 34.1M), gradients U(-1e-3, 1e-3) drawn before
+        # timing, one set per iteration and the warm-up (src/bench.rs).
+        model = g.GeoNetModel("resnet50", 5, H, W).train()
+        optim = g.make_adam(model, 2e-4, adam_impl)
+        params = list(model.parameters())
+        pool = [[torch.rand_like(p) * 2e-3 - 1e-3 for p in params] for _ in range(iterations + 1)]
+
+        def step():
+            for p, grad in zip(params, pool.pop()):
+                p.grad = grad
+            optim.step()
+
+        seconds, samples = timed(iterations, step), 1
+        peak = peak_mib()
+        gflop = 0.0
+        extra["adam"] = adam_impl
     elif case == DATA_CASE:
+        # src/bench.rs data_loading: the train split in batches of 4 with GeoNet's
+        # augmentation, min(8, batches per epoch) batches per iteration (a new epoch, i.e. a
+        # new shuffle, each time), reported as seconds per batch.
         if not data:
-            raise SystemExit("data_loading needs --data DIR (a prepared snippet dataset)")
+            raise SystemExit("data_loading needs --data DIR (a prepared snippet dataset; run.sh makes one)")
         import snippet_data as sd
-        loader, ds = sd.make_loader(data, batch_size=4, workers=workers, augment=augment)
-        batches = len(ds) if data_batches <= 0 else min(data_batches, len(ds))
+        loader, ds, sampler = sd.make_loader(data, batch_size=4, workers=workers, augment=augment,
+                                             batches=data_batches if data_batches > 0 else 8)
+        if sampler.batches == 0:
+            raise SystemExit("data_loading: the dataset has fewer than 4 training snippets")
         epoch = [0]
 
         def step():
-            ds.set_epoch(epoch[0])
             epoch[0] += 1
-            for i, batch in enumerate(loader):
-                batch["frames"].sum()
-                if i + 1 >= batches:
-                    break
+            sampler.epoch = epoch[0]
+            for _ in loader:
+                pass
 
-        seconds, samples = timed(iterations, step), batches * 4
+        seconds, samples = timed(iterations, step) / sampler.batches, 4
         peak = peak_mib()
         gflop = 0.0
-        extra["peak_mib_worker"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
+        extra["batches"] = sampler.batches
         extra["workers"] = workers
         extra["augment"] = augment
+        extra["peak_mib_worker"] = worker_peak_mib(loader)
     else:
         raise SystemExit(f"unknown case {case!r}; expected one of {', '.join(CASES + [DATA_CASE])}")
     return {
@@ -181,31 +221,45 @@ def main():
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (and OMP/MKL threads) of each case")
     p.add_argument("--out", help="also write the results as JSON here")
     p.add_argument("--data", help="a prepared snippet dataset (indoor-geonet prepare) for the data_loading case")
-    p.add_argument("--data-batches", type=int, default=0, help="data_loading: batches of 4 per iteration (0: the whole train split)")
+    p.add_argument("--data-batches", type=int, default=8, help="data_loading: batches of 4 per iteration, at most the epoch's (default 8, as src/bench.rs)")
     p.add_argument("--workers", type=int, default=2, help="data_loading: DataLoader worker processes")
     p.add_argument("--no-augment", action="store_true", help="data_loading: without GeoNet's augmentation")
     p.add_argument("--fold-bn", action="store_true", help="depth_infer cases: fold batch norms into the convs first (as the Rust does)")
+    p.add_argument("--adam", choices=["default", "foreach", "fused"], default="default",
+                   help="torch.optim.Adam implementation of the training and Adam cases (default: PyTorch's choice, the per-tensor loop on CPU)")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args()
     iterations = max(1, args.iterations)
     if args.child:
-        r = run_case(args.child, iterations, args.threads, args.data, args.fold_bn, args.data_batches, args.workers, not args.no_augment)
+        r = run_case(args.child, iterations, args.threads, args.data, args.fold_bn, args.data_batches, args.workers, not args.no_augment, args.adam)
         print(json.dumps(r))
         return
-    cases = [c for c in args.cases.split(",") if c] or (CASES + ([DATA_CASE] if args.data else []))
+    cases = [c for c in args.cases.split(",") if c] or (CASES + [DATA_CASE])
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
     results = []
     print(f"{'case':<28} {'seconds':>10} {'samples/s':>12} {'peak MiB':>10} {'GFLOP':>9}", flush=True)
-    for case in cases:
+    known = CASES + [DATA_CASE]
+    for c in [c for c in cases if c not in known]:
+        print(f"bench.py: no PyTorch version of case {c!r}: skipped (known: {', '.join(known)})", file=sys.stderr)
+    for case in [c for c in cases if c in known]:
+        if case == DATA_CASE and not args.data:
+            print("bench.py: data_loading needs --data DIR: skipped", file=sys.stderr)
+            continue
         cmd = [sys.executable, os.path.abspath(__file__), "--child", case, "--iterations", str(iterations), "--threads", str(args.threads),
-               "--data-batches", str(args.data_batches), "--workers", str(args.workers)]
+               "--data-batches", str(args.data_batches), "--workers", str(args.workers), "--adam", args.adam]
         if args.data:
             cmd += ["--data", args.data]
         if args.no_augment:
             cmd.append("--no-augment")
         if args.fold_bn:
             cmd.append("--fold-bn")
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        case_env = env
+        if case == DATA_CASE:
+            # The parallelism is the DataLoader's worker processes (as the Rust's is its rayon
+            # threads): one BLAS thread each, else OpenBLAS threads oversubscribe the cores
+            # (2-3x slower on 2 cores).
+            case_env = dict(env, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        out = subprocess.run(cmd, env=case_env, capture_output=True, text=True)
         if out.returncode != 0:
             sys.exit(f"case {case} failed:\n{out.stderr.strip()}")
         r = json.loads(out.stdout.strip().splitlines()[-1])

@@ -244,21 +244,6 @@ def check_train(binary, work, ckpt, data, batch_size, label, threads=2):
     depth_gt = [batch["depth_m"][:, i:i + 1].contiguous() for i in range(n)] if "depth_m" in batch else None
     config = g.LossConfig()
     terms, grad_norm = g.optimisation_step(model, optim, frames, batch["intrinsics"], config, depth_gt)
-    parts = []
-    worst = 0.0
-    for name in g.TERM_NAMES + ("grad_norm",):
-        r = step1[name]
-        t = grad_norm if name == "grad_norm" else terms[name]
-        rel = abs(t - r) / max(abs(r), 1e-12)
-        worst = max(worst, rel)
-        parts.append(f"{name} rust {r:.6g} torch {t:.6g}")
-    report(f"train step {label} (loss terms, grad norm)", worst < 1e-3,
-           f"batch {[f'{s}/{i}' for s, i in batch['ids']]}: " + "; ".join(parts) + f"; max relative difference {worst:.2e} (tolerance 1e-3)")
-
-    after = {g.burn_to_torch_name(k): v for k, v in load_file(os.path.join(run_dir, "model.safetensors")).items()}
-    before = {g.burn_to_torch_name(k): v for k, v in load_file(ckpt).items()}
-    state = model.state_dict()
-    lr = 2e-4
     # Adam's first step is lr * g / (|g| + eps), about lr * sign(g): each weight moved by
     # about +-lr, so the step tells the sign of Rust's gradient. f32 gradients of this loss
     # are only accurate to about 1% (PyTorch's own f32 gradient against its f64 one), so
@@ -269,6 +254,24 @@ def check_train(binary, work, ckpt, data, batch_size, label, threads=2):
     g.batch_losses(model64, [f.double() for f in frames], batch["intrinsics"].double(), config,
                    None if depth_gt is None else [d.double() for d in depth_gt])["total"].backward()
     grads64 = {n: q.grad.detach() for n, q in model64.named_parameters()}
+    grad_norm64 = sum(float((q * q).sum()) for q in grads64.values()) ** 0.5
+    parts = []
+    worst = 0.0
+    for name in g.TERM_NAMES + ("grad_norm",):
+        r = step1[name]
+        t = grad_norm if name == "grad_norm" else terms[name]
+        rel = abs(t - r) / max(abs(r), 1e-12)
+        worst = max(worst, rel)
+        parts.append(f"{name} rust {r:.6g} torch {t:.6g}")
+    r_gn = step1["grad_norm"]
+    report(f"train step {label} (loss terms, grad norm)", worst < 1e-3,
+           f"batch {[f'{s}/{i}' for s, i in batch['ids']]}: " + "; ".join(parts) + f"; max relative difference {worst:.2e} (tolerance 1e-3); "
+           f"grad norm in f64 (PyTorch) {grad_norm64:.6g}: relative error of Rust {abs(r_gn - grad_norm64) / grad_norm64:.1e}, of PyTorch f32 {abs(grad_norm - grad_norm64) / grad_norm64:.1e}")
+
+    after = {g.burn_to_torch_name(k): v for k, v in load_file(os.path.join(run_dir, "model.safetensors")).items()}
+    before = {g.burn_to_torch_name(k): v for k, v in load_file(ckpt).items()}
+    state = model.state_dict()
+    lr = 2e-4
     w_diff, moved, far, total, flips_t, flips_r, counted = 0.0, 0.0, 0, 0, 0, 0, 0
     for name, p in model.named_parameters():
         d = (p.detach() - after[name]).abs()
@@ -282,10 +285,10 @@ def check_train(binary, work, ckpt, data, batch_size, label, threads=2):
         flips_t += int(((torch.sign(p.grad.double()) != sign64) & nonzero).sum())
         flips_r += int(((-torch.sign((after[name] - before[name]).double()) != sign64) & nonzero).sum())
         counted += int(nonzero.sum())
-    report(f"train step {label} (weights after Adam)", flips_r <= 2 * flips_t + 10,
+    report(f"train step {label} (weights after Adam)", far <= total // 100 and flips_r <= 3 * flips_t + counted // 10000 + 10,
            f"largest update {moved:.3e} (lr {lr}); {total - far:,} of {total:,} weights within lr/10 of PyTorch's step (max difference {w_diff:.3e}); "
            f"gradient signs disagreeing with the f64 gradient: PyTorch f32 {flips_t:,}, Rust {flips_r:,} of {counted:,} "
-           f"(tolerance: Rust at most twice PyTorch's f32 count + 10)")
+           f"(tolerance: 99% of the weights within lr/10; Rust's sign disagreements at most 3x PyTorch's f32 ones + 1 in 10,000 weights)")
     mean_diff, var_biased, var_unbiased = 0.0, 0.0, 0.0
     for name, m in model.named_modules():
         if isinstance(m, torch.nn.BatchNorm2d):

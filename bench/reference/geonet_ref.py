@@ -687,9 +687,11 @@ def batch_losses(model: GeoNetModel, frames, intrinsics, config: LossConfig, dep
     return total_loss(scales, src_from_ref, config)
 
 
-def make_adam(model: nn.Module, lr: float = 2e-4):
-    """The Rust trainer's Adam: beta1 0.9, beta2 0.999, epsilon 1e-8, no weight decay."""
-    return torch.optim.Adam(model.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
+def make_adam(model: nn.Module, lr: float = 2e-4, impl: str = "default"):
+    """The Rust trainer's Adam: beta1 0.9, beta2 0.999, epsilon 1e-8, no weight decay.
+    `impl`: "default" (PyTorch's choice: the per-tensor loop on CPU), "foreach" or "fused"."""
+    kwargs = {"foreach": True} if impl == "foreach" else {"fused": True} if impl == "fused" else {}
+    return torch.optim.Adam(model.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0, **kwargs)
 
 
 def optimisation_step(model: GeoNetModel, optim, frames, intrinsics, config: LossConfig, depth_gt=None):

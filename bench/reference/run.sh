@@ -13,11 +13,12 @@ with the same cases, iterations and threads, and prints ours/PyTorch as a Markdo
 This script builds nothing: run `cargo build --release` first, or point INDOOR_GEONET at a
 built binary (default: target/release/indoor-geonet, relative to the repository root).
 
-  --cases a,b      cases to run (default: all cases of src/bench.rs, plus data_loading with --data)
+  --cases a,b      cases to run (default: all cases of `indoor-geonet bench`, and data_loading)
   --iterations N   timed iterations per case after one warm-up; the median is reported (default 3)
   --threads T      worker threads: RAYON_NUM_THREADS for ours, torch.set_num_threads for PyTorch (default 2)
   --out DIR        where ours.json, reference.json and compare.md go (default bench/reference/results)
   --data DIR       a prepared snippet dataset (indoor-geonet prepare) for the data_loading case
+                   (default: the synthetic corridor src/bench.rs uses, written once to <out>/data)
   --check          also run the full equality check (checkpoints, predict, odometry, warp, one training step)
 
 The PyTorch environment is bench/reference/.venv (created on first use with
@@ -80,20 +81,34 @@ if [ "$CHECK" = 1 ]; then
 fi
 
 # The cases: what was asked, else the Rust list (read from its own error message for an
-# unknown case, so that new cases are picked up), plus data_loading with --data. Ours runs
+# unknown case, so that new cases are picked up), plus data_loading. Ours runs
 # only the cases it knows (the table shows "-" for the others).
 KNOWN=$("$BIN" bench --iterations 1 --cases __list__ 2>&1 | sed -n 's/.*expected one of \(.*\)$/\1/p' | tr -d ' ' | tail -n 1 || true)
 if [ -z "$KNOWN" ]; then
   KNOWN="depth_infer_resnet50_b1,depth_infer_resnet50_b4,depth_infer_tiny_b1,depth_infer_tiny_b4,loss_layer_fwd_bwd,train_step_resnet50_n5_b4,train_step_tiny_n3_b4"
 fi
 if [ -z "$CASES" ]; then
-  CASES=$(echo "$KNOWN" | tr ',' '\n' | grep -v '^data_loading$' | paste -sd, -)
-  if [ -n "$DATA" ]; then CASES="$CASES,data_loading"; fi
+  CASES=$(echo "$KNOWN" | tr ',' '\n' | paste -sd, -)
+  case ",$CASES," in *,data_loading,*) ;; *) CASES="$CASES,data_loading" ;; esac
 fi
 OURS_CASES=$(echo "$CASES" | tr ',' '\n' | grep -Fx -f <(echo "$KNOWN" | tr ',' '\n') | paste -sd, - || true)
 SKIPPED=$(echo "$CASES" | tr ',' '\n' | grep -vFx -f <(echo "$KNOWN" | tr ',' '\n') | paste -sd, - || true)
 if [ -n "$SKIPPED" ]; then echo "run.sh: indoor-geonet bench has no case(s) $SKIPPED: PyTorch only" >&2; fi
 
+# data_loading reads a prepared dataset; without --data, both sides read the one that
+# src/bench.rs makes by default (a 60-frame synthetic corridor, 5-frame snippets at
+# 144x256, no val split), written once to $OUT/data.
+case ",$CASES," in
+  *,data_loading,*)
+    if [ -z "$DATA" ]; then
+      DATA="$OUT/data/prepared"
+      if [ ! -f "$DATA/train.txt" ]; then
+        rm -rf "$OUT/data"
+        "$BIN" synth --out "$OUT/data/corridor" --frames 60 --width 256 --height 144 >/dev/null
+        "$BIN" prepare --input "$OUT/data/corridor" --out "$DATA" --snippet-len 5 --val-fraction 0 >/dev/null
+      fi
+    fi ;;
+esac
 OURS_DATA=()
 if [ -n "$DATA" ] && "$BIN" bench --help 2>&1 | grep -q -- '--data'; then OURS_DATA=(--data "$DATA"); fi
 REF_DATA=()

@@ -229,8 +229,16 @@ class BatchDataset:
     def __len__(self):
         return self.n_batches
 
-    def __getitem__(self, index: int):
+    def __getitem__(self, key):
+        """Batch `key` of the current epoch, or `key = (epoch, index)` (for persistent
+        DataLoader workers, whose copy of the dataset does not see set_epoch)."""
         import torch
+        if isinstance(key, (tuple, list)):
+            epoch, index = key
+            if epoch != self.epoch:
+                self.set_epoch(epoch)
+        else:
+            index = key
         b = self.batch_size
         indices = self.order[index * b:(index + 1) * b]
         rng_b = SplitMix64.derive(self.seed, [self.epoch, indices[0] if indices else 0, 2])
@@ -258,12 +266,29 @@ class BatchDataset:
         return out
 
 
+class EpochSampler:
+    """Yields `(epoch, batch index)` for the first `batches` batches of epoch `epoch` (set
+    it before each pass); lives in the main process, so it works with persistent workers."""
+
+    def __init__(self, batches: int):
+        self.batches, self.epoch = batches, 0
+
+    def __iter__(self):
+        return iter([(self.epoch, i) for i in range(self.batches)])
+
+    def __len__(self):
+        return self.batches
+
+
 def make_loader(root: str, batch_size: int = 4, workers: int = 2, augment: bool = True, seed: int = 0,
-                split: str = "train", prefetch: int = 4, resize_to=None):
-    """A torch DataLoader over the batches of one epoch, `workers` worker processes."""
+                split: str = "train", prefetch: int = 4, resize_to=None, batches: int | None = None):
+    """A torch DataLoader over the first `batches` batches (default all) of an epoch, built
+    by `workers` persistent worker processes, `prefetch` batches in flight (the Rust
+    loader's default: 4). Set `sampler.epoch` before each pass. Returns (loader, dataset, sampler)."""
     import torch
     ds = BatchDataset(SnippetDataset(root, split), batch_size, seed, 0, Augmentation() if augment else None, True, resize_to)
-    kwargs = dict(batch_size=None, shuffle=False, num_workers=workers)
+    sampler = EpochSampler(len(ds) if batches is None else min(batches, len(ds)))
+    kwargs = dict(batch_size=None, sampler=sampler, num_workers=workers)
     if workers > 0:
-        kwargs.update(prefetch_factor=max(1, prefetch // workers), persistent_workers=False)
-    return torch.utils.data.DataLoader(ds, **kwargs), ds
+        kwargs.update(prefetch_factor=max(1, prefetch // workers), persistent_workers=True)
+    return torch.utils.data.DataLoader(ds, **kwargs), ds, sampler
