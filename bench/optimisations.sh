@@ -26,7 +26,7 @@ echo "|---|---|---|---|---|"
 row "batch-norm folding" depth_infer_resnet50_b4 "INDOOR_GEONET_BENCH_NO_FOLD=1" "X=0"
 row "dedicated sampler + mean filter" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_KERNELS=1" "X=0"
 row "dedicated sampler + mean filter" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "X=0"
-row "fused Adam" train_step_tiny_n3_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
+row "fused Adam" adam_step_resnet50_n5 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
 ITER=1 # the ResNet-50 step takes tens of seconds
 row "dedicated sampler + mean filter" train_step_resnet50_n5_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "X=0"
 row "fused Adam" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"

@@ -19,7 +19,9 @@ pub fn conv(channels_in: usize, channels_out: usize, kernel: usize, stride: usiz
         .init(device)
 }
 
-/// Batch norm with PyTorch's defaults (epsilon 1e-5, momentum 0.1).
+/// Batch norm with PyTorch's epsilon (1e-5) and momentum (0.1). One difference from
+/// PyTorch remains, burn's: the running variance is updated with the biased batch
+/// variance (PyTorch uses the unbiased one); it only affects evaluation-mode outputs.
 pub fn batch_norm(channels: usize, device: &Device) -> BatchNorm {
     BatchNormConfig::new(channels).init(device)
 }
