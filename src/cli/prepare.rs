@@ -211,7 +211,11 @@ fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intri
         fps: args.fps,
     };
     if format == InputFormat::Mobilergbd || (format == InputFormat::Auto && detect(dir) == Some(InputFormat::Mobilergbd)) {
-        return Ok(Box::new(MobileRgbdReader::open(dir, args.calibration.as_deref())?));
+        let reader = MobileRgbdReader::open(dir, args.calibration.as_deref())?;
+        return Ok(Box::new(match k {
+            Some(k) => reader.with_colour_intrinsics(k),
+            None => reader,
+        }));
     }
     open_recording(dir, format, k, folder)
 }

@@ -154,6 +154,15 @@ impl MobileRgbdReader {
         Ok(Self { sequence, calib, rays, source: Source::Png })
     }
 
+    /// Replaces the colour intrinsics (of the stored images, pixels) given by the
+    /// calibration or `calib_cam.txt`, e.g. with `prepare --intrinsics`; registration
+    /// then projects with them too.
+    pub fn with_colour_intrinsics(mut self, k: Intrinsics) -> Self {
+        self.sequence.intrinsics = k;
+        (self.calib.colour.fx, self.calib.colour.fy, self.calib.colour.cx, self.calib.colour.cy) = (k.fx, k.fy, k.cx, k.cy);
+        self
+    }
+
     /// The calibration in use.
     pub fn calibration(&self) -> &MobileRgbdCalibration {
         &self.calib

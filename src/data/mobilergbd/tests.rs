@@ -61,6 +61,11 @@ fn raw_recording_pairs_decodes_and_registers() {
     assert_eq!(d2.data_m[2 * 8 + 4], 1.006, "depth pixel 6 (row 1, column 2)");
     assert_eq!(d2.data_m[2 * 8 + 2], 0.0, "the hole at depth pixel 5 stays a hole");
     assert!(r.load_frame(1).unwrap().depth.is_none());
+    // Other colour intrinsics (fx = fy = 16): depth pixel (row 1, column 2) now lands at
+    // u = 16 * (2 - 1.5) / 4 + 3 = 5, v = 16 * (1 - 1) / 4 + 2 = 2.
+    let moved = MobileRgbdReader::open(dir.path(), None).unwrap().with_colour_intrinsics(Intrinsics::new(16.0, 16.0, 3.0, 2.0));
+    assert_eq!(moved.sequence().intrinsics.fx, 16.0);
+    assert_eq!(moved.load_frame(2).unwrap().depth.unwrap().data_m[2 * 8 + 5], 1.006);
 
     // Poses: halfway between the localisation samples at 100.05; the camera looks along
     // the robot's heading (default mounting).
