@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
-use super::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader};
+use super::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, keyed_numbers, whitespace_numbers};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
@@ -26,15 +26,9 @@ pub struct KittiOdometryReader {
     sequence: Sequence,
 }
 
-fn numbers(text: &str, path: &Path, line: usize) -> Result<Vec<f64>> {
-    text.split_whitespace()
-        .map(|s| s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, line, format!("{s:?} is not a finite number"))))
-        .collect()
-}
-
 /// Parses a KITTI pose line (12 numbers, 3x4 row-major) into a 4x4 matrix.
 pub fn parse_kitti_pose(text: &str, path: &Path, line: usize) -> Result<Matrix4<f64>> {
-    let v = numbers(text, path, line)?;
+    let v = whitespace_numbers(text, path, line)?;
     if v.len() != 12 {
         return Err(Error::format_at(path, line, format!("expected 12 numbers (3x4 [R|t] row-major), found {}", v.len())));
     }
@@ -50,23 +44,14 @@ pub fn parse_kitti_pose(text: &str, path: &Path, line: usize) -> Result<Matrix4<
 /// Reads `P2` of a KITTI odometry `calib.txt`: the intrinsics and `t = K^-1 P2[:, 3]`
 /// (metres), the translation of `cam2_from_cam0`.
 pub fn read_kitti_odometry_calib(path: &Path) -> Result<(Intrinsics, [f64; 3])> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    for (i, line) in text.lines().enumerate() {
-        if let Some(rest) = line.trim().strip_prefix("P2:") {
-            let v = numbers(rest, path, i + 1)?;
-            if v.len() != 12 {
-                return Err(Error::format_at(path, i + 1, format!("P2 needs 12 numbers (3x4 projection), found {}", v.len())));
-            }
-            let (fx, fy) = (v[0], v[5]);
-            if !(fx > 0.0 && fy > 0.0) {
-                return Err(Error::format_at(path, i + 1, format!("P2 has non-positive focal lengths {fx}, {fy}")));
-            }
-            let (cx, cy) = (v[2], v[6]);
-            let tz = v[11];
-            return Ok((Intrinsics::new(fx, fy, cx, cy), [(v[3] - cx * tz) / fx, (v[7] - cy * tz) / fy, tz]));
-        }
+    let (line, v) = keyed_numbers(path, "P2", 12)?;
+    let (fx, fy) = (v[0], v[5]);
+    if !(fx > 0.0 && fy > 0.0) {
+        return Err(Error::format_at(path, line, format!("P2 has non-positive focal lengths {fx}, {fy}")));
     }
-    Err(Error::format(path, "no \"P2:\" line"))
+    let (cx, cy) = (v[2], v[6]);
+    let tz = v[11];
+    Ok((Intrinsics::new(fx, fy, cx, cy), [(v[3] - cx * tz) / fx, (v[7] - cy * tz) / fy, tz]))
 }
 
 impl KittiOdometryReader {
@@ -82,7 +67,7 @@ impl KittiOdometryReader {
             if line.trim().is_empty() {
                 continue;
             }
-            let v = numbers(line, &times_path, i + 1)?;
+            let v = whitespace_numbers(line, &times_path, i + 1)?;
             if v.len() != 1 {
                 return Err(Error::format_at(&times_path, i + 1, "expected one timestamp in seconds"));
             }

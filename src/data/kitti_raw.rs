@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector4};
 
-use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader};
+use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, keyed_numbers};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, read_rgb};
@@ -29,32 +29,15 @@ pub struct KittiRawCalib {
     pub cam_from_velo: Matrix4<f64>,
 }
 
-fn keyed_numbers(path: &Path, key: &str, count: usize) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    for (i, line) in text.lines().enumerate() {
-        if let Some(rest) = line.trim().strip_prefix(&format!("{key}:")) {
-            let v: Vec<f64> = rest
-                .split_whitespace()
-                .map(|s| s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, i + 1, format!("{s:?} is not a finite number"))))
-                .collect::<Result<_>>()?;
-            if v.len() != count {
-                return Err(Error::format_at(path, i + 1, format!("{key} needs {count} numbers, found {}", v.len())));
-            }
-            return Ok(v);
-        }
-    }
-    Err(Error::format(path, format!("no \"{key}:\" line")))
-}
-
 impl KittiRawCalib {
     /// Reads `calib_cam_to_cam.txt` and `calib_velo_to_cam.txt` of a date folder.
     pub fn read(date_dir: &Path) -> Result<Self> {
         let cam = date_dir.join("calib_cam_to_cam.txt");
         let velo = date_dir.join("calib_velo_to_cam.txt");
-        let p = keyed_numbers(&cam, "P_rect_02", 12)?;
-        let r = keyed_numbers(&cam, "R_rect_00", 9)?;
-        let rv = keyed_numbers(&velo, "R", 9)?;
-        let tv = keyed_numbers(&velo, "T", 3)?;
+        let (_, p) = keyed_numbers(&cam, "P_rect_02", 12)?;
+        let (_, r) = keyed_numbers(&cam, "R_rect_00", 9)?;
+        let (_, rv) = keyed_numbers(&velo, "R", 9)?;
+        let (_, tv) = keyed_numbers(&velo, "T", 3)?;
         let mut r_rect_00 = Matrix4::identity();
         r_rect_00.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::from_row_slice(&r));
         let mut cam_from_velo = Matrix4::identity();

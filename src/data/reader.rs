@@ -154,6 +154,32 @@ pub(crate) fn parse_numbers_at(text: &str, path: &Path, line: usize) -> Result<V
         .collect()
 }
 
+/// Parses the whitespace-separated finite numbers of line `line` of `path` (KITTI's
+/// calibration, pose and time files).
+pub(crate) fn whitespace_numbers(text: &str, path: &Path, line: usize) -> Result<Vec<f64>> {
+    text.split_whitespace()
+        .map(|s| s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, line, format!("{s:?} is not a finite number"))))
+        .collect()
+}
+
+/// The first `KEY: n1 n2 ...` line of a KITTI-style calibration file: its `count`
+/// numbers and its 1-based line number. Errors name the file and line: a bad number,
+/// another count, or no such line.
+pub(crate) fn keyed_numbers(path: &Path, key: &str, count: usize) -> Result<(usize, Vec<f64>)> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let prefix = format!("{key}:");
+    for (i, line) in text.lines().enumerate() {
+        if let Some(rest) = line.trim().strip_prefix(&prefix) {
+            let v = whitespace_numbers(rest, path, i + 1)?;
+            if v.len() != count {
+                return Err(Error::format_at(path, i + 1, format!("{key} needs {count} numbers, found {}", v.len())));
+            }
+            return Ok((i + 1, v));
+        }
+    }
+    Err(Error::format(path, format!("no \"{key}:\" line")))
+}
+
 /// Parses a TUM trajectory line `timestamp tx ty tz qx qy qz qw` (seconds, metres, unit
 /// quaternion of the camera-to-world rotation) into the timestamp and `world_from_cam`.
 ///

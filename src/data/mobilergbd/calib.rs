@@ -171,19 +171,11 @@ impl MobileRgbdCalibration {
 /// Reads the `P_rect:` line of a `calib_cam.txt` (12 numbers, a 3x4 row-major
 /// projection; other lines are ignored) as intrinsics. Errors name the file and line.
 pub fn read_p_rect(path: &Path) -> Result<Intrinsics> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    for (i, line) in text.lines().enumerate() {
-        let Some(rest) = line.trim().strip_prefix("P_rect:") else { continue };
-        let v = super::super::reader::parse_numbers_at(rest, path, i + 1)?;
-        if v.len() != 12 {
-            return Err(Error::format_at(path, i + 1, format!("P_rect needs 12 numbers (3x4 row-major), found {}", v.len())));
-        }
-        if !(v[0] > 0.0 && v[5] > 0.0) {
-            return Err(Error::format_at(path, i + 1, format!("P_rect's focal lengths must be positive, found fx={} fy={}", v[0], v[5])));
-        }
-        return Ok(Intrinsics::new(v[0], v[5], v[2], v[6]));
+    let (line, v) = super::super::reader::keyed_numbers(path, "P_rect", 12)?;
+    if !(v[0] > 0.0 && v[5] > 0.0) {
+        return Err(Error::format_at(path, line, format!("P_rect's focal lengths must be positive, found fx={} fy={}", v[0], v[5])));
     }
-    Err(Error::format(path, "no \"P_rect:\" line"))
+    Ok(Intrinsics::new(v[0], v[5], v[2], v[6]))
 }
 
 #[cfg(test)]
