@@ -154,6 +154,22 @@ pub(crate) fn parse_numbers_at(text: &str, path: &Path, line: usize) -> Result<V
         .collect()
 }
 
+/// Index of the item of `sorted` (ordered by `key`, seconds) nearest in time to `t`, if
+/// within `tolerance_s`; the earlier item on a tie.
+pub(crate) fn nearest_in_time<T>(sorted: &[T], t: f64, tolerance_s: f64, key: impl Fn(&T) -> f64) -> Option<usize> {
+    let after = sorted.partition_point(|x| key(x) < t);
+    let mut best: Option<(usize, f64)> = None;
+    for i in [after.wrapping_sub(1), after] {
+        if let Some(x) = sorted.get(i) {
+            let d = (key(x) - t).abs();
+            if d <= tolerance_s && best.is_none_or(|(_, bd)| d < bd) {
+                best = Some((i, d));
+            }
+        }
+    }
+    best.map(|(i, _)| i)
+}
+
 /// Parses the whitespace-separated finite numbers of line `line` of `path` (KITTI's
 /// calibration, pose and time files).
 pub(crate) fn whitespace_numbers(text: &str, path: &Path, line: usize) -> Result<Vec<f64>> {

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Matrix4, Rotation3, UnitQuaternion, Vector3};
 
 use super::reader::{
-    DepthFormat, FrameEntry, Sequence, SequenceReader, parse_numbers_at, parse_pose_line, pose_matrix, read_calibration,
+    DepthFormat, FrameEntry, Sequence, SequenceReader, nearest_in_time, parse_numbers_at, parse_pose_line, pose_matrix, read_calibration,
     read_text_lines, require_dir, sequence_name,
 };
 use crate::error::{Error, Result};
@@ -128,17 +128,7 @@ fn read_file_list(list: &Path, dir: &Path) -> Result<Vec<(f64, PathBuf)>> {
 
 /// Index of the item of `sorted` nearest to `t`, if within the TUM tolerance.
 fn nearest<T>(sorted: &[T], t: f64, key: impl Fn(&T) -> f64) -> Option<usize> {
-    let after = sorted.partition_point(|x| key(x) < t);
-    let mut best: Option<(usize, f64)> = None;
-    for i in [after.wrapping_sub(1), after] {
-        if let Some(x) = sorted.get(i) {
-            let d = (key(x) - t).abs();
-            if d <= TUM_MAX_TIME_DIFFERENCE_S + 1e-9 && best.is_none_or(|(_, bd)| d < bd) {
-                best = Some((i, d));
-            }
-        }
-    }
-    best.map(|(i, _)| i)
+    nearest_in_time(sorted, t, TUM_MAX_TIME_DIFFERENCE_S + 1e-9, key)
 }
 
 /// The pose at time `t`: interpolated between the two samples around it when both are

@@ -95,17 +95,7 @@ pub fn read_timestamps(path: &Path) -> Result<Vec<StampedFrame>> {
 /// For each time in `times`, the index into `candidates` (sorted by time) of the nearest
 /// one within `tolerance_s`, if any.
 pub fn pair_nearest(times: &[f64], candidates: &[f64], tolerance_s: f64) -> Vec<Option<usize>> {
-    times
-        .iter()
-        .map(|&t| {
-            let k = candidates.partition_point(|&c| c < t);
-            [k.checked_sub(1), (k < candidates.len()).then_some(k)]
-                .into_iter()
-                .flatten()
-                .min_by(|&a, &b| (candidates[a] - t).abs().total_cmp(&(candidates[b] - t).abs()))
-                .filter(|&i| (candidates[i] - t).abs() <= tolerance_s)
-        })
-        .collect()
+    times.iter().map(|&t| super::super::reader::nearest_in_time(candidates, t, tolerance_s, |c| *c)).collect()
 }
 
 #[cfg(test)]
