@@ -11,15 +11,19 @@ use burn::tensor::Tensor;
 /// Whether every tensor is on the flex backend (with or without autodiff) and all share
 /// one dtype, f32 or f64: the tensors the hand-written kernels run.
 pub fn runs_on_cpu_kernels<const D: usize>(tensors: &[&Tensor<D>]) -> bool {
-    let flex = |d: &DispatchDevice| match d {
+    let Some(first) = tensors.first() else { return false };
+    let dtype = first.dtype();
+    matches!(dtype, DType::F32 | DType::F64) && tensors.iter().all(|t| t.dtype() == dtype && is_flex(&t.device()))
+}
+
+/// Whether `device` is the flex CPU backend, with or without autodiff.
+pub fn is_flex(device: &burn::tensor::Device) -> bool {
+    match device.as_dispatch() {
         DispatchDevice::Flex(_) => true,
         DispatchDevice::Autodiff(a) => matches!(**a, DispatchDevice::Flex(_)),
         #[allow(unreachable_patterns)]
         _ => false,
-    };
-    let Some(first) = tensors.first() else { return false };
-    let dtype = first.dtype();
-    matches!(dtype, DType::F32 | DType::F64) && tensors.iter().all(|t| t.dtype() == dtype && flex(t.device().as_dispatch()))
+    }
 }
 
 thread_local! {

@@ -278,13 +278,7 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
             continue;
         }
         // A folder of recordings (e.g. a 7-Scenes scene with seq-01, seq-02, ...).
-        let mut subs: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| Error::io(dir, e))?
-            .flatten()
-            .map(|e| e.path())
-            .filter(|p| p.is_dir() && detect(p).is_some())
-            .collect();
-        subs.sort();
+        let subs = recording_subfolders(dir)?;
         if subs.is_empty() {
             let mut videos = Vec::new();
             find_videos(dir, 0, &mut videos);
@@ -304,6 +298,18 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
     Ok(readers)
 }
 
+/// The subfolders of `dir` that hold a recording directly, sorted.
+fn recording_subfolders(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut subs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir() && detect(p).is_some())
+        .collect();
+    subs.sort();
+    Ok(subs)
+}
+
 /// Whether an input is KITTI raw or odometry (a drive or sequence, or a folder of them).
 fn is_kitti(dir: &Path, format: InputFormat) -> bool {
     let of = |d: &Path| match format {
@@ -314,7 +320,7 @@ fn is_kitti(dir: &Path, format: InputFormat) -> bool {
     if detect(dir).is_some() || format != InputFormat::Auto {
         return k(of(dir));
     }
-    let subs: Vec<PathBuf> = std::fs::read_dir(dir).into_iter().flatten().flatten().map(|e| e.path()).filter(|p| p.is_dir() && detect(p).is_some()).collect();
+    let subs = recording_subfolders(dir).unwrap_or_default();
     !subs.is_empty() && subs.iter().all(|p| k(detect(p)))
 }
 

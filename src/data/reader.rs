@@ -77,8 +77,7 @@ pub trait SequenceReader: Send + Sync {
     /// The size `(width, height)` of frame `index`'s colour image, pixels, without
     /// decoding it (the default reads the image file's header).
     fn image_size(&self, index: usize) -> Result<(usize, usize)> {
-        let path = &self.sequence().frames[index].rgb_path;
-        image::image_dimensions(path).map(|(w, h)| (w as usize, h as usize)).map_err(|e| Error::format(path, format!("cannot read the image header: {e}")))
+        image_header_size(&self.sequence().frames[index].rgb_path)
     }
 
     /// Decodes frame `index`: colour in [0, 1], depth in metres with invalid raw values
@@ -112,6 +111,11 @@ pub trait SequenceReader: Send + Sync {
         };
         Ok(Frame { timestamp_s: entry.timestamp_s, rgb, depth, world_from_cam: entry.world_from_cam })
     }
+}
+
+/// The size `(width, height)` of an image file from its header, pixels.
+pub(crate) fn image_header_size(path: &Path) -> Result<(usize, usize)> {
+    image::image_dimensions(path).map(|(w, h)| (w as usize, h as usize)).map_err(|e| Error::format(path, format!("cannot read the image header: {e}")))
 }
 
 /// Decodes a depth file by extension: `.npy` (float metres) or a 16-bit PNG in `format`.

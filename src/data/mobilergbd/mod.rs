@@ -36,7 +36,7 @@ pub use calib::{CameraCalibration, MobileRgbdCalibration, RigidCalibration, Timi
 pub use register::{DepthRays, register_depth};
 pub use streams::{StampedFrame, depth_mm_to_m, pair_nearest, read_raw_frame, read_timestamps, yuy2_to_rgb};
 
-use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, read_text_lines, require_dir, sequence_name};
+use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, image_header_size, read_text_lines, require_dir, sequence_name};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, RgbImage, read_depth_png, read_rgb};
@@ -273,10 +273,7 @@ impl SequenceReader for MobileRgbdReader {
     fn image_size(&self, index: usize) -> Result<(usize, usize)> {
         match self.source {
             Source::Raw { .. } => Ok((self.calib.colour.width, self.calib.colour.height)),
-            Source::Png => {
-                let path = &self.sequence.frames[index].rgb_path;
-                image::image_dimensions(path).map(|(w, h)| (w as usize, h as usize)).map_err(|e| Error::format(path, format!("cannot read the image header: {e}")))
-            }
+            Source::Png => image_header_size(&self.sequence.frames[index].rgb_path),
         }
     }
 
