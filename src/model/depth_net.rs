@@ -1,5 +1,6 @@
 //! DepthNet: ResNet encoder + GeoNet's multi-scale disparity decoder.
 
+use super::conv_gemm::conv2d;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::sigmoid;
@@ -150,7 +151,7 @@ impl DepthNet {
             [h, w]
         };
         let up = |unit: &ConvBnRelu, x: Tensor<4>, to: [usize; 2]| resize_nearest(unit.forward(upsample2x(x)), to);
-        let head = |conv: &Conv2d, x: Tensor<4>| sigmoid(conv.forward(x)).mul_scalar(self.disp_scale).add_scalar(self.min_disp);
+        let head = |conv: &Conv2d, x: Tensor<4>| sigmoid(conv2d(conv, x)).mul_scalar(self.disp_scale).add_scalar(self.min_disp);
         let mut t = |name: &str, x: Tensor<4>| {
             trace(name, &x);
             x

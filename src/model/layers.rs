@@ -1,6 +1,7 @@
 //! Small building blocks shared by the networks: conv + batch norm (+ ReLU) units,
 //! batch-norm folding and size-matching resizes.
 
+use super::conv_gemm::conv2d;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -47,7 +48,7 @@ impl ConvBnRelu {
     /// # Shapes
     /// - `x`: `[batch, C_in, H, W]`; output `[batch, C_out, H / stride, W / stride]` (ceil)
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(apply_bn(self.conv.forward(x), self.bn.as_ref()))
+        relu(apply_bn(conv2d(&self.conv, x), self.bn.as_ref()))
     }
 
     /// The same unit with its batch norm (running statistics) folded into the conv.

@@ -3,6 +3,7 @@
 //! import of torchvision ResNet weights.
 
 mod checkpoint;
+mod conv_gemm;
 mod depth_net;
 mod import;
 mod layers;

@@ -1,5 +1,6 @@
 //! PoseNet: relative camera motion of a snippet (GeoNet layout).
 
+use super::conv_gemm::conv2d;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor};
@@ -76,7 +77,7 @@ impl PoseNet {
     pub fn forward_stacked(&self, snippet: Tensor<4>) -> Tensor<3> {
         let [batch, _, _, _] = snippet.dims();
         let x = self.convs.iter().fold(snippet, |x, unit| unit.forward(x));
-        let x = self.pred.forward(x);
+        let x = conv2d(&self.pred, x);
         x.mean_dims(&[2, 3]).reshape([batch, self.seq_len - 1, 6]).mul_scalar(POSE_OUTPUT_SCALE)
     }
 
@@ -87,7 +88,7 @@ impl PoseNet {
             x = unit.forward(x);
             trace(&format!("convs.{i}"), &x);
         }
-        trace("pred", &self.pred.forward(x));
+        trace("pred", &conv2d(&self.pred, x));
     }
 
     /// The same network with batch norms folded into the convolutions.

@@ -5,6 +5,7 @@
 //! `downsample.conv` / `downsample.bn` for torchvision's `downsample.0` / `downsample.1`
 //! (the importer maps them).
 
+use super::conv_gemm::conv2d;
 use burn::module::Module;
 use burn::nn::BatchNorm;
 use burn::nn::conv::Conv2d;
@@ -140,7 +141,7 @@ pub struct Downsample {
 
 impl Downsample {
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        apply_bn(self.conv.forward(x), self.bn.as_ref())
+        apply_bn(conv2d(&self.conv, x), self.bn.as_ref())
     }
     fn fold(&self) -> Self {
         let (conv, bn) = fold_conv_bn(&self.conv, &self.bn);
@@ -178,8 +179,8 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(apply_bn(self.conv1.forward(x.clone()), self.bn1.as_ref()));
-        let y = apply_bn(self.conv2.forward(y), self.bn2.as_ref());
+        let y = relu(apply_bn(conv2d(&self.conv1, x.clone()), self.bn1.as_ref()));
+        let y = apply_bn(conv2d(&self.conv2, y), self.bn2.as_ref());
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
@@ -232,9 +233,9 @@ impl Bottleneck {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(apply_bn(self.conv1.forward(x.clone()), self.bn1.as_ref()));
-        let y = relu(apply_bn(self.conv2.forward(y), self.bn2.as_ref()));
-        let y = apply_bn(self.conv3.forward(y), self.bn3.as_ref());
+        let y = relu(apply_bn(conv2d(&self.conv1, x.clone()), self.bn1.as_ref()));
+        let y = relu(apply_bn(conv2d(&self.conv2, y), self.bn2.as_ref()));
+        let y = apply_bn(conv2d(&self.conv3, y), self.bn3.as_ref());
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
@@ -301,7 +302,7 @@ impl ResNetEncoder {
     /// # Shapes
     /// - `x`: `[batch, 3, H, W]` in [-1, 1] (or ImageNet-normalised)
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
-        let x0 = relu(apply_bn(self.conv1.forward(x), self.bn1.as_ref()));
+        let x0 = relu(apply_bn(conv2d(&self.conv1, x), self.bn1.as_ref()));
         let run = |stage: &[Block], x: Tensor<4>| stage.iter().fold(x, |x, b| b.forward(x));
         let x1 = run(&self.layer1, self.maxpool.forward(x0.clone()));
         let x2 = run(&self.layer2, x1.clone());

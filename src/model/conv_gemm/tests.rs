@@ -1,0 +1,140 @@
+use super::*;
+use crate::test_util::{check_gradient, cpu, tensor, to_vec};
+use burn::module::Param;
+use burn::nn::conv::Conv2dConfig;
+use burn::tensor::{DType, Device, Distribution};
+
+/// A convolution with f64 (or f32) weights drawn from `U(-1, 1)`.
+fn make(ci: usize, co: usize, kernel: [usize; 2], stride: usize, pad: [usize; 2], bias: bool, dtype: DType, dev: &Device) -> Conv2d {
+    let mut conv = Conv2dConfig::new([ci, co], kernel)
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(pad[0], pad[1], pad[0], pad[1]))
+        .with_bias(bias)
+        .init(dev);
+    conv.weight = Param::from_tensor(Tensor::random([co, ci, kernel[0], kernel[1]], Distribution::Uniform(-1.0, 1.0), (dev, dtype)));
+    if bias {
+        conv.bias = Some(Param::from_tensor(Tensor::random([co], Distribution::Uniform(-1.0, 1.0), (dev, dtype))));
+    }
+    conv
+}
+
+fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
+/// (C_in, C_out, kernel, stride, padding, bias, H, W): 3x3 same and strided, 1x1 plain
+/// and strided (ResNet's downsample), 7x7 stride 2 (ResNet's stem), an unpadded 5x3
+/// odd sizes where the last window ends before the border, and PoseNet's 7x7 stride-2
+/// on an image smaller than the kernel (whole output rows in the padding).
+const CASES: [(usize, usize, [usize; 2], usize, [usize; 2], bool, usize, usize); 9] = [
+    (2, 3, [7, 7], 2, [3, 3], true, 3, 2),
+    (3, 2, [5, 5], 2, [2, 2], false, 1, 7),
+    (3, 5, [3, 3], 1, [1, 1], true, 9, 13),
+    (4, 6, [3, 3], 2, [1, 1], false, 9, 12),
+    (6, 4, [1, 1], 1, [0, 0], true, 7, 5),
+    (5, 7, [1, 1], 2, [0, 0], false, 9, 11),
+    (3, 4, [7, 7], 2, [3, 3], true, 15, 10),
+    (2, 3, [5, 3], 1, [0, 1], true, 8, 9),
+    (3, 2, [3, 3], 3, [2, 0], false, 10, 8),
+];
+
+#[test]
+fn forward_matches_burns_convolution() {
+    let dev = cpu();
+    for (ci, co, k, s, p, bias, h, w) in CASES {
+        let conv = make(ci, co, k, s, p, bias, DType::F64, &dev);
+        let x = Tensor::<4>::random([2, ci, h, w], Distribution::Uniform(-1.0, 1.0), (&dev, DType::F64));
+        let (ours, theirs) = (conv2d(&conv, x.clone()), conv.forward(x));
+        assert_eq!(ours.dims(), theirs.dims(), "case {ci} {co} {k:?} {s} {p:?}");
+        let d = max_diff(&to_vec(ours), &to_vec(theirs));
+        assert!(d < 1e-12, "case {ci} {co} {k:?} {s} {p:?}: max difference {d}");
+    }
+}
+
+#[test]
+fn gradients_match_burns_convolution() {
+    let ad = cpu().autodiff();
+    for (ci, co, k, s, p, bias, h, w) in CASES {
+        let conv = make(ci, co, k, s, p, bias, DType::F64, &ad);
+        let x0 = Tensor::<4>::random([2, ci, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, DType::F64));
+        let out_dims = conv.forward(x0.clone()).dims();
+        let upstream = Tensor::<4>::random(out_dims, Distribution::Uniform(-1.0, 1.0), (&ad, DType::F64));
+        let run = |fast: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fast { conv2d(&conv, x.clone()) } else { conv.forward(x.clone()) };
+            let grads = (y * upstream.clone()).sum().backward();
+            let gb = conv.bias.as_ref().map(|b| to_vec(b.grad(&grads).unwrap()));
+            (to_vec(x.grad(&grads).unwrap()), to_vec(conv.weight.grad(&grads).unwrap()), gb)
+        };
+        let (ours, theirs) = (run(true), run(false));
+        let label = format!("case {ci} {co} {k:?} {s} {p:?}");
+        assert!(max_diff(&ours.0, &theirs.0) < 1e-11, "{label}: input gradient differs by {}", max_diff(&ours.0, &theirs.0));
+        assert!(max_diff(&ours.1, &theirs.1) < 1e-11, "{label}: weight gradient differs by {}", max_diff(&ours.1, &theirs.1));
+        if let (Some(a), Some(b)) = (ours.2, theirs.2) {
+            assert!(max_diff(&a, &b) < 1e-11, "{label}: bias gradient differs by {}", max_diff(&a, &b));
+        }
+    }
+}
+
+#[test]
+fn input_gradient_matches_finite_differences() {
+    let plain = cpu();
+    let conv = make(2, 3, [3, 3], 2, [1, 1], true, DType::F64, &plain);
+    let weights = Tensor::<4>::random([1, 3, 3, 3], Distribution::Uniform(-1.0, 1.0), (&plain, DType::F64));
+    let x: Vec<f64> = (0..2 * 5 * 6).map(|i| ((i * 37 % 23) as f64 / 11.0) - 1.0).collect();
+    check_gradient(
+        &x,
+        [1, 2, 5, 6],
+        |x| {
+            let dev = x.device();
+            let mut c = conv.clone();
+            c.weight = Param::from_tensor(Tensor::from_data(conv.weight.val().to_data(), (&dev, DType::F64)));
+            c.bias = conv.bias.as_ref().map(|b| Param::from_tensor(Tensor::from_data(b.val().to_data(), (&dev, DType::F64))));
+            let w = Tensor::from_data(weights.to_data(), (&dev, DType::F64));
+            (conv2d(&c, x) * w).powi_scalar(2).sum()
+        },
+        1e-6,
+        1e-6,
+    );
+}
+
+#[test]
+fn f32_matches_burns_convolution_at_network_size() {
+    let ad = cpu().autodiff();
+    // A decoder-like 3x3 layer and a bottleneck-like 1x1 layer at 1/4 of 144x256.
+    for (ci, co, k, p) in [(64, 32, 3, 1), (64, 256, 1, 0)] {
+        let conv = make(ci, co, [k, k], 1, [p, p], true, DType::F32, &ad);
+        let x0 = Tensor::<4>::random([2, ci, 36, 64], Distribution::Uniform(-1.0, 1.0), &ad);
+        let run = |fast: bool| {
+            let x = x0.clone().detach().require_grad();
+            let y = if fast { conv2d(&conv, x.clone()) } else { conv.forward(x.clone()) };
+            let grads = y.clone().powi_scalar(2).sum().backward();
+            (to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(conv.weight.grad(&grads).unwrap()))
+        };
+        let (a, b) = (run(true), run(false));
+        // Relative to the largest magnitude: sums of hundreds of f32 products.
+        for (name, x, y) in [("output", &a.0, &b.0), ("input gradient", &a.1, &b.1), ("weight gradient", &a.2, &b.2)] {
+            let scale = y.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+            assert!(max_diff(x, y) / scale < 1e-5, "{ci}->{co} {k}x{k} {name}: {} of {scale}", max_diff(x, y));
+        }
+    }
+}
+
+#[test]
+fn grouped_dilated_and_generic_forced_convolutions_take_burns_path() {
+    let dev = cpu();
+    let x = tensor(&(0..2 * 4 * 6 * 7).map(|i| (i % 13) as f64 - 6.0).collect::<Vec<_>>(), [2, 4, 6, 7], &dev);
+    let grouped = Conv2dConfig::new([4, 4], [3, 3]).with_groups(2).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(&dev);
+    let dilated = Conv2dConfig::new([4, 3], [3, 3]).with_dilation([2, 2]).init(&dev);
+    let same = Conv2dConfig::new([4, 3], [2, 2]).with_padding(PaddingConfig2d::Same).init(&dev);
+    for conv in [grouped, dilated, same] {
+        let x = x.clone().cast(conv.weight.val().dtype());
+        assert_eq!(to_vec(conv2d(&conv, x.clone())), to_vec(conv.forward(x)));
+    }
+    let conv = make(4, 3, [3, 3], 1, [1, 1], true, DType::F64, &dev);
+    crate::kernel::force_generic(Some(true));
+    let generic = to_vec(conv2d(&conv, x.clone()));
+    crate::kernel::force_generic(None);
+    assert_eq!(generic, to_vec(conv.forward(x)));
+}
