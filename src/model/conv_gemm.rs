@@ -18,7 +18,7 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, NodeGuard, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
@@ -32,10 +32,22 @@ use crate::kernel::{Real, by_dtype, generic_forced, new_tensor, runs_on_cpu_kern
 /// The convolution as a backend operation.
 #[backend_extension(Flex, Autodiff)]
 pub trait Conv2dGemmBackend: burn::backend::Backend {
-    /// Convolves `x` `[B, C_in, H, W]` with `weight` `[C_out, C_in, kh, kw]` and adds
-    /// `bias` `[C_out]`; `stride` and symmetric zero `padding` are `[rows, columns]`.
-    /// Output `[B, C_out, (H + 2 pad - kh) / stride + 1, (W + 2 pad - kw) / stride + 1]`.
-    fn conv2d_gemm(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>, stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self>;
+    /// Convolves `x` `[B, C_in, H, W]` with `weight` `[C_out, C_in, kh, kw]`, adds `bias`
+    /// `[C_out]`, then applies a ReLU where `relu`. `stride` and symmetric zero
+    /// `padding` are `[rows, columns]`. Output `[B, C_out, (H + 2 pad - kh) / stride + 1,
+    /// (W + 2 pad - kw) / stride + 1]`.
+    fn conv2d_gemm(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self>;
+
+    /// [`Self::conv2d_gemm`] with `residual` (the output's shape) added before the ReLU.
+    fn conv2d_gemm_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self>;
 }
 
 /// `conv.forward(x)`, through the dedicated kernel where it applies (flex device, f32 or
@@ -43,6 +55,25 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
 /// by [`crate::kernel::force_generic`]), burn's convolution otherwise.
 /// `INDOOR_GEONET_BURN_CONV=1` selects burn's convolution alone, for before/after timing.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    fused(conv, x, None, false).unwrap_or_else(|x| conv.forward(x))
+}
+
+/// `relu(conv.forward(x) + residual)` (no residual where `None`) in one pass over the
+/// output where the dedicated kernel applies (see [`conv2d`]): the activation and the
+/// shortcut of an inference-mode (batch-norm folded) network.
+pub fn conv2d_relu(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
+    let residual = residual.filter(|r| runs_on_cpu_kernels(&[r, &x]));
+    fused(conv, x, residual.clone(), true).unwrap_or_else(|x| {
+        let y = conv.forward(x);
+        burn::tensor::activation::relu(match residual {
+            Some(r) => y + r,
+            None => y,
+        })
+    })
+}
+
+/// The dedicated kernel's result, or `x` back where it does not apply.
+fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -> Result<Tensor<4>, Tensor<4>> {
     let weight = conv.weight.val();
     let padding = match conv.padding {
         PaddingConfig2d::Valid => Some([0, 0]),
@@ -50,22 +81,18 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         _ => None,
     };
     let plain = conv.groups == 1 && conv.dilation == [1, 1];
-    match padding {
-        Some(padding) if plain && !generic_forced() && !burn_conv_selected() && runs_on_cpu_kernels(&[&x, &weight]) => {
-            let bias = match &conv.bias {
-                Some(b) => b.val(),
-                None => Tensor::zeros([conv.weight.dims()[0]], (&x.device(), x.dtype())),
-            };
-            Tensor::from_dispatch(<Dispatch as Conv2dGemmBackend>::conv2d_gemm(
-                x.into_dispatch(),
-                weight.into_dispatch(),
-                bias.into_dispatch(),
-                conv.stride,
-                padding,
-            ))
-        }
-        _ => conv.forward(x),
-    }
+    let Some(padding) = padding.filter(|_| plain && !generic_forced() && !burn_conv_selected() && runs_on_cpu_kernels(&[&x, &weight])) else {
+        return Err(x);
+    };
+    let bias = match &conv.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros([conv.weight.dims()[0]], (&x.device(), x.dtype())),
+    };
+    let (x, weight, bias) = (x.into_dispatch(), weight.into_dispatch(), bias.into_dispatch());
+    Ok(Tensor::from_dispatch(match residual {
+        Some(r) => <Dispatch as Conv2dGemmBackend>::conv2d_gemm_residual(x, weight, bias, r.into_dispatch(), relu, conv.stride, padding),
+        None => <Dispatch as Conv2dGemmBackend>::conv2d_gemm(x, weight, bias, relu, conv.stride, padding),
+    }))
 }
 
 /// Whether `INDOOR_GEONET_BURN_CONV` (not `0`) asks for burn's convolution.
@@ -183,33 +210,30 @@ fn im2col_row<T: Real>(x: &[T], g: &Geom, r: usize, pixels: std::ops::Range<usiz
     }
 }
 
-/// Writes the im2col matrix of one image `x` `[C_in, H, W]` into `col` `[C_in kh kw,
-/// H_out W_out]` (see [`im2col_row`]), rows in parallel.
-fn im2col<T: Real>(x: &[T], g: &Geom, col: &mut [T]) {
-    let n = g.n();
-    col.par_chunks_mut(n).enumerate().for_each(|(r, row)| im2col_row(x, g, r, 0..n, row));
-}
-
-/// The adjoint of [`im2col`]: sums the rows of `col` back onto the image `dx` `[C_in, H,
-/// W]` (overwritten). Each channel plane is written by its own rows only: no races.
-fn col2im<T: Real>(col: &[T], g: &Geom, dx: &mut [T]) {
-    let (n, taps) = (g.n(), g.kh * g.kw);
-    dx.par_chunks_mut(g.h * g.w).enumerate().for_each(|(c, plane)| {
-        plane.fill(T::default());
-        for t in 0..taps {
-            let (_, ky, kx) = g.row(c * taps + t);
-            let row = &col[(c * taps + t) * n..][..n];
-            let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
-            for oy in Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]) {
-                let line = &mut plane[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
-                let src = &row[oy * g.wo..][..g.wo];
-                for ox in xs.clone() {
-                    let i = ox * g.stride[1] + kx - g.pad[1];
-                    line[i] = T::from_f64(line[i].to_f64() + src[ox].to_f64());
-                }
-            }
+/// The adjoint of [`im2col_row`]: adds `src` (row `r` of an im2col tile over `pixels`)
+/// onto the image `dx` `[C_in, H, W]` at the positions that row was read from.
+fn col2im_row_add<T: Real>(src: &[T], g: &Geom, r: usize, pixels: std::ops::Range<usize>, dx: &mut [T]) {
+    let (c, ky, kx) = g.row(r);
+    let plane = &mut dx[c * g.h * g.w..][..g.h * g.w];
+    let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
+    let ys = Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]);
+    let mut p = pixels.start;
+    while p < pixels.end {
+        let (oy, ox0) = (p / g.wo, p % g.wo);
+        let ox1 = g.wo.min(ox0 + pixels.end - p);
+        let seg = &src[p - pixels.start..][..ox1 - ox0];
+        p += ox1 - ox0;
+        let lo = xs.start.clamp(ox0, ox1);
+        let hi = xs.end.clamp(lo, ox1);
+        if !ys.contains(&oy) || lo == hi {
+            continue;
         }
-    });
+        let line = &mut plane[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
+        let first = lo * g.stride[1] + kx - g.pad[1];
+        for (d, s) in line[first..].iter_mut().step_by(g.stride[1]).zip(&seg[lo - ox0..hi - ox0]) {
+            *d = T::from_f64(d.to_f64() + s.to_f64());
+        }
+    }
 }
 
 /// A strided matrix view: element `(i, j)` at `data[i * rs + j * cs]`.
@@ -232,16 +256,8 @@ impl<'a, T> View<'a, T> {
     }
 }
 
-/// `dst [m, n]` (row-major) `= (accumulate ? dst : 0) + lhs [m, k] x rhs [k, n]`, on the
-/// `gemm` crate's kernels (threaded through rayon when the product is large).
-fn matmul<T: Real>(m: usize, n: usize, k: usize, dst: &mut [T], accumulate: bool, lhs: View<T>, rhs: View<T>) {
-    assert!(dst.len() >= m * n, "matmul: destination smaller than {m}x{n}");
-    let threads = if m * n * k >= 1 << 21 { 0 } else { 1 };
-    // SAFETY: `dst` holds the m x n row-major matrix and is borrowed mutably.
-    unsafe { matmul_raw(m, n, k, dst.as_mut_ptr(), n, accumulate, lhs, rhs, threads) }
-}
-
-/// [`matmul`] into a raw destination whose row `i` starts at `dst + i * dst_rs`, on
+/// `dst [m, n] = (accumulate ? dst : 0) + lhs [m, k] x rhs [k, n]` on the `gemm` crate's
+/// kernels, into a raw destination whose row `i` starts at `dst + i * dst_rs`, on
 /// `threads` threads (0: all of rayon's, 1: this one).
 ///
 /// # Safety
@@ -292,38 +308,88 @@ unsafe impl<T> Sync for SharedMut<T> {}
 /// the GEMM's packed panels.
 const TILE_ELEMENTS: usize = 1 << 17;
 
-fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, g: &Geom) -> FlexTensor {
+/// How a convolution's output pixels are cut into tasks: (image, block of `tile`
+/// pixels) pairs whose im2col tile fits the L2 cache.
+#[derive(Clone, Copy)]
+struct Tiling {
+    tile: usize,
+    per_image: usize,
+    tasks: usize,
+}
+
+impl Tiling {
+    fn new(g: &Geom) -> Self {
+        let n = g.n().max(1);
+        let tile = (TILE_ELEMENTS / g.k().max(1)).max(64).min(n);
+        let per_image = n.div_ceil(tile);
+        Self { tile, per_image, tasks: g.b * per_image }
+    }
+
+    /// Task `t`'s image and output pixels.
+    fn task(&self, t: usize, n: usize) -> (usize, std::ops::Range<usize>) {
+        let p0 = t % self.per_image * self.tile;
+        (t / self.per_image, p0..(p0 + self.tile).min(n))
+    }
+}
+
+/// GEMM threads for a product of `flops` run by `tasks` parallel tasks: all of rayon's
+/// (0) when there are too few tasks to occupy them and the product is worth splitting.
+fn inner_threads(tasks: usize, flops: usize) -> usize {
+    if tasks < rayon::current_num_threads() && flops >= 1 << 21 { 0 } else { 1 }
+}
+
+/// One image's im2col tile over `pixels` in `col` (resized to `K x len`), as a view; the
+/// image itself for a pointwise convolution.
+fn tile_view<'a, T: Real>(image: &'a [T], g: &Geom, pixels: std::ops::Range<usize>, col: &'a mut Vec<T>) -> View<'a, T> {
+    if g.pointwise() {
+        return View::rows(&image[pixels.start..], g.n());
+    }
+    let len = pixels.len();
+    col.resize(g.k() * len, T::default());
+    for (r, row) in col.chunks_mut(len).enumerate() {
+        im2col_row(image, g, r, pixels.clone(), row);
+    }
+    View::rows(col, len)
+}
+
+fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
     let (xs, ws, bs) = (slice::<T>(x), slice::<T>(weight), slice::<T>(bias));
-    assert_eq!(bs.len(), g.co, "conv2d_gemm: bias of {} values for {} output channels", bs.len(), g.co);
     let (n, k) = (g.n(), g.k());
+    assert_eq!(bs.len(), g.co, "conv2d_gemm: bias of {} values for {} output channels", bs.len(), g.co);
+    let res = residual.map(slice::<T>);
+    assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[T]>::len), g.b, g.co, g.ho, g.wo);
+    // The GEMM accumulates onto bias (+ residual).
     let mut out = vec![T::default(); g.b * g.co * n];
-    out.par_chunks_mut(n).enumerate().for_each(|(i, row)| row.fill(bs[i % g.co]));
-    // Tasks = (image, block of output pixels) whose im2col tile fits the L2 cache; each
-    // writes its own columns of its own image's output. With fewer tasks than threads
-    // the GEMM itself is threaded.
-    let tile = (TILE_ELEMENTS / k.max(1)).max(64).min(n.max(1));
-    let per_image = n.div_ceil(tile);
-    let tasks = g.b * per_image;
-    let threads = if tasks < rayon::current_num_threads() && g.co * n * k >= 1 << 21 { 0 } else { 1 };
+    out.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
+        let b = bs[i % g.co];
+        match res {
+            Some(r) => row.iter_mut().zip(&r[i * n..][..n]).for_each(|(o, v)| *o = T::from_f64(v.to_f64() + b.to_f64())),
+            None => row.fill(b),
+        }
+    });
+    let tiling = Tiling::new(g);
+    let threads = inner_threads(tiling.tasks, g.co * n * k);
     let dst = SharedMut(out.as_mut_ptr());
-    (0..tasks).into_par_iter().for_each_init(Vec::new, |col, t| {
-        let (b, p0) = (t / per_image, t % per_image * tile);
-        let pixels = p0..(p0 + tile).min(n);
-        let len = pixels.len();
-        let image = &xs[b * g.image_len()..][..g.image_len()];
-        let rhs = if g.pointwise() {
-            View::rows(&image[p0..], n)
-        } else {
-            col.resize(k * len, T::default());
-            for (r, row) in col.chunks_mut(len).enumerate() {
-                im2col_row(image, g, r, pixels.clone(), row);
-            }
-            View::rows(col, len)
-        };
+    (0..tiling.tasks).into_par_iter().for_each_init(Vec::new, |col, t| {
+        let (b, pixels) = tiling.task(t, n);
+        let (p0, len) = (pixels.start, pixels.len());
+        let rhs = tile_view(&xs[b * g.image_len()..][..g.image_len()], g, pixels, col);
         let dst = dst;
-        // SAFETY: task t writes rows 0..C_out, columns `pixels` of image b's output, which
-        // no other task writes; `out` outlives the loop.
-        unsafe { matmul_raw(g.co, len, k, dst.0.add(b * g.co * n + p0), n, true, View::rows(ws, k), rhs, threads) };
+        // SAFETY: task t alone writes rows 0..C_out, columns p0..p0 + len of image b's
+        // output, and `out` outlives the loop.
+        unsafe {
+            let base = dst.0.add(b * g.co * n + p0);
+            matmul_raw(g.co, len, k, base, n, true, View::rows(ws, k), rhs, threads);
+            if relu {
+                for c in 0..g.co {
+                    for v in std::slice::from_raw_parts_mut(base.add(c * n), len) {
+                        if v.to_f64() < 0.0 {
+                            *v = T::default();
+                        }
+                    }
+                }
+            }
+        }
     });
     new_tensor(out, [g.b, g.co, g.ho, g.wo], x.dtype())
 }
@@ -335,40 +401,66 @@ struct Grads {
     bias: Option<FlexTensor>,
 }
 
-fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &FlexTensor, g: &Geom, want: [bool; 3]) -> Grads {
-    let (xs, ws, dys) = (slice::<T>(x), slice::<T>(weight), slice::<T>(dy));
+fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Geom, want: [bool; 3]) -> Grads {
+    let (xs, ws) = (slice::<T>(x), slice::<T>(weight));
     let (n, k, dtype) = (g.n(), g.k(), x.dtype());
     let image = |b: usize| &xs[b * g.image_len()..][..g.image_len()];
-    let grad_out = |b: usize| &dys[b * g.co * n..][..g.co * n];
-    let mut col = if g.pointwise() || !(want[0] || want[1]) { Vec::new() } else { vec![T::default(); k * n] };
+    let grad_out = |b: usize| &dy[b * g.co * n..][..g.co * n];
+    let tiling = Tiling::new(g);
 
-    // dW [C_out, K] = sum_b dY_b [C_out, N] x col_b^T [N, K].
+    // dW [C_out, K] = sum over tiles of dY_tile [C_out, len] x col_tile^T [len, K]: the
+    // tasks split into one contiguous group per thread, each summing into its own
+    // buffer, then the buffers added (a fixed order for a given thread count).
     let dw = want[1].then(|| {
-        let mut dw = vec![T::default(); g.co * k];
-        for b in 0..g.b {
-            let rhs = if g.pointwise() {
-                image(b)
-            } else {
-                im2col(image(b), g, &mut col);
-                &col
-            };
-            matmul(g.co, k, n, &mut dw, b > 0, View::rows(grad_out(b), n), View::transposed(rhs, n));
-        }
+        let groups = rayon::current_num_threads().min(tiling.tasks).max(1);
+        let threads = inner_threads(groups, g.co * n * k);
+        let dw = (0..groups)
+            .into_par_iter()
+            .map(|grp| {
+                let (mut acc, mut col) = (vec![T::default(); g.co * k], Vec::new());
+                let tasks = grp * tiling.tasks / groups..(grp + 1) * tiling.tasks / groups;
+                for (i, t) in tasks.enumerate() {
+                    let (b, pixels) = tiling.task(t, n);
+                    let (p0, len) = (pixels.start, pixels.len());
+                    let cols = tile_view(image(b), g, pixels, &mut col);
+                    // col_tile^T: element (p, r) of the tile at row r, column p.
+                    let rhs = View { data: cols.data, rs: cols.cs, cs: cols.rs };
+                    // SAFETY: `acc` is this group's own C_out x K buffer.
+                    unsafe { matmul_raw(g.co, k, len, acc.as_mut_ptr(), k, i > 0, View::rows(&grad_out(b)[p0..], n), rhs, threads) };
+                }
+                acc
+            })
+            .reduce_with(|mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x = T::from_f64(x.to_f64() + y.to_f64()));
+                a
+            })
+            .unwrap_or_else(|| vec![T::default(); g.co * k]);
         new_tensor(dw, [g.co, g.ci, g.kh, g.kw], dtype)
     });
 
-    // dX_b = col2im(W^T [K, C_out] x dY_b [C_out, N]).
+    // dX_b = col2im(W^T [K, C_out] x dY_b [C_out, N]), images in parallel, the tiles of
+    // one image in turn (neighbouring tiles add onto shared input rows).
     let dx = want[0].then(|| {
         let mut dx = vec![T::default(); g.b * g.image_len()];
-        for (b, dx_b) in dx.chunks_mut(g.image_len()).enumerate() {
-            let lhs = View::transposed(ws, k);
+        let threads = inner_threads(g.b, g.co * n * k);
+        let lhs = View::transposed(ws, k);
+        dx.par_chunks_mut(g.image_len()).enumerate().for_each_init(Vec::new, |dcol, (b, dx_b)| {
             if g.pointwise() {
-                matmul(k, n, g.co, dx_b, false, lhs, View::rows(grad_out(b), n));
-            } else {
-                matmul(k, n, g.co, &mut col, false, lhs, View::rows(grad_out(b), n));
-                col2im(&col, g, dx_b);
+                // SAFETY: `dx_b` is this image's own C_in x N gradient.
+                unsafe { matmul_raw(k, n, g.co, dx_b.as_mut_ptr(), n, false, lhs, View::rows(grad_out(b), n), threads) };
+                return;
             }
-        }
+            for t in 0..tiling.per_image {
+                let (_, pixels) = tiling.task(t, n);
+                let len = pixels.len();
+                dcol.resize(k * len, T::default());
+                // SAFETY: `dcol` is this task's own K x len buffer.
+                unsafe { matmul_raw(k, len, g.co, dcol.as_mut_ptr(), len, false, lhs, View::rows(&grad_out(b)[pixels.start..], n), threads) };
+                for (r, row) in dcol.chunks(len).enumerate() {
+                    col2im_row_add(row, g, r, pixels.clone(), dx_b);
+                }
+            }
+        });
         new_tensor(dx, [g.b, g.ci, g.h, g.w], dtype)
     });
 
@@ -380,34 +472,61 @@ fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &FlexTensor,
     Grads { x: dx, weight: dw, bias: db }
 }
 
-fn forward(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
-    let (x, weight, bias) = (x.to_contiguous(), weight.to_contiguous(), bias.to_contiguous());
-    let g = Geom::new(&x, &weight, stride, padding);
-    by_dtype!(forward_typed, x.dtype(), &x, &weight, &bias, &g)
+/// The output gradient through the ReLU (zero where the output is not positive).
+fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor, g: &Geom) -> FlexTensor {
+    let masked = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, o)| if o.to_f64() > 0.0 { d } else { T::default() }).collect();
+    new_tensor(masked, [g.b, g.co, g.ho, g.wo], dy.dtype())
+}
+
+fn forward(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+    let g = Geom::new(x, weight, stride, padding);
+    let (x, weight, bias, residual) = (x.to_contiguous(), weight.to_contiguous(), bias.to_contiguous(), residual.map(|r| r.clone().to_contiguous()));
+    by_dtype!(forward_typed, x.dtype(), &x, &weight, &bias, residual.as_ref(), relu, &g)
 }
 
 impl Conv2dGemmBackend for Flex {
-    fn conv2d_gemm(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
-        forward(x, weight, bias, stride, padding)
+    fn conv2d_gemm(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+        forward(&x, &weight, &bias, None, relu, stride, padding)
+    }
+
+    fn conv2d_gemm_residual(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, residual: FlexTensor, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+        forward(&x, &weight, &bias, Some(&residual), relu, stride, padding)
     }
 }
 
+/// The backward of [`Conv2dGemmBackend::conv2d_gemm`] with `N` parents: input, weight,
+/// bias and (N = 4) the residual.
 #[derive(Debug)]
-struct Conv2dGemmBackward;
+struct Conv2dGemmBackward<const N: usize>;
 
-impl Backward<Flex, 3> for Conv2dGemmBackward {
-    /// The forward's input and weight (contiguous, Arc clones of their storage), stride
-    /// and padding.
-    type State = (FlexTensor, FlexTensor, [usize; 2], [usize; 2]);
+/// What the backward keeps: the input and weight (contiguous, Arc clones of their
+/// storage), the output where a ReLU followed (its mask), stride and padding.
+type SavedConv = (FlexTensor, FlexTensor, Option<FlexTensor>, [usize; 2], [usize; 2]);
 
-    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [node_x, node_w, node_b] = ops.parents;
+impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
+    type State = SavedConv;
+
+    fn backward(self, ops: Ops<Self::State, N>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
-        let (x, weight, stride, padding) = ops.state;
+        let (x, weight, out, stride, padding) = ops.state;
         let g = Geom::new(&x, &weight, stride, padding);
-        let want = [node_x.is_some(), node_w.is_some(), node_b.is_some()];
-        let out = by_dtype!(backward_typed, x.dtype(), &x, &weight, &dy, &g, want);
-        for (node, grad) in [(node_x, out.x), (node_w, out.weight), (node_b, out.bias)] {
+        let dtype = x.dtype();
+        let dy = match &out {
+            Some(out) => by_dtype!(through_relu, dtype, &dy, out, &g),
+            None => dy,
+        };
+        let parents = ops.parents;
+        let want = [parents[0].is_some(), parents[1].is_some(), parents[2].is_some()];
+        let result = match dtype {
+            burn::backend::DType::F32 => backward_typed::<f32>(&x, &weight, slice(&dy), &g, want),
+            burn::backend::DType::F64 => backward_typed::<f64>(&x, &weight, slice(&dy), &g, want),
+            other => panic!("the CPU kernels support f32 and f64, got {other:?}"),
+        };
+        let mut pairs = vec![(parents[0].clone(), result.x), (parents[1].clone(), result.weight), (parents[2].clone(), result.bias)];
+        if N == 4 {
+            pairs.push((parents[3].clone(), Some(dy)));
+        }
+        for (node, grad) in pairs {
             if let (Some(node), Some(grad)) = (node, grad) {
                 grads.register::<Flex>(node.id, grad);
             }
@@ -415,17 +534,46 @@ impl Backward<Flex, 3> for Conv2dGemmBackward {
     }
 }
 
-impl<C: CheckpointStrategy> Conv2dGemmBackend for Autodiff<Flex, C> {
-    fn conv2d_gemm(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>, stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self> {
-        match Conv2dGemmBackward.prepare::<C>([x.node(), weight.node(), bias.node()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => {
-                let x = x.primitive().to_contiguous();
-                let weight = weight.primitive().to_contiguous();
-                let out = forward(x.clone(), weight.clone(), bias.into_primitive(), stride, padding);
-                prep.finish((x, weight, stride, padding), out)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(forward(x.into_primitive(), weight.into_primitive(), bias.into_primitive(), stride, padding)),
+/// Runs the forward under autodiff with `N` parents: `nodes` are the parents' graph
+/// nodes, the output kept for the backward where a ReLU follows.
+fn tracked<C: CheckpointStrategy, const N: usize>(
+    nodes: [NodeGuard; N],
+    x: &FloatTensor<Autodiff<Flex, C>>,
+    weight: &FloatTensor<Autodiff<Flex, C>>,
+    inputs: (FlexTensor, Option<FlexTensor>),
+    relu: bool,
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> FloatTensor<Autodiff<Flex, C>> {
+    let (bias, residual) = inputs;
+    match Conv2dGemmBackward::<N>.prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let x = x.primitive().to_contiguous();
+            let weight = weight.primitive().to_contiguous();
+            let out = forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding);
+            prep.finish((x, weight, relu.then(|| out.clone()), stride, padding), out)
         }
+        OpsKind::UnTracked(prep) => prep.finish(forward(x.primitive(), weight.primitive(), &bias, residual.as_ref(), relu, stride, padding)),
+    }
+}
+
+impl<C: CheckpointStrategy> Conv2dGemmBackend for Autodiff<Flex, C> {
+    fn conv2d_gemm(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self> {
+        let nodes = [x.node(), weight.node(), bias.node()];
+        tracked::<C, 3>(nodes, &x, &weight, (bias.into_primitive(), None), relu, stride, padding)
+    }
+
+    fn conv2d_gemm_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self> {
+        let nodes = [x.node(), weight.node(), bias.node(), residual.node()];
+        tracked::<C, 4>(nodes, &x, &weight, (bias.into_primitive(), Some(residual.into_primitive())), relu, stride, padding)
     }
 }
 

@@ -1,7 +1,7 @@
 //! Small building blocks shared by the networks: conv + batch norm (+ ReLU) units,
 //! batch-norm folding and size-matching resizes.
 
-use super::conv_gemm::conv2d;
+use super::conv_gemm::{conv2d, conv2d_relu};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -48,13 +48,28 @@ impl ConvBnRelu {
     /// # Shapes
     /// - `x`: `[batch, C_in, H, W]`; output `[batch, C_out, H / stride, W / stride]` (ceil)
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(apply_bn(conv2d(&self.conv, x), self.bn.as_ref()))
+        conv_bn_relu(&self.conv, self.bn.as_ref(), x, None)
     }
 
     /// The same unit with its batch norm (running statistics) folded into the conv.
     pub fn fold(&self) -> Self {
         let (conv, bn) = fold_conv_bn(&self.conv, &self.bn);
         Self { conv, bn }
+    }
+}
+
+/// `relu(bn(conv(x)) + residual)` (no batch norm where `None`, no residual where `None`):
+/// one fused pass over the output once the batch norm is folded away (inference).
+pub fn conv_bn_relu(conv: &Conv2d, bn: Option<&BatchNorm>, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
+    match bn {
+        None => conv2d_relu(conv, x, residual),
+        Some(bn) => {
+            let y = bn.forward(conv2d(conv, x));
+            relu(match residual {
+                Some(r) => y + r,
+                None => y,
+            })
+        }
     }
 }
 

@@ -11,10 +11,9 @@ use burn::nn::BatchNorm;
 use burn::nn::conv::Conv2d;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::PaddingConfig2d;
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::{apply_bn, batch_norm, conv, fold_conv_bn};
+use super::layers::{apply_bn, batch_norm, conv, conv_bn_relu, fold_conv_bn};
 
 /// Which encoder DepthNet uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -179,13 +178,12 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(apply_bn(conv2d(&self.conv1, x.clone()), self.bn1.as_ref()));
-        let y = apply_bn(conv2d(&self.conv2, y), self.bn2.as_ref());
+        let y = conv_bn_relu(&self.conv1, self.bn1.as_ref(), x.clone(), None);
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
         };
-        relu(y + shortcut)
+        conv_bn_relu(&self.conv2, self.bn2.as_ref(), y, Some(shortcut))
     }
 
     fn fold(&self) -> Self {
@@ -233,14 +231,13 @@ impl Bottleneck {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let y = relu(apply_bn(conv2d(&self.conv1, x.clone()), self.bn1.as_ref()));
-        let y = relu(apply_bn(conv2d(&self.conv2, y), self.bn2.as_ref()));
-        let y = apply_bn(conv2d(&self.conv3, y), self.bn3.as_ref());
+        let y = conv_bn_relu(&self.conv1, self.bn1.as_ref(), x.clone(), None);
+        let y = conv_bn_relu(&self.conv2, self.bn2.as_ref(), y, None);
         let shortcut = match &self.downsample {
             Some(d) => d.forward(x),
             None => x,
         };
-        relu(y + shortcut)
+        conv_bn_relu(&self.conv3, self.bn3.as_ref(), y, Some(shortcut))
     }
 
     fn fold(&self) -> Self {
@@ -302,7 +299,7 @@ impl ResNetEncoder {
     /// # Shapes
     /// - `x`: `[batch, 3, H, W]` in [-1, 1] (or ImageNet-normalised)
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
-        let x0 = relu(apply_bn(conv2d(&self.conv1, x), self.bn1.as_ref()));
+        let x0 = conv_bn_relu(&self.conv1, self.bn1.as_ref(), x, None);
         let run = |stage: &[Block], x: Tensor<4>| stage.iter().fold(x, |x, b| b.forward(x));
         let x1 = run(&self.layer1, self.maxpool.forward(x0.clone()));
         let x2 = run(&self.layer2, x1.clone());

@@ -138,3 +138,43 @@ fn grouped_dilated_and_generic_forced_convolutions_take_burns_path() {
     crate::kernel::force_generic(None);
     assert_eq!(generic, to_vec(conv.forward(x)));
 }
+
+#[test]
+fn fused_residual_and_relu_match_the_separate_operations() {
+    let ad = cpu().autodiff();
+    for (ci, co, k, s, p, bias, h, w) in CASES {
+        let conv = make(ci, co, k, s, p, bias, DType::F64, &ad);
+        let x0 = Tensor::<4>::random([2, ci, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, DType::F64));
+        let dims = conv.forward(x0.clone()).dims();
+        let r0 = Tensor::<4>::random(dims, Distribution::Uniform(-1.0, 1.0), (&ad, DType::F64));
+        let upstream = Tensor::<4>::random(dims, Distribution::Uniform(-1.0, 1.0), (&ad, DType::F64));
+        for with_residual in [false, true] {
+            let run = |fast: bool| {
+                let x = x0.clone().detach().require_grad();
+                let r = r0.clone().detach().require_grad();
+                let residual = with_residual.then(|| r.clone());
+                let y = if fast {
+                    conv2d_relu(&conv, x.clone(), residual)
+                } else {
+                    let y = conv.forward(x.clone());
+                    burn::tensor::activation::relu(match residual {
+                        Some(r) => y + r,
+                        None => y,
+                    })
+                };
+                let grads = (y.clone() * upstream.clone()).sum().backward();
+                let gr = with_residual.then(|| to_vec(r.grad(&grads).unwrap()));
+                (to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(conv.weight.grad(&grads).unwrap()), gr)
+            };
+            let (a, b) = (run(true), run(false));
+            let label = format!("case {ci} {co} {k:?} {s} {p:?}, residual {with_residual}");
+            assert!(a.0.iter().all(|v| *v >= 0.0) && a.0.iter().any(|v| *v > 0.0), "{label}: not a ReLU output");
+            for (name, x, y) in [("output", &a.0, &b.0), ("input gradient", &a.1, &b.1), ("weight gradient", &a.2, &b.2)] {
+                assert!(max_diff(x, y) < 1e-11, "{label}: {name} differs by {}", max_diff(x, y));
+            }
+            if let (Some(x), Some(y)) = (&a.3, &b.3) {
+                assert!(max_diff(x, y) < 1e-12, "{label}: residual gradient differs by {}", max_diff(x, y));
+            }
+        }
+    }
+}
