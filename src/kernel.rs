@@ -45,7 +45,7 @@ pub fn generic_forced() -> bool {
 }
 
 /// f32 and f64, the element types the kernels run on (their arithmetic is in f64).
-pub(crate) trait Real: Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod {
+pub(crate) trait Real: Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod + std::ops::Add<Output = Self> + PartialOrd {
     fn to_f64(self) -> f64;
     fn from_f64(v: f64) -> Self;
 }

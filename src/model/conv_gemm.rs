@@ -230,8 +230,15 @@ fn col2im_row_add<T: Real>(src: &[T], g: &Geom, r: usize, pixels: std::ops::Rang
         }
         let line = &mut plane[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
         let first = lo * g.stride[1] + kx - g.pad[1];
-        for (d, s) in line[first..].iter_mut().step_by(g.stride[1]).zip(&seg[lo - ox0..hi - ox0]) {
-            *d = T::from_f64(d.to_f64() + s.to_f64());
+        let seg = &seg[lo - ox0..hi - ox0];
+        if g.stride[1] == 1 {
+            for (d, &s) in line[first..first + seg.len()].iter_mut().zip(seg) {
+                *d = *d + s;
+            }
+        } else {
+            for (d, &s) in line[first..].iter_mut().step_by(g.stride[1]).zip(seg) {
+                *d = *d + s;
+            }
         }
     }
 }
@@ -363,7 +370,7 @@ fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor
     out.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
         let b = bs[i % g.co];
         match res {
-            Some(r) => row.iter_mut().zip(&r[i * n..][..n]).for_each(|(o, v)| *o = T::from_f64(v.to_f64() + b.to_f64())),
+            Some(r) => row.iter_mut().zip(&r[i * n..][..n]).for_each(|(o, &v)| *o = v + b),
             None => row.fill(b),
         }
     });
@@ -383,7 +390,7 @@ fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor
             if relu {
                 for c in 0..g.co {
                     for v in std::slice::from_raw_parts_mut(base.add(c * n), len) {
-                        if v.to_f64() < 0.0 {
+                        if *v < T::default() {
                             *v = T::default();
                         }
                     }
@@ -431,7 +438,7 @@ fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Ge
                 acc
             })
             .reduce_with(|mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(x, y)| *x = T::from_f64(x.to_f64() + y.to_f64()));
+                a.iter_mut().zip(&b).for_each(|(x, &y)| *x = *x + y);
                 a
             })
             .unwrap_or_else(|| vec![T::default(); g.co * k]);
@@ -474,7 +481,7 @@ fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Ge
 
 /// The output gradient through the ReLU (zero where the output is not positive).
 fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor, g: &Geom) -> FlexTensor {
-    let masked = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, o)| if o.to_f64() > 0.0 { d } else { T::default() }).collect();
+    let masked = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, &o)| if o > T::default() { d } else { T::default() }).collect();
     new_tensor(masked, [g.b, g.co, g.ho, g.wo], dy.dtype())
 }
 

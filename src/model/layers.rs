@@ -1,6 +1,7 @@
 //! Small building blocks shared by the networks: conv + batch norm (+ ReLU) units,
 //! batch-norm folding and size-matching resizes.
 
+use super::bn_train::batch_norm as batch_norm_train_aware;
 use super::conv_gemm::{conv2d, conv2d_relu};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -64,7 +65,7 @@ pub fn conv_bn_relu(conv: &Conv2d, bn: Option<&BatchNorm>, x: Tensor<4>, residua
     match bn {
         None => conv2d_relu(conv, x, residual),
         Some(bn) => {
-            let y = bn.forward(conv2d(conv, x));
+            let y = batch_norm_train_aware(bn, conv2d(conv, x));
             relu(match residual {
                 Some(r) => y + r,
                 None => y,
@@ -76,7 +77,7 @@ pub fn conv_bn_relu(conv: &Conv2d, bn: Option<&BatchNorm>, x: Tensor<4>, residua
 /// Applies an optional batch norm.
 pub fn apply_bn(x: Tensor<4>, bn: Option<&BatchNorm>) -> Tensor<4> {
     match bn {
-        Some(bn) => bn.forward(x),
+        Some(bn) => batch_norm_train_aware(bn, x),
         None => x,
     }
 }

@@ -2,6 +2,7 @@
 //! encoder + multi-scale disparity decoder) and PoseNet, their checkpoints and the
 //! import of torchvision ResNet weights.
 
+mod bn_train;
 mod checkpoint;
 mod conv_gemm;
 mod depth_net;
