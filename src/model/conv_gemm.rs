@@ -313,10 +313,10 @@ unsafe impl<T> Sync for SharedMut<T> {}
 
 /// Elements of an im2col tile, sized to stay in the core's L2 cache (2 MiB here) with
 /// the GEMM's packed panels.
-const TILE_ELEMENTS: usize = 1 << 17;
+const TILE_ELEMENTS: usize = 1 << 18;
 
 /// How a convolution's output pixels are cut into tasks: (image, block of `tile`
-/// pixels) pairs whose im2col tile fits the L2 cache.
+/// pixels) pairs whose im2col tile and output tile fit the L2 cache.
 #[derive(Clone, Copy)]
 struct Tiling {
     tile: usize,
@@ -325,9 +325,18 @@ struct Tiling {
 }
 
 impl Tiling {
+    /// Fewest output pixels per tile: below this the GEMM's 64-pixel microkernel panels
+    /// run part empty, and splitting the GEMM itself across threads serves better.
+    const MIN_TILE: usize = 128;
+
     fn new(g: &Geom) -> Self {
         let n = g.n().max(1);
-        let tile = (TILE_ELEMENTS / g.k().max(1)).max(64).min(n);
+        let largest = (TILE_ELEMENTS / g.k().max(g.co).max(1)).max(Self::MIN_TILE);
+        // Enough tiles to fit the cache, and (images permitting) two tasks per thread so
+        // that uneven tiles still balance.
+        let for_threads = (2 * rayon::current_num_threads()).div_ceil(g.b.max(1)).min(n / Self::MIN_TILE);
+        let wanted = n.div_ceil(largest).max(for_threads).max(1);
+        let tile = n.div_ceil(wanted).next_multiple_of(16).min(n);
         let per_image = n.div_ceil(tile);
         Self { tile, per_image, tasks: g.b * per_image }
     }
@@ -365,15 +374,10 @@ fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor
     assert_eq!(bs.len(), g.co, "conv2d_gemm: bias of {} values for {} output channels", bs.len(), g.co);
     let res = residual.map(slice::<T>);
     assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[T]>::len), g.b, g.co, g.ho, g.wo);
-    // The GEMM accumulates onto bias (+ residual).
-    let mut out = vec![T::default(); g.b * g.co * n];
-    out.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
-        let b = bs[i % g.co];
-        match res {
-            Some(r) => row.iter_mut().zip(&r[i * n..][..n]).for_each(|(o, &v)| *o = v + b),
-            None => row.fill(b),
-        }
-    });
+    // Left uninitialised: the tasks below write every element (their pixel ranges cover
+    // every image's 0..N) before anything reads it.
+    let total = g.b * g.co * n;
+    let mut out: Vec<T> = Vec::with_capacity(total);
     let tiling = Tiling::new(g);
     let threads = inner_threads(tiling.tasks, g.co * n * k);
     let dst = SharedMut(out.as_mut_ptr());
@@ -382,22 +386,30 @@ fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor
         let (p0, len) = (pixels.start, pixels.len());
         let rhs = tile_view(&xs[b * g.image_len()..][..g.image_len()], g, pixels, col);
         let dst = dst;
-        // SAFETY: task t alone writes rows 0..C_out, columns p0..p0 + len of image b's
-        // output, and `out` outlives the loop.
-        unsafe {
-            let base = dst.0.add(b * g.co * n + p0);
-            matmul_raw(g.co, len, k, base, n, true, View::rows(ws, k), rhs, threads);
-            if relu {
-                for c in 0..g.co {
-                    for v in std::slice::from_raw_parts_mut(base.add(c * n), len) {
-                        if *v < T::default() {
-                            *v = T::default();
-                        }
-                    }
-                }
+        // SAFETY: task t alone touches rows 0..C_out, columns p0..p0 + len of image b's
+        // output (within `out`'s capacity), and `out` outlives the loop.
+        let row = |c: usize| unsafe { dst.0.add((b * g.co + c) * n + p0) };
+        // The GEMM accumulates onto bias (+ residual), and the ReLU follows while the
+        // output tile is still in cache. The first writes go through raw pointers: the
+        // memory is not initialised before them.
+        for c in 0..g.co {
+            let (dst_row, bias) = (row(c), bs[c]);
+            match res {
+                Some(r) => r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) }),
+                None => (0..len).for_each(|i| unsafe { dst_row.add(i).write(bias) }),
+            }
+        }
+        let rows = |c: usize| unsafe { std::slice::from_raw_parts_mut(row(c), len) };
+        unsafe { matmul_raw(g.co, len, k, dst.0.add(b * g.co * n + p0), n, true, View::rows(ws, k), rhs, threads) };
+        if relu {
+            for c in 0..g.co {
+                // A select, not a branch: the signs are data (and it vectorises).
+                rows(c).iter_mut().for_each(|v| *v = if *v < T::default() { T::default() } else { *v });
             }
         }
     });
+    // SAFETY: every element was written above.
+    unsafe { out.set_len(total) };
     new_tensor(out, [g.b, g.co, g.ho, g.wo], x.dtype())
 }
 
