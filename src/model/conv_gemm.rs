@@ -370,9 +370,15 @@ fn tile_view<'a, T: Real>(image: &'a [T], g: &Geom, pixels: std::ops::Range<usiz
 
 fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
     let (xs, ws, bs) = (slice::<T>(x), slice::<T>(weight), slice::<T>(bias));
-    let (n, k) = (g.n(), g.k());
     assert_eq!(bs.len(), g.co, "conv2d_gemm: bias of {} values for {} output channels", bs.len(), g.co);
-    let res = residual.map(slice::<T>);
+    let out = convolve(xs, ws, Some(bs), residual.map(slice::<T>), relu, g);
+    new_tensor(out, [g.b, g.co, g.ho, g.wo], x.dtype())
+}
+
+/// The convolution of `g` on raw NCHW slices: `relu?(x * w + bias + residual)` (bias 0
+/// where `None`), `[B, C_out, H_out, W_out]` row-major.
+fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, relu: bool, g: &Geom) -> Vec<T> {
+    let (n, k) = (g.n(), g.k());
     assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[T]>::len), g.b, g.co, g.ho, g.wo);
     // Left uninitialised: the tasks below write every element (their pixel ranges cover
     // every image's 0..N) before anything reads it.
@@ -393,7 +399,7 @@ fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor
         // output tile is still in cache. The first writes go through raw pointers: the
         // memory is not initialised before them.
         for c in 0..g.co {
-            let (dst_row, bias) = (row(c), bs[c]);
+            let (dst_row, bias) = (row(c), bs.map_or(T::default(), |b| b[c]));
             match res {
                 Some(r) => r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) }),
                 None => (0..len).for_each(|i| unsafe { dst_row.add(i).write(bias) }),
@@ -410,7 +416,7 @@ fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor
     });
     // SAFETY: every element was written above.
     unsafe { out.set_len(total) };
-    new_tensor(out, [g.b, g.co, g.ho, g.wo], x.dtype())
+    out
 }
 
 /// The gradients asked for, each `None` where not wanted.
@@ -460,6 +466,11 @@ fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Ge
     // dX_b = col2im(W^T [K, C_out] x dY_b [C_out, N]), images in parallel, the tiles of
     // one image in turn (neighbouring tiles add onto shared input rows).
     let dx = want[0].then(|| {
+        if let Some((flipped, gt)) = transposed_conv(ws, g) {
+            // Stride 1: dX is the "full" correlation of dY with the flipped, transposed
+            // kernel, a forward convolution (parallel tiles, no scatter).
+            return new_tensor(convolve(dy, &flipped, None, None, false, &gt), [g.b, g.ci, g.h, g.w], dtype);
+        }
         let mut dx = vec![T::default(); g.b * g.image_len()];
         let threads = inner_threads(g.b, g.co * n * k);
         let lhs = View::transposed(ws, k);
@@ -489,6 +500,26 @@ fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Ge
         new_tensor(db, [g.co], dtype)
     });
     Grads { x: dx, weight: dw, bias: db }
+}
+
+/// For a stride-1 convolution `g`: the kernel `W'[c_in, c_out, ky, kx] = W[c_out, c_in,
+/// kh - 1 - ky, kw - 1 - kx]` and the geometry of the convolution of the output gradient
+/// `[B, C_out, H_out, W_out]` with it (padding `k - 1 - pad`) whose result is the input
+/// gradient `[B, C_in, H, W]`; `None` for strided (or over-padded) convolutions.
+fn transposed_conv<T: Real>(ws: &[T], g: &Geom) -> Option<(Vec<T>, Geom)> {
+    if g.stride != [1, 1] || g.pad[0] >= g.kh || g.pad[1] >= g.kw {
+        return None;
+    }
+    let taps = g.kh * g.kw;
+    let mut flipped = vec![T::default(); ws.len()];
+    for (i, f) in flipped.iter_mut().enumerate() {
+        let (ci, co, t) = (i / (g.co * taps), i / taps % g.co, i % taps);
+        *f = ws[(co * g.ci + ci) * taps + (taps - 1 - t)];
+    }
+    let pad = [g.kh - 1 - g.pad[0], g.kw - 1 - g.pad[1]];
+    let gt = Geom { b: g.b, ci: g.co, h: g.ho, w: g.wo, co: g.ci, kh: g.kh, kw: g.kw, stride: [1, 1], pad, ho: g.h, wo: g.w };
+    debug_assert_eq!([gt.ho, gt.wo], [g.ho + 2 * pad[0] + 1 - g.kh, g.wo + 2 * pad[1] + 1 - g.kw]);
+    Some((flipped, gt))
 }
 
 /// The output gradient through the ReLU (zero where the output is not positive).
