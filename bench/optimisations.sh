@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Times each optimisation of issue 8 against the path it replaced, on this machine:
-#   batch-norm folding (inference), the dedicated bilinear sampler (loss layer and
-#   training step), the fused Adam (training step), and, when a second binary built with
+#   the dedicated convolution with its fused epilogue (inference, training step), the
+#   dedicated training-mode batch norm (training step), batch-norm folding (inference),
+#   the dedicated bilinear sampler (loss layer and training step), the fused Adam
+#   (training step), and, when a second binary built with
 #   `cargo build --release --no-default-features` is given as NO_X86_V4, the AVX-512 GEMM.
+#   The sampler rows run burn's convolution and batch norm on both sides, since
+#   INDOOR_GEONET_GENERIC_KERNELS=1 turns every dedicated kernel off.
 # Usage: bench/optimisations.sh [ITERATIONS]   (after `cargo build --release`)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,12 +27,19 @@ row() { # label, case, before-env, after-env
 }
 echo "| optimisation | case | before | after | speed-up |"
 echo "|---|---|---|---|---|"
+row "dedicated convolution + fused epilogue" depth_infer_resnet50_b1 "INDOOR_GEONET_BURN_CONV=1" "X=0"
+row "dedicated convolution + fused epilogue" depth_infer_resnet50_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
+row "dedicated convolution + fused epilogue" depth_infer_tiny_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
+row "dedicated convolution" train_step_tiny_n3_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
+row "dedicated batch norm" train_step_tiny_n3_b4 "INDOOR_GEONET_BURN_BN=1" "X=0"
 row "batch-norm folding" depth_infer_resnet50_b4 "INDOOR_GEONET_BENCH_NO_FOLD=1" "X=0"
-row "dedicated sampler + mean filter" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_KERNELS=1" "X=0"
-row "dedicated sampler + mean filter" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "X=0"
+row "dedicated sampler + mean filter" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
+row "dedicated sampler + mean filter" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
 row "fused Adam" adam_step_resnet50_n5 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
-ITER=1 # the ResNet-50 step takes tens of seconds
-row "dedicated sampler + mean filter" train_step_resnet50_n5_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "X=0"
+ITER=1 # the ResNet-50 step takes seconds to tens of seconds
+row "dedicated convolution" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
+row "dedicated batch norm" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_BN=1" "X=0"
+row "dedicated sampler + mean filter" train_step_resnet50_n5_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
 row "fused Adam" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
 ITER=${1:-3}
 if [ -n "${NO_X86_V4:-}" ]; then

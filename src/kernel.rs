@@ -1,5 +1,6 @@
 //! Plumbing shared by the project's hand-written CPU kernels (the bilinear sampler of
-//! [`crate::geometry::sampler`] and the 3x3 mean filter of [`crate::loss::mean_filter`]):
+//! [`crate::geometry::sampler`], the 3x3 mean filter of [`crate::loss::mean_filter`],
+//! and the convolution and training-mode batch norm of the networks):
 //! which tensors they can run, raw f32 / f64 views of flex tensors, and new tensors from
 //! vectors. The kernels themselves are burn backend extensions for `Flex` and
 //! `Autodiff<Flex>`; every other backend keeps burn's generic operations.
@@ -31,7 +32,7 @@ thread_local! {
 }
 
 /// Makes the operations with a dedicated CPU kernel (bilinear sampling, SSIM's mean
-/// filter) take burn's generic path on this thread (`true`), the dedicated kernel where
+/// filter, convolution, training-mode batch norm) take burn's generic path on this thread (`true`), the dedicated kernel where
 /// supported (`false`), or follow the environment variable
 /// `INDOOR_GEONET_GENERIC_KERNELS=1` (`None`, the default). For comparisons and tests.
 pub fn force_generic(generic: Option<bool>) {
@@ -41,7 +42,14 @@ pub fn force_generic(generic: Option<bool>) {
 /// Whether the generic paths are selected for this thread (see [`force_generic`]).
 pub fn generic_forced() -> bool {
     static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| *ENV.get_or_init(|| std::env::var_os("INDOOR_GEONET_GENERIC_KERNELS").is_some_and(|v| v != "0")))
+    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| env_flag(&ENV, "INDOOR_GEONET_GENERIC_KERNELS"))
+}
+
+/// Whether the environment variable `name` is set to anything but `0`, read once into
+/// `cell` (the switches that select one of burn's operations back, for before/after
+/// timing: `INDOOR_GEONET_BURN_CONV`, `INDOOR_GEONET_BURN_BN`).
+pub(crate) fn env_flag(cell: &std::sync::OnceLock<bool>, name: &str) -> bool {
+    *cell.get_or_init(|| std::env::var_os(name).is_some_and(|v| v != "0"))
 }
 
 /// f32 and f64, the element types the kernels run on (their arithmetic is in f64).

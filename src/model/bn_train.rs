@@ -20,7 +20,7 @@ use burn::nn::BatchNorm;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, generic_forced, new_tensor, runs_on_cpu_kernels, slice};
+use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, runs_on_cpu_kernels, slice};
 
 /// Training-mode batch norm as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -34,10 +34,12 @@ pub trait BatchNormTrainBackend: burn::backend::Backend {
 /// `bn.forward(x)`, through the dedicated kernel where it applies (training mode on an
 /// autodiff flex device, f32 or f64, the generic kernels not forced), with the running
 /// statistics updated as burn does (`running = (1 - momentum) running + momentum batch`).
+/// `INDOOR_GEONET_BURN_BN=1` selects burn's batch norm alone, for before/after timing.
 pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
+    static BURN_BN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let gamma = bn.gamma.val();
     let training = x.device().is_autodiff() && bn.training.is_enabled();
-    if !training || generic_forced() || !runs_on_cpu_kernels(&[&x]) || gamma.dtype() != x.dtype() {
+    if !training || generic_forced() || env_flag(&BURN_BN, "INDOOR_GEONET_BURN_BN") || !runs_on_cpu_kernels(&[&x]) || gamma.dtype() != x.dtype() {
         return bn.forward(x);
     }
     let (out, mean, var) = <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x.into_dispatch(), gamma.into_dispatch(), bn.beta.val().into_dispatch(), bn.epsilon);

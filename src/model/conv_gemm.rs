@@ -27,7 +27,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, generic_forced, new_tensor, runs_on_cpu_kernels, slice};
+use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, runs_on_cpu_kernels, slice};
 
 /// The convolution as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -98,7 +98,7 @@ fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -
 /// Whether `INDOOR_GEONET_BURN_CONV` (not `0`) asks for burn's convolution.
 fn burn_conv_selected() -> bool {
     static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ENV.get_or_init(|| std::env::var_os("INDOOR_GEONET_BURN_CONV").is_some_and(|v| v != "0"))
+    env_flag(&ENV, "INDOOR_GEONET_BURN_CONV")
 }
 
 /// The sizes of one convolution.

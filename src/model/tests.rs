@@ -244,3 +244,73 @@ fn imagenet_input_normalises_inside_depth_net() {
     let by_hand = to_vec(plain.forward((x.add_scalar(1.0).mul_scalar(0.5) - mean) / std).swap_remove(0));
     assert_close_slices(&with_flag, &by_hand, 1e-5);
 }
+
+/// Every parameter gradient of `module` in `grads`, flattened in visiting order.
+fn all_gradients(module: &impl Module, grads: &burn::tensor::Gradients) -> Vec<f64> {
+    struct Collect<'a> {
+        grads: &'a burn::tensor::Gradients,
+        out: Vec<f64>,
+    }
+    impl burn::module::ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            if let Some(g) = param.val().grad(self.grads) {
+                self.out.extend(to_vec(g));
+            }
+        }
+    }
+    let mut c = Collect { grads, out: Vec::new() };
+    module.visit(&mut c);
+    c.out
+}
+
+/// Casts every float parameter and buffer of a module to f64.
+struct ToF64;
+
+impl burn::module::ModuleMapper for ToF64 {
+    fn map_float<const D: usize>(&mut self, param: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+        param.map(|t| {
+            let trained = t.is_require_grad();
+            let t = t.cast(burn::tensor::DType::F64).detach();
+            if trained { t.require_grad() } else { t }
+        })
+    }
+}
+
+#[test]
+fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
+    let ad = cpu().autodiff();
+    // The tiny encoder (basic blocks) and ResNet-50 (bottlenecks, projection shortcuts),
+    // in training mode (batch norm with batch statistics) and folded for inference; in
+    // f64, where batch norm over a few pixels per channel (the deepest layers) does not
+    // amplify f32 rounding.
+    for (encoder, [b, h, w]) in [(EncoderKind::Tiny, [2, 64, 96]), (EncoderKind::Resnet50, [1, 64, 64])] {
+        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w };
+        let model = config.init(&ad).map(&mut ToF64);
+        let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, burn::tensor::DType::F64));
+        let snippet = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x.clone().flip([2])], 1);
+        // Folded before the training-mode passes below move the running statistics.
+        let eval = model.valid().fold();
+        let run = |generic: bool| {
+            crate::kernel::force_generic(Some(generic));
+            let disps = model.depth.forward(x.clone());
+            let poses = model.pose.forward_stacked(snippet.clone());
+            let mut values: Vec<f64> = disps.iter().flat_map(|d| to_vec(d.clone())).collect();
+            values.extend(to_vec(poses.clone()));
+            let loss = disps.into_iter().map(|d| d.powi_scalar(2).mean()).reduce(|a, b| a + b).unwrap() + poses.powi_scalar(2).sum();
+            let grads = loss.backward();
+            let mut g = all_gradients(&model.depth, &grads);
+            g.extend(all_gradients(&model.pose, &grads));
+            let inference: Vec<f64> = eval.depth.forward(x.clone().inner()).into_iter().flat_map(to_vec).collect();
+            crate::kernel::force_generic(None);
+            (values, g, inference)
+        };
+        let (fast, generic) = (run(false), run(true));
+        for (name, a, b) in [("outputs", &fast.0, &generic.0), ("parameter gradients", &fast.1, &generic.1), ("folded inference", &fast.2, &generic.2)] {
+            assert_eq!(a.len(), b.len(), "{encoder:?} {name}");
+            let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+            let diff = a.iter().zip(b.iter()).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+            assert!(diff / scale < 1e-9, "{encoder:?} {name}: differs by {diff} of {scale}");
+            assert!(a.iter().any(|v| *v != 0.0), "{encoder:?} {name}: all zero");
+        }
+    }
+}
