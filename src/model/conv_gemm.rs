@@ -354,18 +354,42 @@ fn inner_threads(tasks: usize, flops: usize) -> usize {
     if tasks < rayon::current_num_threads() && flops >= 1 << 21 { 0 } else { 1 }
 }
 
-/// One image's im2col tile over `pixels` in `col` (resized to `K x len`), as a view; the
-/// image itself for a pointwise convolution.
-fn tile_view<'a, T: Real>(image: &'a [T], g: &Geom, pixels: std::ops::Range<usize>, col: &'a mut Vec<T>) -> View<'a, T> {
+/// One image's im2col tile over `pixels` in `col` (`K x len`), as a view; the image
+/// itself for a pointwise convolution.
+fn tile_view<'a, T: Real>(image: &'a [T], g: &Geom, pixels: std::ops::Range<usize>, col: &'a mut [T]) -> View<'a, T> {
     if g.pointwise() {
         return View::rows(&image[pixels.start..], g.n());
     }
     let len = pixels.len();
-    col.resize(g.k() * len, T::default());
-    for (r, row) in col.chunks_mut(len).enumerate() {
+    for (r, row) in col[..g.k() * len].chunks_mut(len).enumerate() {
         im2col_row(image, g, r, pixels.clone(), row);
     }
     View::rows(col, len)
+}
+
+thread_local! {
+    /// Each thread's im2col scratch, reused across tiles and calls (zeroed only when it
+    /// grows), as f64 words so that one buffer serves f32 and f64.
+    static SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with a scratch slice of `len` elements (contents unspecified). The buffer is
+/// taken out of the thread-local while in use, so a nested call (rayon may run another
+/// tile on this thread while the GEMM waits) gets a fresh one instead of a borrow error.
+fn with_scratch<T: Real, R>(len: usize, f: impl FnOnce(&mut [T]) -> R) -> R {
+    let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    let words = (len * std::mem::size_of::<T>()).div_ceil(8);
+    if buf.len() < words {
+        buf.resize(words, 0.0);
+    }
+    let r = f(&mut bytemuck::cast_slice_mut::<f64, T>(&mut buf[..words])[..len]);
+    SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        if s.capacity() < buf.capacity() {
+            *s = buf;
+        }
+    });
+    r
 }
 
 fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
@@ -387,12 +411,12 @@ fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, re
     let tiling = Tiling::new(g);
     let threads = inner_threads(tiling.tasks, g.co * n * k);
     let dst = SharedMut(out.as_mut_ptr());
-    (0..tiling.tasks).into_par_iter().for_each_init(Vec::new, |col, t| {
-        let (b, pixels) = tiling.task(t, n);
+    // One task: image b's output pixels `pixels`, its im2col tile in `col`.
+    let tile = |b: usize, pixels: std::ops::Range<usize>, col: &mut [T]| {
         let (p0, len) = (pixels.start, pixels.len());
         let rhs = tile_view(&xs[b * g.image_len()..][..g.image_len()], g, pixels, col);
         let dst = dst;
-        // SAFETY: task t alone touches rows 0..C_out, columns p0..p0 + len of image b's
+        // SAFETY: this task alone touches rows 0..C_out, columns p0..p0 + len of image b's
         // output (within `out`'s capacity), and `out` outlives the loop.
         let row = |c: usize| unsafe { dst.0.add((b * g.co + c) * n + p0) };
         // The GEMM accumulates onto bias (+ residual), and the ReLU follows while the
@@ -406,13 +430,18 @@ fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, re
             }
         }
         let rows = |c: usize| unsafe { std::slice::from_raw_parts_mut(row(c), len) };
-        unsafe { matmul_raw(g.co, len, k, dst.0.add(b * g.co * n + p0), n, true, View::rows(ws, k), rhs, threads) };
+        unsafe { matmul_raw(g.co, len, k, row(0), n, true, View::rows(ws, k), rhs, threads) };
         if relu {
             for c in 0..g.co {
                 // A select, not a branch: the signs are data (and it vectorises).
                 rows(c).iter_mut().for_each(|v| *v = if *v < T::default() { T::default() } else { *v });
             }
         }
+    };
+    (0..tiling.tasks).into_par_iter().for_each(|t| {
+        let (b, pixels) = tiling.task(t, n);
+        let scratch = if g.pointwise() { 0 } else { k * pixels.len() };
+        with_scratch(scratch, |col| tile(b, pixels, col));
     });
     // SAFETY: every element was written above.
     unsafe { out.set_len(total) };
@@ -442,16 +471,18 @@ fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Ge
         let dw = (0..groups)
             .into_par_iter()
             .map(|grp| {
-                let (mut acc, mut col) = (vec![T::default(); g.co * k], Vec::new());
+                let mut acc = vec![T::default(); g.co * k];
                 let tasks = grp * tiling.tasks / groups..(grp + 1) * tiling.tasks / groups;
                 for (i, t) in tasks.enumerate() {
                     let (b, pixels) = tiling.task(t, n);
                     let (p0, len) = (pixels.start, pixels.len());
-                    let cols = tile_view(image(b), g, pixels, &mut col);
-                    // col_tile^T: element (p, r) of the tile at row r, column p.
-                    let rhs = View { data: cols.data, rs: cols.cs, cs: cols.rs };
-                    // SAFETY: `acc` is this group's own C_out x K buffer.
-                    unsafe { matmul_raw(g.co, k, len, acc.as_mut_ptr(), k, i > 0, View::rows(&grad_out(b)[p0..], n), rhs, threads) };
+                    with_scratch(if g.pointwise() { 0 } else { k * len }, |col| {
+                        let cols = tile_view(image(b), g, pixels, col);
+                        // col_tile^T: element (p, r) of the tile at row r, column p.
+                        let rhs = View { data: cols.data, rs: cols.cs, cs: cols.rs };
+                        // SAFETY: `acc` is this group's own C_out x K buffer.
+                        unsafe { matmul_raw(g.co, k, len, acc.as_mut_ptr(), k, i > 0, View::rows(&grad_out(b)[p0..], n), rhs, threads) };
+                    });
                 }
                 acc
             })
