@@ -1,0 +1,175 @@
+//! Forward and backward of the convolution on raw NCHW slices.
+
+use burn::backend::flex::FlexTensor;
+use rayon::prelude::*;
+
+use super::geom::{Geom, col2im_row_add};
+use super::tiles::{SharedMut, Tiling, View, inner_threads, matmul_raw, tile_view, with_scratch};
+use crate::kernel::{Real, new_tensor, slice};
+
+pub(super) fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
+    let (xs, ws, bs) = (slice::<T>(x), slice::<T>(weight), slice::<T>(bias));
+    assert_eq!(bs.len(), g.co, "conv2d_gemm: bias of {} values for {} output channels", bs.len(), g.co);
+    let out = convolve(xs, ws, Some(bs), residual.map(slice::<T>), relu, g);
+    new_tensor(out, [g.b, g.co, g.ho, g.wo], x.dtype())
+}
+
+/// The convolution of `g` on raw NCHW slices: `relu?(x * w + bias + residual)` (bias 0
+/// where `None`), `[B, C_out, H_out, W_out]` row-major.
+pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, relu: bool, g: &Geom) -> Vec<T> {
+    let (n, k) = (g.n(), g.k());
+    assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[T]>::len), g.b, g.co, g.ho, g.wo);
+    // Left uninitialised: the tasks below write every element (their pixel ranges cover
+    // every image's 0..N) before anything reads it.
+    let total = g.b * g.co * n;
+    let mut out: Vec<T> = Vec::with_capacity(total);
+    let tiling = Tiling::new(g);
+    let threads = inner_threads(tiling.tasks, g.co * n * k);
+    let dst = SharedMut(out.as_mut_ptr());
+    // One task: image b's output pixels `pixels`, its im2col tile in `col`.
+    let tile = |b: usize, pixels: std::ops::Range<usize>, col: &mut [T]| {
+        let (p0, len) = (pixels.start, pixels.len());
+        let rhs = tile_view(&xs[b * g.image_len()..][..g.image_len()], g, pixels, col);
+        let dst = dst;
+        // SAFETY: this task alone touches rows 0..C_out, columns p0..p0 + len of image b's
+        // output (within `out`'s capacity), and `out` outlives the loop.
+        let row = |c: usize| unsafe { dst.0.add((b * g.co + c) * n + p0) };
+        // The GEMM accumulates onto bias (+ residual), and the ReLU follows while the
+        // output tile is still in cache. The first writes go through raw pointers: the
+        // memory is not initialised before them.
+        for c in 0..g.co {
+            let (dst_row, bias) = (row(c), bs.map_or(T::default(), |b| b[c]));
+            match res {
+                Some(r) => r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) }),
+                None => (0..len).for_each(|i| unsafe { dst_row.add(i).write(bias) }),
+            }
+        }
+        let rows = |c: usize| unsafe { std::slice::from_raw_parts_mut(row(c), len) };
+        unsafe { matmul_raw(g.co, len, k, row(0), n, true, View::rows(ws, k), rhs, threads) };
+        if relu {
+            for c in 0..g.co {
+                // A select, not a branch: the signs are data (and it vectorises).
+                rows(c).iter_mut().for_each(|v| *v = if *v < T::default() { T::default() } else { *v });
+            }
+        }
+    };
+    (0..tiling.tasks).into_par_iter().for_each(|t| {
+        let (b, pixels) = tiling.task(t, n);
+        let scratch = if g.pointwise() { 0 } else { k * pixels.len() };
+        with_scratch(scratch, |col| tile(b, pixels, col));
+    });
+    // SAFETY: every element was written above.
+    unsafe { out.set_len(total) };
+    out
+}
+
+/// The gradients asked for, each `None` where not wanted.
+pub(super) struct Grads {
+    pub(super) x: Option<FlexTensor>,
+    pub(super) weight: Option<FlexTensor>,
+    pub(super) bias: Option<FlexTensor>,
+}
+
+pub(super) fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Geom, want: [bool; 3]) -> Grads {
+    let (xs, ws) = (slice::<T>(x), slice::<T>(weight));
+    let (n, k, dtype) = (g.n(), g.k(), x.dtype());
+    let image = |b: usize| &xs[b * g.image_len()..][..g.image_len()];
+    let grad_out = |b: usize| &dy[b * g.co * n..][..g.co * n];
+    let tiling = Tiling::new(g);
+
+    // dW [C_out, K] = sum over tiles of dY_tile [C_out, len] x col_tile^T [len, K]: the
+    // tasks split into one contiguous group per thread, each summing into its own
+    // buffer, then the buffers added (a fixed order for a given thread count).
+    let dw = want[1].then(|| {
+        let groups = rayon::current_num_threads().min(tiling.tasks).max(1);
+        let threads = inner_threads(groups, g.co * n * k);
+        let dw = (0..groups)
+            .into_par_iter()
+            .map(|grp| {
+                let mut acc = vec![T::default(); g.co * k];
+                let tasks = grp * tiling.tasks / groups..(grp + 1) * tiling.tasks / groups;
+                for (i, t) in tasks.enumerate() {
+                    let (b, pixels) = tiling.task(t, n);
+                    let (p0, len) = (pixels.start, pixels.len());
+                    with_scratch(if g.pointwise() { 0 } else { k * len }, |col| {
+                        let cols = tile_view(image(b), g, pixels, col);
+                        // col_tile^T: element (p, r) of the tile at row r, column p.
+                        let rhs = View { data: cols.data, rs: cols.cs, cs: cols.rs };
+                        // SAFETY: `acc` is this group's own C_out x K buffer.
+                        unsafe { matmul_raw(g.co, k, len, acc.as_mut_ptr(), k, i > 0, View::rows(&grad_out(b)[p0..], n), rhs, threads) };
+                    });
+                }
+                acc
+            })
+            .reduce_with(|mut a, b| {
+                a.iter_mut().zip(&b).for_each(|(x, &y)| *x = *x + y);
+                a
+            })
+            .unwrap_or_else(|| vec![T::default(); g.co * k]);
+        new_tensor(dw, [g.co, g.ci, g.kh, g.kw], dtype)
+    });
+
+    // dX_b = col2im(W^T [K, C_out] x dY_b [C_out, N]), images in parallel, the tiles of
+    // one image in turn (neighbouring tiles add onto shared input rows).
+    let dx = want[0].then(|| {
+        if let Some((flipped, gt)) = transposed_conv(ws, g) {
+            // Stride 1: dX is the "full" correlation of dY with the flipped, transposed
+            // kernel, a forward convolution (parallel tiles, no scatter).
+            return new_tensor(convolve(dy, &flipped, None, None, false, &gt), [g.b, g.ci, g.h, g.w], dtype);
+        }
+        let mut dx = vec![T::default(); g.b * g.image_len()];
+        let threads = inner_threads(g.b, g.co * n * k);
+        let lhs = View::transposed(ws, k);
+        dx.par_chunks_mut(g.image_len()).enumerate().for_each_init(Vec::new, |dcol, (b, dx_b)| {
+            if g.pointwise() {
+                // SAFETY: `dx_b` is this image's own C_in x N gradient.
+                unsafe { matmul_raw(k, n, g.co, dx_b.as_mut_ptr(), n, false, lhs, View::rows(grad_out(b), n), threads) };
+                return;
+            }
+            for t in 0..tiling.per_image {
+                let (_, pixels) = tiling.task(t, n);
+                let len = pixels.len();
+                dcol.resize(k * len, T::default());
+                // SAFETY: `dcol` is this task's own K x len buffer.
+                unsafe { matmul_raw(k, len, g.co, dcol.as_mut_ptr(), len, false, lhs, View::rows(&grad_out(b)[pixels.start..], n), threads) };
+                for (r, row) in dcol.chunks(len).enumerate() {
+                    col2im_row_add(row, g, r, pixels.clone(), dx_b);
+                }
+            }
+        });
+        new_tensor(dx, [g.b, g.ci, g.h, g.w], dtype)
+    });
+
+    // db [C_out] = sum over images and pixels of dY.
+    let db = want[2].then(|| {
+        let db: Vec<T> = (0..g.co).into_par_iter().map(|c| T::from_f64((0..g.b).map(|b| grad_out(b)[c * n..][..n].iter().map(|v| v.to_f64()).sum::<f64>()).sum())).collect();
+        new_tensor(db, [g.co], dtype)
+    });
+    Grads { x: dx, weight: dw, bias: db }
+}
+
+/// For a stride-1 convolution `g`: the kernel `W'[c_in, c_out, ky, kx] = W[c_out, c_in,
+/// kh - 1 - ky, kw - 1 - kx]` and the geometry of the convolution of the output gradient
+/// `[B, C_out, H_out, W_out]` with it (padding `k - 1 - pad`) whose result is the input
+/// gradient `[B, C_in, H, W]`; `None` for strided (or over-padded) convolutions.
+pub(super) fn transposed_conv<T: Real>(ws: &[T], g: &Geom) -> Option<(Vec<T>, Geom)> {
+    if g.stride != [1, 1] || g.pad[0] >= g.kh || g.pad[1] >= g.kw {
+        return None;
+    }
+    let taps = g.kh * g.kw;
+    let mut flipped = vec![T::default(); ws.len()];
+    for (i, f) in flipped.iter_mut().enumerate() {
+        let (ci, co, t) = (i / (g.co * taps), i / taps % g.co, i % taps);
+        *f = ws[(co * g.ci + ci) * taps + (taps - 1 - t)];
+    }
+    let pad = [g.kh - 1 - g.pad[0], g.kw - 1 - g.pad[1]];
+    let gt = Geom { b: g.b, ci: g.co, h: g.ho, w: g.wo, co: g.ci, kh: g.kh, kw: g.kw, stride: [1, 1], pad, ho: g.h, wo: g.w };
+    debug_assert_eq!([gt.ho, gt.wo], [g.ho + 2 * pad[0] + 1 - g.kh, g.wo + 2 * pad[1] + 1 - g.kw]);
+    Some((flipped, gt))
+}
+
+/// The output gradient through the ReLU (zero where the output is not positive).
+pub(super) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor, g: &Geom) -> FlexTensor {
+    let masked = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, &o)| if o > T::default() { d } else { T::default() }).collect();
+    new_tensor(masked, [g.b, g.co, g.ho, g.wo], dy.dtype())
+}

@@ -1,0 +1,147 @@
+//! The sizes of a convolution and its im2col rows (and their adjoint).
+
+use burn::backend::flex::FlexTensor;
+
+use crate::kernel::Real;
+
+/// The sizes of one convolution.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Geom {
+    pub(super) b: usize,
+    pub(super) ci: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
+    pub(super) co: usize,
+    pub(super) kh: usize,
+    pub(super) kw: usize,
+    pub(super) stride: [usize; 2],
+    pub(super) pad: [usize; 2],
+    pub(super) ho: usize,
+    pub(super) wo: usize,
+}
+
+impl Geom {
+    pub(super) fn new(x: &FlexTensor, weight: &FlexTensor, stride: [usize; 2], pad: [usize; 2]) -> Self {
+        let (s, k) = (x.layout().shape(), weight.layout().shape());
+        assert!(s.num_dims() == 4 && k.num_dims() == 4 && s[1] == k[1], "conv2d_gemm: x [B, C, H, W] and weight [C_out, C, kh, kw], got {s:?} and {k:?}");
+        assert!(stride[0] > 0 && stride[1] > 0 && s[2] + 2 * pad[0] >= k[2] && s[3] + 2 * pad[1] >= k[3], "conv2d_gemm: kernel {k:?} larger than the padded input {s:?}");
+        let out = |n: usize, k: usize, p: usize, s: usize| (n + 2 * p - k) / s + 1;
+        Self {
+            b: s[0],
+            ci: s[1],
+            h: s[2],
+            w: s[3],
+            co: k[0],
+            kh: k[2],
+            kw: k[3],
+            stride,
+            pad,
+            ho: out(s[2], k[2], pad[0], stride[0]),
+            wo: out(s[3], k[3], pad[1], stride[1]),
+        }
+    }
+
+    /// Rows of the im2col matrix (the GEMM's inner dimension): `C_in kh kw`.
+    pub(super) fn k(&self) -> usize {
+        self.ci * self.kh * self.kw
+    }
+
+    /// Output pixels per image.
+    pub(super) fn n(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// Input elements per image.
+    pub(super) fn image_len(&self) -> usize {
+        self.ci * self.h * self.w
+    }
+
+    /// A 1x1, stride-1, unpadded convolution: the image itself is the im2col matrix.
+    pub(super) fn pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == [1, 1] && self.pad == [0, 0]
+    }
+
+    /// For kernel offset `k` along an axis of input size `n` and output size `n_out`:
+    /// the output range whose input index `o * stride + k - pad` lies inside `0..n`.
+    pub(super) fn valid(n: usize, n_out: usize, k: usize, stride: usize, pad: usize) -> std::ops::Range<usize> {
+        let lo = if pad > k { (pad - k).div_ceil(stride) } else { 0 };
+        let hi = if n + pad > k { ((n + pad - k - 1) / stride + 1).min(n_out) } else { 0 };
+        lo..hi.max(lo)
+    }
+
+    /// The kernel offsets `(c, ky, kx)` of im2col row `r`.
+    pub(super) fn row(&self, r: usize) -> (usize, usize, usize) {
+        (r / (self.kh * self.kw), r / self.kw % self.kh, r % self.kw)
+    }
+}
+
+/// Writes row `r` = `(c, ky, kx)` of one image's im2col matrix for the output pixels
+/// `pixels` (row-major over `H_out x W_out`) into `dst`: `x[c, oy sy + ky - py, ox sx +
+/// kx - px]`, 0 outside the image.
+pub(super) fn im2col_row<T: Real>(x: &[T], g: &Geom, r: usize, pixels: std::ops::Range<usize>, dst: &mut [T]) {
+    let (c, ky, kx) = g.row(r);
+    let src = &x[c * g.h * g.w..][..g.h * g.w];
+    let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
+    let ys = Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]);
+    let mut p = pixels.start;
+    while p < pixels.end {
+        let (oy, ox0) = (p / g.wo, p % g.wo);
+        let ox1 = g.wo.min(ox0 + pixels.end - p);
+        let seg = &mut dst[p - pixels.start..][..ox1 - ox0];
+        p += ox1 - ox0;
+        if !ys.contains(&oy) {
+            seg.fill(T::default());
+            continue;
+        }
+        let line = &src[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
+        let lo = xs.start.clamp(ox0, ox1);
+        let hi = xs.end.clamp(lo, ox1);
+        seg[..lo - ox0].fill(T::default());
+        seg[hi - ox0..].fill(T::default());
+        let inside = &mut seg[lo - ox0..hi - ox0];
+        if inside.is_empty() {
+            continue;
+        }
+        let first = lo * g.stride[1] + kx - g.pad[1];
+        if g.stride[1] == 1 {
+            inside.copy_from_slice(&line[first..first + inside.len()]);
+        } else {
+            for (d, s) in inside.iter_mut().zip(line[first..].iter().step_by(g.stride[1])) {
+                *d = *s;
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col_row`]: adds `src` (row `r` of an im2col tile over `pixels`)
+/// onto the image `dx` `[C_in, H, W]` at the positions that row was read from.
+pub(super) fn col2im_row_add<T: Real>(src: &[T], g: &Geom, r: usize, pixels: std::ops::Range<usize>, dx: &mut [T]) {
+    let (c, ky, kx) = g.row(r);
+    let plane = &mut dx[c * g.h * g.w..][..g.h * g.w];
+    let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
+    let ys = Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]);
+    let mut p = pixels.start;
+    while p < pixels.end {
+        let (oy, ox0) = (p / g.wo, p % g.wo);
+        let ox1 = g.wo.min(ox0 + pixels.end - p);
+        let seg = &src[p - pixels.start..][..ox1 - ox0];
+        p += ox1 - ox0;
+        let lo = xs.start.clamp(ox0, ox1);
+        let hi = xs.end.clamp(lo, ox1);
+        if !ys.contains(&oy) || lo == hi {
+            continue;
+        }
+        let line = &mut plane[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
+        let first = lo * g.stride[1] + kx - g.pad[1];
+        let seg = &seg[lo - ox0..hi - ox0];
+        if g.stride[1] == 1 {
+            for (d, &s) in line[first..first + seg.len()].iter_mut().zip(seg) {
+                *d = *d + s;
+            }
+        } else {
+            for (d, &s) in line[first..].iter_mut().step_by(g.stride[1]).zip(seg) {
+                *d = *d + s;
+            }
+        }
+    }
+}
