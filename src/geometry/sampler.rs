@@ -55,15 +55,23 @@ struct Taps {
     fy: f64,
 }
 
+/// `floor(v)` for a finite `v` well inside the isize range (here: within one pixel of
+/// the image): truncation and a correction, because the baseline x86-64 target has no
+/// rounding instruction and `f64::floor` is a libm call there (3% of the loss layer).
+#[inline]
+fn floor_in_range(v: f64) -> isize {
+    let t = v as isize;
+    if (t as f64) > v { t - 1 } else { t }
+}
+
 #[inline]
 fn taps(x: f64, y: f64, h: usize, w: usize) -> Option<Taps> {
     // Outside (-1, W) x (-1, H) no tap is inside; this also rejects NaN and infinities.
     if !(x > -1.0 && x < w as f64 && y > -1.0 && y < h as f64) {
         return None;
     }
-    let (x0, y0) = (x.floor(), y.floor());
-    let (fx, fy) = (x - x0, y - y0);
-    let (x0, y0) = (x0 as isize, y0 as isize);
+    let (x0, y0) = (floor_in_range(x), floor_in_range(y));
+    let (fx, fy) = (x - x0 as f64, y - y0 as f64);
     let at = |xx: isize, yy: isize| (xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h).then(|| yy as usize * w + xx as usize);
     Some(Taps {
         idx: [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)],
@@ -247,6 +255,13 @@ mod tests {
             }
         }
         tensor(&v, [b, 2, ho, wo], dev)
+    }
+
+    #[test]
+    fn floor_in_range_is_floor() {
+        for v in [-0.999, -0.5, -0.0, 0.0, 0.25, 1.0, 1.5, 2.999999, 3.0, 255.75, -1e-300, 1e-300] {
+            assert_eq!(floor_in_range(v), v.floor() as isize, "{v}");
+        }
     }
 
     #[test]
