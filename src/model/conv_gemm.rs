@@ -67,15 +67,15 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
 /// by [`crate::kernel::force_generic`]), burn's convolution otherwise.
 /// `INDOOR_GEONET_BURN_CONV=1` selects burn's convolution alone, for before/after timing.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    fused(conv, x, None, false).unwrap_or_else(|x| conv.forward(x))
+    fused(conv, x, None, false).unwrap_or_else(|(x, _)| conv.forward(x))
 }
 
 /// `relu(conv.forward(x) + residual)` (no residual where `None`) in one pass over the
-/// output where the dedicated kernel applies (see [`conv2d`]): the activation and the
-/// shortcut of an inference-mode (batch-norm folded) network.
+/// output where the dedicated kernel applies (see [`conv2d`], and the residual on the
+/// same device and dtype), burn's operations otherwise: the activation and the shortcut
+/// of an inference-mode (batch-norm folded) network.
 pub fn conv2d_relu(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
-    let residual = residual.filter(|r| runs_on_cpu_kernels(&[r, &x]));
-    fused(conv, x, residual.clone(), true).unwrap_or_else(|x| {
+    fused(conv, x, residual, true).unwrap_or_else(|(x, residual)| {
         let y = conv.forward(x);
         burn::tensor::activation::relu(match residual {
             Some(r) => y + r,
@@ -84,8 +84,9 @@ pub fn conv2d_relu(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>) -> 
     })
 }
 
-/// The dedicated kernel's result, or `x` back where it does not apply.
-fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -> Result<Tensor<4>, Tensor<4>> {
+/// The dedicated kernel's result, or the inputs back where it does not apply.
+#[allow(clippy::type_complexity)]
+fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -> Result<Tensor<4>, (Tensor<4>, Option<Tensor<4>>)> {
     let weight = conv.weight.val();
     let padding = match conv.padding {
         PaddingConfig2d::Valid => Some([0, 0]),
@@ -93,8 +94,12 @@ fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -
         _ => None,
     };
     let plain = conv.groups == 1 && conv.dilation == [1, 1];
-    let Some(padding) = padding.filter(|_| plain && !generic_forced() && !burn_conv_selected() && runs_on_cpu_kernels(&[&x, &weight])) else {
-        return Err(x);
+    let on_kernels = match &residual {
+        Some(r) => runs_on_cpu_kernels(&[&x, &weight, r]),
+        None => runs_on_cpu_kernels(&[&x, &weight]),
+    };
+    let Some(padding) = padding.filter(|_| plain && !generic_forced() && !burn_conv_selected() && on_kernels) else {
+        return Err((x, residual));
     };
     let bias = match &conv.bias {
         Some(b) => b.val(),

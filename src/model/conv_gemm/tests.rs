@@ -133,10 +133,14 @@ fn grouped_dilated_and_generic_forced_convolutions_take_burns_path() {
         assert_eq!(to_vec(conv2d(&conv, x.clone())), to_vec(conv.forward(x)));
     }
     let conv = make(4, 3, [3, 3], 1, [1, 1], true, DType::F64, &dev);
+    let residual = Tensor::<4>::random([2, 3, 6, 7], Distribution::Uniform(-5.0, 5.0), (&dev, DType::F64));
     crate::kernel::force_generic(Some(true));
     let generic = to_vec(conv2d(&conv, x.clone()));
+    // The fallback keeps the residual too.
+    let generic_fused = to_vec(conv2d_relu(&conv, x.clone(), Some(residual.clone())));
     crate::kernel::force_generic(None);
-    assert_eq!(generic, to_vec(conv.forward(x)));
+    assert_eq!(generic, to_vec(conv.forward(x.clone())));
+    assert_eq!(generic_fused, to_vec(burn::tensor::activation::relu(conv.forward(x) + residual)));
 }
 
 #[test]
