@@ -75,38 +75,60 @@ impl Geom {
     }
 }
 
+/// One output row's stretch of an im2col row over a tile: `tile`, the positions in the
+/// tile row; `inside`, those of them that read the image (the rest read the zero
+/// padding), and `start`, the index in the channel plane of the first value they read
+/// (the next ones follow at the column stride).
+struct Run {
+    tile: std::ops::Range<usize>,
+    inside: std::ops::Range<usize>,
+    start: usize,
+}
+
+/// The runs of im2col row `r` = `(c, ky, kx)` over the output pixels `pixels` (row-major
+/// over `H_out x W_out`): the walk [`im2col_row`] and [`col2im_row_add`] share.
+fn runs(g: &Geom, r: usize, pixels: std::ops::Range<usize>) -> impl Iterator<Item = Run> + '_ {
+    let (_, ky, kx) = g.row(r);
+    let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
+    let ys = Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]);
+    let mut p = pixels.start;
+    std::iter::from_fn(move || {
+        if p >= pixels.end {
+            return None;
+        }
+        let (oy, ox0) = (p / g.wo, p % g.wo);
+        let ox1 = g.wo.min(ox0 + pixels.end - p);
+        let at = p - pixels.start;
+        p += ox1 - ox0;
+        let tile = at..at + ox1 - ox0;
+        if !ys.contains(&oy) {
+            return Some(Run { tile, inside: at..at, start: 0 });
+        }
+        let lo = xs.start.clamp(ox0, ox1);
+        let hi = xs.end.clamp(lo, ox1);
+        // Only read where `inside` is not empty (`lo * stride + kx - pad` may underflow
+        // otherwise).
+        let start = if lo < hi { (oy * g.stride[0] + ky - g.pad[0]) * g.w + lo * g.stride[1] + kx - g.pad[1] } else { 0 };
+        Some(Run { tile, inside: at + lo - ox0..at + hi - ox0, start })
+    })
+}
+
 /// Writes row `r` = `(c, ky, kx)` of one image's im2col matrix for the output pixels
 /// `pixels` (row-major over `H_out x W_out`) into `dst`: `x[c, oy sy + ky - py, ox sx +
 /// kx - px]`, 0 outside the image.
 pub(super) fn im2col_row<T: Real>(x: &[T], g: &Geom, r: usize, pixels: std::ops::Range<usize>, dst: &mut [T]) {
-    let (c, ky, kx) = g.row(r);
-    let src = &x[c * g.h * g.w..][..g.h * g.w];
-    let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
-    let ys = Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]);
-    let mut p = pixels.start;
-    while p < pixels.end {
-        let (oy, ox0) = (p / g.wo, p % g.wo);
-        let ox1 = g.wo.min(ox0 + pixels.end - p);
-        let seg = &mut dst[p - pixels.start..][..ox1 - ox0];
-        p += ox1 - ox0;
-        if !ys.contains(&oy) {
-            seg.fill(T::default());
-            continue;
-        }
-        let line = &src[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
-        let lo = xs.start.clamp(ox0, ox1);
-        let hi = xs.end.clamp(lo, ox1);
-        seg[..lo - ox0].fill(T::default());
-        seg[hi - ox0..].fill(T::default());
-        let inside = &mut seg[lo - ox0..hi - ox0];
+    let plane = &x[g.row(r).0 * g.h * g.w..][..g.h * g.w];
+    for run in runs(g, r, pixels) {
+        dst[run.tile.start..run.inside.start].fill(T::default());
+        dst[run.inside.end..run.tile.end].fill(T::default());
+        let inside = &mut dst[run.inside];
         if inside.is_empty() {
             continue;
         }
-        let first = lo * g.stride[1] + kx - g.pad[1];
         if g.stride[1] == 1 {
-            inside.copy_from_slice(&line[first..first + inside.len()]);
+            inside.copy_from_slice(&plane[run.start..run.start + inside.len()]);
         } else {
-            for (d, s) in inside.iter_mut().zip(line[first..].iter().step_by(g.stride[1])) {
+            for (d, s) in inside.iter_mut().zip(plane[run.start..].iter().step_by(g.stride[1])) {
                 *d = *s;
             }
         }
@@ -116,30 +138,15 @@ pub(super) fn im2col_row<T: Real>(x: &[T], g: &Geom, r: usize, pixels: std::ops:
 /// The adjoint of [`im2col_row`]: adds `src` (row `r` of an im2col tile over `pixels`)
 /// onto the image `dx` `[C_in, H, W]` at the positions that row was read from.
 pub(super) fn col2im_row_add<T: Real>(src: &[T], g: &Geom, r: usize, pixels: std::ops::Range<usize>, dx: &mut [T]) {
-    let (c, ky, kx) = g.row(r);
-    let plane = &mut dx[c * g.h * g.w..][..g.h * g.w];
-    let xs = Geom::valid(g.w, g.wo, kx, g.stride[1], g.pad[1]);
-    let ys = Geom::valid(g.h, g.ho, ky, g.stride[0], g.pad[0]);
-    let mut p = pixels.start;
-    while p < pixels.end {
-        let (oy, ox0) = (p / g.wo, p % g.wo);
-        let ox1 = g.wo.min(ox0 + pixels.end - p);
-        let seg = &src[p - pixels.start..][..ox1 - ox0];
-        p += ox1 - ox0;
-        let lo = xs.start.clamp(ox0, ox1);
-        let hi = xs.end.clamp(lo, ox1);
-        if !ys.contains(&oy) || lo == hi {
-            continue;
-        }
-        let line = &mut plane[(oy * g.stride[0] + ky - g.pad[0]) * g.w..][..g.w];
-        let first = lo * g.stride[1] + kx - g.pad[1];
-        let seg = &seg[lo - ox0..hi - ox0];
+    let plane = &mut dx[g.row(r).0 * g.h * g.w..][..g.h * g.w];
+    for run in runs(g, r, pixels) {
+        let seg = &src[run.inside];
         if g.stride[1] == 1 {
-            for (d, &s) in line[first..first + seg.len()].iter_mut().zip(seg) {
+            for (d, &s) in plane[run.start..run.start + seg.len()].iter_mut().zip(seg) {
                 *d = *d + s;
             }
         } else {
-            for (d, &s) in line[first..].iter_mut().step_by(g.stride[1]).zip(seg) {
+            for (d, &s) in plane[run.start..].iter_mut().step_by(g.stride[1]).zip(seg) {
                 *d = *d + s;
             }
         }
