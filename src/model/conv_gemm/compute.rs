@@ -109,32 +109,29 @@ pub(super) fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &
         new_tensor(dw, [g.co, g.ci, g.kh, g.kw], dtype)
     });
 
-    // dX_b = col2im(W^T [K, C_out] x dY_b [C_out, N]), images in parallel, the tiles of
-    // one image in turn (neighbouring tiles add onto shared input rows).
+    // Stride 1 (every pointwise convolution among them): dX is the "full" correlation of
+    // dY with the flipped, transposed kernel, a forward convolution (parallel tiles, no
+    // scatter). Strided: dX_b = col2im(W^T [K, C_out] x dY_b [C_out, N]), images in
+    // parallel, the tiles of one image in turn (neighbouring tiles add onto shared input
+    // rows).
     let dx = want[0].then(|| {
         if let Some((flipped, gt)) = transposed_conv(ws, g) {
-            // Stride 1: dX is the "full" correlation of dY with the flipped, transposed
-            // kernel, a forward convolution (parallel tiles, no scatter).
             return new_tensor(convolve(dy, &flipped, None, None, false, &gt), [g.b, g.ci, g.h, g.w], dtype);
         }
         let mut dx = vec![T::default(); g.b * g.image_len()];
         let threads = inner_threads(g.b, g.co * n * k);
         let lhs = View::transposed(ws, k);
-        dx.par_chunks_mut(g.image_len()).enumerate().for_each_init(Vec::new, |dcol, (b, dx_b)| {
-            if g.pointwise() {
-                // SAFETY: `dx_b` is this image's own C_in x N gradient.
-                unsafe { matmul_raw(k, n, g.co, dx_b.as_mut_ptr(), n, false, lhs, View::rows(grad_out(b), n), threads) };
-                return;
-            }
+        dx.par_chunks_mut(g.image_len()).enumerate().for_each(|(b, dx_b)| {
             for t in 0..tiling.per_image {
                 let (_, pixels) = tiling.task(t, n);
                 let len = pixels.len();
-                dcol.resize(k * len, T::default());
-                // SAFETY: `dcol` is this task's own K x len buffer.
-                unsafe { matmul_raw(k, len, g.co, dcol.as_mut_ptr(), len, false, lhs, View::rows(&grad_out(b)[pixels.start..], n), threads) };
-                for (r, row) in dcol.chunks(len).enumerate() {
-                    col2im_row_add(row, g, r, pixels.clone(), dx_b);
-                }
+                with_scratch(k * len, |dcol: &mut [T]| {
+                    // SAFETY: `dcol` is this task's own K x len buffer.
+                    unsafe { matmul_raw(k, len, g.co, dcol.as_mut_ptr(), len, false, lhs, View::rows(&grad_out(b)[pixels.start..], n), threads) };
+                    for (r, row) in dcol.chunks(len).enumerate() {
+                        col2im_row_add(row, g, r, pixels.clone(), dx_b);
+                    }
+                });
             }
         });
         new_tensor(dx, [g.b, g.ci, g.h, g.w], dtype)
