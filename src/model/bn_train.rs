@@ -120,12 +120,13 @@ fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor,
     (new_tensor(out, [shape[0], shape[1], shape[2], shape[3]], x.dtype()), mean, var)
 }
 
-fn stats_tensors(dtype: burn::backend::DType, mean: Vec<f64>, var: Vec<f64>) -> (FlexTensor, FlexTensor) {
-    let c = mean.len();
-    match dtype {
-        burn::backend::DType::F32 => (new_tensor(mean.iter().map(|&v| v as f32).collect(), [c], dtype), new_tensor(var.iter().map(|&v| v as f32).collect(), [c], dtype)),
-        _ => (new_tensor(mean, [c], dtype), new_tensor(var, [c], dtype)),
-    }
+/// A `[C]` tensor of element type `T` holding per-channel values computed in f64.
+fn channel_tensor<T: Real>(v: &[f64], dtype: burn::backend::DType) -> FlexTensor {
+    new_tensor(v.iter().map(|&v| T::from_f64(v)).collect(), [v.len()], dtype)
+}
+
+fn stats_tensors(dtype: burn::backend::DType, mean: &[f64], var: &[f64]) -> (FlexTensor, FlexTensor) {
+    (by_dtype!(channel_tensor, dtype, mean, dtype), by_dtype!(channel_tensor, dtype, var, dtype))
 }
 
 fn forward(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
@@ -137,7 +138,7 @@ impl BatchNormTrainBackend for Flex {
     fn batch_norm_train_planes(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
         let dtype = x.dtype();
         let (out, mean, var) = forward(x, gamma, beta, epsilon);
-        let (mean, var) = stats_tensors(dtype, mean, var);
+        let (mean, var) = stats_tensors(dtype, &mean, &var);
         (out, mean, var)
     }
 }
@@ -168,8 +169,7 @@ fn backward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, dy: &FlexTensor, 
         }
     });
     let (dtype, shape) = (x.dtype(), x.layout().shape());
-    let per_channel = |v: &[f64]| new_tensor(v.iter().map(|&v| T::from_f64(v)).collect(), [p.c], dtype);
-    [new_tensor(dx, [shape[0], shape[1], shape[2], shape[3]], dtype), per_channel(&sum_dy_xhat), per_channel(&sum_dy)]
+    [new_tensor(dx, [shape[0], shape[1], shape[2], shape[3]], dtype), channel_tensor::<T>(&sum_dy_xhat, dtype), channel_tensor::<T>(&sum_dy, dtype)]
 }
 
 /// The batch statistics the forward used, in f64.
@@ -207,7 +207,7 @@ impl<C: CheckpointStrategy> BatchNormTrainBackend for Autodiff<Flex, C> {
         let gp = gamma.primitive().to_contiguous();
         let bp = beta.primitive().to_contiguous();
         let (out, mean, var) = forward(xp.clone(), gp.clone(), bp, epsilon);
-        let (mean_t, var_t) = stats_tensors(dtype, mean.clone(), var.clone());
+        let (mean_t, var_t) = stats_tensors(dtype, &mean, &var);
         let out = match BatchNormTrainBackward.prepare::<C>([x.node(), gamma.node(), beta.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => prep.finish((xp, gp, Stats { mean, var, epsilon }), out),
             OpsKind::UnTracked(prep) => prep.finish(out),
