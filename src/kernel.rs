@@ -27,6 +27,11 @@ pub fn is_flex(device: &burn::tensor::Device) -> bool {
     }
 }
 
+/// Whether `device` is the flex CPU backend without autodiff (inference).
+pub fn is_plain_flex(device: &burn::tensor::Device) -> bool {
+    matches!(device.as_dispatch(), DispatchDevice::Flex(_))
+}
+
 thread_local! {
     static FORCE_GENERIC: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
 }

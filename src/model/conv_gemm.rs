@@ -27,13 +27,17 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, NodeGuard, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
+use burn::backend::{Autodiff, DType, Dispatch, Flex, backend_extension};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 
-use crate::kernel::{by_dtype, env_flag, generic_forced, runs_on_cpu_kernels, slice};
+use crate::kernel::{by_dtype, env_flag, generic_forced, is_plain_flex, runs_on_cpu_kernels, slice};
 
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod bf16;
 mod compute;
 mod geom;
 mod tiles;
@@ -66,8 +70,13 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
 /// f64, one group, no dilation, symmetric padding; and the generic kernels not forced
 /// by [`crate::kernel::force_generic`]), burn's convolution otherwise.
 /// `INDOOR_GEONET_BURN_CONV=1` selects burn's convolution alone, for before/after timing.
+///
+/// A bf16 weight (an inference network from [`crate::model::GeoNetModel::to_bf16`]) with
+/// an f32 input runs the AMX bf16 kernel where [`bf16_available`] (and the input is on
+/// the flex device without autodiff); elsewhere the weight is widened to the input's
+/// dtype for that call and the convolution runs as above.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    fused(conv, x, None, false).unwrap_or_else(|(x, _)| conv.forward(x))
+    fused(conv, x, None, false)
 }
 
 /// `relu(conv.forward(x) + residual)` (no residual where `None`) in one pass over the
@@ -75,41 +84,65 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 /// same device and dtype), burn's operations otherwise: the activation and the shortcut
 /// of an inference-mode (batch-norm folded) network.
 pub fn conv2d_relu(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
-    fused(conv, x, residual, true).unwrap_or_else(|(x, residual)| {
-        let y = conv.forward(x);
-        burn::tensor::activation::relu(match residual {
-            Some(r) => y + r,
-            None => y,
-        })
-    })
+    fused(conv, x, residual, true)
 }
 
-/// The dedicated kernel's result, or the inputs back where it does not apply.
-#[allow(clippy::type_complexity)]
-fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -> Result<Tensor<4>, (Tensor<4>, Option<Tensor<4>>)> {
+/// Whether this CPU and OS run the bf16 (AMX) convolution: AMX-BF16 and AVX512-BF16,
+/// the tile state granted by Linux, and `INDOOR_GEONET_NO_AMX` unset.
+pub fn bf16_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return amx::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The dedicated kernel's result where it applies, burn's operations otherwise.
+fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -> Tensor<4> {
     let weight = conv.weight.val();
-    let padding = match conv.padding {
-        PaddingConfig2d::Valid => Some([0, 0]),
-        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
-        _ => None,
-    };
-    let plain = conv.groups == 1 && conv.dilation == [1, 1];
-    let on_kernels = match &residual {
-        Some(r) => runs_on_cpu_kernels(&[&x, &weight, r]),
-        None => runs_on_cpu_kernels(&[&x, &weight]),
-    };
-    let Some(padding) = padding.filter(|_| plain && !generic_forced() && !burn_conv_selected() && on_kernels) else {
-        return Err((x, residual));
+    let Some(padding) = dedicated(conv, &x, &weight, residual.as_ref()) else {
+        let y = if weight.dtype() == x.dtype() {
+            conv.forward(x)
+        } else {
+            let mut widened = conv.clone();
+            widened.weight = widened.weight.map(|w| w.cast(x.dtype()));
+            widened.forward(x)
+        };
+        let y = match residual {
+            Some(r) => y + r,
+            None => y,
+        };
+        return if relu { burn::tensor::activation::relu(y) } else { y };
     };
     let bias = match &conv.bias {
         Some(b) => b.val(),
         None => Tensor::zeros([conv.weight.dims()[0]], (&x.device(), x.dtype())),
     };
     let (x, weight, bias) = (x.into_dispatch(), weight.into_dispatch(), bias.into_dispatch());
-    Ok(Tensor::from_dispatch(match residual {
+    Tensor::from_dispatch(match residual {
         Some(r) => <Dispatch as Conv2dGemmBackend>::conv2d_gemm_residual(x, weight, bias, r.into_dispatch(), relu, conv.stride, padding),
         None => <Dispatch as Conv2dGemmBackend>::conv2d_gemm(x, weight, bias, relu, conv.stride, padding),
-    }))
+    })
+}
+
+/// The padding `[rows, columns]` where the dedicated kernel runs this convolution (see
+/// [`conv2d`]), `None` where burn's does.
+fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<&Tensor<4>>) -> Option<[usize; 2]> {
+    let padding = match conv.padding {
+        PaddingConfig2d::Valid => Some([0, 0]),
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
+        _ => None,
+    };
+    let plain = conv.groups == 1 && conv.dilation == [1, 1];
+    let on_kernels = if weight.dtype() == DType::BF16 {
+        // Inference only (no backward): the input and residual f32 on flex without autodiff.
+        bf16_available() && x.dtype() == DType::F32 && residual.is_none_or(|r| r.dtype() == DType::F32 && is_plain_flex(&r.device())) && is_plain_flex(&x.device()) && is_plain_flex(&weight.device())
+    } else {
+        match residual {
+            Some(r) => runs_on_cpu_kernels(&[x, weight, r]),
+            None => runs_on_cpu_kernels(&[x, weight]),
+        }
+    };
+    padding.filter(|_| plain && !generic_forced() && !burn_conv_selected() && on_kernels)
 }
 
 /// Whether `INDOOR_GEONET_BURN_CONV` (not `0`) asks for burn's convolution.
@@ -121,6 +154,12 @@ fn burn_conv_selected() -> bool {
 fn forward(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
     let g = Geom::new(x, weight, stride, padding);
     let (x, weight, bias, residual) = (x.to_contiguous(), weight.to_contiguous(), bias.to_contiguous(), residual.map(|r| r.clone().to_contiguous()));
+    #[cfg(target_arch = "x86_64")]
+    if weight.dtype() == DType::BF16 {
+        let ws: &[u16] = bytemuck::cast_slice(weight.as_slice::<burn::tensor::bf16>().expect("contiguous bf16 weight"));
+        let out = bf16::convolve_bf16(slice(&x), ws, slice(&bias), residual.as_ref().map(slice::<f32>), relu, &g);
+        return crate::kernel::new_tensor(out, [g.b, g.co, g.ho, g.wo], DType::F32);
+    }
     by_dtype!(forward_typed, x.dtype(), &x, &weight, &bias, residual.as_ref(), relu, &g)
 }
 

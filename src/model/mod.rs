@@ -12,6 +12,7 @@ mod pose_net;
 mod resnet;
 mod summary;
 
+pub use conv_gemm::bf16_available;
 pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, read_checkpoint_meta, save_checkpoint};
 pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
 pub use import::{ImportReport, import_torchvision_encoder};
@@ -79,6 +80,24 @@ impl GeoNetModel {
         Self { depth: self.depth.fold(), pose: self.pose.fold() }
     }
 
+    /// The same inference network with every convolution weight stored in bf16 (biases,
+    /// activations and accumulation stay f32): on a CPU with AMX ([`bf16_available`]) the
+    /// convolutions run on its bf16 tile units, elsewhere each weight is widened back to
+    /// f32 per call (the same results to f32 rounding, slower than f32). Call on a
+    /// [`Self::fold`]ed network; for inference only (no gradients through bf16 weights).
+    pub fn to_bf16(&self) -> Self {
+        self.clone().map(&mut ConvWeightsToBf16)
+    }
+
+    /// The network for inference at `precision`: folded, and [`Self::to_bf16`] for bf16.
+    pub fn for_inference(&self, precision: Precision) -> Self {
+        let folded = self.fold();
+        match precision {
+            Precision::F32 => folded,
+            Precision::Bf16 => folded.to_bf16(),
+        }
+    }
+
     /// Depth in metres (model units) at full resolution: `1 / disp` of scale 0.
     ///
     /// # Shapes
@@ -86,6 +105,27 @@ impl GeoNetModel {
     pub fn predict_depth(&self, images: Tensor<4>) -> Tensor<4> {
         let disp = self.depth.forward(images).swap_remove(0);
         crate::geometry::disp_to_depth(disp)
+    }
+}
+
+/// The number format of an inference network's convolution weights.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 weights and arithmetic (the trained network as is).
+    #[default]
+    F32,
+    /// bf16 convolution weights and products, f32 accumulation and activations
+    /// ([`GeoNetModel::to_bf16`]); about 3 significant digits per weight.
+    Bf16,
+}
+
+/// Casts every rank-4 float parameter (the convolution weights) to bf16.
+struct ConvWeightsToBf16;
+
+impl burn::module::ModuleMapper for ConvWeightsToBf16 {
+    fn map_float<const D: usize>(&mut self, param: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+        if D == 4 { param.map(|t| t.cast(burn::tensor::DType::BF16)) } else { param }
     }
 }
 

@@ -103,6 +103,32 @@ fn folded_networks_equal_unfolded_in_inference() {
     assert_close_slices(&to_vec(folded.pose.forward_stacked(s.clone())), &to_vec(eval.pose.forward_stacked(s)), 1e-4);
 }
 
+/// bf16 inference (convolution weights and products in bf16, f32 accumulation) against
+/// the f32 network, ResNet-50 and the tiny encoder: disparities and poses within bf16's
+/// rounding (three significant digits per operand, errors partly cancelling over long
+/// sums), and, where AMX runs the bf16 kernel, not identical.
+#[test]
+fn bf16_inference_stays_close_to_f32() {
+    for (encoder, [h, w]) in [(EncoderKind::Tiny, [64, 96]), (EncoderKind::Resnet50, [64, 96])] {
+        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w };
+        let f32_net = config.init(&cpu()).for_inference(crate::model::Precision::F32);
+        let bf16_net = f32_net.to_bf16();
+        let x = random_images(2, h, w);
+        let s = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x.clone().flip([2])], 1);
+        let mut pairs: Vec<(Vec<f64>, Vec<f64>)> = f32_net.depth.forward(x.clone()).into_iter().zip(bf16_net.depth.forward(x.clone())).map(|(a, b)| (to_vec(a), to_vec(b))).collect();
+        pairs.push((to_vec(f32_net.pose.forward_stacked(s.clone())), to_vec(bf16_net.pose.forward_stacked(s))));
+        for (i, (exact, half)) in pairs.iter().enumerate() {
+            let scale = exact.iter().fold(0f64, |m, v| m.max(v.abs()));
+            let d = exact.iter().zip(half).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            eprintln!("{encoder:?} output {i}: max |bf16 - f32| {d:.3e} of scale {scale:.3e}");
+            assert!(d <= 5e-3 * scale, "{encoder:?} output {i}: bf16 differs by {d} (scale {scale})");
+            if crate::model::bf16_available() {
+                assert!(d > 0.0, "{encoder:?} output {i}: bf16 result identical to f32");
+            }
+        }
+    }
+}
+
 fn small_config() -> ModelConfig {
     ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96 }
 }

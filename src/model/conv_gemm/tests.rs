@@ -182,3 +182,67 @@ fn fused_residual_and_relu_match_the_separate_operations() {
         }
     }
 }
+
+/// (C_in, C_out, kernel, stride, padding, B, H, W) for the bf16 kernel: the f32 cases'
+/// shapes plus sizes that exercise its tiles: inner dimensions and channel counts that
+/// are and are not multiples of the tiles (32 and 16: the weight read in place or
+/// padded), one output channel (a disparity head), 48 channels (a 16-row tail), more
+/// pixels than one task (several pixel tiles), and a deep layer at batch 1 (few pixels,
+/// channels split across tasks).
+const BF16_CASES: [(usize, usize, [usize; 2], usize, [usize; 2], usize, usize, usize); 7] = [
+    (3, 64, [7, 7], 2, [3, 3], 2, 20, 30),
+    (32, 64, [1, 1], 1, [0, 0], 1, 9, 13),
+    (16, 1, [3, 3], 1, [1, 1], 2, 24, 40),
+    (33, 48, [3, 3], 1, [1, 1], 1, 17, 19),
+    (64, 32, [3, 3], 1, [1, 1], 1, 72, 64),
+    (256, 512, [1, 1], 2, [0, 0], 1, 9, 16),
+    (512, 128, [3, 3], 1, [1, 1], 1, 5, 8),
+];
+
+/// The bf16 kernel's output against an f64 convolution of the same operands rounded to
+/// bf16 (what AMX multiplies), with and without residual and ReLU: only the f32
+/// accumulation differs, far below bf16's own rounding (which a wrong rounding mode,
+/// a dropped or shifted tile would exceed). Where this CPU has no AMX, or with the
+/// dedicated kernels off, the weight is widened to f32 and the input is not rounded.
+#[test]
+fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
+    let dev = cpu();
+    for generic in [false, true] {
+        let rounds_input = bf16_available() && !generic;
+        for (ci, co, k, s, p, b, h, w) in BF16_CASES.into_iter().chain(CASES.into_iter().map(|(ci, co, k, s, p, _, h, w)| (ci, co, k, s, p, 2, h, w))) {
+            let conv = make(ci, co, k, s, p, true, DType::F32, &dev);
+            let x = Tensor::<4>::random([b, ci, h, w], Distribution::Uniform(-1.0, 1.0), &dev);
+            let out = conv.forward(x.clone()).dims();
+            let r = Tensor::<4>::random(out, Distribution::Uniform(-1.0, 1.0), &dev);
+            let mut half = conv.clone();
+            half.weight = half.weight.map(|w| w.cast(DType::BF16));
+            let mut exact = conv.clone();
+            exact.weight = half.weight.clone().map(|w| w.cast(DType::F64));
+            exact.bias = exact.bias.map(|b| b.map(|b| b.cast(DType::F64)));
+            let x64 = if rounds_input { x.clone().cast(DType::BF16) } else { x.clone() }.cast(DType::F64);
+            for (residual, relu) in [(false, false), (true, true), (false, true)] {
+                crate::kernel::force_generic(Some(generic));
+                let ours = if relu { conv2d_relu(&half, x.clone(), residual.then(|| r.clone())) } else { conv2d(&half, x.clone()) };
+                crate::kernel::force_generic(None);
+                let mut expect = exact.forward(x64.clone());
+                if residual {
+                    expect = expect + r.clone().cast(DType::F64);
+                }
+                if relu {
+                    expect = burn::tensor::activation::relu(expect);
+                }
+                assert_eq!(ours.dims(), out);
+                let (ours, expect) = (to_vec(ours), to_vec(expect));
+                let scale = expect.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+                let d = max_diff(&ours, &expect);
+                let label = format!("case {ci} {co} {k:?} s{s} {p:?} b{b} {h}x{w}, residual {residual}, relu {relu}, generic {generic}");
+                assert!(d < 2e-6 * scale * ((ci * k[0] * k[1]) as f64).sqrt(), "{label}: max difference {d} (scale {scale})");
+                // The bf16 rounding of the operands is visible against the f32 convolution.
+                if rounds_input && !relu && ci * k[0] * k[1] >= 64 {
+                    let d32 = max_diff(&ours, &to_vec(conv.forward(x.clone()) + if residual { r.clone() } else { r.zeros_like() }));
+                    assert!(d32 > 1e-4 * scale, "{label}: bf16 result equals the f32 one ({d32}): not rounded?");
+                }
+            }
+        }
+    }
+}
