@@ -16,15 +16,19 @@ use crate::data::{Augmentation, Loader, LoaderConfig, PrepareConfig, SequenceRea
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::loss::{LossConfig, ScaleBatch, total_loss};
-use crate::model::{EncoderKind, ModelConfig};
+use crate::model::{EncoderKind, ModelConfig, Precision};
 use crate::train::{FusedAdam, TrainBatch, intrinsics_at_scale, optimisation_step};
 
 /// The benchmark cases.
-pub const CASES: [&str; 9] = [
+pub const CASES: [&str; 13] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
     "depth_infer_tiny_b4",
+    "depth_infer_resnet50_b1_bf16",
+    "depth_infer_resnet50_b4_bf16",
+    "depth_infer_tiny_b1_bf16",
+    "depth_infer_tiny_b4_bf16",
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
@@ -121,13 +125,18 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
     let (h, w) = (144, 256);
     let device = Device::default();
     let (seconds, samples) = match case {
-        "depth_infer_resnet50_b1" | "depth_infer_resnet50_b4" | "depth_infer_tiny_b1" | "depth_infer_tiny_b4" => {
+        _ if case.starts_with("depth_infer_") && CASES.contains(&case) => {
             let encoder = if case.contains("resnet50") { EncoderKind::Resnet50 } else { EncoderKind::Tiny };
-            let b = if case.ends_with("b4") { 4 } else { 1 };
+            let b = if case.contains("_b4") { 4 } else { 1 };
             let model = ModelConfig::new(encoder).init(&device).valid();
-            // Batch norm folded into the convolutions, as `predict` runs it;
-            // INDOOR_GEONET_BENCH_NO_FOLD=1 times the unfolded network for comparison.
-            let model = if std::env::var_os("INDOOR_GEONET_BENCH_NO_FOLD").is_some() { model } else { model.fold() };
+            // Batch norm folded into the convolutions, as `predict` runs it (and the
+            // convolution weights in bf16 for the `_bf16` cases, as `predict --precision
+            // bf16`); INDOOR_GEONET_BENCH_NO_FOLD=1 times the unfolded f32 network.
+            let model = if std::env::var_os("INDOOR_GEONET_BENCH_NO_FOLD").is_some() {
+                model
+            } else {
+                model.for_inference(if case.ends_with("_bf16") { Precision::Bf16 } else { Precision::F32 })
+            };
             let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), &device);
             (time(iterations, || drop(model.predict_depth(x.clone()).into_data())), b)
         }

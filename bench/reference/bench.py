@@ -30,6 +30,10 @@ CASES = [
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
     "depth_infer_tiny_b4",
+    "depth_infer_resnet50_b1_bf16",
+    "depth_infer_resnet50_b4_bf16",
+    "depth_infer_tiny_b1_bf16",
+    "depth_infer_tiny_b4_bf16",
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
@@ -104,20 +108,24 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
     extra = {"import_rss_mib": rss_mib()}
     if case.startswith("depth_infer_"):
         encoder = "resnet50" if "resnet50" in case else "tiny"
-        b = 4 if case.endswith("b4") else 1
+        b = 4 if "_b4" in case else 1
+        # `_bf16`: CPU autocast to bfloat16 (convolutions in bf16 through oneDNN, on AMX
+        # where the CPU has it), the counterpart of `predict --precision bf16`.
+        bf16 = case.endswith("_bf16")
         model = g.GeoNetModel(encoder, 5, H, W).eval()
         if fold_bn:
             model.fold_()
         x = torch.rand(b, 3, H, W) * 2.0 - 1.0
 
         def step():
-            with torch.inference_mode():
-                model.predict_depth(x).numpy().copy()
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                model.predict_depth(x).float().numpy().copy()
 
         seconds, samples = timed(iterations, step), b
         peak = peak_mib()
         gflop = count_gflop(step)
         extra["bn_folded"] = fold_bn
+        extra["autocast_bf16"] = bf16
     elif case == "loss_layer_fwd_bwd":
         n, b = 5, 4
         frames, k_full = g.snippet_batch(n, b, H, W)

@@ -80,3 +80,10 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Bench(args) => bench::run(&args),
     }
 }
+
+/// Tells the user when `--precision bf16` cannot run on the bf16 units here.
+pub(crate) fn warn_without_amx(precision: crate::model::Precision) {
+    if precision == crate::model::Precision::Bf16 && !crate::model::bf16_available() {
+        eprintln!("note: --precision bf16: this CPU (or OS, or INDOOR_GEONET_NO_AMX) gives no AMX bf16 units; the convolutions run in f32 on bf16-rounded weights, slower than --precision f32");
+    }
+}

@@ -15,7 +15,8 @@ use crate::error::{Error, Result};
 use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
 use crate::geometry::{Intrinsics, pose_vec_to_matrix};
 use crate::io::write_curve_png;
-use crate::model::load_checkpoint;
+use crate::model::{Precision, load_checkpoint};
+use super::warn_without_amx;
 
 /// Arguments of `indoor-geonet odometry`.
 #[derive(Debug, clap::Args)]
@@ -36,6 +37,11 @@ pub struct OdometryArgs {
     /// when the recording has ground-truth poses).
     #[arg(long)]
     pub out: PathBuf,
+    /// Number format of the convolutions: `bf16` runs them on the CPU's AMX bf16 units
+    /// (about 1.7x faster on ResNet-50; results within about 0.1% of f32), where the CPU
+    /// has them (else in f32 on bf16-rounded weights, slower).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: Precision,
 }
 
 fn kitti_line(m: &Matrix4<f64>) -> String {
@@ -50,7 +56,8 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     }
     let device = Device::default();
     let (model, meta) = load_checkpoint(&args.checkpoint, &device, None)?;
-    let model = model.valid().fold();
+    let model = model.valid().for_inference(args.precision);
+    warn_without_amx(args.precision);
     let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
     let r = n / 2;
     let folder = FolderOptions::new(&args.input);

@@ -9,7 +9,8 @@ use crate::data::resize_rgb_area;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{extract_video_frames, is_video, ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
-use crate::model::load_checkpoint;
+use crate::model::{Precision, load_checkpoint};
+use super::warn_without_amx;
 
 /// What `predict` writes for each image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -54,6 +55,11 @@ pub struct PredictArgs {
     /// Largest depth shown by the colour map and kept in point clouds, metres.
     #[arg(long, default_value_t = 10.0)]
     pub max_depth: f32,
+    /// Number format of the convolutions: `bf16` runs them on the CPU's AMX bf16 units
+    /// (about 1.7x faster on ResNet-50; results within about 0.1% of f32), where the CPU
+    /// has them (else in f32 on bf16-rounded weights, slower).
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: Precision,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -70,7 +76,8 @@ fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
 pub fn run(args: &PredictArgs) -> Result<()> {
     let device = Device::default();
     let (model, meta) = load_checkpoint(&args.checkpoint, &device, None)?;
-    let model = model.valid().fold();
+    let model = model.valid().for_inference(args.precision);
+    warn_without_amx(args.precision);
     let (mh, mw) = (meta.model.height, meta.model.width);
     let k_given = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;
     if args.frame_step == 0 {
