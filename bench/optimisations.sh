@@ -25,6 +25,12 @@ row() { # label, case, before-env, after-env
     after=$(seconds "$BIN" "$2" $4)
     python3 -c "import sys; b,a=float('$before'),float('$after'); print(f'| $1 | \`$2\` | {b:.3f} s | {a:.3f} s | {b/a:.2f}x |')"
 }
+pair() { # label, case before, case after (the same work in another precision)
+    local before after
+    before=$(seconds "$BIN" "$2" X=0)
+    after=$(seconds "$BIN" "$3" X=0)
+    python3 -c "import sys; b,a=float('$before'),float('$after'); print(f'| $1 | \`$2\` -> \`$3\` | {b:.3f} s | {a:.3f} s | {b/a:.2f}x |')"
+}
 echo "| optimisation | case | before | after | speed-up |"
 echo "|---|---|---|---|---|"
 row "dedicated convolution + fused epilogue" depth_infer_resnet50_b1 "INDOOR_GEONET_BURN_CONV=1" "X=0"
@@ -33,6 +39,9 @@ row "dedicated convolution + fused epilogue" depth_infer_tiny_b4 "INDOOR_GEONET_
 row "dedicated convolution" train_step_tiny_n3_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
 row "dedicated batch norm" train_step_tiny_n3_b4 "INDOOR_GEONET_BURN_BN=1" "X=0"
 row "batch-norm folding" depth_infer_resnet50_b4 "INDOOR_GEONET_BENCH_NO_FOLD=1" "X=0"
+pair "bf16 convolutions on AMX" depth_infer_resnet50_b1 depth_infer_resnet50_b1_bf16
+pair "bf16 convolutions on AMX" depth_infer_resnet50_b4 depth_infer_resnet50_b4_bf16
+pair "bf16 convolutions on AMX" depth_infer_tiny_b4 depth_infer_tiny_b4_bf16
 row "dedicated sampler + mean filter" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
 row "dedicated sampler + mean filter" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
 row "fused Adam" adam_step_resnet50_n5 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
