@@ -41,6 +41,17 @@ fn odometry_writes_tum_kitti_plot_and_metrics() {
     let png = image::open(out.join("trajectory.png")).unwrap();
     assert_eq!((png.width(), png.height()), (480, 480));
 
+    // bf16 convolutions: the same trajectory to bf16's rounding.
+    let half = dir.path().join("odo_bf16");
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["odometry", "--stride", "2", "--precision", "bf16", "--checkpoint"]).arg(&model).arg("--input").arg(&seq).arg("--out").arg(&half).output().unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let tum_half = read_tum_trajectory(&half.join("trajectory.tum")).unwrap();
+    assert_eq!(tum_half.len(), tum.len());
+    let extent = tum.iter().map(|(_, p)| p.fixed_view::<3, 1>(0, 3).norm()).fold(0f64, f64::max);
+    for ((_, a), (_, b)) in tum.iter().zip(&tum_half) {
+        assert!((a - b).norm() <= 1e-2 * extent.max(1e-3), "bf16 pose differs: {a} vs {b}");
+    }
+
     // Too few frames for one snippet: a clear error.
     let short = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
         .args(["odometry", "--stride", "20", "--checkpoint"])
