@@ -81,9 +81,13 @@ pub fn run(cli: Cli) -> crate::Result<()> {
     }
 }
 
-/// Tells the user when `--precision bf16` cannot run on the bf16 units here.
-pub(crate) fn warn_without_amx(precision: crate::model::Precision) {
+/// The checkpoint at `path` as an inference network at `precision` (batch norms folded,
+/// bf16 weights for `bf16`), with a note when `bf16` cannot run on the bf16 units here.
+pub(crate) fn load_inference_model(path: &std::path::Path, device: &burn::tensor::Device, precision: crate::model::Precision) -> crate::Result<(crate::model::GeoNetModel, crate::model::CheckpointMeta)> {
+    use burn::module::Module;
+    let (model, meta) = crate::model::load_checkpoint(path, device, None)?;
     if precision == crate::model::Precision::Bf16 && !crate::model::bf16_available() {
         eprintln!("note: --precision bf16: this CPU (or OS, or INDOOR_GEONET_NO_AMX) gives no AMX bf16 units; the convolutions run in f32 on bf16-rounded weights, slower than --precision f32");
     }
+    Ok((model.valid().for_inference(precision), meta))
 }

@@ -3,7 +3,6 @@
 
 use std::path::PathBuf;
 
-use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use nalgebra::Matrix4;
 use rayon::prelude::*;
@@ -15,8 +14,8 @@ use crate::error::{Error, Result};
 use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
 use crate::geometry::{Intrinsics, pose_vec_to_matrix};
 use crate::io::write_curve_png;
-use crate::model::{Precision, load_checkpoint};
-use super::warn_without_amx;
+use crate::model::Precision;
+use super::load_inference_model;
 
 /// Arguments of `indoor-geonet odometry`.
 #[derive(Debug, clap::Args)]
@@ -55,9 +54,7 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
         return Err(Error::invalid("--stride", "must be at least 1"));
     }
     let device = Device::default();
-    let (model, meta) = load_checkpoint(&args.checkpoint, &device, None)?;
-    let model = model.valid().for_inference(args.precision);
-    warn_without_amx(args.precision);
+    let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
     let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
     let r = n / 2;
     let folder = FolderOptions::new(&args.input);

@@ -2,15 +2,14 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::data::resize_rgb_area;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{extract_video_frames, is_video, ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
-use crate::model::{Precision, load_checkpoint};
-use super::warn_without_amx;
+use crate::model::Precision;
+use super::load_inference_model;
 
 /// What `predict` writes for each image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -75,9 +74,7 @@ fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
 /// Runs `indoor-geonet predict`.
 pub fn run(args: &PredictArgs) -> Result<()> {
     let device = Device::default();
-    let (model, meta) = load_checkpoint(&args.checkpoint, &device, None)?;
-    let model = model.valid().for_inference(args.precision);
-    warn_without_amx(args.precision);
+    let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
     let (mh, mw) = (meta.model.height, meta.model.width);
     let k_given = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;
     if args.frame_step == 0 {
