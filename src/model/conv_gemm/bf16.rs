@@ -56,7 +56,7 @@ pub(super) fn convolve_bf16(xs: &[f32], ws: &[u16], bs: &[f32], res: Option<&[f3
         with_scratch::<f32, _>(pair_len + 2 * len_pad, |scratch| {
             let (pairs, rows_f32) = scratch.split_at_mut(pair_len);
             let pairs: &mut [u32] = bytemuck::cast_slice_mut(pairs);
-            pack_tile(&xs[b * g.image_len()..][..g.image_len()], g, pixels.clone(), pairs, len_pad, rows_f32);
+            pack_tile(&xs[b * g.image_len()..][..g.image_len()], g, pixels.clone(), pairs, [len_pad, panel], rows_f32);
             let dst = dst;
             // SAFETY: AMX is available (asserted above); the tile pointers stay inside
             // `a` (rows < m_pad, k_pad columns) and `pairs` (k_pad / 2 rows of one panel,
@@ -151,11 +151,10 @@ impl Plan {
 /// Writes image `x`'s im2col tile over `pixels` as bf16 pairs in panels of [`PANEL`]
 /// pixels: pixel `j` of pair row `q` (inner rows `2q` in the low half, `2q + 1` in the
 /// high half) at `pairs[j / PANEL * (K_pad / 2) * PANEL + q * PANEL + j % PANEL]`, zero
-/// beyond the K rows and the tile's pixels (up to `len_pad`). `rows` is scratch for two
-/// f32 im2col rows.
-fn pack_tile(x: &[f32], g: &Geom, pixels: std::ops::Range<usize>, pairs: &mut [u32], len_pad: usize, rows: &mut [f32]) {
+/// beyond the K rows and the tile's pixels (up to `len_pad`); `panel` = `(K_pad / 2)
+/// PANEL`. `rows` is scratch for two f32 im2col rows.
+fn pack_tile(x: &[f32], g: &Geom, pixels: std::ops::Range<usize>, pairs: &mut [u32], [len_pad, panel]: [usize; 2], rows: &mut [f32]) {
     let (k, len, n) = (g.k(), pixels.len(), g.n());
-    let panel = pairs.len() / len_pad.div_ceil(PANEL);
     let (r0, r1) = rows.split_at_mut(len_pad);
     for q in 0..panel / PANEL {
         let (lo, hi) = if g.pointwise() {
