@@ -45,40 +45,54 @@ pub fn sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as BilinearSampleBackend>::bilinear_sample_pixels(image.into_dispatch(), pix.into_dispatch()))
 }
 
-/// The four taps of one sample: flat indices into an `h x w` plane (`None` outside) and
-/// weights, ordered (x0, y0), (x1, y0), (x0, y1), (x1, y1); plus the fractional parts.
+/// The four taps of one sample, ordered (x0, y0), (x1, y0), (x0, y1), (x1, y1): flat
+/// indices into an `h x w` plane, clamped into it, and `inside` (1 where the tap lies
+/// in the image, else 0, so that a clamped tap reads and receives nothing); the
+/// bilinear weights (already times `inside`); and the fractional parts.
+///
+/// Branch-free on purpose: samples fall in and out of the image and the mask in no
+/// predictable order, and the branchy version spent most of its time mispredicting.
 #[derive(Clone, Copy)]
 struct Taps {
-    idx: [Option<usize>; 4],
+    idx: [usize; 4],
+    inside: [f64; 4],
     w: [f64; 4],
     fx: f64,
     fy: f64,
 }
 
-/// `floor(v)` for a finite `v` well inside the isize range (here: within one pixel of
+/// `floor(v)` for a finite `v` well inside the isize range (here: within two pixels of
 /// the image): truncation and a correction, because the baseline x86-64 target has no
 /// rounding instruction and `f64::floor` is a libm call there (3% of the loss layer).
-#[inline]
+#[inline(always)]
 fn floor_in_range(v: f64) -> isize {
     let t = v as isize;
-    if (t as f64) > v { t - 1 } else { t }
+    t - ((t as f64) > v) as isize
 }
 
-#[inline]
-fn taps(x: f64, y: f64, h: usize, w: usize) -> Option<Taps> {
-    // Outside (-1, W) x (-1, H) no tap is inside; this also rejects NaN and infinities.
-    if !(x > -1.0 && x < w as f64 && y > -1.0 && y < h as f64) {
-        return None;
-    }
+// Always inlined: returned through memory, its struct cost a store-forwarding stall per sample.
+#[inline(always)]
+fn taps(x: f64, y: f64, h: usize, w: usize) -> Taps {
+    // Outside (-1, W) x (-1, H) no tap is inside; this also catches NaN and infinities,
+    // which move to (-2, -2): a finite place whose four taps all lie outside.
+    let any_inside = x > -1.0 && x < w as f64 && y > -1.0 && y < h as f64;
+    let (x, y) = if any_inside { (x, y) } else { (-2.0, -2.0) };
     let (x0, y0) = (floor_in_range(x), floor_in_range(y));
     let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-    let at = |xx: isize, yy: isize| (xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h).then(|| yy as usize * w + xx as usize);
-    Some(Taps {
-        idx: [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)],
-        w: [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy],
+    let (w_i, h_i) = (w as isize, h as isize);
+    let within = |v: isize, n: isize| (v >= 0 && v < n) as u8 as f64;
+    let (mx0, mx1, my0, my1) = (within(x0, w_i), within(x0 + 1, w_i), within(y0, h_i), within(y0 + 1, h_i));
+    let clamp = |v: isize, n: isize| v.clamp(0, n - 1) as usize;
+    let (cx0, cx1, cy0, cy1) = (clamp(x0, w_i), clamp(x0 + 1, w_i), clamp(y0, h_i), clamp(y0 + 1, h_i));
+    let inside = [mx0 * my0, mx1 * my0, mx0 * my1, mx1 * my1];
+    let w_full = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+    Taps {
+        idx: [cy0 * w + cx0, cy0 * w + cx1, cy1 * w + cx0, cy1 * w + cx1],
+        inside,
+        w: [w_full[0] * inside[0], w_full[1] * inside[1], w_full[2] * inside[2], w_full[3] * inside[3]],
         fx,
         fy,
-    })
+    }
 }
 
 struct Dims {
@@ -97,87 +111,85 @@ fn dims(image: &FlexTensor, pix: &FlexTensor) -> Dims {
     Dims { b: s[0], c: s[1], h_in: s[2], w_in: s[3], h_out: p[2], w_out: p[3] }
 }
 
+/// The channel planes of batch item `b`: `c` planes of `plane` values each, contiguous.
+fn item<T>(s: &[T], b: usize, per_item: usize) -> &[T] {
+    &s[b * per_item..(b + 1) * per_item]
+}
+
+/// The forward pass, one batch item at a time: each sample's taps are found once and
+/// read from every channel plane.
 fn forward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor) -> FlexTensor {
     let d = dims(image, pix);
     let (img, pix_s) = (slice::<T>(image), slice::<T>(pix));
     let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
     let mut out = vec![T::default(); d.b * d.c * plane_out];
-    out.par_chunks_mut(plane_out).enumerate().for_each(|(bc, dst)| {
-        let b = bc / d.c;
-        let src = &img[bc * plane_in..(bc + 1) * plane_in];
-        let (xs, ys) = (&pix_s[b * 2 * plane_out..(b * 2 + 1) * plane_out], &pix_s[(b * 2 + 1) * plane_out..(b * 2 + 2) * plane_out]);
-        for (p, v) in dst.iter_mut().enumerate() {
-            if let Some(t) = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in) {
-                let mut acc = 0.0;
-                for k in 0..4 {
-                    if let Some(i) = t.idx[k] {
-                        acc += t.w[k] * src[i].to_f64();
-                    }
-                }
-                *v = T::from_f64(acc);
+    out.par_chunks_mut(d.c * plane_out).enumerate().for_each(|(b, dst)| {
+        let src = item(img, b, d.c * plane_in);
+        let (xs, ys) = item(pix_s, b, 2 * plane_out).split_at(plane_out);
+        for p in 0..plane_out {
+            let t = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in);
+            for c in 0..d.c {
+                let plane = &src[c * plane_in..(c + 1) * plane_in];
+                let acc: f64 = (0..4).map(|k| t.w[k] * plane[t.idx[k]].to_f64()).sum();
+                dst[c * plane_out + p] = T::from_f64(acc);
             }
         }
     });
     new_tensor(out, [d.b, d.c, d.h_out, d.w_out], image.dtype())
 }
 
-/// d(out)/d(image): each output gradient spread onto the four taps, plane by plane (a
-/// plane of the image gradient is written only by outputs of the same plane: no races).
-fn grad_image_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTensor) -> FlexTensor {
-    let d = dims(image, pix);
-    let (pix_s, g) = (slice::<T>(pix), slice::<T>(grad));
-    let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
-    let mut out = vec![T::default(); d.b * d.c * plane_in];
-    out.par_chunks_mut(plane_in).enumerate().for_each(|(bc, dst)| {
-        let b = bc / d.c;
-        let gp = &g[bc * plane_out..(bc + 1) * plane_out];
-        let (xs, ys) = (&pix_s[b * 2 * plane_out..(b * 2 + 1) * plane_out], &pix_s[(b * 2 + 1) * plane_out..(b * 2 + 2) * plane_out]);
-        for p in 0..plane_out {
-            let gv = gp[p].to_f64();
-            if gv == 0.0 {
-                continue;
-            }
-            if let Some(t) = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in) {
-                for k in 0..4 {
-                    if let Some(i) = t.idx[k] {
-                        dst[i] = T::from_f64(dst[i].to_f64() + gv * t.w[k]);
-                    }
-                }
-            }
-        }
-    });
-    new_tensor(out, [d.b, d.c, d.h_in, d.w_in], image.dtype())
-}
-
-/// d(out)/d(pix): the interpolant's slope along x and y at each sample, summed over
-/// channels against the output gradient.
-fn grad_pix_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTensor) -> FlexTensor {
+/// Both gradients in one pass over the samples, one batch item at a time (an item's
+/// image gradient is written only by its own samples: no races), each sample's taps
+/// found once:
+/// - d(out)/d(image) (`grad_image`, when asked): each output gradient spread onto the
+///   four taps;
+/// - d(out)/d(pix) (`grad_pix`, when asked): the interpolant's slope along x and y at
+///   each sample, summed over channels against the output gradient.
+fn backward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTensor, want_image: bool, want_pix: bool) -> (Option<FlexTensor>, Option<FlexTensor>) {
     let d = dims(image, pix);
     let (img, pix_s, g) = (slice::<T>(image), slice::<T>(pix), slice::<T>(grad));
     let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
-    let mut out = vec![T::default(); d.b * 2 * plane_out];
-    out.par_chunks_mut(2 * plane_out).enumerate().for_each(|(b, dst)| {
-        let (gx, gy) = dst.split_at_mut(plane_out);
-        let (xs, ys) = (&pix_s[b * 2 * plane_out..(b * 2 + 1) * plane_out], &pix_s[(b * 2 + 1) * plane_out..(b * 2 + 2) * plane_out]);
+    let mut gi = vec![T::default(); if want_image { d.b * d.c * plane_in } else { 0 }];
+    let mut gp = vec![T::default(); if want_pix { d.b * 2 * plane_out } else { 0 }];
+    // Zero-length chunks when a gradient is not wanted keep one zip for all cases.
+    let (ci, cp) = ((d.c * plane_in).max(1), (2 * plane_out).max(1));
+    let gi_chunks: Vec<&mut [T]> = if want_image { gi.chunks_mut(ci).collect() } else { (0..d.b).map(|_| &mut [][..]).collect() };
+    let gp_chunks: Vec<&mut [T]> = if want_pix { gp.chunks_mut(cp).collect() } else { (0..d.b).map(|_| &mut [][..]).collect() };
+    gi_chunks.into_par_iter().zip(gp_chunks).enumerate().for_each(|(b, (dst_img, dst_pix))| {
+        let src = item(img, b, d.c * plane_in);
+        let gb = item(g, b, d.c * plane_out);
+        let (xs, ys) = item(pix_s, b, 2 * plane_out).split_at(plane_out);
         for p in 0..plane_out {
-            let Some(t) = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in) else { continue };
+            let t = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in);
             let (mut sx, mut sy) = (0.0, 0.0);
             for c in 0..d.c {
-                let bc = b * d.c + c;
-                let gv = g[bc * plane_out + p].to_f64();
+                let gv = gb[c * plane_out + p].to_f64();
                 if gv == 0.0 {
                     continue;
                 }
-                let src = &img[bc * plane_in..(bc + 1) * plane_in];
-                let v = t.idx.map(|i| i.map_or(0.0, |i| src[i].to_f64()));
-                sx += gv * ((1.0 - t.fy) * (v[1] - v[0]) + t.fy * (v[3] - v[2]));
-                sy += gv * ((1.0 - t.fx) * (v[2] - v[0]) + t.fx * (v[3] - v[1]));
+                if want_image {
+                    let plane = &mut dst_img[c * plane_in..(c + 1) * plane_in];
+                    for k in 0..4 {
+                        let i = t.idx[k];
+                        plane[i] = T::from_f64(plane[i].to_f64() + gv * t.w[k]);
+                    }
+                }
+                if want_pix {
+                    let plane = &src[c * plane_in..(c + 1) * plane_in];
+                    let v: [f64; 4] = std::array::from_fn(|k| plane[t.idx[k]].to_f64() * t.inside[k]);
+                    sx += gv * ((1.0 - t.fy) * (v[1] - v[0]) + t.fy * (v[3] - v[2]));
+                    sy += gv * ((1.0 - t.fx) * (v[2] - v[0]) + t.fx * (v[3] - v[1]));
+                }
             }
-            gx[p] = T::from_f64(sx);
-            gy[p] = T::from_f64(sy);
+            if want_pix {
+                dst_pix[p] = T::from_f64(sx);
+                dst_pix[plane_out + p] = T::from_f64(sy);
+            }
         }
     });
-    new_tensor(out, [d.b, 2, d.h_out, d.w_out], pix.dtype())
+    let gi = want_image.then(|| new_tensor(gi, [d.b, d.c, d.h_in, d.w_in], image.dtype()));
+    let gp = want_pix.then(|| new_tensor(gp, [d.b, 2, d.h_out, d.w_out], pix.dtype()));
+    (gi, gp)
 }
 
 fn forward(image: FlexTensor, pix: FlexTensor) -> FlexTensor {
@@ -203,11 +215,12 @@ impl Backward<Flex, 2> for BilinearSampleBackward {
         let grad = grads.consume::<Flex>(&ops.node).to_contiguous();
         let (image, pix) = ops.state;
         let dtype = image.dtype();
-        if let Some(node) = node_image {
-            grads.register::<Flex>(node.id, by_dtype!(grad_image_typed, dtype, &image, &pix, &grad));
+        let (gi, gp) = by_dtype!(backward_typed, dtype, &image, &pix, &grad, node_image.is_some(), node_pix.is_some());
+        if let (Some(node), Some(gi)) = (node_image, gi) {
+            grads.register::<Flex>(node.id, gi);
         }
-        if let Some(node) = node_pix {
-            grads.register::<Flex>(node.id, by_dtype!(grad_pix_typed, dtype, &image, &pix, &grad));
+        if let (Some(node), Some(gp)) = (node_pix, gp) {
+            grads.register::<Flex>(node.id, gp);
         }
     }
 }
@@ -306,6 +319,35 @@ mod tests {
         // far-outside and exactly-on-the-last-pixel samples both give 0 or agree.
         assert!(diff(&gp, &rp) < 1e-9, "coordinate gradient differs by {}", diff(&gp, &rp));
         assert!(gp.iter().any(|v| v.abs() > 1e-3));
+    }
+
+    #[test]
+    fn one_gradient_alone_equals_it_computed_beside_the_other() {
+        // The backward pass computes the image and coordinate gradients in one loop;
+        // asking for only one of them must not change it.
+        let dev = cpu().autodiff();
+        let host = cpu();
+        let img0 = Tensor::<4>::random([3, 2, 8, 10], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
+        let pix0 = coordinates(3, 6, 9, 8, 10, &host);
+        let run = |img_grad: bool, pix_grad: bool| {
+            let mut img = Tensor::<4>::from_data(img0.to_data(), (&dev, F64));
+            let mut pix = Tensor::<4>::from_data(pix0.to_data(), (&dev, F64));
+            if img_grad {
+                img = img.require_grad();
+            }
+            if pix_grad {
+                pix = pix.require_grad();
+            }
+            let grads = sample(img.clone(), pix.clone()).powi_scalar(2).sum().backward();
+            (img.grad(&grads).map(to_vec), pix.grad(&grads).map(to_vec))
+        };
+        let (both_img, both_pix) = run(true, true);
+        let (only_img, none_pix) = run(true, false);
+        let (none_img, only_pix) = run(false, true);
+        assert!(none_pix.is_none() && none_img.is_none());
+        assert_eq!(only_img, both_img);
+        assert_eq!(only_pix, both_pix);
+        assert!(both_pix.unwrap().iter().any(|v| v.abs() > 1e-3));
     }
 
     #[test]
