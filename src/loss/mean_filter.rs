@@ -52,7 +52,7 @@ pub fn mean3x3_generic(x: Tensor<4>) -> Tensor<4> {
 
 /// Pixels of the 3-wide window centred at `i` inside `0..n`.
 #[inline]
-fn inside(i: usize, n: usize) -> f64 {
+pub(super) fn inside(i: usize, n: usize) -> f64 {
     1.0 + (i > 0) as u8 as f64 + (i + 1 < n) as u8 as f64
 }
 

@@ -8,13 +8,14 @@
 mod consistency;
 pub mod mean_filter;
 mod photometric;
+pub mod photometric_fused;
 mod smoothness;
 mod ssim;
 mod supervision;
 mod total;
 
 pub use consistency::{FlowConsistency, flow_consistency};
-pub use photometric::photometric_error;
+pub use photometric::{photometric_error, photometric_error_composed};
 pub use smoothness::edge_aware_smoothness;
 pub use ssim::{SSIM_C1, SSIM_C2, ssim};
 pub use supervision::{SupervisionVariant, depth_valid_mask, downsample_depth, supervision_loss};
