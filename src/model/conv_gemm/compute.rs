@@ -155,18 +155,17 @@ pub(super) fn transposed_conv<T: Real>(ws: &[T], g: &Geom) -> Option<(Vec<T>, Ge
     }
     let taps = g.kh * g.kw;
     let mut flipped = vec![T::default(); ws.len()];
-    for (i, f) in flipped.iter_mut().enumerate() {
-        let (ci, co, t) = (i / (g.co * taps), i / taps % g.co, i % taps);
-        *f = ws[(co * g.ci + ci) * taps + (taps - 1 - t)];
-    }
+    // One input channel's [C_out, taps] block per task: this ran on the calling thread
+    // with three integer divisions per element, 14% of the serial time of a ResNet-50
+    // training step (perf, main thread).
+    flipped.par_chunks_mut((g.co * taps).max(1)).enumerate().for_each(|(ci, block)| {
+        for (co, dst) in block.chunks_exact_mut(taps).enumerate() {
+            let src = &ws[(co * g.ci + ci) * taps..][..taps];
+            dst.iter_mut().zip(src.iter().rev()).for_each(|(d, &v)| *d = v);
+        }
+    });
     let pad = [g.kh - 1 - g.pad[0], g.kw - 1 - g.pad[1]];
     let gt = Geom { b: g.b, ci: g.co, h: g.ho, w: g.wo, co: g.ci, kh: g.kh, kw: g.kw, stride: [1, 1], pad, ho: g.h, wo: g.w };
     debug_assert_eq!([gt.ho, gt.wo], [g.ho + 2 * pad[0] + 1 - g.kh, g.wo + 2 * pad[1] + 1 - g.kw]);
     Some((flipped, gt))
-}
-
-/// The output gradient through the ReLU (zero where the output is not positive).
-pub(super) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor, g: &Geom) -> FlexTensor {
-    let masked = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, &o)| if o > T::default() { d } else { T::default() }).collect();
-    new_tensor(masked, [g.b, g.co, g.ho, g.wo], dy.dtype())
 }
