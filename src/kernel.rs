@@ -1,8 +1,8 @@
 //! Plumbing shared by the project's hand-written CPU kernels (the bilinear sampler of
 //! [`crate::geometry::sampler`], the 3x3 mean filter of [`crate::loss::mean_filter`],
 //! and the convolution and training-mode batch norm of the networks):
-//! which tensors they can run, raw f32 / f64 views of flex tensors, and new tensors from
-//! vectors. The kernels themselves are burn backend extensions for `Flex` and
+//! which tensors they can run, raw f32 / f64 views of flex tensors, new tensors from
+//! vectors, and the gradient through a ReLU. The kernels themselves are burn backend extensions for `Flex` and
 //! `Autodiff<Flex>`; every other backend keeps burn's generic operations.
 
 use burn::backend::flex::{FlexTensor, Layout};
@@ -89,6 +89,14 @@ pub(crate) fn new_tensor<T: Real, const D: usize>(data: Vec<T>, shape: [usize; D
 /// The elements of a contiguous flex tensor of element type `T`.
 pub(crate) fn slice<T: Real>(t: &FlexTensor) -> &[T] {
     t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")
+}
+
+/// The output gradient `dy` through a ReLU whose (contiguous) output was `out`: zero
+/// where `out` is not positive; `dy`'s shape.
+pub(crate) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor) -> FlexTensor {
+    use rayon::prelude::*;
+    let masked: Vec<T> = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, &o)| if o > T::default() { d } else { T::default() }).collect();
+    FlexTensor::new(Bytes::from_elems(masked), Layout::contiguous(dy.layout().shape().clone()), dy.dtype())
 }
 
 /// Calls `$f::<f32>` or `$f::<f64>` by `$dtype` (callers check `runs_on_cpu_kernels`).

@@ -8,11 +8,16 @@
 //! planes in place (f64 accumulation), and the output and the input gradient are one
 //! pass each. Semantics are burn's: the batch mean and the biased batch variance
 //! normalise the input and are what the running statistics are updated with.
+//!
+//! [`batch_norm_relu`] also takes the residual add and the ReLU that follow a batch norm
+//! in every ResNet and decoder unit into the same output pass, and their backward into
+//! the batch norm's: burn's add and ReLU ran on the calling thread, one pass and one
+//! allocation each way (perf: a fifth of a ResNet-50 training step's serial time).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, NodeGuard, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, AutodiffBackend, Dispatch, Flex, backend_extension};
@@ -20,15 +25,26 @@ use burn::nn::BatchNorm;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, runs_on_cpu_kernels, slice};
+use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, runs_on_cpu_kernels, slice, through_relu};
 
 /// Training-mode batch norm as a backend operation.
 #[backend_extension(Flex, Autodiff)]
 pub trait BatchNormTrainBackend: burn::backend::Backend {
     /// Normalises `x` `[B, C, H, W]` per channel with its batch mean and biased variance,
-    /// then scales by `gamma` and shifts by `beta` (`[C]`). Returns the output, the mean
-    /// and the variance (`[C]`, not differentiated).
-    fn batch_norm_train_planes(x: FloatTensor<Self>, gamma: FloatTensor<Self>, beta: FloatTensor<Self>, epsilon: f64) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+    /// then scales by `gamma` and shifts by `beta` (`[C]`), then applies a ReLU where
+    /// `relu`. Returns the output, the mean and the variance (`[C]`, not differentiated).
+    fn batch_norm_train_planes(x: FloatTensor<Self>, gamma: FloatTensor<Self>, beta: FloatTensor<Self>, relu: bool, epsilon: f64) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
+    /// [`Self::batch_norm_train_planes`] with `residual` (`x`'s shape) added before the
+    /// ReLU.
+    fn batch_norm_train_planes_residual(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
 /// `bn.forward(x)`, through the dedicated kernel where it applies (training mode on an
@@ -36,14 +52,45 @@ pub trait BatchNormTrainBackend: burn::backend::Backend {
 /// statistics updated as burn does (`running = (1 - momentum) running + momentum batch`).
 /// `INDOOR_GEONET_BURN_BN=1` selects burn's batch norm alone, for before/after timing.
 pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
-    static BURN_BN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let gamma = bn.gamma.val();
-    let training = x.device().is_autodiff() && bn.training.is_enabled();
-    if !training || generic_forced() || env_flag(&BURN_BN, "INDOOR_GEONET_BURN_BN") || !runs_on_cpu_kernels(&[&x]) || gamma.dtype() != x.dtype() {
+    if !dedicated(bn, &x, None) {
         return bn.forward(x);
     }
-    let (out, mean, var) = <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x.into_dispatch(), gamma.into_dispatch(), bn.beta.val().into_dispatch(), bn.epsilon);
-    let (mean, var) = (Tensor::<1>::from_dispatch(mean), Tensor::<1>::from_dispatch(var));
+    let (gamma, beta) = (bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
+    let (out, mean, var) = <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x.into_dispatch(), gamma, beta, false, bn.epsilon);
+    update_running(bn, mean, var);
+    Tensor::from_dispatch(out)
+}
+
+/// `relu(bn(x) + residual)` (no residual where `None`): in one pass through the
+/// dedicated kernel where [`batch_norm`]'s applies (and the residual is on the same
+/// device and dtype), else through [`batch_norm`], an add and burn's ReLU.
+pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
+    if !dedicated(bn, &x, residual.as_ref()) {
+        let y = batch_norm(bn, x);
+        return burn::tensor::activation::relu(match residual {
+            Some(r) => y + r,
+            None => y,
+        });
+    }
+    let (x, gamma, beta) = (x.into_dispatch(), bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
+    let (out, mean, var) = match residual {
+        Some(r) => <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes_residual(x, gamma, beta, r.into_dispatch(), true, bn.epsilon),
+        None => <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x, gamma, beta, true, bn.epsilon),
+    };
+    update_running(bn, mean, var);
+    Tensor::from_dispatch(out)
+}
+
+/// Whether the dedicated kernel runs `bn` on `x` (and `residual`).
+fn dedicated(bn: &BatchNorm, x: &Tensor<4>, residual: Option<&Tensor<4>>) -> bool {
+    static BURN_BN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let training = x.device().is_autodiff() && bn.training.is_enabled();
+    let residual_fits = residual.is_none_or(|r| r.dims() == x.dims() && r.dtype() == x.dtype() && runs_on_cpu_kernels(&[x, r]));
+    training && !generic_forced() && !env_flag(&BURN_BN, "INDOOR_GEONET_BURN_BN") && runs_on_cpu_kernels(&[x]) && bn.gamma.val().dtype() == x.dtype() && residual_fits
+}
+
+/// Updates `bn`'s running statistics with a batch's mean and variance as burn does.
+fn update_running(bn: &BatchNorm, mean: burn::backend::DispatchTensor, var: burn::backend::DispatchTensor) {
     let update = |running: &burn::module::RunningState<Tensor<1>>, batch: Tensor<1>| {
         let device = batch.device();
         let value = running.value_sync().to_device(&device);
@@ -51,9 +98,8 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
         let value = value.mul_scalar(1.0 - bn.momentum).add(batch.mul_scalar(bn.momentum));
         running.update(value.detach());
     };
-    update(&bn.running_mean, mean);
-    update(&bn.running_var, var);
-    Tensor::from_dispatch(out)
+    update(&bn.running_mean, Tensor::<1>::from_dispatch(mean));
+    update(&bn.running_var, Tensor::<1>::from_dispatch(var));
 }
 
 /// Sizes of the input: images, channels, pixels per plane.
@@ -105,16 +151,27 @@ fn map_planes<T: Real>(x: &[T], extra: &[T], p: Planes, f: impl Fn(usize, &[T], 
     out
 }
 
-fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
+fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
     let p = Planes::of(x);
     let (xs, gs, bs) = (slice::<T>(x), slice::<T>(gamma), slice::<T>(beta));
     assert!(gs.len() == p.c && bs.len() == p.c, "batch_norm_train_planes: gamma and beta of {} channels", p.c);
+    let rs = residual.map_or(&[][..], slice::<T>);
+    assert!(residual.is_none() || rs.len() == xs.len(), "batch_norm_train_planes_residual: a residual of {} values for {}", rs.len(), xs.len());
     let (mean, var) = statistics(xs, p);
     let scale: Vec<f64> = (0..p.c).map(|c| gs[c].to_f64() / (var[c] + epsilon).sqrt()).collect();
     let shift: Vec<f64> = (0..p.c).map(|c| bs[c].to_f64() - mean[c] * scale[c]).collect();
-    let out = map_planes(xs, &[], p, |c, src, _, dst| {
+    let out = map_planes(xs, rs, p, |c, src, res, dst| {
         let (s, t) = (scale[c], shift[c]);
+        // The affine map in f64 (as before), the residual added in T: the rounding of
+        // burn's separate add.
         dst.iter_mut().zip(src).for_each(|(d, v)| *d = T::from_f64(v.to_f64() * s + t));
+        if !res.is_empty() {
+            dst.iter_mut().zip(res).for_each(|(d, &r)| *d = *d + r);
+        }
+        if relu {
+            // A select, not a branch: the signs are data (and it vectorises).
+            dst.iter_mut().for_each(|v| *v = if *v < T::default() { T::default() } else { *v });
+        }
     });
     let shape = x.layout().shape();
     (new_tensor(out, [shape[0], shape[1], shape[2], shape[3]], x.dtype()), mean, var)
@@ -129,18 +186,28 @@ fn stats_tensors(dtype: burn::backend::DType, mean: &[f64], var: &[f64]) -> (Fle
     (by_dtype!(channel_tensor, dtype, mean, dtype), by_dtype!(channel_tensor, dtype, var, dtype))
 }
 
-fn forward(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
-    let (x, gamma, beta) = (x.to_contiguous(), gamma.to_contiguous(), beta.to_contiguous());
-    by_dtype!(forward_typed, x.dtype(), &x, &gamma, &beta, epsilon)
+fn forward(x: &FlexTensor, gamma: &FlexTensor, beta: FlexTensor, residual: Option<FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
+    let beta = beta.to_contiguous();
+    let residual = residual.map(|r| r.to_contiguous());
+    by_dtype!(forward_typed, x.dtype(), x, gamma, &beta, residual.as_ref(), relu, epsilon)
 }
 
 impl BatchNormTrainBackend for Flex {
-    fn batch_norm_train_planes(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
-        let dtype = x.dtype();
-        let (out, mean, var) = forward(x, gamma, beta, epsilon);
-        let (mean, var) = stats_tensors(dtype, &mean, &var);
-        (out, mean, var)
+    fn batch_norm_train_planes(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, relu: bool, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
+        plain(x, gamma, beta, None, relu, epsilon)
     }
+
+    fn batch_norm_train_planes_residual(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, residual: FlexTensor, relu: bool, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
+        plain(x, gamma, beta, Some(residual), relu, epsilon)
+    }
+}
+
+/// The op without autodiff: the output and the statistics as tensors.
+fn plain(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, residual: Option<FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
+    let dtype = x.dtype();
+    let (out, mean, var) = forward(&x.to_contiguous(), &gamma.to_contiguous(), beta, residual, relu, epsilon);
+    let (mean, var) = stats_tensors(dtype, &mean, &var);
+    (out, mean, var)
 }
 
 /// Gradients of the input, gamma and beta:
@@ -180,19 +247,29 @@ struct Stats {
     epsilon: f64,
 }
 
+/// The backward with `N` parents: input, gamma, beta and (N = 4) the residual.
 #[derive(Debug)]
-struct BatchNormTrainBackward;
+struct BatchNormTrainBackward<const N: usize>;
 
-impl Backward<Flex, 3> for BatchNormTrainBackward {
-    /// The forward's input and gamma (contiguous, Arc clones) and its statistics.
-    type State = (FlexTensor, FlexTensor, Stats);
+impl<const N: usize> Backward<Flex, N> for BatchNormTrainBackward<N> {
+    /// The forward's input and gamma (contiguous, Arc clones), its statistics, and its
+    /// output where a ReLU followed (its mask).
+    type State = (FlexTensor, FlexTensor, Stats, Option<FlexTensor>);
 
-    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
-        let [node_x, node_gamma, node_beta] = ops.parents;
+    fn backward(self, ops: Ops<Self::State, N>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let parents = ops.parents;
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
-        let (x, gamma, stats) = ops.state;
+        let (x, gamma, stats, out) = ops.state;
+        let dy = match &out {
+            Some(out) => by_dtype!(through_relu, x.dtype(), &dy, out),
+            None => dy,
+        };
         let [dx, dgamma, dbeta] = by_dtype!(backward_typed, x.dtype(), &x, &gamma, &dy, &stats);
-        for (node, grad) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
+        let mut pairs = vec![(parents[0].clone(), dx), (parents[1].clone(), dgamma), (parents[2].clone(), dbeta)];
+        if N == 4 {
+            pairs.push((parents[3].clone(), dy));
+        }
+        for (node, grad) in pairs {
             if let Some(node) = node {
                 grads.register::<Flex>(node.id, grad);
             }
@@ -200,19 +277,45 @@ impl Backward<Flex, 3> for BatchNormTrainBackward {
     }
 }
 
+/// The forward under autodiff with `N` parents (`nodes`), the output kept for the
+/// backward where a ReLU follows.
+fn tracked<C: CheckpointStrategy, const N: usize>(
+    nodes: [NodeGuard; N],
+    x: &FloatTensor<Autodiff<Flex, C>>,
+    gamma: &FloatTensor<Autodiff<Flex, C>>,
+    inputs: (FlexTensor, Option<FlexTensor>),
+    relu: bool,
+    epsilon: f64,
+) -> (FloatTensor<Autodiff<Flex, C>>, FloatTensor<Autodiff<Flex, C>>, FloatTensor<Autodiff<Flex, C>>) {
+    let (beta, residual) = inputs;
+    let dtype = x.primitive().dtype();
+    let xp = x.primitive().to_contiguous();
+    let gp = gamma.primitive().to_contiguous();
+    let (out, mean, var) = forward(&xp, &gp, beta, residual, relu, epsilon);
+    let (mean_t, var_t) = stats_tensors(dtype, &mean, &var);
+    let out = match BatchNormTrainBackward::<N>.prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish((xp, gp, Stats { mean, var, epsilon }, relu.then(|| out.clone())), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    (out, <Autodiff<Flex, C> as AutodiffBackend>::from_inner(mean_t), <Autodiff<Flex, C> as AutodiffBackend>::from_inner(var_t))
+}
+
 impl<C: CheckpointStrategy> BatchNormTrainBackend for Autodiff<Flex, C> {
-    fn batch_norm_train_planes(x: FloatTensor<Self>, gamma: FloatTensor<Self>, beta: FloatTensor<Self>, epsilon: f64) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let dtype = x.primitive().dtype();
-        let xp = x.primitive().to_contiguous();
-        let gp = gamma.primitive().to_contiguous();
-        let bp = beta.primitive().to_contiguous();
-        let (out, mean, var) = forward(xp.clone(), gp.clone(), bp, epsilon);
-        let (mean_t, var_t) = stats_tensors(dtype, &mean, &var);
-        let out = match BatchNormTrainBackward.prepare::<C>([x.node(), gamma.node(), beta.node()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish((xp, gp, Stats { mean, var, epsilon }), out),
-            OpsKind::UnTracked(prep) => prep.finish(out),
-        };
-        (out, <Self as AutodiffBackend>::from_inner(mean_t), <Self as AutodiffBackend>::from_inner(var_t))
+    fn batch_norm_train_planes(x: FloatTensor<Self>, gamma: FloatTensor<Self>, beta: FloatTensor<Self>, relu: bool, epsilon: f64) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let nodes = [x.node(), gamma.node(), beta.node()];
+        tracked::<C, 3>(nodes, &x, &gamma, (beta.into_primitive(), None), relu, epsilon)
+    }
+
+    fn batch_norm_train_planes_residual(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        relu: bool,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let nodes = [x.node(), gamma.node(), beta.node(), residual.node()];
+        tracked::<C, 4>(nodes, &x, &gamma, (beta.into_primitive(), Some(residual.into_primitive())), relu, epsilon)
     }
 }
 
@@ -265,6 +368,49 @@ mod tests {
             for (name, a, b) in ["output", "input gradient", "gamma gradient", "beta gradient", "running mean", "running variance"].iter().zip(&ours).zip(&theirs).map(|((n, a), b)| (n, a, b)) {
                 let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
                 assert!(max_diff(a, b) / scale < tol, "{dtype:?} {name}: differs by {}", max_diff(a, b));
+            }
+        }
+    }
+
+    #[test]
+    fn fused_residual_and_relu_match_burns_batch_norm_add_and_relu() {
+        let ad = cpu().autodiff();
+        for (dtype, tol) in [(DType::F64, 1e-11), (DType::F32, 2e-4)] {
+            for with_residual in [false, true] {
+                let x0 = Tensor::<4>::random([3, 4, 6, 5], Distribution::Normal(0.3, 1.5), (&ad, dtype));
+                let r0 = Tensor::<4>::random([3, 4, 6, 5], Distribution::Normal(0.0, 1.0), (&ad, dtype));
+                let upstream = Tensor::<4>::random([3, 4, 6, 5], Distribution::Uniform(-1.0, 1.0), (&ad, dtype));
+                let run = |fast: bool| {
+                    let mut bn = BatchNormConfig::new(4).init(&ad);
+                    bn.gamma = Param::from_tensor(Tensor::<1>::from_floats([0.5, 1.0, 1.5, -0.7], &ad).cast(dtype).require_grad());
+                    bn.beta = Param::from_tensor(Tensor::<1>::from_floats([0.1, -0.4, 0.0, 0.3], &ad).cast(dtype).require_grad());
+                    bn.running_mean = RunningState::new(Tensor::zeros([4], (&ad, dtype)));
+                    bn.running_var = RunningState::new(Tensor::ones([4], (&ad, dtype)));
+                    let x = x0.clone().detach().require_grad();
+                    let r = r0.clone().detach().require_grad();
+                    let residual = with_residual.then(|| r.clone());
+                    let y = if fast {
+                        batch_norm_relu(&bn, x.clone(), residual)
+                    } else {
+                        let y = bn.forward(x.clone());
+                        burn::tensor::activation::relu(match residual {
+                            Some(r) => y + r,
+                            None => y,
+                        })
+                    };
+                    let grads = (y.clone() * upstream.clone()).sum().backward();
+                    let mut out = vec![to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(bn.gamma.grad(&grads).unwrap()), to_vec(bn.beta.grad(&grads).unwrap()), to_vec(bn.running_mean.value())];
+                    if with_residual {
+                        out.push(to_vec(r.grad(&grads).unwrap()));
+                    }
+                    out
+                };
+                let (ours, theirs) = (run(true), run(false));
+                assert!(ours[0].iter().any(|&v| v == 0.0) && ours[0].iter().any(|&v| v > 0.0), "the ReLU clips some outputs");
+                for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                    let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+                    assert!(max_diff(a, b) / scale < tol, "{dtype:?} residual {with_residual} item {i}: differs by {}", max_diff(a, b));
+                }
             }
         }
     }

@@ -32,7 +32,7 @@ use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 
-use crate::kernel::{by_dtype, env_flag, generic_forced, is_plain_flex, runs_on_cpu_kernels, slice};
+use crate::kernel::{by_dtype, env_flag, generic_forced, is_plain_flex, runs_on_cpu_kernels, slice, through_relu};
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
@@ -42,7 +42,7 @@ mod compute;
 mod geom;
 mod tiles;
 
-use compute::{backward_typed, forward_typed, through_relu};
+use compute::{backward_typed, forward_typed};
 use geom::Geom;
 
 /// The convolution as a backend operation.
@@ -191,7 +191,7 @@ impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
         let g = Geom::new(&x, &weight, stride, padding);
         let dtype = x.dtype();
         let dy = match &out {
-            Some(out) => by_dtype!(through_relu, dtype, &dy, out, &g),
+            Some(out) => by_dtype!(through_relu, dtype, &dy, out),
             None => dy,
         };
         let parents = ops.parents;

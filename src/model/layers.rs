@@ -1,12 +1,11 @@
 //! Small building blocks shared by the networks: conv + batch norm (+ ReLU) units,
 //! batch-norm folding and size-matching resizes.
 
-use super::bn_train::batch_norm as batch_norm_train_aware;
+use super::bn_train::{batch_norm as batch_norm_train_aware, batch_norm_relu};
 use super::conv_gemm::{conv2d, conv2d_relu};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
@@ -64,13 +63,7 @@ impl ConvBnRelu {
 pub fn conv_bn_relu(conv: &Conv2d, bn: Option<&BatchNorm>, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
     match bn {
         None => conv2d_relu(conv, x, residual),
-        Some(bn) => {
-            let y = batch_norm_train_aware(bn, conv2d(conv, x));
-            relu(match residual {
-                Some(r) => y + r,
-                None => y,
-            })
-        }
+        Some(bn) => batch_norm_relu(bn, conv2d(conv, x), residual),
     }
 }
 
