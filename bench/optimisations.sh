@@ -2,7 +2,8 @@
 # Times each optimisation of issue 8 against the path it replaced, on this machine:
 #   the dedicated convolution with its fused epilogue (inference, training step), the
 #   dedicated training-mode batch norm (training step), batch-norm folding (inference),
-#   the dedicated bilinear sampler (loss layer and training step), the fused Adam
+#   the dedicated bilinear sampler (loss layer and training step), the fused photometric
+#   error, batch norm fused with the residual add and ReLU (training step), the fused Adam
 #   (training step), and, when a second binary built with
 #   `cargo build --release --no-default-features` is given as NO_X86_V4, the AVX-512 GEMM.
 #   The sampler rows run burn's convolution and batch norm on both sides, since
@@ -42,13 +43,18 @@ row "batch-norm folding" depth_infer_resnet50_b4 "INDOOR_GEONET_BENCH_NO_FOLD=1"
 pair "bf16 convolutions on AMX" depth_infer_resnet50_b1 depth_infer_resnet50_b1_bf16
 pair "bf16 convolutions on AMX" depth_infer_resnet50_b4 depth_infer_resnet50_b4_bf16
 pair "bf16 convolutions on AMX" depth_infer_tiny_b4 depth_infer_tiny_b4_bf16
-row "dedicated sampler + mean filter" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
-row "dedicated sampler + mean filter" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
+row "dedicated sampler + photometric kernels" loss_layer_fwd_bwd "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
+row "dedicated sampler + photometric kernels" train_step_tiny_n3_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
+row "fused photometric error (SSIM + L1)" loss_layer_fwd_bwd "INDOOR_GEONET_UNFUSED_PHOTOMETRIC=1" "X=0"
+row "fused photometric error (SSIM + L1)" train_step_tiny_n3_b4 "INDOOR_GEONET_UNFUSED_PHOTOMETRIC=1" "X=0"
+row "batch norm + residual + ReLU fused" train_step_tiny_n3_b4 "INDOOR_GEONET_UNFUSED_BN_RELU=1" "X=0"
 row "fused Adam" adam_step_resnet50_n5 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
 ITER=1 # the ResNet-50 step takes seconds to tens of seconds
 row "dedicated convolution" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
 row "dedicated batch norm" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_BN=1" "X=0"
-row "dedicated sampler + mean filter" train_step_resnet50_n5_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
+row "dedicated sampler + photometric kernels" train_step_resnet50_n5_b4 "INDOOR_GEONET_GENERIC_KERNELS=1" "INDOOR_GEONET_BURN_CONV=1 INDOOR_GEONET_BURN_BN=1"
+row "fused photometric error (SSIM + L1)" train_step_resnet50_n5_b4 "INDOOR_GEONET_UNFUSED_PHOTOMETRIC=1" "X=0"
+row "batch norm + residual + ReLU fused" train_step_resnet50_n5_b4 "INDOOR_GEONET_UNFUSED_BN_RELU=1" "X=0"
 row "fused Adam" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
 ITER=${1:-3}
 if [ -n "${NO_X86_V4:-}" ]; then

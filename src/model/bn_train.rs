@@ -64,8 +64,11 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
 /// `relu(bn(x) + residual)` (no residual where `None`): in one pass through the
 /// dedicated kernel where [`batch_norm`]'s applies (and the residual is on the same
 /// device and dtype), else through [`batch_norm`], an add and burn's ReLU.
+/// `INDOOR_GEONET_UNFUSED_BN_RELU=1` keeps the separate add and ReLU, for before/after
+/// timing.
 pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
-    if !dedicated(bn, &x, residual.as_ref()) {
+    static UNFUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if !dedicated(bn, &x, residual.as_ref()) || env_flag(&UNFUSED, "INDOOR_GEONET_UNFUSED_BN_RELU") {
         let y = batch_norm(bn, x);
         return burn::tensor::activation::relu(match residual {
             Some(r) => y + r,
