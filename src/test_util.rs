@@ -31,6 +31,13 @@ pub fn assert_close_slices(a: &[f64], b: &[f64], tol: f64) {
     }
 }
 
+/// `max |a_i - b_i|` over two slices of one length (0 for empty ones).
+#[track_caller]
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "length differs");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
+
 /// Checks the autodiff gradient of the scalar `f(x)` against central differences in
 /// f64, at every element of `x` (or at `probe` evenly spaced elements when larger).
 #[track_caller]

@@ -242,7 +242,7 @@ impl<C: CheckpointStrategy> BilinearSampleBackend for Autodiff<Flex, C> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::{cpu, tensor, to_vec};
+    use crate::test_util::{cpu, max_abs_diff, tensor, to_vec};
     use burn::tensor::DType::F64;
     use burn::tensor::Distribution;
 
@@ -284,7 +284,7 @@ mod tests {
         let pix = coordinates(2, 7, 11, 9, 13, &dev);
         assert!(supported(&image, &pix));
         let (ours, theirs) = (to_vec(sample(image.clone(), pix.clone())), to_vec(reference(image, pix)));
-        let max = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let max = max_abs_diff(&ours, &theirs);
         assert!(max < 1e-12, "max difference {max}");
     }
 
@@ -313,7 +313,7 @@ mod tests {
         };
         let (gi, gp) = run(true);
         let (ri, rp) = run(false);
-        let diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        let diff = max_abs_diff;
         assert!(diff(&gi, &ri) < 1e-12, "image gradient differs by {}", diff(&gi, &ri));
         // grid_sample's coordinate gradient is taken through the normalisation; at the
         // far-outside and exactly-on-the-last-pixel samples both give 0 or agree.
@@ -388,7 +388,7 @@ mod tests {
             (to_vec(out), to_vec(img.grad(&grads).unwrap()), to_vec(pix.grad(&grads).unwrap()))
         };
         let (a, b) = (run(true), run(false));
-        let diff = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+        let diff = max_abs_diff;
         assert!(diff(&a.0, &b.0) < 1e-5 && diff(&a.1, &b.1) < 1e-4 && diff(&a.2, &b.2) < 1e-3, "{} {} {}", diff(&a.0, &b.0), diff(&a.1, &b.1), diff(&a.2, &b.2));
     }
 }

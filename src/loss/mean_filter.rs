@@ -146,7 +146,7 @@ impl<C: CheckpointStrategy> MeanFilterBackend for Autodiff<Flex, C> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::{cpu, tensor, to_vec};
+    use crate::test_util::{cpu, max_abs_diff, tensor, to_vec};
 
     fn values(n: usize, seed: usize) -> Vec<f64> {
         (0..n).map(|i| ((i * 2654435761 + seed * 97) % 1000) as f64 / 500.0 - 1.0).collect()
@@ -166,7 +166,7 @@ mod tests {
                 (to_vec(y), to_vec(x.grad(&grads).unwrap()))
             };
             let (a, b) = (run(true), run(false));
-            let max = |p: &[f64], q: &[f64]| p.iter().zip(q).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            let max = max_abs_diff;
             assert!(max(&a.0, &b.0) < 1e-12 && max(&a.1, &b.1) < 1e-12, "{h}x{w}: {} {}", max(&a.0, &b.0), max(&a.1, &b.1));
         }
     }

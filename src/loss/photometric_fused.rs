@@ -316,13 +316,8 @@ impl<C: CheckpointStrategy> PhotometricErrorBackend for Autodiff<Flex, C> {
 mod tests {
     use super::*;
     use crate::loss::photometric_error_composed;
-    use crate::test_util::{check_gradient, cpu, tensor, to_vec};
+    use crate::test_util::{check_gradient, cpu, max_abs_diff as max_diff, tensor, to_vec};
     use burn::tensor::{DType, Distribution};
-
-    fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-        assert_eq!(a.len(), b.len());
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
-    }
 
     /// Output and both input gradients against the composed path, f64, on sizes with
     /// clipped windows everywhere (1- and 2-pixel sides), with some pixels equal in the

@@ -183,7 +183,7 @@ mod tests {
     use super::*;
     use crate::geometry::{Intrinsics, pose_vec_to_transform};
     use crate::loss::flow_consistency;
-    use crate::test_util::{PlaneScene, check_gradient, cpu, tensor, to_vec};
+    use crate::test_util::{PlaneScene, check_gradient, cpu, max_abs_diff, tensor, to_vec};
     use burn::tensor::{DType, Device};
 
     const H: usize = 12;
@@ -326,7 +326,7 @@ mod tests {
         let (t_fast, d_fast, p_fast) = run(false);
         let (t_gen, d_gen, p_gen) = run(true);
         assert!((t_fast - t_gen).abs() < 1e-12, "{t_fast} vs {t_gen}");
-        let max = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        let max = max_abs_diff;
         assert!(max(&d_fast, &d_gen) < 1e-10, "disparity gradient {}", max(&d_fast, &d_gen));
         assert!(max(&p_fast, &p_gen) < 1e-10, "pose gradient {}", max(&p_fast, &p_gen));
         assert!(p_fast.iter().any(|g| g.abs() > 1e-4));

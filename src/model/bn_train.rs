@@ -325,15 +325,10 @@ impl<C: CheckpointStrategy> BatchNormTrainBackend for Autodiff<Flex, C> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::{cpu, to_vec};
+    use crate::test_util::{cpu, max_abs_diff as max_diff, to_vec};
     use burn::module::{Param, RunningState};
     use burn::nn::BatchNormConfig;
     use burn::tensor::{DType, Distribution};
-
-    fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-        assert_eq!(a.len(), b.len());
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
-    }
 
     #[test]
     fn output_gradients_and_running_statistics_match_burns_batch_norm() {

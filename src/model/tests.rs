@@ -4,7 +4,7 @@ use burn::module::Module;
 use burn::tensor::{Distribution, Tensor, TensorData};
 
 use super::*;
-use crate::test_util::{assert_close_slices, cpu, to_vec};
+use crate::test_util::{assert_close_slices, cpu, max_abs_diff, to_vec};
 
 fn random_images(batch: usize, h: usize, w: usize) -> Tensor<4> {
     Tensor::<4>::random([batch, 3, h, w], Distribution::Uniform(-1.0, 1.0), &cpu())
@@ -119,7 +119,7 @@ fn bf16_inference_stays_close_to_f32() {
         pairs.push((to_vec(f32_net.pose.forward_stacked(s.clone())), to_vec(bf16_net.pose.forward_stacked(s))));
         for (i, (exact, half)) in pairs.iter().enumerate() {
             let scale = exact.iter().fold(0f64, |m, v| m.max(v.abs()));
-            let d = exact.iter().zip(half).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            let d = max_abs_diff(exact, half);
             eprintln!("{encoder:?} output {i}: max |bf16 - f32| {d:.3e} of scale {scale:.3e}");
             assert!(d <= 5e-3 * scale, "{encoder:?} output {i}: bf16 differs by {d} (scale {scale})");
             if crate::model::bf16_available() {
@@ -334,7 +334,7 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
         for (name, a, b) in [("outputs", &fast.0, &generic.0), ("parameter gradients", &fast.1, &generic.1), ("folded inference", &fast.2, &generic.2)] {
             assert_eq!(a.len(), b.len(), "{encoder:?} {name}");
             let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
-            let diff = a.iter().zip(b.iter()).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+            let diff = max_abs_diff(a, b);
             assert!(diff / scale < 1e-9, "{encoder:?} {name}: differs by {diff} of {scale}");
             assert!(a.iter().any(|v| *v != 0.0), "{encoder:?} {name}: all zero");
         }

@@ -1,5 +1,5 @@
 use super::*;
-use crate::test_util::{check_gradient, cpu, tensor, to_vec};
+use crate::test_util::{check_gradient, cpu, max_abs_diff as max_diff, tensor, to_vec};
 use burn::module::Param;
 use burn::nn::conv::Conv2dConfig;
 use burn::tensor::{DType, Device, Distribution};
@@ -16,11 +16,6 @@ fn make(ci: usize, co: usize, kernel: [usize; 2], stride: usize, pad: [usize; 2]
         conv.bias = Some(Param::from_tensor(Tensor::random([co], Distribution::Uniform(-1.0, 1.0), (dev, dtype))));
     }
     conv
-}
-
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
 }
 
 /// (C_in, C_out, kernel, stride, padding, bias, H, W): 3x3 same and strided, 1x1 plain
