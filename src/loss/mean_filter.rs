@@ -56,38 +56,41 @@ pub(super) fn inside(i: usize, n: usize) -> f64 {
     1.0 + (i > 0) as u8 as f64 + (i + 1 < n) as u8 as f64
 }
 
+/// Unnormalised 3x3 box sums of an `h x w` plane, clipped at the border, into `out`;
+/// `tmp` is scratch of the same size; `w >= 1`. Rows first, then columns (both vectorise).
+pub(super) fn box_sum(src: &[f64], h: usize, w: usize, tmp: &mut [f64], out: &mut [f64]) {
+    for (s, r) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        if w == 1 {
+            r[0] = s[0];
+            continue;
+        }
+        r[0] = s[0] + s[1];
+        for j in 1..w - 1 {
+            r[j] = s[j - 1] + s[j] + s[j + 1];
+        }
+        r[w - 1] = s[w - 2] + s[w - 1];
+    }
+    for i in 0..h {
+        let o = &mut out[i * w..(i + 1) * w];
+        o.copy_from_slice(&tmp[i * w..(i + 1) * w]);
+        if i > 0 {
+            o.iter_mut().zip(&tmp[(i - 1) * w..i * w]).for_each(|(o, v)| *o += v);
+        }
+        if i + 1 < h {
+            o.iter_mut().zip(&tmp[(i + 1) * w..(i + 2) * w]).for_each(|(o, v)| *o += v);
+        }
+    }
+}
+
 /// `out = boxsum(x * pre) * post` on one `h x w` plane, where `pre` and `post` are
 /// either 1 or `1 / count` (forward: post; backward: pre).
 fn box_plane<T: Real>(src: &[T], h: usize, w: usize, out: &mut [T], divide_before: bool) {
-    let mut rows = vec![0f64; h * w];
-    for i in 0..h {
-        let ri = inside(i, h);
-        let s = &src[i * w..(i + 1) * w];
-        let value = |j: usize| if divide_before { s[j].to_f64() / (ri * inside(j, w)) } else { s[j].to_f64() };
-        let r = &mut rows[i * w..(i + 1) * w];
-        for j in 0..w {
-            let mut acc = value(j);
-            if j > 0 {
-                acc += value(j - 1);
-            }
-            if j + 1 < w {
-                acc += value(j + 1);
-            }
-            r[j] = acc;
-        }
-    }
-    for i in 0..h {
-        let ri = inside(i, h);
-        for j in 0..w {
-            let mut acc = rows[i * w + j];
-            if i > 0 {
-                acc += rows[(i - 1) * w + j];
-            }
-            if i + 1 < h {
-                acc += rows[(i + 1) * w + j];
-            }
-            out[i * w + j] = T::from_f64(if divide_before { acc } else { acc / (ri * inside(j, w)) });
-        }
+    let count = |p: usize| inside(p / w, h) * inside(p % w, w);
+    let values: Vec<f64> = src.iter().enumerate().map(|(p, v)| if divide_before { v.to_f64() / count(p) } else { v.to_f64() }).collect();
+    let (mut tmp, mut sums) = (vec![0.0; h * w], vec![0.0; h * w]);
+    box_sum(&values, h, w, &mut tmp, &mut sums);
+    for (p, (o, s)) in out.iter_mut().zip(&sums).enumerate() {
+        *o = T::from_f64(if divide_before { *s } else { s / count(p) });
     }
 }
 

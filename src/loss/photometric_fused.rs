@@ -34,7 +34,7 @@ use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use super::mean_filter::inside;
+use super::mean_filter::{box_sum, inside};
 use super::ssim::{SSIM_C1, SSIM_C2};
 use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
 
@@ -77,32 +77,6 @@ impl Dims {
 
     fn plane(&self) -> usize {
         self.h * self.w
-    }
-}
-
-/// Unnormalised 3x3 box sums of an `h x w` plane, clipped at the border, into `out`;
-/// `tmp` is scratch of the same size. Rows first, then columns (both vectorise).
-fn box_sum(src: &[f64], h: usize, w: usize, tmp: &mut [f64], out: &mut [f64]) {
-    for (s, r) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-        if w == 1 {
-            r[0] = s[0];
-            continue;
-        }
-        r[0] = s[0] + s[1];
-        for j in 1..w - 1 {
-            r[j] = s[j - 1] + s[j] + s[j + 1];
-        }
-        r[w - 1] = s[w - 2] + s[w - 1];
-    }
-    for i in 0..h {
-        let o = &mut out[i * w..(i + 1) * w];
-        o.copy_from_slice(&tmp[i * w..(i + 1) * w]);
-        if i > 0 {
-            o.iter_mut().zip(&tmp[(i - 1) * w..i * w]).for_each(|(o, v)| *o += v);
-        }
-        if i + 1 < h {
-            o.iter_mut().zip(&tmp[(i + 1) * w..(i + 2) * w]).for_each(|(o, v)| *o += v);
-        }
     }
 }
 
