@@ -99,6 +99,18 @@ pub(crate) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor) -> FlexTe
     FlexTensor::new(Bytes::from_elems(masked), Layout::contiguous(dy.layout().shape().clone()), dy.dtype())
 }
 
+/// A gradient buffer of `items * per_item` zeros where `wanted`, else none, and its
+/// per-item chunks for a parallel zip (`items` `None`s when not wanted): lets one pass
+/// fill any subset of several gradients without allocating the unwanted ones.
+pub(crate) fn wanted_chunks<T: Real>(buffer: &mut Vec<T>, wanted: bool, items: usize, per_item: usize) -> Vec<Option<&mut [T]>> {
+    if wanted && per_item > 0 {
+        *buffer = vec![T::default(); items * per_item];
+        buffer.chunks_mut(per_item).map(Some).collect()
+    } else {
+        (0..items).map(|_| None).collect()
+    }
+}
+
 /// Calls `$f::<f32>` or `$f::<f64>` by `$dtype` (callers check `runs_on_cpu_kernels`).
 macro_rules! by_dtype {
     ($f:ident, $dtype:expr, $($arg:expr),*) => {

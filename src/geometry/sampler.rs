@@ -24,7 +24,7 @@ use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
+use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
 
 /// The sampler as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -149,13 +149,10 @@ fn backward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTens
     let d = dims(image, pix);
     let (img, pix_s, g) = (slice::<T>(image), slice::<T>(pix), slice::<T>(grad));
     let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
-    let mut gi = vec![T::default(); if want_image { d.b * d.c * plane_in } else { 0 }];
-    let mut gp = vec![T::default(); if want_pix { d.b * 2 * plane_out } else { 0 }];
-    // Zero-length chunks when a gradient is not wanted keep one zip for all cases.
-    let (ci, cp) = ((d.c * plane_in).max(1), (2 * plane_out).max(1));
-    let gi_chunks: Vec<&mut [T]> = if want_image { gi.chunks_mut(ci).collect() } else { (0..d.b).map(|_| &mut [][..]).collect() };
-    let gp_chunks: Vec<&mut [T]> = if want_pix { gp.chunks_mut(cp).collect() } else { (0..d.b).map(|_| &mut [][..]).collect() };
-    gi_chunks.into_par_iter().zip(gp_chunks).enumerate().for_each(|(b, (dst_img, dst_pix))| {
+    let (mut gi, mut gp) = (Vec::<T>::new(), Vec::<T>::new());
+    let gi_chunks = wanted_chunks(&mut gi, want_image, d.b, d.c * plane_in);
+    let gp_chunks = wanted_chunks(&mut gp, want_pix, d.b, 2 * plane_out);
+    gi_chunks.into_par_iter().zip(gp_chunks).enumerate().for_each(|(b, (mut dst_img, mut dst_pix))| {
         let src = item(img, b, d.c * plane_in);
         let gb = item(g, b, d.c * plane_out);
         let (xs, ys) = item(pix_s, b, 2 * plane_out).split_at(plane_out);
@@ -167,7 +164,7 @@ fn backward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTens
                 if gv == 0.0 {
                     continue;
                 }
-                if want_image {
+                if let Some(dst_img) = dst_img.as_deref_mut() {
                     let plane = &mut dst_img[c * plane_in..(c + 1) * plane_in];
                     for k in 0..4 {
                         let i = t.idx[k];
@@ -181,7 +178,7 @@ fn backward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTens
                     sy += gv * ((1.0 - t.fx) * (v[2] - v[0]) + t.fx * (v[3] - v[1]));
                 }
             }
-            if want_pix {
+            if let Some(dst_pix) = dst_pix.as_deref_mut() {
                 dst_pix[p] = T::from_f64(sx);
                 dst_pix[plane_out + p] = T::from_f64(sy);
             }

@@ -36,7 +36,7 @@ use rayon::prelude::*;
 
 use super::mean_filter::{box_sum, inside};
 use super::ssim::{SSIM_C1, SSIM_C2};
-use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
+use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
 
 /// The photometric error as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -193,11 +193,11 @@ fn backward_typed<T: Real>(target: &FlexTensor, synthesised: &FlexTensor, grad: 
     let plane = d.plane();
     let (xs, ys, gs) = (slice::<T>(target), slice::<T>(synthesised), slice::<T>(grad));
     let item = d.c * plane;
-    let mut dxs = vec![T::default(); d.b * item];
-    let mut dys = vec![T::default(); d.b * item];
+    let (mut dxs, mut dys) = (Vec::<T>::new(), Vec::<T>::new());
+    let (dx_chunks, dy_chunks) = (wanted_chunks(&mut dxs, want[0], d.b, item), wanted_chunks(&mut dys, want[1], d.b, item));
     let per_channel = 1.0 / d.c as f64;
     if plane > 0 {
-        dxs.par_chunks_mut(item).zip(dys.par_chunks_mut(item)).enumerate().for_each(|(b, (dx_item, dy_item))| {
+        dx_chunks.into_par_iter().zip(dy_chunks).enumerate().for_each(|(b, (mut dx_item, mut dy_item))| {
             let mut s = Scratch::new(plane);
             let g = &gs[b * plane..(b + 1) * plane];
             for c in 0..d.c {
@@ -225,13 +225,18 @@ fn backward_typed<T: Real>(target: &FlexTensor, synthesised: &FlexTensor, grad: 
                 for k in 0..4 {
                     box_sum(&s.maps[k], d.h, d.w, &mut s.tmp, &mut s.sums[k]);
                 }
-                let (dx, dy) = (&mut dx_item[c * plane..(c + 1) * plane], &mut dy_item[c * plane..(c + 1) * plane]);
+                let mut dx = dx_item.as_deref_mut().map(|v| &mut v[c * plane..(c + 1) * plane]);
+                let mut dy = dy_item.as_deref_mut().map(|v| &mut v[c * plane..(c + 1) * plane]);
                 for p in 0..plane {
                     let (a, bv) = (x[p].to_f64(), y[p].to_f64());
                     let l1 = (1.0 - ssim_weight) * per_channel * g[p].to_f64() * sign(a - bv);
                     let (g_mx, g_my, g_sq, g_xy) = (s.sums[0][p], s.sums[1][p], s.sums[2][p], s.sums[3][p]);
-                    dx[p] = T::from_f64(g_mx + 2.0 * a * g_sq + bv * g_xy + l1);
-                    dy[p] = T::from_f64(g_my + 2.0 * bv * g_sq + a * g_xy - l1);
+                    if let Some(dx) = dx.as_deref_mut() {
+                        dx[p] = T::from_f64(g_mx + 2.0 * a * g_sq + bv * g_xy + l1);
+                    }
+                    if let Some(dy) = dy.as_deref_mut() {
+                        dy[p] = T::from_f64(g_my + 2.0 * bv * g_sq + a * g_xy - l1);
+                    }
                 }
             }
         });
