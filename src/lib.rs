@@ -8,6 +8,7 @@
 
 #![deny(missing_docs)]
 
+pub mod allocator;
 pub mod bench;
 pub mod cli;
 pub mod data;
