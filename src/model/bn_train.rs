@@ -5,8 +5,8 @@
 //! (`swap_dims(0, 1)` + reshape) and four more elementwise passes, and its backward
 //! through two more transposed copies and seven passes; in a ResNet-50 training step the
 //! transposes alone were ~6% of the time (perf). Here the per-channel sums read the NCHW
-//! planes in place (f64 accumulation), and the output and the input gradient are one
-//! pass each. Semantics are burn's: the batch mean and the biased batch variance
+//! planes in place (one pass, f64 accumulation in interleaved lanes that vectorise),
+//! and the output and the input gradient are one pass each into buffers never zeroed. Semantics are burn's: the batch mean and the biased batch variance
 //! normalise the input and are what the running statistics are updated with.
 //!
 //! [`batch_norm_relu`] also takes the residual add and the ReLU that follow a batch norm
@@ -124,34 +124,102 @@ impl Planes {
     fn count(&self) -> f64 {
         (self.b * self.hw) as f64
     }
-
-    /// Channel `c`'s planes of `data`, one per image.
-    fn channel<'a, T>(&self, data: &'a [T], c: usize) -> impl Iterator<Item = &'a [T]> {
-        (0..self.b).map(move |b| &data[(b * self.c + c) * self.hw..][..self.hw])
-    }
 }
 
-/// Per-channel batch mean and biased variance (two passes, f64).
+/// Independent f64 accumulators per sum: a sequential f64 sum runs at one add per
+/// floating-point latency, eight interleaved ones vectorise (the order differs from a
+/// sequential sum by rounding only).
+const LANES: usize = 8;
+
+/// `(Σ a, Σ b)` over one plane of the per-element terms `(a, b) = term([p0[j], p1[j],
+/// ...])`, added onto `acc` lane by lane (the planes of `M` tensors, one length).
+#[inline(always)]
+fn plane_sums<T: Real, const M: usize>(planes: [&[T]; M], acc: &mut [[f64; LANES]; 2], term: impl Fn([T; M]) -> (f64, f64)) {
+    let n = planes[0].len();
+    let heads = planes.map(|p| p[..n].as_chunks::<LANES>().0);
+    let full = heads[0].len();
+    let heads = heads.map(|h| &h[..full]);
+    let (mut sa, mut sb) = (acc[0], acc[1]);
+    for j in 0..full {
+        let blocks = heads.map(|h| h[j]);
+        for l in 0..LANES {
+            let (a, b) = term(blocks.map(|bl| bl[l]));
+            sa[l] += a;
+            sb[l] += b;
+        }
+    }
+    for j in full * LANES..n {
+        let (a, b) = term(planes.map(|p| p[j]));
+        sa[0] += a;
+        sb[0] += b;
+    }
+    *acc = [sa, sb];
+}
+
+/// `(Σ a, Σ b)` of `term` over channel `c` of the tensors `data` (see [`plane_sums`]).
+#[inline(always)]
+fn channel_sums<T: Real, const M: usize>(data: [&[T]; M], p: Planes, c: usize, term: impl Fn([T; M]) -> (f64, f64) + Copy) -> (f64, f64) {
+    let mut acc = [[0.0; LANES]; 2];
+    for b in 0..p.b {
+        plane_sums(data.map(|d| &d[(b * p.c + c) * p.hw..][..p.hw]), &mut acc, term);
+    }
+    (acc[0].iter().sum(), acc[1].iter().sum())
+}
+
+/// Per-channel batch mean and biased variance, in one pass of f64 sums of the values
+/// and their squares about a pivot (the channel's first value): close to the data, so
+/// `E[d²] - E[d]²` loses only the digits of (mean - pivot)² / variance, none to the
+/// mean's size.
 fn statistics<T: Real>(x: &[T], p: Planes) -> (Vec<f64>, Vec<f64>) {
     (0..p.c)
         .into_par_iter()
         .map(|c| {
-            let mean = p.channel(x, c).flatten().map(|v| v.to_f64()).sum::<f64>() / p.count();
-            let var = p.channel(x, c).flatten().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / p.count();
-            (mean, var)
+            let pivot = if p.b * p.hw == 0 { 0.0 } else { x[c * p.hw].to_f64() };
+            let (s1, s2) = channel_sums([x], p, c, |[v]| {
+                let d = v.to_f64() - pivot;
+                (d, d * d)
+            });
+            let mean_d = s1 / p.count();
+            (pivot + mean_d, (s2 / p.count() - mean_d * mean_d).max(0.0))
         })
         .unzip()
 }
 
-/// `out[b, c] = f(c, x[b, c], extra[b, c])` plane by plane, in parallel.
-fn map_planes<T: Real>(x: &[T], extra: &[T], p: Planes, f: impl Fn(usize, &[T], &[T], &mut [T]) + Sync) -> Vec<T> {
-    let mut out = vec![T::default(); x.len()];
-    out.par_chunks_mut(p.hw.max(1)).enumerate().for_each(|(i, dst)| {
-        let src = &x[i * p.hw..][..p.hw];
-        let more = if extra.is_empty() { extra } else { &extra[i * p.hw..][..p.hw] };
-        f(i % p.c, src, more, dst);
+/// `out[b, c, j] = f(c)([in_0[b, c, j], in_1[b, c, j], ...])` plane by plane, in
+/// parallel, into a buffer that is written once and never zeroed (`f(c)` is the
+/// element map of channel `c`; every input has `out`'s length).
+fn map_planes<T: Real, const M: usize, G: Fn([T; M]) -> T>(inputs: [&[T]; M], p: Planes, f: impl Fn(usize) -> G + Sync) -> Vec<T> {
+    let len = inputs[0].len();
+    let mut out: Vec<T> = Vec::with_capacity(len);
+    out.spare_capacity_mut().par_chunks_mut(p.hw.max(1)).enumerate().for_each(|(i, dst)| {
+        let n = dst.len();
+        let planes = inputs.map(|x| &x[i * p.hw..][..n]);
+        let g = f(i % p.c);
+        // Blocks of whole lanes (bounds checked per block, the lanes unrolled), then the
+        // tail.
+        let (blocks, tail) = dst.as_chunks_mut::<LANES>();
+        let heads = planes.map(|x| &x.as_chunks::<LANES>().0[..blocks.len()]);
+        for (j, block) in blocks.iter_mut().enumerate() {
+            let src = heads.map(|h| h[j]);
+            for l in 0..LANES {
+                block[l].write(g(src.map(|x| x[l])));
+            }
+        }
+        let done = blocks.len() * LANES;
+        for (j, d) in tail.iter_mut().enumerate() {
+            d.write(g(planes.map(|x| x[done + j])));
+        }
     });
+    // SAFETY: the chunks cover the `len` elements of the spare capacity and the loop
+    // above wrote every element of every chunk.
+    unsafe { out.set_len(len) };
     out
+}
+
+/// A ReLU as a select, not a branch: the signs are data (and it vectorises).
+#[inline(always)]
+fn relu_of<T: Real>(v: T) -> T {
+    if v < T::default() { T::default() } else { v }
 }
 
 fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
@@ -163,19 +231,30 @@ fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor,
     let (mean, var) = statistics(xs, p);
     let scale: Vec<f64> = (0..p.c).map(|c| gs[c].to_f64() / (var[c] + epsilon).sqrt()).collect();
     let shift: Vec<f64> = (0..p.c).map(|c| bs[c].to_f64() - mean[c] * scale[c]).collect();
-    let out = map_planes(xs, rs, p, |c, src, res, dst| {
+    // The affine map in f64 (as before), the residual added in T: the rounding of
+    // burn's separate add.
+    let affine = |c: usize| {
         let (s, t) = (scale[c], shift[c]);
-        // The affine map in f64 (as before), the residual added in T: the rounding of
-        // burn's separate add.
-        dst.iter_mut().zip(src).for_each(|(d, v)| *d = T::from_f64(v.to_f64() * s + t));
-        if !res.is_empty() {
-            dst.iter_mut().zip(res).for_each(|(d, &r)| *d = *d + r);
-        }
-        if relu {
-            // A select, not a branch: the signs are data (and it vectorises).
-            dst.iter_mut().for_each(|v| *v = if *v < T::default() { T::default() } else { *v });
-        }
-    });
+        move |v: T| T::from_f64(v.to_f64() * s + t)
+    };
+    let out = match (residual.is_some(), relu) {
+        (false, false) => map_planes([xs], p, |c| {
+            let a = affine(c);
+            move |[v]| a(v)
+        }),
+        (false, true) => map_planes([xs], p, |c| {
+            let a = affine(c);
+            move |[v]| relu_of(a(v))
+        }),
+        (true, false) => map_planes([xs, rs], p, |c| {
+            let a = affine(c);
+            move |[v, r]| a(v) + r
+        }),
+        (true, true) => map_planes([xs, rs], p, |c| {
+            let a = affine(c);
+            move |[v, r]| relu_of(a(v) + r)
+        }),
+    };
     let shape = x.layout().shape();
     (new_tensor(out, [shape[0], shape[1], shape[2], shape[3]], x.dtype()), mean, var)
 }
@@ -214,30 +293,45 @@ fn plain(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, residual: Option<Fl
 }
 
 /// Gradients of the input, gamma and beta:
-/// `dx = gamma / std (dy - mean(dy) - xhat mean(dy xhat))`, `dgamma = sum(dy xhat)`,
-/// `dbeta = sum(dy)`, with `xhat = (x - mean) / std` per channel.
-fn backward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, dy: &FlexTensor, stats: &Stats) -> [FlexTensor; 3] {
+/// `dx = gamma / std (g - mean(g) - xhat mean(g xhat))`, `dgamma = sum(g xhat)`,
+/// `dbeta = sum(g)`, with `xhat = (x - mean) / std` per channel and `g` the output
+/// gradient `dy`, or `dy` through the ReLU whose output was `relu_out` (masked in each
+/// pass instead of materialised).
+fn backward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, dy: &FlexTensor, relu_out: Option<&FlexTensor>, stats: &Stats) -> [FlexTensor; 3] {
     let p = Planes::of(x);
     let (xs, gs, dys) = (slice::<T>(x), slice::<T>(gamma), slice::<T>(dy));
     let inv: Vec<f64> = stats.var.iter().map(|v| 1.0 / (v + stats.epsilon).sqrt()).collect();
-    let (sum_dy, sum_dy_xhat): (Vec<f64>, Vec<f64>) = (0..p.c)
+    let masked = |g: T, o: T| if o > T::default() { g } else { T::default() };
+    // Σ g and Σ g (x - mean) per channel; Σ g xhat = inv Σ g (x - mean).
+    let sums: Vec<(f64, f64)> = (0..p.c)
         .into_par_iter()
         .map(|c| {
-            let (m, s) = (stats.mean[c], inv[c]);
-            p.channel(xs, c).zip(p.channel(dys, c)).fold((0.0, 0.0), |(a, b), (xp, gp)| {
-                xp.iter().zip(gp).fold((a, b), |(a, b), (v, g)| (a + g.to_f64(), b + g.to_f64() * (v.to_f64() - m) * s))
-            })
+            let m = stats.mean[c];
+            let term = |g: T, v: T| (g.to_f64(), g.to_f64() * (v.to_f64() - m));
+            match relu_out {
+                Some(o) => channel_sums([xs, dys, slice::<T>(o)], p, c, |[v, g, o]| term(masked(g, o), v)),
+                None => channel_sums([xs, dys], p, c, |[v, g]| term(g, v)),
+            }
         })
-        .unzip();
-    let dx = map_planes(xs, dys, p, |c, xp, gp, dst| {
+        .collect();
+    let sum_dy: Vec<f64> = sums.iter().map(|s| s.0).collect();
+    let sum_dy_xhat: Vec<f64> = sums.iter().zip(&inv).map(|(s, i)| s.1 * i).collect();
+    let dx_of = |c: usize| {
         let (m, s, n) = (stats.mean[c], inv[c], p.count());
         let k = gs[c].to_f64() * s;
         let (mean_dy, mean_dy_xhat) = (sum_dy[c] / n, sum_dy_xhat[c] / n);
-        for ((d, v), g) in dst.iter_mut().zip(xp).zip(gp) {
-            let xhat = (v.to_f64() - m) * s;
-            *d = T::from_f64(k * (g.to_f64() - mean_dy - xhat * mean_dy_xhat));
-        }
-    });
+        move |v: T, g: T| T::from_f64(k * (g.to_f64() - mean_dy - (v.to_f64() - m) * s * mean_dy_xhat))
+    };
+    let dx = match relu_out {
+        Some(o) => map_planes([xs, dys, slice::<T>(o)], p, |c| {
+            let d = dx_of(c);
+            move |[v, g, o]| d(v, masked(g, o))
+        }),
+        None => map_planes([xs, dys], p, |c| {
+            let d = dx_of(c);
+            move |[v, g]| d(v, g)
+        }),
+    };
     let (dtype, shape) = (x.dtype(), x.layout().shape());
     [new_tensor(dx, [shape[0], shape[1], shape[2], shape[3]], dtype), channel_tensor::<T>(&sum_dy_xhat, dtype), channel_tensor::<T>(&sum_dy, dtype)]
 }
@@ -263,11 +357,13 @@ impl<const N: usize> Backward<Flex, N> for BatchNormTrainBackward<N> {
         let parents = ops.parents;
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
         let (x, gamma, stats, out) = ops.state;
-        let dy = match &out {
-            Some(out) => by_dtype!(through_relu, x.dtype(), &dy, out),
-            None => dy,
+        // With a shortcut the gradient through the ReLU is the shortcut's too: made once
+        // and shared; without, each pass masks `dy` by the output as it reads it.
+        let (dy, mask) = match (&out, N == 4) {
+            (Some(out), true) => (by_dtype!(through_relu, x.dtype(), &dy, out), None),
+            (out, _) => (dy, out.as_ref()),
         };
-        let [dx, dgamma, dbeta] = by_dtype!(backward_typed, x.dtype(), &x, &gamma, &dy, &stats);
+        let [dx, dgamma, dbeta] = by_dtype!(backward_typed, x.dtype(), &x, &gamma, &dy, mask, &stats);
         let mut pairs = vec![(parents[0].clone(), dx), (parents[1].clone(), dgamma), (parents[2].clone(), dbeta)];
         if N == 4 {
             pairs.push((parents[3].clone(), dy));
@@ -334,39 +430,49 @@ mod tests {
     fn output_gradients_and_running_statistics_match_burns_batch_norm() {
         let ad = cpu().autodiff();
         for (dtype, tol) in [(DType::F64, 1e-11), (DType::F32, 2e-4)] {
-            let gamma = Tensor::<1>::random([5], Distribution::Uniform(0.5, 1.5), (&ad, dtype));
-            let beta = Tensor::<1>::random([5], Distribution::Uniform(-1.0, 1.0), (&ad, dtype));
-            // A fresh layer per run: clones of a layer share its running statistics.
-            let make = || {
-                let mut bn = BatchNormConfig::new(5).init(&ad);
-                bn.gamma = Param::from_tensor(gamma.clone().detach().require_grad());
-                bn.beta = Param::from_tensor(beta.clone().detach().require_grad());
-                bn.running_mean = RunningState::new(Tensor::zeros([5], (&ad, dtype)));
-                bn.running_var = RunningState::new(Tensor::ones([5], (&ad, dtype)));
-                bn
-            };
-            let x0 = Tensor::<4>::random([3, 5, 7, 9], Distribution::Normal(0.7, 2.0), (&ad, dtype));
-            let upstream = Tensor::<4>::random([3, 5, 7, 9], Distribution::Uniform(-1.0, 1.0), (&ad, dtype));
-            let run = |fast: bool| {
-                let bn = make();
-                let x = x0.clone().detach().require_grad();
-                let y = if fast { batch_norm(&bn, x.clone()) } else { bn.forward(x.clone()) };
-                let grads = (y.clone() * upstream.clone()).sum().backward();
-                let g = |t: Option<Tensor<1>>| to_vec(t.unwrap());
-                [
-                    to_vec(y),
-                    to_vec(x.grad(&grads).unwrap()),
-                    g(bn.gamma.grad(&grads)),
-                    g(bn.beta.grad(&grads)),
-                    to_vec(bn.running_mean.value()),
-                    to_vec(bn.running_var.value()),
-                ]
-            };
-            let (ours, theirs) = (run(true), run(false));
-            for (name, a, b) in ["output", "input gradient", "gamma gradient", "beta gradient", "running mean", "running variance"].iter().zip(&ours).zip(&theirs).map(|((n, a), b)| (n, a, b)) {
-                let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
-                assert!(max_diff(a, b) / scale < tol, "{dtype:?} {name}: differs by {}", max_diff(a, b));
-            }
+            check_against_burn(&ad, dtype, tol, [3, 5, 7, 9], 0.7);
+            // Planes a whole number of the sums' lanes long, and a mean far from zero
+            // against a small spread (the one-pass variance's hard case).
+            check_against_burn(&ad, dtype, tol, [2, 5, 8, 16], 0.7);
+            check_against_burn(&ad, dtype, tol * 10.0, [2, 5, 4, 6], 300.0);
+        }
+    }
+
+    /// The dedicated batch norm against burn's on `x ~ N(mean, 2²)` of `shape` (5
+    /// channels): output, all gradients, running statistics, to `tol` relative.
+    fn check_against_burn(ad: &burn::tensor::Device, dtype: DType, tol: f64, shape: [usize; 4], mean: f64) {
+        let gamma = Tensor::<1>::random([5], Distribution::Uniform(0.5, 1.5), (ad, dtype));
+        let beta = Tensor::<1>::random([5], Distribution::Uniform(-1.0, 1.0), (ad, dtype));
+        // A fresh layer per run: clones of a layer share its running statistics.
+        let make = || {
+            let mut bn = BatchNormConfig::new(5).init(ad);
+            bn.gamma = Param::from_tensor(gamma.clone().detach().require_grad());
+            bn.beta = Param::from_tensor(beta.clone().detach().require_grad());
+            bn.running_mean = RunningState::new(Tensor::zeros([5], (ad, dtype)));
+            bn.running_var = RunningState::new(Tensor::ones([5], (ad, dtype)));
+            bn
+        };
+        let x0 = Tensor::<4>::random(shape, Distribution::Normal(mean, 2.0), (ad, dtype));
+        let upstream = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), (ad, dtype));
+        let run = |fast: bool| {
+            let bn = make();
+            let x = x0.clone().detach().require_grad();
+            let y = if fast { batch_norm(&bn, x.clone()) } else { bn.forward(x.clone()) };
+            let grads = (y.clone() * upstream.clone()).sum().backward();
+            let g = |t: Option<Tensor<1>>| to_vec(t.unwrap());
+            [
+                to_vec(y),
+                to_vec(x.grad(&grads).unwrap()),
+                g(bn.gamma.grad(&grads)),
+                g(bn.beta.grad(&grads)),
+                to_vec(bn.running_mean.value()),
+                to_vec(bn.running_var.value()),
+            ]
+        };
+        let (ours, theirs) = (run(true), run(false));
+        for (name, a, b) in ["output", "input gradient", "gamma gradient", "beta gradient", "running mean", "running variance"].iter().zip(&ours).zip(&theirs).map(|((n, a), b)| (n, a, b)) {
+            let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+            assert!(max_diff(a, b) / scale < tol, "{dtype:?} {name}: differs by {}", max_diff(a, b));
         }
     }
 
@@ -374,10 +480,11 @@ mod tests {
     fn fused_residual_and_relu_match_burns_batch_norm_add_and_relu() {
         let ad = cpu().autodiff();
         for (dtype, tol) in [(DType::F64, 1e-11), (DType::F32, 2e-4)] {
-            for with_residual in [false, true] {
-                let x0 = Tensor::<4>::random([3, 4, 6, 5], Distribution::Normal(0.3, 1.5), (&ad, dtype));
-                let r0 = Tensor::<4>::random([3, 4, 6, 5], Distribution::Normal(0.0, 1.0), (&ad, dtype));
-                let upstream = Tensor::<4>::random([3, 4, 6, 5], Distribution::Uniform(-1.0, 1.0), (&ad, dtype));
+            // Planes of 30 values (lanes and a tail) and of 32 (whole lanes).
+            for (with_residual, shape) in [(false, [3, 4, 6, 5]), (true, [3, 4, 6, 5]), (false, [2, 4, 4, 8]), (true, [2, 4, 4, 8])] {
+                let x0 = Tensor::<4>::random(shape, Distribution::Normal(0.3, 1.5), (&ad, dtype));
+                let r0 = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), (&ad, dtype));
+                let upstream = Tensor::<4>::random(shape, Distribution::Uniform(-1.0, 1.0), (&ad, dtype));
                 let run = |fast: bool| {
                     let mut bn = BatchNormConfig::new(4).init(&ad);
                     bn.gamma = Param::from_tensor(Tensor::<1>::from_floats([0.5, 1.0, 1.5, -0.7], &ad).cast(dtype).require_grad());
