@@ -26,6 +26,7 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
     let tiling = Tiling::new(g);
     let threads = inner_threads(tiling.tasks, g.co * n * k);
     let dst = SharedMut(out.as_mut_ptr());
+    let prefill = res.is_some() || bs.is_some_and(|b| b.iter().any(|&v| v != T::default()));
     // One task: image b's output pixels `pixels`, its im2col tile in `col`.
     let tile = |b: usize, pixels: std::ops::Range<usize>, col: &mut [T]| {
         let (p0, len) = (pixels.start, pixels.len());
@@ -36,8 +37,10 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
         let row = |c: usize| unsafe { dst.0.add((b * g.co + c) * n + p0) };
         // The GEMM accumulates onto bias (+ residual), and the ReLU follows while the
         // output tile is still in cache. The first writes go through raw pointers: the
-        // memory is not initialised before them.
-        for c in 0..g.co {
+        // memory is not initialised before them. Without either (the convolutions that
+        // a batch norm follows, the input gradient), the GEMM writes the tile without
+        // reading it and nothing is prefilled.
+        for c in (0..g.co).filter(|_| prefill) {
             let (dst_row, bias) = (row(c), bs.map_or(T::default(), |b| b[c]));
             match res {
                 Some(r) => r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) }),
@@ -45,7 +48,7 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
             }
         }
         let rows = |c: usize| unsafe { std::slice::from_raw_parts_mut(row(c), len) };
-        unsafe { matmul_raw(g.co, len, k, row(0), n, true, View::rows(ws, k), rhs, threads) };
+        unsafe { matmul_raw(g.co, len, k, row(0), n, prefill, View::rows(ws, k), rhs, threads) };
         if relu {
             for c in 0..g.co {
                 // A select, not a branch: the signs are data (and it vectorises).
