@@ -8,7 +8,8 @@
 //! tensor in again and the kernel zeroes each page (perf: 15% of the ResNet-50 step's
 //! CPU time in `clear_page_erms`, 1.6 million page faults in four steps). With mmap
 //! disabled for blocks and trimming off, the heap grows once to the peak and later steps
-//! reuse it: the step takes about 20% less time at the same peak memory.
+//! reuse it: the step took 4-21% less time in A/B runs at the same peak memory (the
+//! less once the training batch norm stopped zero-filling its buffers).
 //!
 //! Written against glibc's `mallopt` (through `libc`) because no allocator crate is
 //! available offline here and the policy is three settings of the system allocator.

@@ -4,10 +4,11 @@
 //! computes the batch statistics through two transposed copies of the activation
 //! (`swap_dims(0, 1)` + reshape) and four more elementwise passes, and its backward
 //! through two more transposed copies and seven passes; in a ResNet-50 training step the
-//! transposes alone were ~6% of the time (perf). Here the per-channel sums read the NCHW
-//! planes in place (one pass, f64 accumulation in interleaved lanes that vectorise),
-//! and the output and the input gradient are one pass each into buffers never zeroed. Semantics are burn's: the batch mean and the biased batch variance
-//! normalise the input and are what the running statistics are updated with.
+//! transposes alone were ~6% of the time (perf). Here the per-channel statistics are
+//! one pass reading the NCHW planes in place (f64 sums in interleaved lanes), and the
+//! output and the input gradient are one pass each into buffers never zeroed.
+//! Semantics are burn's: the batch mean and the biased batch variance normalise the
+//! input and are what the running statistics are updated with.
 //!
 //! [`batch_norm_relu`] also takes the residual add and the ReLU that follow a batch norm
 //! in every ResNet and decoder unit into the same output pass, and their backward into
@@ -191,7 +192,8 @@ fn statistics<T: Real>(x: &[T], p: Planes) -> (Vec<f64>, Vec<f64>) {
 fn map_planes<T: Real, const M: usize, G: Fn([T; M]) -> T>(inputs: [&[T]; M], p: Planes, f: impl Fn(usize) -> G + Sync) -> Vec<T> {
     let len = inputs[0].len();
     let mut out: Vec<T> = Vec::with_capacity(len);
-    out.spare_capacity_mut().par_chunks_mut(p.hw.max(1)).enumerate().for_each(|(i, dst)| {
+    // The capacity may exceed `len`: only the first `len` elements are written.
+    out.spare_capacity_mut()[..len].par_chunks_mut(p.hw.max(1)).enumerate().for_each(|(i, dst)| {
         let n = dst.len();
         let planes = inputs.map(|x| &x[i * p.hw..][..n]);
         let g = f(i % p.c);
