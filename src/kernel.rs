@@ -91,6 +91,12 @@ pub(crate) fn slice<T: Real>(t: &FlexTensor) -> &[T] {
     t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")
 }
 
+/// A ReLU as a select, not a branch: the signs are data (and it vectorises).
+#[inline(always)]
+pub(crate) fn relu_of<T: Real>(v: T) -> T {
+    if v < T::default() { T::default() } else { v }
+}
+
 /// The output gradient `dy` through a ReLU whose (contiguous) output was `out`: zero
 /// where `out` is not positive; `dy`'s shape.
 pub(crate) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor) -> FlexTensor {

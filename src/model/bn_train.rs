@@ -26,7 +26,7 @@ use burn::nn::BatchNorm;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, runs_on_cpu_kernels, slice, through_relu};
+use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
 
 /// Training-mode batch norm as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -216,12 +216,6 @@ fn map_planes<T: Real, const M: usize, G: Fn([T; M]) -> T>(inputs: [&[T]; M], p:
     // above wrote every element of every chunk.
     unsafe { out.set_len(len) };
     out
-}
-
-/// A ReLU as a select, not a branch: the signs are data (and it vectorises).
-#[inline(always)]
-fn relu_of<T: Real>(v: T) -> T {
-    if v < T::default() { T::default() } else { v }
 }
 
 fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {

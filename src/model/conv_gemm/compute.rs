@@ -5,7 +5,7 @@ use rayon::prelude::*;
 
 use super::geom::{Geom, col2im_row_add};
 use super::tiles::{SharedMut, Tiling, View, inner_threads, matmul_raw, tile_view, with_scratch};
-use crate::kernel::{Real, new_tensor, slice};
+use crate::kernel::{Real, new_tensor, relu_of, slice};
 
 pub(super) fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
     let (xs, ws, bs) = (slice::<T>(x), slice::<T>(weight), slice::<T>(bias));
@@ -40,7 +40,8 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
         // memory is not initialised before them. Without either (the convolutions that
         // a batch norm follows, the input gradient), the GEMM writes the tile without
         // reading it and nothing is prefilled.
-        for c in (0..g.co).filter(|_| prefill) {
+        let prefilled = if prefill { 0..g.co } else { 0..0 };
+        for c in prefilled {
             let (dst_row, bias) = (row(c), bs.map_or(T::default(), |b| b[c]));
             match res {
                 Some(r) => r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) }),
@@ -51,8 +52,7 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
         unsafe { matmul_raw(g.co, len, k, row(0), n, prefill, View::rows(ws, k), rhs, threads) };
         if relu {
             for c in 0..g.co {
-                // A select, not a branch: the signs are data (and it vectorises).
-                rows(c).iter_mut().for_each(|v| *v = if *v < T::default() { T::default() } else { *v });
+                rows(c).iter_mut().for_each(|v| *v = relu_of(*v));
             }
         }
     };
