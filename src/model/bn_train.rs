@@ -233,22 +233,15 @@ fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor,
         let (s, t) = (scale[c], shift[c]);
         move |v: T| T::from_f64(v.to_f64() * s + t)
     };
-    let out = match (residual.is_some(), relu) {
-        (false, false) => map_planes([xs], p, |c| {
+    let finish = move |y: T| if relu { relu_of(y) } else { y };
+    let out = match residual {
+        None => map_planes([xs], p, |c| {
             let a = affine(c);
-            move |[v]| a(v)
+            move |[v]| finish(a(v))
         }),
-        (false, true) => map_planes([xs], p, |c| {
+        Some(_) => map_planes([xs, rs], p, |c| {
             let a = affine(c);
-            move |[v]| relu_of(a(v))
-        }),
-        (true, false) => map_planes([xs, rs], p, |c| {
-            let a = affine(c);
-            move |[v, r]| a(v) + r
-        }),
-        (true, true) => map_planes([xs, rs], p, |c| {
-            let a = affine(c);
-            move |[v, r]| relu_of(a(v) + r)
+            move |[v, r]| finish(a(v) + r)
         }),
     };
     let shape = x.layout().shape();
