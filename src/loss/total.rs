@@ -326,9 +326,8 @@ mod tests {
         let (t_fast, d_fast, p_fast) = run(false);
         let (t_gen, d_gen, p_gen) = run(true);
         assert!((t_fast - t_gen).abs() < 1e-12, "{t_fast} vs {t_gen}");
-        let max = max_abs_diff;
-        assert!(max(&d_fast, &d_gen) < 1e-10, "disparity gradient {}", max(&d_fast, &d_gen));
-        assert!(max(&p_fast, &p_gen) < 1e-10, "pose gradient {}", max(&p_fast, &p_gen));
+        assert!(max_abs_diff(&d_fast, &d_gen) < 1e-10, "disparity gradient {}", max_abs_diff(&d_fast, &d_gen));
+        assert!(max_abs_diff(&p_fast, &p_gen) < 1e-10, "pose gradient {}", max_abs_diff(&p_fast, &p_gen));
         assert!(p_fast.iter().any(|g| g.abs() > 1e-4));
     }
 }
