@@ -4,7 +4,8 @@
 #   dedicated training-mode batch norm (training step), batch-norm folding (inference),
 #   the dedicated bilinear sampler (loss layer and training step), the fused photometric
 #   error, batch norm fused with the residual add and ReLU (training step), the fused Adam
-#   (training step), the allocator policy that keeps freed memory (training step), and, when a second binary built with
+#   (training step), the allocator policy that keeps freed memory (training step), the direct
+#   stride-1 convolution for few channels (training step, inference), and, when a second binary built with
 #   `cargo build --release --no-default-features` is given as NO_X86_V4, the AVX-512 GEMM.
 #   The sampler rows run burn's convolution and batch norm on both sides, since
 #   INDOOR_GEONET_GENERIC_KERNELS=1 turns every dedicated kernel off.
@@ -50,6 +51,9 @@ row "fused photometric error (SSIM + L1)" train_step_tiny_n3_b4 "INDOOR_GEONET_U
 row "batch norm + residual + ReLU fused" train_step_tiny_n3_b4 "INDOOR_GEONET_UNFUSED_BN_RELU=1" "X=0"
 row "fused Adam" adam_step_resnet50_n5 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
 row "allocator keeps freed memory" train_step_tiny_n3_b4 "INDOOR_GEONET_DEFAULT_MALLOC=1" "X=0"
+row "direct convolution (stride 1, few channels)" train_step_tiny_n3_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
+row "direct convolution (stride 1, few channels)" depth_infer_tiny_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
+row "direct convolution (stride 1, few channels)" depth_infer_resnet50_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
 ITER=1 # the ResNet-50 step takes seconds to tens of seconds
 row "dedicated convolution" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
 row "dedicated batch norm" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_BN=1" "X=0"
@@ -58,6 +62,7 @@ row "fused photometric error (SSIM + L1)" train_step_resnet50_n5_b4 "INDOOR_GEON
 row "batch norm + residual + ReLU fused" train_step_resnet50_n5_b4 "INDOOR_GEONET_UNFUSED_BN_RELU=1" "X=0"
 row "fused Adam" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_ADAM=1" "X=0"
 row "allocator keeps freed memory" train_step_resnet50_n5_b4 "INDOOR_GEONET_DEFAULT_MALLOC=1" "X=0"
+row "direct convolution (stride 1, few channels)" train_step_resnet50_n5_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
 ITER=${1:-3}
 if [ -n "${NO_X86_V4:-}" ]; then
     b=$(seconds "$NO_X86_V4" depth_infer_resnet50_b4 X=0)

@@ -39,6 +39,8 @@ mod amx;
 #[cfg(target_arch = "x86_64")]
 mod bf16;
 mod compute;
+#[cfg(target_arch = "x86_64")]
+mod direct;
 mod geom;
 mod tiles;
 

@@ -15,8 +15,18 @@ pub(super) fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: 
 }
 
 /// The convolution of `g` on raw NCHW slices: `relu?(x * w + bias + residual)` (bias 0
-/// where `None`), `[B, C_out, H_out, W_out]` row-major.
+/// where `None`), `[B, C_out, H_out, W_out]` row-major; the direct kernel where it
+/// suits `g`, the im2col + GEMM route otherwise.
 pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, relu: bool, g: &Geom) -> Vec<T> {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(out) = super::direct::convolve(xs, ws, bs, res, relu, g) {
+        return out;
+    }
+    convolve_gemm(xs, ws, bs, res, relu, g)
+}
+
+/// [`convolve`] through im2col tiles and the GEMM, whatever the geometry.
+pub(super) fn convolve_gemm<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, relu: bool, g: &Geom) -> Vec<T> {
     let (n, k) = (g.n(), g.k());
     assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[T]>::len), g.b, g.co, g.ho, g.wo);
     // Left uninitialised: the tasks below write every element (their pixel ranges cover
@@ -76,41 +86,10 @@ pub(super) struct Grads {
 pub(super) fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &[T], g: &Geom, want: [bool; 3]) -> Grads {
     let (xs, ws) = (slice::<T>(x), slice::<T>(weight));
     let (n, k, dtype) = (g.n(), g.k(), x.dtype());
-    let image = |b: usize| &xs[b * g.image_len()..][..g.image_len()];
     let grad_out = |b: usize| &dy[b * g.co * n..][..g.co * n];
     let tiling = Tiling::new(g);
 
-    // dW [C_out, K] = sum over tiles of dY_tile [C_out, len] x col_tile^T [len, K]: the
-    // tasks split into one contiguous group per thread, each summing into its own
-    // buffer, then the buffers added (a fixed order for a given thread count).
-    let dw = want[1].then(|| {
-        let groups = rayon::current_num_threads().min(tiling.tasks).max(1);
-        let threads = inner_threads(groups, g.co * n * k);
-        let dw = (0..groups)
-            .into_par_iter()
-            .map(|grp| {
-                let mut acc = vec![T::default(); g.co * k];
-                let tasks = grp * tiling.tasks / groups..(grp + 1) * tiling.tasks / groups;
-                for (i, t) in tasks.enumerate() {
-                    let (b, pixels) = tiling.task(t, n);
-                    let (p0, len) = (pixels.start, pixels.len());
-                    with_scratch(if g.pointwise() { 0 } else { k * len }, |col| {
-                        let cols = tile_view(image(b), g, pixels, col);
-                        // col_tile^T: element (p, r) of the tile at row r, column p.
-                        let rhs = View { data: cols.data, rs: cols.cs, cs: cols.rs };
-                        // SAFETY: `acc` is this group's own C_out x K buffer.
-                        unsafe { matmul_raw(g.co, k, len, acc.as_mut_ptr(), k, i > 0, View::rows(&grad_out(b)[p0..], n), rhs, threads) };
-                    });
-                }
-                acc
-            })
-            .reduce_with(|mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(x, &y)| *x = *x + y);
-                a
-            })
-            .unwrap_or_else(|| vec![T::default(); g.co * k]);
-        new_tensor(dw, [g.co, g.ci, g.kh, g.kw], dtype)
-    });
+    let dw = want[1].then(|| new_tensor(weight_grad(xs, dy, g), [g.co, g.ci, g.kh, g.kw], dtype));
 
     // Stride 1 (every pointwise convolution among them): dX is the "full" correlation of
     // dY with the flipped, transposed kernel, a forward convolution (parallel tiles, no
@@ -146,6 +125,51 @@ pub(super) fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &
         new_tensor(db, [g.co], dtype)
     });
     Grads { x: dx, weight: dw, bias: db }
+}
+
+/// The weight gradient `dW [C_out, C_in, kh, kw]` of the convolution `g` of `xs` whose
+/// output gradient is `dy`: the direct kernel where it suits `g`, the GEMM otherwise.
+pub(super) fn weight_grad<T: Real>(xs: &[T], dy: &[T], g: &Geom) -> Vec<T> {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(dw) = super::direct::weight_grad(xs, dy, g) {
+        return dw;
+    }
+    weight_grad_gemm(xs, dy, g)
+}
+
+/// dW [C_out, K] = sum over tiles of dY_tile [C_out, len] x col_tile^T [len, K]: the
+/// tasks split into one contiguous group per thread, each summing into its own buffer,
+/// then the buffers added (a fixed order for a given thread count).
+pub(super) fn weight_grad_gemm<T: Real>(xs: &[T], dy: &[T], g: &Geom) -> Vec<T> {
+    let (n, k) = (g.n(), g.k());
+    let image = |b: usize| &xs[b * g.image_len()..][..g.image_len()];
+    let grad_out = |b: usize| &dy[b * g.co * n..][..g.co * n];
+    let tiling = Tiling::new(g);
+    let groups = rayon::current_num_threads().min(tiling.tasks).max(1);
+    let threads = inner_threads(groups, g.co * n * k);
+    (0..groups)
+        .into_par_iter()
+        .map(|grp| {
+            let mut acc = vec![T::default(); g.co * k];
+            let tasks = grp * tiling.tasks / groups..(grp + 1) * tiling.tasks / groups;
+            for (i, t) in tasks.enumerate() {
+                let (b, pixels) = tiling.task(t, n);
+                let (p0, len) = (pixels.start, pixels.len());
+                with_scratch(if g.pointwise() { 0 } else { k * len }, |col| {
+                    let cols = tile_view(image(b), g, pixels, col);
+                    // col_tile^T: element (p, r) of the tile at row r, column p.
+                    let rhs = View { data: cols.data, rs: cols.cs, cs: cols.rs };
+                    // SAFETY: `acc` is this group's own C_out x K buffer.
+                    unsafe { matmul_raw(g.co, k, len, acc.as_mut_ptr(), k, i > 0, View::rows(&grad_out(b)[p0..], n), rhs, threads) };
+                });
+            }
+            acc
+        })
+        .reduce_with(|mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(x, &y)| *x = *x + y);
+            a
+        })
+        .unwrap_or_else(|| vec![T::default(); g.co * k])
 }
 
 /// For a stride-1 convolution `g`: the kernel `W'[c_in, c_out, ky, kx] = W[c_out, c_in,

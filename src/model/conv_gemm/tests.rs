@@ -241,3 +241,91 @@ fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
         }
     }
 }
+
+/// Stride-1 geometries the direct kernels take (x86-64 with AVX-512): (B, C_in, C_out,
+/// kernel, padding, H, W): every channel-block size (8, 4, 2, 1 and their sums), rows
+/// that end in a partial vector (W_out 37, 50), kernels of 1x3, 3x1, 5x3, 3x3 and 7x7 (a
+/// weight-gradient column group of 1, 2 and 3), unpadded and over-padded.
+const DIRECT_CASES: [(usize, usize, usize, [usize; 2], [usize; 2], usize, usize); 8] = [
+    (2, 3, 8, [3, 3], [1, 1], 5, 32),
+    (1, 5, 15, [3, 3], [1, 1], 4, 37),
+    (2, 2, 1, [5, 3], [2, 1], 6, 50),
+    (1, 9, 31, [3, 3], [1, 1], 3, 64),
+    (1, 4, 7, [1, 3], [0, 1], 3, 40),
+    (2, 6, 3, [3, 1], [1, 0], 4, 33),
+    (1, 3, 9, [7, 7], [3, 3], 9, 34),
+    (1, 2, 2, [3, 3], [0, 0], 4, 35),
+];
+
+/// f64 copies of f32 values.
+fn widened(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| f64::from(x)).collect()
+}
+
+/// Values in [-1, 1) drawn from `seed`, as f32.
+fn values(len: usize, seed: usize) -> Vec<f32> {
+    (0..len).map(|i| ((i * 7919 + seed * 104_729) % 2003) as f32 / 1001.5 - 1.0).collect()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn direct_kernels_match_an_f64_reference() {
+    if !direct::available() {
+        eprintln!("skipped: this CPU has no AVX-512F, the direct kernels do not run");
+        return;
+    }
+    for (case, (b, ci, co, k, p, h, w)) in DIRECT_CASES.into_iter().enumerate() {
+        let (xs, ws, bs) = (values(b * ci * h * w, case), values(co * ci * k[0] * k[1], case + 50), values(co, case + 90));
+        let g = Geom { b, ci, h, w, co, kh: k[0], kw: k[1], stride: [1, 1], pad: p, ho: h + 2 * p[0] + 1 - k[0], wo: w + 2 * p[1] + 1 - k[1] };
+        let (x64, w64, b64) = (widened(&xs), widened(&ws), widened(&bs));
+        let res = values(b * co * g.n(), case + 130);
+        let dy = values(b * co * g.n(), case + 170);
+        let label = format!("case {case}: B {b}, C_in {ci}, C_out {co}, kernel {k:?}, pad {p:?}, {h}x{w}");
+        for (bias, residual, relu) in [(false, false, false), (true, false, true), (true, true, true), (false, true, false)] {
+            let ours = direct::convolve(&xs, &ws, bias.then_some(&bs[..]), residual.then_some(&res[..]), relu, &g).unwrap_or_else(|| panic!("{label}: the direct kernel did not take it"));
+            let reference = compute::convolve_gemm(&x64, &w64, bias.then_some(&b64[..]), residual.then_some(&widened(&res)[..]), relu, &g);
+            let d = max_diff(&widened(&ours), &reference);
+            assert!(d < 2e-6 * g.k() as f64, "{label}, bias {bias}, residual {residual}, relu {relu}: forward differs from f64 by {d}");
+        }
+        let ours = direct::weight_grad(&xs, &dy, &g).unwrap_or_else(|| panic!("{label}: the direct weight gradient did not take it"));
+        let reference = compute::weight_grad_gemm(&x64, &widened(&dy), &g);
+        let d = max_diff(&widened(&ours), &reference);
+        assert!(d < 2e-6 * (b * g.n()) as f64, "{label}: weight gradient differs from f64 by {d}");
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn direct_kernels_leave_other_geometries_to_the_gemm() {
+    let g = |co: usize, stride: usize, kh: usize, w: usize| Geom { b: 1, ci: 2, h: 4, w, co, kh, kw: kh, stride: [stride, stride], pad: [kh / 2; 2], ho: 4_usize.div_ceil(stride), wo: w.div_ceil(stride) };
+    let xs = vec![0f32; 2 * 4 * 64];
+    let ws = |co: usize, kh: usize| vec![0f32; co * 2 * kh * kh];
+    // Strided, pointwise, narrow rows, too many channels; and f64 values.
+    for (label, geom) in [("stride 2", g(4, 2, 3, 64)), ("1x1", g(4, 1, 1, 64)), ("W_out 16", g(4, 1, 3, 16)), ("65 channels", g(65, 1, 3, 64))] {
+        assert!(direct::convolve(&xs[..2 * 4 * geom.w], &ws(geom.co, geom.kh), None, None, false, &geom).is_none(), "{label}: the direct forward took it");
+    }
+    assert!(direct::weight_grad(&xs, &vec![0f32; 33 * 4 * 64], &g(33, 1, 3, 64)).is_none(), "33 channels: the direct weight gradient took it");
+    let x64 = vec![0f64; 2 * 4 * 64];
+    assert!(direct::convolve(&x64, &vec![0f64; 4 * 18], None, None, false, &g(4, 1, 3, 64)).is_none(), "f64: the direct forward took it");
+}
+
+/// The f32 convolution under autodiff, where the direct kernels run its forward, input
+/// and weight gradients, against burn's.
+#[test]
+fn f32_gradients_through_the_direct_kernels_match_burns() {
+    let ad = cpu().autodiff();
+    let conv = make(5, 6, [3, 3], 1, [1, 1], true, DType::F32, &ad);
+    let x0 = Tensor::<4>::random([2, 5, 6, 40], Distribution::Uniform(-1.0, 1.0), (&ad, DType::F32));
+    let upstream = Tensor::<4>::random([2, 6, 6, 40], Distribution::Uniform(-1.0, 1.0), (&ad, DType::F32));
+    let run = |fast: bool| {
+        let x = x0.clone().detach().require_grad();
+        let y = if fast { conv2d_relu(&conv, x.clone(), None) } else { burn::tensor::activation::relu(conv.forward(x.clone())) };
+        let grads = (y.clone() * upstream.clone()).sum().backward();
+        [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(conv.weight.grad(&grads).unwrap()), to_vec(conv.bias.as_ref().unwrap().grad(&grads).unwrap())]
+    };
+    let (ours, theirs) = (run(true), run(false));
+    for (name, a, b) in [("output", &ours[0], &theirs[0]), ("input gradient", &ours[1], &theirs[1]), ("weight gradient", &ours[2], &theirs[2]), ("bias gradient", &ours[3], &theirs[3])] {
+        let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+        assert!(max_diff(a, b) < 1e-5 * scale, "{name} differs by {} (scale {scale})", max_diff(a, b));
+    }
+}
