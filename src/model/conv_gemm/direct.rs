@@ -1,25 +1,27 @@
-//! A direct stride-1 convolution on AVX-512 (no im2col, no GEMM packing) for the
-//! layers with few channels, f32: the forward (and through it the input gradient, the
-//! forward convolution with the flipped kernel) and the weight gradient.
+//! A direct convolution on AVX-512 (no im2col, no GEMM packing) for the layers with few
+//! channels, f32: the forward (and through it the stride-1 input gradient, the forward
+//! convolution with the flipped kernel) and the weight gradient, any stride.
 //!
-//! Written by hand because with 1-33 channels the im2col route spends more time copying
-//! than multiplying: each im2col value feeds only C_out (1-16) products, and the `gemm`
+//! Written by hand because with 1-64 channels the im2col route spends more time copying
+//! than multiplying: each im2col value feeds only C_out (1-64) products, and the `gemm`
 //! crate packs the tile once more (perf, tiny network's training step: im2col 18% and
 //! packing 8% of the CPU time against 20% in the products; its weight gradients ran at
-//! 24-40 GFLOP/s). Here each task (an image's band of output rows) copies its input rows
-//! once into a zero-padded band, and every kernel tap reads that band in place: 16
-//! output pixels of one row are one vector, and a tap's input is the same row shifted by
-//! the tap's offset, an unaligned load.
+//! 24-40 GFLOP/s, the 7x7 stride-2 stems at 45-50). Here each task (an image's band of
+//! output rows) copies its input rows once into a zero-padded band, and every kernel tap
+//! reads that band in place: 16 output pixels of one row are one vector, and a tap's
+//! input is the same row shifted by the tap's offset, an unaligned load. For a column
+//! stride s the band stores each row's s phases (every s-th column) one after another,
+//! so that the 16 inputs of a tap are still consecutive.
 //!
 //! Forward: a block of `CB` output channels by 32 pixels of one row sits in `2 CB`
-//! vector registers; for each input channel and tap, two loads and `2 CB` fused
-//! multiply-adds with the tap's `CB` weights broadcast (the weights are repacked once
-//! per call as `[C_out block][C_in][kh][kw][CB]`). Channel blocks of 8, then 4, 2, 1 for
-//! the remainder. Weight gradient: for each input channel, kernel row and group of (up
-//! to) three kernel columns, `3 CB` accumulators sum `dY x X_shifted` over the band's
-//! pixels (`CB + 3` loads per `3 CB` products; the band's `dY` rows stay in L1), then
-//! each is reduced and added in f64 to the thread's buffer; the buffers are added in a
-//! fixed order (deterministic for a given thread count).
+//! vector registers; for each tap (input channel, kernel row and column), two loads and
+//! `2 CB` fused multiply-adds with the tap's `CB` weights broadcast (the weights are
+//! repacked once per call as `[C_out block][C_in][kh][kw][CB]`). Channel blocks of 8,
+//! then 4, 2, 1 for the remainder. Weight gradient: for each group of three taps, `3 CB`
+//! accumulators sum `dY x X_shifted` over the band's pixels (`CB + 3` loads per `3 CB`
+//! products; the band's `dY` rows stay in L1), then each is reduced and added in f64 to
+//! the thread's buffer; the buffers are added in a fixed order (deterministic for a
+//! given thread count).
 
 use std::any::TypeId;
 use std::arch::x86_64::*;
@@ -61,11 +63,11 @@ pub(super) fn available() -> bool {
     !env_flag(&DISABLED, "INDOOR_GEONET_NO_DIRECT") && *AVAILABLE.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
 }
 
-/// Whether the direct kernels suit `g`: stride 1, not pointwise (the GEMM reads that
-/// image in place), 1 to `max_co` output channels, rows of at least [`MIN_WO`] pixels,
-/// and [`available`].
+/// Whether the direct kernels suit `g`: not pointwise (the GEMM reads that image in
+/// place), 1 to `max_co` output channels, rows of at least [`MIN_WO`] pixels, and
+/// [`available`]. Any stride.
 fn suits(g: &Geom, max_co: usize) -> bool {
-    g.stride == [1, 1] && !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && available()
+    !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && available()
 }
 
 /// `s` as f32 where `T` is f32.
@@ -83,59 +85,77 @@ fn into_typed<T: Real>(v: Vec<f32>) -> Vec<T> {
 }
 
 /// A task's input: output rows `rows` of image `b`, whose input rows (with the zero
-/// padding) are copied into a band of `C_in` planes of `rows.len() + kh - 1` rows of
-/// `W + 2 pw` floats (plus a few floats of slack after the last).
+/// padding) are copied into a band of `C_in` planes of `height` rows. For a column
+/// stride `sx` each band row holds the padded input row's `sx` phases side by side
+/// (columns `p, p + sx, p + 2 sx, ...` from `p phase_len`), so that a tap's 16 outputs
+/// read 16 consecutive floats whatever the stride.
 struct Band {
     b: usize,
     rows: std::ops::Range<usize>,
-    /// Floats per band row: `W + 2 pw`.
+    /// Floats per phase: `ceil((W + 2 pw) / sx)`.
+    phase_len: usize,
+    /// Floats per band row: `sx phase_len`.
     width: usize,
-    /// Rows per band plane: `rows.len() + kh - 1`.
+    /// Rows per band plane: `sy (rows.len() - 1) + kh`.
     height: usize,
 }
 
-/// Floats read past a band's last row by a group of three kernel columns where the
-/// kernel is narrower (their products are discarded).
-const SLACK: usize = 2;
-
 impl Band {
     fn new(g: &Geom, b: usize, rows: std::ops::Range<usize>) -> Self {
-        let height = rows.len() + g.kh - 1;
-        Self { b, rows, width: g.w + 2 * g.pad[1], height }
+        let height = g.stride[0] * (rows.len() - 1) + g.kh;
+        let phase_len = (g.w + 2 * g.pad[1]).div_ceil(g.stride[1]);
+        Self { b, rows, phase_len, width: g.stride[1] * phase_len, height }
     }
 
-    /// Each tap's `(c, ky, kx)` (im2col row order) offset in the band: `c plane + ky
-    /// width + kx`.
+    /// Each tap's `(c, ky, kx)` (im2col row order) offset in the band from output
+    /// column 0 of the band's first row: `c plane + ky width + (kx % sx) phase_len + kx /
+    /// sx`. Output row `oy` adds `sy (oy - rows.start) width`, column `ox` adds `ox`.
     fn taps(&self, g: &Geom) -> Vec<usize> {
-        let plane = self.height * self.width;
-        (0..g.k()).map(|r| {
-            let (c, ky, kx) = g.row(r);
-            c * plane + ky * self.width + kx
-        }).collect()
+        let (plane, sx) = (self.height * self.width, g.stride[1]);
+        (0..g.k())
+            .map(|r| {
+                let (c, ky, kx) = g.row(r);
+                c * plane + ky * self.width + kx % sx * self.phase_len + kx / sx
+            })
+            .collect()
+    }
+
+    /// Floats from output row `oy`'s first tap to the band's start: `sy (oy - rows.start)
+    /// width`.
+    fn row_offset(&self, g: &Geom, oy: usize) -> usize {
+        g.stride[0] * (oy - self.rows.start) * self.width
     }
 
     fn floats(&self, g: &Geom) -> usize {
-        g.ci * self.height * self.width + SLACK
+        g.ci * self.height * self.width
     }
 
     /// Copies image `b`'s rows into `band` (`self.floats(g)` long), zeros around them.
     fn fill(&self, g: &Geom, xs: &[f32], band: &mut [f32]) {
         let image = &xs[self.b * g.image_len()..][..g.image_len()];
-        let (pw, w) = (g.pad[1], g.w);
-        for (c, plane) in band[..g.ci * self.height * self.width].chunks_exact_mut(self.height * self.width).enumerate() {
+        let (pw, w, sx) = (g.pad[1], g.w, g.stride[1]);
+        for (c, plane) in band[..self.floats(g)].chunks_exact_mut(self.height * self.width).enumerate() {
             for (r, row) in plane.chunks_exact_mut(self.width).enumerate() {
-                // Band row r holds input row rows.start + r - ph.
-                match (self.rows.start + r).checked_sub(g.pad[0]).filter(|&y| y < g.h) {
-                    Some(y) => {
-                        row[..pw].fill(0.0);
-                        row[pw..pw + w].copy_from_slice(&image[(c * g.h + y) * w..][..w]);
-                        row[pw + w..].fill(0.0);
+                // Band row r holds input row sy rows.start + r - ph.
+                let Some(y) = (g.stride[0] * self.rows.start + r).checked_sub(g.pad[0]).filter(|&y| y < g.h) else {
+                    row.fill(0.0);
+                    continue;
+                };
+                let src = &image[(c * g.h + y) * w..][..w];
+                if sx == 1 {
+                    row[..pw].fill(0.0);
+                    row[pw..pw + w].copy_from_slice(src);
+                    row[pw + w..].fill(0.0);
+                    continue;
+                }
+                // Phase p, index i: padded column p + sx i, input column p + sx i - pw.
+                for (p, phase) in row.chunks_exact_mut(self.phase_len).enumerate() {
+                    for (i, v) in phase.iter_mut().enumerate() {
+                        *v = (p + sx * i).checked_sub(pw).and_then(|x| src.get(x)).copied().unwrap_or(0.0);
                     }
-                    None => row.fill(0.0),
                 }
             }
         }
-        band[g.ci * self.height * self.width..].fill(0.0);
     }
 }
 
@@ -192,7 +212,8 @@ fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, 
             }
         }
     }
-    let max_rows = (BAND_FLOATS / (g.ci * (g.w + 2 * g.pad[1]))).saturating_sub(g.kh - 1).max(1);
+    let row_floats = g.ci * (g.w + 2 * g.pad[1]).next_multiple_of(g.stride[1]);
+    let max_rows = (BAND_FLOATS / row_floats).saturating_sub(g.kh).div_ceil(g.stride[0]).max(1);
     let tasks = bands(g, max_rows, 4);
     let total = g.b * g.co * n;
     let mut out: Vec<f32> = Vec::with_capacity(total);
@@ -249,7 +270,6 @@ struct Row<'a> {
 #[target_feature(enable = "avx512f")]
 unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], row: &Row, dst: *mut f32) {
     let band = row.band;
-    let r0 = row.oy - band.rows.start;
     assert!(row.weights.len() == CB * g.k() && row.taps.len() == g.k() && xp.len() >= band.floats(g), "direct convolution: packed weights, taps or band of the wrong size");
     // Channel row.c0's output row oy; channel c0 + j's follows j planes later.
     let row_start = ((band.b * g.co + row.c0) * g.ho + row.oy) * g.wo;
@@ -264,11 +284,12 @@ unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], ro
         }
         // One flat loop over the taps (input channel, kernel row and column): with the
         // three nested, the accumulators were stored to the stack after every product.
-        let base = xp.as_ptr().wrapping_add(r0 * band.width + ox);
+        let base = xp.as_ptr().wrapping_add(band.row_offset(g, row.oy) + ox);
         for (t, &offset) in row.taps.iter().enumerate() {
-            // SAFETY: lane i reads band row r0 + ky at column ox + kx + i with ox + i <
-            // W_out (masked), i.e. column < W_out + kw - 1 = W + 2 pw: inside the row
-            // (`offset` is tap t's (c, ky, kx) in the band). Weights: CB of the CB * K.
+            // SAFETY: lane i reads padded input column sx (ox + i) + kx with ox + i <
+            // W_out (masked), at most sx (W_out - 1) + kw - 1 < W + 2 pw, of row sy (oy -
+            // rows.start) + ky < height of the band: inside the band (`offset` places
+            // tap t's (c, ky, kx) and phase). Weights: CB of the CB * K.
             unsafe {
                 let x = base.add(offset);
                 let w = row.weights.as_ptr().add(t * CB);
@@ -331,14 +352,15 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
             for band in &tasks[grp * tasks.len() / groups..(grp + 1) * tasks.len() / groups] {
                 with_scratch::<f32, _>(band.floats(g), |scratch| {
                     band.fill(g, xs, scratch);
+                    let taps = band.taps(g);
                     for &(c0, cb) in &blocks {
                         // SAFETY: `available()` (checked by `suits`) says the CPU has AVX-512F.
                         unsafe {
                             match cb {
-                                8 => weight_grad_band::<8>(g, scratch, band, dy, c0, &mut acc),
-                                4 => weight_grad_band::<4>(g, scratch, band, dy, c0, &mut acc),
-                                2 => weight_grad_band::<2>(g, scratch, band, dy, c0, &mut acc),
-                                _ => weight_grad_band::<1>(g, scratch, band, dy, c0, &mut acc),
+                                8 => weight_grad_band::<8>(g, scratch, band, &taps, dy, c0, &mut acc),
+                                4 => weight_grad_band::<4>(g, scratch, band, &taps, dy, c0, &mut acc),
+                                2 => weight_grad_band::<2>(g, scratch, band, &taps, dy, c0, &mut acc),
+                                _ => weight_grad_band::<1>(g, scratch, band, &taps, dy, c0, &mut acc),
                             }
                         }
                     }
@@ -355,46 +377,45 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
 }
 
 /// Adds the band's share of `dW` for output channels `c0..c0 + CB` onto `acc` (`[C_out,
-/// C_in kh kw]`, f64), from the filled band `xp` and the output gradient `dy`.
+/// C_in kh kw]`, f64), from the filled band `xp` (its taps' offsets `taps`) and the
+/// output gradient `dy`: three taps at a time, each `CB x 3` sums over the band's pixels
+/// in registers, then reduced.
 ///
 /// # Safety
 /// The CPU has AVX-512F.
 #[target_feature(enable = "avx512f")]
-unsafe fn weight_grad_band<const CB: usize>(g: &Geom, xp: &[f32], band: &Band, dy: &[f32], c0: usize, acc: &mut [f64]) {
-    let (n, k, taps) = (g.n(), g.k(), g.kh * g.kw);
-    let plane = band.height * band.width;
-    assert!(xp.len() >= band.floats(g) && dy.len() >= (band.b * g.co + c0 + CB) * n && acc.len() == g.co * k, "direct weight gradient: band, gradient or sums of the wrong size");
+unsafe fn weight_grad_band<const CB: usize>(g: &Geom, xp: &[f32], band: &Band, taps: &[usize], dy: &[f32], c0: usize, acc: &mut [f64]) {
+    let (n, k) = (g.n(), g.k());
+    assert!(xp.len() >= band.floats(g) && taps.len() == k && dy.len() >= (band.b * g.co + c0 + CB) * n && acc.len() == g.co * k, "direct weight gradient: band, taps, gradient or sums of the wrong size");
     // Channel j's output gradient at the band's first row.
     let dy0 = dy.as_ptr().wrapping_add((band.b * g.co + c0) * n + band.rows.start * g.wo);
-    for c in 0..g.ci {
-        for ky in 0..g.kh {
-            for kx0 in (0..g.kw).step_by(3) {
-                let mut sum = [[_mm512_setzero_ps(); 3]; CB];
-                for r in 0..band.rows.len() {
-                    let x = xp.as_ptr().wrapping_add(c * plane + (r + ky) * band.width + kx0);
-                    for ox in (0..g.wo).step_by(16) {
-                        let m = lanes(ox, g.wo);
-                        // SAFETY: lane i reads band row r + ky at column ox + i + kx0 + t
-                        // (t < 3) with ox + i < W_out (masked) and kx0 < kw: column at most
-                        // W_out + kw = W + 2 pw + 1, two floats past the row's end at most:
-                        // the next row, or the band's slack after the last one. dY: rows of the band within channel
-                        // c0 + j's plane of image b (the slice's size was asserted).
-                        unsafe {
-                            let xv = [_mm512_maskz_loadu_ps(m, x.add(ox)), _mm512_maskz_loadu_ps(m, x.add(ox + 1)), _mm512_maskz_loadu_ps(m, x.add(ox + 2))];
-                            for (j, s) in sum.iter_mut().enumerate() {
-                                let d = _mm512_maskz_loadu_ps(m, dy0.add(j * n + r * g.wo + ox));
-                                for t in 0..3 {
-                                    s[t] = _mm512_fmadd_ps(d, xv[t], s[t]);
-                                }
-                            }
+    for t0 in (0..k).step_by(3) {
+        // A last group of fewer than three taps repeats its last one (discarded below).
+        let group: [usize; 3] = std::array::from_fn(|t| taps[(t0 + t).min(k - 1)]);
+        let mut sum = [[_mm512_setzero_ps(); 3]; CB];
+        for oy in band.rows.clone() {
+            let x = xp.as_ptr().wrapping_add(band.row_offset(g, oy));
+            let d = dy0.wrapping_add((oy - band.rows.start) * g.wo);
+            for ox in (0..g.wo).step_by(16) {
+                let m = lanes(ox, g.wo);
+                // SAFETY: the band's reads are the forward's (see `forward_row`), masked
+                // to the output row; dY: output row oy of channel c0 + j of image b, inside
+                // `dy` (asserted).
+                unsafe {
+                    let xv: [__m512; 3] = std::array::from_fn(|t| _mm512_maskz_loadu_ps(m, x.add(group[t] + ox)));
+                    for j in 0..CB {
+                        let dv = _mm512_maskz_loadu_ps(m, d.add(j * n + ox));
+                        for t in 0..3 {
+                            sum[j][t] = _mm512_fmadd_ps(dv, xv[t], sum[j][t]);
                         }
                     }
                 }
-                for (j, s) in sum.iter().enumerate() {
-                    let at = (c0 + j) * k + c * taps + ky * g.kw + kx0;
-                    for (t, &v) in s.iter().enumerate().take(g.kw - kx0) {
-                        acc[at + t] += _mm512_reduce_add_ps(v) as f64;
-                    }
+            }
+        }
+        for j in 0..CB {
+            for t in 0..3 {
+                if t0 + t < k {
+                    acc[(c0 + j) * k + t0 + t] += _mm512_reduce_add_ps(sum[j][t]) as f64;
                 }
             }
         }

@@ -242,19 +242,25 @@ fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
     }
 }
 
-/// Stride-1 geometries the direct kernels take (x86-64 with AVX-512): (B, C_in, C_out,
-/// kernel, padding, H, W): every channel-block size (8, 4, 2, 1 and their sums), rows
-/// that end in a partial vector (W_out 37, 50), kernels of 1x3, 3x1, 5x3, 3x3 and 7x7 (a
-/// weight-gradient column group of 1, 2 and 3), unpadded and over-padded.
-const DIRECT_CASES: [(usize, usize, usize, [usize; 2], [usize; 2], usize, usize); 8] = [
-    (2, 3, 8, [3, 3], [1, 1], 5, 32),
-    (1, 5, 15, [3, 3], [1, 1], 4, 37),
-    (2, 2, 1, [5, 3], [2, 1], 6, 50),
-    (1, 9, 31, [3, 3], [1, 1], 3, 64),
-    (1, 4, 7, [1, 3], [0, 1], 3, 40),
-    (2, 6, 3, [3, 1], [1, 0], 4, 33),
-    (1, 3, 9, [7, 7], [3, 3], 9, 34),
-    (1, 2, 2, [3, 3], [0, 0], 4, 35),
+/// Geometries the direct kernels take (x86-64 with AVX-512): (B, C_in, C_out, kernel,
+/// stride, padding, H, W): every channel-block size (8, 4, 2, 1 and their sums), rows
+/// that end in a partial vector (W_out 33, 35, 37, 50), kernels of 1x1 to 7x7 (a last
+/// weight-gradient group of one, two and three taps), unpadded and over-padded, and
+/// strides of 2 (both axes or one: the band's column phases) and 3.
+const DIRECT_CASES: [(usize, usize, usize, [usize; 2], [usize; 2], [usize; 2], usize, usize); 13] = [
+    (2, 3, 8, [3, 3], [1, 1], [1, 1], 5, 32),
+    (1, 5, 15, [3, 3], [1, 1], [1, 1], 4, 37),
+    (2, 2, 1, [5, 3], [1, 1], [2, 1], 6, 50),
+    (1, 9, 31, [3, 3], [1, 1], [1, 1], 3, 64),
+    (1, 4, 7, [1, 3], [1, 1], [0, 1], 3, 40),
+    (2, 6, 3, [3, 1], [1, 1], [1, 0], 4, 33),
+    (1, 3, 9, [7, 7], [1, 1], [3, 3], 9, 34),
+    (1, 2, 2, [3, 3], [1, 1], [0, 0], 4, 35),
+    (2, 3, 16, [7, 7], [2, 2], [3, 3], 9, 64),
+    (1, 4, 5, [5, 5], [2, 2], [2, 2], 7, 70),
+    (1, 3, 6, [3, 3], [1, 2], [1, 1], 5, 64),
+    (1, 5, 4, [1, 1], [2, 2], [0, 0], 5, 66),
+    (2, 2, 3, [3, 3], [3, 3], [1, 1], 8, 100),
 ];
 
 /// f64 copies of f32 values.
@@ -274,13 +280,13 @@ fn direct_kernels_match_an_f64_reference() {
         eprintln!("skipped: this CPU has no AVX-512F, the direct kernels do not run");
         return;
     }
-    for (case, (b, ci, co, k, p, h, w)) in DIRECT_CASES.into_iter().enumerate() {
+    for (case, (b, ci, co, k, st, p, h, w)) in DIRECT_CASES.into_iter().enumerate() {
         let (xs, ws, bs) = (values(b * ci * h * w, case), values(co * ci * k[0] * k[1], case + 50), values(co, case + 90));
-        let g = Geom { b, ci, h, w, co, kh: k[0], kw: k[1], stride: [1, 1], pad: p, ho: h + 2 * p[0] + 1 - k[0], wo: w + 2 * p[1] + 1 - k[1] };
+        let g = Geom { b, ci, h, w, co, kh: k[0], kw: k[1], stride: st, pad: p, ho: (h + 2 * p[0] - k[0]) / st[0] + 1, wo: (w + 2 * p[1] - k[1]) / st[1] + 1 };
         let (x64, w64, b64) = (widened(&xs), widened(&ws), widened(&bs));
         let res = values(b * co * g.n(), case + 130);
         let dy = values(b * co * g.n(), case + 170);
-        let label = format!("case {case}: B {b}, C_in {ci}, C_out {co}, kernel {k:?}, pad {p:?}, {h}x{w}");
+        let label = format!("case {case}: B {b}, C_in {ci}, C_out {co}, kernel {k:?}, stride {st:?}, pad {p:?}, {h}x{w}");
         for (bias, residual, relu) in [(false, false, false), (true, false, true), (true, true, true), (false, true, false)] {
             let ours = direct::convolve(&xs, &ws, bias.then_some(&bs[..]), residual.then_some(&res[..]), relu, &g).unwrap_or_else(|| panic!("{label}: the direct kernel did not take it"));
             let reference = compute::convolve_gemm(&x64, &w64, bias.then_some(&b64[..]), residual.then_some(&widened(&res)[..]), relu, &g);
@@ -300,8 +306,9 @@ fn direct_kernels_leave_other_geometries_to_the_gemm() {
     let g = |co: usize, stride: usize, kh: usize, w: usize| Geom { b: 1, ci: 2, h: 4, w, co, kh, kw: kh, stride: [stride, stride], pad: [kh / 2; 2], ho: 4_usize.div_ceil(stride), wo: w.div_ceil(stride) };
     let xs = vec![0f32; 2 * 4 * 64];
     let ws = |co: usize, kh: usize| vec![0f32; co * 2 * kh * kh];
-    // Strided, pointwise, narrow rows, too many channels; and f64 values.
-    for (label, geom) in [("stride 2", g(4, 2, 3, 64)), ("1x1", g(4, 1, 1, 64)), ("W_out 16", g(4, 1, 3, 16)), ("65 channels", g(65, 1, 3, 64))] {
+    // Pointwise (the GEMM reads the image in place), narrow rows (also after a stride),
+    // too many channels; and f64 values.
+    for (label, geom) in [("1x1", g(4, 1, 1, 64)), ("W_out 16", g(4, 1, 3, 16)), ("W_out 31 at stride 2", g(4, 2, 3, 62)), ("65 channels", g(65, 1, 3, 64))] {
         assert!(direct::convolve(&xs[..2 * 4 * geom.w], &ws(geom.co, geom.kh), None, None, false, &geom).is_none(), "{label}: the direct forward took it");
     }
     assert!(direct::weight_grad(&xs, &vec![0f32; 33 * 4 * 64], &g(33, 1, 3, 64)).is_none(), "33 channels: the direct weight gradient took it");
