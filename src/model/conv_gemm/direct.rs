@@ -289,11 +289,13 @@ unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], ro
             // SAFETY: lane i reads padded input column sx (ox + i) + kx with ox + i <
             // W_out (masked), at most sx (W_out - 1) + kw - 1 < W + 2 pw, of row sy (oy -
             // rows.start) + ky < height of the band: inside the band (`offset` places
-            // tap t's (c, ky, kx) and phase). Weights: CB of the CB * K.
+            // tap t's (c, ky, kx) and phase). A fully masked vector reads nothing, and its
+            // address (which may lie past the band) is formed with wrapping arithmetic.
+            // Weights: CB of the CB * K.
             unsafe {
-                let x = base.add(offset);
+                let x = base.wrapping_add(offset);
                 let w = row.weights.as_ptr().add(t * CB);
-                let v: [__m512; PV] = std::array::from_fn(|h| _mm512_maskz_loadu_ps(m[h], x.add(16 * h)));
+                let v: [__m512; PV] = std::array::from_fn(|h| _mm512_maskz_loadu_ps(m[h], x.wrapping_add(16 * h)));
                 for j in 0..CB {
                     let wv = _mm512_set1_ps(*w.add(j));
                     for h in 0..PV {
@@ -402,7 +404,7 @@ unsafe fn weight_grad_band<const CB: usize>(g: &Geom, xp: &[f32], band: &Band, t
                 // to the output row; dY: output row oy of channel c0 + j of image b, inside
                 // `dy` (asserted).
                 unsafe {
-                    let xv: [__m512; 3] = std::array::from_fn(|t| _mm512_maskz_loadu_ps(m, x.add(group[t] + ox)));
+                    let xv: [__m512; 3] = std::array::from_fn(|t| _mm512_maskz_loadu_ps(m, x.wrapping_add(group[t] + ox)));
                     for j in 0..CB {
                         let dv = _mm512_maskz_loadu_ps(m, d.add(j * n + ox));
                         for t in 0..3 {
