@@ -101,7 +101,8 @@ pub(crate) fn fold_conv_bn(conv: &Conv2d, bn: &Option<BatchNorm>) -> (Conv2d, Op
     }
 }
 
-/// Nearest-neighbour resize of `x` to `[height, width]` (a no-op when already that size).
+/// Nearest-neighbour resize of `x` to `[height, width]` (a no-op when already that size;
+/// an exact doubling runs the dedicated [`super::upsample`] kernel on the CPU backend).
 ///
 /// # Shapes
 /// - `x`: `[batch, C, H, W]`; output `[batch, C, height, width]`
@@ -109,6 +110,11 @@ pub fn resize_nearest(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
     if [h, w] == size {
         return x;
+    }
+    if size == [2 * h, 2 * w]
+        && let Some(y) = super::upsample::upsample2x_dedicated(&x)
+    {
+        return y;
     }
     interpolate(x, InterpolateOptions::new(InterpolateMode::Nearest).with_align_corners(false).with_output_size(size))
 }

@@ -11,6 +11,7 @@ mod layers;
 mod pose_net;
 mod resnet;
 mod summary;
+mod upsample;
 
 pub use conv_gemm::bf16_available;
 pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, read_checkpoint_meta, save_checkpoint};
