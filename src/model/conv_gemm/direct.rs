@@ -67,7 +67,7 @@ pub(super) fn available() -> bool {
 /// place), 1 to `max_co` output channels, rows of at least [`MIN_WO`] pixels, and
 /// [`available`]. Any stride.
 fn suits(g: &Geom, max_co: usize) -> bool {
-    !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && available()
+    !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && g.kh > 0 && g.kw > 0 && available()
 }
 
 /// `s` as f32 where `T` is f32.
@@ -201,6 +201,7 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
 fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, relu: bool, g: &Geom) -> Vec<f32> {
     let (n, k) = (g.n(), g.k());
     assert_eq!(ws.len(), g.co * k, "direct convolution: weight of {} values for [{}, {k}]", ws.len(), g.co);
+    assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "direct convolution: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[f32]>::len), g.b, g.co, g.ho, g.wo);
     let blocks = channel_blocks(g.co);
     // [block][C_in][kh][kw][cb]: a tap's cb weights side by side.
     let mut packed = vec![0f32; g.co * k];
