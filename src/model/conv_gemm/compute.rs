@@ -192,7 +192,7 @@ pub(super) fn transposed_conv<T: Real>(ws: &[T], g: &Geom) -> Option<(Vec<T>, Ge
         }
     });
     let pad = [g.kh - 1 - g.pad[0], g.kw - 1 - g.pad[1]];
-    let gt = Geom { b: g.b, ci: g.co, h: g.ho, w: g.wo, co: g.ci, kh: g.kh, kw: g.kw, stride: [1, 1], pad, ho: g.h, wo: g.w };
-    debug_assert_eq!([gt.ho, gt.wo], [g.ho + 2 * pad[0] + 1 - g.kh, g.wo + 2 * pad[1] + 1 - g.kw]);
+    let gt = Geom::from_sizes([g.b, g.co, g.ho, g.wo], [g.ci, g.kh, g.kw], [1, 1], pad);
+    debug_assert_eq!([gt.ho, gt.wo], [g.h, g.w]);
     Some((flipped, gt))
 }

@@ -130,6 +130,15 @@ impl Band {
         g.ci * self.height * self.width
     }
 
+    /// Runs `f` on this band filled from `xs` (in the thread's scratch) and its taps'
+    /// offsets.
+    fn filled<R>(&self, g: &Geom, xs: &[f32], f: impl FnOnce(&[f32], &[usize]) -> R) -> R {
+        with_scratch::<f32, _>(self.floats(g), |scratch| {
+            self.fill(g, xs, scratch);
+            f(scratch, &self.taps(g))
+        })
+    }
+
     /// Copies image `b`'s rows into `band` (`self.floats(g)` long), zeros around them.
     fn fill(&self, g: &Geom, xs: &[f32], band: &mut [f32]) {
         let image = &xs[self.b * g.image_len()..][..g.image_len()];
@@ -220,13 +229,11 @@ fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, 
     let mut out: Vec<f32> = Vec::with_capacity(total);
     let dst = SharedMut(out.as_mut_ptr());
     tasks.par_iter().for_each(|band| {
-        with_scratch::<f32, _>(band.floats(g), |scratch| {
-            band.fill(g, xs, scratch);
-            let taps = band.taps(g);
+        band.filled(g, xs, |scratch, taps| {
             let dst = dst;
             for oy in band.rows.clone() {
                 for &(c0, cb) in &blocks {
-                    let row = Row { band, taps: &taps, oy, c0, weights: &packed[c0 * k..][..cb * k], bias: bs.map(|b| &b[c0..c0 + cb]), res, relu };
+                    let row = Row { band, taps, oy, c0, weights: &packed[c0 * k..][..cb * k], bias: bs.map(|b| &b[c0..c0 + cb]), res, relu };
                     // SAFETY: `available()` (checked by `suits`) says the CPU has
                     // AVX-512F; this task alone writes output row oy of image b for
                     // channels c0..c0 + cb, inside `out`'s capacity.
@@ -252,7 +259,7 @@ fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, 
 /// + CB`, with those channels' packed weights, bias and the epilogue.
 struct Row<'a> {
     band: &'a Band,
-    /// Each tap's `(c, ky, kx)` offset in the band: `c plane + ky width + kx`.
+    /// Each tap's offset in the band ([`Band::taps`]).
     taps: &'a [usize],
     oy: usize,
     c0: usize,
@@ -353,17 +360,15 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
         .map(|grp| {
             let mut acc = vec![0f64; g.co * k];
             for band in &tasks[grp * tasks.len() / groups..(grp + 1) * tasks.len() / groups] {
-                with_scratch::<f32, _>(band.floats(g), |scratch| {
-                    band.fill(g, xs, scratch);
-                    let taps = band.taps(g);
+                band.filled(g, xs, |scratch, taps| {
                     for &(c0, cb) in &blocks {
                         // SAFETY: `available()` (checked by `suits`) says the CPU has AVX-512F.
                         unsafe {
                             match cb {
-                                8 => weight_grad_band::<8>(g, scratch, band, &taps, dy, c0, &mut acc),
-                                4 => weight_grad_band::<4>(g, scratch, band, &taps, dy, c0, &mut acc),
-                                2 => weight_grad_band::<2>(g, scratch, band, &taps, dy, c0, &mut acc),
-                                _ => weight_grad_band::<1>(g, scratch, band, &taps, dy, c0, &mut acc),
+                                8 => weight_grad_band::<8>(g, scratch, band, taps, dy, c0, &mut acc),
+                                4 => weight_grad_band::<4>(g, scratch, band, taps, dy, c0, &mut acc),
+                                2 => weight_grad_band::<2>(g, scratch, band, taps, dy, c0, &mut acc),
+                                _ => weight_grad_band::<1>(g, scratch, band, taps, dy, c0, &mut acc),
                             }
                         }
                     }
@@ -372,11 +377,12 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
             acc
         })
         .collect();
-    let mut total = sums[0].clone();
-    for s in &sums[1..] {
-        total.iter_mut().zip(s).for_each(|(a, &b)| *a += b);
-    }
-    total.into_iter().map(|v| v as f32).collect()
+    // The groups' sums added in group order (deterministic for a given thread count).
+    let total = sums.into_iter().reduce(|mut a, b| {
+        a.iter_mut().zip(&b).for_each(|(x, &y)| *x += y);
+        a
+    });
+    total.expect("at least one group").into_iter().map(|v| v as f32).collect()
 }
 
 /// Adds the band's share of `dW` for output channels `c0..c0 + CB` onto `acc` (`[C_out,

@@ -24,21 +24,16 @@ impl Geom {
     pub(super) fn new(x: &FlexTensor, weight: &FlexTensor, stride: [usize; 2], pad: [usize; 2]) -> Self {
         let (s, k) = (x.layout().shape(), weight.layout().shape());
         assert!(s.num_dims() == 4 && k.num_dims() == 4 && s[1] == k[1], "conv2d_gemm: x [B, C, H, W] and weight [C_out, C, kh, kw], got {s:?} and {k:?}");
-        assert!(stride[0] > 0 && stride[1] > 0 && s[2] + 2 * pad[0] >= k[2] && s[3] + 2 * pad[1] >= k[3], "conv2d_gemm: kernel {k:?} larger than the padded input {s:?}");
+        Self::from_sizes([s[0], s[1], s[2], s[3]], [k[0], k[2], k[3]], stride, pad)
+    }
+
+    /// The convolution of an input `[B, C_in, H, W]` with a kernel of `[C_out, kh, kw]`
+    /// (over all input channels), its output size derived.
+    pub(super) fn from_sizes(input: [usize; 4], kernel: [usize; 3], stride: [usize; 2], pad: [usize; 2]) -> Self {
+        let ([b, ci, h, w], [co, kh, kw]) = (input, kernel);
+        assert!(stride[0] > 0 && stride[1] > 0 && h + 2 * pad[0] >= kh && w + 2 * pad[1] >= kw, "conv2d_gemm: kernel {kh}x{kw} larger than the padded input {h}x{w} (padding {pad:?})");
         let out = |n: usize, k: usize, p: usize, s: usize| (n + 2 * p - k) / s + 1;
-        Self {
-            b: s[0],
-            ci: s[1],
-            h: s[2],
-            w: s[3],
-            co: k[0],
-            kh: k[2],
-            kw: k[3],
-            stride,
-            pad,
-            ho: out(s[2], k[2], pad[0], stride[0]),
-            wo: out(s[3], k[3], pad[1], stride[1]),
-        }
+        Self { b, ci, h, w, co, kh, kw, stride, pad, ho: out(h, kh, pad[0], stride[0]), wo: out(w, kw, pad[1], stride[1]) }
     }
 
     /// Rows of the im2col matrix (the GEMM's inner dimension): `C_in kh kw`.

@@ -282,7 +282,7 @@ fn direct_kernels_match_an_f64_reference() {
     }
     for (case, (b, ci, co, k, st, p, h, w)) in DIRECT_CASES.into_iter().enumerate() {
         let (xs, ws, bs) = (values(b * ci * h * w, case), values(co * ci * k[0] * k[1], case + 50), values(co, case + 90));
-        let g = Geom { b, ci, h, w, co, kh: k[0], kw: k[1], stride: st, pad: p, ho: (h + 2 * p[0] - k[0]) / st[0] + 1, wo: (w + 2 * p[1] - k[1]) / st[1] + 1 };
+        let g = Geom::from_sizes([b, ci, h, w], [co, k[0], k[1]], st, p);
         let (x64, w64, b64) = (widened(&xs), widened(&ws), widened(&bs));
         let res = values(b * co * g.n(), case + 130);
         let dy = values(b * co * g.n(), case + 170);
@@ -303,7 +303,7 @@ fn direct_kernels_match_an_f64_reference() {
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn direct_kernels_leave_other_geometries_to_the_gemm() {
-    let g = |co: usize, stride: usize, kh: usize, w: usize| Geom { b: 1, ci: 2, h: 4, w, co, kh, kw: kh, stride: [stride, stride], pad: [kh / 2; 2], ho: 4_usize.div_ceil(stride), wo: w.div_ceil(stride) };
+    let g = |co: usize, stride: usize, kh: usize, w: usize| Geom::from_sizes([1, 2, 4, w], [co, kh, kh], [stride, stride], [kh / 2; 2]);
     let xs = vec![0f32; 2 * 4 * 64];
     let ws = |co: usize, kh: usize| vec![0f32; co * 2 * kh * kh];
     // Pointwise (the GEMM reads the image in place), narrow rows (also after a stride),
