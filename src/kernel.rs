@@ -52,7 +52,7 @@ pub fn generic_forced() -> bool {
 
 /// Whether the environment variable `name` is set to anything but `0`, read once into
 /// `cell` (the switches that select one of burn's operations back, for before/after
-/// timing: `INDOOR_GEONET_BURN_CONV`, `INDOOR_GEONET_BURN_BN`).
+/// timing: `INDOOR_GEONET_BURN_CONV`, `INDOOR_GEONET_BURN_BN`, `INDOOR_GEONET_BURN_POOL`).
 pub(crate) fn env_flag(cell: &std::sync::OnceLock<bool>, name: &str) -> bool {
     *cell.get_or_init(|| std::env::var_os(name).is_some_and(|v| v != "0"))
 }

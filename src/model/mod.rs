@@ -8,6 +8,7 @@ mod conv_gemm;
 mod depth_net;
 mod import;
 mod layers;
+mod max_pool;
 mod pose_net;
 mod resnet;
 mod summary;

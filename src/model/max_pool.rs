@@ -1,0 +1,304 @@
+//! 2-D max pooling as a dedicated CPU op.
+//!
+//! The ResNet stem's 3x3 stride-2 max-pool runs once per image at a quarter of the input
+//! resolution (`[B, 64, H/2, W/2]` in). burn-flex 0.22 pools in 2-D through its 3-D
+//! kernel, which derives three clamped window ranges per output element and writes an
+//! i64 index beside every value even when only the values are wanted: 4.2% of a
+//! ResNet-50 inference at batch 1 (perf), about 3 ms for `[1, 64, 72, 128]`. Here each
+//! plane's windows are scanned with their row and column ranges computed once per
+//! output row / column, a branch-free select per element; inference writes values
+//! only, and training keeps a u32 index per output (plane-relative, as burn's) for the
+//! backward, which adds each gradient at its index in output order, as burn does.
+//! Ties and NaNs follow burn (and PyTorch): the first maximum in row-major window order
+//! wins, a NaN beats everything and the last NaN wins; the results equal burn's
+//! `max_pool2d` exactly, forward and backward (tested). A burn backend extension for
+//! `Flex` and `Autodiff<Flex>`; other backends, dtypes, dilations and ceil mode keep
+//! burn's `MaxPool2d`.
+
+use std::sync::Arc;
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
+use burn::nn::PaddingConfig2d;
+use burn::nn::pool::MaxPool2d;
+use burn::tensor::Tensor;
+use rayon::prelude::*;
+
+use crate::kernel::{Real, by_dtype, env_flag, new_tensor, runs_on_cpu_kernels, slice};
+
+/// The pooling as a backend operation.
+#[backend_extension(Flex, Autodiff)]
+pub trait MaxPool2dBackend: burn::backend::Backend {
+    /// The maximum of each `kernel` window of `x` `[B, C, H, W]`, windows `stride` apart,
+    /// the input padded by `padding` (`[rows, columns]`, each at most half the kernel)
+    /// with values that never win: `[B, C, (H + 2 pad - k) / stride + 1, ...]`.
+    fn max_pool2d_dedicated(x: FloatTensor<Self>, kernel: [usize; 2], stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self>;
+}
+
+/// `pool.forward(x)`: the dedicated kernel on the CPU backend (f32, f64; symmetric
+/// explicit padding of at most half the kernel, no dilation, floor mode, and the
+/// generic kernels not forced by [`crate::kernel::force_generic`]), burn's pooling
+/// otherwise. `INDOOR_GEONET_BURN_POOL=1` selects burn's pooling alone, for before/after
+/// timing.
+pub(super) fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
+    let padding = match pool.padding {
+        PaddingConfig2d::Valid => Some([0, 0]),
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
+        _ => None,
+    };
+    let fits = |p: [usize; 2]| (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
+    static BURN_POOL: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let dedicated = !crate::kernel::generic_forced() && !env_flag(&BURN_POOL, "INDOOR_GEONET_BURN_POOL") && runs_on_cpu_kernels(&[&x]);
+    match padding {
+        Some(padding) if dedicated && fits(padding) && pool.dilation == [1, 1] && !pool.ceil_mode => {
+            Tensor::from_dispatch(<Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(x.into_dispatch(), pool.kernel_size, pool.stride, padding))
+        }
+        _ => pool.forward(x),
+    }
+}
+
+/// The sizes of one pooling: input `[planes, h, w]`, window, stride, padding, output.
+#[derive(Clone, Copy, Debug)]
+struct Pool {
+    b: usize,
+    c: usize,
+    planes: usize,
+    h: usize,
+    w: usize,
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    pad: [usize; 2],
+    ho: usize,
+    wo: usize,
+}
+
+impl Pool {
+    fn new(shape: [usize; 4], kernel: [usize; 2], stride: [usize; 2], pad: [usize; 2]) -> Self {
+        let [b, c, h, w] = shape;
+        assert!((0..2).all(|a| kernel[a] > 0 && stride[a] > 0 && 2 * pad[a] <= kernel[a]), "max_pool2d: kernel {kernel:?}, stride {stride:?} and padding {pad:?} need a positive kernel and stride and padding of at most half the kernel");
+        let out = |n: usize, a: usize| if n + 2 * pad[a] < kernel[a] { 0 } else { (n + 2 * pad[a] - kernel[a]) / stride[a] + 1 };
+        Self { b, c, planes: b * c, h, w, kernel, stride, pad, ho: out(h, 0), wo: out(w, 1) }
+    }
+
+    /// The input indices along axis `a` (of size `n`) that window `o` covers.
+    fn window(&self, o: usize, a: usize, n: usize) -> std::ops::Range<usize> {
+        let start = o * self.stride[a];
+        start.saturating_sub(self.pad[a])..(start + self.kernel[a]).saturating_sub(self.pad[a]).min(n)
+    }
+}
+
+/// burn's rule for a candidate `v` against the best so far: a larger value, or any NaN
+/// (so a NaN stays once found and the last NaN wins). A select, not a branch.
+#[inline(always)]
+fn beats<T: Real>(v: T, best: T) -> bool {
+    #[allow(clippy::eq_op)]
+    let nan = v != v;
+    v > best || nan
+}
+
+/// Pools one plane into `out` (and, where `at`, the winners' plane-relative indices).
+/// Per output row: each window row's maximum over the columns (first column wins ties)
+/// for all outputs at once, then the rows combined in order (first row wins), which
+/// is the row-major scan's winner; the interior columns' loops have no clamping and
+/// vectorise.
+fn pool_plane<T: Real>(x: &[T], p: &Pool, out: &mut [T], mut at: Option<&mut [u32]>) {
+    let (k, s, pad) = (p.kernel[1], p.stride[1], p.pad[1]);
+    // Outputs whose window lies inside the row: ow * s >= pad and ow * s - pad + k <= w.
+    let lo = pad.div_ceil(s).min(p.wo);
+    let hi = if p.w + pad >= k { ((p.w + pad - k) / s + 1).min(p.wo).max(lo) } else { lo };
+    let (mut row_v, mut row_i) = (vec![T::default(); p.wo], vec![0u32; if at.is_some() { p.wo } else { 0 }]);
+    for oh in 0..p.ho {
+        let rows = p.window(oh, 0, p.h);
+        let (out_v, mut out_i) = (&mut out[oh * p.wo..][..p.wo], at.as_deref_mut().map(|a| &mut a[oh * p.wo..][..p.wo]));
+        for (n, r) in rows.enumerate() {
+            let line = &x[r * p.w..][..p.w];
+            let base = (r * p.w) as u32;
+            let (v, mut i) = if n == 0 { (&mut *out_v, out_i.as_deref_mut()) } else { (&mut row_v[..], out_i.is_some().then_some(&mut row_i[..])) };
+            // The row's maximum per output: clamped windows at the edges, then the
+            // interior one kernel column at a time.
+            for ow in (0..lo).chain(hi..p.wo) {
+                let cols = p.window(ow, 1, p.w);
+                let (mut best, mut best_at) = (line[cols.start], cols.start);
+                for c in cols {
+                    let take = beats(line[c], best);
+                    best = if take { line[c] } else { best };
+                    best_at = if take { c } else { best_at };
+                }
+                v[ow] = best;
+                if let Some(i) = i.as_deref_mut() {
+                    i[ow] = base + best_at as u32;
+                }
+            }
+            for kc in 0..k {
+                let (v, first) = (&mut v[lo..hi], lo * s + kc - pad);
+                match i.as_deref_mut() {
+                    Some(i) => {
+                        for (o, (v, i)) in v.iter_mut().zip(&mut i[lo..hi]).enumerate() {
+                            let c = first + o * s;
+                            let take = kc == 0 || beats(line[c], *v);
+                            *v = if take { line[c] } else { *v };
+                            *i = if take { base + c as u32 } else { *i };
+                        }
+                    }
+                    None => {
+                        for (o, v) in v.iter_mut().enumerate() {
+                            let c = line[first + o * s];
+                            *v = if kc == 0 || beats(c, *v) { c } else { *v };
+                        }
+                    }
+                }
+            }
+            if n > 0 {
+                // This row against the rows above it: only a strictly larger value (or a
+                // NaN) moves the winner down.
+                match out_i.as_deref_mut() {
+                    Some(oi) => {
+                        for (((bv, bi), &v), &i) in out_v.iter_mut().zip(oi.iter_mut()).zip(&row_v).zip(&row_i) {
+                            let take = beats(v, *bv);
+                            *bv = if take { v } else { *bv };
+                            *bi = if take { i } else { *bi };
+                        }
+                    }
+                    None => out_v.iter_mut().zip(&row_v).for_each(|(bv, &v)| *bv = if beats(v, *bv) { v } else { *bv }),
+                }
+            }
+        }
+    }
+}
+
+/// The pooled values and, where `indices`, each output's winning index in its plane.
+fn forward_typed<T: Real>(x: &FlexTensor, p: &Pool, indices: bool) -> (FlexTensor, Option<Vec<u32>>) {
+    let src = slice::<T>(x);
+    let (plane_in, plane_out) = (p.h * p.w, p.ho * p.wo);
+    assert!(plane_in <= u32::MAX as usize, "max_pool2d: planes of {}x{} exceed u32 indices", p.h, p.w);
+    let mut out = vec![T::default(); p.planes * plane_out];
+    let mut at = if indices { vec![0u32; p.planes * plane_out] } else { Vec::new() };
+    if plane_out > 0 {
+        let ats: Vec<Option<&mut [u32]>> = if indices { at.chunks_mut(plane_out).map(Some).collect() } else { (0..p.planes).map(|_| None).collect() };
+        out.par_chunks_mut(plane_out).zip(ats).zip(src.par_chunks(plane_in)).for_each(|((o, a), x)| pool_plane(x, p, o, a));
+    }
+    (new_tensor(out, [p.b, p.c, p.ho, p.wo], x.dtype()), indices.then_some(at))
+}
+
+/// The backward: each output's gradient added at its winner's index, in output order.
+fn backward_typed<T: Real>(dy: &FlexTensor, at: &[u32], shape: [usize; 4]) -> FlexTensor {
+    let plane_in = shape[2] * shape[3];
+    let g = slice::<T>(dy);
+    let plane_out = g.len() / (shape[0] * shape[1]).max(1);
+    let mut dx = vec![T::default(); shape.iter().product()];
+    if plane_in > 0 && plane_out > 0 {
+        dx.par_chunks_mut(plane_in).zip(g.par_chunks(plane_out)).zip(at.par_chunks(plane_out)).for_each(|((d, g), at)| {
+            for (&v, &i) in g.iter().zip(at) {
+                d[i as usize] = d[i as usize] + v;
+            }
+        });
+    }
+    new_tensor(dx, shape, dy.dtype())
+}
+
+fn shape_of(x: &FlexTensor) -> [usize; 4] {
+    let s = x.layout().shape();
+    assert!(s.num_dims() == 4, "max_pool2d needs [B, C, H, W], got {s:?}");
+    [s[0], s[1], s[2], s[3]]
+}
+
+fn forward(x: FlexTensor, kernel: [usize; 2], stride: [usize; 2], padding: [usize; 2], indices: bool) -> (FlexTensor, Option<Vec<u32>>) {
+    let x = x.to_contiguous();
+    let p = Pool::new(shape_of(&x), kernel, stride, padding);
+    by_dtype!(forward_typed, x.dtype(), &x, &p, indices)
+}
+
+impl MaxPool2dBackend for Flex {
+    fn max_pool2d_dedicated(x: FlexTensor, kernel: [usize; 2], stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+        forward(x, kernel, stride, padding, false).0
+    }
+}
+
+#[derive(Debug)]
+struct MaxPool2dBackward;
+
+impl Backward<Flex, 1> for MaxPool2dBackward {
+    /// The winners' plane-relative indices (output order) and the input's shape.
+    type State = (Arc<Vec<u32>>, [usize; 4]);
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node).to_contiguous();
+        if let Some(node) = node {
+            let (at, shape) = &ops.state;
+            grads.register::<Flex>(node.id, by_dtype!(backward_typed, grad.dtype(), &grad, at, *shape));
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> MaxPool2dBackend for Autodiff<Flex, C> {
+    fn max_pool2d_dedicated(x: FloatTensor<Self>, kernel: [usize; 2], stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self> {
+        match MaxPool2dBackward.prepare::<C>([x.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let input = x.primitive().clone();
+                let shape = shape_of(&input);
+                let (out, at) = forward(input, kernel, stride, padding, true);
+                prep.finish((Arc::new(at.expect("indices were asked for")), shape), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(forward(x.into_primitive(), kernel, stride, padding, false).0),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_util::{cpu, tensor, to_vec};
+    use burn::nn::pool::MaxPool2dConfig;
+    use burn::tensor::DType;
+
+    /// Values with many ties (few distinct levels, a run of zeros as after a ReLU).
+    fn values(n: usize, seed: usize) -> Vec<f64> {
+        (0..n).map(|i| if i % 7 < 2 { 0.0 } else { ((i * 2654435761 + seed * 97) % 13) as f64 / 4.0 - 1.0 }).collect()
+    }
+
+    fn pool(kernel: usize, stride: usize, pad: usize) -> MaxPool2d {
+        MaxPool2dConfig::new([kernel, kernel]).with_strides([stride, stride]).with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad)).init()
+    }
+
+    #[test]
+    fn forward_and_backward_equal_burns_max_pool_exactly() {
+        let dev = cpu().autodiff();
+        // The stem's 3x3 s2 p1 (even and odd sizes, a single row), 2x2 s2, 3x3 s1 p1,
+        // 5x5 s3 p2, a 3x1 column window; f64 and f32; inference and training.
+        let cases = [(3, 2, 1, (9, 16)), (3, 2, 1, (8, 7)), (3, 2, 1, (1, 6)), (2, 2, 0, (6, 9)), (3, 1, 1, (5, 5)), (5, 3, 2, (11, 10))];
+        for (dtype, (k, s, p, (h, w))) in cases.iter().enumerate().map(|(i, c)| (if i % 2 == 0 { DType::F64 } else { DType::F32 }, *c)) {
+            let pool = pool(k, s, p);
+            let n = 2 * 3 * h * w;
+            let run = |dedicated: bool| {
+                let x = tensor(&values(n, k + h), [2, 3, h, w], &dev).cast(dtype).require_grad();
+                let y = if dedicated { max_pool2d(&pool, x.clone()) } else { pool.forward(x.clone()) };
+                let weights = tensor(&values(y.shape().num_elements(), 5).iter().map(|v| v + 1.5).collect::<Vec<_>>(), y.dims(), &dev).cast(dtype);
+                let grads = (y.clone() * weights).sum().backward();
+                let inference = if dedicated { max_pool2d(&pool, x.clone().inner()) } else { pool.forward(x.clone().inner()) };
+                (to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(inference))
+            };
+            crate::kernel::force_generic(Some(false));
+            let (ours, theirs) = (run(true), run(false));
+            assert_eq!(ours, theirs, "{dtype:?} {k}x{k} s{s} p{p} on {h}x{w}");
+        }
+    }
+
+    #[test]
+    fn first_maximum_wins_ties_and_nans_propagate() {
+        let dev = cpu().autodiff();
+        // One 3x3 window over a 2x2 input (padding 1): the ties at 2.0 go to the first.
+        let x = tensor(&[1.0, 2.0, 2.0, 0.5], [1, 1, 2, 2], &dev).require_grad();
+        let y = max_pool2d(&pool(3, 2, 1), x.clone());
+        assert_eq!(to_vec(y.clone()), vec![2.0]);
+        let grads = (y * 3.0).sum().backward();
+        assert_eq!(to_vec(x.grad(&grads).unwrap()), vec![0.0, 3.0, 0.0, 0.0]);
+        let x = tensor(&[1.0, f64::NAN, 5.0, 0.5], [1, 1, 2, 2], &cpu());
+        assert!(to_vec(max_pool2d(&pool(3, 2, 1), x))[0].is_nan());
+    }
+}
