@@ -77,8 +77,11 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
 ///
 /// A bf16 weight (an inference network from [`crate::model::GeoNetModel::to_bf16`]) with
 /// an f32 input runs the AMX bf16 kernel where [`bf16_available`] (and the input is on
-/// the flex device without autodiff); elsewhere the weight is widened to the input's
-/// dtype for that call and the convolution runs as above.
+/// the flex device without autodiff), but for layers of at most 16 output channels that
+/// the direct kernel takes (the disparity heads, the narrow full-resolution layers),
+/// which run it in f32 with the weight widened (faster there, and their input is not
+/// rounded to bf16); elsewhere the weight is widened to the input's dtype for that call
+/// and the convolution runs as above.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     fused(conv, x, None, false)
 }
@@ -161,7 +164,14 @@ fn forward(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Opt
     #[cfg(target_arch = "x86_64")]
     if weight.dtype() == DType::BF16 {
         let ws: &[u16] = bytemuck::cast_slice(weight.as_slice::<burn::tensor::bf16>().expect("contiguous bf16 weight"));
-        let out = bf16::convolve_bf16(slice(&x), ws, slice(&bias), residual.as_ref().map(slice::<f32>), relu, &g);
+        let (xs, bs, res) = (slice(&x), slice(&bias), residual.as_ref().map(slice::<f32>));
+        let out = if direct::takes_bf16(&g) {
+            // Few output channels: the direct f32 kernel, the weights widened exactly.
+            let wide: Vec<f32> = ws.iter().map(|&h| f32::from_bits(u32::from(h) << 16)).collect();
+            compute::convolve(xs, &wide, Some(bs), res, relu, &g)
+        } else {
+            bf16::convolve_bf16(xs, ws, bs, res, relu, &g)
+        };
         return crate::kernel::new_tensor(out, [g.b, g.co, g.ho, g.wo], DType::F32);
     }
     by_dtype!(forward_typed, x.dtype(), &x, &weight, &bias, residual.as_ref(), relu, &g)

@@ -42,6 +42,14 @@ const MAX_CO: usize = 64;
 /// behind the GEMM's, at 32 and below 1.3-4x ahead).
 const MAX_CO_WEIGHT_GRAD: usize = 32;
 
+/// Most output channels for which a bf16 network's convolution runs here in f32 (its
+/// weights widened once per call) rather than on AMX: AMX multiplies 16 output channels
+/// per tile row block and bf16-rounds each im2col value for few products, so narrow
+/// layers ran slower there (tiny network at batch 1: the 7x7 stem with 16 channels 0.82
+/// against 0.30 ms, 16 -> 8 channels at full resolution 0.81 against 0.48, a disparity
+/// head 0.48 against under 0.15); at 32 channels AMX was ahead (0.27 against 0.39 ms).
+const MAX_CO_FOR_BF16: usize = 16;
+
 /// Fewest output pixels per row the direct kernels take: a forward block is 32 pixels
 /// of one row, and narrower rows leave lanes idle (at 9x16 the forward ran at half the
 /// GEMM's rate), and the weight gradient's band of narrow rows is too short to repay
@@ -68,6 +76,13 @@ pub(super) fn available() -> bool {
 /// [`available`]. Any stride.
 fn suits(g: &Geom, max_co: usize) -> bool {
     !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && g.kh > 0 && g.kw > 0 && available()
+}
+
+/// Whether a convolution of `g` with bf16 weights runs better through the direct f32
+/// forward (weights widened) than on AMX: the direct kernels suit it with at most
+/// [`MAX_CO_FOR_BF16`] output channels.
+pub(super) fn takes_bf16(g: &Geom) -> bool {
+    suits(g, MAX_CO_FOR_BF16)
 }
 
 /// `s` as f32 where `T` is f32.

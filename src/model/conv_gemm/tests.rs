@@ -183,28 +183,37 @@ fn fused_residual_and_relu_match_the_separate_operations() {
 /// are and are not multiples of the tiles (32 and 16: the weight read in place or
 /// padded), one output channel (a disparity head), 48 channels (a 16-row tail), more
 /// pixels than one task (several pixel tiles), and a deep layer at batch 1 (few pixels,
-/// channels split across tasks).
-const BF16_CASES: [(usize, usize, [usize; 2], usize, [usize; 2], usize, usize, usize); 7] = [
+/// channels split across tasks); the first seven on AMX (the head's rows narrower than
+/// the direct kernel's 32), the last two (16 and 1 output channels, rows of 40 and 48)
+/// on the direct f32 route that narrow bf16 layers take.
+const BF16_CASES: [(usize, usize, [usize; 2], usize, [usize; 2], usize, usize, usize); 9] = [
     (3, 64, [7, 7], 2, [3, 3], 2, 20, 30),
     (32, 64, [1, 1], 1, [0, 0], 1, 9, 13),
-    (16, 1, [3, 3], 1, [1, 1], 2, 24, 40),
+    (16, 1, [3, 3], 1, [1, 1], 2, 40, 24),
     (33, 48, [3, 3], 1, [1, 1], 1, 17, 19),
     (64, 32, [3, 3], 1, [1, 1], 1, 72, 64),
     (256, 512, [1, 1], 2, [0, 0], 1, 9, 16),
     (512, 128, [3, 3], 1, [1, 1], 1, 5, 8),
+    (8, 16, [3, 3], 1, [1, 1], 1, 6, 40),
+    (16, 1, [3, 3], 1, [1, 1], 2, 5, 48),
 ];
 
 /// The bf16 kernel's output against an f64 convolution of the same operands rounded to
 /// bf16 (what AMX multiplies), with and without residual and ReLU: only the f32
 /// accumulation differs, far below bf16's own rounding (which a wrong rounding mode,
-/// a dropped or shifted tile would exceed). Where this CPU has no AMX, or with the
-/// dedicated kernels off, the weight is widened to f32 and the input is not rounded.
+/// a dropped or shifted tile would exceed). Where this CPU has no AMX, with the
+/// dedicated kernels off, or for the narrow layers the direct f32 kernel takes, the
+/// weight is widened to f32 and the input is not rounded.
 #[test]
 fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
     let dev = cpu();
     for generic in [false, true] {
-        let rounds_input = bf16_available() && !generic;
         for (ci, co, k, s, p, b, h, w) in BF16_CASES.into_iter().chain(CASES.into_iter().map(|(ci, co, k, s, p, _, h, w)| (ci, co, k, s, p, 2, h, w))) {
+            #[cfg(target_arch = "x86_64")]
+            let on_amx = !super::direct::takes_bf16(&Geom::from_sizes([b, ci, h, w], [co, k[0], k[1]], [s, s], p));
+            #[cfg(not(target_arch = "x86_64"))]
+            let on_amx = true;
+            let rounds_input = bf16_available() && !generic && on_amx;
             let conv = make(ci, co, k, s, p, true, DType::F32, &dev);
             let x = Tensor::<4>::random([b, ci, h, w], Distribution::Uniform(-1.0, 1.0), &dev);
             let out = conv.forward(x.clone()).dims();
