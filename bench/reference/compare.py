@@ -9,6 +9,11 @@ reference's FlopCounterMode count per iteration (the same work on both sides), s
 of both columns divide the same number. When a case's samples per iteration differ
 (data_loading, if the two sides read different numbers of batches), seconds are compared
 per sample and the row says so.
+
+With several records per case (run.sh --rounds R: each tagged with its `round`), each side's
+seconds are the median over its rounds, the ratio is the median of the per-round ratios (each
+round's two runs were back to back, so the machine's drift cancels in it), and a column gives
+the ratios' range.
 """
 
 from __future__ import annotations
@@ -22,20 +27,57 @@ def fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
+def median(values):
+    """The element len/2 of the sorted values (as src/bench.rs and bench.py take it)."""
+    return sorted(values)[len(values) // 2]
+
+
+def by_case(records):
+    """Each case's records in the order first seen (several where there were rounds)."""
+    grouped = {}
+    for r in records:
+        grouped.setdefault(r["case"], []).append(r)
+    return grouped
+
+
+def summary(records):
+    """One record standing for a case's rounds: the median round's by seconds."""
+    return median_by(records, lambda r: r["seconds"])
+
+
+def median_by(records, key):
+    return sorted(records, key=key)[len(records) // 2]
+
+
+def round_ratios(a_records, b_records):
+    """ours/PyTorch per round (per sample where the samples differ), rounds both sides ran."""
+    b_by_round = {r.get("round"): r for r in b_records}
+    out = []
+    for a in a_records:
+        b = b_by_round.get(a.get("round"))
+        if b and a["seconds"] and b["seconds"]:
+            out.append((a["seconds"] / a["samples"]) / (b["seconds"] / b["samples"]))
+    return out
+
+
 def table(ours, ref, note=None):
-    o = {r["case"]: r for r in ours}
-    p = {r["case"]: r for r in ref}
-    cases = [r["case"] for r in ours] + [c for c in p if c not in o]
+    og, pg = by_case(ours), by_case(ref)
+    rounds = max([len(v) for v in list(og.values()) + list(pg.values())] or [1])
+    o = {c: summary(v) for c, v in og.items()}
+    p = {c: summary(v) for c, v in pg.items()}
+    cases = list(og) + [c for c in pg if c not in og]
     lines = []
     torch_version = next((r.get("torch_version") for r in ref if r.get("torch_version")), "?")
     threads_o = sorted({r.get("threads") for r in ours})
     threads_p = sorted({r.get("threads") for r in ref})
     lines.append(f"indoor-geonet threads {threads_o}, PyTorch {torch_version} threads {threads_p}; "
                  f"median of {sorted({r.get('iterations') for r in ours + ref})} iterations after one warm-up."
+                 + (f" {rounds} interleaved rounds: seconds are each side's median round, ours/PyTorch the median of the per-round ratios, with their range." if rounds > 1 else "")
                  + (f" {note}" if note else ""))
     lines.append("")
-    lines.append("| case | ours (s) | PyTorch (s) | ours/PyTorch | GFLOP | ours GFLOP/s | PyTorch GFLOP/s | ours peak MiB | PyTorch peak MiB |")
-    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    extra = " ratio range |" if rounds > 1 else ""
+    lines.append("| case | ours (s) | PyTorch (s) | ours/PyTorch |" + extra + " GFLOP | ours GFLOP/s | PyTorch GFLOP/s | ours peak MiB | PyTorch peak MiB |")
+    lines.append("|---|---:|---:|---:|" + ("---:|" if rounds > 1 else "") + "---:|---:|---:|---:|---:|")
     footnotes = []
     for c in cases:
         a, b = o.get(c), p.get(c)
@@ -53,9 +95,13 @@ def table(ours, ref, note=None):
                 footnotes.append(f"* {c}: {a['samples']} samples per iteration (ours) vs {b['samples']} (PyTorch); the ratio is per sample.")
             else:
                 ratio = so / sp
+        ratios = round_ratios(og.get(c, []), pg.get(c, []))
+        if len(ratios) > 1:
+            ratio = median(ratios)
+        spread = f" {min(ratios):.2f}-{max(ratios):.2f} |" if len(ratios) > 1 else (" - |" if rounds > 1 else "")
         gps_o = gflop / so if (gflop and so and (not b or a["samples"] == b["samples"])) else None
         gps_p = gflop / sp if (gflop and sp) else None
-        lines.append(f"| {name} | {fmt(so, '.4f')} | {fmt(sp, '.4f')} | {fmt(ratio, '.2f')} | {fmt(gflop, '.2f')} | "
+        lines.append(f"| {name} | {fmt(so, '.4f')} | {fmt(sp, '.4f')} | {fmt(ratio, '.2f')} |{spread} {fmt(gflop, '.2f')} | "
                      f"{fmt(gps_o, '.1f')} | {fmt(gps_p, '.1f')} | {fmt(a.get('peak_mib') if a else None, '.0f')} | {fmt(b.get('peak_mib') if b else None, '.0f')} |")
     if footnotes:
         lines.append("")

@@ -5,7 +5,7 @@ set -euo pipefail
 
 usage() {
   cat <<'EOF'
-Usage: bench/reference/run.sh [--cases a,b] [--iterations N] [--threads T] [--out DIR] [--data DIR] [--check]
+Usage: bench/reference/run.sh [--cases a,b] [--iterations N] [--rounds R] [--threads T] [--out DIR] [--data DIR] [--check]
 
 Times the cases of `indoor-geonet bench` and of the PyTorch reference (bench/reference/bench.py)
 with the same cases, iterations and threads, and prints ours/PyTorch as a Markdown table.
@@ -15,6 +15,10 @@ built binary (default: target/release/indoor-geonet, relative to the repository 
 
   --cases a,b      cases to run (default: all cases of `indoor-geonet bench`, and data_loading)
   --iterations N   timed iterations per case after one warm-up; the median is reported (default 3)
+  --rounds R       R interleaved rounds (default 1: all of ours, then all of PyTorch's): each case
+                   runs ours then PyTorch's in odd rounds, PyTorch's then ours in even ones, so both
+                   sides see the same drift in the machine's speed; the table gives each side's
+                   median over the rounds, the median of the per-round ratios and their range
   --threads T      worker threads: RAYON_NUM_THREADS for ours, torch.set_num_threads for PyTorch (default 2)
   --out DIR        where ours.json, reference.json and compare.md go (default bench/reference/results)
   --data DIR       a prepared snippet dataset (indoor-geonet prepare) for the data_loading case
@@ -32,6 +36,7 @@ HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 ROOT=$(cd "$HERE/../.." && pwd)
 CASES=""
 ITERATIONS=3
+ROUNDS=1
 THREADS=2
 OUT="$HERE/results"
 DATA=""
@@ -40,6 +45,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --cases) CASES=$2; shift 2 ;;
     --iterations) ITERATIONS=$2; shift 2 ;;
+    --rounds) ROUNDS=$2; shift 2 ;;
     --threads) THREADS=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
     --data) DATA=$2; shift 2 ;;
@@ -48,6 +54,8 @@ while [ $# -gt 0 ]; do
     *) echo "run.sh: unknown argument $1" >&2; usage >&2; exit 2 ;;
   esac
 done
+
+case "$ROUNDS" in ''|*[!0-9]*|0) echo "run.sh: --rounds needs a positive integer, got '$ROUNDS'" >&2; exit 2 ;; esac
 
 BIN=${INDOOR_GEONET:-target/release/indoor-geonet}
 case "$BIN" in /*) ;; *) BIN="$ROOT/$BIN" ;; esac
@@ -121,14 +129,49 @@ if busy; then
   NOTE="Measured while cargo/rustc was running (under load)."
 fi
 
-echo "== indoor-geonet bench ($BIN), RAYON_NUM_THREADS=$THREADS, cases $OURS_CASES" >&2
-if [ -n "$OURS_CASES" ]; then
-  RAYON_NUM_THREADS=$THREADS "$BIN" bench --iterations "$ITERATIONS" --cases "$OURS_CASES" "${OURS_DATA[@]}" --out "$OUT/ours.json"
+ours() { # ours CASES OUT
+  if [ -n "$1" ]; then
+    RAYON_NUM_THREADS=$THREADS "$BIN" bench --iterations "$ITERATIONS" --cases "$1" "${OURS_DATA[@]}" --out "$2"
+  else
+    echo "[]" > "$2"
+  fi
+}
+theirs() { # theirs CASES OUT
+  "$PY" "$HERE/bench.py" --iterations "$ITERATIONS" --threads "$THREADS" --cases "$1" "${REF_DATA[@]}" --out "$2"
+}
+if [ "$ROUNDS" = 1 ]; then
+  echo "== indoor-geonet bench ($BIN), RAYON_NUM_THREADS=$THREADS, cases $OURS_CASES" >&2
+  ours "$OURS_CASES" "$OUT/ours.json"
+  echo "== PyTorch reference, $THREADS threads" >&2
+  theirs "$CASES" "$OUT/reference.json"
 else
-  echo "[]" > "$OUT/ours.json"
+  # Interleaved: per round and case, both sides back to back (the order alternating by
+  # round), each result tagged with its round; merged into ours.json / reference.json.
+  rm -rf "$OUT/rounds" && mkdir -p "$OUT/rounds"
+  for r in $(seq 1 "$ROUNDS"); do
+    for c in $(echo "$CASES" | tr ',' ' '); do
+      mine=$(echo "$OURS_CASES" | tr ',' '\n' | grep -Fx "$c" || true)
+      echo "== round $r/$ROUNDS, $c" >&2
+      if [ $((r % 2)) = 1 ]; then
+        ours "$mine" "$OUT/rounds/ours-$r-$c.json"; theirs "$c" "$OUT/rounds/reference-$r-$c.json"
+      else
+        theirs "$c" "$OUT/rounds/reference-$r-$c.json"; ours "$mine" "$OUT/rounds/ours-$r-$c.json"
+      fi
+    done
+  done
+  "$PY" - "$OUT" "$ROUNDS" "$CASES" <<'PYEOF'
+import json, os, sys
+out, rounds, cases = sys.argv[1], int(sys.argv[2]), sys.argv[3].split(",")
+for side in ("ours", "reference"):
+    merged = []
+    for r in range(1, rounds + 1):
+        for c in cases:
+            path = os.path.join(out, "rounds", f"{side}-{r}-{c}.json")
+            for rec in (json.load(open(path)) if os.path.exists(path) else []):
+                merged.append(dict(rec, round=r))
+    json.dump(merged, open(os.path.join(out, f"{side}.json"), "w"), indent=2)
+PYEOF
 fi
-echo "== PyTorch reference, $THREADS threads" >&2
-"$PY" "$HERE/bench.py" --iterations "$ITERATIONS" --threads "$THREADS" --cases "$CASES" "${REF_DATA[@]}" --out "$OUT/reference.json"
 if [ -z "$NOTE" ] && busy; then NOTE="cargo/rustc started while the benches ran (some cases under load)."; fi
 
 echo >&2
