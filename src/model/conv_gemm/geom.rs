@@ -123,9 +123,25 @@ pub(super) fn im2col_row<T: Real>(x: &[T], g: &Geom, r: usize, pixels: std::ops:
         if g.stride[1] == 1 {
             inside.copy_from_slice(&plane[run.start..run.start + inside.len()]);
         } else {
-            for (d, s) in inside.iter_mut().zip(plane[run.start..].iter().step_by(g.stride[1])) {
-                *d = *s;
-            }
+            strided_copy(inside, &plane[run.start..], g.stride[1]);
+        }
+    }
+}
+
+/// `dst[i] = src[i * step]` (`step` > 1). Stride 2 (every strided ResNet layer) as pairs,
+/// which vectorises: through `step_by` the copy ran one element at a time with its
+/// iterator state on the stack (14% of a bf16 ResNet-50 inference at batch 1, perf).
+fn strided_copy<T: Copy>(dst: &mut [T], src: &[T], step: usize) {
+    let Some(last) = dst.len().checked_sub(1) else { return };
+    assert!(src.len() > last * step, "strided_copy: {} values at a step of {step} from {}", dst.len(), src.len());
+    if step == 2 {
+        for (d, pair) in dst[..last].iter_mut().zip(src.chunks_exact(2)) {
+            *d = pair[0];
+        }
+        dst[last] = src[2 * last];
+    } else {
+        for (i, d) in dst.iter_mut().enumerate() {
+            *d = src[i * step];
         }
     }
 }
@@ -136,10 +152,18 @@ pub(super) fn col2im_row_add<T: Real>(src: &[T], g: &Geom, r: usize, pixels: std
     let plane = &mut dx[g.row(r).0 * g.h * g.w..][..g.h * g.w];
     for run in runs(g, r, pixels) {
         let seg = &src[run.inside];
+        let Some(last) = seg.len().checked_sub(1) else { continue };
         if g.stride[1] == 1 {
             for (d, &s) in plane[run.start..run.start + seg.len()].iter_mut().zip(seg) {
                 *d = *d + s;
             }
+        } else if g.stride[1] == 2 {
+            // As pairs (see `strided_copy`).
+            let dst = &mut plane[run.start..run.start + 2 * last + 1];
+            for (pair, &s) in dst.chunks_exact_mut(2).zip(&seg[..last]) {
+                pair[0] = pair[0] + s;
+            }
+            dst[2 * last] = dst[2 * last] + seg[last];
         } else {
             for (d, &s) in plane[run.start..].iter_mut().step_by(g.stride[1]).zip(seg) {
                 *d = *d + s;
