@@ -21,5 +21,8 @@ fn bench_writes_json_per_case() {
     assert!(v[1]["seconds"].as_f64().unwrap() > 0.0);
     let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["bench", "--cases", "nope"]).output().unwrap();
     assert_eq!(bad.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown case"));
+    // Named once, with the list (bench/reference/run.sh reads it), before anything runs.
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("invalid --cases: unknown case \"nope\"; expected one of depth_infer_resnet50_b1, "), "{err}");
+    assert!(!err.contains("failed") && bad.stdout.is_empty(), "{err}");
 }

@@ -33,6 +33,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         return Ok(());
     }
     let cases: Vec<String> = if args.cases.is_empty() { CASES.iter().map(|c| c.to_string()).collect() } else { args.cases.clone() };
+    // Checked before anything runs (a child's own error would say `--case`, nested).
+    if let Some(bad) = cases.iter().find(|c| !CASES.contains(&c.as_str())) {
+        return Err(Error::invalid("--cases", format!("unknown case {bad:?}; expected one of {}", CASES.join(", "))));
+    }
     let exe = std::env::current_exe().map_err(|e| Error::io("indoor-geonet", e))?;
     let mut results: Vec<BenchResult> = Vec::new();
     println!("{:<28} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
