@@ -54,6 +54,7 @@ row "allocator keeps freed memory" train_step_tiny_n3_b4 "INDOOR_GEONET_DEFAULT_
 row "direct convolution (stride 1, few channels)" train_step_tiny_n3_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
 row "direct convolution (stride 1, few channels)" depth_infer_tiny_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
 row "direct convolution (stride 1, few channels)" depth_infer_resnet50_b4 "INDOOR_GEONET_NO_DIRECT=1" "X=0"
+row "dedicated max-pool" depth_infer_resnet50_b1 "INDOOR_GEONET_BURN_POOL=1" "X=0"
 ITER=1 # the ResNet-50 step takes seconds to tens of seconds
 row "dedicated convolution" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_CONV=1" "X=0"
 row "dedicated batch norm" train_step_resnet50_n5_b4 "INDOOR_GEONET_BURN_BN=1" "X=0"
