@@ -62,7 +62,7 @@ def round_ratios(a_records, b_records):
 
 def table(ours, ref, note=None):
     og, pg = by_case(ours), by_case(ref)
-    rounds = max([len(v) for v in list(og.values()) + list(pg.values())] or [1])
+    rounds = max([len({r.get("round") for r in v}) for v in list(og.values()) + list(pg.values())] or [1])
     o = {c: summary(v) for c, v in og.items()}
     p = {c: summary(v) for c, v in pg.items()}
     cases = list(og) + [c for c in pg if c not in og]

@@ -43,7 +43,7 @@ DATA=""
 CHECK=0
 while [ $# -gt 0 ]; do
   case "$1" in
-    --cases) CASES=$2; shift 2 ;;
+    --cases) CASES=$(echo "$2" | tr -d ' '); shift 2 ;;
     --iterations) ITERATIONS=$2; shift 2 ;;
     --rounds) ROUNDS=$2; shift 2 ;;
     --threads) THREADS=$2; shift 2 ;;

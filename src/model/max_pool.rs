@@ -51,7 +51,10 @@ pub(super) fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
         PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
         _ => None,
     };
-    let fits = |p: [usize; 2]| (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
+    // An empty input side with padding of half the kernel has windows over padding
+    // alone, which burn answers with -inf and no winner: left to burn.
+    let [_, _, h, w] = x.dims();
+    let fits = |p: [usize; 2]| h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
     static BURN_POOL: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let dedicated = !crate::kernel::generic_forced() && !env_flag(&BURN_POOL, "INDOOR_GEONET_BURN_POOL") && runs_on_cpu_kernels(&[&x]);
     match padding {
@@ -134,7 +137,9 @@ fn pool_plane<T: Real>(x: &[T], p: &Pool, out: &mut [T], mut at: Option<&mut [u3
                     i[ow] = base + best_at as u32;
                 }
             }
-            for kc in 0..k {
+            // (No interior where the row is narrower than the padded window: `lo * s +
+            // kc - pad` may then lie before the row.)
+            for kc in (0..k).filter(|_| lo < hi) {
                 let (v, first) = (&mut v[lo..hi], lo * s + kc - pad);
                 match i.as_deref_mut() {
                     Some(i) => {
@@ -178,6 +183,7 @@ fn forward_typed<T: Real>(x: &FlexTensor, p: &Pool, indices: bool) -> (FlexTenso
     assert!(plane_in <= u32::MAX as usize, "max_pool2d: planes of {}x{} exceed u32 indices", p.h, p.w);
     let mut out = vec![T::default(); p.planes * plane_out];
     let mut at = if indices { vec![0u32; p.planes * plane_out] } else { Vec::new() };
+    assert!(plane_in > 0 || plane_out == 0, "max_pool2d: windows over an empty {}x{} input", p.h, p.w);
     if plane_out > 0 {
         let ats: Vec<Option<&mut [u32]>> = if indices { at.chunks_mut(plane_out).map(Some).collect() } else { (0..p.planes).map(|_| None).collect() };
         out.par_chunks_mut(plane_out).zip(ats).zip(src.par_chunks(plane_in)).for_each(|((o, a), x)| pool_plane(x, p, o, a));
@@ -263,30 +269,65 @@ mod tests {
     }
 
     fn pool(kernel: usize, stride: usize, pad: usize) -> MaxPool2d {
-        MaxPool2dConfig::new([kernel, kernel]).with_strides([stride, stride]).with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad)).init()
+        pool_of([kernel, kernel], [stride, stride], [pad, pad])
+    }
+
+    fn pool_of(kernel: [usize; 2], stride: [usize; 2], pad: [usize; 2]) -> MaxPool2d {
+        MaxPool2dConfig::new(kernel).with_strides(stride).with_padding(PaddingConfig2d::Explicit(pad[0], pad[1], pad[0], pad[1])).init()
+    }
+
+    /// Equal values, NaN equal to NaN.
+    fn same(a: &[f64], b: &[f64]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
     }
 
     #[test]
     fn forward_and_backward_equal_burns_max_pool_exactly() {
         let dev = cpu().autodiff();
         // The stem's 3x3 s2 p1 (even and odd sizes, a single row), 2x2 s2, 3x3 s1 p1,
-        // 5x5 s3 p2, a 3x1 column window; f64 and f32; inference and training.
-        let cases = [(3, 2, 1, (9, 16)), (3, 2, 1, (8, 7)), (3, 2, 1, (1, 6)), (2, 2, 0, (6, 9)), (3, 1, 1, (5, 5)), (5, 3, 2, (11, 10))];
-        for (dtype, (k, s, p, (h, w))) in cases.iter().enumerate().map(|(i, c)| (if i % 2 == 0 { DType::F64 } else { DType::F32 }, *c)) {
-            let pool = pool(k, s, p);
+        // 5x5 s3 p2, a 3x1 column window with strides 2 and 1, rows narrower than the
+        // padded window (5x5 s1 p2 on one column, 7x7 s2 p3 on two), and NaNs among
+        // the values; f64 and f32; inference and training.
+        let cases = [
+            ([3, 3], [2, 2], [1, 1], (9, 16), false),
+            ([3, 3], [2, 2], [1, 1], (8, 7), true),
+            ([3, 3], [2, 2], [1, 1], (1, 6), false),
+            ([2, 2], [2, 2], [0, 0], (6, 9), false),
+            ([3, 3], [1, 1], [1, 1], (5, 5), true),
+            ([5, 5], [3, 3], [2, 2], (11, 10), false),
+            ([3, 1], [2, 1], [1, 0], (7, 5), false),
+            ([5, 5], [1, 1], [2, 2], (4, 1), false),
+            ([7, 7], [2, 2], [3, 3], (5, 2), true),
+        ];
+        for (i, (k, s, p, (h, w), nans)) in cases.into_iter().enumerate() {
+            let dtype = if i % 2 == 0 { DType::F64 } else { DType::F32 };
+            let pool = pool_of(k, s, p);
             let n = 2 * 3 * h * w;
+            let mut v = values(n, k[0] + h);
+            if nans {
+                v.iter_mut().step_by(11).for_each(|x| *x = f64::NAN);
+            }
             let run = |dedicated: bool| {
-                let x = tensor(&values(n, k + h), [2, 3, h, w], &dev).cast(dtype).require_grad();
+                let x = tensor(&v, [2, 3, h, w], &dev).cast(dtype).require_grad();
                 let y = if dedicated { max_pool2d(&pool, x.clone()) } else { pool.forward(x.clone()) };
                 let weights = tensor(&values(y.shape().num_elements(), 5).iter().map(|v| v + 1.5).collect::<Vec<_>>(), y.dims(), &dev).cast(dtype);
                 let grads = (y.clone() * weights).sum().backward();
                 let inference = if dedicated { max_pool2d(&pool, x.clone().inner()) } else { pool.forward(x.clone().inner()) };
-                (to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(inference))
+                [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(inference)]
             };
             crate::kernel::force_generic(Some(false));
             let (ours, theirs) = (run(true), run(false));
-            assert_eq!(ours, theirs, "{dtype:?} {k}x{k} s{s} p{p} on {h}x{w}");
+            for (what, (a, b)) in ["forward", "gradient", "inference"].iter().zip(ours.iter().zip(&theirs)) {
+                assert!(same(a, b), "{dtype:?} {k:?} s{s:?} p{p:?} on {h}x{w}: {what} differs: {a:?} vs {b:?}");
+            }
         }
+    }
+
+    #[test]
+    fn an_empty_input_side_is_left_to_burn() {
+        // 2x2 windows with padding 1 over a 0-row input: windows of padding alone.
+        let x = Tensor::<4>::zeros([1, 2, 0, 4], &cpu());
+        assert_eq!(max_pool2d(&pool(2, 2, 1), x.clone()).dims(), pool(2, 2, 1).forward(x).dims());
     }
 
     #[test]
