@@ -108,7 +108,7 @@ pub(crate) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor) -> FlexTe
 /// A gradient buffer of `items * per_item` zeros where `wanted`, else none, and its
 /// per-item chunks for a parallel zip (`items` `None`s when not wanted): lets one pass
 /// fill any subset of several gradients without allocating the unwanted ones.
-pub(crate) fn wanted_chunks<T: Real>(buffer: &mut Vec<T>, wanted: bool, items: usize, per_item: usize) -> Vec<Option<&mut [T]>> {
+pub(crate) fn wanted_chunks<T: Clone + Default>(buffer: &mut Vec<T>, wanted: bool, items: usize, per_item: usize) -> Vec<Option<&mut [T]>> {
     if wanted && per_item > 0 {
         *buffer = vec![T::default(); items * per_item];
         buffer.chunks_mut(per_item).map(Some).collect()

@@ -42,11 +42,7 @@ def by_case(records):
 
 def summary(records):
     """One record standing for a case's rounds: the median round's by seconds."""
-    return median_by(records, lambda r: r["seconds"])
-
-
-def median_by(records, key):
-    return sorted(records, key=key)[len(records) // 2]
+    return sorted(records, key=lambda r: r["seconds"])[len(records) // 2]
 
 
 def round_ratios(a_records, b_records):

@@ -30,7 +30,6 @@ use burn::backend::autodiff::ops::{Backward, NodeGuard, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, DType, Dispatch, Flex, backend_extension};
-use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 
@@ -134,11 +133,7 @@ fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -
 /// The padding `[rows, columns]` where the dedicated kernel runs this convolution (see
 /// [`conv2d`]), `None` where burn's does.
 fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<&Tensor<4>>) -> Option<[usize; 2]> {
-    let padding = match conv.padding {
-        PaddingConfig2d::Valid => Some([0, 0]),
-        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
-        _ => None,
-    };
+    let padding = super::layers::symmetric_padding(&conv.padding);
     let plain = conv.groups == 1 && conv.dilation == [1, 1];
     let on_kernels = if weight.dtype() == DType::BF16 {
         // Inference only (no backward): the input and residual f32 on flex without autodiff.

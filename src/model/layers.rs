@@ -101,6 +101,16 @@ pub(crate) fn fold_conv_bn(conv: &Conv2d, bn: &Option<BatchNorm>) -> (Conv2d, Op
     }
 }
 
+/// `[rows, columns]` of a symmetric padding (`Valid` as zeros), `None` for an asymmetric
+/// or `Same` one: the padding the dedicated CPU kernels (convolution, max-pool) take.
+pub(crate) fn symmetric_padding(padding: &PaddingConfig2d) -> Option<[usize; 2]> {
+    match *padding {
+        PaddingConfig2d::Valid => Some([0, 0]),
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
+        _ => None,
+    }
+}
+
 /// Nearest-neighbour resize of `x` to `[height, width]` (a no-op when already that size;
 /// an exact doubling runs the dedicated [`super::upsample`] kernel on the CPU backend).
 ///

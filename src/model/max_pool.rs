@@ -24,12 +24,11 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
-use burn::nn::PaddingConfig2d;
 use burn::nn::pool::MaxPool2d;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, env_flag, new_tensor, runs_on_cpu_kernels, slice};
+use crate::kernel::{Real, by_dtype, env_flag, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
 
 /// The pooling as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -46,11 +45,7 @@ pub trait MaxPool2dBackend: burn::backend::Backend {
 /// otherwise. `INDOOR_GEONET_BURN_POOL=1` selects burn's pooling alone, for before/after
 /// timing.
 pub(super) fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
-    let padding = match pool.padding {
-        PaddingConfig2d::Valid => Some([0, 0]),
-        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
-        _ => None,
-    };
+    let padding = super::layers::symmetric_padding(&pool.padding);
     // An empty input side with padding of half the kernel has windows over padding
     // alone, which burn answers with -inf and no winner: left to burn.
     let [_, _, h, w] = x.dims();
@@ -70,7 +65,6 @@ pub(super) fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
 struct Pool {
     b: usize,
     c: usize,
-    planes: usize,
     h: usize,
     w: usize,
     kernel: [usize; 2],
@@ -85,7 +79,12 @@ impl Pool {
         let [b, c, h, w] = shape;
         assert!((0..2).all(|a| kernel[a] > 0 && stride[a] > 0 && 2 * pad[a] <= kernel[a]), "max_pool2d: kernel {kernel:?}, stride {stride:?} and padding {pad:?} need a positive kernel and stride and padding of at most half the kernel");
         let out = |n: usize, a: usize| if n + 2 * pad[a] < kernel[a] { 0 } else { (n + 2 * pad[a] - kernel[a]) / stride[a] + 1 };
-        Self { b, c, planes: b * c, h, w, kernel, stride, pad, ho: out(h, 0), wo: out(w, 1) }
+        Self { b, c, h, w, kernel, stride, pad, ho: out(h, 0), wo: out(w, 1) }
+    }
+
+    /// Planes (images x channels).
+    fn planes(&self) -> usize {
+        self.b * self.c
     }
 
     /// The input indices along axis `a` (of size `n`) that window `o` covers.
@@ -181,11 +180,11 @@ fn forward_typed<T: Real>(x: &FlexTensor, p: &Pool, indices: bool) -> (FlexTenso
     let src = slice::<T>(x);
     let (plane_in, plane_out) = (p.h * p.w, p.ho * p.wo);
     assert!(plane_in <= u32::MAX as usize, "max_pool2d: planes of {}x{} exceed u32 indices", p.h, p.w);
-    let mut out = vec![T::default(); p.planes * plane_out];
-    let mut at = if indices { vec![0u32; p.planes * plane_out] } else { Vec::new() };
+    let mut out = vec![T::default(); p.planes() * plane_out];
+    let mut at: Vec<u32> = Vec::new();
     assert!(plane_in > 0 || plane_out == 0, "max_pool2d: windows over an empty {}x{} input", p.h, p.w);
     if plane_out > 0 {
-        let ats: Vec<Option<&mut [u32]>> = if indices { at.chunks_mut(plane_out).map(Some).collect() } else { (0..p.planes).map(|_| None).collect() };
+        let ats = wanted_chunks(&mut at, indices, p.planes(), plane_out);
         out.par_chunks_mut(plane_out).zip(ats).zip(src.par_chunks(plane_in)).for_each(|((o, a), x)| pool_plane(x, p, o, a));
     }
     (new_tensor(out, [p.b, p.c, p.ho, p.wo], x.dtype()), indices.then_some(at))
@@ -260,6 +259,7 @@ impl<C: CheckpointStrategy> MaxPool2dBackend for Autodiff<Flex, C> {
 mod tests {
     use super::*;
     use crate::test_util::{cpu, tensor, to_vec};
+    use burn::nn::PaddingConfig2d;
     use burn::nn::pool::MaxPool2dConfig;
     use burn::tensor::DType;
 

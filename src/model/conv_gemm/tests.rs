@@ -1,6 +1,7 @@
 use super::*;
 use crate::test_util::{check_gradient, cpu, max_abs_diff as max_diff, tensor, to_vec};
 use burn::module::Param;
+use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2dConfig;
 use burn::tensor::{DType, Device, Distribution};
 
