@@ -25,22 +25,41 @@ use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
 pub struct DemoOptions {
     /// Output folder: data, runs, `report.md`, `metrics.json`, `figures/`.
     pub out: PathBuf,
-    /// Frames rendered per training sequence (two sequences: a corridor and a room).
+    /// Frames rendered per training sequence (two corridors).
     pub train_frames: usize,
-    /// Frames rendered per held-out sequence (another corridor and room).
+    /// Frames rendered per held-out sequence (two corridors of other layouts).
     pub heldout_frames: usize,
     /// Steps of the unsupervised run.
     pub unsup_steps: u64,
     /// Steps of the weakly supervised run (initialised from the unsupervised model).
     pub wsup_steps: u64,
+    /// Training seeds: each trains its own UnSup and WSup pair (weights and data order).
+    pub seeds: u64,
     /// Progress bars.
     pub progress: bool,
 }
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        Self { out: PathBuf::from("demo-output"), train_frames: 240, heldout_frames: 90, unsup_steps: 300, wsup_steps: 300, progress: true }
+        Self { out: PathBuf::from("demo-output"), train_frames: 240, heldout_frames: 90, unsup_steps: 600, wsup_steps: 300, seeds: 1, progress: true }
     }
+}
+
+/// Source frames between consecutive frames of a demo snippet: 0.2 s at 30 Hz, 0.15-0.25
+/// m of camera travel. At the stride of 2 used before, the depth-dependent part of the
+/// image motion was under a pixel at 64x48, and the objective at the recorded depth was
+/// within 7% of a constant depth's (`diagnose landscape`); at 6 it is 21% below.
+pub const DEMO_STRIDE: usize = 6;
+
+/// The demo's loss: the paper's, with the smoothness weight lambda_D at 0.05 instead of
+/// 0.5. An unsupervised model's depth scale is free and starts near 0.4 m (disparity
+/// 2.5, the heads' midpoint), where the first-order smoothness of raw disparity weighs
+/// about 7x more against the photometric term than at the scenes' metric scale (3 m)
+/// that a model trained with recorded poses reaches; at 0.5 the joint model stayed flat
+/// (median-scaled abs_rel 1.00x the constant's after 500 steps), at 0.05 it learns
+/// (0.63x); see docs/diagnostics.md.
+pub fn demo_loss() -> crate::loss::LossConfig {
+    crate::loss::LossConfig { smoothness_weight: 0.05, ..Default::default() }
 }
 
 /// Snippet size of the demo ([`TrainConfig::small`]): 3 frames at 48x64.
@@ -56,6 +75,9 @@ pub struct DemoScores {
     pub depth_rmse_median_scaled: f64,
     /// Mean snippet ATE (SfMLearner), metres.
     pub pose_ate: f64,
+    /// Reference-frame abs_rel after per-image median scaling.
+    #[serde(default)]
+    pub abs_rel_median_scaled: f64,
 }
 
 /// What the demo produced.
@@ -69,6 +91,10 @@ pub struct DemoOutcome {
     pub unsup: DemoScores,
     /// Scores of the weakly supervised model.
     pub wsup: DemoScores,
+    /// The constant-depth predictor's scores (its ATE: zero motion's).
+    pub constant: DemoScores,
+    /// The UnSup and WSup scores of every seed, seed 0 first.
+    pub per_seed: Vec<(DemoScores, DemoScores)>,
 }
 
 fn stage(msg: &str) {
@@ -92,7 +118,7 @@ fn prepare_split(sequences: &[PathBuf], out: &Path, all_val: bool, progress: boo
     }
     let mut p = PrepareConfig::new(out);
     p.snippet_len = 3;
-    p.stride = 2;
+    p.stride = DEMO_STRIDE;
     p.height = H;
     p.width = W;
     p.progress = progress;
@@ -105,9 +131,11 @@ fn prepare_split(sequences: &[PathBuf], out: &Path, all_val: bool, progress: boo
     Ok(())
 }
 
-fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64) -> TrainConfig {
+fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -> TrainConfig {
     let mut c = TrainConfig::small(data, out, steps);
     c.mode = mode;
+    c.seed = seed;
+    c.loss = demo_loss();
     c.log_every = 10;
     c.checkpoint_every = 50;
     c.validate_every = (steps / 6).max(1);
@@ -119,13 +147,31 @@ fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64) -> TrainConf
     c
 }
 
+impl DemoScores {
+    /// A model's scores from its evaluation (`baseline`: the constant-depth, zero-motion
+    /// predictor's scores of the same evaluation instead). `context` names the data in
+    /// the error when ground truth is missing.
+    pub fn from_evaluation(e: &SnippetEvaluation, baseline: bool, context: &str) -> Result<Self> {
+        let missing = || Error::invalid(context, "the evaluated snippets lack ground-truth depth or poses");
+        let (metric, med, ate) = if baseline {
+            (e.constant_metric, e.constant_median_scaled, e.zero_motion_ate)
+        } else {
+            (e.depth_metric, e.depth_median_scaled, e.ate_mean)
+        };
+        let (metric, med) = (metric.ok_or_else(missing)?, med.ok_or_else(missing)?);
+        Ok(DemoScores { depth_rmse: metric.rmse, depth_rmse_median_scaled: med.rmse, pose_ate: ate.ok_or_else(missing)?, abs_rel_median_scaled: med.abs_rel })
+    }
+}
+
 fn scores(e: &SnippetEvaluation) -> Result<DemoScores> {
-    let missing = || Error::invalid("demo", "the held-out data lack ground truth");
-    Ok(DemoScores {
-        depth_rmse: e.depth_metric.ok_or_else(missing)?.rmse,
-        depth_rmse_median_scaled: e.depth_median_scaled.ok_or_else(missing)?.rmse,
-        pose_ate: e.ate_mean.ok_or_else(missing)?,
-    })
+    DemoScores::from_evaluation(e, false, "demo")
+}
+
+/// Mean, minimum and maximum of one score over seeds.
+fn spread(values: impl Iterator<Item = f64>) -> serde_json::Value {
+    let v: Vec<f64> = values.collect();
+    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+    json!({"mean": mean, "min": v.iter().copied().fold(f64::INFINITY, f64::min), "max": v.iter().copied().fold(f64::NEG_INFINITY, f64::max)})
 }
 
 /// Runs the demo.
@@ -133,11 +179,14 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let out = &options.out;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     stage("1/5 rendering synthetic indoor sequences (TUM RGB-D layout)");
+    // Corridors, as in the paper's data (a robot in MobileRGBD's corridors, a walker in
+    // RSM Hallway): the synthetic room's walk circles the room with the camera turned
+    // inward, motion that inverted the learned depth (docs/diagnostics.md).
     let seqs = [
-        ("train-corridor", SceneKind::Corridor, 1, options.train_frames),
-        ("train-room", SceneKind::Room, 2, options.train_frames),
-        ("heldout-corridor", SceneKind::Corridor, 101, options.heldout_frames),
-        ("heldout-room", SceneKind::Room, 102, options.heldout_frames),
+        ("train-corridor-a", SceneKind::Corridor, 1, options.train_frames),
+        ("train-corridor-b", SceneKind::Corridor, 3, options.train_frames),
+        ("heldout-corridor-a", SceneKind::Corridor, 101, options.heldout_frames),
+        ("heldout-corridor-b", SceneKind::Corridor, 103, options.heldout_frames),
     ];
     let mut dirs = Vec::new();
     for (name, scene, seed, frames) in seqs {
@@ -151,44 +200,92 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     prepare_split(&dirs[..2], &train_data, false, options.progress)?;
     prepare_split(&dirs[2..], &heldout_data, true, options.progress)?;
 
-    stage(&format!("3/5 training the unsupervised model ({} steps)", options.unsup_steps));
-    let unsup = run_config(&train_data, &out.join("runs/unsup"), TrainMode::Unsup, options.unsup_steps);
-    let invocation = TrainInvocation { resume: true, progress: options.progress };
-    let unsup_out = train(&unsup, &invocation)?;
-    stage(&format!("4/5 training the weakly supervised model from it ({} steps)", options.wsup_steps));
-    let mut wsup = run_config(&train_data, &out.join("runs/wsup"), TrainMode::Wsup, options.wsup_steps);
-    wsup.init_from = Some(unsup_out.model_path.clone());
-    let wsup_out = train(&wsup, &invocation)?;
-
-    stage("5/5 evaluating both on the held-out sequences");
     let device = Device::default();
-    let pick = |o: &crate::train::TrainOutcome| o.best_path.clone().unwrap_or_else(|| o.model_path.clone());
-    let (unsup_path, wsup_path) = (pick(&unsup_out), pick(&wsup_out));
-    let unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
-    let wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
     let heldout = SnippetDataset::open(&heldout_data, "val", Some(3))?;
     let loader = Loader::new(heldout, LoaderConfig::in_order(4, None))?;
     let options_eval = DepthEvalOptions::default();
-    let eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, &device)?;
-    let eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, &device)?;
-    let (su, sw) = (scores(&eval_u)?, scores(&eval_w)?);
+    let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, 0.1, 10.0, 200)?;
+    let invocation = TrainInvocation { resume: true, progress: options.progress };
+    let pick = |o: &crate::train::TrainOutcome| o.best_path.clone().unwrap_or_else(|| o.model_path.clone());
+    let mut per_seed = Vec::new();
+    let mut first = None;
+    for seed in 0..options.seeds.max(1) {
+        let runs = if seed == 0 { out.join("runs") } else { out.join(format!("runs/seed{seed}")) };
+        let of = if options.seeds > 1 { format!(", seed {seed}") } else { String::new() };
+        stage(&format!("3/5 training the unsupervised model ({} steps{of})", options.unsup_steps));
+        let unsup = run_config(&train_data, &runs.join("unsup"), TrainMode::Unsup, options.unsup_steps, seed);
+        let unsup_out = train(&unsup, &invocation)?;
+        stage(&format!("4/5 training the weakly supervised model from it ({} steps{of})", options.wsup_steps));
+        let mut wsup = run_config(&train_data, &runs.join("wsup"), TrainMode::Wsup, options.wsup_steps, seed);
+        wsup.init_from = Some(unsup_out.model_path.clone());
+        let wsup_out = train(&wsup, &invocation)?;
+
+        stage(&format!("5/5 evaluating both on the held-out sequences{of}"));
+        let (unsup_path, wsup_path) = (pick(&unsup_out), pick(&wsup_out));
+        let unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
+        let wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
+        let eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, constant, &device)?;
+        let eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, constant, &device)?;
+        per_seed.push((scores(&eval_u)?, scores(&eval_w)?));
+        if first.is_none() {
+            first = Some((unsup_model, wsup_model, eval_u, eval_w, unsup_path, wsup_path));
+        }
+    }
+    let (unsup_model, wsup_model, eval_u, eval_w, unsup_path, wsup_path) = first.expect("at least one seed");
+    let (su, sw) = per_seed[0].clone();
+    let sc = DemoScores::from_evaluation(&eval_u, true, "demo")?;
 
     let models = [("IndoorGeoNet-UnSup", &unsup_model), ("IndoorGeoNet-WSup", &wsup_model)];
-    let section = report::build_section("held-out synthetic sequences", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
+    let section = report::build_section("held-out synthetic corridors", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
 
-    let metrics = json!({"models": {"unsup": su, "wsup": sw}});
+    let mut metrics = json!({"models": {"unsup": su, "wsup": sw, "constant": sc}});
+    if per_seed.len() > 1 {
+        type Score = fn(&DemoScores) -> f64;
+        let keys: [(&str, Score); 4] = [
+            ("depth_rmse", |s| s.depth_rmse),
+            ("depth_rmse_median_scaled", |s| s.depth_rmse_median_scaled),
+            ("abs_rel_median_scaled", |s| s.abs_rel_median_scaled),
+            ("pose_ate", |s| s.pose_ate),
+        ];
+        let summary = |which: usize| -> serde_json::Map<String, serde_json::Value> {
+            keys.iter().map(|(k, f)| (k.to_string(), spread(per_seed.iter().map(|p| f(if which == 0 { &p.0 } else { &p.1 }))))).collect()
+        };
+        metrics["seeds"] = json!(per_seed.iter().map(|(u, w)| json!({"unsup": u, "wsup": w})).collect::<Vec<_>>());
+        metrics["over_seeds"] = json!({"unsup": summary(0), "wsup": summary(1)});
+    }
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let rel = |p: &Path| p.strip_prefix(out).unwrap_or(p).display().to_string();
-    let intro = format!(
-        "Two synthetic training sequences (a corridor and a room, {} frames each) and two held-out ones ({} frames each), \
-         3-frame snippets at {W}x{H}, tiny encoder. IndoorGeoNet-UnSup: {} unsupervised steps; IndoorGeoNet-WSup: initialised \
+    let mut intro = format!(
+        "Two synthetic training corridors ({} frames each) and two held-out corridors of other layouts ({} frames each), \
+         3-frame snippets at {W}x{H} with {DEMO_STRIDE} frames between snippet frames, tiny encoder, smoothness weight 0.05 \
+         (see docs/diagnostics.md). IndoorGeoNet-UnSup: {} unsupervised steps; IndoorGeoNet-WSup: initialised \
          from it, {} weakly supervised steps. Models evaluated: `{}` and `{}` (best by validation on the training sequences' split). \
          Training logs: `runs/*/log.jsonl`, loss curves: `runs/*/loss.png`.",
         options.train_frames, options.heldout_frames, options.unsup_steps, options.wsup_steps, rel(&unsup_path), rel(&wsup_path)
     );
+    if options.seeds > 1 {
+        intro.push_str(&seed_table(&per_seed, &sc));
+    }
     let report = report::write_report(out, "indoor-geonet demo report", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
-    Ok(DemoOutcome { report, metrics: metrics_path, unsup: su, wsup: sw })
+    Ok(DemoOutcome { report, metrics: metrics_path, unsup: su, wsup: sw, constant: sc, per_seed })
+}
+
+/// The report's table of every seed's held-out scores, with the baseline's last.
+fn seed_table(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> String {
+    let mut t = format!("\n\nTables and figures below are seed 0's. Held-out scores of each of {} training seeds:\n\n", per_seed.len());
+    t.push_str("| seed | abs_rel, median-scaled (UnSup / WSup) | RMSE m (UnSup / WSup) | RMSE, median-scaled (UnSup / WSup) | ATE m (UnSup / WSup) |\n|---|---|---|---|---|\n");
+    let row = |name: String, u: &DemoScores, w: &DemoScores| {
+        format!(
+            "| {name} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {:.4} / {:.4} |\n",
+            u.abs_rel_median_scaled, w.abs_rel_median_scaled, u.depth_rmse, w.depth_rmse, u.depth_rmse_median_scaled, w.depth_rmse_median_scaled, u.pose_ate, w.pose_ate
+        )
+    };
+    for (k, (u, w)) in per_seed.iter().enumerate() {
+        t.push_str(&row(k.to_string(), u, w));
+    }
+    t.push_str(&row("constant depth, zero motion".into(), constant, constant));
+    t
 }
 

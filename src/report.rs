@@ -11,7 +11,9 @@ use crate::data::{Batch, Loader};
 use crate::error::{Error, Result};
 use crate::eval::SnippetEvaluation;
 use crate::infer::synthesize_view;
-use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb};
+use crate::io::{
+    ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb,
+};
 use crate::model::GeoNetModel;
 use crate::train::{TrainBatch, predict};
 
@@ -49,8 +51,15 @@ pub struct ReportSection {
 fn frame_image(batch: &Batch, s: usize, f: usize) -> RgbImage {
     let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
     let start = (s * n + f) * 3 * h * w;
-    let data = batch.frames[start..start + 3 * h * w].iter().map(|v| (v + 1.0) * 0.5).collect();
-    RgbImage { width: w, height: h, data }
+    let data = batch.frames[start..start + 3 * h * w]
+        .iter()
+        .map(|v| (v + 1.0) * 0.5)
+        .collect();
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 fn median(v: &mut [f32]) -> f32 {
@@ -59,12 +68,26 @@ fn median(v: &mut [f32]) -> f32 {
 }
 
 fn slug(s: &str) -> String {
-    s.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '-'
+            }
+        })
+        .collect()
 }
 
 /// Writes the figure images of three samples spread over `loader`'s data into `dir`,
 /// names prefixed with `prefix`.
-pub fn write_figures(loader: &Loader, models: &[(&str, &GeoNetModel)], dir: &Path, prefix: &str, device: &Device) -> Result<Vec<FigureRow>> {
+pub fn write_figures(
+    loader: &Loader,
+    models: &[(&str, &GeoNetModel)],
+    dir: &Path,
+    prefix: &str,
+    device: &Device,
+) -> Result<Vec<FigureRow>> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut rows = Vec::new();
     let spread = (loader.batches_per_epoch() / 3).max(1);
@@ -72,33 +95,92 @@ pub fn write_figures(loader: &Loader, models: &[(&str, &GeoNetModel)], dir: &Pat
         let batch = batch?;
         let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
         let r = n / 2;
-        let gt = batch.depth_m.as_ref().map(|d| d[r * h * w..(r + 1) * h * w].to_vec()).unwrap_or_else(|| vec![0.0; h * w]);
+        let gt = batch
+            .depth_m
+            .as_ref()
+            .map(|d| d[r * h * w..(r + 1) * h * w].to_vec())
+            .unwrap_or_else(|| vec![0.0; h * w]);
         let valid: Vec<f32> = gt.iter().copied().filter(|d| *d > 0.0).collect();
-        let lo = valid.iter().copied().fold(f32::MAX, f32::min).clamp(0.05, 10.0);
+        let lo = valid
+            .iter()
+            .copied()
+            .fold(f32::MAX, f32::min)
+            .clamp(0.05, 10.0);
         let hi = valid.iter().copied().fold(0f32, f32::max).max(lo + 0.1);
         let name = |what: &str| format!("{prefix}sample{k}_{what}.png");
         let reference = frame_image(&batch, 0, r);
         let neighbour = frame_image(&batch, 0, 0);
         write_rgb(&dir.join(name("input")), &reference.data, w, h)?;
         write_rgb(&dir.join(name("neighbour")), &neighbour.data, w, h)?;
-        write_png_bytes(&dir.join(name("gt_depth")), &colourize_depth(&gt, lo, hi, ColourMap::Magma), w, h, 3)?;
+        write_png_bytes(
+            &dir.join(name("gt_depth")),
+            &colourize_depth(&gt, lo, hi, ColourMap::Magma),
+            w,
+            h,
+            3,
+        )?;
         let tb = TrainBatch::from_batch(&batch, true, device);
-        let mut row = FigureRow { input: name("input"), gt_depth: name("gt_depth"), depths: vec![], neighbour: name("neighbour"), synths: vec![] };
+        let mut row = FigureRow {
+            input: name("input"),
+            gt_depth: name("gt_depth"),
+            depths: vec![],
+            neighbour: name("neighbour"),
+            synths: vec![],
+        };
         for (label, model) in models {
             let label = slug(label);
             let p = predict(model, &tb.frames);
-            let depth: Vec<f32> = p.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
+            let depth: Vec<f32> = p.disps[0][r]
+                .clone()
+                .recip()
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .expect("float data");
             let depth = depth[..h * w].to_vec();
-            let mut pd: Vec<f32> = gt.iter().zip(&depth).filter(|(g, _)| **g > 0.0).map(|(_, d)| *d).collect();
+            let mut pd: Vec<f32> = gt
+                .iter()
+                .zip(&depth)
+                .filter(|(g, _)| **g > 0.0)
+                .map(|(_, d)| *d)
+                .collect();
             let mut gd = valid.clone();
-            let scale = if pd.is_empty() { 1.0 } else { median(&mut gd) / median(&mut pd) };
+            let scale = if pd.is_empty() {
+                1.0
+            } else {
+                median(&mut gd) / median(&mut pd)
+            };
             let shown: Vec<f32> = depth.iter().map(|d| d * scale).collect();
-            let (lo_p, hi_p) = if valid.is_empty() { (0.05, 10.0) } else { (lo, hi) };
-            write_png_bytes(&dir.join(name(&format!("{label}_depth"))), &colourize_depth(&shown, lo_p, hi_p, ColourMap::Magma), w, h, 3)?;
+            let (lo_p, hi_p) = if valid.is_empty() {
+                (0.05, 10.0)
+            } else {
+                (lo, hi)
+            };
+            write_png_bytes(
+                &dir.join(name(&format!("{label}_depth"))),
+                &colourize_depth(&shown, lo_p, hi_p, ColourMap::Magma),
+                w,
+                h,
+                3,
+            )?;
             row.depths.push(name(&format!("{label}_depth")));
-            let pose: Vec<f64> = p.pose_vecs.clone().slice([0..1, 0..1, 0..6]).into_data().try_into_vec_as::<f64>().expect("float data");
+            let pose: Vec<f64> = p
+                .pose_vecs
+                .clone()
+                .slice([0..1, 0..1, 0..6])
+                .into_data()
+                .try_into_vec_as::<f64>()
+                .expect("float data");
             let pose: [f64; 6] = pose.try_into().expect("6 values");
-            let (img, _) = synthesize_view(&neighbour, &DepthMap { width: w, height: h, data_m: depth }, &pose, &batch.intrinsics[0]);
+            let (img, _) = synthesize_view(
+                &neighbour,
+                &DepthMap {
+                    width: w,
+                    height: h,
+                    data_m: depth,
+                },
+                &pose,
+                &batch.intrinsics[0],
+            );
             write_rgb(&dir.join(name(&format!("{label}_synth"))), &img, w, h)?;
             row.synths.push(name(&format!("{label}_synth")));
         }
@@ -146,14 +228,27 @@ pub fn build_section(
 ) -> Result<ReportSection> {
     let dir = out.join("figures");
     let figures = write_figures(loader, models, &dir, prefix, device)?;
-    let fig1: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.gt_depth.clone()], f.depths.clone()].concat()).collect();
-    let fig2: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.neighbour.clone()], f.synths.clone()].concat()).collect();
-    let (figure1, figure2) = (format!("{prefix}figure1.png"), format!("{prefix}figure2.png"));
+    let fig1: Vec<Vec<String>> = figures
+        .iter()
+        .map(|f| [vec![f.input.clone(), f.gt_depth.clone()], f.depths.clone()].concat())
+        .collect();
+    let fig2: Vec<Vec<String>> = figures
+        .iter()
+        .map(|f| [vec![f.input.clone(), f.neighbour.clone()], f.synths.clone()].concat())
+        .collect();
+    let (figure1, figure2) = (
+        format!("{prefix}figure1.png"),
+        format!("{prefix}figure2.png"),
+    );
     write_montage(&dir, &fig1, &dir.join(&figure1))?;
     write_montage(&dir, &fig2, &dir.join(&figure2))?;
     Ok(ReportSection {
         dataset: dataset.to_string(),
-        evaluations: models.iter().map(|(n, _)| n.to_string()).zip(evaluations.iter().cloned()).collect(),
+        evaluations: models
+            .iter()
+            .map(|(n, _)| n.to_string())
+            .zip(evaluations.iter().cloned())
+            .collect(),
         figures,
         figure1,
         figure2,
@@ -167,26 +262,74 @@ fn fmt(v: Option<f64>, digits: usize) -> String {
     }
 }
 
-/// The tables of a section as (header, rows) pairs: Table 1 then Table 2.
+/// `+12%` style: the fraction of the constant predictor's median-scaled abs_rel that a
+/// model removes.
+fn gain(model: Option<f64>, baseline: Option<f64>) -> String {
+    match (model, baseline) {
+        (Some(m), Some(b)) if b > 0.0 => format!("{:+.0}%", 100.0 * crate::eval::improvement(m, b)),
+        _ => "-".to_string(),
+    }
+}
+
+/// The tables of a section as (header, rows) pairs: Table 1 (with the constant-depth,
+/// zero-motion baseline as its first row) then Table 2.
 fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2] {
-    let t1 = section
+    let base = section.evaluations.first().map(|(_, e)| e);
+    let base_abs_rel = base.and_then(|e| e.constant_median_scaled.map(|m| m.abs_rel));
+    let mut t1: Vec<Vec<String>> = base
+        .filter(|e| e.constant_median_scaled.is_some() || e.zero_motion_ate.is_some())
+        .map(|e| {
+            vec![
+                "constant depth, zero motion (baseline)".to_string(),
+                fmt(e.constant_metric.map(|m| m.rmse), 3),
+                fmt(e.constant_median_scaled.map(|m| m.rmse), 3),
+                fmt(e.constant_median_scaled.map(|m| m.abs_rel), 3),
+                "0%".to_string(),
+                fmt(e.constant_median_scaled.map(|m| m.a1), 3),
+                fmt(e.zero_motion_ate, 4),
+                "-".to_string(),
+            ]
+        })
+        .into_iter()
+        .collect();
+    t1.extend(section.evaluations.iter().map(|(name, e)| {
+        let abs_rel = e.depth_median_scaled.map(|m| m.abs_rel);
+        vec![
+            name.clone(),
+            fmt(e.depth_metric.map(|m| m.rmse), 3),
+            fmt(e.depth_median_scaled.map(|m| m.rmse), 3),
+            fmt(abs_rel, 3),
+            gain(abs_rel, base_abs_rel),
+            fmt(e.depth_median_scaled.map(|m| m.a1), 3),
+            fmt(e.ate_mean, 4),
+            fmt(e.ate_std, 4),
+        ]
+    }));
+    let t2 = section
         .evaluations
         .iter()
         .map(|(name, e)| {
             vec![
                 name.clone(),
-                fmt(e.depth_metric.map(|m| m.rmse), 3),
-                fmt(e.depth_median_scaled.map(|m| m.rmse), 3),
-                fmt(e.depth_median_scaled.map(|m| m.abs_rel), 3),
-                fmt(e.depth_median_scaled.map(|m| m.a1), 3),
-                fmt(e.ate_mean, 4),
-                fmt(e.ate_std, 4),
+                fmt(Some(e.recon_rmse), 2),
+                fmt(Some(e.recon_ssim), 4),
             ]
         })
         .collect();
-    let t2 = section.evaluations.iter().map(|(name, e)| vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4)]).collect();
     [
-        (vec!["model", "depth RMSE (m)", "depth RMSE, median-scaled (m)", "abs_rel (median-scaled)", "delta<1.25 (median-scaled)", "pose ATE (m)", "ATE std"], t1),
+        (
+            vec![
+                "model",
+                "depth RMSE (m)",
+                "depth RMSE, median-scaled (m)",
+                "abs_rel (median-scaled)",
+                "abs_rel gain over constant",
+                "delta<1.25 (median-scaled)",
+                "pose ATE (m)",
+                "ATE std",
+            ],
+            t1,
+        ),
         (vec!["model", "reconstruction RMSE (0-255)", "SSIM"], t2),
     ]
 }
@@ -197,16 +340,30 @@ pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> 
     for sec in sections {
         let [t1, t2] = tables(sec);
         let table = |s: &mut String, (header, rows): (Vec<&str>, Vec<Vec<String>>)| {
-            s.push_str(&format!("| {} |\n|{}\n", header.join(" | "), "---|".repeat(header.len())));
+            s.push_str(&format!(
+                "| {} |\n|{}\n",
+                header.join(" | "),
+                "---|".repeat(header.len())
+            ));
             for r in rows {
                 s.push_str(&format!("| {} |\n", r.join(" | ")));
             }
             s.push('\n');
         };
-        s.push_str(&format!("## {}\n\n### Table 1: depth and pose\n\n", sec.dataset));
+        s.push_str(&format!(
+            "## {}\n\n### Table 1: depth and pose\n\n",
+            sec.dataset
+        ));
         table(&mut s, t1);
         let e = &sec.evaluations[0].1;
-        s.push_str(&format!("{} reference frames with depth, {} snippets with poses; depth capped to 0.1-10 m.\n\n", e.depth_count, e.pose_count));
+        s.push_str(&format!(
+            "{} reference frames with depth, {} snippets with poses; depth capped to 0.1-10 m.",
+            e.depth_count, e.pose_count
+        ));
+        s.push_str(&match e.constant_depth_m {
+            Some(c) => format!(" The baseline predicts one depth everywhere ({c:.3} m, the training split's mean, for the metric RMSE; median-scaled, each frame's median) and no camera motion; the gain column is the share of its median-scaled abs_rel a model removes.\n\n"),
+            None => " The baseline predicts one depth everywhere (median-scaled: each frame's median) and no camera motion.\n\n".to_string(),
+        });
         s.push_str("### Table 2: novel view synthesis\n\nEach neighbour warped into its reference frame with the model's depth and pose; over the valid pixels.\n\n");
         table(&mut s, t2);
         let names: Vec<&str> = sec.evaluations.iter().map(|(n, _)| n.as_str()).collect();
@@ -217,7 +374,9 @@ pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> 
 }
 
 fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }
 
 /// Renders the report as a self-contained HTML page (images referenced from `figures/`).
@@ -229,7 +388,11 @@ pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> Stri
     );
     for sec in sections {
         s.push_str(&format!("<h2>{}</h2>\n", html_escape(&sec.dataset)));
-        for (caption, (header, rows)) in ["Table 1: depth and pose", "Table 2: novel view synthesis"].iter().zip(tables(sec)) {
+        for (caption, (header, rows)) in
+            ["Table 1: depth and pose", "Table 2: novel view synthesis"]
+                .iter()
+                .zip(tables(sec))
+        {
             s.push_str(&format!("<h3>{caption}</h3>\n<table><tr>"));
             for h in header {
                 s.push_str(&format!("<th>{}</th>", html_escape(h)));
@@ -251,9 +414,18 @@ pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> Stri
 }
 
 /// Writes `<out>/report.md` and `<out>/report.html` atomically; returns the Markdown path.
-pub fn write_report(out: &Path, title: &str, intro: &str, sections: &[ReportSection]) -> Result<PathBuf> {
+pub fn write_report(
+    out: &Path,
+    title: &str,
+    intro: &str,
+    sections: &[ReportSection],
+) -> Result<PathBuf> {
     let md = out.join("report.md");
-    crate::io::write_atomic(&md, |w| w.write_all(render_markdown(title, intro, sections).as_bytes()))?;
-    crate::io::write_atomic(&out.join("report.html"), |w| w.write_all(render_html(title, intro, sections).as_bytes()))?;
+    crate::io::write_atomic(&md, |w| {
+        w.write_all(render_markdown(title, intro, sections).as_bytes())
+    })?;
+    crate::io::write_atomic(&out.join("report.html"), |w| {
+        w.write_all(render_html(title, intro, sections).as_bytes())
+    })?;
     Ok(md)
 }

@@ -18,14 +18,15 @@ fn demo_writes_report_metrics_and_figures() {
     let result = run();
     assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
     let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
-    for model in ["unsup", "wsup"] {
-        for key in ["depth_rmse", "depth_rmse_median_scaled", "pose_ate"] {
+    for model in ["unsup", "wsup", "constant"] {
+        for key in ["depth_rmse", "depth_rmse_median_scaled", "pose_ate", "abs_rel_median_scaled"] {
             let v = metrics["models"][model][key].as_f64().unwrap_or_else(|| panic!("{model}.{key} missing"));
             assert!(v.is_finite() && v >= 0.0, "{model}.{key} = {v}");
         }
     }
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("IndoorGeoNet-UnSup") && report.contains("IndoorGeoNet-WSup"));
+    assert!(report.contains("constant depth, zero motion (baseline)"), "{report}");
     for line in report.lines().filter(|l| l.contains("](figures/")) {
         for name in line.split("](figures/").skip(1).map(|s| s.split(')').next().unwrap()) {
             let img = image::open(out.join("figures").join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));

@@ -12,12 +12,16 @@ pub struct DemoArgs {
     #[arg(long, default_value = "demo-output")]
     pub out: PathBuf,
     /// Steps of the unsupervised run.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 600)]
     pub unsup_steps: u64,
     /// Steps of the weakly supervised run.
     #[arg(long, default_value_t = 300)]
     pub wsup_steps: u64,
-    /// Frames per training sequence.
+    /// Train this many seeds (each its own UnSup and WSup pair) and report every seed's
+    /// held-out scores with their mean and range; tables and figures show seed 0.
+    #[arg(long, default_value_t = 1)]
+    pub seeds: u64,
+    /// Frames per training sequence (two corridors).
     #[arg(long, default_value_t = 240)]
     pub frames: usize,
     /// No progress bars.
@@ -32,13 +36,18 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         train_frames: args.frames,
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
+        seeds: args.seeds,
         progress: !args.quiet,
         ..Default::default()
     };
     let outcome = run_demo(&options)?;
-    println!("{:<22} {:>12} {:>24} {:>12}", "model", "depth RMSE", "RMSE (median-scaled)", "pose ATE");
-    for (name, s) in [("IndoorGeoNet-UnSup", &outcome.unsup), ("IndoorGeoNet-WSup", &outcome.wsup)] {
-        println!("{name:<22} {:>12.3} {:>24.3} {:>12.4}", s.depth_rmse, s.depth_rmse_median_scaled, s.pose_ate);
+    println!("{:<40} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
+    let row = |name: &str, s: &crate::demo::DemoScores| println!("{name:<40} {:>12.3} {:>22.3} {:>24.3} {:>10.4}", s.depth_rmse, s.depth_rmse_median_scaled, s.abs_rel_median_scaled, s.pose_ate);
+    row("constant depth, zero motion (baseline)", &outcome.constant);
+    for (k, (u, w)) in outcome.per_seed.iter().enumerate() {
+        let tag = if outcome.per_seed.len() > 1 { format!(" (seed {k})") } else { String::new() };
+        row(&format!("IndoorGeoNet-UnSup{tag}"), u);
+        row(&format!("IndoorGeoNet-WSup{tag}"), w);
     }
     println!("report: {}", outcome.report.display());
     Ok(())

@@ -5,12 +5,14 @@
 
 mod bench;
 mod demo;
+mod diagnose;
 mod eval;
+mod experiment;
 mod model;
 mod odometry;
 mod predict;
-mod report;
 mod prepare;
+mod report;
 mod synth;
 mod train;
 mod warp;
@@ -50,8 +52,15 @@ pub enum Command {
     /// The main job on built-in data: synthesise indoor sequences, train an unsupervised
     /// and a weakly supervised model, evaluate both, write a report.
     Demo(demo::DemoArgs),
+    /// Why self-supervision does or does not teach depth: the loss landscape at the
+    /// recorded depth and poses, and short fits with one half of the problem given.
+    Diagnose(diagnose::DiagnoseArgs),
     /// Score depth maps (Eigen metrics) or snippet trajectories (ATE) stored in files.
     Eval(eval::EvalArgs),
+    /// The recommended CPU recipe on your recordings: prepare training and test
+    /// recordings, score the constant-depth baseline, train UnSup, WSup (from UnSup) and a
+    /// supervised-only model, write the report and metrics.json.
+    Experiment(experiment::ExperimentArgs),
     /// Depth maps (.npy, 16-bit PNG, colour-mapped PNG) and point clouds (PLY) from images.
     Predict(predict::PredictArgs),
     /// A camera trajectory from a frame sequence by chaining PoseNet's relative poses
@@ -73,7 +82,9 @@ pub fn run(cli: Cli) -> crate::Result<()> {
         Command::Model(args) => model::run(&args),
         Command::Train(args) => train::run(&args),
         Command::Demo(args) => demo::run(&args),
+        Command::Diagnose(args) => diagnose::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Experiment(args) => experiment::run(&args),
         Command::Predict(args) => predict::run(&args),
         Command::Odometry(args) => odometry::run(&args),
         Command::Report(args) => report::run(&args),
@@ -83,11 +94,17 @@ pub fn run(cli: Cli) -> crate::Result<()> {
 
 /// The checkpoint at `path` as an inference network at `precision` (batch norms folded,
 /// bf16 weights for `bf16`), with a note when `bf16` cannot run on the bf16 units here.
-pub(crate) fn load_inference_model(path: &std::path::Path, device: &burn::tensor::Device, precision: crate::model::Precision) -> crate::Result<(crate::model::GeoNetModel, crate::model::CheckpointMeta)> {
+pub(crate) fn load_inference_model(
+    path: &std::path::Path,
+    device: &burn::tensor::Device,
+    precision: crate::model::Precision,
+) -> crate::Result<(crate::model::GeoNetModel, crate::model::CheckpointMeta)> {
     use burn::module::Module;
     let (model, meta) = crate::model::load_checkpoint(path, device, None)?;
     if precision == crate::model::Precision::Bf16 && !crate::model::bf16_available() {
-        eprintln!("note: --precision bf16: this CPU (or OS, or INDOOR_GEONET_NO_AMX) gives no AMX bf16 units; the convolutions run in f32 on bf16-rounded weights, slower than --precision f32");
+        eprintln!(
+            "note: --precision bf16: this CPU (or OS, or INDOOR_GEONET_NO_AMX) gives no AMX bf16 units; the convolutions run in f32 on bf16-rounded weights, slower than --precision f32"
+        );
     }
     Ok((model.valid().for_inference(precision), meta))
 }

@@ -3,7 +3,11 @@
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use crate::data::{FolderOptions, FolderReader, FrameSubset, read_frame_list, write_kitti_test_set, KittiOdometryReader, KittiRawReader, MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare};
+use crate::data::{
+    FolderOptions, FolderReader, FrameSubset, KittiOdometryReader, KittiRawReader,
+    MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare,
+    read_frame_list, write_kitti_test_set,
+};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
@@ -125,6 +129,11 @@ pub struct PrepareArgs {
     /// Remove these frames before cutting snippets (SfMLearner's `static_frames.txt`).
     #[arg(long)]
     pub static_frames: Option<PathBuf>,
+    /// Keep only the frames at these positions of each recording, `START:END` (0-based,
+    /// END excluded, either side may be empty), e.g. `0:200` to train on a recording's
+    /// first 200 frames and `200:` to test on the rest.
+    #[arg(long, value_name = "START:END")]
+    pub frames: Option<String>,
     /// Video format: keep every this many-th frame (the authors keep every 5th of RSM
     /// Hallway).
     #[arg(long, default_value_t = 5)]
@@ -133,7 +142,9 @@ pub struct PrepareArgs {
 
 /// Videos below `dir` (up to 4 folders deep), sorted.
 fn find_videos(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
     let mut paths: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
     paths.sort();
     for p in paths {
@@ -147,12 +158,28 @@ fn find_videos(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
 
 /// Decodes a video into `<out>/frames/<name>/` (once: a `.complete` marker records a
 /// finished decode) and reads the frames as a plain folder.
-fn open_video(video: &Path, root: &Path, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
+fn open_video(
+    video: &Path,
+    root: &Path,
+    args: &PrepareArgs,
+    k: Option<Intrinsics>,
+) -> Result<Box<dyn SequenceReader>> {
     if args.frame_step == 0 {
         return Err(Error::invalid("--frame-step", "must be at least 1"));
     }
     let rel = video.strip_prefix(root).unwrap_or(video);
-    let name: String = rel.with_extension("").to_string_lossy().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    let name: String = rel
+        .with_extension("")
+        .to_string_lossy()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
     let frames = args.out.join("frames").join(&name);
     let marker = frames.join(".complete");
     if !marker.exists() {
@@ -164,14 +191,31 @@ fn open_video(video: &Path, root: &Path, args: &PrepareArgs, k: Option<Intrinsic
     let k = match k {
         Some(k) => k,
         None => {
-            let found = video.ancestors().skip(1).take(5).map(|d| d.join("calibration.txt")).find(|p| p.is_file());
+            let found = video
+                .ancestors()
+                .skip(1)
+                .take(5)
+                .map(|d| d.join("calibration.txt"))
+                .find(|p| p.is_file());
             match found {
                 Some(p) => crate::data::read_calibration(&p)?,
-                None => return Err(Error::format(video, "no intrinsics: put a calibration.txt (\"fx fy cx cy\") next to the video or above it, or pass --intrinsics")),
+                None => {
+                    return Err(Error::format(
+                        video,
+                        "no intrinsics: put a calibration.txt (\"fx fy cx cy\") next to the video or above it, or pass --intrinsics",
+                    ));
+                }
             }
         }
     };
-    let folder = FolderOptions { images: frames, depth_dir: None, depth_units_per_m: 1000.0, poses: None, intrinsics: Some(k), fps: args.fps / args.frame_step as f64 };
+    let folder = FolderOptions {
+        images: frames,
+        depth_dir: None,
+        depth_units_per_m: 1000.0,
+        poses: None,
+        intrinsics: Some(k),
+        fps: args.fps / args.frame_step as f64,
+    };
     Ok(Box::new(FolderReader::open(&folder)?))
 }
 
@@ -180,13 +224,18 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     if dir.join("rgb.txt").is_file() {
         return Some(InputFormat::Tum);
     }
-    if dir.join("calib.txt").is_file() && dir.join("times.txt").is_file() && dir.join("image_2").is_dir() {
+    if dir.join("calib.txt").is_file()
+        && dir.join("times.txt").is_file()
+        && dir.join("image_2").is_dir()
+    {
         return Some(InputFormat::KittiOdometry);
     }
     if dir.join("image_02/data").is_dir() {
         return Some(InputFormat::KittiRaw);
     }
-    if crate::data::mobilergbd::is_mobilergbd_raw(dir) || crate::data::mobilergbd::is_mobilergbd_png(dir) {
+    if crate::data::mobilergbd::is_mobilergbd_raw(dir)
+        || crate::data::mobilergbd::is_mobilergbd_png(dir)
+    {
         return Some(InputFormat::Mobilergbd);
     }
     let entries = std::fs::read_dir(dir).ok()?;
@@ -201,7 +250,12 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     images.then_some(InputFormat::Folder)
 }
 
-fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
+fn open_one(
+    dir: &Path,
+    format: InputFormat,
+    args: &PrepareArgs,
+    k: Option<Intrinsics>,
+) -> Result<Box<dyn SequenceReader>> {
     let folder = FolderOptions {
         images: dir.to_path_buf(),
         depth_dir: args.depth_dir.clone(),
@@ -210,7 +264,9 @@ fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intri
         intrinsics: k,
         fps: args.fps,
     };
-    if format == InputFormat::Mobilergbd || (format == InputFormat::Auto && detect(dir) == Some(InputFormat::Mobilergbd)) {
+    if format == InputFormat::Mobilergbd
+        || (format == InputFormat::Auto && detect(dir) == Some(InputFormat::Mobilergbd))
+    {
         let reader = MobileRgbdReader::open(dir, args.calibration.as_deref())?;
         return Ok(Box::new(match k {
             Some(k) => reader.with_colour_intrinsics(k),
@@ -222,7 +278,12 @@ fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intri
 
 /// Opens one recording folder as `format` (`Auto` detects it); `folder` holds the
 /// options of the plain-folder format.
-pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, folder: FolderOptions) -> Result<Box<dyn SequenceReader>> {
+pub fn open_recording(
+    dir: &Path,
+    format: InputFormat,
+    k: Option<Intrinsics>,
+    folder: FolderOptions,
+) -> Result<Box<dyn SequenceReader>> {
     let format = match format {
         InputFormat::Auto => detect(dir).ok_or_else(|| Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), video/video.raw or calib_cam.txt (MobileRGBD), KITTI folders or images"))?,
         f => f,
@@ -231,22 +292,40 @@ pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, fo
         InputFormat::Tum => Box::new(TumReader::open(dir, k)?),
         InputFormat::SevenScenes => Box::new(SevenScenesReader::open(dir, k)?),
         InputFormat::KittiOdometry => {
-            let seq = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-            let root = dir.parent().and_then(Path::parent).ok_or_else(|| Error::format(dir, "expected <root>/sequences/XX"))?;
+            let seq = dir
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            let root = dir
+                .parent()
+                .and_then(Path::parent)
+                .ok_or_else(|| Error::format(dir, "expected <root>/sequences/XX"))?;
             Box::new(KittiOdometryReader::open(root, &seq)?)
         }
         InputFormat::KittiRaw => Box::new(KittiRawReader::open(dir)?),
         InputFormat::Mobilergbd => Box::new(MobileRgbdReader::open(dir, None)?),
-        InputFormat::Video => return Err(Error::invalid("--format", "video inputs are opened by open_inputs")),
+        InputFormat::Video => {
+            return Err(Error::invalid(
+                "--format",
+                "video inputs are opened by open_inputs",
+            ));
+        }
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
 }
 
 /// Opens every input as one or more sequences.
 pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
-    let k = args.intrinsics.as_deref().map(|t| Intrinsics::parse(t, "--intrinsics")).transpose()?;
+    let k = args
+        .intrinsics
+        .as_deref()
+        .map(|t| Intrinsics::parse(t, "--intrinsics"))
+        .transpose()?;
     if args.input.len() > 1 && (args.depth_dir.is_some() || args.poses.is_some()) {
-        return Err(Error::invalid("--depth-dir/--poses", "apply to a single --input folder"));
+        return Err(Error::invalid(
+            "--depth-dir/--poses",
+            "apply to a single --input folder",
+        ));
     }
     let mut readers = Vec::new();
     for dir in &args.input {
@@ -258,9 +337,19 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
                 find_videos(dir, 0, &mut videos);
             }
             if videos.is_empty() {
-                return Err(Error::format(dir, format!("no videos ({}) here", crate::io::VIDEO_EXTENSIONS.join(", "))));
+                return Err(Error::format(
+                    dir,
+                    format!(
+                        "no videos ({}) here",
+                        crate::io::VIDEO_EXTENSIONS.join(", ")
+                    ),
+                ));
             }
-            let root = if dir.is_file() { dir.parent().unwrap_or(dir) } else { dir.as_path() };
+            let root = if dir.is_file() {
+                dir.parent().unwrap_or(dir)
+            } else {
+                dir.as_path()
+            };
             for v in videos {
                 readers.push(open_video(&v, root, args, k)?);
             }
@@ -270,7 +359,11 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
             InputFormat::Auto => detect(dir),
             f => {
                 let found = detect(dir);
-                if found.is_some() || f == InputFormat::Folder { Some(f) } else { None }
+                if found.is_some() || f == InputFormat::Folder {
+                    Some(f)
+                } else {
+                    None
+                }
             }
         };
         if let Some(format) = direct {
@@ -288,10 +381,17 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
                 }
                 continue;
             }
-            return Err(Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), MobileRGBD or KITTI folders, images, videos, or folders of those"));
+            return Err(Error::format(
+                dir,
+                "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), MobileRGBD or KITTI folders, images, videos, or folders of those",
+            ));
         }
         for sub in subs {
-            let format = if args.format == InputFormat::Auto { detect(&sub).expect("detected above") } else { args.format };
+            let format = if args.format == InputFormat::Auto {
+                detect(&sub).expect("detected above")
+            } else {
+                args.format
+            };
             readers.push(open_one(&sub, format, args, k)?);
         }
     }
@@ -316,7 +416,9 @@ fn is_kitti(dir: &Path, format: InputFormat) -> bool {
         InputFormat::Auto => detect(d),
         f => Some(f),
     };
-    let k = |f: Option<InputFormat>| matches!(f, Some(InputFormat::KittiRaw | InputFormat::KittiOdometry));
+    let k = |f: Option<InputFormat>| {
+        matches!(f, Some(InputFormat::KittiRaw | InputFormat::KittiOdometry))
+    };
     if detect(dir).is_some() || format != InputFormat::Auto {
         return k(of(dir));
     }
@@ -326,7 +428,10 @@ fn is_kitti(dir: &Path, format: InputFormat) -> bool {
 
 /// Applies `--exclude-drives-of` and `--static-frames` to the opened recordings (matched
 /// by recording name, which for KITTI raw is the drive folder).
-fn apply_frame_lists(readers: Vec<Box<dyn SequenceReader>>, args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
+fn apply_frame_lists(
+    readers: Vec<Box<dyn SequenceReader>>,
+    args: &PrepareArgs,
+) -> Result<Vec<Box<dyn SequenceReader>>> {
     let excluded: HashSet<String> = match &args.exclude_drives_of {
         Some(p) => read_frame_list(p)?.into_iter().map(|f| f.drive).collect(),
         None => HashSet::new(),
@@ -337,6 +442,25 @@ fn apply_frame_lists(readers: Vec<Box<dyn SequenceReader>>, args: &PrepareArgs) 
             static_frames.entry(f.drive).or_default().insert(f.frame);
         }
     }
+    let readers = match &args.frames {
+        Some(spec) => {
+            let range = parse_frame_range(spec)?;
+            readers
+                .into_iter()
+                .map(|r| {
+                    let name = r.sequence().name.clone();
+                    let subset = FrameSubset::positions(r, range.clone());
+                    if subset.sequence().frames.is_empty() {
+                        eprintln!(
+                            "warning: --frames {spec}: recording {name} has no frame in that range"
+                        );
+                    }
+                    Box::new(subset) as Box<dyn SequenceReader>
+                })
+                .collect()
+        }
+        None => readers,
+    };
     let before = readers.len();
     let mut out: Vec<Box<dyn SequenceReader>> = Vec::new();
     let mut removed = 0;
@@ -355,15 +479,55 @@ fn apply_frame_lists(readers: Vec<Box<dyn SequenceReader>>, args: &PrepareArgs) 
         }
     }
     if args.exclude_drives_of.is_some() {
-        eprintln!("left out {} of {before} recordings named in the test list", before - out.len());
+        eprintln!(
+            "left out {} of {before} recordings named in the test list",
+            before - out.len()
+        );
     }
     if args.static_frames.is_some() {
         eprintln!("removed {removed} static frames");
     }
+    if out.iter().all(|r| r.sequence().frames.is_empty()) && args.frames.is_some() {
+        return Err(Error::invalid(
+            "--frames",
+            "no recording has a frame in that range",
+        ));
+    }
     if out.is_empty() {
-        return Err(Error::invalid("--exclude-drives-of", "every input recording is a test drive: nothing left to prepare"));
+        return Err(Error::invalid(
+            "--exclude-drives-of",
+            "every input recording is a test drive: nothing left to prepare",
+        ));
     }
     Ok(out)
+}
+
+/// `START:END` as a range of frame positions (an empty START is 0, an empty END the
+/// recording's end).
+fn parse_frame_range(spec: &str) -> Result<std::ops::Range<usize>> {
+    let bad = |why: &str| {
+        Error::invalid(
+            "--frames",
+            format!(
+                "expected START:END (0-based frame positions, END excluded), found {spec:?}: {why}"
+            ),
+        )
+    };
+    let (a, b) = spec.split_once(':').ok_or_else(|| bad("no ':'"))?;
+    let num = |t: &str, default: usize| {
+        if t.trim().is_empty() {
+            Ok(default)
+        } else {
+            t.trim()
+                .parse::<usize>()
+                .map_err(|_| bad(&format!("{t:?} is not a frame position")))
+        }
+    };
+    let (start, end) = (num(a, 0)?, num(b, usize::MAX)?);
+    if start >= end {
+        return Err(bad("START must be below END"));
+    }
+    Ok(start..end)
 }
 
 /// Runs `indoor-geonet prepare`.
@@ -371,7 +535,10 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     let start = std::time::Instant::now();
     if let Some(list) = &args.test_files {
         let [root] = args.input.as_slice() else {
-            return Err(Error::invalid("--input", "with --test-files, give one --input: the KITTI raw root holding the date folders"));
+            return Err(Error::invalid(
+                "--input",
+                "with --test-files, give one --input: the KITTI raw root holding the date folders",
+            ));
         };
         let frames = read_frame_list(list)?;
         let n = write_kitti_test_set(root, &frames, &args.out, true)?;
@@ -386,7 +553,10 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     }
     let readers = apply_frame_lists(open_inputs(args)?, args)?;
     let kitti = args.input.iter().all(|dir| is_kitti(dir, args.format));
-    let (height, width) = (args.height.unwrap_or(if kitti { 128 } else { 144 }), args.width.unwrap_or(if kitti { 416 } else { 256 }));
+    let (height, width) = (
+        args.height.unwrap_or(if kitti { 128 } else { 144 }),
+        args.width.unwrap_or(if kitti { 416 } else { 256 }),
+    );
     let config = PrepareConfig {
         out: args.out.clone(),
         snippet_len: args.snippet_len,

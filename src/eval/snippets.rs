@@ -3,7 +3,10 @@
 
 use burn::tensor::{Device, Tensor};
 
-use super::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred};
+use super::{
+    DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate,
+    snippet_positions_from_gt, snippet_positions_from_pred,
+};
 use crate::data::{Batch, Loader};
 use crate::error::Result;
 use crate::geometry::{WarpOptions, inverse_warp};
@@ -32,6 +35,20 @@ pub struct SnippetEvaluation {
     pub recon_rmse: f64,
     /// SSIM (3x3 windows, on [0, 1] images) between the same pairs, over the valid pixels.
     pub recon_ssim: f64,
+    /// The depth the constant predictor puts everywhere for the metric scores, metres
+    /// (the training split's mean recorded depth where known).
+    #[serde(default)]
+    pub constant_depth_m: Option<f64>,
+    /// The constant predictor's unscaled metrics on the same frames.
+    #[serde(default)]
+    pub constant_metric: Option<DepthMetrics>,
+    /// The constant predictor's median-scaled metrics on the same frames (any constant:
+    /// median scaling turns it into each frame's median recorded depth).
+    #[serde(default)]
+    pub constant_median_scaled: Option<DepthMetrics>,
+    /// Mean snippet ATE of predicting no motion (identity relative poses).
+    #[serde(default)]
+    pub zero_motion_ate: Option<f64>,
 }
 
 /// Per-sample scores of one batch.
@@ -47,6 +64,13 @@ pub struct BatchScores {
     pub recon_rmse: Vec<f64>,
     /// Reconstruction SSIM of each sample, mean over its neighbours.
     pub recon_ssim: Vec<f64>,
+    /// Unscaled metrics of the constant predictor on the same frames (when its depth is
+    /// known).
+    pub constant_metric: Vec<DepthMetrics>,
+    /// Median-scaled metrics of the constant predictor on the same frames.
+    pub constant_median_scaled: Vec<DepthMetrics>,
+    /// Snippet ATE of zero motion, for the same samples as `ate`.
+    pub zero_motion_ate: Vec<f64>,
 }
 
 impl BatchScores {
@@ -57,38 +81,88 @@ impl BatchScores {
         self.ate.extend(other.ate);
         self.recon_rmse.extend(other.recon_rmse);
         self.recon_ssim.extend(other.recon_ssim);
+        self.constant_metric.extend(other.constant_metric);
+        self.constant_median_scaled
+            .extend(other.constant_median_scaled);
+        self.zero_motion_ate.extend(other.zero_motion_ate);
     }
 }
 
 /// Scores a prediction of `batch` against its ground truth (reference-frame depth,
-/// snippet poses).
-pub fn score_batch(prediction: &Prediction, batch: &Batch, options: &DepthEvalOptions) -> BatchScores {
-    let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
+/// snippet poses), and the trivial predictors beside it: `constant_depth_m` everywhere
+/// (the metric scores; median-scaled, any constant scores the same) and zero motion.
+pub fn score_batch(
+    prediction: &Prediction,
+    batch: &Batch,
+    options: &DepthEvalOptions,
+    constant_depth_m: Option<f64>,
+) -> BatchScores {
+    let (b, n, h, w) = (
+        batch.batch_size,
+        batch.snippet_len,
+        batch.height,
+        batch.width,
+    );
     let r = n / 2;
     let mut scores = BatchScores::default();
     if let Some(gt) = &batch.depth_m {
-        let depth: Vec<f32> = prediction.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
+        let depth: Vec<f32> = prediction.disps[0][r]
+            .clone()
+            .recip()
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("float data");
         for s in 0..b {
             let pred = &depth[s * h * w..(s + 1) * h * w];
             let gt = &gt[(s * n + r) * h * w..(s * n + r + 1) * h * w];
-            let unscaled = DepthEvalOptions { median_scaling: false, ..*options };
-            let med = DepthEvalOptions { median_scaling: true, ..*options };
-            if let (Some(a), Some(m)) = (depth_metrics(pred, gt, &unscaled), depth_metrics(pred, gt, &med)) {
+            let unscaled = DepthEvalOptions {
+                median_scaling: false,
+                ..*options
+            };
+            let med = DepthEvalOptions {
+                median_scaling: true,
+                ..*options
+            };
+            if let (Some(a), Some(m)) = (
+                depth_metrics(pred, gt, &unscaled),
+                depth_metrics(pred, gt, &med),
+            ) {
                 scores.metric.push(a);
                 scores.median_scaled.push(m);
+                let constant = |c: f64, o: &DepthEvalOptions| {
+                    depth_metrics(&vec![c as f32; h * w], gt, o).expect("the same valid pixels")
+                };
+                scores.constant_median_scaled.push(constant(1.0, &med));
+                if let Some(c) = constant_depth_m {
+                    scores.constant_metric.push(constant(c, &unscaled));
+                }
             }
         }
     }
-    let poses: Vec<f64> = prediction.pose_vecs.clone().into_data().try_into_vec_as::<f64>().expect("float data");
+    let poses: Vec<f64> = prediction
+        .pose_vecs
+        .clone()
+        .into_data()
+        .try_into_vec_as::<f64>()
+        .expect("float data");
     for s in 0..b {
         if let Some(world_from_cam) = &batch.world_from_cam[s] {
             let pred: Vec<_> = (0..n - 1)
                 .map(|i| {
-                    let v: [f64; 6] = poses[(s * (n - 1) + i) * 6..(s * (n - 1) + i + 1) * 6].try_into().expect("6 values");
+                    let v: [f64; 6] = poses[(s * (n - 1) + i) * 6..(s * (n - 1) + i + 1) * 6]
+                        .try_into()
+                        .expect("6 values");
                     crate::geometry::pose_vec_to_matrix(&v)
                 })
                 .collect();
-            scores.ate.push(snippet_ate(&snippet_positions_from_pred(&pred), &snippet_positions_from_gt(world_from_cam)));
+            let gt = snippet_positions_from_gt(world_from_cam);
+            scores
+                .ate
+                .push(snippet_ate(&snippet_positions_from_pred(&pred), &gt));
+            let still = vec![nalgebra::Matrix4::identity(); n - 1];
+            scores
+                .zero_motion_ate
+                .push(snippet_ate(&snippet_positions_from_pred(&still), &gt));
         }
     }
     scores
@@ -105,12 +179,19 @@ pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Ve
     let to_unit = |t: Tensor<4>| t.add_scalar(1.0).mul_scalar(0.5);
     let (mut rmse, mut ssim_acc) = (vec![0.0; b], vec![0.0; b]);
     for (i, src) in (0..n).filter(|&i| i != r).enumerate() {
-        let warped = inverse_warp(batch.frames[src].clone(), depth_ref.clone(), prediction.src_from_ref[i].clone(), batch.intrinsics.clone(), WarpOptions::default());
+        let warped = inverse_warp(
+            batch.frames[src].clone(),
+            depth_ref.clone(),
+            prediction.src_from_ref[i].clone(),
+            batch.intrinsics.clone(),
+            WarpOptions::default(),
+        );
         let (target, synth) = (to_unit(batch.frames[r].clone()), to_unit(warped.image));
         let valid = warped.valid;
         let count = valid.clone().sum_dims(&[1, 2, 3]).clamp_min(1.0);
         let diff = (target.clone() - synth.clone()).mul_scalar(255.0);
-        let se = (diff.clone() * diff * valid.clone()).sum_dims(&[1, 2, 3]) / count.clone().mul_scalar(3.0);
+        let se = (diff.clone() * diff * valid.clone()).sum_dims(&[1, 2, 3])
+            / count.clone().mul_scalar(3.0);
         let ss = (ssim(target, synth).mean_dim(1) * valid).sum_dims(&[1, 2, 3]) / count;
         let se: Vec<f64> = se.into_data().try_into_vec_as::<f64>().expect("float data");
         let ss: Vec<f64> = ss.into_data().try_into_vec_as::<f64>().expect("float data");
@@ -121,7 +202,6 @@ pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Ve
     }
     (rmse, ssim_acc)
 }
-
 
 impl SnippetEvaluation {
     /// Summarises accumulated scores.
@@ -143,24 +223,121 @@ impl SnippetEvaluation {
             ate_std,
             recon_rmse: mean_or_nan(&scores.recon_rmse),
             recon_ssim: mean_or_nan(&scores.recon_ssim),
+            constant_depth_m: None,
+            constant_metric: mean_metrics(&scores.constant_metric),
+            constant_median_scaled: mean_metrics(&scores.constant_median_scaled),
+            zero_motion_ate: (!scores.zero_motion_ate.is_empty()).then(|| {
+                scores.zero_motion_ate.iter().sum::<f64>() / scores.zero_motion_ate.len() as f64
+            }),
         }
     }
 }
 
 fn mean_or_nan(v: &[f64]) -> f64 {
-    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
 }
 
-/// Runs `model` (an inference copy) over every batch of `loader`'s epoch 0.
-pub fn evaluate_snippets(model: &GeoNetModel, loader: &Loader, options: &DepthEvalOptions, device: &Device) -> Result<SnippetEvaluation> {
+/// Runs `model` (an inference copy) over every batch of `loader`'s epoch 0, with the
+/// constant predictor at `constant_depth_m` (see [`score_batch`]) and zero motion
+/// scored beside it.
+pub fn evaluate_snippets(
+    model: &GeoNetModel,
+    loader: &Loader,
+    options: &DepthEvalOptions,
+    constant_depth_m: Option<f64>,
+    device: &Device,
+) -> Result<SnippetEvaluation> {
     let mut scores = BatchScores::default();
     for batch in loader.epoch(0) {
         let batch = batch?;
         let tb = TrainBatch::from_batch(&batch, true, device);
         let p = predict(model, &tb.frames);
-        let mut s = score_batch(&p, &batch, options);
+        let mut s = score_batch(&p, &batch, options, constant_depth_m);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
         scores.extend(s);
     }
-    Ok(SnippetEvaluation::from_scores(&scores))
+    let mut e = SnippetEvaluation::from_scores(&scores);
+    e.constant_depth_m = constant_depth_m;
+    Ok(e)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Intrinsics;
+    use crate::test_util::{cpu, tensor};
+    use nalgebra::{Matrix4, Vector3};
+
+    /// One 3-frame snippet of 2x2 pixels: reference depth 1, 2, 4, and a hole; the camera
+    /// moves 0.1 m along x per frame.
+    fn batch() -> Batch {
+        let gt_ref = [1.0f32, 2.0, 4.0, 0.0];
+        let mut depth = vec![3.0f32; 12];
+        depth[4..8].copy_from_slice(&gt_ref);
+        let pose = |x: f64| Matrix4::new_translation(&Vector3::new(x, 0.0, 0.0));
+        Batch {
+            batch_size: 1,
+            snippet_len: 3,
+            height: 2,
+            width: 2,
+            frames: vec![0.0; 3 * 3 * 4],
+            intrinsics: vec![Intrinsics::new(2.0, 2.0, 0.5, 0.5)],
+            depth_m: Some(depth),
+            world_from_cam: vec![Some(vec![pose(0.0), pose(0.1), pose(0.2)])],
+            ids: vec![("s".into(), "0".into())],
+        }
+    }
+
+    #[test]
+    fn constant_and_zero_motion_baselines_on_a_hand_made_snippet() {
+        let dev = cpu();
+        let b = batch();
+        // A model that predicts the truth exactly (the hole gets any value).
+        let disps = vec![vec![
+            tensor(&[1.0; 4], [1, 1, 2, 2], &dev),
+            tensor(&[1.0, 0.5, 0.25, 1.0], [1, 1, 2, 2], &dev),
+            tensor(&[1.0; 4], [1, 1, 2, 2], &dev),
+        ]];
+        let pose_vecs = tensor(
+            &[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0],
+            [1, 2, 6],
+            &dev,
+        );
+        let p = Prediction {
+            disps,
+            src_from_ref: Vec::new(),
+            pose_vecs,
+        };
+        let s = score_batch(&p, &b, &DepthEvalOptions::default(), Some(2.0));
+        assert!(s.metric[0].abs_rel < 1e-6 && s.median_scaled[0].abs_rel < 1e-6);
+        // Constant 2 m against 1, 2, 4: abs_rel = (1 + 0 + 0.5) / 3, RMSE = sqrt((1 + 0 + 4) / 3).
+        let c = s.constant_metric[0];
+        assert!((c.abs_rel - 0.5).abs() < 1e-9, "{c:?}");
+        assert!((c.rmse - (5.0f64 / 3.0).sqrt()).abs() < 1e-6, "{c:?}");
+        assert!((c.a1 - 1.0 / 3.0).abs() < 1e-9);
+        // Median-scaled, any constant becomes the median (2 m): the same scores.
+        assert!((s.constant_median_scaled[0].abs_rel - 0.5).abs() < 1e-9);
+        // Zero motion: positions 0, 0.1, 0.2 m relative to the first frame, none predicted:
+        // ATE = sqrt(0.1^2 + 0.2^2) / 3.
+        assert!(
+            (s.zero_motion_ate[0] - (0.05f64).sqrt() / 3.0).abs() < 1e-9,
+            "{}",
+            s.zero_motion_ate[0]
+        );
+        assert!(s.ate[0] < s.zero_motion_ate[0]);
+        // Summaries carry the baselines.
+        let e = SnippetEvaluation::from_scores(&s);
+        assert_eq!(e.constant_metric, Some(c));
+        assert_eq!(e.zero_motion_ate, Some(s.zero_motion_ate[0]));
+        // Without a known constant depth, only the median-scaled baseline is scored.
+        assert!(
+            score_batch(&p, &b, &DepthEvalOptions::default(), None)
+                .constant_metric
+                .is_empty()
+        );
+    }
 }

@@ -17,7 +17,10 @@ mod validate;
 pub use adam::FusedAdam;
 pub use config::{ModelOptions, OptimConfig, TrainConfig, TrainMode};
 pub use log::RunLog;
-pub use step::{Prediction, TrainBatch, batch_losses, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction, predict};
+pub use step::{
+    Prediction, TrainBatch, batch_losses, block_gradient_norms, gradient_sq_norm,
+    intrinsics_at_scale, losses_of_prediction, predict, predict_poses,
+};
 pub use validate::{Validation, validate};
 
 use std::path::PathBuf;
@@ -62,10 +65,19 @@ pub struct StepValues {
     pub terms: [f64; 5],
     /// L2 norm of all parameter gradients.
     pub grad_norm: f64,
+    /// L2 norms of the DepthNet encoder's, the DepthNet decoder's and PoseNet's
+    /// gradients ([`block_gradient_norms`]).
+    pub block_grad_norms: [f64; 3],
 }
 
 /// Names of [`StepValues::terms`].
-pub const TERM_NAMES: [&str; 5] = ["total", "photometric", "smoothness", "consistency", "supervision"];
+pub const TERM_NAMES: [&str; 5] = [
+    "total",
+    "photometric",
+    "smoothness",
+    "consistency",
+    "supervision",
+];
 
 /// One optimisation step: losses, backward, a finiteness check of every term and
 /// gradient, then Adam. On a non-finite value the step stops with
@@ -82,7 +94,13 @@ pub fn optimisation_step(
 ) -> Result<(crate::model::GeoNetModel, StepValues)> {
     let terms = batch_losses(&model, batch, loss);
     let values: Vec<f64> = Tensor::cat(
-        vec![terms.total.clone(), terms.photometric.clone(), terms.smoothness.clone(), terms.consistency.clone(), terms.supervision.clone()],
+        vec![
+            terms.total.clone(),
+            terms.photometric.clone(),
+            terms.smoothness.clone(),
+            terms.consistency.clone(),
+            terms.supervision.clone(),
+        ],
         0,
     )
     .into_data()
@@ -90,15 +108,34 @@ pub fn optimisation_step(
     .expect("float data");
     // Name the individual term that failed first; the total only when none did.
     if let Some(bad) = (1..5).chain([0]).find(|&i| !values[i].is_finite()) {
-        return Err(Error::Diverged { step, message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], values[bad]) });
+        return Err(Error::Diverged {
+            step,
+            message: format!(
+                "the {} loss is {} on batch [{batch_ids}]; weights left as they were",
+                TERM_NAMES[bad], values[bad]
+            ),
+        });
     }
     let grads = GradientsParams::from_grads(terms.total.backward(), &model);
-    let grad_sq = gradient_sq_norm(&model, &grads);
+    let blocks = block_gradient_norms(&model, &grads);
+    let grad_sq: f64 = blocks.iter().map(|g| g * g).sum();
     if !grad_sq.is_finite() {
-        return Err(Error::Diverged { step, message: format!("a gradient is non-finite on batch [{batch_ids}]; weights left as they were") });
+        return Err(Error::Diverged {
+            step,
+            message: format!(
+                "a gradient is non-finite on batch [{batch_ids}]; weights left as they were"
+            ),
+        });
     }
     let model = optim.step(lr, model, grads);
-    Ok((model, StepValues { terms: values.try_into().expect("5 terms"), grad_norm: grad_sq.sqrt() }))
+    Ok((
+        model,
+        StepValues {
+            terms: values.try_into().expect("5 terms"),
+            grad_norm: grad_sq.sqrt(),
+            block_grad_norms: blocks,
+        },
+    ))
 }
 
 /// Runs (or resumes) a training run.
@@ -106,7 +143,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     config.validate()?;
     if config.threads > 0 {
         // Fails only when the global pool already exists (e.g. a second run in-process).
-        let _ = rayon::ThreadPoolBuilder::new().num_threads(config.threads).build_global();
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.threads)
+            .build_global();
     }
     let out = &config.out_dir;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
@@ -119,16 +158,32 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     // model keeps its input normalisation.
     model_config.depth.imagenet_input = config.imagenet.is_some()
         || match &config.init_from {
-            Some(p) => crate::model::read_checkpoint_meta(p)?.model.depth.imagenet_input,
+            Some(p) => {
+                crate::model::read_checkpoint_meta(p)?
+                    .model
+                    .depth
+                    .imagenet_input
+            }
             None => false,
         };
     let (h, w) = (model_config.height, model_config.width);
     let n = model_config.seq_len;
     let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
     if train_set.is_empty() {
-        return Err(Error::format(config.data.join("train.txt"), "the training split is empty"));
+        return Err(Error::format(
+            config.data.join("train.txt"),
+            "the training split is empty",
+        ));
     }
-    let val_set = SnippetDataset::open(&config.data, "val", Some(n)).ok().filter(|d| !d.is_empty());
+    let val_set = SnippetDataset::open(&config.data, "val", Some(n))
+        .ok()
+        .filter(|d| !d.is_empty());
+    // The constant-depth baseline of the validation lines knows the training split's
+    // mean depth and nothing else.
+    let constant_depth_m = match val_set {
+        Some(_) => crate::eval::mean_gt_depth(&train_set, 0.1, 10.0, 200)?,
+        None => None,
+    };
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
     loader_config.augment = config.augment.then(Augmentation::default);
@@ -140,7 +195,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             Some(Loader::new(v, c)?)
         }
         None => {
-            eprintln!("note: {} has no val.txt split: validation is skipped", config.data.display());
+            eprintln!(
+                "note: {} has no val.txt split: validation is skipped",
+                config.data.display()
+            );
             None
         }
     };
@@ -156,27 +214,47 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
         eprintln!("imported {}: {report}", path.display());
     }
-    let mut optim = FusedAdam::new(config.optim.beta1, config.optim.beta2, config.optim.epsilon).init();
-    let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };
+    let mut optim =
+        FusedAdam::new(config.optim.beta1, config.optim.beta2, config.optim.epsilon).init();
+    let mut position = RunPosition {
+        step: 0,
+        epoch: 0,
+        batch_in_epoch: 0,
+        best_score: None,
+    };
     if invocation.resume {
         match load_latest(&ckpt_dir, model.clone(), optim.clone())? {
             Some((m, o, p)) => {
-                eprintln!("resuming from step {} (epoch {}, batch {})", p.step, p.epoch + 1, p.batch_in_epoch);
+                eprintln!(
+                    "resuming from step {} (epoch {}, batch {})",
+                    p.step,
+                    p.epoch + 1,
+                    p.batch_in_epoch
+                );
                 (model, optim, position) = (m, o, p);
             }
-            None => eprintln!("note: no checkpoint in {} to resume from: starting at step 0", ckpt_dir.display()),
+            None => eprintln!(
+                "note: no checkpoint in {} to resume from: starting at step 0",
+                ckpt_dir.display()
+            ),
         }
     }
 
     let per_epoch = loader.batches_per_epoch() as u64;
-    let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
+    let total_steps = if config.max_steps > 0 {
+        config.max_steps
+    } else {
+        per_epoch * config.epochs as u64
+    };
     let loss_config = config.effective_loss();
     let mut log = RunLog::open(&out.join("log.jsonl"))?;
     let bar = invocation.progress.then(|| {
         let bar = indicatif::ProgressBar::new(total_steps);
         bar.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} step {pos}/{len} eta {eta} {msg}")
-                .expect("progress template"),
+            indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30} step {pos}/{len} eta {eta} {msg}",
+            )
+            .expect("progress template"),
         );
         bar.set_position(position.step);
         bar
@@ -184,7 +262,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let meta = |step: u64| CheckpointMeta::new(model_config.clone(), config.mode.name(), step);
     let mut curves: [Vec<(f64, f64)>; 3] = Default::default();
     let mut last_validation = None;
-    let mut best_path = out.join("best.safetensors").exists().then(|| out.join("best.safetensors"));
+    let mut best_path = out
+        .join("best.safetensors")
+        .exists()
+        .then(|| out.join("best.safetensors"));
     let started = Instant::now();
     let mut samples_since = 0usize;
     let mut since = Instant::now();
@@ -195,10 +276,24 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         for (k, batch) in loader.epoch(epoch).enumerate().skip(skip) {
             let batch = batch?;
             let tb = TrainBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
-            let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
-            let (next, values) = optimisation_step(model, &mut optim, &tb, &loss_config, config.optim.lr, position.step + 1, &ids)?;
+            let ids = batch
+                .ids
+                .iter()
+                .map(|(s, i)| format!("{s}/{i}"))
+                .collect::<Vec<_>>()
+                .join(", ");
+            let (next, values) = optimisation_step(
+                model,
+                &mut optim,
+                &tb,
+                &loss_config,
+                config.optim.lr,
+                position.step + 1,
+                &ids,
+            )?;
             model = next;
             let grad_norm = values.grad_norm;
+            let block_norms = values.block_grad_norms;
             let values = values.terms;
             position.step += 1;
             position.batch_in_epoch = k + 1;
@@ -212,11 +307,22 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                     "kind": "train", "step": position.step, "epoch": epoch + 1,
                     "total": values[0], "photometric": values[1], "smoothness": values[2],
                     "consistency": values[3], "supervision": values[4],
-                    "grad_norm": grad_norm, "samples_per_s": rate,
+                    "grad_norm": grad_norm, "grad_norm_depth_encoder": block_norms[0],
+                    "grad_norm_depth_decoder": block_norms[1], "grad_norm_pose": block_norms[2],
+                    "samples_per_s": rate,
                     "elapsed_s": started.elapsed().as_secs_f64(),
                 }))?;
                 if let Some(bar) = &bar {
-                    bar.set_message(format!("epoch {} loss {:.4} (P {:.4} D {:.4} C {:.4} W {:.4}) {:.2} samples/s", epoch + 1, values[0], values[1], values[2], values[3], values[4], rate));
+                    bar.set_message(format!(
+                        "epoch {} loss {:.4} (P {:.4} D {:.4} C {:.4} W {:.4}) {:.2} samples/s",
+                        epoch + 1,
+                        values[0],
+                        values[1],
+                        values[2],
+                        values[3],
+                        values[4],
+                        rate
+                    ));
                 }
                 samples_since = 0;
                 since = Instant::now();
@@ -230,10 +336,25 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 every => position.step % every == 0,
             } || position.step == total_steps;
             if validate_now && let Some(vl) = &val_loader {
-                let v = validate(&model.valid(), vl, &loss_config, &Device::default(), config.max_val_samples)?;
+                let v = validate(
+                    &model.valid(),
+                    vl,
+                    &loss_config,
+                    &Device::default(),
+                    config.max_val_samples,
+                    constant_depth_m,
+                )?;
+                match &bar {
+                    Some(bar) => bar.println(v.line(position.step)),
+                    None => eprintln!("{}", v.line(position.step)),
+                }
                 log.write(&json!({"kind": "validation", "step": position.step, "epoch": epoch + 1, "validation": v}))?;
                 curves[2].push((position.step as f64, v.photometric));
-                let series = [([40, 90, 200], curves[0].clone()), ([230, 120, 30], curves[1].clone()), ([30, 160, 60], curves[2].clone())];
+                let series = [
+                    ([40, 90, 200], curves[0].clone()),
+                    ([230, 120, 30], curves[1].clone()),
+                    ([30, 160, 60], curves[2].clone()),
+                ];
                 crate::io::write_curve_png(&out.join("loss.png"), &series, 640, 360, false)?;
                 if position.best_score.is_none_or(|b| v.score(config.mode) < b) {
                     position.best_score = Some(v.score(config.mode));
@@ -266,7 +387,12 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     }
     let model_path = out.join("model.safetensors");
     save_checkpoint(&model_path, &model.valid(), &meta(position.step))?;
-    Ok(TrainOutcome { model_path, best_path, steps: position.step, last_validation })
+    Ok(TrainOutcome {
+        model_path,
+        best_path,
+        steps: position.step,
+        last_validation,
+    })
 }
 
 #[cfg(test)]
@@ -278,19 +404,52 @@ mod tests {
     #[test]
     fn a_non_finite_loss_stops_the_step_and_names_the_term() {
         let device = Device::default().autodiff();
-        let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let config = ModelConfig {
+            depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny),
+            seq_len: 3,
+            height: 32,
+            width: 32,
+        };
         let model = config.init(&device);
         let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
         let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];
         frames[5] = f32::NAN;
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
         let batch = TrainBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
-        let err = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 7, "seq/000001").unwrap_err().to_string();
-        assert!(err.contains("step 7") && err.contains("photometric") && err.contains("seq/000001"), "{err}");
+        let err = optimisation_step(
+            model,
+            &mut optim,
+            &batch,
+            &crate::loss::LossConfig::default(),
+            1e-3,
+            7,
+            "seq/000001",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("step 7") && err.contains("photometric") && err.contains("seq/000001"),
+            "{err}"
+        );
         // A clean batch steps normally.
         let model = config.init(&device);
-        let batch = TrainBatch::from_host(&vec![0.1f32; 3 * 3 * 32 * 32], [1, 3, 3, 32, 32], &k, None, &device);
-        let (_, values) = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 1, "x").unwrap();
+        let batch = TrainBatch::from_host(
+            &vec![0.1f32; 3 * 3 * 32 * 32],
+            [1, 3, 3, 32, 32],
+            &k,
+            None,
+            &device,
+        );
+        let (_, values) = optimisation_step(
+            model,
+            &mut optim,
+            &batch,
+            &crate::loss::LossConfig::default(),
+            1e-3,
+            1,
+            "x",
+        )
+        .unwrap();
         assert!(values.terms.iter().all(|v| v.is_finite()));
     }
 }

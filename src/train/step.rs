@@ -38,27 +38,68 @@ impl TrainBatch {
         device: &burn::tensor::Device,
     ) -> Self {
         let [b, n, c, h, w] = shape;
-        assert_eq!(frames.len(), b * n * c * h * w, "frames do not match shape {shape:?}");
+        assert_eq!(
+            frames.len(),
+            b * n * c * h * w,
+            "frames do not match shape {shape:?}"
+        );
         assert_eq!(intrinsics.len(), b, "one intrinsics per sample");
         let all = Tensor::<5>::from_data(TensorData::new(frames.to_vec(), shape), device);
-        let frames = (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..c, 0..h, 0..w]).reshape([b, c, h, w])).collect();
+        let frames = (0..n)
+            .map(|i| {
+                all.clone()
+                    .slice([0..b, i..i + 1, 0..c, 0..h, 0..w])
+                    .reshape([b, c, h, w])
+            })
+            .collect();
         let k: Vec<f64> = intrinsics.iter().flat_map(|k| k.to_row_major()).collect();
-        let intrinsics = Tensor::<3>::from_data(TensorData::new(k, [b, 3, 3]), (device, DType::F32));
+        let intrinsics =
+            Tensor::<3>::from_data(TensorData::new(k, [b, 3, 3]), (device, DType::F32));
         let depth_gt = depth_m.map(|d| {
-            assert_eq!(d.len(), b * n * h * w, "depth does not match shape {shape:?}");
+            assert_eq!(
+                d.len(),
+                b * n * h * w,
+                "depth does not match shape {shape:?}"
+            );
             let all = Tensor::<4>::from_data(TensorData::new(d.to_vec(), [b, n, h, w]), device);
-            (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..h, 0..w])).collect()
+            (0..n)
+                .map(|i| all.clone().slice([0..b, i..i + 1, 0..h, 0..w]))
+                .collect()
         });
-        Self { frames, intrinsics, depth_gt }
+        Self {
+            frames,
+            intrinsics,
+            depth_gt,
+        }
     }
 }
 
 impl TrainBatch {
     /// A loader batch on `device`; its ground-truth depth only `with_depth` (weakly
     /// supervised training and evaluation, not unsupervised training).
-    pub fn from_batch(batch: &crate::data::Batch, with_depth: bool, device: &burn::tensor::Device) -> Self {
-        let depth = if with_depth { batch.depth_m.as_deref() } else { None };
-        Self::from_host(&batch.frames, [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width], &batch.intrinsics, depth, device)
+    pub fn from_batch(
+        batch: &crate::data::Batch,
+        with_depth: bool,
+        device: &burn::tensor::Device,
+    ) -> Self {
+        let depth = if with_depth {
+            batch.depth_m.as_deref()
+        } else {
+            None
+        };
+        Self::from_host(
+            &batch.frames,
+            [
+                batch.batch_size,
+                batch.snippet_len,
+                3,
+                batch.height,
+                batch.width,
+            ],
+            &batch.intrinsics,
+            depth,
+            device,
+        )
     }
 }
 
@@ -71,7 +112,10 @@ pub fn intrinsics_at_scale(k_full: Tensor<3>, scale: usize) -> Tensor<3> {
         return k_full;
     }
     let s = 1.0 / (1u64 << scale) as f64;
-    let diag = Tensor::<3>::from_data(TensorData::new(vec![s, 0.0, 0.0, 0.0, s, 0.0, 0.0, 0.0, 1.0], [1, 3, 3]), (&k_full.device(), k_full.dtype()));
+    let diag = Tensor::<3>::from_data(
+        TensorData::new(vec![s, 0.0, 0.0, 0.0, s, 0.0, 0.0, 0.0, 1.0], [1, 3, 3]),
+        (&k_full.device(), k_full.dtype()),
+    );
     let [b, _, _] = k_full.dims();
     diag.expand([b, 3, 3]).matmul(k_full)
 }
@@ -90,14 +134,40 @@ pub struct Prediction {
 /// Runs DepthNet on every frame (stacked on the batch axis) and PoseNet on the snippet.
 pub fn predict(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
     let n = frames.len();
-    let [b, _, _, _] = frames[0].dims();
-    let reference = n / 2;
     let disps_stacked = model.depth.forward(Tensor::cat(frames.to_vec(), 0));
     let disps = disps_stacked.into_iter().map(|d| d.chunk(n, 0)).collect();
-    let neighbours: Vec<Tensor<4>> = frames.iter().enumerate().filter(|(i, _)| *i != reference).map(|(_, f)| f.clone()).collect();
+    let (src_from_ref, pose_vecs) = predict_poses(model, frames);
+    Prediction {
+        disps,
+        src_from_ref,
+        pose_vecs,
+    }
+}
+
+/// PoseNet alone on the snippet: T_{r->s} of each neighbour (`[batch, 4, 4]`, snippet
+/// order without the reference) and the raw output `[batch, N-1, 6]`.
+pub fn predict_poses(model: &GeoNetModel, frames: &[Tensor<4>]) -> (Vec<Tensor<3>>, Tensor<3>) {
+    let n = frames.len();
+    let [b, _, _, _] = frames[0].dims();
+    let reference = n / 2;
+    let neighbours: Vec<Tensor<4>> = frames
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != reference)
+        .map(|(_, f)| f.clone())
+        .collect();
     let pose_vecs = model.pose.forward(frames[reference].clone(), &neighbours);
-    let src_from_ref = (0..n - 1).map(|i| pose_vec_to_transform(pose_vecs.clone().slice([0..b, i..i + 1, 0..6]).reshape([b, 6]))).collect();
-    Prediction { disps, src_from_ref, pose_vecs }
+    let src_from_ref = (0..n - 1)
+        .map(|i| {
+            pose_vec_to_transform(
+                pose_vecs
+                    .clone()
+                    .slice([0..b, i..i + 1, 0..6])
+                    .reshape([b, 6]),
+            )
+        })
+        .collect();
+    (src_from_ref, pose_vecs)
 }
 
 /// The losses of a batch: predictions, the area-resized image pyramid (SPEC
@@ -109,25 +179,46 @@ pub fn batch_losses(model: &GeoNetModel, batch: &TrainBatch, config: &LossConfig
 }
 
 /// [`batch_losses`] for an existing prediction.
-pub fn losses_of_prediction(prediction: &Prediction, batch: &TrainBatch, config: &LossConfig) -> LossTerms {
+pub fn losses_of_prediction(
+    prediction: &Prediction,
+    batch: &TrainBatch,
+    config: &LossConfig,
+) -> LossTerms {
     let [_, _, h, w] = batch.frames[0].dims();
     let scales: Vec<ScaleBatch> = (0..config.num_scales.clamp(1, NUM_SCALES))
         .map(|k| {
             let size = [h >> k, w >> k];
-            let resize = |t: &Tensor<4>| if k == 0 { t.clone() } else { adaptive_avg_pool2d(t.clone(), size) };
+            let resize = |t: &Tensor<4>| {
+                if k == 0 {
+                    t.clone()
+                } else {
+                    adaptive_avg_pool2d(t.clone(), size)
+                }
+            };
             ScaleBatch {
                 frames: batch.frames.iter().map(resize).collect(),
                 disps: prediction.disps[k].clone(),
                 intrinsics: intrinsics_at_scale(batch.intrinsics.clone(), k),
-                depth_gt: batch.depth_gt.as_ref().map(|gt| gt.iter().map(|d| if k == 0 { d.clone() } else { downsample_depth(d.clone(), size) }).collect()),
+                depth_gt: batch.depth_gt.as_ref().map(|gt| {
+                    gt.iter()
+                        .map(|d| {
+                            if k == 0 {
+                                d.clone()
+                            } else {
+                                downsample_depth(d.clone(), size)
+                            }
+                        })
+                        .collect()
+                }),
             }
         })
         .collect();
     total_loss(&scales, &prediction.src_from_ref, config)
 }
 
-/// Sum of squares of every parameter gradient (non-finite when any gradient is).
-pub fn gradient_sq_norm(model: &GeoNetModel, grads: &GradientsParams) -> f64 {
+/// Sum of squares of every parameter gradient of `module` (non-finite when any
+/// gradient is); parameters without a gradient count 0.
+pub fn gradient_sq_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
     struct Norm<'a> {
         grads: &'a GradientsParams,
         total: f64,
@@ -140,6 +231,20 @@ pub fn gradient_sq_norm(model: &GeoNetModel, grads: &GradientsParams) -> f64 {
         }
     }
     let mut v = Norm { grads, total: 0.0 };
-    model.visit(&mut v);
+    module.visit(&mut v);
     v.total
+}
+
+/// Gradient L2 norms of the three blocks, `[DepthNet encoder, DepthNet decoder and
+/// disparity heads, PoseNet]`: where learning stalls, these show which half gets no
+/// signal.
+pub fn block_gradient_norms(model: &GeoNetModel, grads: &GradientsParams) -> [f64; 3] {
+    let encoder = gradient_sq_norm(&model.depth.encoder, grads);
+    let depth = gradient_sq_norm(&model.depth, grads);
+    let pose = gradient_sq_norm(&model.pose, grads);
+    [
+        encoder.sqrt(),
+        (depth - encoder).max(0.0).sqrt(),
+        pose.sqrt(),
+    ]
 }

@@ -2,11 +2,11 @@
 
 use burn::tensor::Device;
 
+use super::step::TrainBatch;
 use super::step::{losses_of_prediction, predict};
 use crate::data::Loader;
 use crate::error::Result;
 use crate::eval::{BatchScores, DepthEvalOptions, score_batch};
-use super::step::TrainBatch;
 use crate::loss::LossConfig;
 use crate::model::GeoNetModel;
 
@@ -23,6 +23,21 @@ pub struct Validation {
     pub depth_rmse_median_scaled: Option<f64>,
     /// Snippet ATE (SfMLearner), where ground-truth poses exist.
     pub pose_ate: Option<f64>,
+    /// Reference-frame abs_rel after per-image median scaling.
+    #[serde(default)]
+    pub depth_abs_rel_median_scaled: Option<f64>,
+    /// The constant-depth predictor's metric RMSE (its depth: the training split's mean).
+    #[serde(default)]
+    pub constant_depth_rmse: Option<f64>,
+    /// The constant-depth predictor's median-scaled RMSE.
+    #[serde(default)]
+    pub constant_depth_rmse_median_scaled: Option<f64>,
+    /// The constant-depth predictor's median-scaled abs_rel.
+    #[serde(default)]
+    pub constant_abs_rel_median_scaled: Option<f64>,
+    /// The snippet ATE of predicting no motion.
+    #[serde(default)]
+    pub zero_motion_ate: Option<f64>,
 }
 
 impl Validation {
@@ -37,13 +52,57 @@ impl Validation {
     }
 }
 
+impl Validation {
+    /// One line for the console: the photometric error, then each score beside its
+    /// trivial baseline (constant depth, zero motion).
+    pub fn line(&self, step: u64) -> String {
+        let mut s = format!(
+            "validation at step {step} ({} samples): photometric {:.4}",
+            self.count, self.photometric
+        );
+        let pair = |name: &str, m: Option<f64>, b: Option<f64>, digits: usize| match (m, b) {
+            (Some(m), Some(b)) => format!(
+                "; {name} {m:.digits$} (constant {b:.digits$}, {:+.0}%)",
+                100.0 * crate::eval::improvement(m, b)
+            ),
+            (Some(m), None) => format!("; {name} {m:.digits$}"),
+            _ => String::new(),
+        };
+        s.push_str(&pair(
+            "abs_rel (median-scaled)",
+            self.depth_abs_rel_median_scaled,
+            self.constant_abs_rel_median_scaled,
+            3,
+        ));
+        s.push_str(&pair(
+            "RMSE (median-scaled)",
+            self.depth_rmse_median_scaled,
+            self.constant_depth_rmse_median_scaled,
+            3,
+        ));
+        s.push_str(&pair("RMSE", self.depth_rmse, self.constant_depth_rmse, 3));
+        s.push_str(
+            &pair("ATE", self.pose_ate, self.zero_motion_ate, 4).replace("constant", "zero motion"),
+        );
+        s
+    }
+}
+
 fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
 /// Evaluates `model` (an inference copy: `model.valid()`) on every batch of `loader`'s
-/// epoch 0 (or the first `max_samples` samples).
-pub fn validate(model: &GeoNetModel, loader: &Loader, loss: &LossConfig, device: &Device, max_samples: usize) -> Result<Validation> {
+/// epoch 0 (or the first `max_samples` samples), with the constant predictor at
+/// `constant_depth_m` and zero motion beside it.
+pub fn validate(
+    model: &GeoNetModel,
+    loader: &Loader,
+    loss: &LossConfig,
+    device: &Device,
+    max_samples: usize,
+    constant_depth_m: Option<f64>,
+) -> Result<Validation> {
     let mut photometric = Vec::new();
     let mut scores = BatchScores::default();
     let mut count = 0;
@@ -51,8 +110,17 @@ pub fn validate(model: &GeoNetModel, loader: &Loader, loss: &LossConfig, device:
         let batch = batch?;
         let tb = TrainBatch::from_batch(&batch, true, device);
         let prediction = predict(model, &tb.frames);
-        photometric.push(losses_of_prediction(&prediction, &tb, loss).photometric.into_scalar::<f64>());
-        scores.extend(score_batch(&prediction, &batch, &DepthEvalOptions::default()));
+        photometric.push(
+            losses_of_prediction(&prediction, &tb, loss)
+                .photometric
+                .into_scalar::<f64>(),
+        );
+        scores.extend(score_batch(
+            &prediction,
+            &batch,
+            &DepthEvalOptions::default(),
+            constant_depth_m,
+        ));
         count += batch.batch_size;
         if max_samples > 0 && count >= max_samples {
             break;
@@ -62,7 +130,42 @@ pub fn validate(model: &GeoNetModel, loader: &Loader, loss: &LossConfig, device:
         count,
         photometric: mean(&photometric).unwrap_or(f64::NAN),
         depth_rmse: mean(&scores.metric.iter().map(|m| m.rmse).collect::<Vec<_>>()),
-        depth_rmse_median_scaled: mean(&scores.median_scaled.iter().map(|m| m.rmse).collect::<Vec<_>>()),
+        depth_rmse_median_scaled: mean(
+            &scores
+                .median_scaled
+                .iter()
+                .map(|m| m.rmse)
+                .collect::<Vec<_>>(),
+        ),
         pose_ate: mean(&scores.ate),
+        depth_abs_rel_median_scaled: mean(
+            &scores
+                .median_scaled
+                .iter()
+                .map(|m| m.abs_rel)
+                .collect::<Vec<_>>(),
+        ),
+        constant_depth_rmse: mean(
+            &scores
+                .constant_metric
+                .iter()
+                .map(|m| m.rmse)
+                .collect::<Vec<_>>(),
+        ),
+        constant_depth_rmse_median_scaled: mean(
+            &scores
+                .constant_median_scaled
+                .iter()
+                .map(|m| m.rmse)
+                .collect::<Vec<_>>(),
+        ),
+        constant_abs_rel_median_scaled: mean(
+            &scores
+                .constant_median_scaled
+                .iter()
+                .map(|m| m.abs_rel)
+                .collect::<Vec<_>>(),
+        ),
+        zero_motion_ate: mean(&scores.zero_motion_ate),
     })
 }

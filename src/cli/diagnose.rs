@@ -1,0 +1,156 @@
+//! `indoor-geonet diagnose`: why self-supervision does or does not teach depth.
+
+use std::path::PathBuf;
+
+use crate::data::{Loader, LoaderConfig, SnippetDataset};
+use crate::diagnose::{FitData, FitOptions, FitTarget, default_variants, loss_landscape, run_fit};
+use crate::error::{Error, Result};
+use crate::model::EncoderKind;
+use crate::train::TrainConfig;
+
+/// Arguments of `indoor-geonet diagnose`.
+#[derive(Debug, clap::Args)]
+pub struct DiagnoseArgs {
+    /// Which diagnostic.
+    #[command(subcommand)]
+    pub what: DiagnoseWhat,
+}
+
+/// Options every diagnostic shares.
+#[derive(Debug, clap::Args)]
+pub struct CommonArgs {
+    /// A prepared snippet dataset with recorded depth and poses (`indoor-geonet prepare`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Loss options as in `train`'s configuration, e.g. `--set loss.smoothness_normalised=true`
+    /// (repeatable; only `loss.*` keys matter here).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Also write the result as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `diagnose` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum DiagnoseWhat {
+    /// The unsupervised objective with the recorded poses, at the recorded depth and at
+    /// a constant, wrongly scaled and blurred depth, and with no warp: if the recorded
+    /// depth does not score clearly lowest, nothing can learn depth from these frames.
+    Landscape {
+        /// Shared options.
+        #[command(flatten)]
+        common: CommonArgs,
+        /// Split to score.
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Snippets scored (0 = all).
+        #[arg(long, default_value_t = 32)]
+        snippets: usize,
+    },
+    /// A short fit of a fresh model: both networks (`joint`), DepthNet with the recorded
+    /// poses (`depth-only`) or PoseNet with the recorded depth (`pose-only`), on one
+    /// snippet (`--snippet`, overfitting) or on the training split; prints the loss and
+    /// the per-block gradient norms, then depth and pose scores beside the constant-depth
+    /// and zero-motion baselines.
+    Fit {
+        /// Shared options.
+        #[command(flatten)]
+        common: CommonArgs,
+        /// Which networks learn.
+        #[arg(long, value_enum, default_value = "joint")]
+        target: FitTarget,
+        /// Overfit the training split's snippet of this index instead of training on
+        /// the whole split.
+        #[arg(long)]
+        snippet: Option<usize>,
+        /// Optimisation steps.
+        #[arg(long, default_value_t = 300)]
+        steps: u64,
+        /// Adam's learning rate.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Batch size on the training split.
+        #[arg(long, default_value_t = 4)]
+        batch_size: usize,
+        /// DepthNet encoder.
+        #[arg(long, default_value = "tiny")]
+        encoder: EncoderKind,
+        /// Seed of the weights and the data order.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+fn loss_config(overrides: &[String]) -> Result<crate::loss::LossConfig> {
+    Ok(TrainConfig::load(None, overrides)?.loss)
+}
+
+fn write_json<T: serde::Serialize>(path: &Option<PathBuf>, value: &T) -> Result<()> {
+    if let Some(p) = path {
+        crate::io::write_atomic(p, |w| {
+            w.write_all(
+                serde_json::to_string_pretty(value)
+                    .expect("serialises")
+                    .as_bytes(),
+            )
+        })?;
+    }
+    Ok(())
+}
+
+/// Runs `indoor-geonet diagnose`.
+pub fn run(args: &DiagnoseArgs) -> Result<()> {
+    match &args.what {
+        DiagnoseWhat::Landscape {
+            common,
+            split,
+            snippets,
+        } => {
+            let loss = loss_config(&common.overrides)?;
+            let set = SnippetDataset::open(&common.data, split, None)?;
+            if set.is_empty() {
+                return Err(Error::format(
+                    common.data.join(format!("{split}.txt")),
+                    "the split is empty",
+                ));
+            }
+            let width = set.meta().map(|m| m.width).unwrap_or(64);
+            let loader = Loader::new(set, LoaderConfig::in_order(4, None))?;
+            let landscape = loss_landscape(
+                &loader,
+                &loss,
+                &default_variants(width),
+                *snippets,
+                &burn::tensor::Device::default(),
+            )?;
+            print!("{}", landscape.table());
+            write_json(&common.json, &landscape)
+        }
+        DiagnoseWhat::Fit {
+            common,
+            target,
+            snippet,
+            steps,
+            lr,
+            batch_size,
+            encoder,
+            seed,
+        } => {
+            let options = FitOptions {
+                steps: *steps,
+                lr: *lr,
+                target: *target,
+                loss: loss_config(&common.overrides)?,
+                record_every: (steps / 10).max(1),
+            };
+            let what = match snippet {
+                Some(i) => FitData::OneSnippet(*i),
+                None => FitData::TrainSplit(*batch_size),
+            };
+            let report = run_fit(&common.data, *encoder, &what, &options, *seed)?;
+            print!("{}", report.summary());
+            write_json(&common.json, &report)
+        }
+    }
+}

@@ -1,0 +1,146 @@
+//! Short training runs that take one half of the problem away: depth alone with the
+//! recorded poses in PoseNet's place, poses alone with the recorded depth in
+//! DepthNet's, or both networks on one snippet (overfitting). Each step records the
+//! loss and the per-block gradient norms.
+
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+
+use super::ground_truth::{DepthVariant, disparity_pyramid, first_id, pose_transforms};
+use crate::data::Batch;
+use crate::error::{Error, Result};
+use crate::loss::LossConfig;
+use crate::model::GeoNetModel;
+use crate::train::{
+    FusedAdam, Prediction, TrainBatch, block_gradient_norms, losses_of_prediction, predict,
+    predict_poses,
+};
+
+/// Which networks learn.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum FitTarget {
+    /// DepthNet and PoseNet, as in training.
+    Joint,
+    /// DepthNet only; the recorded poses stand in for PoseNet.
+    DepthOnly,
+    /// PoseNet only; the recorded depth stands in for DepthNet.
+    PoseOnly,
+}
+
+/// Options of [`fit`].
+#[derive(Debug, Clone)]
+pub struct FitOptions {
+    /// Optimisation steps.
+    pub steps: u64,
+    /// Adam's learning rate.
+    pub lr: f64,
+    /// Which networks learn.
+    pub target: FitTarget,
+    /// The loss (its supervision weight is ignored: the runs are unsupervised).
+    pub loss: LossConfig,
+    /// Record every this many steps (and the first and last).
+    pub record_every: u64,
+}
+
+/// One recorded step.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FitRecord {
+    /// Step (1-based).
+    pub step: u64,
+    /// L_P summed over scales.
+    pub photometric: f64,
+    /// The objective optimised.
+    pub total: f64,
+    /// Gradient norms `[DepthNet encoder, DepthNet decoder, PoseNet]`.
+    pub grad_norms: [f64; 3],
+}
+
+/// Trains `model` (on an autodiff `device`) for `options.steps` steps on the batches
+/// `next_batch(step)` gives (step counted from 0), with Adam (beta 0.9 / 0.999, eps
+/// 1e-8). Batches need recorded poses (depth-only) or depth (pose-only).
+pub fn fit(
+    model: GeoNetModel,
+    next_batch: &mut dyn FnMut(u64) -> Result<Batch>,
+    options: &FitOptions,
+    device: &Device,
+) -> Result<(GeoNetModel, Vec<FitRecord>)> {
+    let mut loss = options.loss.clone();
+    loss.supervision_weight = 0.0;
+    let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
+    let mut model = model;
+    let mut records = Vec::new();
+    for step in 0..options.steps {
+        let batch = next_batch(step)?;
+        let where_ = || first_id(&batch);
+        let tb = TrainBatch::from_batch(&batch, false, device);
+        let prediction = match options.target {
+            FitTarget::Joint => predict(&model, &tb.frames),
+            FitTarget::DepthOnly => {
+                let mut p = predict_depth_only(&model, &tb.frames);
+                p.src_from_ref = pose_transforms(&batch, false, device).ok_or_else(|| {
+                    Error::invalid(where_(), "depth-only fitting needs recorded poses")
+                })?;
+                p
+            }
+            FitTarget::PoseOnly => {
+                let (src_from_ref, pose_vecs) = predict_poses(&model, &tb.frames);
+                let disps =
+                    disparity_pyramid(&batch, DepthVariant::GroundTruth, loss.num_scales, device)
+                        .ok_or_else(|| {
+                        Error::invalid(
+                            where_(),
+                            "pose-only fitting needs recorded depth in every frame",
+                        )
+                    })?;
+                Prediction {
+                    disps,
+                    src_from_ref,
+                    pose_vecs,
+                }
+            }
+        };
+        let terms = losses_of_prediction(&prediction, &tb, &loss);
+        let (photometric, total) = (
+            terms.photometric.clone().into_scalar::<f64>(),
+            terms.total.clone().into_scalar::<f64>(),
+        );
+        if !total.is_finite() {
+            return Err(Error::Diverged {
+                step: step + 1,
+                message: format!("the fitting loss is {total} on [{}]", where_()),
+            });
+        }
+        let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+        let grad_norms = block_gradient_norms(&model, &grads);
+        if step == 0 || (step + 1) % options.record_every.max(1) == 0 || step + 1 == options.steps {
+            records.push(FitRecord {
+                step: step + 1,
+                photometric,
+                total,
+                grad_norms,
+            });
+        }
+        model = optim.step(options.lr, model, grads);
+    }
+    Ok((model, records))
+}
+
+/// DepthNet's disparities with PoseNet's output left empty (filled in by the caller).
+fn predict_depth_only(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
+    let n = frames.len();
+    let disps = model
+        .depth
+        .forward(Tensor::cat(frames.to_vec(), 0))
+        .into_iter()
+        .map(|d| d.chunk(n, 0))
+        .collect();
+    let [b, _, _, _] = frames[0].dims();
+    Prediction {
+        disps,
+        src_from_ref: Vec::new(),
+        pose_vecs: Tensor::zeros([b, n - 1, 6], &frames[0].device()),
+    }
+}

@@ -1,0 +1,101 @@
+//! End-to-end test of `indoor-geonet experiment` with a very short schedule: one
+//! synthetic recording cut by frame position into a training and a test part, every
+//! stage run, the recipe, report and metrics written (the 7-Scenes table in the README
+//! is this command's output at its default settings).
+
+use std::process::Command;
+
+#[test]
+fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("corridor");
+    let bin = env!("CARGO_BIN_EXE_indoor-geonet");
+    let synth = Command::new(bin)
+        .args([
+            "synth",
+            "--frames",
+            "48",
+            "--width",
+            "128",
+            "--height",
+            "96",
+            "--samples",
+            "1",
+            "--seed",
+            "4",
+            "--out",
+        ])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert!(
+        synth.status.success(),
+        "{}",
+        String::from_utf8_lossy(&synth.stderr)
+    );
+    let out = dir.path().join("exp");
+    let run = Command::new(bin)
+        .args([
+            "experiment",
+            "--quiet",
+            "--train-frames",
+            "0:30",
+            "--test-frames",
+            "30:",
+            "--stride",
+            "2",
+            "--unsup-steps",
+            "3",
+            "--wsup-steps",
+            "3",
+            "--train",
+        ])
+        .arg(&seq)
+        .arg("--test")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let metrics: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    for model in ["constant", "unsup", "wsup", "supervised"] {
+        for key in [
+            "depth_rmse",
+            "depth_rmse_median_scaled",
+            "abs_rel_median_scaled",
+            "pose_ate",
+        ] {
+            let v = metrics["models"][model][key]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{model}.{key} missing: {metrics}"));
+            assert!(v.is_finite() && v >= 0.0, "{model}.{key} = {v}");
+        }
+    }
+    // Test frames 30-47 at stride 2 give 18 - 4 = 14 snippets, none of them from training frames.
+    assert_eq!(metrics["test_snippets"].as_u64(), Some(14), "{metrics}");
+    let recipe = std::fs::read_to_string(out.join("recipe.toml")).unwrap();
+    assert!(
+        recipe.contains("stride = 2") && recipe.contains("unsup_steps = 3"),
+        "{recipe}"
+    );
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for row in [
+        "constant depth, zero motion (baseline)",
+        "IndoorGeoNet-UnSup",
+        "IndoorGeoNet-WSup",
+        "supervised-only",
+    ] {
+        assert!(report.contains(row), "{row} missing from the report");
+    }
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        stdout.contains("supervised") && stdout.contains("constant"),
+        "{stdout}"
+    );
+}
