@@ -593,3 +593,19 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::parse_frame_range;
+
+    #[test]
+    fn frame_ranges_parse_with_open_ends_and_bad_ones_are_named() {
+        assert_eq!(parse_frame_range("0:200").unwrap(), 0..200);
+        assert_eq!(parse_frame_range("200:").unwrap(), 200..usize::MAX);
+        assert_eq!(parse_frame_range(":50").unwrap(), 0..50);
+        for (bad, why) in [("12", "no ':'"), ("a:5", "\"a\" is not a frame position"), ("9:3", "START must be below END"), ("4:4", "below")] {
+            let e = parse_frame_range(bad).unwrap_err().to_string();
+            assert!(e.contains("--frames") && e.contains(why), "{bad}: {e}");
+        }
+    }
+}
