@@ -204,7 +204,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let heldout = SnippetDataset::open(&heldout_data, "val", Some(3))?;
     let loader = Loader::new(heldout, LoaderConfig::in_order(4, None))?;
     let options_eval = DepthEvalOptions::default();
-    let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, 0.1, 10.0, 200)?;
+    let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, &options_eval)?;
     let invocation = TrainInvocation { resume: true, progress: options.progress };
     let pick = |o: &crate::train::TrainOutcome| o.best_path.clone().unwrap_or_else(|| o.model_path.clone());
     let mut per_seed = Vec::new();

@@ -186,9 +186,7 @@ pub fn run_experiment(
     )?;
     let constant = crate::eval::mean_gt_depth(
         &SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?,
-        0.1,
-        10.0,
-        200,
+        &DepthEvalOptions::default(),
     )?;
     let names = ["IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only"];
     let mut models = Vec::new();

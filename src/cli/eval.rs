@@ -61,13 +61,13 @@ fn evaluate_model(a: &ModelEvalArgs) -> Result<crate::eval::SnippetEvaluation> {
         ));
     }
     let lc = crate::data::LoaderConfig::in_order(4, Some((meta.model.height, meta.model.width)));
-    let constant = crate::eval::constant_depth_for(&a.data, &set, meta.model.seq_len)?;
-    let loader = crate::data::Loader::new(set, lc)?;
     let options = DepthEvalOptions {
         min_depth_m: a.min_depth,
         max_depth_m: a.max_depth,
         median_scaling: false,
     };
+    let constant = crate::eval::constant_depth_for(&a.data, &set, meta.model.seq_len, &options)?;
+    let loader = crate::data::Loader::new(set, lc)?;
     crate::eval::evaluate_snippets(&model.valid(), &loader, &options, constant, &device)
 }
 

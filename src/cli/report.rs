@@ -76,7 +76,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
             ));
         }
         let lc = LoaderConfig::in_order(4, Some((first.height, first.width)));
-        let constant = crate::eval::constant_depth_for(&dir, &set, first.seq_len)?;
+        let constant = crate::eval::constant_depth_for(&dir, &set, first.seq_len, &DepthEvalOptions::default())?;
         let loader = Loader::new(set, lc)?;
         let evals = named
             .iter()

@@ -124,7 +124,7 @@ pub fn run_fit(
             "a diagnostic fit needs a dataset written by `indoor-geonet prepare`",
         )
     })?;
-    let constant = crate::eval::mean_gt_depth(&train_set, 0.1, 10.0, 200)?;
+    let constant = crate::eval::mean_gt_depth(&train_set, &DepthEvalOptions::default())?;
     let mut config = ModelConfig::new(encoder);
     (config.seq_len, config.height, config.width) = (meta.snippet_len, meta.height, meta.width);
     config.validate()?;

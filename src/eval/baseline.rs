@@ -2,25 +2,21 @@
 //! camera motion. A model is only as good as its distance from these.
 
 use crate::data::SnippetDataset;
+use super::DepthEvalOptions;
 use crate::error::Result;
 
-/// The mean recorded depth (metres) over the valid pixels (finite, inside
-/// `[min_m, max_m]`) of the reference frames of up to `max_snippets` snippets of
-/// `dataset`, spread evenly over it (0 = all). The constant predictor's metric depth is
-/// the training split's mean, so that it knows no more than a trained model could.
+/// Snippets [`mean_gt_depth`] reads at most, spread evenly over the split.
+const MEAN_DEPTH_SNIPPETS: usize = 200;
+
+/// The mean recorded depth (metres) over the valid pixels (finite, inside the caps
+/// `min_depth_m`..`max_depth_m` of `caps`) of the reference frames of up to 200
+/// snippets of `dataset`, spread evenly over it. The constant predictor's metric depth
+/// is the training split's mean, so that it knows no more than a trained model could.
 /// `None` when no snippet has recorded depth.
-pub fn mean_gt_depth(
-    dataset: &SnippetDataset,
-    min_m: f64,
-    max_m: f64,
-    max_snippets: usize,
-) -> Result<Option<f64>> {
+pub fn mean_gt_depth(dataset: &SnippetDataset, caps: &DepthEvalOptions) -> Result<Option<f64>> {
+    let (min_m, max_m) = (caps.min_depth_m, caps.max_depth_m);
     let n = dataset.len();
-    let take = if max_snippets == 0 {
-        n
-    } else {
-        n.min(max_snippets)
-    };
+    let take = n.min(MEAN_DEPTH_SNIPPETS);
     let (mut sum, mut count) = (0.0f64, 0usize);
     for k in 0..take {
         let snippet = dataset.load(k * n / take.max(1))?;
@@ -53,18 +49,19 @@ pub fn improvement(model: f64, baseline: f64) -> f64 {
 
 /// The constant predictor's metric depth for scoring `evaluated` (a split of the
 /// prepared dataset `data`): the mean recorded depth of `data`'s training split where
-/// it has one with depth, else of `evaluated` itself (which flatters the constant a
+/// it has one with depth, else of `evaluated` itself, within the evaluation's `caps` (which flatters the constant a
 /// little: it then knows the test frames' mean).
 pub fn constant_depth_for(
     data: &std::path::Path,
     evaluated: &SnippetDataset,
     seq_len: usize,
+    caps: &DepthEvalOptions,
 ) -> Result<Option<f64>> {
     if let Ok(train) = SnippetDataset::open(data, "train", Some(seq_len))
         && !train.is_empty()
-        && let Some(d) = mean_gt_depth(&train, 0.1, 10.0, 200)?
+        && let Some(d) = mean_gt_depth(&train, caps)?
     {
         return Ok(Some(d));
     }
-    mean_gt_depth(evaluated, 0.1, 10.0, 200)
+    mean_gt_depth(evaluated, caps)
 }

@@ -181,7 +181,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     // The constant-depth baseline of the validation lines knows the training split's
     // mean depth and nothing else.
     let constant_depth_m = match val_set {
-        Some(_) => crate::eval::mean_gt_depth(&train_set, 0.1, 10.0, 200)?,
+        Some(_) => crate::eval::mean_gt_depth(&train_set, &crate::eval::DepthEvalOptions::default())?,
         None => None,
     };
     let mut loader_config = LoaderConfig::new(config.batch_size);

@@ -239,12 +239,58 @@ pub fn gradient_sq_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
 /// disparity heads, PoseNet]`: where learning stalls, these show which half gets no
 /// signal.
 pub fn block_gradient_norms(model: &GeoNetModel, grads: &GradientsParams) -> [f64; 3] {
-    let encoder = gradient_sq_norm(&model.depth.encoder, grads);
-    let depth = gradient_sq_norm(&model.depth, grads);
-    let pose = gradient_sq_norm(&model.pose, grads);
-    [
-        encoder.sqrt(),
-        (depth - encoder).max(0.0).sqrt(),
-        pose.sqrt(),
-    ]
+    // One pass over the model; the module path (GeoNetModel's `depth` / `pose` fields,
+    // DepthNet's `encoder`) says which block a parameter belongs to.
+    struct Blocks<'a> {
+        grads: &'a GradientsParams,
+        path: Vec<String>,
+        sums: [f64; 3],
+    }
+    impl ModuleVisitor for Blocks<'_> {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                let block = match (self.path.first().map(String::as_str), self.path.get(1).map(String::as_str)) {
+                    (Some("pose"), _) => 2,
+                    (_, Some("encoder")) => 0,
+                    _ => 1,
+                };
+                self.sums[block] += (g.clone() * g).sum().into_scalar::<f64>();
+            }
+        }
+    }
+    let mut v = Blocks { grads, path: Vec::new(), sums: [0.0; 3] };
+    model.visit(&mut v);
+    v.sums.map(f64::sqrt)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{DepthNetConfig, EncoderKind, ModelConfig};
+
+    #[test]
+    fn block_gradient_norms_split_the_whole_norm_by_network() {
+        let device = burn::tensor::Device::default().autodiff();
+        device.seed(3);
+        let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let model = config.init(&device);
+        let frames: Vec<f32> = (0..3 * 3 * 32 * 32).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
+        let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
+        let batch = TrainBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
+        let terms = batch_losses(&model, &batch, &LossConfig::default());
+        let grads = GradientsParams::from_grads(terms.total.backward(), &model);
+        let [encoder, decoder, pose] = block_gradient_norms(&model, &grads);
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.max(1e-12);
+        assert!(encoder > 0.0 && decoder > 0.0 && pose > 0.0, "{encoder} {decoder} {pose}");
+        assert!(close(encoder * encoder, gradient_sq_norm(&model.depth.encoder, &grads)));
+        assert!(close(pose * pose, gradient_sq_norm(&model.pose, &grads)));
+        assert!(close(encoder * encoder + decoder * decoder, gradient_sq_norm(&model.depth, &grads)));
+        assert!(close(encoder * encoder + decoder * decoder + pose * pose, gradient_sq_norm(&model, &grads)));
+    }
 }
