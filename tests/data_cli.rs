@@ -241,7 +241,11 @@ fn seven_scenes_reader_reads_depth_poses_and_default_intrinsics() {
     let reader = SevenScenesReader::open(&seq_dir, None).unwrap();
     let seq = reader.sequence();
     assert_eq!(seq.name, "chess_seq-01");
-    assert_eq!(seq.intrinsics, Intrinsics::new(585.0, 585.0, 320.0, 240.0));
+    // The colour camera's 525-pixel focal length and the depth camera's 585, scaled
+    // from 640x480 to the fixture's 8x6.
+    let to_fixture = |f: f64| Intrinsics::new(f, f, 320.0, 240.0).resized(8.0 / 640.0, 6.0 / 480.0);
+    assert_eq!(seq.intrinsics, to_fixture(525.0));
+    assert_eq!(reader.depth_intrinsics(), to_fixture(585.0));
     assert_eq!(seq.frames.len(), 4);
     assert!((seq.frames[3].timestamp_s - 0.1).abs() < 1e-12);
     assert!((seq.frames[2].world_from_cam.unwrap()[(0, 3)] - 0.2).abs() < 1e-12);
@@ -273,7 +277,8 @@ fn seven_scenes_sample_reads_and_prepares() {
     let reader = SevenScenesReader::open(&dir, None).unwrap();
     let seq = reader.sequence();
     assert_eq!(seq.frames.len(), 300);
-    assert_eq!(seq.intrinsics, Intrinsics::new(585.0, 585.0, 320.0, 240.0));
+    assert_eq!(seq.intrinsics, Intrinsics::new(525.0, 525.0, 320.0, 240.0));
+    assert_eq!(reader.depth_intrinsics(), Intrinsics::new(585.0, 585.0, 320.0, 240.0));
     assert!(seq.frames.iter().all(|f| f.depth_path.is_some() && f.world_from_cam.is_some()));
     let f = reader.load_frame(0).unwrap();
     assert_eq!((f.rgb.width, f.rgb.height), (640, 480));
@@ -292,7 +297,7 @@ fn seven_scenes_sample_reads_and_prepares() {
     let ds = SnippetDataset::open(out.path(), "train", None).unwrap();
     let s = ds.load(0).unwrap();
     assert_eq!((s.width, s.height, s.len()), (256, 144, 3));
-    assert!((s.intrinsics.fx - 585.0 * 0.4).abs() < 1e-9 && (s.intrinsics.fy - 585.0 * 0.3).abs() < 1e-9);
+    assert!((s.intrinsics.fx - 525.0 * 0.4).abs() < 1e-9 && (s.intrinsics.fy - 525.0 * 0.3).abs() < 1e-9);
     assert!(s.depth_m.as_ref().unwrap().iter().filter(|&&d| d > 0.0).count() > 3 * 256 * 144 / 2);
     assert_eq!(s.poses.as_ref().unwrap().len(), 3);
 }

@@ -28,6 +28,7 @@ mod loader;
 pub mod mobilergbd;
 mod prepare;
 mod reader;
+mod register;
 mod resize;
 mod rng;
 mod seven_scenes;
@@ -50,8 +51,9 @@ pub use reader::{
     DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line,
     read_calibration,
 };
+pub use register::{DepthRays, register_depth};
 pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;
-pub use seven_scenes::{SEVEN_SCENES_INTRINSICS, SevenScenesReader};
+pub use seven_scenes::{SEVEN_SCENES_COLOUR_INTRINSICS, SEVEN_SCENES_INTRINSICS, SevenScenesReader};
 pub use snippet::{META_FILE, Snippet, SnippetDataset, SnippetMeta};
 pub use tum::{TumReader, tum_default_intrinsics};

@@ -86,31 +86,35 @@ pub trait SequenceReader: Send + Sync {
     ///
     /// Panics if `index` is out of range (a programming error).
     fn load_frame(&self, index: usize) -> Result<Frame> {
-        let seq = self.sequence();
-        let entry = &seq.frames[index];
-        let rgb = read_rgb(&entry.rgb_path)?;
-        let depth = match &entry.depth_path {
-            None => None,
-            Some(path) => {
-                let depth = decode_depth(path, &seq.depth_format)?;
-                if (depth.width, depth.height) != (rgb.width, rgb.height) {
-                    return Err(Error::format(
-                        path,
-                        format!(
-                            "depth map is {}x{} but its colour image {} is {}x{}",
-                            depth.width,
-                            depth.height,
-                            entry.rgb_path.display(),
-                            rgb.width,
-                            rgb.height
-                        ),
-                    ));
-                }
-                Some(depth)
-            }
-        };
-        Ok(Frame { timestamp_s: entry.timestamp_s, rgb, depth, world_from_cam: entry.world_from_cam })
+        decode_listed_frame(self.sequence(), index)
     }
+}
+
+/// The default [`SequenceReader::load_frame`]: decodes frame `index`'s listed files.
+pub(crate) fn decode_listed_frame(seq: &Sequence, index: usize) -> Result<Frame> {
+    let entry = &seq.frames[index];
+    let rgb = read_rgb(&entry.rgb_path)?;
+    let depth = match &entry.depth_path {
+        None => None,
+        Some(path) => {
+            let depth = decode_depth(path, &seq.depth_format)?;
+            if (depth.width, depth.height) != (rgb.width, rgb.height) {
+                return Err(Error::format(
+                    path,
+                    format!(
+                        "depth map is {}x{} but its colour image {} is {}x{}",
+                        depth.width,
+                        depth.height,
+                        entry.rgb_path.display(),
+                        rgb.width,
+                        rgb.height
+                    ),
+                ));
+            }
+            Some(depth)
+        }
+    };
+    Ok(Frame { timestamp_s: entry.timestamp_s, rgb, depth, world_from_cam: entry.world_from_cam })
 }
 
 /// The size `(width, height)` of an image file from its header, pixels.

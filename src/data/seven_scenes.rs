@@ -6,20 +6,37 @@
 //! - `frame-XXXXXX.pose.txt` (optional): 4x4 camera-to-world matrix, row-major, metres
 //!   (a matrix with non-finite entries is read as "pose unknown").
 //!
-//! Intrinsics: given explicitly, else `camera-intrinsics.txt` (3x3 K) when present, else
-//! fx = fy = 585, cx = 320, cy = 240 (the dataset's published values). Frames are 30 Hz:
-//! the timestamp of frame `XXXXXX` is `XXXXXX / 30` seconds.
+//! Two cameras. The dataset publishes one set of intrinsics, fx = fy = 585, cx = 320,
+//! cy = 240: the *depth* camera's (`camera-intrinsics.txt` when present). The Kinect v1
+//! colour camera has a wider field of view; its focal length is about 525 pixels (the
+//! value localisation work on 7-Scenes uses, e.g. DSAC++), and warping real frames with
+//! the recorded depth and poses confirms it: over 32 frame pairs of redkitchen 10 frames
+//! apart the photometric error is lowest at fx = 525 (0.030) and 21% higher at 585
+//! (0.037), where a depth scaled by 1.5 fits almost as well as the recorded one (see
+//! `docs/diagnostics.md`). So the colour images get [`SEVEN_SCENES_COLOUR_INTRINSICS`]
+//! (or `--intrinsics`), and each depth map is registered into the colour camera
+//! ([`register_depth`], the two cameras' few-centimetre baseline neglected: it changes
+//! that error by under 1%). Passing the depth camera's intrinsics as the colour
+//! intrinsics turns the registration off (both images read with one K, as before).
+//!
+//! Frames are 30 Hz: the timestamp of frame `XXXXXX` is `XXXXXX / 30` seconds.
 
 use std::path::Path;
 
 use nalgebra::Matrix4;
 
-use super::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, read_calibration, read_text_lines, require_dir, sequence_name};
+use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, decode_listed_frame, image_header_size, read_calibration, read_text_lines, require_dir, sequence_name};
+use super::register::{DepthRays, register_depth};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 
-/// The 7-Scenes intrinsics (fx = fy = 585, cx = 320, cy = 240 pixels, 640x480).
+/// The 7-Scenes depth camera's published intrinsics (fx = fy = 585, cx = 320, cy = 240
+/// pixels, 640x480; scaled for frames of another size).
 pub const SEVEN_SCENES_INTRINSICS: Intrinsics = Intrinsics { fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0 };
+
+/// The 7-Scenes colour camera's intrinsics (fx = fy = 525, cx = 320, cy = 240 pixels,
+/// 640x480; scaled for frames of another size): see the module docs for where 525 comes from.
+pub const SEVEN_SCENES_COLOUR_INTRINSICS: Intrinsics = Intrinsics { fx: 525.0, fy: 525.0, cx: 320.0, cy: 240.0 };
 
 /// Frame rate of the Kinect recordings, Hz.
 const SEVEN_SCENES_FPS: f64 = 30.0;
@@ -28,13 +45,17 @@ const SEVEN_SCENES_FPS: f64 = 30.0;
 #[derive(Debug, Clone)]
 pub struct SevenScenesReader {
     sequence: Sequence,
+    /// The depth camera's intrinsics; `sequence.intrinsics` are the colour camera's.
+    depth_intrinsics: Intrinsics,
 }
 
 impl SevenScenesReader {
-    /// Opens the sequence in `dir` (see the module docs for the layout and the
-    /// intrinsics' precedence). Errors: no `frame-*.color.*` files, a malformed pose file
+    /// Opens the sequence in `dir` (see the module docs for the layout and the two
+    /// cameras). `colour_intrinsics` overrides [`SEVEN_SCENES_COLOUR_INTRINSICS`]; the
+    /// depth camera's are `camera-intrinsics.txt` when present, else
+    /// [`SEVEN_SCENES_INTRINSICS`]. Errors: no `frame-*.color.*` files, a malformed pose file
     /// (named with its line).
-    pub fn open(dir: &Path, intrinsics: Option<Intrinsics>) -> Result<Self> {
+    pub fn open(dir: &Path, colour_intrinsics: Option<Intrinsics>) -> Result<Self> {
         require_dir(dir)?;
         let mut frames = Vec::new();
         for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
@@ -59,11 +80,12 @@ impl SevenScenesReader {
         }
         frames.sort_by_key(|(i, _)| *i);
         let calib = dir.join("camera-intrinsics.txt");
-        let intrinsics = match intrinsics {
-            Some(k) => k,
-            None if calib.exists() => read_calibration(&calib)?,
-            None => SEVEN_SCENES_INTRINSICS,
-        };
+        // The built-in intrinsics are for 640x480 frames; a resized copy of the dataset
+        // gets them scaled to its size.
+        let (w, h) = image_header_size(&frames[0].1.rgb_path)?;
+        let fit = |k: Intrinsics| k.resized(w as f64 / 640.0, h as f64 / 480.0);
+        let depth_intrinsics = if calib.exists() { read_calibration(&calib)? } else { fit(SEVEN_SCENES_INTRINSICS) };
+        let intrinsics = colour_intrinsics.unwrap_or_else(|| fit(SEVEN_SCENES_COLOUR_INTRINSICS));
         let mut name = sequence_name(dir);
         if name.starts_with("seq") {
             // `chess/seq-01` and `office/seq-01` must not collide.
@@ -78,13 +100,39 @@ impl SevenScenesReader {
                 depth_format: DepthFormat { units_per_m: 1000.0, invalid_raw: vec![65535] },
                 frames: frames.into_iter().map(|(_, f)| f).collect(),
             },
+            depth_intrinsics,
         })
+    }
+
+    /// The depth camera's intrinsics, pixels of the depth image.
+    pub fn depth_intrinsics(&self) -> Intrinsics {
+        self.depth_intrinsics
     }
 }
 
 impl SequenceReader for SevenScenesReader {
     fn sequence(&self) -> &Sequence {
         &self.sequence
+    }
+
+    /// Decodes the frame's files, then registers its depth into the colour camera
+    /// (unless both cameras have the same intrinsics).
+    fn load_frame(&self, index: usize) -> Result<Frame> {
+        let mut frame = decode_listed_frame(&self.sequence, index)?;
+        if self.depth_intrinsics != self.sequence.intrinsics
+            && let Some(depth) = &mut frame.depth
+        {
+            let size = (depth.width, depth.height);
+            depth.data_m = register_depth(
+                &depth.data_m,
+                size,
+                &DepthRays::Pinhole(self.depth_intrinsics),
+                &Matrix4::identity(),
+                &self.sequence.intrinsics,
+                size,
+            );
+        }
+        Ok(frame)
     }
 }
 
@@ -149,6 +197,33 @@ mod tests {
         assert_eq!(color_frame_index("frame-000012.color.JPG"), Some(12));
         assert_eq!(color_frame_index("frame-000012.depth.png"), None);
         assert_eq!(color_frame_index("frame-x.color.png"), None);
+    }
+
+    #[test]
+    fn depth_is_registered_into_the_wider_colour_camera() {
+        use crate::io::{DepthMap, write_depth_png, write_rgb};
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (64, 48);
+        write_rgb(&dir.path().join("frame-000000.color.png"), &vec![0.5; 3 * w * h], w, h).unwrap();
+        // 1 m everywhere but depth column 60 (2 m). Scaled to 64x48 the depth camera has
+        // fx = 58.5 and the colour camera 52.5, cx = 31.55 for both: depth column 60
+        // looks along x = (60 - 31.55) / 58.5 and lands on colour column
+        // 52.5 x + 31.55 = 57.08, column 63 on 59.77; colour columns 61-63 see no depth.
+        let mut d = vec![1.0f32; w * h];
+        for i in 0..h {
+            d[i * w + 60] = 2.0;
+        }
+        write_depth_png(&dir.path().join("frame-000000.depth.png"), &DepthMap { width: w, height: h, data_m: d }, 1000.0).unwrap();
+        let reader = SevenScenesReader::open(dir.path(), None).unwrap();
+        let reg = reader.load_frame(0).unwrap().depth.unwrap().data_m;
+        let row = &reg[24 * w..25 * w];
+        assert_eq!((row[57], row[56], row[58], row[60]), (2.0, 1.0, 1.0, 1.0), "{row:?}");
+        assert!(row[61..].iter().all(|&z| z == 0.0), "{row:?}");
+        assert_eq!(row[31], 1.0);
+        // The depth camera's intrinsics given as the colour camera's: no registration.
+        let same = SevenScenesReader::open(dir.path(), Some(reader.depth_intrinsics())).unwrap();
+        let raw = same.load_frame(0).unwrap().depth.unwrap().data_m;
+        assert_eq!((raw[24 * w + 60], raw[24 * w + 63]), (2.0, 1.0));
     }
 
     #[test]

@@ -25,7 +25,7 @@
 //! recording or its parent folder, or the Kinect v2 defaults (see [`calib`]).
 
 pub mod calib;
-mod register;
+
 mod streams;
 
 use std::path::{Path, PathBuf};
@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix4, Rotation3, Vector3};
 
 pub use calib::{CameraCalibration, MobileRgbdCalibration, RigidCalibration, TimingCalibration, read_p_rect};
-pub use register::{DepthRays, register_depth};
+pub use super::register::{DepthRays, register_depth};
 pub use streams::{StampedFrame, depth_mm_to_m, pair_nearest, read_raw_frame, read_timestamps, yuy2_to_rgb};
 
 use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, image_header_size, read_text_lines, require_dir, sequence_name};
