@@ -305,17 +305,14 @@ fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2]
             fmt(e.ate_std, 4),
         ]
     }));
-    let t2 = section
-        .evaluations
-        .iter()
-        .map(|(name, e)| {
-            vec![
-                name.clone(),
-                fmt(Some(e.recon_rmse), 2),
-                fmt(Some(e.recon_ssim), 4),
-            ]
-        })
+    let mut t2: Vec<Vec<String>> = base
+        .filter(|e| e.no_warp_recon_rmse.is_some())
+        .map(|e| vec!["no warp (baseline)".to_string(), fmt(e.no_warp_recon_rmse, 2), fmt(e.no_warp_recon_ssim, 4)])
+        .into_iter()
         .collect();
+    t2.extend(section.evaluations.iter().map(|(name, e)| {
+        vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4)]
+    }));
     [
         (
             vec![
@@ -364,7 +361,7 @@ pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> 
             Some(c) => format!(" The baseline predicts one depth everywhere ({c:.3} m, the training split's mean, for the metric RMSE; median-scaled, each frame's median) and no camera motion; the gain column is the share of its median-scaled abs_rel a model removes.\n\n"),
             None => " The baseline predicts one depth everywhere (median-scaled: each frame's median) and no camera motion.\n\n".to_string(),
         });
-        s.push_str("### Table 2: novel view synthesis\n\nEach neighbour warped into its reference frame with the model's depth and pose; over the valid pixels.\n\n");
+        s.push_str("### Table 2: novel view synthesis\n\nEach neighbour warped into its reference frame with the model's depth and pose; over the valid pixels. The baseline compares each neighbour with its reference as it is, over all pixels: a model that does worse has learned geometry that does not hold on these frames.\n\n");
         table(&mut s, t2);
         let names: Vec<&str> = sec.evaluations.iter().map(|(n, _)| n.as_str()).collect();
         s.push_str(&format!("### Figure 1: input, ground truth, {} (depth median-scaled to the ground truth for display)\n\n![Figure 1](figures/{})\n\n", names.join(", "), sec.figure1));

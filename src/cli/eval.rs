@@ -214,6 +214,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                     "reconstruction RMSE {:.2} (0-255), SSIM {:.4}",
                     e.recon_rmse, e.recon_ssim
                 );
+                if let (Some(r), Some(q)) = (e.no_warp_recon_rmse, e.no_warp_recon_ssim) {
+                    println!("no warp (baseline): reconstruction RMSE {r:.2}, SSIM {q:.4}");
+                }
             }
             Ok(())
         }
@@ -222,7 +225,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             if a.json {
                 println!(
                     "{}",
-                    json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim})
+                    json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim, "no_warp_recon_rmse": e.no_warp_recon_rmse, "no_warp_recon_ssim": e.no_warp_recon_ssim})
                 );
             } else {
                 println!(

@@ -49,6 +49,13 @@ pub struct SnippetEvaluation {
     /// Mean snippet ATE of predicting no motion (identity relative poses).
     #[serde(default)]
     pub zero_motion_ate: Option<f64>,
+    /// Reconstruction RMSE (0-255) of no warp at all: each neighbour compared with the
+    /// reference as it is, over all pixels.
+    #[serde(default)]
+    pub no_warp_recon_rmse: Option<f64>,
+    /// Reconstruction SSIM of no warp at all.
+    #[serde(default)]
+    pub no_warp_recon_ssim: Option<f64>,
 }
 
 /// Per-sample scores of one batch.
@@ -71,6 +78,10 @@ pub struct BatchScores {
     pub constant_median_scaled: Vec<DepthMetrics>,
     /// Snippet ATE of zero motion, for the same samples as `ate`.
     pub zero_motion_ate: Vec<f64>,
+    /// No-warp reconstruction RMSE of each sample (when computed).
+    pub no_warp_recon_rmse: Vec<f64>,
+    /// No-warp reconstruction SSIM of each sample (when computed).
+    pub no_warp_recon_ssim: Vec<f64>,
 }
 
 impl BatchScores {
@@ -85,6 +96,8 @@ impl BatchScores {
         self.constant_median_scaled
             .extend(other.constant_median_scaled);
         self.zero_motion_ate.extend(other.zero_motion_ate);
+        self.no_warp_recon_rmse.extend(other.no_warp_recon_rmse);
+        self.no_warp_recon_ssim.extend(other.no_warp_recon_ssim);
     }
 }
 
@@ -172,13 +185,9 @@ pub fn score_batch(
 /// reference with the predicted reference depth and pose (SPEC "Evaluation", Table 2),
 /// compared over the valid pixels, averaged over the neighbours.
 pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Vec<f64>, Vec<f64>) {
-    let n = batch.frames.len();
-    let r = n / 2;
-    let [b, _, _, _] = batch.frames[0].dims();
+    let r = batch.frames.len() / 2;
     let depth_ref = prediction.disps[0][r].clone().recip();
-    let to_unit = |t: Tensor<4>| t.add_scalar(1.0).mul_scalar(0.5);
-    let (mut rmse, mut ssim_acc) = (vec![0.0; b], vec![0.0; b]);
-    for (i, src) in (0..n).filter(|&i| i != r).enumerate() {
+    pairwise_scores(batch, |i, src| {
         let warped = inverse_warp(
             batch.frames[src].clone(),
             depth_ref.clone(),
@@ -186,8 +195,32 @@ pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Ve
             batch.intrinsics.clone(),
             WarpOptions::default(),
         );
-        let (target, synth) = (to_unit(batch.frames[r].clone()), to_unit(warped.image));
-        let valid = warped.valid;
+        (warped.image, warped.valid)
+    })
+}
+
+/// The no-warp baseline of [`reconstruction_scores`]: each neighbour compared with the
+/// reference as it is, over all pixels (what a model that predicts no motion scores).
+pub fn no_warp_reconstruction_scores(batch: &TrainBatch) -> (Vec<f64>, Vec<f64>) {
+    pairwise_scores(batch, |_, src| {
+        let frame = batch.frames[src].clone();
+        let [b, _, h, w] = frame.dims();
+        (frame, Tensor::ones([b, 1, h, w], &batch.frames[src].device()))
+    })
+}
+
+/// RMSE (0-255) and SSIM between the reference and each neighbour as `synthesise(i,
+/// source index)` renders it (image in [-1, 1], validity mask), over its valid pixels,
+/// averaged over the neighbours.
+fn pairwise_scores(batch: &TrainBatch, synthesise: impl Fn(usize, usize) -> (Tensor<4>, Tensor<4>)) -> (Vec<f64>, Vec<f64>) {
+    let n = batch.frames.len();
+    let r = n / 2;
+    let [b, _, _, _] = batch.frames[0].dims();
+    let to_unit = |t: Tensor<4>| t.add_scalar(1.0).mul_scalar(0.5);
+    let (mut rmse, mut ssim_acc) = (vec![0.0; b], vec![0.0; b]);
+    for (i, src) in (0..n).filter(|&i| i != r).enumerate() {
+        let (image, valid) = synthesise(i, src);
+        let (target, synth) = (to_unit(batch.frames[r].clone()), to_unit(image));
         let count = valid.clone().sum_dims(&[1, 2, 3]).clamp_min(1.0);
         let diff = (target.clone() - synth.clone()).mul_scalar(255.0);
         let se = (diff.clone() * diff * valid.clone()).sum_dims(&[1, 2, 3])
@@ -229,6 +262,8 @@ impl SnippetEvaluation {
             zero_motion_ate: (!scores.zero_motion_ate.is_empty()).then(|| {
                 scores.zero_motion_ate.iter().sum::<f64>() / scores.zero_motion_ate.len() as f64
             }),
+            no_warp_recon_rmse: (!scores.no_warp_recon_rmse.is_empty()).then(|| mean_or_nan(&scores.no_warp_recon_rmse)),
+            no_warp_recon_ssim: (!scores.no_warp_recon_ssim.is_empty()).then(|| mean_or_nan(&scores.no_warp_recon_ssim)),
         }
     }
 }
@@ -258,6 +293,7 @@ pub fn evaluate_snippets(
         let p = predict(model, &tb.frames);
         let mut s = score_batch(&p, &batch, options, constant_depth_m);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
+        (s.no_warp_recon_rmse, s.no_warp_recon_ssim) = no_warp_reconstruction_scores(&tb);
         scores.extend(s);
     }
     let mut e = SnippetEvaluation::from_scores(&scores);
@@ -339,5 +375,25 @@ mod tests {
                 .constant_metric
                 .is_empty()
         );
+    }
+
+    #[test]
+    fn no_warp_baseline_compares_the_frames_as_they_are() {
+        let dev = cpu();
+        let mut b = batch();
+        // Frames in [-1, 1]: the reference 0 everywhere, the first neighbour 0.2 (0.1 in
+        // [0, 1], 25.5 of 255), the second equal to the reference.
+        for v in &mut b.frames[..12] {
+            *v = 0.2;
+        }
+        let tb = TrainBatch::from_batch(&b, false, &dev);
+        let (rmse, ssim) = no_warp_reconstruction_scores(&tb);
+        assert!((rmse[0] - 25.5 / 2.0).abs() < 1e-3, "{rmse:?}");
+        assert!(ssim[0] > 0.0 && ssim[0] < 1.0 + 1e-6, "{ssim:?}");
+        let mut s = BatchScores { no_warp_recon_rmse: rmse.clone(), no_warp_recon_ssim: ssim, ..Default::default() };
+        s.extend(BatchScores { no_warp_recon_rmse: vec![0.5], no_warp_recon_ssim: vec![1.0], ..Default::default() });
+        let e = SnippetEvaluation::from_scores(&s);
+        assert!((e.no_warp_recon_rmse.unwrap() - (rmse[0] + 0.5) / 2.0).abs() < 1e-12);
+        assert_eq!(SnippetEvaluation::from_scores(&BatchScores::default()).no_warp_recon_rmse, None);
     }
 }

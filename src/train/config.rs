@@ -42,11 +42,57 @@ pub struct OptimConfig {
     pub beta2: f32,
     /// Adam epsilon (PyTorch/TensorFlow: 1e-8; burn's default 1e-5 is not used).
     pub epsilon: f32,
+    /// How the learning rate changes over the run (paper and GeoNet: constant).
+    pub schedule: LrSchedule,
+    /// Steps over which the learning rate ramps linearly from `lr / warmup_steps` up to
+    /// `lr` before the schedule starts (0 = none, the paper's).
+    pub warmup_steps: u64,
 }
 
 impl Default for OptimConfig {
     fn default() -> Self {
-        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8 }
+        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0 }
+    }
+}
+
+/// A learning-rate schedule over a run of known length.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `lr` throughout (the paper, GeoNet).
+    Constant,
+    /// Monodepth2's step decay: `lr`, then `lr / 10` for the last quarter of the steps
+    /// (its 15 of 20 epochs).
+    Step,
+    /// Half a cosine from `lr` after the warm-up down to `lr / 100` at the last step
+    /// (SGDR without restarts, Loshchilov and Hutter 2017).
+    Cosine,
+}
+
+impl OptimConfig {
+    /// The learning rate of step `step` (1-based) of a run of `total_steps` steps.
+    pub fn lr_at(&self, step: u64, total_steps: u64) -> f64 {
+        let total = total_steps.max(1);
+        let step = step.clamp(1, total);
+        if step <= self.warmup_steps {
+            return self.lr * step as f64 / self.warmup_steps as f64;
+        }
+        match self.schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Step => {
+                if 4 * (step - 1) >= 3 * total {
+                    self.lr / 10.0
+                } else {
+                    self.lr
+                }
+            }
+            LrSchedule::Cosine => {
+                let span = total.saturating_sub(self.warmup_steps).max(1) as f64;
+                let t = ((step - self.warmup_steps) as f64 / span).min(1.0);
+                let floor = self.lr / 100.0;
+                floor + (self.lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        }
     }
 }
 
@@ -254,10 +300,30 @@ mod tests {
     use super::*;
 
     #[test]
+    fn learning_rate_schedules() {
+        let base = OptimConfig { lr: 1e-3, ..Default::default() };
+        assert!((1..=100).all(|k| base.lr_at(k, 100) == 1e-3), "constant");
+        let step = OptimConfig { schedule: LrSchedule::Step, ..base.clone() };
+        // Steps 1-75 at lr, 76-100 (the last quarter) at lr / 10.
+        assert_eq!((step.lr_at(75, 100), step.lr_at(76, 100), step.lr_at(100, 100)), (1e-3, 1e-4, 1e-4));
+        let cos = OptimConfig { schedule: LrSchedule::Cosine, warmup_steps: 10, ..base };
+        // Warm-up: 1/10, 2/10, ... of lr; then lr at the first cosine step, the
+        // midpoint halfway down to lr / 100, lr / 100 at the end.
+        assert!((cos.lr_at(1, 110) - 1e-4).abs() < 1e-15 && (cos.lr_at(10, 110) - 1e-3).abs() < 1e-15);
+        let mid = 1e-5 + (1e-3 - 1e-5) * 0.5;
+        assert!((cos.lr_at(60, 110) - mid).abs() < 1e-12, "{}", cos.lr_at(60, 110));
+        assert!((cos.lr_at(110, 110) - 1e-5).abs() < 1e-15);
+        assert!((11..110).all(|k| cos.lr_at(k + 1, 110) < cos.lr_at(k, 110)), "decreasing");
+        let c = TrainConfig::load(None, &["optim.schedule=cosine".into(), "optim.warmup_steps=5".into()]).unwrap();
+        assert_eq!((c.optim.schedule, c.optim.warmup_steps), (LrSchedule::Cosine, 5));
+        assert!(TrainConfig::load(None, &["optim.schedule=linear".into()]).is_err());
+    }
+
+    #[test]
     fn defaults_are_the_papers() {
         let c = TrainConfig::default();
         assert_eq!((c.batch_size, c.epochs, c.model.seq_len, c.model.height, c.model.width), (4, 20, 5, 144, 256));
-        assert_eq!(c.optim, OptimConfig { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8 });
+        assert_eq!(c.optim, OptimConfig { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0 });
         assert_eq!(c.loss.smoothness_weight, 0.5);
         assert_eq!(c.loss.consistency_weight, 0.2);
         assert_eq!(c.effective_loss().supervision_weight, 0.0);
