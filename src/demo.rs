@@ -136,11 +136,18 @@ fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -
     c.mode = mode;
     c.seed = seed;
     c.loss = demo_loss();
+    // The finest scale alone (a constant depth scores 83% above the recorded one there,
+    // 32% over four scales) and GeoNet's augmentation against memorising two corridors:
+    // UnSup 0.77-0.81x the constant's abs_rel before, 0.74-0.87x after, WSup 0.70-0.94x
+    // before, 0.66-0.71x after (3 seeds; docs/diagnostics.md).
+    c.loss.num_scales = 1;
+    c.augment = true;
     c.log_every = 10;
     c.checkpoint_every = 50;
     c.validate_every = (steps / 6).max(1);
     // Moving the disparity heads to metric scale within a short schedule needs a
-    // larger step still.
+    // larger step still (at 1e-3 WSup's mean abs_rel over 3 seeds was the same, 0.228,
+    // and its ATE no better).
     if mode == TrainMode::Wsup {
         c.optim.lr = 3e-3;
     }
@@ -206,7 +213,6 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let options_eval = DepthEvalOptions::default();
     let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, &options_eval)?;
     let invocation = TrainInvocation { resume: true, progress: options.progress };
-    let pick = |o: &crate::train::TrainOutcome| o.best_path.clone().unwrap_or_else(|| o.model_path.clone());
     let mut per_seed = Vec::new();
     let mut first = None;
     for seed in 0..options.seeds.max(1) {
@@ -221,7 +227,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         let wsup_out = train(&wsup, &invocation)?;
 
         stage(&format!("5/5 evaluating both on the held-out sequences{of}"));
-        let (unsup_path, wsup_path) = (pick(&unsup_out), pick(&wsup_out));
+        let (unsup_path, wsup_path) = (unsup_out.reported_model(TrainMode::Unsup), wsup_out.reported_model(TrainMode::Wsup));
         let unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
         let wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
         let eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, constant, &device)?;

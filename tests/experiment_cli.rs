@@ -84,12 +84,17 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
         recipe.contains("stride = 2") && recipe.contains("unsup_steps = 3"),
         "{recipe}"
     );
+    assert!(recipe.contains("num_scales = 1") && recipe.contains("augment = true"), "{recipe}");
+    // Table 2's no-warp baseline: the test frames compared as they are.
+    let no_warp = metrics["view_synthesis"]["no_warp"]["recon_rmse"].as_f64().unwrap();
+    assert!(no_warp.is_finite() && no_warp > 0.0, "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for row in [
         "constant depth, zero motion (baseline)",
         "IndoorGeoNet-UnSup",
         "IndoorGeoNet-WSup",
         "supervised-only",
+        "no warp (baseline)",
     ] {
         assert!(report.contains(row), "{row} missing from the report");
     }
