@@ -52,21 +52,11 @@ pub struct ExperimentRecipe {
     /// constant over four scales and 9% below at the finest alone (`diagnose
     /// landscape`), and UnSup's test abs_rel went from 0.96x to 0.90x the constant's
     /// (models with the lowest validation photometric error, seed 0).
-    #[serde(default = "finest_scale_only")]
     pub num_scales: usize,
     /// GeoNet's augmentation (random scale and crop, colour jitter): with 140 training
     /// snippets of one room the networks memorise the frames; with it UnSup's final
     /// model went from 1.04x to 0.86x the constant's test abs_rel (seed 0; seed 1: 0.91x).
-    #[serde(default = "yes")]
     pub augment: bool,
-}
-
-fn finest_scale_only() -> usize {
-    1
-}
-
-fn yes() -> bool {
-    true
 }
 
 impl Default for ExperimentRecipe {
@@ -86,7 +76,7 @@ impl Default for ExperimentRecipe {
             smoothness_weight: 0.05,
             batch_size: 4,
             seed: 0,
-            num_scales: finest_scale_only(),
+            num_scales: 1,
             augment: true,
         }
     }

@@ -205,7 +205,8 @@ pub fn no_warp_reconstruction_scores(batch: &TrainBatch) -> (Vec<f64>, Vec<f64>)
     pairwise_scores(batch, |_, src| {
         let frame = batch.frames[src].clone();
         let [b, _, h, w] = frame.dims();
-        (frame, Tensor::ones([b, 1, h, w], &batch.frames[src].device()))
+        let valid = Tensor::ones([b, 1, h, w], &frame.device());
+        (frame, valid)
     })
 }
 
@@ -259,13 +260,16 @@ impl SnippetEvaluation {
             constant_depth_m: None,
             constant_metric: mean_metrics(&scores.constant_metric),
             constant_median_scaled: mean_metrics(&scores.constant_median_scaled),
-            zero_motion_ate: (!scores.zero_motion_ate.is_empty()).then(|| {
-                scores.zero_motion_ate.iter().sum::<f64>() / scores.zero_motion_ate.len() as f64
-            }),
-            no_warp_recon_rmse: (!scores.no_warp_recon_rmse.is_empty()).then(|| mean_or_nan(&scores.no_warp_recon_rmse)),
-            no_warp_recon_ssim: (!scores.no_warp_recon_ssim.is_empty()).then(|| mean_or_nan(&scores.no_warp_recon_ssim)),
+            zero_motion_ate: mean_if_any(&scores.zero_motion_ate),
+            no_warp_recon_rmse: mean_if_any(&scores.no_warp_recon_rmse),
+            no_warp_recon_ssim: mean_if_any(&scores.no_warp_recon_ssim),
         }
     }
+}
+
+/// The mean, or `None` for no values.
+fn mean_if_any(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| mean_or_nan(v))
 }
 
 fn mean_or_nan(v: &[f64]) -> f64 {
