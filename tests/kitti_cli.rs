@@ -43,7 +43,8 @@ fn prepare_reads_a_kitti_odometry_sequence() {
 
 /// Writes a KITTI raw drive of `frames` 32x16 images under `date` (calibration
 /// included), each with one velodyne point straight ahead at `depth_m(i)` metres: pixel
-/// (row 8, column 16) after rounding 15.5, 7.5 up.
+/// (u, v) = (15.5, 7.5), the 0-based pixel (row 7, column 15) by the Eigen-split
+/// protocol (round half to even: 16, 8; minus 1).
 fn write_drive(date: &std::path::Path, name: &str, frames: usize, depth_m: impl Fn(usize) -> f32) -> std::path::PathBuf {
     let drive = date.join(name);
     std::fs::create_dir_all(drive.join("image_02/data")).unwrap();
@@ -85,7 +86,7 @@ fn prepare_reads_a_kitti_raw_drive_with_velodyne_depth() {
     let depth = s.depth_m.unwrap();
     let frame0 = &depth[..16 * 32];
     assert_eq!(frame0.iter().filter(|d| **d > 0.0).count(), 1);
-    assert!((frame0[8 * 32 + 16] - 4.0).abs() < 1e-3, "{}", frame0[8 * 32 + 16]);
+    assert!((frame0[7 * 32 + 15] - 4.0).abs() < 1e-3, "{}", frame0[7 * 32 + 15]);
 }
 
 #[test]
@@ -120,7 +121,7 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
     let index = std::fs::read_to_string(test.join("test_files.txt")).unwrap();
     assert_eq!(index, "0000 2011_09_26/2011_09_26_drive_0002_sync 0000000001\n0001 2011_09_26/2011_09_26_drive_0002_sync 0000000003\n");
     let gt = indoor_geonet::io::read_depth_png(&test.join("gt/0001.png"), 256.0).unwrap();
-    assert_eq!(gt.data_m[8 * 32 + 16], 6.0, "frame 3's point at 3 + 3 m");
+    assert_eq!(gt.data_m[7 * 32 + 15], 6.0, "frame 3's point at 3 + 3 m");
     assert_eq!(gt.data_m.iter().filter(|d| **d > 0.0).count(), 1);
     assert_eq!(
         std::fs::read(test.join("images/0000.png")).unwrap(),

@@ -5,9 +5,12 @@
 //!
 //! Velodyne points are projected through `P_rect_02 R_rect_00 [R|T]_velo`; only points
 //! in front of the camera count, the nearest wins where several land on one pixel, and
-//! a point at image coordinates (u, v) lands on pixel (row round(v), column round(u))
-//! (pixel centres at integers, as everywhere in indoor-geonet; Monodepth2's export
-//! subtracts a further 1, a MATLAB-indexing legacy).
+//! a point at image coordinates (u, v) lands on the 0-based pixel (row round(v) - 1,
+//! column round(u) - 1), rounding half to even: the standard protocol of the Eigen split
+//! (SfMLearner's, GeoNet's and Monodepth2's `generate_depth_map`, which subtract 1 "to
+//! get the exact same value as KITTI's MATLAB code", with numpy's rounding). Every
+//! published KITTI depth number was scored against maps made this way, so this reader
+//! follows it rather than indoor-geonet's pixel-centre convention elsewhere.
 
 use std::path::{Path, PathBuf};
 
@@ -65,7 +68,7 @@ impl KittiRawCalib {
             if z <= 0.0 || p[0] < 0.0 {
                 continue;
             }
-            let (u, v) = ((q.x / z).round(), (q.y / z).round());
+            let (u, v) = ((q.x / z).round_ties_even() - 1.0, (q.y / z).round_ties_even() - 1.0);
             if u < 0.0 || v < 0.0 || u >= width as f64 || v >= height as f64 {
                 continue;
             }
@@ -189,9 +192,10 @@ mod tests {
             crate::io::write_rgb(&drive.join(format!("image_02/data/{i:010}.png")), &[0.5; 3 * 8 * 6], 8, 6).unwrap();
         }
         std::fs::write(drive.join("image_02/timestamps.txt"), "2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.068000000\n").unwrap();
-        // Points (velodyne frame): 2 m ahead on the axis -> pixel (3, 4) at 2 m; a nearer
-        // one on the same pixel (1.5 m) wins; one 5 m ahead, 1 m left, 0.5 m up ->
-        // u = 4 + 10 * 1 / 5 = 2... and v = 3 - 10 * 0.5 / 5 = 2; one behind; one outside.
+        // Points (velodyne frame): 2 m ahead on the axis -> (u, v) = (4, 3), pixel (row 2,
+        // column 3) at 2 m; a nearer one on the same pixel (1.5 m) wins; one 5 m ahead,
+        // 1 m left, 0.5 m up -> u = 4 - 10 * 1 / 5 = 2, v = 3 - 10 * 0.5 / 5 = 2, pixel
+        // (1, 1); one behind; one outside.
         let pts: [[f32; 4]; 5] = [[2.0, 0.0, 0.0, 0.1], [1.5, 0.0, 0.0, 0.1], [5.0, 1.0, 0.5, 0.1], [-3.0, 0.0, 0.0, 0.1], [1.0, -5.0, 0.0, 0.1]];
         let bytes: Vec<u8> = pts.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
         std::fs::write(drive.join("velodyne_points/data/0000000000.bin"), bytes).unwrap();
@@ -208,11 +212,31 @@ mod tests {
         let f = r.load_frame(0).unwrap();
         let d = f.depth.unwrap();
         let at = |row: usize, col: usize| d.data_m[row * 8 + col];
-        assert_eq!(at(3, 4), 1.5, "nearest point kept");
-        assert_eq!(at(2, 2), 5.0);
+        assert_eq!(at(2, 3), 1.5, "nearest point kept");
+        assert_eq!(at(1, 1), 5.0);
         assert_eq!(d.data_m.iter().filter(|v| **v > 0.0).count(), 2, "behind and outside points dropped");
         // The second frame has no scan: no depth.
         assert!(r.load_frame(1).unwrap().depth.is_none());
+    }
+
+    /// Pixels as Monodepth2's `generate_depth_map` computes them,
+    /// `np.round(P @ X / z) - 1` with numpy's half-to-even rounding, worked by hand.
+    #[test]
+    fn projection_follows_the_eigen_split_protocol() {
+        let dir = tempfile::tempdir().unwrap();
+        let calib = KittiRawCalib::read(fixture(dir.path()).parent().unwrap()).unwrap();
+        // (x forward, y left, z up) -> (u, v) = (4 - 10 y / x, 3 - 10 z / x), exact in
+        // binary so that the ties are ties.
+        let hits = |p: [f32; 3]| {
+            let d = calib.project_velodyne(&[p], 8, 6);
+            (0..48).filter(|&i| d[i] > 0.0).map(|i| (i / 8, i % 8)).collect::<Vec<_>>()
+        };
+        assert_eq!(hits([5.0, 0.75, 0.0]), vec![(2, 1)], "u = 2.5 rounds to 2 (half to even): column 1; v = 3: row 2");
+        assert_eq!(hits([20.0, -7.0, 0.0]), vec![(2, 7)], "u = 7.5 rounds to 8: column 7");
+        assert_eq!(hits([20.0, 0.0, -3.0]), vec![(3, 3)], "v = 4.5 rounds to 4: row 3");
+        assert_eq!(hits([2.0, 0.0, 0.5]), vec![], "v = 0.5 rounds to 0: row -1, outside");
+        assert_eq!(hits([2.0, 0.625, 0.0]), vec![(2, 0)], "u = 0.875 rounds to 1: column 0");
+        assert_eq!(hits([2.0, 0.75, 0.0]), vec![], "u = 0.25 rounds to 0: column -1, outside");
     }
 
     #[test]
