@@ -25,7 +25,9 @@ use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
 pub struct DemoOptions {
     /// Output folder: data, runs, `report.md`, `metrics.json`, `figures/`.
     pub out: PathBuf,
-    /// Frames rendered per training sequence (two corridors).
+    /// Training corridors rendered (layouts differ by seed; at most 26).
+    pub train_sequences: usize,
+    /// Frames rendered per training sequence.
     pub train_frames: usize,
     /// Frames rendered per held-out sequence (two corridors of other layouts).
     pub heldout_frames: usize,
@@ -41,7 +43,7 @@ pub struct DemoOptions {
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        Self { out: PathBuf::from("demo-output"), train_frames: 240, heldout_frames: 90, unsup_steps: 600, wsup_steps: 300, seeds: 1, progress: true }
+        Self { out: PathBuf::from("demo-output"), train_sequences: 2, train_frames: 240, heldout_frames: 90, unsup_steps: 600, wsup_steps: 300, seeds: 1, progress: true }
     }
 }
 
@@ -189,12 +191,15 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     // Corridors, as in the paper's data (a robot in MobileRGBD's corridors, a walker in
     // RSM Hallway): the synthetic room's walk circles the room with the camera turned
     // inward, motion that inverted the learned depth (docs/diagnostics.md).
-    let seqs = [
-        ("train-corridor-a", SceneKind::Corridor, 1, options.train_frames),
-        ("train-corridor-b", SceneKind::Corridor, 3, options.train_frames),
-        ("heldout-corridor-a", SceneKind::Corridor, 101, options.heldout_frames),
-        ("heldout-corridor-b", SceneKind::Corridor, 103, options.heldout_frames),
-    ];
+    if !(1..=26).contains(&options.train_sequences) {
+        return Err(Error::invalid("demo --train-sequences", format!("expected 1 to 26 training corridors, got {}", options.train_sequences)));
+    }
+    let letter = |k: usize| char::from(b'a' + k as u8);
+    let mut seqs: Vec<(String, SceneKind, u64, usize)> = (0..options.train_sequences)
+        .map(|k| (format!("train-corridor-{}", letter(k)), SceneKind::Corridor, 2 * k as u64 + 1, options.train_frames))
+        .collect();
+    seqs.push(("heldout-corridor-a".into(), SceneKind::Corridor, 101, options.heldout_frames));
+    seqs.push(("heldout-corridor-b".into(), SceneKind::Corridor, 103, options.heldout_frames));
     let mut dirs = Vec::new();
     for (name, scene, seed, frames) in seqs {
         let dir = out.join("sequences").join(name);
@@ -204,8 +209,9 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     stage("2/5 preparing 3-frame snippets at 48x64");
     let train_data = out.join("prepared/train");
     let heldout_data = out.join("prepared/heldout");
-    prepare_split(&dirs[..2], &train_data, false, options.progress)?;
-    prepare_split(&dirs[2..], &heldout_data, true, options.progress)?;
+    let n_train = options.train_sequences;
+    prepare_split(&dirs[..n_train], &train_data, false, options.progress)?;
+    prepare_split(&dirs[n_train..], &heldout_data, true, options.progress)?;
 
     let device = Device::default();
     let heldout = SnippetDataset::open(&heldout_data, "val", Some(3))?;
@@ -263,12 +269,12 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let rel = |p: &Path| p.strip_prefix(out).unwrap_or(p).display().to_string();
     let mut intro = format!(
-        "Two synthetic training corridors ({} frames each) and two held-out corridors of other layouts ({} frames each), \
+        "{} synthetic training corridors ({} frames each) and two held-out corridors of other layouts ({} frames each), \
          3-frame snippets at {W}x{H} with {DEMO_STRIDE} frames between snippet frames, tiny encoder, smoothness weight 0.05 \
          (see docs/diagnostics.md). IndoorGeoNet-UnSup: {} unsupervised steps; IndoorGeoNet-WSup: initialised \
          from it, {} weakly supervised steps. Models evaluated: `{}` and `{}` (best by validation on the training sequences' split). \
          Training logs: `runs/*/log.jsonl`, loss curves: `runs/*/loss.png`.",
-        options.train_frames, options.heldout_frames, options.unsup_steps, options.wsup_steps, rel(&unsup_path), rel(&wsup_path)
+        options.train_sequences, options.train_frames, options.heldout_frames, options.unsup_steps, options.wsup_steps, rel(&unsup_path), rel(&wsup_path)
     );
     if options.seeds > 1 {
         intro.push_str(&seed_table(&per_seed, &sc));

@@ -21,9 +21,12 @@ pub struct DemoArgs {
     /// held-out scores with their mean and range; tables and figures show seed 0.
     #[arg(long, default_value_t = 1)]
     pub seeds: u64,
-    /// Frames per training sequence (two corridors).
+    /// Frames per training sequence.
     #[arg(long, default_value_t = 240)]
     pub frames: usize,
+    /// Training corridors (each a layout of its own).
+    #[arg(long, default_value_t = 2)]
+    pub train_sequences: usize,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
@@ -34,6 +37,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let options = DemoOptions {
         out: args.out.clone(),
         train_frames: args.frames,
+        train_sequences: args.train_sequences,
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
         seeds: args.seeds,
