@@ -448,6 +448,49 @@ fn prepare_round_trip_resume_and_loader() {
 }
 
 #[test]
+fn prepare_records_the_depth_range_and_validation_uses_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    synth(&src, "corridor", 3, 8);
+    let read_meta = |out: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(out.join("snippets.json")).unwrap()).unwrap() };
+    let common = |out: &Path| vec!["prepare".to_string(), "--input".into(), p(&src).into(), "--out".into(), p(out).into(), "--snippet-len".into(), "3".into(), "--height".into(), "24".into(), "--width".into(), "32".into()];
+    // Indoor default: 10 m, millimetres.
+    let indoor = dir.path().join("indoor");
+    let args = common(&indoor);
+    run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let m = read_meta(&indoor);
+    assert_eq!((m["max_depth_m"].as_f64(), m["depth_units_per_m"].as_f64()), (Some(10.0), Some(1000.0)), "{m}");
+    // An outdoor range: KITTI's 1/256 m units, the same depths within their resolution.
+    let far = dir.path().join("far");
+    let mut args = common(&far);
+    args.extend(["--max-depth".into(), "80".into()]);
+    let log = run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(log.contains("depth range 80 m"), "{log}");
+    let m = read_meta(&far);
+    assert_eq!((m["max_depth_m"].as_f64(), m["depth_units_per_m"].as_f64()), (Some(80.0), Some(256.0)), "{m}");
+    let (a, b) = (SnippetDataset::open(&indoor, "train", None).unwrap(), SnippetDataset::open(&far, "train", None).unwrap());
+    let (da, db) = (a.load(0).unwrap().depth_m.unwrap(), b.load(0).unwrap().depth_m.unwrap());
+    assert!(da.iter().zip(&db).all(|(x, y)| (x - y).abs() <= 1.0 / 256.0), "depth strips agree within 1/256 m");
+    // Validation scores depth up to the recorded range unless the config says otherwise.
+    let mut config = indoor_geonet::train::TrainConfig { data: far.clone(), ..Default::default() };
+    assert_eq!(indoor_geonet::train::validation_caps(&config, &b).max_depth_m, 80.0);
+    assert_eq!(indoor_geonet::train::validation_caps(&config, &a).max_depth_m, 10.0);
+    config.val_max_depth_m = Some(20.0);
+    assert_eq!(indoor_geonet::train::validation_caps(&config, &b).max_depth_m, 20.0);
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&dir.path().join("bad")), "--max-depth=-1"]);
+    assert!(e.contains("--max-depth") && e.contains("positive"), "{e}");
+    // A depth map of zeros is named, and its frame used without depth.
+    let mut depth_files: Vec<PathBuf> = std::fs::read_dir(src.join("depth")).unwrap().map(|e| e.unwrap().path()).collect();
+    depth_files.sort();
+    let (w, h) = { let d = read_depth_png(&depth_files[0], 5000.0).unwrap(); (d.width, d.height) };
+    write_depth_png(&depth_files[0], &DepthMap { width: w, height: h, data_m: vec![0.0; w * h] }, 5000.0).unwrap();
+    let holes = dir.path().join("holes");
+    let log = run_ok(&common(&holes).iter().map(String::as_str).collect::<Vec<_>>());
+    let name = depth_files[0].file_name().unwrap().to_string_lossy().to_string();
+    assert!(log.contains("warning:") && log.contains(&name) && log.contains("no valid depth pixel"), "{log}");
+}
+
+#[test]
 fn prepare_skips_bad_frames_with_a_warning() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("syn");

@@ -32,7 +32,8 @@ fn depth_metrics_with_holes_nans_and_out_of_range() {
     write_npy(&g, &[2, 1, 5], &[1.0, 4.0, 0.0, f32::NAN, 20.0, 3.0, 2.0, 0.05, f32::INFINITY, 0.0]);
     let v = eval_json(&["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--json"]);
     let keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-    assert_eq!(keys.len(), 8, "{keys:?}");
+    assert_eq!(keys.len(), 9, "{keys:?}");
+    assert_eq!(v["skipped"], serde_json::json!([]));
     // By hand: image 0 abs_rel (1 + 0.5)/2 = 0.75, image 1 (0 + 0.5)/2 = 0.25 -> 0.5.
     let close = |k: &str, x: f64| assert!((v[k].as_f64().unwrap() - x).abs() < 1e-6, "{k}: {} vs {x}", v[k]);
     close("abs_rel", 0.5);
@@ -57,6 +58,22 @@ fn depth_metrics_with_holes_nans_and_out_of_range() {
     for (k, x) in ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"].iter().zip(expect) {
         assert!((v[*k].as_f64().unwrap() - x).abs() < 1e-6, "{k}: {} vs {x}", v[*k]);
     }
+}
+
+#[test]
+fn ground_truth_without_a_valid_pixel_is_named_not_passed_silently() {
+    let dir = tempfile::tempdir().unwrap();
+    let (p, g) = (dir.path().join("pred.npy"), dir.path().join("gt.npy"));
+    // Image 1's ground truth: a hole, NaN, beyond the range: nothing to score.
+    write_npy(&p, &[2, 1, 3], &[2.0, 2.0, 2.0, 2.0, 2.0, 2.0]);
+    write_npy(&g, &[2, 1, 3], &[1.0, 2.0, 4.0, 0.0, f32::NAN, 30.0]);
+    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let gt1 = format!("{}[1]", g.display());
+    assert_eq!((v["count"].as_u64(), v["skipped"].clone()), (Some(1), serde_json::json!([gt1.clone()])));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("warning: 1 ground-truth map(s) have no valid pixel") && err.contains(&gt1), "{err}");
 }
 
 /// The seven metrics of one image's (pred, gt) pairs, written out independently of the

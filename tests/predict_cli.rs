@@ -36,7 +36,8 @@ fn predict_writes_every_output_at_the_input_size() {
         assert!(npy.data_m.iter().all(|d| d.is_finite() && *d > 0.0 && *d <= 100.0 + 1e-3));
         let png = read_depth_png(&out.join(format!("frame{k}_depth.png")), 1000.0).unwrap();
         for (a, b) in png.data_m.iter().zip(&npy.data_m) {
-            assert!((a - b.min(65.535)).abs() < 1e-3, "{a} vs {b}");
+            let expect = if *b * 1000.0 > 65535.5 { 0.0 } else { *b };
+            assert!((a - expect).abs() < 1e-3, "{a} vs {b}: beyond 16 bits of millimetres is written as no depth");
         }
         let colour = read_rgb(&out.join(format!("frame{k}_color.png"))).unwrap();
         assert_eq!((colour.width, colour.height), (w, h));
@@ -57,6 +58,14 @@ fn predict_writes_every_output_at_the_input_size() {
         let worst = a.data_m.iter().zip(&b.data_m).map(|(x, y)| ((x - y) / x).abs()).fold(0f32, f32::max);
         assert!(worst < 1e-2, "bf16 depth differs from f32 by {worst} (relative)");
     }
+    // A black frame is predicted, with a warning naming it.
+    let black = dir.path().join("black");
+    std::fs::create_dir_all(&black).unwrap();
+    write_rgb(&black.join("dark.png"), &vec![0.0; 3 * w * h], w, h).unwrap();
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["predict", "--quiet", "--outputs", "npy", "--checkpoint"]).arg(&model).arg("--input").arg(&black).arg("--out").arg(dir.path().join("out_black")).output().unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let stderr = String::from_utf8_lossy(&result.stderr);
+    assert!(stderr.contains("warning:") && stderr.contains("dark.png") && stderr.contains("same value"), "{stderr}");
     let missing = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["predict", "--checkpoint"]).arg(&model).arg("--input").arg(dir.path().join("nothing")).arg("--out").arg(&out).output().unwrap();
     assert_eq!(missing.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nothing"));

@@ -40,6 +40,7 @@ fn validation_of(
         &dev,
         0,
         None,
+        &indoor_geonet::eval::DepthEvalOptions::default(),
     )
     .unwrap()
 }

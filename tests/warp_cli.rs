@@ -98,4 +98,10 @@ fn warp_reports_bad_input_clearly() {
     let stderr = String::from_utf8_lossy(&missing.stderr);
     assert!(stderr.contains("nope.npy"), "{stderr}");
     assert!(!dir.path().join("out.png").exists(), "no output is written on error");
+    // A depth map without a valid pixel: the (empty) view is written, with a warning.
+    write_depth_npy(&dir.path().join("zeros.npy"), &DepthMap { width: W, height: H, data_m: vec![0.0; W * H] }).unwrap();
+    let empty = run_warp(dir.path(), "zeros.npy", &[]);
+    assert!(empty.status.success());
+    let stderr = String::from_utf8_lossy(&empty.stderr);
+    assert!(stderr.contains("warning:") && stderr.contains("zeros.npy") && stderr.contains("no valid depth pixel"), "{stderr}");
 }

@@ -168,11 +168,20 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 median_scaling: *scaling == Scaling::Median,
             };
             let r = evaluate_depth_files(&p, &g, &options, *crop, pred)?;
+            if !r.skipped.is_empty() {
+                let shown: Vec<&str> = r.skipped.iter().take(5).map(String::as_str).collect();
+                let more = if r.skipped.len() > 5 { format!(" and {} more", r.skipped.len() - 5) } else { String::new() };
+                eprintln!(
+                    "warning: {} ground-truth map(s) have no valid pixel within {min_depth}-{max_depth} m and the crop, and were skipped: {}{more}",
+                    r.skipped.len(),
+                    shown.join(", ")
+                );
+            }
             let m = r.metrics;
             if *json {
                 println!(
                     "{}",
-                    json!({"abs_rel": m.abs_rel, "sq_rel": m.sq_rel, "rmse": m.rmse, "rmse_log": m.rmse_log, "a1": m.a1, "a2": m.a2, "a3": m.a3, "count": r.count})
+                    json!({"abs_rel": m.abs_rel, "sq_rel": m.sq_rel, "rmse": m.rmse, "rmse_log": m.rmse_log, "a1": m.a1, "a2": m.a2, "a3": m.a3, "count": r.count, "skipped": r.skipped})
                 );
             } else {
                 println!(

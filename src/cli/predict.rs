@@ -93,6 +93,13 @@ pub fn run(args: &PredictArgs) -> Result<()> {
     for path in &images {
         let img = read_rgb(path)?;
         let (h, w) = (img.height, img.width);
+        let warn = |msg: String| match &bar {
+            Some(bar) => bar.println(format!("warning: {msg}")),
+            None => eprintln!("warning: {msg}"),
+        };
+        if img.data.first().is_none_or(|v0| img.data.iter().all(|v| v == v0)) {
+            warn(format!("{}: every pixel has the same value (an empty or black frame): its depth map says nothing of the scene", path.display()));
+        }
         let input: Vec<f32> = resize_rgb_area(&img.data, 3, w, h, mw, mh).iter().map(|v| v * 2.0 - 1.0).collect();
         let x = Tensor::<4>::from_data(TensorData::new(input, [1, 3, mh, mw]), &device);
         let depth_small: Vec<f32> = model.predict_depth(x).into_data().try_into_vec_as::<f32>().expect("float data");
@@ -102,7 +109,13 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         for output in &args.outputs {
             match output {
                 Output::Npy => write_depth_npy(&args.out.join(format!("{stem}.npy")), &depth)?,
-                Output::Png16 => write_depth_png(&args.out.join(format!("{stem}_depth.png")), &depth, 1000.0)?,
+                Output::Png16 => {
+                    let file = args.out.join(format!("{stem}_depth.png"));
+                    let beyond = write_depth_png(&file, &depth, 1000.0)?;
+                    if beyond > 0 {
+                        warn(format!("{}: {beyond} pixels predicted beyond 65.535 m, written as 0 (no depth); use --outputs npy", file.display()));
+                    }
+                }
                 Output::Color => {
                     // The image's own 2nd-98th percentile range (capped at --max-depth).
                     let mut sorted: Vec<f32> = depth.data_m.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();

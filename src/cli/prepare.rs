@@ -4,7 +4,7 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::data::{
-    FolderOptions, FolderReader, FrameSubset, KittiOdometryReader, KittiRawReader,
+    INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, FolderOptions, FolderReader, FrameSubset, KittiOdometryReader, KittiRawReader,
     MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare,
     read_frame_list, write_kitti_test_set,
 };
@@ -93,6 +93,11 @@ pub struct PrepareArgs {
     /// ... and rotated by less than this, degrees.
     #[arg(long, default_value_t = 0.5)]
     pub static_max_rotation_deg: f64,
+    /// The dataset's depth range, metres (default: 80 for KITTI, 10 otherwise).
+    /// Recorded in snippets.json: validation during training scores depth up to it,
+    /// and beyond 65 m the depth strips switch from millimetres to KITTI's 1/256 m.
+    #[arg(long)]
+    pub max_depth: Option<f64>,
     /// Intrinsics "fx fy cx cy" of the input images, pixels; overrides calibration files
     /// and dataset defaults.
     #[arg(long)]
@@ -570,13 +575,14 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         static_max_diff: args.static_max_diff,
         static_max_translation_m: args.static_max_translation_m,
         static_max_rotation_deg: args.static_max_rotation_deg,
+        max_depth_m: args.max_depth.unwrap_or(if kitti { KITTI_MAX_DEPTH_M } else { INDOOR_MAX_DEPTH_M }),
         progress: true,
     };
     let s = prepare(&readers, &config)?;
     eprintln!(
         "prepared {} sequence(s) into {} in {:.1} s: {} snippets written, {} already complete, {} dropped as static, \
          {} dropped for bad frames ({} bad frames skipped), {} dropped at the train/val boundary; \
-         train {}, val {}; {} with depth, {} with poses",
+         train {}, val {}; {} with depth, {} with poses; depth range {} m",
         s.sequences,
         args.out.display(),
         start.elapsed().as_secs_f64(),
@@ -589,7 +595,8 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         s.train,
         s.val,
         s.with_depth,
-        s.with_poses
+        s.with_poses,
+        config.max_depth_m
     );
     Ok(())
 }

@@ -53,6 +53,9 @@ pub fn run(args: &WarpArgs) -> Result<()> {
     if source.width < 2 || source.height < 2 {
         return Err(Error::format(&args.source, format!("the source image must be at least 2x2, found {}x{}", source.width, source.height)));
     }
+    if !depth.data_m.iter().any(|d| d.is_finite() && *d > 0.0) {
+        eprintln!("warning: {}: no valid depth pixel (every value 0 or non-finite): the synthesised view is empty", args.depth.display());
+    }
     let (image, valid) = synthesize_view(&source, &depth, &pose, &k);
     write_rgb(&args.out, &image, depth.width, depth.height)?;
     if let Some(mask) = &args.mask {

@@ -55,5 +55,5 @@ pub use register::{DepthRays, register_depth};
 pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;
 pub use seven_scenes::{SEVEN_SCENES_COLOUR_INTRINSICS, SEVEN_SCENES_INTRINSICS, SevenScenesReader};
-pub use snippet::{META_FILE, Snippet, SnippetDataset, SnippetMeta};
+pub use snippet::{INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetDataset, SnippetMeta, depth_units_for_range};
 pub use tum::{TumReader, tum_default_intrinsics};

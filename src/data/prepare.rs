@@ -9,7 +9,7 @@ use rayon::prelude::*;
 
 use super::reader::SequenceReader;
 use super::resize::{resize_depth_valid_mean, resize_rgb_area};
-use super::snippet::{META_FILE, SNIPPET_DEPTH_UNITS_PER_M, Snippet, SnippetMeta, is_written, rigid_inverse, write_snippet};
+use super::snippet::{INDOOR_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet};
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
 
@@ -48,6 +48,10 @@ pub struct PrepareConfig {
     pub static_max_translation_m: f64,
     /// ... and within this rotation angle of it, degrees.
     pub static_max_rotation_deg: f64,
+    /// The dataset's depth range, metres (indoor 10, KITTI 80): recorded in
+    /// `snippets.json` for validation, and it sets the depth strips' units
+    /// ([`depth_units_for_range`]).
+    pub max_depth_m: f64,
     /// Show an indicatif progress bar (on a terminal).
     pub progress: bool,
 }
@@ -69,6 +73,7 @@ impl PrepareConfig {
             static_max_diff: 0.01,
             static_max_translation_m: 0.01,
             static_max_rotation_deg: 0.5,
+            max_depth_m: INDOOR_MAX_DEPTH_M,
             progress: false,
         }
     }
@@ -82,6 +87,9 @@ impl PrepareConfig {
         }
         if self.height < 2 || self.width < 2 {
             return Err(Error::invalid("--height/--width", format!("must be at least 2, found {}x{}", self.width, self.height)));
+        }
+        if !(self.max_depth_m.is_finite() && self.max_depth_m > 0.0) {
+            return Err(Error::invalid("--max-depth", format!("must be a positive number of metres, found {}", self.max_depth_m)));
         }
         if !(0.0..1.0).contains(&self.val_fraction) {
             return Err(Error::invalid("--val-fraction", format!("must be in [0, 1), found {}", self.val_fraction)));
@@ -116,6 +124,12 @@ pub struct PrepareSummary {
     pub with_depth: usize,
     /// Snippets with ground-truth poses.
     pub with_poses: usize,
+    /// Frames whose depth map has no valid pixel (all 0 or non-finite), used without
+    /// depth.
+    pub frames_without_valid_depth: usize,
+    /// Depth pixels written as "no depth" because 16 bits in the strips' units cannot
+    /// hold them (beyond 65.5 m at millimetres: prepare with a larger `max_depth_m`).
+    pub depth_out_of_range: usize,
     /// One message per skipped frame.
     pub warnings: Vec<String>,
 }
@@ -124,9 +138,15 @@ pub struct PrepareSummary {
 struct PreparedFrame {
     rgb: Vec<f32>,
     depth_m: Option<Vec<f32>>,
+    /// The frame had a depth map without one valid pixel (all 0 or non-finite): it is
+    /// used without depth.
+    empty_depth: bool,
     timestamp_s: f64,
     world_from_cam: Option<Matrix4<f64>>,
 }
+
+/// Frames without a valid depth pixel warned about one by one; the rest are counted.
+const MAX_EMPTY_DEPTH_WARNINGS: usize = 10;
 
 /// Snippets per decoding chunk (bounds memory: each chunk's frames are held at once).
 const CHUNK: usize = 64;
@@ -149,7 +169,8 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         height: config.height,
         width: config.width,
         stride: config.stride,
-        depth_units_per_m: SNIPPET_DEPTH_UNITS_PER_M,
+        depth_units_per_m: depth_units_for_range(config.max_depth_m),
+        max_depth_m: config.max_depth_m,
         pose_convention: POSE_CONVENTION.into(),
     };
     let meta_path = out.join(META_FILE);
@@ -182,10 +203,24 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
             k += 1;
         }
         bar.set_message(name.clone());
-        prepare_sequence(reader.as_ref(), &name, config, &bar, &mut summary, &mut lists)?;
+        prepare_sequence(reader.as_ref(), &name, config, &meta, &bar, &mut summary, &mut lists)?;
         summary.sequences += 1;
     }
     bar.finish_and_clear();
+    if summary.frames_without_valid_depth > MAX_EMPTY_DEPTH_WARNINGS {
+        let msg = format!("{} frames in all had a depth map without a valid pixel and were used without depth", summary.frames_without_valid_depth);
+        warn(&bar, &mut summary, msg);
+    }
+    if summary.depth_out_of_range > 0 {
+        let msg = format!(
+            "{} depth pixels lie beyond the {:.1} m that the strips' {} units per metre hold and were written as no depth; \
+             prepare with a larger --max-depth to keep them",
+            summary.depth_out_of_range,
+            65535.0 / meta.depth_units_per_m,
+            meta.depth_units_per_m
+        );
+        warn(&bar, &mut summary, msg);
+    }
     for split in ["train", "val"] {
         let mut entries = lists.remove(split).unwrap_or_default();
         entries.sort();
@@ -209,6 +244,7 @@ fn prepare_sequence(
     reader: &dyn SequenceReader,
     name: &str,
     config: &PrepareConfig,
+    meta: &SnippetMeta,
     bar: &indicatif::ProgressBar,
     summary: &mut PrepareSummary,
     lists: &mut BTreeMap<&'static str, Vec<(String, String)>>,
@@ -290,6 +326,16 @@ fn prepare_sequence(
             summary.bad_frames += 1;
             warn(bar, summary, w);
         }
+        for (i, f) in &decoded {
+            if f.as_ref().is_some_and(|f| f.empty_depth) {
+                summary.frames_without_valid_depth += 1;
+                if summary.frames_without_valid_depth <= MAX_EMPTY_DEPTH_WARNINGS {
+                    let entry = &seq.frames[*i];
+                    let file = entry.depth_path.as_ref().unwrap_or(&entry.rgb_path);
+                    warn(bar, summary, format!("{}: no valid depth pixel (every value 0 or non-finite); frame {i} of {name} is used without depth", file.display()));
+                }
+            }
+        }
         cache.extend(decoded);
         // Assemble, test and write the snippets in parallel.
         let results: Vec<Result<Outcome>> = todo
@@ -319,16 +365,17 @@ fn prepare_sequence(
                     poses,
                 };
                 debug_assert_eq!(snippet.len(), n);
-                write_snippet(&config.out, &snippet)?;
-                Ok(Outcome::Written { depth: snippet.depth_m.is_some(), poses: snippet.poses.is_some() })
+                let out_of_range = write_snippet(&config.out, &snippet, meta.depth_units_per_m)?;
+                Ok(Outcome::Written { depth: snippet.depth_m.is_some(), poses: snippet.poses.is_some(), out_of_range })
             })
             .collect();
         for (&(r, s), res) in todo.iter().zip(results) {
             match res? {
                 Outcome::BadFrame => summary.dropped_bad_frames += 1,
                 Outcome::Static => summary.dropped_static += 1,
-                Outcome::Written { depth, poses } => {
+                Outcome::Written { depth, poses, out_of_range } => {
                     summary.written += 1;
+                    summary.depth_out_of_range += out_of_range;
                     summary.with_depth += depth as usize;
                     summary.with_poses += poses as usize;
                     lists.entry(s).or_default().push((name.to_string(), id_of(r)));
@@ -343,7 +390,7 @@ fn prepare_sequence(
 enum Outcome {
     BadFrame,
     Static,
-    Written { depth: bool, poses: bool },
+    Written { depth: bool, poses: bool, out_of_range: usize },
 }
 
 fn warn(bar: &indicatif::ProgressBar, summary: &mut PrepareSummary, message: String) {
@@ -368,8 +415,9 @@ fn load_resized(reader: &dyn SequenceReader, i: usize, expected: (usize, usize),
     }
     let (w0, h0) = expected;
     let rgb = resize_rgb_area(&frame.rgb.data, 3, w0, h0, config.width, config.height);
-    let depth_m = frame.depth.map(|d| resize_depth_valid_mean(&d.data_m, d.width, d.height, config.width, config.height));
-    Ok(PreparedFrame { rgb, depth_m, timestamp_s: frame.timestamp_s, world_from_cam: frame.world_from_cam })
+    let empty_depth = frame.depth.as_ref().is_some_and(|d| !d.data_m.iter().any(|v| v.is_finite() && *v > 0.0));
+    let depth_m = frame.depth.filter(|_| !empty_depth).map(|d| resize_depth_valid_mean(&d.data_m, d.width, d.height, config.width, config.height));
+    Ok(PreparedFrame { rgb, depth_m, empty_depth, timestamp_s: frame.timestamp_s, world_from_cam: frame.world_from_cam })
 }
 
 /// Whether a snippet barely moves: by its poses when all are known, else photometrically.

@@ -7,7 +7,9 @@
 //! - `<seq>/<id>_cam.txt`: the 9 entries of K of one frame (H x W), row-major,
 //!   comma-separated on one line (`fx,0.,cx,0.,fy,cy,0.,0.,1.`);
 //! - `<seq>/<id>_depth.png` (optional, this project): the ground-truth depth of the N
-//!   frames side by side, 16-bit, millimetres, 0 = no depth;
+//!   frames side by side, 16-bit, 0 = no depth, in `snippets.json`'s
+//!   `depth_units_per_m` (millimetres for indoor data, KITTI's 1/256 m where the range
+//!   passes 65 m);
 //! - `<seq>/<id>_pose.txt` (optional, this project): the N camera-to-world poses in
 //!   frame order as TUM lines `timestamp tx ty tz qx qy qz qw` (seconds, metres);
 //!   `src_from_ref = inverse(world_from_src) * world_from_ref` (see [`src_from_ref`]);
@@ -23,8 +25,29 @@ use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, read_depth_png, read_rgb, write_atomic, write_depth_png, write_rgb};
 
-/// Units per metre of the snippet depth strips (millimetres).
+/// Units per metre of the snippet depth strips of indoor data (millimetres: up to 65.535
+/// m), and of folders without `snippets.json`.
 pub const SNIPPET_DEPTH_UNITS_PER_M: f64 = 1000.0;
+
+/// Units per metre of the strips of datasets whose depth range passes 65 m (KITTI's
+/// 256: up to 255.99 m, a resolution of 4 mm).
+pub const SNIPPET_DEPTH_UNITS_PER_M_FAR: f64 = 256.0;
+
+/// The depth range of indoor datasets (the default of `prepare`), metres.
+pub const INDOOR_MAX_DEPTH_M: f64 = 10.0;
+
+/// The depth range of KITTI (the Eigen split's evaluation cap), metres.
+pub const KITTI_MAX_DEPTH_M: f64 = 80.0;
+
+/// Units per metre for strips that must hold depths up to `max_depth_m`: millimetres
+/// where they fit 16 bits, else 1/256 m.
+pub fn depth_units_for_range(max_depth_m: f64) -> f64 {
+    if max_depth_m * SNIPPET_DEPTH_UNITS_PER_M <= 65535.0 { SNIPPET_DEPTH_UNITS_PER_M } else { SNIPPET_DEPTH_UNITS_PER_M_FAR }
+}
+
+fn indoor_max_depth() -> f64 {
+    INDOOR_MAX_DEPTH_M
+}
 
 /// The name of the metadata file at the root of a prepared dataset.
 pub const META_FILE: &str = "snippets.json";
@@ -42,6 +65,10 @@ pub struct SnippetMeta {
     pub stride: usize,
     /// Units per metre of the `_depth.png` strips.
     pub depth_units_per_m: f64,
+    /// The dataset's depth range, metres: validation during training scores depth up
+    /// to it (folders written before it was recorded: the indoor 10 m).
+    #[serde(default = "indoor_max_depth")]
+    pub max_depth_m: f64,
     /// What `_pose.txt` holds.
     pub pose_convention: String,
 }
@@ -130,15 +157,18 @@ pub fn rigid_inverse(m: &Matrix4<f64>) -> Matrix4<f64> {
 }
 
 /// Writes a snippet's files atomically, the strip image last (its presence marks a
-/// complete snippet, see [`is_written`]).
-pub fn write_snippet(root: &Path, snippet: &Snippet) -> Result<()> {
+/// complete snippet, see [`is_written`]), its depth strip in `depth_units_per_m`.
+/// Returns the number of depth pixels beyond what 16 bits hold in those units, which
+/// are written as "no depth" (0) rather than clamped to a wrong value.
+pub fn write_snippet(root: &Path, snippet: &Snippet, depth_units_per_m: f64) -> Result<usize> {
     let paths = SnippetPaths::new(root, &snippet.seq, &snippet.id);
     let dir = paths.image.parent().expect("snippet folder");
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let (n, h, w) = (snippet.len(), snippet.height, snippet.width);
+    let mut out_of_range = 0;
     if let Some(depth) = &snippet.depth_m {
         let strip = DepthMap { width: n * w, height: h, data_m: to_strip(depth, 1, n, h, w) };
-        write_depth_png(&paths.depth, &strip, SNIPPET_DEPTH_UNITS_PER_M)?;
+        out_of_range = write_depth_png(&paths.depth, &strip, depth_units_per_m)?;
     }
     if let Some(poses) = &snippet.poses {
         let text: String = poses.iter().map(|(t, m)| format_pose_line(*t, m) + "\n").collect();
@@ -147,7 +177,8 @@ pub fn write_snippet(root: &Path, snippet: &Snippet) -> Result<()> {
     let k = snippet.intrinsics.to_row_major();
     let cam = k.iter().map(|v| format!("{v}")).collect::<Vec<_>>().join(",") + "\n";
     write_atomic(&paths.cam, |f| f.write_all(cam.as_bytes()))?;
-    write_rgb(&paths.image, &to_strip(&snippet.frames, 3, n, h, w), n * w, h)
+    write_rgb(&paths.image, &to_strip(&snippet.frames, 3, n, h, w), n * w, h)?;
+    Ok(out_of_range)
 }
 
 /// Whether snippet `<seq> <id>` is complete under `root`: its image and intrinsics exist.

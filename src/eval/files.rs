@@ -80,8 +80,11 @@ pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack>
 pub struct DepthFileReport {
     /// Mean of the per-image metrics.
     pub metrics: DepthMetrics,
-    /// Images with at least one valid pixel (the others are skipped).
+    /// Images with at least one valid pixel.
     pub count: usize,
+    /// The ground-truth maps skipped because no pixel of theirs is valid within the
+    /// depth range and crop (their sources, in order).
+    pub skipped: Vec<String>,
 }
 
 /// Scores predictions against ground truth image by image (predictions of another
@@ -92,6 +95,7 @@ pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthE
         return Err(Error::format(pred_path, format!("{} predictions for {} ground-truth maps", pred.maps.len(), gt.maps.len())));
     }
     let mut per_image = Vec::new();
+    let mut skipped = Vec::new();
     for (i, (pm, gm)) in pred.maps.iter().zip(&gt.maps).enumerate() {
         let (h, w) = (gm.height, gm.width);
         let (r0, r1, c0, c1) = crop.window(h, w);
@@ -105,12 +109,13 @@ pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthE
             pc.extend_from_slice(&p[r * w + c0..r * w + c1]);
             gc.extend_from_slice(&g[r * w + c0..r * w + c1]);
         }
-        if let Some(m) = depth_metrics(&pc, &gc, options) {
-            per_image.push(m);
+        match depth_metrics(&pc, &gc, options) {
+            Some(m) => per_image.push(m),
+            None => skipped.push(gt.sources[i].clone()),
         }
     }
     let metrics = mean_metrics(&per_image).ok_or_else(|| Error::format(pred_path, "no image has a valid ground-truth pixel within the depth range and crop"))?;
-    Ok(DepthFileReport { metrics, count: per_image.len() })
+    Ok(DepthFileReport { metrics, count: per_image.len(), skipped })
 }
 
 /// Reads a TUM trajectory file (`timestamp tx ty tz qx qy qz qw` per line, `#` comments).

@@ -6,16 +6,17 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum ColourMap {
-    /// Matplotlib's magma (near = dark).
+    /// Matplotlib's magma: near is bright (pale yellow), far is dark (black-purple).
     #[default]
     Magma,
-    /// Google's turbo (near = blue).
+    /// Google's turbo: near is red, far blue, the farthest dark.
     Turbo,
 }
 
 /// Maps depths to interleaved RGB bytes: `lo_m` and `hi_m` span the map, on inverse
-/// depth so that near structure gets most of the colours; pixels without depth (0 or
-/// non-finite) are black.
+/// depth so that near structure gets most of the colours: `lo_m` (near) takes the
+/// map's high end (magma's pale yellow, turbo's red), `hi_m` (far) its low end
+/// (magma's black, turbo's blue turning dark). Pixels without depth (0 or non-finite) are black.
 pub fn colourize_depth(depth_m: &[f32], lo_m: f32, hi_m: f32, map: ColourMap) -> Vec<u8> {
     let gradient = match map {
         ColourMap::Magma => colorous::MAGMA,
@@ -45,5 +46,16 @@ mod tests {
         assert_eq!(&px[0..3], &[0, 0, 0]);
         assert_eq!(&px[9..12], &[0, 0, 0]);
         assert_ne!(&px[3..6], &px[6..9]);
+    }
+
+    #[test]
+    fn near_is_bright_in_magma_and_red_in_turbo() {
+        let luma = |p: &[u8]| 0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64;
+        let m = colourize_depth(&[0.5, 2.0, 10.0], 0.5, 10.0, ColourMap::Magma);
+        assert!(luma(&m[0..3]) > luma(&m[3..6]) && luma(&m[3..6]) > luma(&m[6..9]), "magma: near brighter than far: {m:?}");
+        assert!(luma(&m[0..3]) > 200.0 && luma(&m[6..9]) < 20.0, "{m:?}");
+        // Inverse depth 1/0.6 and 1/2.08 m sit at 82% and 20% of the map.
+        let t = colourize_depth(&[0.6, 2.08], 0.5, 10.0, ColourMap::Turbo);
+        assert!(t[0] > t[2] && t[5] > t[3], "turbo: near red, far blue: {t:?}");
     }
 }

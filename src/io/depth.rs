@@ -101,15 +101,25 @@ pub fn write_depth_npy(path: &Path, depth: &DepthMap) -> Result<()> {
     super::write_atomic(path, |w| w.write_all(&bytes))
 }
 
-/// Writes a depth map as a 16-bit PNG with `units_per_m` units per metre (rounded,
-/// clamped to 65535); pixels without depth are written as 0. Atomic.
-pub fn write_depth_png(path: &Path, depth: &DepthMap, units_per_m: f64) -> Result<()> {
+/// Writes a depth map as a 16-bit PNG with `units_per_m` units per metre (rounded);
+/// pixels without depth are written as 0. Atomic. Returns the number of pixels whose
+/// depth 16 bits cannot hold in these units (beyond 65535 units): they are written as
+/// 0, "no depth", since a clamped value would read back as a valid, wrong depth.
+pub fn write_depth_png(path: &Path, depth: &DepthMap, units_per_m: f64) -> Result<usize> {
     let mut bytes = Vec::with_capacity(depth.data_m.len() * 2);
+    let mut out_of_range = 0;
     for &d in &depth.data_m {
-        let v = if d.is_finite() && d > 0.0 { (d as f64 * units_per_m).round().clamp(0.0, 65535.0) as u16 } else { 0 };
+        let units = d as f64 * units_per_m;
+        let v = if d.is_finite() && d > 0.0 && units.round() <= 65535.0 {
+            units.round() as u16
+        } else {
+            out_of_range += (d.is_finite() && d > 0.0) as usize;
+            0
+        };
         bytes.extend_from_slice(&v.to_ne_bytes()); // the image crate takes 16-bit samples in native order
     }
-    super::image::write_png(path, &bytes, depth.width, depth.height, image::ExtendedColorType::L16)
+    super::image::write_png(path, &bytes, depth.width, depth.height, image::ExtendedColorType::L16)?;
+    Ok(out_of_range)
 }
 
 #[cfg(test)]
@@ -126,6 +136,18 @@ mod tests {
         let p = dir.path().join("d.npy");
         write_depth_npy(&p, &sample()).unwrap();
         assert_eq!(read_depth(&p, 1000.0).unwrap(), sample());
+    }
+
+    #[test]
+    fn far_depth_is_kept_at_kitti_units_and_dropped_not_clamped_at_millimetres() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("d.png");
+        let far = DepthMap { width: 2, height: 1, data_m: vec![70.0, 3.0] };
+        assert_eq!(write_depth_png(&p, &far, 256.0).unwrap(), 0);
+        let back = read_depth(&p, 256.0).unwrap();
+        assert!((back.data_m[0] - 70.0).abs() < 0.5 / 256.0 && (back.data_m[1] - 3.0).abs() < 0.5 / 256.0, "{:?}", back.data_m);
+        assert_eq!(write_depth_png(&p, &far, 1000.0).unwrap(), 1, "70 m is 70000 mm, beyond 16 bits");
+        assert_eq!(read_depth(&p, 1000.0).unwrap().data_m, vec![0.0, 3.0], "written as no depth, not 65.535 m");
     }
 
     #[test]

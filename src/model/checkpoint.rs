@@ -39,7 +39,29 @@ pub fn save_checkpoint(path: &Path, model: &GeoNetModel, meta: &CheckpointMeta) 
     let mut store = SafetensorsStore::from_bytes(None).skip_enum_variants(true).metadata(META_KEY, json);
     model.save_into(&mut store).map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
     let bytes = store.get_bytes().map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
+    let bytes = with_sorted_header(&bytes).map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
     crate::io::write_atomic(path, |w| w.write_all(&bytes))
+}
+
+/// The safetensors file `bytes` with its JSON header's keys sorted, so that identical
+/// weights give identical files: burn's store writes the `__metadata__` map in hash
+/// order, which differs from one process (and one map) to the next. The tensor data
+/// and their offsets are untouched; the header is padded with spaces to 8 bytes as the
+/// format recommends. Written here because neither burn nor the safetensors crate
+/// offers a canonical header order.
+fn with_sorted_header(bytes: &[u8]) -> std::result::Result<Vec<u8>, String> {
+    let len_bytes: [u8; 8] = bytes.get(..8).and_then(|b| b.try_into().ok()).ok_or("shorter than a safetensors header")?;
+    let n = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|e| e.to_string())?;
+    let header = bytes.get(8..8 + n).ok_or("header longer than the file")?;
+    // serde_json's map is a BTreeMap (no `preserve_order`): parsing sorts every level.
+    let value: serde_json::Value = serde_json::from_slice(header).map_err(|e| e.to_string())?;
+    let mut sorted = serde_json::to_vec(&value).map_err(|e| e.to_string())?;
+    sorted.resize(sorted.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + sorted.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(sorted.len() as u64).to_le_bytes());
+    out.extend_from_slice(&sorted);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
 }
 
 /// Reads only the metadata header of a checkpoint.

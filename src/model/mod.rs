@@ -47,15 +47,22 @@ impl ModelConfig {
         Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256 }
     }
 
-    /// Checks the sizes: N in {3, 5}, H and W even and at least 32 (PoseNet's seven
-    /// stride-2 convs and DepthNet's H/32 features need them).
+    /// Checks the sizes: N in {3, 5}, H and W multiples of 8 and at least 32 (PoseNet's
+    /// seven stride-2 convs and DepthNet's H/32 features need 32; the loss pyramid's
+    /// four scales are H/2^k x W/2^k with K divided by 2^k, as the SPEC pins it, which is
+    /// exact only when 8 divides both: at W = 250 the coarsest scale would be 31 pixels
+    /// wide with K scaled for 31.25, a 0.8% focal error, at H = 34 6%).
     pub fn validate(&self) -> crate::Result<()> {
         if self.seq_len != 3 && self.seq_len != 5 {
             return Err(crate::Error::invalid("seq_len", format!("must be 3 or 5, found {}", self.seq_len)));
         }
         for (name, v) in [("height", self.height), ("width", self.width)] {
-            if v < 32 || v % 2 != 0 {
-                return Err(crate::Error::invalid(name, format!("must be even and at least 32, found {v}")));
+            if v < 32 || v % 8 != 0 {
+                let near = (v.max(32) / 8 * 8, v.max(32).div_ceil(8) * 8);
+                return Err(crate::Error::invalid(
+                    name,
+                    format!("must be a multiple of 8 and at least 32 (the 4-scale loss pyramid halves it 3 times), found {v}; try {} or {}", near.0, near.1),
+                ));
             }
         }
         Ok(())

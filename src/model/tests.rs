@@ -134,6 +134,45 @@ fn small_config() -> ModelConfig {
 }
 
 #[test]
+fn sizes_the_loss_pyramid_cannot_halve_exactly_are_refused() {
+    let mut c = small_config();
+    for (h, w) in [(48, 64), (144, 256), (128, 416), (32, 40)] {
+        (c.height, c.width) = (h, w);
+        assert!(c.validate().is_ok(), "{h}x{w}");
+    }
+    (c.height, c.width) = (48, 250);
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("width") && e.contains("multiple of 8") && e.contains("found 250") && e.contains("248 or 256"), "{e}");
+    (c.height, c.width) = (34, 64);
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("height") && e.contains("found 34") && e.contains("32 or 40"), "{e}");
+    (c.height, c.width) = (24, 64);
+    assert!(c.validate().unwrap_err().to_string().contains("at least 32"));
+}
+
+#[test]
+fn identical_weights_give_identical_checkpoint_files() {
+    let dev = cpu();
+    let config = small_config();
+    let model = config.init(&dev);
+    let dir = tempfile::tempdir().unwrap();
+    let meta = CheckpointMeta::new(config.clone(), "unsup", 7);
+    let files: Vec<Vec<u8>> = (0..4)
+        .map(|k| {
+            let p = dir.path().join(format!("m{k}.safetensors"));
+            save_checkpoint(&p, &model, &meta).unwrap();
+            std::fs::read(&p).unwrap()
+        })
+        .collect();
+    assert!(files.windows(2).all(|w| w[0] == w[1]), "the same weights saved four times gave different bytes");
+    // And the file still loads, to the same outputs.
+    let (back, m) = load_checkpoint(&dir.path().join("m0.safetensors"), &dev, Some(&config)).unwrap();
+    assert_eq!(m, meta);
+    let x = random_images(1, 64, 96);
+    assert_eq!(to_vec(model.valid().depth.forward(x.clone())[0].clone()), to_vec(back.valid().depth.forward(x)[0].clone()));
+}
+
+#[test]
 fn checkpoint_round_trip_gives_identical_outputs() {
     let dev = cpu();
     let dir = tempfile::tempdir().unwrap();

@@ -36,12 +36,13 @@ impl TrainMode {
 pub struct OptimConfig {
     /// Learning rate (paper: 2e-4).
     pub lr: f64,
-    /// Adam beta1 (paper: 0.9).
-    pub beta1: f32,
+    /// Adam beta1 (paper: 0.9). Stored as f64 so that configs print what was typed;
+    /// the optimiser runs in f32.
+    pub beta1: f64,
     /// Adam beta2 (paper: 0.999).
-    pub beta2: f32,
+    pub beta2: f64,
     /// Adam epsilon (PyTorch/TensorFlow: 1e-8; burn's default 1e-5 is not used).
-    pub epsilon: f32,
+    pub epsilon: f64,
     /// How the learning rate changes over the run (paper and GeoNet: constant).
     pub schedule: LrSchedule,
     /// Steps over which the learning rate ramps linearly from `lr / warmup_steps` up to
@@ -160,6 +161,11 @@ pub struct TrainConfig {
     pub validate_every: u64,
     /// Validation samples used (0 = the whole validation split).
     pub max_val_samples: usize,
+    /// Validation scores depth where the ground truth lies in [0.1 m, this], metres;
+    /// unset: the dataset's depth range from its `snippets.json` (`prepare --max-depth`:
+    /// indoor 10, KITTI 80), else 10. A weakly supervised run keeps its best
+    /// checkpoint by this score.
+    pub val_max_depth_m: Option<f64>,
     /// Initialise both networks from this checkpoint (e.g. the unsupervised model the
     /// weakly supervised one starts from, as in the paper).
     pub init_from: Option<PathBuf>,
@@ -190,6 +196,7 @@ impl Default for TrainConfig {
             keep_last: 3,
             validate_every: 0,
             max_val_samples: 0,
+            val_max_depth_m: None,
             init_from: None,
             imagenet: None,
             model: ModelOptions::default(),
@@ -255,6 +262,11 @@ impl TrainConfig {
         }
         if !(1..=crate::model::NUM_SCALES).contains(&self.loss.num_scales) {
             return Err(Error::invalid("loss.num_scales", format!("must be 1 to {}, found {}", crate::model::NUM_SCALES, self.loss.num_scales)));
+        }
+        if let Some(m) = self.val_max_depth_m
+            && !(m > 0.1 && m.is_finite())
+        {
+            return Err(Error::invalid("val_max_depth_m", format!("must be a depth in metres above 0.1, found {m}")));
         }
         if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) {
             return Err(Error::invalid("optim.lr", format!("must be positive, found {}", self.optim.lr)));
@@ -336,6 +348,14 @@ mod tests {
         let p = dir.path().join("c.toml");
         std::fs::write(&p, c.to_toml()).unwrap();
         assert_eq!(TrainConfig::load(Some(&p), &[]).unwrap(), c);
+        // Values print as users type them, not as f32 widened to f64 (0.8999999761581421).
+        let text = c.to_toml();
+        for line in ["beta1 = 0.9", "beta2 = 0.999", "epsilon = 0.00000001"] {
+            assert!(text.lines().any(|l| l.trim() == line), "{line} missing from\n{text}");
+        }
+        let significant = |tok: &str| tok.trim_start_matches(['0', '.']).replace('.', "").trim_end_matches('0').len();
+        let long = text.split(|ch: char| !(ch.is_ascii_digit() || ch == '.')).find(|tok| tok.contains('.') && significant(tok) > 6);
+        assert!(long.is_none(), "{long:?}: a value with a long decimal expansion in\n{text}");
     }
 
     #[test]

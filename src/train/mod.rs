@@ -154,6 +154,14 @@ pub fn optimisation_step(
     ))
 }
 
+/// The depth range validation scores: `val_max_depth_m`, else the dataset's recorded
+/// range, else the indoor 10 m; from 0.1 m, without median scaling (the scorer adds it).
+pub fn validation_caps(config: &TrainConfig, train_set: &SnippetDataset) -> crate::eval::DepthEvalOptions {
+    let recorded = train_set.meta().map(|m| m.max_depth_m);
+    let max_depth_m = config.val_max_depth_m.or(recorded).unwrap_or(crate::data::INDOOR_MAX_DEPTH_M);
+    crate::eval::DepthEvalOptions { max_depth_m, ..Default::default() }
+}
+
 /// Runs (or resumes) a training run.
 pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<TrainOutcome> {
     config.validate()?;
@@ -194,12 +202,21 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let val_set = SnippetDataset::open(&config.data, "val", Some(n))
         .ok()
         .filter(|d| !d.is_empty());
+    let val_caps = validation_caps(config, &train_set);
+    let train_mean_depth_m = crate::eval::mean_gt_depth(&train_set, &val_caps)?;
+    if config.mode == TrainMode::Wsup && config.loss.supervision_weight > 0.0 && train_mean_depth_m.is_none() {
+        return Err(Error::format(
+            config.data.join("train.txt"),
+            format!(
+                "weak supervision needs recorded depth, and no sampled training snippet has a depth pixel within {}-{} m \
+                 (missing _depth.png strips, or maps of zeros or NaN); train with mode = \"unsup\" or prepare a recording with depth",
+                val_caps.min_depth_m, val_caps.max_depth_m
+            ),
+        ));
+    }
     // The constant-depth baseline of the validation lines knows the training split's
     // mean depth and nothing else.
-    let constant_depth_m = match val_set {
-        Some(_) => crate::eval::mean_gt_depth(&train_set, &crate::eval::DepthEvalOptions::default())?,
-        None => None,
-    };
+    let constant_depth_m = val_set.as_ref().and(train_mean_depth_m);
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
     loader_config.augment = config.augment.then(Augmentation::default);
@@ -231,7 +248,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         eprintln!("imported {}: {report}", path.display());
     }
     let mut optim =
-        FusedAdam::new(config.optim.beta1, config.optim.beta2, config.optim.epsilon).init();
+        FusedAdam::new(config.optim.beta1 as f32, config.optim.beta2 as f32, config.optim.epsilon as f32).init();
     let mut position = RunPosition {
         step: 0,
         epoch: 0,
@@ -360,6 +377,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                     &Device::default(),
                     config.max_val_samples,
                     constant_depth_m,
+                    &val_caps,
                 )?;
                 match &bar {
                     Some(bar) => bar.println(v.line(position.step)),

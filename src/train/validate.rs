@@ -94,7 +94,7 @@ fn mean(v: &[f64]) -> Option<f64> {
 
 /// Evaluates `model` (an inference copy: `model.valid()`) on every batch of `loader`'s
 /// epoch 0 (or the first `max_samples` samples), with the constant predictor at
-/// `constant_depth_m` and zero motion beside it.
+/// `constant_depth_m` and zero motion beside it; depth is scored within `caps`' range.
 pub fn validate(
     model: &GeoNetModel,
     loader: &Loader,
@@ -102,6 +102,7 @@ pub fn validate(
     device: &Device,
     max_samples: usize,
     constant_depth_m: Option<f64>,
+    caps: &DepthEvalOptions,
 ) -> Result<Validation> {
     let mut photometric = Vec::new();
     let mut scores = BatchScores::default();
@@ -118,7 +119,7 @@ pub fn validate(
         scores.extend(score_batch(
             &prediction,
             &batch,
-            &DepthEvalOptions::default(),
+            caps,
             constant_depth_m,
         ));
         count += batch.batch_size;
