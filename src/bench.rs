@@ -17,7 +17,8 @@ use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::loss::{LossConfig, ScaleBatch, total_loss};
 use crate::model::{EncoderKind, ModelConfig, Precision};
-use crate::train::{FusedAdam, TrainBatch, intrinsics_at_scale, optimisation_step};
+use crate::infer::SnippetBatch;
+use crate::train::{FusedAdam, intrinsics_at_scale, optimisation_step};
 
 /// The benchmark cases.
 pub const CASES: [&str; 13] = [
@@ -73,10 +74,10 @@ fn time(iterations: usize, mut f: impl FnMut()) -> f64 {
     t[t.len() / 2]
 }
 
-fn snippet_batch(n: usize, b: usize, h: usize, w: usize, device: &Device) -> TrainBatch {
+fn snippet_batch(n: usize, b: usize, h: usize, w: usize, device: &Device) -> SnippetBatch {
     let frames: Vec<f32> = (0..b * n * 3 * h * w).map(|i| ((i * 2654435761usize) % 1000) as f32 / 500.0 - 1.0).collect();
     let k = vec![Intrinsics::new(0.58 * w as f64, 1.92 * h as f64, w as f64 / 2.0, h as f64 / 2.0); b];
-    TrainBatch::from_host(&frames, [b, n, 3, h, w], &k, None, device)
+    SnippetBatch::from_host(&frames, [b, n, 3, h, w], &k, None, device)
 }
 
 /// Snippets of the `data_loading` case: a prepared dataset (`--data`), else 5-frame

@@ -10,12 +10,11 @@ use burn::tensor::Device;
 use crate::data::{Batch, Loader};
 use crate::error::{Error, Result};
 use crate::eval::SnippetEvaluation;
-use crate::infer::synthesize_view;
 use crate::io::{
     ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb,
 };
 use crate::model::GeoNetModel;
-use crate::train::{TrainBatch, predict};
+use crate::infer::{SnippetBatch, predict, synthesize_view};
 
 /// The images of one figure row (file names relative to the report's `figures/`).
 #[derive(Debug, Clone, PartialEq)]
@@ -119,7 +118,7 @@ pub fn write_figures(
             h,
             3,
         )?;
-        let tb = TrainBatch::from_batch(&batch, true, device);
+        let tb = SnippetBatch::from_batch(&batch, true, device);
         let mut row = FigureRow {
             input: name("input"),
             gt_depth: name("gt_depth"),

@@ -6,7 +6,8 @@ mod common;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use indoor_geonet::data::{Loader, LoaderConfig, SnippetDataset};
 use indoor_geonet::loss::{LossConfig, ScaleBatch, total_loss};
-use indoor_geonet::train::{TrainBatch, intrinsics_at_scale};
+use indoor_geonet::infer::SnippetBatch;
+use indoor_geonet::train::intrinsics_at_scale;
 
 #[test]
 fn ground_truth_geometry_minimises_the_photometric_loss() {
@@ -19,7 +20,7 @@ fn ground_truth_geometry_minimises_the_photometric_loss() {
     for batch in loader.epoch(0).take(6) {
         let batch = batch.unwrap();
         let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
-        let tb = TrainBatch::from_host(&batch.frames, [b, n, 3, h, w], &batch.intrinsics, batch.depth_m.as_deref(), &dev);
+        let tb = SnippetBatch::from_host(&batch.frames, [b, n, 3, h, w], &batch.intrinsics, batch.depth_m.as_deref(), &dev);
         let gt = tb.depth_gt.clone().unwrap();
         // Disparity from the ground truth (holes: a far plane).
         let disps: Vec<Tensor<4>> = gt.iter().map(|d| d.clone().clamp_min(1e-3).recip().clamp(0.01, 10.0)).collect();

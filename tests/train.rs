@@ -6,9 +6,8 @@ use burn::module::Module;
 use burn::tensor::Device;
 use indoor_geonet::data::{Loader, LoaderConfig, SnippetDataset};
 use indoor_geonet::model::load_checkpoint;
-use indoor_geonet::train::{
-    TrainBatch, TrainInvocation, TrainMode, Validation, predict, train, validate,
-};
+use indoor_geonet::infer::{SnippetBatch, predict};
+use indoor_geonet::train::{TrainInvocation, TrainMode, Validation, train, validate};
 
 use common::{fast_config, tiny_dataset};
 
@@ -58,7 +57,7 @@ fn median_ratio(path: &std::path::Path, data: &std::path::Path) -> f64 {
             batch.height,
             batch.width,
         );
-        let tb = TrainBatch::from_host(
+        let tb = SnippetBatch::from_host(
             &batch.frames,
             [b, n, 3, h, w],
             &batch.intrinsics,

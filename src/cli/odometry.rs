@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde_json::json;
@@ -12,7 +12,8 @@ use super::prepare::{InputFormat, open_recording};
 use crate::data::{FolderOptions, format_pose_line, resize_rgb_area};
 use crate::error::{Error, Result};
 use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
-use crate::geometry::{Intrinsics, pose_vec_to_matrix};
+use crate::geometry::Intrinsics;
+use crate::infer::{chain_poses, consecutive_poses};
 use crate::io::write_curve_png;
 use crate::model::Precision;
 use super::load_inference_model;
@@ -74,32 +75,9 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
             Ok(resize_rgb_area(&f.rgb.data, 3, f.rgb.width, f.rgb.height, w, h).iter().map(|v| v * 2.0 - 1.0).collect())
         })
         .collect::<Result<_>>()?;
-    // Snippets centred on frames[r..len-r]; each gives T_{t -> t+s}.
-    let centres: Vec<usize> = (r..frames.len() - r).collect();
-    let mut steps: Vec<Matrix4<f64>> = Vec::with_capacity(centres.len());
-    for chunk in centres.chunks(8) {
-        let b = chunk.len();
-        let mut data = Vec::with_capacity(b * 3 * n * h * w);
-        for &c in chunk {
-            data.extend_from_slice(&frames[c]);
-            for k in (c - r..=c + r).filter(|&k| k != c) {
-                data.extend_from_slice(&frames[k]);
-            }
-        }
-        let x = Tensor::<4>::from_data(TensorData::new(data, [b, 3 * n, h, w]), &device);
-        let poses: Vec<f64> = model.pose.forward_stacked(x).into_data().try_into_vec_as::<f64>().expect("float data");
-        for i in 0..b {
-            let v: [f64; 6] = poses[(i * (n - 1) + r) * 6..(i * (n - 1) + r + 1) * 6].try_into().expect("6 values");
-            steps.push(pose_vec_to_matrix(&v));
-        }
-    }
-    // world_from_cam of frames[r], frames[r+1], ...: the first is the identity, then
-    // world_from_{t+s} = world_from_t * inverse(T_{t -> t+s}).
-    let mut trajectory = vec![Matrix4::identity()];
-    for step in &steps {
-        let last = *trajectory.last().expect("non-empty");
-        trajectory.push(last * step.try_inverse().expect("rigid transforms are invertible"));
-    }
+    // Snippets centred on frames[r..len-r]; each gives T_{t -> t+s}, chained into the
+    // world_from_cam of frames[r], frames[r+1], ... (the first is the identity).
+    let trajectory = chain_poses(&consecutive_poses(&model, &frames, n, h, w, &device));
     let frame_ids: Vec<usize> = (r..r + trajectory.len()).map(|k| indices[k]).collect();
     std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
     let tum: String = frame_ids.iter().zip(&trajectory).map(|(&i, m)| format_pose_line(seq.frames[i].timestamp_s, m) + "\n").collect();

@@ -7,6 +7,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use crate::data::resize_rgb_area;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
+use crate::infer::{ASSUMED_HFOV_DEG, point_cloud};
 use crate::io::{extract_video_frames, is_video, ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
 use crate::model::Precision;
 use super::load_inference_model;
@@ -127,26 +128,9 @@ pub fn run(args: &PredictArgs) -> Result<()> {
                     write_png_bytes(&args.out.join(format!("{stem}_color.png")), &rgb, w, h, 3)?;
                 }
                 Output::Ply => {
-                    let k = k_given.unwrap_or_else(|| {
-                        let f = w as f64 / 2.0 / (30f64.to_radians()).tan();
-                        Intrinsics::new(f, f, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0)
-                    });
-                    let n = w * h;
-                    let (mut pts, mut cols) = (Vec::with_capacity(n), Vec::with_capacity(n));
-                    for i in 0..h {
-                        for j in 0..w {
-                            let d = depth.data_m[i * w + j];
-                            if !(d.is_finite() && d > 0.0 && d <= args.max_depth) {
-                                continue;
-                            }
-                            let x = ((j as f64 - k.cx) / k.fx) as f32 * d;
-                            let y = ((i as f64 - k.cy) / k.fy) as f32 * d;
-                            pts.push([x, y, d]);
-                            let c = |ch: usize| (img.data[ch * n + i * w + j] * 255.0).round().clamp(0.0, 255.0) as u8;
-                            cols.push([c(0), c(1), c(2)]);
-                        }
-                    }
-                    write_ply(&args.out.join(format!("{stem}.ply")), &pts, &cols)?;
+                    let k = k_given.unwrap_or_else(|| Intrinsics::from_hfov(w, h, ASSUMED_HFOV_DEG));
+                    let cloud = point_cloud(&depth, &img, &k, args.max_depth);
+                    write_ply(&args.out.join(format!("{stem}.ply")), &cloud.points, &cloud.colours)?;
                 }
             }
         }

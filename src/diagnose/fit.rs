@@ -11,10 +11,8 @@ use crate::data::Batch;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
 use crate::model::GeoNetModel;
-use crate::train::{
-    FusedAdam, Prediction, TrainBatch, block_gradient_norms, losses_of_prediction, predict,
-    predict_poses,
-};
+use crate::infer::{Prediction, SnippetBatch, predict, predict_poses};
+use crate::train::{FusedAdam, block_gradient_norms, losses_of_prediction};
 
 /// Which networks learn.
 #[derive(
@@ -75,7 +73,7 @@ pub fn fit(
     for step in 0..options.steps {
         let batch = next_batch(step)?;
         let where_ = || first_id(&batch);
-        let tb = TrainBatch::from_batch(&batch, false, device);
+        let tb = SnippetBatch::from_batch(&batch, false, device);
         let prediction = match options.target {
             FitTarget::Joint => predict(&model, &tb.frames),
             FitTarget::DepthOnly => {

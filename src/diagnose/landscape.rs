@@ -9,7 +9,8 @@ use super::ground_truth::{DepthVariant, disparity_pyramid, first_id, pose_transf
 use crate::data::Loader;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
-use crate::train::{Prediction, TrainBatch, losses_of_prediction};
+use crate::infer::{Prediction, SnippetBatch};
+use crate::train::losses_of_prediction;
 
 /// One row of the landscape: the loss terms (means over the snippets scored, summed
 /// over scales as in training; the smoothness includes its 1/2^k).
@@ -106,7 +107,7 @@ pub fn loss_landscape(
     for batch in loader.epoch(0) {
         let batch = batch?;
         let where_ = || first_id(&batch);
-        let tb = TrainBatch::from_batch(&batch, false, device);
+        let tb = SnippetBatch::from_batch(&batch, false, device);
         let poses = pose_transforms(&batch, false, device).ok_or_else(|| {
             Error::invalid(
                 where_(),

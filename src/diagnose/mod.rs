@@ -19,7 +19,7 @@ use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::eval::{BatchScores, DepthEvalOptions, SnippetEvaluation, score_batch};
 use crate::model::{EncoderKind, ModelConfig};
-use crate::train::{TrainBatch, predict};
+use crate::infer::{SnippetBatch, predict};
 
 /// What a diagnostic fit left: its record and the scores after it, with the trivial
 /// baselines beside them.
@@ -152,7 +152,7 @@ pub fn run_fit(
                 .unwrap_or_default();
             let (model, records) = fit(model, &mut |_| Ok(batch.clone()), options, &device)?;
             let model = model.valid();
-            let tb = TrainBatch::from_batch(&batch, true, &scoring);
+            let tb = SnippetBatch::from_batch(&batch, true, &scoring);
             let scores = score_batch(
                 &predict(&model, &tb.frames),
                 &batch,

@@ -12,7 +12,7 @@ use crate::error::Result;
 use crate::geometry::{WarpOptions, inverse_warp};
 use crate::loss::ssim;
 use crate::model::GeoNetModel;
-use crate::train::{Prediction, TrainBatch, predict};
+use crate::infer::{Prediction, SnippetBatch, predict};
 
 /// Scores of a model on a snippet dataset.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -184,7 +184,7 @@ pub fn score_batch(
 /// Reconstruction RMSE (0-255) and SSIM of each sample: every neighbour warped into the
 /// reference with the predicted reference depth and pose (SPEC "Evaluation", Table 2),
 /// compared over the valid pixels, averaged over the neighbours.
-pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Vec<f64>, Vec<f64>) {
+pub fn reconstruction_scores(prediction: &Prediction, batch: &SnippetBatch) -> (Vec<f64>, Vec<f64>) {
     let r = batch.frames.len() / 2;
     let depth_ref = prediction.disps[0][r].clone().recip();
     pairwise_scores(batch, |i, src| {
@@ -201,7 +201,7 @@ pub fn reconstruction_scores(prediction: &Prediction, batch: &TrainBatch) -> (Ve
 
 /// The no-warp baseline of [`reconstruction_scores`]: each neighbour compared with the
 /// reference as it is, over all pixels (what a model that predicts no motion scores).
-pub fn no_warp_reconstruction_scores(batch: &TrainBatch) -> (Vec<f64>, Vec<f64>) {
+pub fn no_warp_reconstruction_scores(batch: &SnippetBatch) -> (Vec<f64>, Vec<f64>) {
     pairwise_scores(batch, |_, src| {
         let frame = batch.frames[src].clone();
         let [b, _, h, w] = frame.dims();
@@ -213,7 +213,7 @@ pub fn no_warp_reconstruction_scores(batch: &TrainBatch) -> (Vec<f64>, Vec<f64>)
 /// RMSE (0-255) and SSIM between the reference and each neighbour as `synthesise(i,
 /// source index)` renders it (image in [-1, 1], validity mask), over its valid pixels,
 /// averaged over the neighbours.
-fn pairwise_scores(batch: &TrainBatch, synthesise: impl Fn(usize, usize) -> (Tensor<4>, Tensor<4>)) -> (Vec<f64>, Vec<f64>) {
+fn pairwise_scores(batch: &SnippetBatch, synthesise: impl Fn(usize, usize) -> (Tensor<4>, Tensor<4>)) -> (Vec<f64>, Vec<f64>) {
     let n = batch.frames.len();
     let r = n / 2;
     let [b, _, _, _] = batch.frames[0].dims();
@@ -293,7 +293,7 @@ pub fn evaluate_snippets(
     let mut scores = BatchScores::default();
     for batch in loader.epoch(0) {
         let batch = batch?;
-        let tb = TrainBatch::from_batch(&batch, true, device);
+        let tb = SnippetBatch::from_batch(&batch, true, device);
         let p = predict(model, &tb.frames);
         let mut s = score_batch(&p, &batch, options, constant_depth_m);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
@@ -390,7 +390,7 @@ mod tests {
         for v in &mut b.frames[..12] {
             *v = 0.2;
         }
-        let tb = TrainBatch::from_batch(&b, false, &dev);
+        let tb = SnippetBatch::from_batch(&b, false, &dev);
         let (rmse, ssim) = no_warp_reconstruction_scores(&tb);
         assert!((rmse[0] - 25.5 / 2.0).abs() < 1e-3, "{rmse:?}");
         assert!(ssim[0] > 0.0 && ssim[0] < 1.0 + 1e-6, "{ssim:?}");

@@ -85,6 +85,26 @@ impl Intrinsics {
         let data: Vec<f64> = (0..batch).flat_map(|_| self.to_row_major()).collect();
         Tensor::from_data(TensorData::new(data, [batch, 3, 3]), (device, dtype))
     }
+
+    /// Square-pixel intrinsics of a `width x height` image with a horizontal field of
+    /// view of `hfov_deg` degrees and the principal point at the image centre:
+    /// fx = fy = (W/2) / tan(hfov/2), cx = (W-1)/2, cy = (H-1)/2.
+    pub fn from_hfov(width: usize, height: usize, hfov_deg: f64) -> Self {
+        let f = width as f64 / 2.0 / (hfov_deg.to_radians() / 2.0).tan();
+        Self::new(f, f, (width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0)
+    }
+
+    /// The camera-frame point (x right, y down, z forward, metres) seen at pixel
+    /// (`u` column, `v` row; centres at integers) at depth `z_m` (along the optical
+    /// axis, not the ray): the host-side counterpart of [`super::backproject`].
+    pub fn backproject_pixel(&self, u: f64, v: f64, z_m: f64) -> [f64; 3] {
+        [(u - self.cx) / self.fx * z_m, (v - self.cy) / self.fy * z_m, z_m]
+    }
+
+    /// The pixel (`u`, `v`) where the camera-frame point `p` projects (z > 0).
+    pub fn project_point(&self, p: [f64; 3]) -> (f64, f64) {
+        (self.fx * p[0] / p[2] + self.cx, self.fy * p[1] / p[2] + self.cy)
+    }
 }
 
 /// Parses whitespace- or comma-separated finite numbers.
@@ -101,6 +121,20 @@ pub(crate) fn parse_numbers(text: &str, field: &str) -> Result<Vec<f64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn backprojected_pixels_project_back_and_hfov_sets_the_focal_length() {
+        let k = Intrinsics::new(100.0, 110.0, 63.5, 47.5);
+        for (u, v, z) in [(0.0, 0.0, 1.0), (63.5, 47.5, 2.0), (127.0, 3.25, 7.5)] {
+            let p = k.backproject_pixel(u, v, z);
+            assert_eq!(p[2], z);
+            let (u2, v2) = k.project_point(p);
+            assert!((u2 - u).abs() < 1e-12 && (v2 - v).abs() < 1e-12, "({u}, {v}) -> ({u2}, {v2})");
+        }
+        // 90 degrees: the image's half width is one focal length.
+        let k = Intrinsics::from_hfov(128, 96, 90.0);
+        assert!((k.fx - 64.0).abs() < 1e-9 && k.fx == k.fy && (k.cx, k.cy) == (63.5, 47.5), "{k:?}");
+    }
 
     #[test]
     fn parse_accepts_spaces_and_commas() {

@@ -17,10 +17,7 @@ mod validate;
 pub use adam::FusedAdam;
 pub use config::{LrSchedule, ModelOptions, OptimConfig, TrainConfig, TrainMode};
 pub use log::RunLog;
-pub use step::{
-    Prediction, TrainBatch, batch_losses, block_gradient_norms, gradient_sq_norm,
-    intrinsics_at_scale, losses_of_prediction, predict, predict_poses,
-};
+pub use step::{batch_losses, block_gradient_norms, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction};
 pub use validate::{Validation, validate};
 
 use std::path::PathBuf;
@@ -33,6 +30,7 @@ use serde_json::json;
 
 use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
+use crate::infer::SnippetBatch;
 use crate::model::{CheckpointMeta, import_torchvision_encoder, load_checkpoint, save_checkpoint};
 use run_state::{RunPosition, load_latest, prune, save_run_checkpoint};
 
@@ -102,7 +100,7 @@ pub const TERM_NAMES: [&str; 5] = [
 pub fn optimisation_step(
     model: crate::model::GeoNetModel,
     optim: &mut burn::optim::ModuleOptimizer,
-    batch: &TrainBatch,
+    batch: &SnippetBatch,
     loss: &crate::loss::LossConfig,
     lr: f64,
     step: u64,
@@ -308,7 +306,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         let skip = position.batch_in_epoch;
         for (k, batch) in loader.epoch(epoch).enumerate().skip(skip) {
             let batch = batch?;
-            let tb = TrainBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
+            let tb = SnippetBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
             let ids = batch
                 .ids
                 .iter()
@@ -459,7 +457,7 @@ mod tests {
         let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];
         frames[5] = f32::NAN;
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
-        let batch = TrainBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
+        let batch = SnippetBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
         let err = optimisation_step(
             model,
             &mut optim,
@@ -477,7 +475,7 @@ mod tests {
         );
         // A clean batch steps normally.
         let model = config.init(&device);
-        let batch = TrainBatch::from_host(
+        let batch = SnippetBatch::from_host(
             &vec![0.1f32; 3 * 3 * 32 * 32],
             [1, 3, 3, 32, 32],
             &k,

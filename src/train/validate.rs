@@ -2,8 +2,8 @@
 
 use burn::tensor::Device;
 
-use super::step::TrainBatch;
-use super::step::{losses_of_prediction, predict};
+use super::step::losses_of_prediction;
+use crate::infer::{SnippetBatch, predict};
 use crate::data::Loader;
 use crate::error::Result;
 use crate::eval::{BatchScores, DepthEvalOptions, score_batch};
@@ -109,7 +109,7 @@ pub fn validate(
     let mut count = 0;
     for batch in loader.epoch(0) {
         let batch = batch?;
-        let tb = TrainBatch::from_batch(&batch, true, device);
+        let tb = SnippetBatch::from_batch(&batch, true, device);
         let prediction = predict(model, &tb.frames);
         photometric.push(
             losses_of_prediction(&prediction, &tb, loss)

@@ -128,8 +128,7 @@ impl SynthSequence {
             SceneKind::Corridor => layout::corridor(&mut rng),
             SceneKind::Room => layout::room(&mut rng),
         };
-        let f = config.width as f64 / 2.0 / (config.hfov_deg.to_radians() / 2.0).tan();
-        let intrinsics = Intrinsics::new(f, f, (config.width as f64 - 1.0) / 2.0, (config.height as f64 - 1.0) / 2.0);
+        let intrinsics = Intrinsics::from_hfov(config.width, config.height, config.hfov_deg);
         Ok(Self { config, scene, trajectory, intrinsics })
     }
 

@@ -1,4 +1,4 @@
-//! Inference helpers shared by the commands: view synthesis from files' contents.
+//! View synthesis from files' contents (the `warp` command).
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 

@@ -1,0 +1,17 @@
+//! The inference layer shared by evaluation, reports, diagnostics, validation, training
+//! and the commands: snippet batches as tensors, both networks' predictions on them,
+//! point clouds, trajectories chained from PoseNet, and view synthesis from files'
+//! contents. It depends on `model`, `geometry`, `data`
+//! and `io` only; `eval` reaches the networks through it, never through `train`.
+
+mod batch;
+mod point_cloud;
+mod predict;
+mod trajectory;
+mod view;
+
+pub use batch::SnippetBatch;
+pub use point_cloud::{ASSUMED_HFOV_DEG, PointCloud, point_cloud};
+pub use predict::{Prediction, predict, predict_poses};
+pub use trajectory::{chain_poses, consecutive_poses};
+pub use view::synthesize_view;

@@ -1,0 +1,57 @@
+//! Both networks on a snippet: DepthNet's disparity pyramid for every frame and
+//! PoseNet's relative poses.
+
+use burn::tensor::Tensor;
+
+use crate::geometry::pose_vec_to_transform;
+use crate::model::GeoNetModel;
+
+/// Predicted poses (T_{r->s}) of each neighbour, `[batch, 4, 4]` each, and the
+/// disparities of every frame per scale.
+pub struct Prediction {
+    /// Per scale (finest first), per frame, `[batch, 1, H_k, W_k]`.
+    pub disps: Vec<Vec<Tensor<4>>>,
+    /// Per neighbour (snippet order without the reference), `[batch, 4, 4]`.
+    pub src_from_ref: Vec<Tensor<3>>,
+    /// PoseNet's raw output, `[batch, N-1, 6]`.
+    pub pose_vecs: Tensor<3>,
+}
+
+/// Runs DepthNet on every frame (stacked on the batch axis) and PoseNet on the snippet.
+pub fn predict(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
+    let n = frames.len();
+    let disps_stacked = model.depth.forward(Tensor::cat(frames.to_vec(), 0));
+    let disps = disps_stacked.into_iter().map(|d| d.chunk(n, 0)).collect();
+    let (src_from_ref, pose_vecs) = predict_poses(model, frames);
+    Prediction {
+        disps,
+        src_from_ref,
+        pose_vecs,
+    }
+}
+
+/// PoseNet alone on the snippet: T_{r->s} of each neighbour (`[batch, 4, 4]`, snippet
+/// order without the reference) and the raw output `[batch, N-1, 6]`.
+pub fn predict_poses(model: &GeoNetModel, frames: &[Tensor<4>]) -> (Vec<Tensor<3>>, Tensor<3>) {
+    let n = frames.len();
+    let [b, _, _, _] = frames[0].dims();
+    let reference = n / 2;
+    let neighbours: Vec<Tensor<4>> = frames
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != reference)
+        .map(|(_, f)| f.clone())
+        .collect();
+    let pose_vecs = model.pose.forward(frames[reference].clone(), &neighbours);
+    let src_from_ref = (0..n - 1)
+        .map(|i| {
+            pose_vec_to_transform(
+                pose_vecs
+                    .clone()
+                    .slice([0..b, i..i + 1, 0..6])
+                    .reshape([b, 6]),
+            )
+        })
+        .collect();
+    (src_from_ref, pose_vecs)
+}

@@ -1,0 +1,72 @@
+//! Camera trajectories from PoseNet: relative poses of consecutive snippets, chained.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use nalgebra::Matrix4;
+
+use crate::geometry::pose_vec_to_matrix;
+use crate::model::GeoNetModel;
+
+/// Snippets per PoseNet batch in [`consecutive_poses`].
+const BATCH: usize = 8;
+
+/// PoseNet's `T_{t -> t+1}` (the next frame's camera from the current one's, `src_from_ref`
+/// with the next frame as source) for every pair of consecutive frames that is the
+/// centre of a full snippet: `frames` are the model's inputs (planar RGB in [-1, 1],
+/// `[3, H, W]` each), `seq_len` the model's snippet length N. Returns one transform per
+/// centre `r..len-r` (r = N/2): snippet `c` gives the motion from frame `c` to `c + 1`.
+pub fn consecutive_poses(model: &GeoNetModel, frames: &[Vec<f32>], seq_len: usize, height: usize, width: usize, device: &Device) -> Vec<Matrix4<f64>> {
+    let (n, r) = (seq_len, seq_len / 2);
+    if frames.len() < n {
+        return Vec::new();
+    }
+    let centres: Vec<usize> = (r..frames.len() - r).collect();
+    let mut steps = Vec::with_capacity(centres.len());
+    for chunk in centres.chunks(BATCH) {
+        let b = chunk.len();
+        let mut data = Vec::with_capacity(b * 3 * n * height * width);
+        for &c in chunk {
+            data.extend_from_slice(&frames[c]);
+            for k in (c - r..=c + r).filter(|&k| k != c) {
+                data.extend_from_slice(&frames[k]);
+            }
+        }
+        let x = Tensor::<4>::from_data(TensorData::new(data, [b, 3 * n, height, width]), device);
+        let poses: Vec<f64> = model.pose.forward_stacked(x).into_data().try_into_vec_as::<f64>().expect("float data");
+        // The neighbours are in snippet order without the reference: index r is c + 1.
+        for i in 0..b {
+            let v: [f64; 6] = poses[(i * (n - 1) + r) * 6..(i * (n - 1) + r + 1) * 6].try_into().expect("6 values");
+            steps.push(pose_vec_to_matrix(&v));
+        }
+    }
+    steps
+}
+
+/// Chains relative poses `T_{t -> t+1}` into camera-to-world poses, the first camera
+/// being the world: `world_from_0 = I`, `world_from_{t+1} = world_from_t * T_{t -> t+1}^-1`.
+pub fn chain_poses(steps: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {
+    let mut trajectory = vec![Matrix4::identity()];
+    for step in steps {
+        let last = *trajectory.last().expect("non-empty");
+        trajectory.push(last * step.try_inverse().expect("rigid transforms are invertible"));
+    }
+    trajectory
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chaining_recovers_a_known_trajectory() {
+        // A camera moving 0.1 m forward and yawing 0.05 rad per frame.
+        let world_from: Vec<Matrix4<f64>> = (0..6).map(|t| pose_vec_to_matrix(&[0.0, 0.0, 0.1 * t as f64, 0.0, 0.05 * t as f64, 0.0])).collect();
+        // T_{t -> t+1} = cam_{t+1}_from_world * world_from_cam_t.
+        let steps: Vec<Matrix4<f64>> = world_from.windows(2).map(|p| p[1].try_inverse().unwrap() * p[0]).collect();
+        let chained = chain_poses(&steps);
+        let first_inv = world_from[0].try_inverse().unwrap();
+        for (a, b) in chained.iter().zip(&world_from) {
+            assert!((a - first_inv * b).norm() < 1e-12, "{a} vs {b}");
+        }
+        assert_eq!(chain_poses(&[]), vec![Matrix4::identity()]);
+    }
+}

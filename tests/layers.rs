@@ -1,0 +1,84 @@
+//! The library's modules form layers: each may use only the modules below it (no cycles,
+//! no reaching up). Read from the `crate::` paths of every non-test source file, with
+//! comments and `#[cfg(test)]` modules left out.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+/// Lowest first: a module may use the modules listed before it.
+const LAYERS: &[&str] = &[
+    "error", "allocator", "kernel", "io", "geometry", "test_util", "loss", "data", "model", "infer", "eval", "train", "diagnose", "report", "demo",
+    "experiment", "bench", "cli",
+];
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            if path.file_name().is_some_and(|n| n != "tests") {
+                rust_files(&path, out);
+            }
+        } else if path.extension().is_some_and(|e| e == "rs") && path.file_name().is_some_and(|n| n != "tests.rs") {
+            out.push(path);
+        }
+    }
+}
+
+/// The top-level modules `text` names through `crate::`, outside comments and test modules.
+fn used_modules(text: &str) -> BTreeSet<String> {
+    let code: String = text.split("#[cfg(test)]").next().unwrap_or("").lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n");
+    let mut used = BTreeSet::new();
+    let mut rest = code.as_str();
+    while let Some(at) = rest.find("crate::") {
+        rest = &rest[at + "crate::".len()..];
+        if let Some(group) = rest.strip_prefix('{') {
+            let end = group.find('}').unwrap_or(group.len());
+            for item in group[..end].split(',') {
+                let name: String = item.trim().chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+                if !name.is_empty() {
+                    used.insert(name);
+                }
+            }
+        } else {
+            let name: String = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+            used.insert(name);
+        }
+    }
+    used
+}
+
+#[test]
+fn modules_use_only_the_layers_below_them() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let mut violations = Vec::new();
+    let mut seen = BTreeSet::new();
+    for file in &files {
+        let rel = file.strip_prefix(&src).unwrap();
+        let top = rel.components().next().unwrap().as_os_str().to_string_lossy().trim_end_matches(".rs").to_string();
+        if top == "lib" || top == "main" {
+            continue;
+        }
+        let rank = LAYERS.iter().position(|l| *l == top).unwrap_or_else(|| panic!("{top} (from {}) is not in LAYERS: place it", rel.display()));
+        seen.insert(top.clone());
+        for used in used_modules(&std::fs::read_to_string(file).unwrap()) {
+            if used == top || !LAYERS.contains(&used.as_str()) {
+                continue;
+            }
+            let used_rank = LAYERS.iter().position(|l| *l == used).unwrap();
+            if used_rank > rank {
+                violations.push(format!("{} uses crate::{used}, a layer above {top}", rel.display()));
+            }
+        }
+    }
+    assert!(violations.is_empty(), "modules reaching up:\n{}", violations.join("\n"));
+    assert!(seen.contains("eval") && seen.contains("infer") && seen.len() > 10, "the scan found the modules: {seen:?}");
+}
+
+#[test]
+fn the_scan_sees_grouped_and_inline_paths_and_skips_comments_and_tests() {
+    let text = "use crate::{io, geometry::Intrinsics};\nfn f() { crate::train::x(); }\n// crate::cli in a comment\n#[cfg(test)]\nmod tests { use crate::demo; }";
+    let used: Vec<String> = used_modules(text).into_iter().collect();
+    assert_eq!(used, ["geometry", "io", "train"]);
+}
