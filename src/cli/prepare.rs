@@ -103,7 +103,7 @@ pub struct PrepareArgs {
     #[arg(long)]
     pub intrinsics: Option<String>,
     /// MobileRGBD: the calibration TOML (intrinsics of both cameras, depth-to-colour
-    /// extrinsics, mounting on the robot; see the README).
+    /// extrinsics, mounting on the robot; see docs/data.md).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
     /// Folder format: folder of depth maps matched to the images by file stem (16-bit PNG
