@@ -99,7 +99,7 @@ fn loading_dataset(data: Option<&Path>) -> Result<(SnippetDataset, Option<tempfi
 /// The training optimizer (fused Adam); `INDOOR_GEONET_BURN_ADAM=1` selects burn's Adam
 /// for comparison.
 fn adam_for_bench() -> burn::optim::ModuleOptimizer {
-    if std::env::var_os("INDOOR_GEONET_BURN_ADAM").is_some() { AdamConfig::new().with_epsilon(1e-8).init() } else { FusedAdam::new(0.9, 0.999, 1e-8).init() }
+    if crate::cpu::switches::Switch::BurnAdam.is_set() { AdamConfig::new().with_epsilon(1e-8).init() } else { FusedAdam::new(0.9, 0.999, 1e-8).init() }
 }
 
 /// A random gradient (on the non-autodiff `device`) for every trainable parameter.
@@ -133,7 +133,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
             // Batch norm folded into the convolutions, as `predict` runs it (and the
             // convolution weights in bf16 for the `_bf16` cases, as `predict --precision
             // bf16`); INDOOR_GEONET_BENCH_NO_FOLD=1 times the unfolded f32 network.
-            let model = if std::env::var_os("INDOOR_GEONET_BENCH_NO_FOLD").is_some() {
+            let model = if crate::cpu::switches::Switch::BenchNoFold.is_set() {
                 model
             } else {
                 model.for_inference(if case.ends_with("_bf16") { Precision::Bf16 } else { Precision::F32 })

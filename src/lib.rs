@@ -7,10 +7,13 @@
 //! once in [`geometry`].
 
 #![deny(missing_docs)]
+// Hand-written kernels live in `cpu`, the one module allowed `unsafe` (its own
+// `#![allow(unsafe_code)]`); everything else is safe Rust.
+#![deny(unsafe_code)]
 
-pub mod allocator;
 pub mod bench;
 pub mod cli;
+pub mod cpu;
 pub mod data;
 pub mod demo;
 pub mod diagnose;
@@ -20,7 +23,6 @@ pub mod experiment;
 pub mod geometry;
 pub mod infer;
 pub mod io;
-pub mod kernel;
 pub mod loss;
 pub mod model;
 pub mod report;

@@ -3,7 +3,7 @@
 use clap::Parser;
 
 fn main() {
-    indoor_geonet::allocator::retain_freed_memory();
+    indoor_geonet::cpu::allocator::retain_freed_memory();
     let cli = indoor_geonet::cli::Cli::parse();
     if let Err(err) = indoor_geonet::cli::run(cli) {
         let mut message = format!("indoor-geonet: error: {err}");

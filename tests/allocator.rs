@@ -33,8 +33,8 @@ fn freed_large_buffers_are_reused_without_page_faults() {
         eprintln!("skipped: the allocator policy applies to glibc Linux only");
         return;
     }
-    if !indoor_geonet::allocator::retain_freed_memory() {
-        eprintln!("skipped: {} or glibc's own MALLOC_* variables are set", indoor_geonet::allocator::KEEP_DEFAULTS_ENV);
+    if !indoor_geonet::cpu::allocator::retain_freed_memory() {
+        eprintln!("skipped: {} or glibc's own MALLOC_* variables are set", indoor_geonet::cpu::allocator::KEEP_DEFAULTS_ENV);
         return;
     }
     let bytes = 256 << 20; // well above glibc's largest mmap threshold (32 MiB)

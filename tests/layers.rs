@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 /// Lowest first: a module may use the modules listed before it.
 const LAYERS: &[&str] = &[
-    "error", "allocator", "kernel", "io", "geometry", "test_util", "loss", "data", "model", "infer", "eval", "train", "diagnose", "report", "demo",
+    "error", "cpu", "io", "geometry", "test_util", "loss", "data", "model", "infer", "eval", "train", "diagnose", "report", "demo",
     "experiment", "bench", "cli",
 ];
 

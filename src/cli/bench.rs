@@ -21,6 +21,10 @@ pub struct BenchArgs {
     /// 5-frame snippets at 144x256, written to a temporary folder).
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Print every INDOOR_GEONET_* environment switch (what it does when set and what
+    /// runs when not) and exit.
+    #[arg(long)]
+    pub list_switches: bool,
     /// Run one case in this process and print its JSON (used by the parent run).
     #[arg(long, hide = true)]
     pub child: Option<String>,
@@ -28,6 +32,10 @@ pub struct BenchArgs {
 
 /// Runs `indoor-geonet bench`.
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if args.list_switches {
+        print!("{}", crate::cpu::switches::switch_table());
+        return Ok(());
+    }
     if let Some(case) = &args.child {
         println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1), args.data.as_deref())?).expect("serialises"));
         return Ok(());

@@ -19,7 +19,6 @@
 mod intrinsics;
 mod pose;
 mod projection;
-pub mod sampler;
 mod warp;
 
 pub use intrinsics::Intrinsics;

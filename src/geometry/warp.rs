@@ -41,7 +41,7 @@ pub struct InverseWarp {
 /// Differentiable with respect to both `image` and `pix`. On the CPU (flex) backend in
 /// f32 / f64 this runs the dedicated kernel of [`super::sampler`] (the
 /// environment variable `INDOOR_GEONET_GENERIC_KERNELS=1` or
-/// [`crate::kernel::force_generic`] selects the generic path, for comparisons); else
+/// [`crate::cpu::force_generic`] selects the generic path, for comparisons); else
 /// [`bilinear_sample_generic`].
 ///
 /// # Shapes
@@ -50,8 +50,8 @@ pub struct InverseWarp {
 /// - output: `[batch, C, H_out, W_out]`
 pub fn bilinear_sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     check_sample_shapes(&image, &pix);
-    if !crate::kernel::generic_forced() && super::sampler::supported(&image, &pix) {
-        return super::sampler::sample(image, pix);
+    if !crate::cpu::generic_forced() && crate::cpu::sampler::supported(&image, &pix) {
+        return crate::cpu::sampler::sample(image, pix);
     }
     bilinear_sample_generic(image, pix)
 }

@@ -6,9 +6,7 @@
 //! and the Indoor GeoNet authors') and live in [`LossConfig`].
 
 mod consistency;
-pub mod mean_filter;
 mod photometric;
-pub mod photometric_fused;
 mod smoothness;
 mod ssim;
 mod supervision;

@@ -2,23 +2,22 @@
 
 use burn::tensor::Tensor;
 
-use super::photometric_fused;
+use crate::cpu::photometric as photometric_fused;
 use super::ssim::ssim;
-use crate::kernel::{env_flag, generic_forced};
+use crate::cpu::generic_forced;
 
 /// Per-pixel photometric error (SPEC "Losses"):
 /// `F = ssim_weight * clamp((1 - SSIM(a, b)) / 2, 0, 1) + (1 - ssim_weight) * |a - b|`,
 /// averaged over colour channels. The paper's `ssim_weight` is 0.85 (GeoNet's alpha).
-/// On the CPU backend this runs the fused op of [`super::photometric_fused`];
+/// On the CPU backend this runs the fused op of [`crate::cpu::photometric`];
 /// `INDOOR_GEONET_UNFUSED_PHOTOMETRIC=1` (or the generic kernels forced) selects the
 /// composed [`photometric_error_composed`], for before/after timing.
 ///
 /// # Shapes
 /// - `target`, `synthesised`: `[batch, C, H, W]` in [-1, 1]; output `[batch, 1, H, W]`
 pub fn photometric_error(target: Tensor<4>, synthesised: Tensor<4>, ssim_weight: f64) -> Tensor<4> {
-    static UNFUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     assert_eq!(target.dims(), synthesised.dims(), "photometric_error: target and synthesised image shapes differ");
-    if !generic_forced() && !env_flag(&UNFUSED, "INDOOR_GEONET_UNFUSED_PHOTOMETRIC") && photometric_fused::supported(&target, &synthesised) {
+    if !generic_forced() && !crate::cpu::switches::Switch::UnfusedPhotometric.is_set() && photometric_fused::supported(&target, &synthesised) {
         return photometric_fused::photometric_error_fused(target, synthesised, ssim_weight);
     }
     photometric_error_composed(target, synthesised, ssim_weight)

@@ -2,13 +2,9 @@
 
 use burn::tensor::Tensor;
 
-use super::mean_filter::mean3x3;
-
-/// SSIM constant C1 = 0.01^2 (for images in a range of about 1; GeoNet's value, which it
-/// applies to [-1, 1] images).
-pub const SSIM_C1: f64 = 0.01 * 0.01;
-/// SSIM constant C2 = 0.03^2 (GeoNet).
-pub const SSIM_C2: f64 = 0.03 * 0.03;
+use crate::cpu::mean_filter::mean3x3;
+/// SSIM's constants, defined beside the fused kernel that computes with them too.
+pub use crate::cpu::photometric::{SSIM_C1, SSIM_C2};
 
 /// Per-pixel, per-channel SSIM of two images (SPEC "Losses"), in [-1, 1]; 1 where the
 /// 3x3 neighbourhoods are identical.

@@ -608,7 +608,7 @@ mod tests {
     fn dedicated_kernels_give_the_generic_loss_and_gradients() {
         let dev = cpu().autodiff();
         let run = |generic: bool| {
-            crate::kernel::force_generic(Some(generic));
+            crate::cpu::force_generic(Some(generic));
             let (mut s, _) = snippet(&dev);
             s.disps[1] = s.disps[1].clone().mul_scalar(1.05).detach().require_grad();
             let pose_vecs: Vec<Tensor<2>> = POSES
@@ -627,7 +627,7 @@ mod tests {
                 .iter()
                 .flat_map(|p| to_vec(p.grad(&grads).unwrap()))
                 .collect();
-            crate::kernel::force_generic(None);
+            crate::cpu::force_generic(None);
             (total, gd, gp)
         };
         let (t_fast, d_fast, p_fast) = run(false);

@@ -1,6 +1,6 @@
 //! DepthNet: ResNet encoder + GeoNet's multi-scale disparity decoder.
 
-use super::conv_gemm::conv2d;
+use crate::cpu::conv::conv2d;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::sigmoid;

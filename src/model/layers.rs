@@ -1,8 +1,8 @@
 //! Small building blocks shared by the networks: conv + batch norm (+ ReLU) units,
 //! batch-norm folding and size-matching resizes.
 
-use super::bn_train::{batch_norm as batch_norm_train_aware, batch_norm_relu};
-use super::conv_gemm::{conv2d, conv2d_relu};
+use crate::cpu::batch_norm::{batch_norm as batch_norm_train_aware, batch_norm_relu};
+use crate::cpu::conv::{conv2d, conv2d_relu};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -101,18 +101,8 @@ pub(crate) fn fold_conv_bn(conv: &Conv2d, bn: &Option<BatchNorm>) -> (Conv2d, Op
     }
 }
 
-/// `[rows, columns]` of a symmetric padding (`Valid` as zeros), `None` for an asymmetric
-/// or `Same` one: the padding the dedicated CPU kernels (convolution, max-pool) take.
-pub(crate) fn symmetric_padding(padding: &PaddingConfig2d) -> Option<[usize; 2]> {
-    match *padding {
-        PaddingConfig2d::Valid => Some([0, 0]),
-        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
-        _ => None,
-    }
-}
-
 /// Nearest-neighbour resize of `x` to `[height, width]` (a no-op when already that size;
-/// an exact doubling runs the dedicated [`super::upsample`] kernel on the CPU backend).
+/// an exact doubling runs the dedicated [`crate::cpu::upsample`] kernel on the CPU backend).
 ///
 /// # Shapes
 /// - `x`: `[batch, C, H, W]`; output `[batch, C, height, width]`
@@ -122,7 +112,7 @@ pub fn resize_nearest(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
         return x;
     }
     if size == [2 * h, 2 * w]
-        && let Some(y) = super::upsample::upsample2x_dedicated(&x)
+        && let Some(y) = crate::cpu::upsample::upsample2x_dedicated(&x)
     {
         return y;
     }

@@ -2,19 +2,15 @@
 //! encoder + multi-scale disparity decoder) and PoseNet, their checkpoints and the
 //! import of torchvision ResNet weights.
 
-mod bn_train;
 mod checkpoint;
-mod conv_gemm;
 mod depth_net;
 mod import;
 mod layers;
-mod max_pool;
 mod pose_net;
 mod resnet;
 mod summary;
-mod upsample;
 
-pub use conv_gemm::bf16_available;
+pub use crate::cpu::conv::bf16_available;
 pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, read_checkpoint_meta, save_checkpoint};
 pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
 pub use import::{ImportReport, import_torchvision_encoder};

@@ -1,6 +1,6 @@
 //! PoseNet: relative camera motion of a snippet (GeoNet layout).
 
-use super::conv_gemm::conv2d;
+use crate::cpu::conv::conv2d;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor};

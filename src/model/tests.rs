@@ -356,7 +356,7 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
         // Folded before the training-mode passes below move the running statistics.
         let eval = model.valid().fold();
         let run = |generic: bool| {
-            crate::kernel::force_generic(Some(generic));
+            crate::cpu::force_generic(Some(generic));
             let disps = model.depth.forward(x.clone());
             let poses = model.pose.forward_stacked(snippet.clone());
             let mut values: Vec<f64> = disps.iter().flat_map(|d| to_vec(d.clone())).collect();
@@ -366,7 +366,7 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
             let mut g = all_gradients(&model.depth, &grads);
             g.extend(all_gradients(&model.pose, &grads));
             let inference: Vec<f64> = eval.depth.forward(x.clone().inner()).into_iter().flat_map(to_vec).collect();
-            crate::kernel::force_generic(None);
+            crate::cpu::force_generic(None);
             (values, g, inference)
         };
         let (fast, generic) = (run(false), run(true));

@@ -40,7 +40,7 @@ impl Optimizer for FusedAdam {
 
     fn step<const D: usize>(&self, lr: f64, tensor: Tensor<D>, grad: Tensor<D>, state: Option<Self::State<D>>) -> (Tensor<D>, Option<Self::State<D>>) {
         let device = tensor.device();
-        let fast = crate::kernel::is_flex(&device)
+        let fast = crate::cpu::is_flex(&device)
             && tensor.dtype() == DType::F32
             && grad.dtype() == DType::F32
             && state.as_ref().is_none_or(|s| s.momentum.max_moment_2.is_none() && s.momentum.moment_1.dtype() == DType::F32 && s.momentum.moment_2.dtype() == DType::F32);

@@ -26,7 +26,7 @@ use burn::nn::BatchNorm;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, env_flag, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
+use crate::cpu::{Real, by_dtype, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
 
 /// Training-mode batch norm as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -68,8 +68,7 @@ pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
 /// `INDOOR_GEONET_UNFUSED_BN_RELU=1` keeps the separate add and ReLU, for before/after
 /// timing.
 pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
-    static UNFUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    if !dedicated(bn, &x, residual.as_ref()) || env_flag(&UNFUSED, "INDOOR_GEONET_UNFUSED_BN_RELU") {
+    if !dedicated(bn, &x, residual.as_ref()) || crate::cpu::switches::Switch::UnfusedBnRelu.is_set() {
         let y = batch_norm(bn, x);
         return burn::tensor::activation::relu(match residual {
             Some(r) => y + r,
@@ -87,10 +86,9 @@ pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>
 
 /// Whether the dedicated kernel runs `bn` on `x` (and `residual`).
 fn dedicated(bn: &BatchNorm, x: &Tensor<4>, residual: Option<&Tensor<4>>) -> bool {
-    static BURN_BN: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let training = x.device().is_autodiff() && bn.training.is_enabled();
     let residual_fits = residual.is_none_or(|r| r.dims() == x.dims() && r.dtype() == x.dtype() && runs_on_cpu_kernels(&[x, r]));
-    training && !generic_forced() && !env_flag(&BURN_BN, "INDOOR_GEONET_BURN_BN") && runs_on_cpu_kernels(&[x]) && bn.gamma.val().dtype() == x.dtype() && residual_fits
+    training && !generic_forced() && !crate::cpu::switches::Switch::BurnBn.is_set() && runs_on_cpu_kernels(&[x]) && bn.gamma.val().dtype() == x.dtype() && residual_fits
 }
 
 /// Updates `bn`'s running statistics with a batch's mean and variance as burn does.

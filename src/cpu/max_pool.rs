@@ -28,7 +28,7 @@ use burn::nn::pool::MaxPool2d;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, env_flag, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
+use crate::cpu::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
 
 /// The pooling as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -41,17 +41,16 @@ pub trait MaxPool2dBackend: burn::backend::Backend {
 
 /// `pool.forward(x)`: the dedicated kernel on the CPU backend (f32, f64; symmetric
 /// explicit padding of at most half the kernel, no dilation, floor mode, and the
-/// generic kernels not forced by [`crate::kernel::force_generic`]), burn's pooling
+/// generic kernels not forced by [`crate::cpu::force_generic`]), burn's pooling
 /// otherwise. `INDOOR_GEONET_BURN_POOL=1` selects burn's pooling alone, for before/after
 /// timing.
-pub(super) fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
-    let padding = super::layers::symmetric_padding(&pool.padding);
+pub fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
+    let padding = super::symmetric_padding(&pool.padding);
     // An empty input side with padding of half the kernel has windows over padding
     // alone, which burn answers with -inf and no winner: left to burn.
     let [_, _, h, w] = x.dims();
     let fits = |p: [usize; 2]| h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
-    static BURN_POOL: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let dedicated = !crate::kernel::generic_forced() && !env_flag(&BURN_POOL, "INDOOR_GEONET_BURN_POOL") && runs_on_cpu_kernels(&[&x]);
+    let dedicated = !crate::cpu::generic_forced() && !crate::cpu::switches::Switch::BurnPool.is_set() && runs_on_cpu_kernels(&[&x]);
     match padding {
         Some(padding) if dedicated && fits(padding) && pool.dilation == [1, 1] && !pool.ceil_mode => {
             Tensor::from_dispatch(<Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(x.into_dispatch(), pool.kernel_size, pool.stride, padding))
@@ -315,7 +314,7 @@ mod tests {
                 let inference = if dedicated { max_pool2d(&pool, x.clone().inner()) } else { pool.forward(x.clone().inner()) };
                 [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(inference)]
             };
-            crate::kernel::force_generic(Some(false));
+            crate::cpu::force_generic(Some(false));
             let (ours, theirs) = (run(true), run(false));
             for (what, (a, b)) in ["forward", "gradient", "inference"].iter().zip(ours.iter().zip(&theirs)) {
                 assert!(same(a, b), "{dtype:?} {k:?} s{s:?} p{p:?} on {h}x{w}: {what} differs: {a:?} vs {b:?}");

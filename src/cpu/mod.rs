@@ -1,9 +1,36 @@
-//! Plumbing shared by the project's hand-written CPU kernels (the bilinear sampler of
-//! [`crate::geometry::sampler`], the 3x3 mean filter of [`crate::loss::mean_filter`],
-//! and the convolution and training-mode batch norm of the networks):
-//! which tensors they can run, raw f32 / f64 views of flex tensors, new tensors from
-//! vectors, and the gradient through a ReLU. The kernels themselves are burn backend extensions for `Flex` and
-//! `Autodiff<Flex>`; every other backend keeps burn's generic operations.
+//! The project's hand-written CPU kernels, behind one boundary: the only module with
+//! `unsafe` code. Each kernel is a burn backend extension for `Flex` and
+//! `Autodiff<Flex>`; every other backend (wgpu, CUDA) keeps burn's generic operations.
+//!
+//! - [`conv`]: every convolution of both networks (im2col + GEMM in cache tiles, a direct
+//!   AVX-512 kernel for layers with few channels, AMX bf16 for inference), fused with the
+//!   bias, a residual and a ReLU;
+//! - [`batch_norm`]: training-mode batch norm (with the residual add and ReLU);
+//! - [`max_pool`], [`upsample`]: the encoder's max-pool and the decoder's 2x nearest
+//!   upsampling;
+//! - [`sampler`]: the bilinear sampler of inverse warping;
+//! - [`photometric`], [`mean_filter`]: the fused photometric error (SSIM and L1) and
+//!   SSIM's 3x3 mean filter;
+//! - [`allocator`]: glibc's allocation policy for the binary;
+//! - [`switches`]: the registry of every `INDOOR_GEONET_*` environment switch.
+//!
+//! This file holds their plumbing: which tensors they run ([`runs_on_cpu_kernels`]), the
+//! one switch back to burn's generic operations ([`force_generic`],
+//! `INDOOR_GEONET_GENERIC_KERNELS`), raw f32 / f64 views of flex tensors, new tensors
+//! from vectors, and the gradient through a ReLU. A caller asks a kernel's `supported`
+//! (or the `*_dedicated` function, which returns `None` where it does not apply) and
+//! falls back to burn's operation otherwise.
+#![allow(unsafe_code)]
+
+pub mod allocator;
+pub mod batch_norm;
+pub mod conv;
+pub mod max_pool;
+pub mod mean_filter;
+pub mod photometric;
+pub mod sampler;
+pub mod switches;
+pub mod upsample;
 
 use burn::backend::flex::{FlexTensor, Layout};
 use burn::backend::{Bytes, DType, DispatchDevice, Shape};
@@ -46,15 +73,7 @@ pub fn force_generic(generic: Option<bool>) {
 
 /// Whether the generic paths are selected for this thread (see [`force_generic`]).
 pub fn generic_forced() -> bool {
-    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| env_flag(&ENV, "INDOOR_GEONET_GENERIC_KERNELS"))
-}
-
-/// Whether the environment variable `name` is set to anything but `0`, read once into
-/// `cell` (the switches that select one of burn's operations back, for before/after
-/// timing: `INDOOR_GEONET_BURN_CONV`, `INDOOR_GEONET_BURN_BN`, `INDOOR_GEONET_BURN_POOL`).
-pub(crate) fn env_flag(cell: &std::sync::OnceLock<bool>, name: &str) -> bool {
-    *cell.get_or_init(|| std::env::var_os(name).is_some_and(|v| v != "0"))
+    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| crate::cpu::switches::Switch::GenericKernels.is_set())
 }
 
 /// f32 and f64, the element types the kernels run on (their arithmetic is in f64).
@@ -89,6 +108,17 @@ pub(crate) fn new_tensor<T: Real, const D: usize>(data: Vec<T>, shape: [usize; D
 /// The elements of a contiguous flex tensor of element type `T`.
 pub(crate) fn slice<T: Real>(t: &FlexTensor) -> &[T] {
     t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")
+}
+
+/// `[rows, columns]` of a symmetric padding (`Valid` as zeros), `None` for an asymmetric
+/// or `Same` one: the padding the dedicated kernels (convolution, max-pool) take.
+pub(crate) fn symmetric_padding(padding: &burn::nn::PaddingConfig2d) -> Option<[usize; 2]> {
+    use burn::nn::PaddingConfig2d;
+    match *padding {
+        PaddingConfig2d::Valid => Some([0, 0]),
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => Some([top, left]),
+        _ => None,
+    }
 }
 
 /// A ReLU as a select, not a branch: the signs are data (and it vectorises).

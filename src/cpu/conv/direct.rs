@@ -31,7 +31,7 @@ use rayon::prelude::*;
 
 use super::geom::Geom;
 use super::tiles::{SharedMut, with_scratch};
-use crate::kernel::{Real, env_flag};
+use crate::cpu::Real;
 
 /// Most output channels the direct forward takes: above it the GEMM's reuse of each
 /// loaded pixel across many channels wins (measured at batch 4: 128 channels at 18x32,
@@ -67,8 +67,7 @@ const DW_BAND_PIXELS: usize = 1024;
 /// (not `0`) does not turn them off, for before/after timing.
 pub(super) fn available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    static DISABLED: OnceLock<bool> = OnceLock::new();
-    !env_flag(&DISABLED, "INDOOR_GEONET_NO_DIRECT") && *AVAILABLE.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
+    !crate::cpu::switches::Switch::NoDirect.is_set() && *AVAILABLE.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
 }
 
 /// Whether the direct kernels suit `g`: not pointwise (the GEMM reads that image in

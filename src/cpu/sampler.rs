@@ -24,7 +24,7 @@ use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
+use crate::cpu::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
 
 /// The sampler as a backend operation.
 #[backend_extension(Flex, Autodiff)]

@@ -19,7 +19,7 @@ use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
+use crate::cpu::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
 
 /// The upsampling as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -31,8 +31,8 @@ pub trait Upsample2xBackend: burn::backend::Backend {
 /// Nearest-neighbour 2x upsampling of `x` `[B, C, H, W]` to `[B, C, 2 H, 2 W]` (each
 /// value copied into its 2x2 block): the dedicated kernel on the CPU backend (f32,
 /// f64), `None` elsewhere (the caller then uses burn's `interpolate`).
-pub(super) fn upsample2x_dedicated(x: &Tensor<4>) -> Option<Tensor<4>> {
-    (runs_on_cpu_kernels(&[x]) && !crate::kernel::generic_forced()).then(|| Tensor::from_dispatch(<Dispatch as Upsample2xBackend>::upsample2x(x.clone().into_dispatch())))
+pub fn upsample2x_dedicated(x: &Tensor<4>) -> Option<Tensor<4>> {
+    (runs_on_cpu_kernels(&[x]) && !crate::cpu::generic_forced()).then(|| Tensor::from_dispatch(<Dispatch as Upsample2xBackend>::upsample2x(x.clone().into_dispatch())))
 }
 
 fn forward_typed<T: Real>(x: &FlexTensor) -> FlexTensor {

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 
 use super::geom::{Geom, col2im_row_add};
 use super::tiles::{SharedMut, Tiling, View, inner_threads, matmul_raw, tile_view, with_scratch};
-use crate::kernel::{Real, new_tensor, relu_of, slice};
+use crate::cpu::{Real, new_tensor, relu_of, slice};
 
 pub(super) fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
     let (xs, ws, bs) = (slice::<T>(x), slice::<T>(weight), slice::<T>(bias));

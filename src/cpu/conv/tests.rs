@@ -130,11 +130,11 @@ fn grouped_dilated_and_generic_forced_convolutions_take_burns_path() {
     }
     let conv = make(4, 3, [3, 3], 1, [1, 1], true, DType::F64, &dev);
     let residual = Tensor::<4>::random([2, 3, 6, 7], Distribution::Uniform(-5.0, 5.0), (&dev, DType::F64));
-    crate::kernel::force_generic(Some(true));
+    crate::cpu::force_generic(Some(true));
     let generic = to_vec(conv2d(&conv, x.clone()));
     // The fallback keeps the residual too.
     let generic_fused = to_vec(conv2d_relu(&conv, x.clone(), Some(residual.clone())));
-    crate::kernel::force_generic(None);
+    crate::cpu::force_generic(None);
     assert_eq!(generic, to_vec(conv.forward(x.clone())));
     assert_eq!(generic_fused, to_vec(burn::tensor::activation::relu(conv.forward(x) + residual)));
 }
@@ -226,9 +226,9 @@ fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
             exact.bias = exact.bias.map(|b| b.map(|b| b.cast(DType::F64)));
             let x64 = if rounds_input { x.clone().cast(DType::BF16) } else { x.clone() }.cast(DType::F64);
             for (residual, relu) in [(false, false), (true, true), (false, true)] {
-                crate::kernel::force_generic(Some(generic));
+                crate::cpu::force_generic(Some(generic));
                 let ours = if relu { conv2d_relu(&half, x.clone(), residual.then(|| r.clone())) } else { conv2d(&half, x.clone()) };
-                crate::kernel::force_generic(None);
+                crate::cpu::force_generic(None);
                 let mut expect = exact.forward(x64.clone());
                 if residual {
                     expect = expect + r.clone().cast(DType::F64);

@@ -2,7 +2,7 @@
 
 use burn::backend::flex::FlexTensor;
 
-use crate::kernel::Real;
+use crate::cpu::Real;
 
 /// The sizes of one convolution.
 #[derive(Clone, Copy, Debug)]

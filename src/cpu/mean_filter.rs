@@ -21,7 +21,7 @@ use burn::tensor::module::avg_pool2d;
 use burn::tensor::ops::AvgPoolOptions;
 use rayon::prelude::*;
 
-use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
+use crate::cpu::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
 
 /// The filter as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -38,7 +38,7 @@ pub trait MeanFilterBackend: burn::backend::Backend {
 /// # Shapes
 /// - `x`: `[batch, C, H, W]`; output the same
 pub fn mean3x3(x: Tensor<4>) -> Tensor<4> {
-    if runs_on_cpu_kernels(&[&x]) && !crate::kernel::generic_forced() {
+    if runs_on_cpu_kernels(&[&x]) && !crate::cpu::generic_forced() {
         return Tensor::from_dispatch(<Dispatch as MeanFilterBackend>::mean3x3(x.into_dispatch()));
     }
     mean3x3_generic(x)

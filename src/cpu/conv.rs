@@ -33,7 +33,7 @@ use burn::backend::{Autodiff, DType, Dispatch, Flex, backend_extension};
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 
-use crate::kernel::{by_dtype, env_flag, generic_forced, is_plain_flex, runs_on_cpu_kernels, slice, through_relu};
+use crate::cpu::{by_dtype, generic_forced, is_plain_flex, runs_on_cpu_kernels, slice, through_relu};
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
@@ -71,7 +71,7 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
 
 /// `conv.forward(x)`, through the dedicated kernel where it applies (flex device, f32 or
 /// f64, one group, no dilation, symmetric padding; and the generic kernels not forced
-/// by [`crate::kernel::force_generic`]), burn's convolution otherwise.
+/// by [`crate::cpu::force_generic`]), burn's convolution otherwise.
 /// `INDOOR_GEONET_BURN_CONV=1` selects burn's convolution alone, for before/after timing.
 ///
 /// A bf16 weight (an inference network from [`crate::model::GeoNetModel::to_bf16`]) with
@@ -133,7 +133,7 @@ fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -
 /// The padding `[rows, columns]` where the dedicated kernel runs this convolution (see
 /// [`conv2d`]), `None` where burn's does.
 fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<&Tensor<4>>) -> Option<[usize; 2]> {
-    let padding = super::layers::symmetric_padding(&conv.padding);
+    let padding = super::symmetric_padding(&conv.padding);
     let plain = conv.groups == 1 && conv.dilation == [1, 1];
     let on_kernels = if weight.dtype() == DType::BF16 {
         // Inference only (no backward): the input and residual f32 on flex without autodiff.
@@ -149,8 +149,7 @@ fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<
 
 /// Whether `INDOOR_GEONET_BURN_CONV` (not `0`) asks for burn's convolution.
 fn burn_conv_selected() -> bool {
-    static ENV: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    env_flag(&ENV, "INDOOR_GEONET_BURN_CONV")
+    crate::cpu::switches::Switch::BurnConv.is_set()
 }
 
 fn forward(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
@@ -167,7 +166,7 @@ fn forward(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Opt
         } else {
             bf16::convolve_bf16(xs, ws, bs, res, relu, &g)
         };
-        return crate::kernel::new_tensor(out, [g.b, g.co, g.ho, g.wo], DType::F32);
+        return crate::cpu::new_tensor(out, [g.b, g.co, g.ho, g.wo], DType::F32);
     }
     by_dtype!(forward_typed, x.dtype(), &x, &weight, &bias, residual.as_ref(), relu, &g)
 }

@@ -2,7 +2,7 @@
 //! the per-thread scratch the im2col tiles are written into.
 
 use super::geom::{Geom, im2col_row};
-use crate::kernel::Real;
+use crate::cpu::Real;
 
 /// A strided matrix view: element `(i, j)` at `data[i * rs + j * cs]`.
 #[derive(Clone, Copy)]

@@ -16,8 +16,7 @@ use std::sync::OnceLock;
 /// `INDOOR_GEONET_NO_AMX` is unset (or `0`). Checked once per process.
 pub(crate) fn available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    static DISABLED: OnceLock<bool> = OnceLock::new();
-    !crate::kernel::env_flag(&DISABLED, "INDOOR_GEONET_NO_AMX") && *AVAILABLE.get_or_init(|| cpu_has_amx() && std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16") && request_tile_permission())
+    !crate::cpu::switches::Switch::NoAmx.is_set() && *AVAILABLE.get_or_init(|| cpu_has_amx() && std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16") && request_tile_permission())
 }
 
 /// CPUID leaf 7: EDX bit 22 (AMX-BF16) and bit 24 (AMX-TILE).

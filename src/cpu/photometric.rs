@@ -35,8 +35,13 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 use super::mean_filter::{box_sum, inside};
-use super::ssim::{SSIM_C1, SSIM_C2};
-use crate::kernel::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
+
+/// SSIM constant C1 = 0.01^2 (for images in a range of about 1; GeoNet's value, which it
+/// applies to [-1, 1] images), used by [`crate::loss::ssim`] and this kernel alike.
+pub const SSIM_C1: f64 = 0.01 * 0.01;
+/// SSIM constant C2 = 0.03^2 (GeoNet).
+pub const SSIM_C2: f64 = 0.03 * 0.03;
+use crate::cpu::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice, wanted_chunks};
 
 /// The photometric error as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -54,7 +59,7 @@ pub fn supported(target: &Tensor<4>, synthesised: &Tensor<4>) -> bool {
 }
 
 /// Runs the dedicated op; call only where [`supported`] holds. Same contract as
-/// [`super::photometric_error`].
+/// [`crate::loss::photometric_error`].
 pub fn photometric_error_fused(target: Tensor<4>, synthesised: Tensor<4>, ssim_weight: f64) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as PhotometricErrorBackend>::photometric_error_planes(target.into_dispatch(), synthesised.into_dispatch(), ssim_weight))
 }

@@ -1,0 +1,51 @@
+//! Every `INDOOR_GEONET_*` variable the code names is in the one registry
+//! (`cpu::switches`), the documentation's table lists each, and `bench --list-switches`
+//! prints them.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+
+use indoor_geonet::cpu::switches::Switch;
+
+fn names_in(text: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let mut rest = text;
+    while let Some(at) = rest.find("INDOOR_GEONET_") {
+        let name: String = rest[at..].chars().take_while(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || *c == '_').collect();
+        let name = name.trim_end_matches('_');
+        if name.len() > "INDOOR_GEONET".len() {
+            out.insert(name.to_string()); // not the family name `INDOOR_GEONET_*` of prose
+        }
+        rest = &rest[at + 1..];
+    }
+    out
+}
+
+fn rust_sources(dir: &Path, text: &mut String) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_dir() {
+            rust_sources(&p, text);
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            text.push_str(&std::fs::read_to_string(&p).unwrap());
+        }
+    }
+}
+
+#[test]
+fn the_registry_holds_every_switch_the_code_and_docs_name() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let registry: BTreeSet<String> = Switch::ALL.iter().map(|s| s.name().to_string()).collect();
+    let mut code = String::new();
+    rust_sources(&root.join("src"), &mut code);
+    let named = names_in(&code);
+    let unknown: Vec<&String> = named.difference(&registry).collect();
+    assert!(unknown.is_empty(), "switches named in src/ but missing from cpu::switches: {unknown:?}");
+    let docs = std::fs::read_to_string(root.join("docs/performance.md")).unwrap();
+    let undocumented: Vec<&String> = registry.iter().filter(|n| !docs.contains(&format!("| `{n}` |"))).collect();
+    assert!(undocumented.is_empty(), "switches without a row in docs/performance.md: {undocumented:?}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["bench", "--list-switches"]).output().unwrap();
+    assert!(out.status.success());
+    let listed = String::from_utf8_lossy(&out.stdout);
+    assert!(registry.iter().all(|n| listed.contains(n.as_str())), "{listed}");
+}
