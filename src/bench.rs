@@ -15,9 +15,9 @@ use crate::data::synth::{SynthConfig, SynthSequence};
 use crate::data::{Augmentation, Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
+use crate::infer::SnippetBatch;
 use crate::loss::{LossConfig, ScaleBatch, total_loss};
 use crate::model::{EncoderKind, ModelConfig, Precision};
-use crate::infer::SnippetBatch;
 use crate::train::{FusedAdam, intrinsics_at_scale, optimisation_step};
 
 /// The benchmark cases.
@@ -99,7 +99,11 @@ fn loading_dataset(data: Option<&Path>) -> Result<(SnippetDataset, Option<tempfi
 /// The training optimizer (fused Adam); `INDOOR_GEONET_BURN_ADAM=1` selects burn's Adam
 /// for comparison.
 fn adam_for_bench() -> burn::optim::ModuleOptimizer {
-    if crate::cpu::switches::Switch::BurnAdam.is_set() { AdamConfig::new().with_epsilon(1e-8).init() } else { FusedAdam::new(0.9, 0.999, 1e-8).init() }
+    if crate::cpu::switches::Switch::BurnAdam.is_set() {
+        AdamConfig::new().with_epsilon(1e-8).init()
+    } else {
+        FusedAdam::new(0.9, 0.999, 1e-8).init()
+    }
 }
 
 /// A random gradient (on the non-autodiff `device`) for every trainable parameter.
@@ -150,13 +154,23 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<Be
                 let scales: Vec<ScaleBatch> = (0..4)
                     .map(|k| {
                         let size = [h >> k, w >> k];
-                        let frames: Vec<Tensor<4>> = batch.frames.iter().map(|f| if k == 0 { f.clone() } else { burn::tensor::module::adaptive_avg_pool2d(f.clone(), size) }).collect();
-                        let disps = (0..n).map(|_| Tensor::<4>::random([b, 1, size[0], size[1]], Distribution::Uniform(0.2, 1.0), &ad).require_grad()).collect();
+                        let frames: Vec<Tensor<4>> = batch
+                            .frames
+                            .iter()
+                            .map(|f| if k == 0 { f.clone() } else { burn::tensor::module::adaptive_avg_pool2d(f.clone(), size) })
+                            .collect();
+                        let disps = (0..n)
+                            .map(|_| Tensor::<4>::random([b, 1, size[0], size[1]], Distribution::Uniform(0.2, 1.0), &ad).require_grad())
+                            .collect();
                         ScaleBatch { frames, disps, intrinsics: intrinsics_at_scale(batch.intrinsics.clone(), k), depth_gt: None }
                     })
                     .collect();
                 let poses: Vec<Tensor<3>> = (0..n - 1)
-                    .map(|_| crate::geometry::pose_vec_to_transform(Tensor::<2>::random([b, 6], Distribution::Uniform(-0.02, 0.02), &ad).require_grad()))
+                    .map(|_| {
+                        crate::geometry::pose_vec_to_transform(
+                            Tensor::<2>::random([b, 6], Distribution::Uniform(-0.02, 0.02), &ad).require_grad(),
+                        )
+                    })
                     .collect();
                 let terms = total_loss(&scales, &poses, &config);
                 drop(terms.total.backward());

@@ -16,8 +16,8 @@ use crate::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use crate::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
 use crate::error::{Error, Result};
 use crate::eval::{DepthEvalOptions, SnippetEvaluation, evaluate_snippets};
-use crate::report;
 use crate::model::load_checkpoint;
+use crate::report;
 use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
 
 /// Options of the demo; the defaults take a few minutes on 2 CPU cores.
@@ -43,7 +43,16 @@ pub struct DemoOptions {
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        Self { out: PathBuf::from("demo-output"), train_sequences: 2, train_frames: 240, heldout_frames: 90, unsup_steps: 600, wsup_steps: 300, seeds: 1, progress: true }
+        Self {
+            out: PathBuf::from("demo-output"),
+            train_sequences: 2,
+            train_frames: 240,
+            heldout_frames: 90,
+            unsup_steps: 600,
+            wsup_steps: 300,
+            seeds: 1,
+            progress: true,
+        }
     }
 }
 
@@ -168,7 +177,12 @@ impl DemoScores {
             (e.depth_metric, e.depth_median_scaled, e.ate_mean)
         };
         let (metric, med) = (metric.ok_or_else(missing)?, med.ok_or_else(missing)?);
-        Ok(DemoScores { depth_rmse: metric.rmse, depth_rmse_median_scaled: med.rmse, pose_ate: ate.ok_or_else(missing)?, abs_rel_median_scaled: med.abs_rel })
+        Ok(DemoScores {
+            depth_rmse: metric.rmse,
+            depth_rmse_median_scaled: med.rmse,
+            pose_ate: ate.ok_or_else(missing)?,
+            abs_rel_median_scaled: med.abs_rel,
+        })
     }
 }
 
@@ -192,7 +206,10 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     // RSM Hallway): the synthetic room's walk circles the room with the camera turned
     // inward, motion that inverted the learned depth (docs/diagnostics.md).
     if !(1..=26).contains(&options.train_sequences) {
-        return Err(Error::invalid("demo --train-sequences", format!("expected 1 to 26 training corridors, got {}", options.train_sequences)));
+        return Err(Error::invalid(
+            "demo --train-sequences",
+            format!("expected 1 to 26 training corridors, got {}", options.train_sequences),
+        ));
     }
     let letter = |k: usize| char::from(b'a' + k as u8);
     let mut seqs: Vec<(String, SceneKind, u64, usize)> = (0..options.train_sequences)
@@ -248,7 +265,8 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let sc = DemoScores::from_evaluation(&eval_u, true, "demo")?;
 
     let models = [("IndoorGeoNet-UnSup", &unsup_model), ("IndoorGeoNet-WSup", &wsup_model)];
-    let section = report::build_section("held-out synthetic corridors", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
+    let section =
+        report::build_section("held-out synthetic corridors", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
 
     let mut metrics = json!({"models": {"unsup": su, "wsup": sw, "constant": sc}});
     if per_seed.len() > 1 {
@@ -274,7 +292,13 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
          (see docs/diagnostics.md). IndoorGeoNet-UnSup: {} unsupervised steps; IndoorGeoNet-WSup: initialised \
          from it, {} weakly supervised steps. Models evaluated: `{}` and `{}` (best by validation on the training sequences' split). \
          Training logs: `runs/*/log.jsonl`, loss curves: `runs/*/loss.png`.",
-        options.train_sequences, options.train_frames, options.heldout_frames, options.unsup_steps, options.wsup_steps, rel(&unsup_path), rel(&wsup_path)
+        options.train_sequences,
+        options.train_frames,
+        options.heldout_frames,
+        options.unsup_steps,
+        options.wsup_steps,
+        rel(&unsup_path),
+        rel(&wsup_path)
     );
     if options.seeds > 1 {
         intro.push_str(&seed_table(&per_seed, &sc));
@@ -291,7 +315,14 @@ fn seed_table(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> S
     let row = |name: String, u: &DemoScores, w: &DemoScores| {
         format!(
             "| {name} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {:.4} / {:.4} |\n",
-            u.abs_rel_median_scaled, w.abs_rel_median_scaled, u.depth_rmse, w.depth_rmse, u.depth_rmse_median_scaled, w.depth_rmse_median_scaled, u.pose_ate, w.pose_ate
+            u.abs_rel_median_scaled,
+            w.abs_rel_median_scaled,
+            u.depth_rmse,
+            w.depth_rmse,
+            u.depth_rmse_median_scaled,
+            w.depth_rmse_median_scaled,
+            u.pose_ate,
+            w.pose_ate
         )
     };
     for (k, (u, w)) in per_seed.iter().enumerate() {
@@ -300,4 +331,3 @@ fn seed_table(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> S
     t.push_str(&row("constant depth, zero motion".into(), constant, constant));
     t
 }
-

@@ -94,12 +94,7 @@ impl ExperimentRecipe {
             log_every: 10,
             checkpoint_every: 100,
             validate_every: (steps / 5).max(1),
-            model: ModelOptions {
-                encoder: self.encoder,
-                seq_len: self.seq_len,
-                height: self.height,
-                width: self.width,
-            },
+            model: ModelOptions { encoder: self.encoder, seq_len: self.seq_len, height: self.height, width: self.width },
             ..Default::default()
         };
         c.optim.lr = self.lr;
@@ -139,67 +134,29 @@ pub fn run_experiment(
 ) -> Result<ExperimentOutcome> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let recipe_text = toml::to_string_pretty(recipe).expect("recipe serialises");
-    crate::io::write_atomic(&out.join("recipe.toml"), |w| {
-        w.write_all(recipe_text.as_bytes())
-    })?;
-    let invocation = TrainInvocation {
-        resume: true,
-        progress,
-    };
+    crate::io::write_atomic(&out.join("recipe.toml"), |w| w.write_all(recipe_text.as_bytes()))?;
+    let invocation = TrainInvocation { resume: true, progress };
 
     eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps)", recipe.unsup_steps);
-    let unsup = train(
-        &recipe.run(
-            train_data,
-            &out.join("runs/unsup"),
-            TrainMode::Unsup,
-            recipe.unsup_steps,
-        ),
-        &invocation,
-    )?;
-    eprintln!(
-        "==> 2/3 IndoorGeoNet-WSup from it ({} steps)",
-        recipe.wsup_steps
-    );
-    let mut wsup_config = recipe.run(
-        train_data,
-        &out.join("runs/wsup"),
-        TrainMode::Wsup,
-        recipe.wsup_steps,
-    );
+    let unsup = train(&recipe.run(train_data, &out.join("runs/unsup"), TrainMode::Unsup, recipe.unsup_steps), &invocation)?;
+    eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps)", recipe.wsup_steps);
+    let mut wsup_config = recipe.run(train_data, &out.join("runs/wsup"), TrainMode::Wsup, recipe.wsup_steps);
     wsup_config.init_from = Some(unsup.model_path.clone());
     let wsup = train(&wsup_config, &invocation)?;
     let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
     eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps)");
-    let mut sup_config = recipe.run(
-        train_data,
-        &out.join("runs/supervised"),
-        TrainMode::Wsup,
-        sup_steps,
-    );
-    (
-        sup_config.loss.photometric_weight,
-        sup_config.loss.smoothness_weight,
-        sup_config.loss.consistency_weight,
-    ) = (0.0, 0.0, 0.0);
+    let mut sup_config = recipe.run(train_data, &out.join("runs/supervised"), TrainMode::Wsup, sup_steps);
+    (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
     let sup = train(&sup_config, &invocation)?;
 
     let device = Device::default();
     let test = SnippetDataset::open(test_data, split, Some(recipe.seq_len))?;
     if test.is_empty() {
-        return Err(Error::format(
-            test_data.join(format!("{split}.txt")),
-            "the test split is empty",
-        ));
+        return Err(Error::format(test_data.join(format!("{split}.txt")), "the test split is empty"));
     }
-    let loader = Loader::new(
-        test,
-        LoaderConfig::in_order(4, Some((recipe.height, recipe.width))),
-    )?;
-    let constant = crate::eval::mean_gt_depth(
-        &SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?,
-        &DepthEvalOptions::default(),
-    )?;
+    let loader = Loader::new(test, LoaderConfig::in_order(4, Some((recipe.height, recipe.width))))?;
+    let constant =
+        crate::eval::mean_gt_depth(&SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?, &DepthEvalOptions::default())?;
     let names = ["IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only"];
     let mut models = Vec::new();
     for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
@@ -209,10 +166,8 @@ pub fn run_experiment(
         .iter()
         .map(|m| evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device))
         .collect::<Result<Vec<_>>>()?;
-    let named: Vec<(&str, &crate::model::GeoNetModel)> =
-        names.iter().copied().zip(models.iter()).collect();
-    let section =
-        report::build_section("test snippets", &loader, &named, &evals, out, "", &device)?;
+    let named: Vec<(&str, &crate::model::GeoNetModel)> = names.iter().copied().zip(models.iter()).collect();
+    let section = report::build_section("test snippets", &loader, &named, &evals, out, "", &device)?;
     let mut all = vec![("constant".to_string(), scores(&evals[0], true)?)];
     for (key, e) in ["unsup", "wsup", "supervised"].iter().zip(&evals) {
         all.push((key.to_string(), scores(e, false)?));
@@ -220,28 +175,13 @@ pub fn run_experiment(
     let mut recon: serde_json::Map<String, serde_json::Value> = ["unsup", "wsup", "supervised"]
         .iter()
         .zip(&evals)
-        .map(|(k, e)| {
-            (
-                k.to_string(),
-                json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim}),
-            )
-        })
+        .map(|(k, e)| (k.to_string(), json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim})))
         .collect();
-    recon.insert(
-        "no_warp".into(),
-        json!({"recon_rmse": evals[0].no_warp_recon_rmse, "recon_ssim": evals[0].no_warp_recon_ssim}),
-    );
-    let models_json: serde_json::Map<String, serde_json::Value> =
-        all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
+    recon.insert("no_warp".into(), json!({"recon_rmse": evals[0].no_warp_recon_rmse, "recon_ssim": evals[0].no_warp_recon_ssim}));
+    let models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
     let metrics = json!({"models": models_json, "view_synthesis": recon, "test_snippets": loader.dataset().len(), "recipe": recipe});
     let metrics_path = out.join("metrics.json");
-    crate::io::write_atomic(&metrics_path, |w| {
-        w.write_all(
-            serde_json::to_string_pretty(&metrics)
-                .expect("json")
-                .as_bytes(),
-        )
-    })?;
+    crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let intro = format!(
         "Training snippets: `{}` ({} train); test snippets: `{}` ({}, split `{split}`). Recipe (`recipe.toml`): {}-frame snippets {} frames apart at {}x{}, \
          {:?} encoder, lr {}, lambda_D {}; UnSup {} steps, WSup {} steps from it, supervised-only (L_W alone) {} steps; checkpoints chosen on the \
@@ -263,9 +203,5 @@ pub fn run_experiment(
     );
     let report = report::write_report(out, "indoor-geonet experiment", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
-    Ok(ExperimentOutcome {
-        report,
-        metrics: metrics_path,
-        scores: all,
-    })
+    Ok(ExperimentOutcome { report, metrics: metrics_path, scores: all })
 }

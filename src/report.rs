@@ -10,11 +10,9 @@ use burn::tensor::Device;
 use crate::data::{Batch, Loader};
 use crate::error::{Error, Result};
 use crate::eval::SnippetEvaluation;
-use crate::io::{
-    ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb,
-};
-use crate::model::GeoNetModel;
 use crate::infer::{SnippetBatch, predict, synthesize_view};
+use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb};
+use crate::model::GeoNetModel;
 
 /// The images of one figure row (file names relative to the report's `figures/`).
 #[derive(Debug, Clone, PartialEq)]
@@ -50,15 +48,8 @@ pub struct ReportSection {
 fn frame_image(batch: &Batch, s: usize, f: usize) -> RgbImage {
     let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
     let start = (s * n + f) * 3 * h * w;
-    let data = batch.frames[start..start + 3 * h * w]
-        .iter()
-        .map(|v| (v + 1.0) * 0.5)
-        .collect();
-    RgbImage {
-        width: w,
-        height: h,
-        data,
-    }
+    let data = batch.frames[start..start + 3 * h * w].iter().map(|v| (v + 1.0) * 0.5).collect();
+    RgbImage { width: w, height: h, data }
 }
 
 fn median(v: &mut [f32]) -> f32 {
@@ -67,15 +58,7 @@ fn median(v: &mut [f32]) -> f32 {
 }
 
 fn slug(s: &str) -> String {
-    s.chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() {
-                c.to_ascii_lowercase()
-            } else {
-                '-'
-            }
-        })
-        .collect()
+    s.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
 }
 
 /// Writes the figure images of three samples spread over `loader`'s data into `dir`,
@@ -94,92 +77,34 @@ pub fn write_figures(
         let batch = batch?;
         let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
         let r = n / 2;
-        let gt = batch
-            .depth_m
-            .as_ref()
-            .map(|d| d[r * h * w..(r + 1) * h * w].to_vec())
-            .unwrap_or_else(|| vec![0.0; h * w]);
+        let gt = batch.depth_m.as_ref().map(|d| d[r * h * w..(r + 1) * h * w].to_vec()).unwrap_or_else(|| vec![0.0; h * w]);
         let valid: Vec<f32> = gt.iter().copied().filter(|d| *d > 0.0).collect();
-        let lo = valid
-            .iter()
-            .copied()
-            .fold(f32::MAX, f32::min)
-            .clamp(0.05, 10.0);
+        let lo = valid.iter().copied().fold(f32::MAX, f32::min).clamp(0.05, 10.0);
         let hi = valid.iter().copied().fold(0f32, f32::max).max(lo + 0.1);
         let name = |what: &str| format!("{prefix}sample{k}_{what}.png");
         let reference = frame_image(&batch, 0, r);
         let neighbour = frame_image(&batch, 0, 0);
         write_rgb(&dir.join(name("input")), &reference.data, w, h)?;
         write_rgb(&dir.join(name("neighbour")), &neighbour.data, w, h)?;
-        write_png_bytes(
-            &dir.join(name("gt_depth")),
-            &colourize_depth(&gt, lo, hi, ColourMap::Magma),
-            w,
-            h,
-            3,
-        )?;
+        write_png_bytes(&dir.join(name("gt_depth")), &colourize_depth(&gt, lo, hi, ColourMap::Magma), w, h, 3)?;
         let tb = SnippetBatch::from_batch(&batch, true, device);
-        let mut row = FigureRow {
-            input: name("input"),
-            gt_depth: name("gt_depth"),
-            depths: vec![],
-            neighbour: name("neighbour"),
-            synths: vec![],
-        };
+        let mut row =
+            FigureRow { input: name("input"), gt_depth: name("gt_depth"), depths: vec![], neighbour: name("neighbour"), synths: vec![] };
         for (label, model) in models {
             let label = slug(label);
             let p = predict(model, &tb.frames);
-            let depth: Vec<f32> = p.disps[0][r]
-                .clone()
-                .recip()
-                .into_data()
-                .try_into_vec_as::<f32>()
-                .expect("float data");
+            let depth: Vec<f32> = p.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
             let depth = depth[..h * w].to_vec();
-            let mut pd: Vec<f32> = gt
-                .iter()
-                .zip(&depth)
-                .filter(|(g, _)| **g > 0.0)
-                .map(|(_, d)| *d)
-                .collect();
+            let mut pd: Vec<f32> = gt.iter().zip(&depth).filter(|(g, _)| **g > 0.0).map(|(_, d)| *d).collect();
             let mut gd = valid.clone();
-            let scale = if pd.is_empty() {
-                1.0
-            } else {
-                median(&mut gd) / median(&mut pd)
-            };
+            let scale = if pd.is_empty() { 1.0 } else { median(&mut gd) / median(&mut pd) };
             let shown: Vec<f32> = depth.iter().map(|d| d * scale).collect();
-            let (lo_p, hi_p) = if valid.is_empty() {
-                (0.05, 10.0)
-            } else {
-                (lo, hi)
-            };
-            write_png_bytes(
-                &dir.join(name(&format!("{label}_depth"))),
-                &colourize_depth(&shown, lo_p, hi_p, ColourMap::Magma),
-                w,
-                h,
-                3,
-            )?;
+            let (lo_p, hi_p) = if valid.is_empty() { (0.05, 10.0) } else { (lo, hi) };
+            write_png_bytes(&dir.join(name(&format!("{label}_depth"))), &colourize_depth(&shown, lo_p, hi_p, ColourMap::Magma), w, h, 3)?;
             row.depths.push(name(&format!("{label}_depth")));
-            let pose: Vec<f64> = p
-                .pose_vecs
-                .clone()
-                .slice([0..1, 0..1, 0..6])
-                .into_data()
-                .try_into_vec_as::<f64>()
-                .expect("float data");
+            let pose: Vec<f64> = p.pose_vecs.clone().slice([0..1, 0..1, 0..6]).into_data().try_into_vec_as::<f64>().expect("float data");
             let pose: [f64; 6] = pose.try_into().expect("6 values");
-            let (img, _) = synthesize_view(
-                &neighbour,
-                &DepthMap {
-                    width: w,
-                    height: h,
-                    data_m: depth,
-                },
-                &pose,
-                &batch.intrinsics[0],
-            );
+            let (img, _) = synthesize_view(&neighbour, &DepthMap { width: w, height: h, data_m: depth }, &pose, &batch.intrinsics[0]);
             write_rgb(&dir.join(name(&format!("{label}_synth"))), &img, w, h)?;
             row.synths.push(name(&format!("{label}_synth")));
         }
@@ -227,27 +152,14 @@ pub fn build_section(
 ) -> Result<ReportSection> {
     let dir = out.join("figures");
     let figures = write_figures(loader, models, &dir, prefix, device)?;
-    let fig1: Vec<Vec<String>> = figures
-        .iter()
-        .map(|f| [vec![f.input.clone(), f.gt_depth.clone()], f.depths.clone()].concat())
-        .collect();
-    let fig2: Vec<Vec<String>> = figures
-        .iter()
-        .map(|f| [vec![f.input.clone(), f.neighbour.clone()], f.synths.clone()].concat())
-        .collect();
-    let (figure1, figure2) = (
-        format!("{prefix}figure1.png"),
-        format!("{prefix}figure2.png"),
-    );
+    let fig1: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.gt_depth.clone()], f.depths.clone()].concat()).collect();
+    let fig2: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.neighbour.clone()], f.synths.clone()].concat()).collect();
+    let (figure1, figure2) = (format!("{prefix}figure1.png"), format!("{prefix}figure2.png"));
     write_montage(&dir, &fig1, &dir.join(&figure1))?;
     write_montage(&dir, &fig2, &dir.join(&figure2))?;
     Ok(ReportSection {
         dataset: dataset.to_string(),
-        evaluations: models
-            .iter()
-            .map(|(n, _)| n.to_string())
-            .zip(evaluations.iter().cloned())
-            .collect(),
+        evaluations: models.iter().map(|(n, _)| n.to_string()).zip(evaluations.iter().cloned()).collect(),
         figures,
         figure1,
         figure2,
@@ -309,9 +221,7 @@ fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2]
         .map(|e| vec!["no warp (baseline)".to_string(), fmt(e.no_warp_recon_rmse, 2), fmt(e.no_warp_recon_ssim, 4)])
         .into_iter()
         .collect();
-    t2.extend(section.evaluations.iter().map(|(name, e)| {
-        vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4)]
-    }));
+    t2.extend(section.evaluations.iter().map(|(name, e)| vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4)]));
     [
         (
             vec![
@@ -336,20 +246,13 @@ pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> 
     for sec in sections {
         let [t1, t2] = tables(sec);
         let table = |s: &mut String, (header, rows): (Vec<&str>, Vec<Vec<String>>)| {
-            s.push_str(&format!(
-                "| {} |\n|{}\n",
-                header.join(" | "),
-                "---|".repeat(header.len())
-            ));
+            s.push_str(&format!("| {} |\n|{}\n", header.join(" | "), "---|".repeat(header.len())));
             for r in rows {
                 s.push_str(&format!("| {} |\n", r.join(" | ")));
             }
             s.push('\n');
         };
-        s.push_str(&format!(
-            "## {}\n\n### Table 1: depth and pose\n\n",
-            sec.dataset
-        ));
+        s.push_str(&format!("## {}\n\n### Table 1: depth and pose\n\n", sec.dataset));
         table(&mut s, t1);
         let e = &sec.evaluations[0].1;
         s.push_str(&format!(
@@ -363,16 +266,22 @@ pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> 
         s.push_str("### Table 2: novel view synthesis\n\nEach neighbour warped into its reference frame with the model's depth and pose; over the valid pixels. The baseline compares each neighbour with its reference as it is, over all pixels: a model that does worse has learned geometry that does not hold on these frames.\n\n");
         table(&mut s, t2);
         let names: Vec<&str> = sec.evaluations.iter().map(|(n, _)| n.as_str()).collect();
-        s.push_str(&format!("### Figure 1: input, ground truth, {} (depth median-scaled to the ground truth for display)\n\n![Figure 1](figures/{})\n\n", names.join(", "), sec.figure1));
-        s.push_str(&format!("### Figure 2: reference, neighbour, the reference synthesised by {}\n\n![Figure 2](figures/{})\n\n", names.join(", "), sec.figure2));
+        s.push_str(&format!(
+            "### Figure 1: input, ground truth, {} (depth median-scaled to the ground truth for display)\n\n![Figure 1](figures/{})\n\n",
+            names.join(", "),
+            sec.figure1
+        ));
+        s.push_str(&format!(
+            "### Figure 2: reference, neighbour, the reference synthesised by {}\n\n![Figure 2](figures/{})\n\n",
+            names.join(", "),
+            sec.figure2
+        ));
     }
     s
 }
 
 fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 /// Renders the report as a self-contained HTML page (images referenced from `figures/`).
@@ -384,11 +293,7 @@ pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> Stri
     );
     for sec in sections {
         s.push_str(&format!("<h2>{}</h2>\n", html_escape(&sec.dataset)));
-        for (caption, (header, rows)) in
-            ["Table 1: depth and pose", "Table 2: novel view synthesis"]
-                .iter()
-                .zip(tables(sec))
-        {
+        for (caption, (header, rows)) in ["Table 1: depth and pose", "Table 2: novel view synthesis"].iter().zip(tables(sec)) {
             s.push_str(&format!("<h3>{caption}</h3>\n<table><tr>"));
             for h in header {
                 s.push_str(&format!("<th>{}</th>", html_escape(h)));
@@ -403,25 +308,19 @@ pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> Stri
             }
             s.push_str("</table>\n");
         }
-        s.push_str(&format!("<h3>Figure 1</h3><img src=\"figures/{}\" alt=\"Figure 1\">\n<h3>Figure 2</h3><img src=\"figures/{}\" alt=\"Figure 2\">\n", sec.figure1, sec.figure2));
+        s.push_str(&format!(
+            "<h3>Figure 1</h3><img src=\"figures/{}\" alt=\"Figure 1\">\n<h3>Figure 2</h3><img src=\"figures/{}\" alt=\"Figure 2\">\n",
+            sec.figure1, sec.figure2
+        ));
     }
     s.push_str("</body></html>\n");
     s
 }
 
 /// Writes `<out>/report.md` and `<out>/report.html` atomically; returns the Markdown path.
-pub fn write_report(
-    out: &Path,
-    title: &str,
-    intro: &str,
-    sections: &[ReportSection],
-) -> Result<PathBuf> {
+pub fn write_report(out: &Path, title: &str, intro: &str, sections: &[ReportSection]) -> Result<PathBuf> {
     let md = out.join("report.md");
-    crate::io::write_atomic(&md, |w| {
-        w.write_all(render_markdown(title, intro, sections).as_bytes())
-    })?;
-    crate::io::write_atomic(&out.join("report.html"), |w| {
-        w.write_all(render_html(title, intro, sections).as_bytes())
-    })?;
+    crate::io::write_atomic(&md, |w| w.write_all(render_markdown(title, intro, sections).as_bytes()))?;
+    crate::io::write_atomic(&out.join("report.html"), |w| w.write_all(render_html(title, intro, sections).as_bytes()))?;
     Ok(md)
 }

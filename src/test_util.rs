@@ -41,13 +41,7 @@ pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
 /// Checks the autodiff gradient of the scalar `f(x)` against central differences in
 /// f64, at every element of `x` (or at `probe` evenly spaced elements when larger).
 #[track_caller]
-pub fn check_gradient<const D: usize>(
-    x: &[f64],
-    shape: [usize; D],
-    f: impl Fn(Tensor<D>) -> Tensor<1>,
-    eps: f64,
-    tol: f64,
-) {
+pub fn check_gradient<const D: usize>(x: &[f64], shape: [usize; D], f: impl Fn(Tensor<D>) -> Tensor<1>, eps: f64, tol: f64) {
     let ad = cpu().autodiff();
     let xt = tensor(x, shape, &ad).require_grad();
     let y = f(xt.clone());
@@ -63,11 +57,7 @@ pub fn check_gradient<const D: usize>(
         let mut xm = x.to_vec();
         xm[i] -= eps;
         let fd = (eval(&xp) - eval(&xm)) / (2.0 * eps);
-        assert!(
-            (fd - g[i]).abs() <= tol * fd.abs().max(1.0),
-            "element {i}: autodiff {} vs finite difference {fd}",
-            g[i]
-        );
+        assert!((fd - g[i]).abs() <= tol * fd.abs().max(1.0), "element {i}: autodiff {} vs finite difference {fd}", g[i]);
         checked += 1;
     }
     assert!(checked > 0);
@@ -90,11 +80,7 @@ impl PlaneScene {
 
     /// Smooth colour texture in [-1, 1] at plane point (x, y), three channels.
     pub fn texture(x: f64, y: f64) -> [f64; 3] {
-        [
-            (3.0 * x + 1.0 * y).sin() * 0.8,
-            (2.0 * y - 1.5 * x).cos() * 0.7,
-            (2.5 * x * y + 0.5).sin() * 0.6,
-        ]
+        [(3.0 * x + 1.0 * y).sin() * 0.8, (2.0 * y - 1.5 * x).cos() * 0.7, (2.5 * x * y + 0.5).sin() * 0.6]
     }
 
     /// Renders the view of a camera with pose `src_from_ref` (pose vector): planar

@@ -45,7 +45,21 @@ fn p(path: &Path) -> &str {
 
 /// Renders a tiny synthetic sequence with the CLI.
 fn synth(out: &Path, scene: &str, seed: u64, frames: usize) {
-    run_ok(&["synth", "--out", p(out), "--frames", &frames.to_string(), "--width", "64", "--height", "48", "--seed", &seed.to_string(), "--scene", scene]);
+    run_ok(&[
+        "synth",
+        "--out",
+        p(out),
+        "--frames",
+        &frames.to_string(),
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--seed",
+        &seed.to_string(),
+        "--scene",
+        scene,
+    ]);
 }
 
 fn rgb_files(dir: &Path) -> Vec<PathBuf> {
@@ -61,7 +75,12 @@ fn pose_tensor(m: &Matrix4<f64>, dev: &Device) -> Tensor<3> {
 
 /// Mean absolute error (RGB in [0, 1]) of warping frame `src` into frame `reference`
 /// over the valid, non-occluded pixels, and the number of those pixels.
-fn warp_error(reference: &indoor_geonet::data::Frame, src: &indoor_geonet::data::Frame, src_from_ref: &Matrix4<f64>, k: &Intrinsics) -> (f64, usize) {
+fn warp_error(
+    reference: &indoor_geonet::data::Frame,
+    src: &indoor_geonet::data::Frame,
+    src_from_ref: &Matrix4<f64>,
+    k: &Intrinsics,
+) -> (f64, usize) {
     let dev = Device::default();
     let (w, h) = (reference.rgb.width, reference.rgb.height);
     let depth_ref = reference.depth.as_ref().unwrap();
@@ -88,7 +107,10 @@ fn warp_error(reference: &indoor_geonet::data::Frame, src: &indoor_geonet::data:
             let (x0, y0) = (pix.x.floor().max(0.0) as usize, pix.y.floor().max(0.0) as usize);
             let (fx, fy) = (pix.x - x0 as f64, pix.y - y0 as f64);
             let at = |x: usize, y: usize| depth_src.data_m[y.min(h - 1) * w + x.min(w - 1)] as f64;
-            let ds = at(x0, y0) * (1.0 - fx) * (1.0 - fy) + at(x0 + 1, y0) * fx * (1.0 - fy) + at(x0, y0 + 1) * (1.0 - fx) * fy + at(x0 + 1, y0 + 1) * fx * fy;
+            let ds = at(x0, y0) * (1.0 - fx) * (1.0 - fy)
+                + at(x0 + 1, y0) * fx * (1.0 - fy)
+                + at(x0, y0 + 1) * (1.0 - fx) * fy
+                + at(x0 + 1, y0 + 1) * fx * fy;
             if (ds - p_src.z).abs() > 0.01 * p_src.z {
                 continue;
             }
@@ -167,9 +189,21 @@ fn write_tum_fixture(dir: &Path) {
         let d = DepthMap { width: w, height: h, data_m: vec![2.0; w * h] };
         write_depth_png(&dir.join(format!("depth/{t}.png")), &d, 5000.0).unwrap();
     }
-    std::fs::write(dir.join("rgb.txt"), "# color images\n1.000000 rgb/1.000000.png\n1.100000 rgb/1.100000.png\n1.200000 rgb/1.200000.png\n").unwrap();
-    std::fs::write(dir.join("depth.txt"), "# depth\n1.010000 depth/1.010000.png\n1.090000 depth/1.090000.png\n1.230000 depth/1.230000.png\n").unwrap();
-    std::fs::write(dir.join("groundtruth.txt"), "# timestamp tx ty tz qx qy qz qw\n0.995 0 0 0 0 0 0 1\n1.005 1 0 0 0 0 0 1\n1.095 2 0 0 0 0 0 1\n").unwrap();
+    std::fs::write(
+        dir.join("rgb.txt"),
+        "# color images\n1.000000 rgb/1.000000.png\n1.100000 rgb/1.100000.png\n1.200000 rgb/1.200000.png\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("depth.txt"),
+        "# depth\n1.010000 depth/1.010000.png\n1.090000 depth/1.090000.png\n1.230000 depth/1.230000.png\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("groundtruth.txt"),
+        "# timestamp tx ty tz qx qy qz qw\n0.995 0 0 0 0 0 0 1\n1.005 1 0 0 0 0 0 1\n1.095 2 0 0 0 0 0 1\n",
+    )
+    .unwrap();
     std::fs::write(dir.join("calibration.txt"), "10 11 3.5 2.5\n").unwrap();
 }
 
@@ -229,7 +263,8 @@ fn write_seven_scenes_fixture(dir: &Path, frames: usize) {
         d[0] = 0.0;
         d[1] = 65.535; // raw 65535: invalid in 7-Scenes
         write_depth_png(&dir.join(format!("frame-{k:06}.depth.png")), &DepthMap { width: w, height: h, data_m: d }, 1000.0).unwrap();
-        std::fs::write(dir.join(format!("frame-{k:06}.pose.txt")), format!("1 0 0 {}\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", 0.1 * k as f64)).unwrap();
+        std::fs::write(dir.join(format!("frame-{k:06}.pose.txt")), format!("1 0 0 {}\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", 0.1 * k as f64))
+            .unwrap();
     }
 }
 
@@ -291,7 +326,23 @@ fn seven_scenes_sample_reads_and_prepares() {
     assert!((m[(0, 0)] - 0.9093129).abs() < 1e-6 && (m[(2, 3)] - 0.29656917).abs() < 1e-6);
     // prepare: stride 5, a few snippets only.
     let out = tempfile::tempdir().unwrap();
-    let log = run_ok(&["prepare", "--input", p(&dir), "--format", "7scenes", "--out", p(out.path()), "--snippet-len", "3", "--stride", "5", "--step", "40", "--val-fraction", "0"]);
+    let log = run_ok(&[
+        "prepare",
+        "--input",
+        p(&dir),
+        "--format",
+        "7scenes",
+        "--out",
+        p(out.path()),
+        "--snippet-len",
+        "3",
+        "--stride",
+        "5",
+        "--step",
+        "40",
+        "--val-fraction",
+        "0",
+    ]);
     // References 5, 45, ..., 285.
     assert!(log.contains("8 snippets written"), "{log}");
     let ds = SnippetDataset::open(out.path(), "train", None).unwrap();
@@ -341,7 +392,8 @@ fn folder_reader_orders_images_and_matches_depth_and_poses() {
     assert!(e.contains("no intrinsics"), "{e}");
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let e = run_err(&["prepare", "--format", "folder", "--input", p(&empty), "--out", p(&dir.path().join("out")), "--intrinsics", "4 4 1.5 1"]);
+    let e =
+        run_err(&["prepare", "--format", "folder", "--input", p(&empty), "--out", p(&dir.path().join("out")), "--intrinsics", "4 4 1.5 1"]);
     assert!(e.contains("empty") && e.contains("no images"), "{e}");
 }
 
@@ -355,11 +407,28 @@ fn prepare_round_trip_resume_and_loader() {
     let src = dir.path().join("syn");
     synth(&src, "corridor", 3, 10);
     let out = dir.path().join("snippets");
-    let args = ["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32", "--val-fraction", "0.25"];
+    let args = [
+        "prepare",
+        "--input",
+        p(&src),
+        "--out",
+        p(&out),
+        "--snippet-len",
+        "3",
+        "--height",
+        "24",
+        "--width",
+        "32",
+        "--val-fraction",
+        "0.25",
+    ];
     let log = run_ok(&args);
     // 8 candidates (refs 1..=8): the last 2 go to val; refs 5 and 6 share frames with
     // the first val snippet (ref 7, frames 6-8) and are dropped.
-    assert!(log.contains("6 snippets written") && log.contains("2 dropped at the train/val boundary") && log.contains("train 4, val 2"), "{log}");
+    assert!(
+        log.contains("6 snippets written") && log.contains("2 dropped at the train/val boundary") && log.contains("train 4, val 2"),
+        "{log}"
+    );
     let name = "syn";
     assert_eq!(lines(&out.join("train.txt")), ["syn 000001", "syn 000002", "syn 000003", "syn 000004"]);
     assert_eq!(lines(&out.join("val.txt")), ["syn 000007", "syn 000008"]);
@@ -420,7 +489,11 @@ fn prepare_round_trip_resume_and_loader() {
     let again: Vec<_> = Loader::new(ds.clone(), cfg.clone()).unwrap().epoch(0).map(|b| b.unwrap()).collect();
     assert_eq!(batches, again, "same seed and epoch, same batches");
     let other: Vec<_> = loader.epoch(1).map(|b| b.unwrap().ids).collect::<Vec<_>>();
-    let all_ids = |bs: &[Vec<(String, String)>]| { let mut v: Vec<_> = bs.iter().flatten().cloned().collect(); v.sort(); v };
+    let all_ids = |bs: &[Vec<(String, String)>]| {
+        let mut v: Vec<_> = bs.iter().flatten().cloned().collect();
+        v.sort();
+        v
+    };
     assert_eq!(all_ids(&other).len(), 4);
     let t = b.to_tensors(&Device::default());
     assert_eq!(t.frames.dims(), [2, 3, 3, 24, 32]);
@@ -436,7 +509,12 @@ fn prepare_round_trip_resume_and_loader() {
         assert!(ka.fx >= kb.fx && ka.fx <= kb.fx * 1.16 && ka.fy >= kb.fy && ka.fy <= kb.fy * 1.16, "{ka:?} vs {kb:?}");
     }
     // GeoNet draws the random scale and crop once per batch.
-    let ratio = |i: usize| (augmented.intrinsics[i].fx / b.intrinsics[i].fx, augmented.intrinsics[i].cx - b.intrinsics[i].cx * augmented.intrinsics[i].fx / b.intrinsics[i].fx);
+    let ratio = |i: usize| {
+        (
+            augmented.intrinsics[i].fx / b.intrinsics[i].fx,
+            augmented.intrinsics[i].cx - b.intrinsics[i].cx * augmented.intrinsics[i].fx / b.intrinsics[i].fx,
+        )
+    };
     let (r0, r1) = (ratio(0), ratio(1));
     assert!((r0.0 - r1.0).abs() < 1e-12 && (r0.1 - r1.1).abs() < 1e-9, "{r0:?} vs {r1:?}");
     // A missing snippet file is an error naming it.
@@ -452,8 +530,23 @@ fn prepare_records_the_depth_range_and_validation_uses_it() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("syn");
     synth(&src, "corridor", 3, 8);
-    let read_meta = |out: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(out.join("snippets.json")).unwrap()).unwrap() };
-    let common = |out: &Path| vec!["prepare".to_string(), "--input".into(), p(&src).into(), "--out".into(), p(out).into(), "--snippet-len".into(), "3".into(), "--height".into(), "24".into(), "--width".into(), "32".into()];
+    let read_meta =
+        |out: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(out.join("snippets.json")).unwrap()).unwrap() };
+    let common = |out: &Path| {
+        vec![
+            "prepare".to_string(),
+            "--input".into(),
+            p(&src).into(),
+            "--out".into(),
+            p(out).into(),
+            "--snippet-len".into(),
+            "3".into(),
+            "--height".into(),
+            "24".into(),
+            "--width".into(),
+            "32".into(),
+        ]
+    };
     // Indoor default: 10 m, millimetres.
     let indoor = dir.path().join("indoor");
     let args = common(&indoor);
@@ -482,7 +575,10 @@ fn prepare_records_the_depth_range_and_validation_uses_it() {
     // A depth map of zeros is named, and its frame used without depth.
     let mut depth_files: Vec<PathBuf> = std::fs::read_dir(src.join("depth")).unwrap().map(|e| e.unwrap().path()).collect();
     depth_files.sort();
-    let (w, h) = { let d = read_depth_png(&depth_files[0], 5000.0).unwrap(); (d.width, d.height) };
+    let (w, h) = {
+        let d = read_depth_png(&depth_files[0], 5000.0).unwrap();
+        (d.width, d.height)
+    };
     write_depth_png(&depth_files[0], &DepthMap { width: w, height: h, data_m: vec![0.0; w * h] }, 5000.0).unwrap();
     let holes = dir.path().join("holes");
     let log = run_ok(&common(&holes).iter().map(String::as_str).collect::<Vec<_>>());
@@ -501,8 +597,25 @@ fn prepare_skips_bad_frames_with_a_warning() {
     std::fs::write(&files[5], &bytes[..bytes.len() / 2]).unwrap(); // truncated
     write_rgb(&files[8], &vec![0.5; 3 * 32 * 20], 32, 20).unwrap(); // another size
     let out = dir.path().join("out");
-    let log = run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32", "--val-fraction", "0"]);
-    assert!(log.contains("warning: skipped frame 2") && log.contains(&files[2].file_name().unwrap().to_string_lossy().to_string()), "{log}");
+    let log = run_ok(&[
+        "prepare",
+        "--input",
+        p(&src),
+        "--out",
+        p(&out),
+        "--snippet-len",
+        "3",
+        "--height",
+        "24",
+        "--width",
+        "32",
+        "--val-fraction",
+        "0",
+    ]);
+    assert!(
+        log.contains("warning: skipped frame 2") && log.contains(&files[2].file_name().unwrap().to_string_lossy().to_string()),
+        "{log}"
+    );
     assert!(log.contains("warning: skipped frame 5"), "{log}");
     assert!(log.contains("warning: skipped frame 8") && log.contains("is 32x20"), "{log}");
     // Snippet r uses frames r-1, r, r+1 (r = 1..=8): every one touches frame 2, 5 or 8.
@@ -521,7 +634,26 @@ fn prepare_drops_static_snippets() {
         write_rgb(&src.join(format!("{k:03}.png")), &vec![v; 3 * 8 * 6], 8, 6).unwrap();
     }
     let out = dir.path().join("out");
-    let log = run_ok(&["prepare", "--format", "folder", "--input", p(&src), "--out", p(&out), "--intrinsics", "8 8 3.5 2.5", "--snippet-len", "3", "--height", "6", "--width", "8", "--val-fraction", "0", "--drop-static"]);
+    let log = run_ok(&[
+        "prepare",
+        "--format",
+        "folder",
+        "--input",
+        p(&src),
+        "--out",
+        p(&out),
+        "--intrinsics",
+        "8 8 3.5 2.5",
+        "--snippet-len",
+        "3",
+        "--height",
+        "6",
+        "--width",
+        "8",
+        "--val-fraction",
+        "0",
+        "--drop-static",
+    ]);
     assert!(log.contains("3 dropped as static") && log.contains("2 snippets written"), "{log}");
     assert_eq!(lines(&out.join("train.txt")), ["still 000004", "still 000005"]);
 }
@@ -539,7 +671,6 @@ fn relative_pose_convention_matches_the_warp() {
     let p = rel[0] * nalgebra::Vector4::new(0.0, 0.0, 2.0, 1.0);
     assert!((p.z - 1.5).abs() < 1e-12);
 }
-
 
 /// Loader throughput at the paper's size (run with `--ignored --nocapture`): 300
 /// synthetic frames prepared at 144x256, N = 5, batches of 4 with augmentation.

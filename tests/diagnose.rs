@@ -5,12 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
-use indoor_geonet::data::{
-    Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare,
-};
-use indoor_geonet::diagnose::{
-    FitData, FitOptions, FitTarget, default_variants, loss_landscape, run_fit,
-};
+use indoor_geonet::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
+use indoor_geonet::diagnose::{FitData, FitOptions, FitTarget, default_variants, loss_landscape, run_fit};
 use indoor_geonet::loss::LossConfig;
 use indoor_geonet::model::EncoderKind;
 
@@ -18,24 +14,10 @@ use indoor_geonet::model::EncoderKind;
 /// 64x48 with `stride` frames between snippet frames.
 fn dataset(dir: &Path, frames: usize, stride: usize) -> PathBuf {
     let mut readers: Vec<Box<dyn SequenceReader>> = Vec::new();
-    for (i, scene) in [SceneKind::Corridor, SceneKind::Room]
-        .into_iter()
-        .enumerate()
-    {
+    for (i, scene) in [SceneKind::Corridor, SceneKind::Room].into_iter().enumerate() {
         let seq_dir = dir.join(format!("seq{i}"));
-        let config = SynthConfig {
-            frames,
-            width: 128,
-            height: 96,
-            seed: i as u64 + 1,
-            scene,
-            samples: 1,
-            ..Default::default()
-        };
-        SynthSequence::new(config)
-            .unwrap()
-            .write_tum(&seq_dir, false)
-            .unwrap();
+        let config = SynthConfig { frames, width: 128, height: 96, seed: i as u64 + 1, scene, samples: 1, ..Default::default() };
+        SynthSequence::new(config).unwrap().write_tum(&seq_dir, false).unwrap();
         readers.push(Box::new(TumReader::open(&seq_dir, None).unwrap()));
     }
     let out = dir.join("prepared");
@@ -46,60 +28,26 @@ fn dataset(dir: &Path, frames: usize, stride: usize) -> PathBuf {
 }
 
 fn fit_options(target: FitTarget, steps: u64) -> FitOptions {
-    FitOptions {
-        steps,
-        lr: 1e-3,
-        target,
-        loss: LossConfig::default(),
-        record_every: 10,
-    }
+    FitOptions { steps, lr: 1e-3, target, loss: LossConfig::default(), record_every: 10 }
 }
 
 #[test]
 fn the_recorded_depth_scores_lowest_in_the_loss_landscape() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path(), 60, 6);
-    let loader = Loader::new(
-        SnippetDataset::open(&data, "train", None).unwrap(),
-        LoaderConfig::in_order(4, None),
-    )
-    .unwrap();
-    let l = loss_landscape(
-        &loader,
-        &LossConfig::default(),
-        &default_variants(64),
-        24,
-        &burn::tensor::Device::default(),
-    )
-    .unwrap();
-    let obj = |label: &str| {
-        l.row(label)
-            .unwrap_or_else(|| panic!("no row {label}: {}", l.table()))
-            .objective
-    };
+    let loader = Loader::new(SnippetDataset::open(&data, "train", None).unwrap(), LoaderConfig::in_order(4, None)).unwrap();
+    let l = loss_landscape(&loader, &LossConfig::default(), &default_variants(64), 24, &burn::tensor::Device::default()).unwrap();
+    let obj = |label: &str| l.row(label).unwrap_or_else(|| panic!("no row {label}: {}", l.table())).objective;
     let gt = obj("ground truth");
     // With a baseline of 6 frames (0.2-0.4 m), a constant or wrongly scaled depth costs
     // clearly more than the recorded one, and no warp far more.
-    for wrong in [
-        "constant (median)",
-        "ground truth x0.67",
-        "ground truth x1.5",
-    ] {
-        assert!(
-            obj(wrong) > 1.1 * gt,
-            "{wrong} is not clearly worse:\n{}",
-            l.table()
-        );
+    for wrong in ["constant (median)", "ground truth x0.67", "ground truth x1.5"] {
+        assert!(obj(wrong) > 1.1 * gt, "{wrong} is not clearly worse:\n{}", l.table());
     }
     assert!(obj("no warp (identity poses)") > 1.5 * gt, "{}", l.table());
     // A blurred depth costs about the same: the photometric error barely sees depth
     // edges at this size (the finding that limits what self-supervision can sharpen).
-    let blurred = l
-        .rows
-        .iter()
-        .find(|r| r.depth.contains("blurred"))
-        .unwrap()
-        .objective;
+    let blurred = l.rows.iter().find(|r| r.depth.contains("blurred")).unwrap().objective;
     assert!(blurred < 1.1 * gt, "{}", l.table());
 }
 
@@ -110,19 +58,9 @@ fn one_snippet_overfits_and_each_half_learns_with_the_other_given() {
     // Overfitting one snippet. DepthNet alone, with the recorded poses: the photometric
     // error falls by far more than half and the depth has structure.
     let one = |target, lr, smoothness_weight| {
-        let mut options = FitOptions {
-            lr,
-            ..fit_options(target, 200)
-        };
+        let mut options = FitOptions { lr, ..fit_options(target, 200) };
         options.loss.smoothness_weight = smoothness_weight;
-        run_fit(
-            &data,
-            EncoderKind::Tiny,
-            &FitData::OneSnippet(3),
-            &options,
-            0,
-        )
-        .unwrap()
+        run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, 0).unwrap()
     };
     let r = one(FitTarget::DepthOnly, 1e-3, 0.5);
     assert!(r.photometric_ratio() < 0.3, "{}", r.summary());
@@ -136,41 +74,12 @@ fn one_snippet_overfits_and_each_half_learns_with_the_other_given() {
     // DepthNet alone, with the recorded poses: depth structure on held-out snippets (the
     // validation split is another stretch of each corridor; 0.86x the constant's
     // abs_rel measured at this size, where a joint model stays at 1.00x).
-    let d = run_fit(
-        &data,
-        EncoderKind::Tiny,
-        &FitData::TrainSplit(4),
-        &fit_options(FitTarget::DepthOnly, 150),
-        0,
-    )
-    .unwrap();
+    let d = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &fit_options(FitTarget::DepthOnly, 150), 0).unwrap();
     assert!(d.abs_rel_ratio().unwrap() < 0.95, "{}", d.summary());
-    assert!(
-        d.records
-            .iter()
-            .all(|r| r.grad_norms[2] == 0.0 && r.grad_norms[0] > 0.0),
-        "{}",
-        d.summary()
-    );
+    assert!(d.records.iter().all(|r| r.grad_norms[2] == 0.0 && r.grad_norms[0] > 0.0), "{}", d.summary());
     // PoseNet alone, with the recorded depth: poses well below zero motion's error.
-    let p = run_fit(
-        &data,
-        EncoderKind::Tiny,
-        &FitData::TrainSplit(4),
-        &fit_options(FitTarget::PoseOnly, 150),
-        0,
-    )
-    .unwrap();
-    let (ate, still) = (
-        p.scores.ate_mean.unwrap(),
-        p.scores.zero_motion_ate.unwrap(),
-    );
+    let p = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &fit_options(FitTarget::PoseOnly, 150), 0).unwrap();
+    let (ate, still) = (p.scores.ate_mean.unwrap(), p.scores.zero_motion_ate.unwrap());
     assert!(ate < 0.6 * still, "{}", p.summary());
-    assert!(
-        p.records
-            .iter()
-            .all(|r| r.grad_norms[0] == 0.0 && r.grad_norms[1] == 0.0 && r.grad_norms[2] > 0.0),
-        "{}",
-        p.summary()
-    );
+    assert!(p.records.iter().all(|r| r.grad_norms[0] == 0.0 && r.grad_norms[1] == 0.0 && r.grad_norms[2] > 0.0), "{}", p.summary());
 }

@@ -139,7 +139,8 @@ fn depth_bad_input_is_reported() {
 }
 
 fn write_tum(path: &Path, positions: &[[f64; 3]]) {
-    let text: String = positions.iter().enumerate().map(|(i, p)| format!("{} {} {} {} 0 0 0 1\n", i as f64 * 0.1, p[0], p[1], p[2])).collect();
+    let text: String =
+        positions.iter().enumerate().map(|(i, p)| format!("{} {} {} {} 0 0 0 1\n", i as f64 * 0.1, p[0], p[1], p[2])).collect();
     std::fs::write(path, text).unwrap();
 }
 
@@ -174,7 +175,8 @@ fn trajectory_ate_and_rpe_after_alignment() {
     use indoor_geonet::geometry::pose_vec_to_matrix;
     let dir = tempfile::tempdir().unwrap();
     let line = |t: f64, m: &nalgebra::Matrix4<f64>| indoor_geonet::data::format_pose_line(t, m) + "\n";
-    let gt: Vec<_> = (0..10).map(|i| pose_vec_to_matrix(&[0.3 * (i as f64).sin(), 0.05 * i as f64, 0.2 * i as f64, 0.0, 0.1 * i as f64, 0.0])).collect();
+    let gt: Vec<_> =
+        (0..10).map(|i| pose_vec_to_matrix(&[0.3 * (i as f64).sin(), 0.05 * i as f64, 0.2 * i as f64, 0.0, 0.1 * i as f64, 0.0])).collect();
     let other = pose_vec_to_matrix(&[1.0, -1.0, 2.0, 0.3, -0.2, 0.5]);
     let (mut gt_text, mut pred_text) = (String::new(), String::new());
     for (i, m) in gt.iter().enumerate() {

@@ -32,7 +32,13 @@ fn eval_model_reports_depth_pose_and_reconstruction() {
     assert!(ssim > -1.0 && ssim <= 1.0, "{ssim}");
     assert!(v["ate_mean"].as_f64().unwrap() >= 0.0);
     // eval recon reports the same reconstruction scores alone.
-    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["eval", "recon", "--json", "--checkpoint"]).arg(&model).arg("--data").arg(&data).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["eval", "recon", "--json", "--checkpoint"])
+        .arg(&model)
+        .arg("--data")
+        .arg(&data)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["recon_rmse"], v["recon_rmse"]);

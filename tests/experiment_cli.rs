@@ -11,28 +11,11 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     let seq = dir.path().join("corridor");
     let bin = env!("CARGO_BIN_EXE_indoor-geonet");
     let synth = Command::new(bin)
-        .args([
-            "synth",
-            "--frames",
-            "48",
-            "--width",
-            "128",
-            "--height",
-            "96",
-            "--samples",
-            "1",
-            "--seed",
-            "4",
-            "--out",
-        ])
+        .args(["synth", "--frames", "48", "--width", "128", "--height", "96", "--samples", "1", "--seed", "4", "--out"])
         .arg(&seq)
         .output()
         .unwrap();
-    assert!(
-        synth.status.success(),
-        "{}",
-        String::from_utf8_lossy(&synth.stderr)
-    );
+    assert!(synth.status.success(), "{}", String::from_utf8_lossy(&synth.stderr));
     let out = dir.path().join("exp");
     let run = Command::new(bin)
         .args([
@@ -57,50 +40,28 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let metrics: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
     for model in ["constant", "unsup", "wsup", "supervised"] {
-        for key in [
-            "depth_rmse",
-            "depth_rmse_median_scaled",
-            "abs_rel_median_scaled",
-            "pose_ate",
-        ] {
-            let v = metrics["models"][model][key]
-                .as_f64()
-                .unwrap_or_else(|| panic!("{model}.{key} missing: {metrics}"));
+        for key in ["depth_rmse", "depth_rmse_median_scaled", "abs_rel_median_scaled", "pose_ate"] {
+            let v = metrics["models"][model][key].as_f64().unwrap_or_else(|| panic!("{model}.{key} missing: {metrics}"));
             assert!(v.is_finite() && v >= 0.0, "{model}.{key} = {v}");
         }
     }
     // Test frames 30-47 at stride 2 give 18 - 4 = 14 snippets, none of them from training frames.
     assert_eq!(metrics["test_snippets"].as_u64(), Some(14), "{metrics}");
     let recipe = std::fs::read_to_string(out.join("recipe.toml")).unwrap();
-    assert!(
-        recipe.contains("stride = 2") && recipe.contains("unsup_steps = 3"),
-        "{recipe}"
-    );
+    assert!(recipe.contains("stride = 2") && recipe.contains("unsup_steps = 3"), "{recipe}");
     assert!(recipe.contains("num_scales = 1") && recipe.contains("augment = true"), "{recipe}");
     // Table 2's no-warp baseline: the test frames compared as they are.
     let no_warp = metrics["view_synthesis"]["no_warp"]["recon_rmse"].as_f64().unwrap();
     assert!(no_warp.is_finite() && no_warp > 0.0, "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for row in [
-        "constant depth, zero motion (baseline)",
-        "IndoorGeoNet-UnSup",
-        "IndoorGeoNet-WSup",
-        "supervised-only",
-        "no warp (baseline)",
-    ] {
+    for row in
+        ["constant depth, zero motion (baseline)", "IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only", "no warp (baseline)"]
+    {
         assert!(report.contains(row), "{row} missing from the report");
     }
     let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(
-        stdout.contains("supervised") && stdout.contains("constant"),
-        "{stdout}"
-    );
+    assert!(stdout.contains("supervised") && stdout.contains("constant"), "{stdout}");
 }

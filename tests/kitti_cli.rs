@@ -98,7 +98,11 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
     write_drive(&date, "2011_09_26_drive_0009_sync", 6, |_| 5.0);
     // Test frames in GeoNet's form and Monodepth2's; a static frame in SfMLearner's.
     let test_list = dir.path().join("test_files_eigen.txt");
-    std::fs::write(&test_list, "2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000001.png\n2011_09_26/2011_09_26_drive_0002_sync 3 l\n").unwrap();
+    std::fs::write(
+        &test_list,
+        "2011_09_26/2011_09_26_drive_0002_sync/image_02/data/0000000001.png\n2011_09_26/2011_09_26_drive_0002_sync 3 l\n",
+    )
+    .unwrap();
     let static_list = dir.path().join("static_frames.txt");
     std::fs::write(&static_list, "2011_09_26 2011_09_26_drive_0009_sync 0000000002\n").unwrap();
 
@@ -106,9 +110,23 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
     // snippets of 3.
     let out = dir.path().join("train");
     let log = run_ok(&[
-        "prepare".as_ref(), "--snippet-len".as_ref(), "3".as_ref(), "--height".as_ref(), "16".as_ref(), "--width".as_ref(), "32".as_ref(),
-        "--val-fraction".as_ref(), "0".as_ref(), "--input".as_ref(), date.as_os_str(), "--out".as_ref(), out.as_os_str(),
-        "--exclude-drives-of".as_ref(), test_list.as_os_str(), "--static-frames".as_ref(), static_list.as_os_str(),
+        "prepare".as_ref(),
+        "--snippet-len".as_ref(),
+        "3".as_ref(),
+        "--height".as_ref(),
+        "16".as_ref(),
+        "--width".as_ref(),
+        "32".as_ref(),
+        "--val-fraction".as_ref(),
+        "0".as_ref(),
+        "--input".as_ref(),
+        date.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--exclude-drives-of".as_ref(),
+        test_list.as_os_str(),
+        "--static-frames".as_ref(),
+        static_list.as_os_str(),
     ]);
     assert!(log.contains("left out 1 of 2") && log.contains("removed 1 static frames"), "{log}");
     let train = std::fs::read_to_string(out.join("train.txt")).unwrap();
@@ -117,7 +135,15 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
 
     // The evaluation set of the test list, then scoring predictions twice the truth.
     let test = dir.path().join("eigen_test");
-    run_ok(&["prepare".as_ref(), "--input".as_ref(), root.as_os_str(), "--test-files".as_ref(), test_list.as_os_str(), "--out".as_ref(), test.as_os_str()]);
+    run_ok(&[
+        "prepare".as_ref(),
+        "--input".as_ref(),
+        root.as_os_str(),
+        "--test-files".as_ref(),
+        test_list.as_os_str(),
+        "--out".as_ref(),
+        test.as_os_str(),
+    ]);
     let index = std::fs::read_to_string(test.join("test_files.txt")).unwrap();
     assert_eq!(index, "0000 2011_09_26/2011_09_26_drive_0002_sync 0000000001\n0001 2011_09_26/2011_09_26_drive_0002_sync 0000000003\n");
     let gt = indoor_geonet::io::read_depth_png(&test.join("gt/0001.png"), 256.0).unwrap();
@@ -136,8 +162,19 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
     }
     let eval = |scaling: &str| {
         let out = run_ok(&[
-            "eval".as_ref(), "depth".as_ref(), "--pred".as_ref(), pred.as_os_str(), "--gt".as_ref(), test.join("gt").as_os_str(),
-            "--png-scale".as_ref(), "256".as_ref(), "--max-depth".as_ref(), "80".as_ref(), "--scaling".as_ref(), scaling.as_ref(), "--json".as_ref(),
+            "eval".as_ref(),
+            "depth".as_ref(),
+            "--pred".as_ref(),
+            pred.as_os_str(),
+            "--gt".as_ref(),
+            test.join("gt").as_os_str(),
+            "--png-scale".as_ref(),
+            "256".as_ref(),
+            "--max-depth".as_ref(),
+            "80".as_ref(),
+            "--scaling".as_ref(),
+            scaling.as_ref(),
+            "--json".as_ref(),
         ]);
         let v: serde_json::Value = serde_json::from_str(out.lines().next().unwrap()).unwrap();
         (v["abs_rel"].as_f64().unwrap(), v["count"].as_u64().unwrap())
@@ -149,8 +186,14 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
     // A frame that is not there is named.
     std::fs::write(&test_list, "2011_09_26/2011_09_26_drive_0002_sync 7 l\n").unwrap();
     let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["prepare", "--input"]).arg(&root).arg("--test-files").arg(&test_list).arg("--out").arg(dir.path().join("t2"))
-        .output().unwrap();
+        .args(["prepare", "--input"])
+        .arg(&root)
+        .arg("--test-files")
+        .arg(&test_list)
+        .arg("--out")
+        .arg(dir.path().join("t2"))
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&result.stderr);
     assert!(!result.status.success() && err.contains("frame 0000000007"), "{err}");
 }

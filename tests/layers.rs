@@ -7,8 +7,23 @@ use std::path::{Path, PathBuf};
 
 /// Lowest first: a module may use the modules listed before it.
 const LAYERS: &[&str] = &[
-    "error", "cpu", "io", "geometry", "test_util", "loss", "data", "model", "infer", "eval", "train", "diagnose", "report", "demo",
-    "experiment", "bench", "cli",
+    "error",
+    "cpu",
+    "io",
+    "geometry",
+    "test_util",
+    "loss",
+    "data",
+    "model",
+    "infer",
+    "eval",
+    "train",
+    "diagnose",
+    "report",
+    "demo",
+    "experiment",
+    "bench",
+    "cli",
 ];
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
@@ -26,7 +41,8 @@ fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
 
 /// The top-level modules `text` names through `crate::`, outside comments and test modules.
 fn used_modules(text: &str) -> BTreeSet<String> {
-    let code: String = text.split("#[cfg(test)]").next().unwrap_or("").lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n");
+    let code: String =
+        text.split("#[cfg(test)]").next().unwrap_or("").lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n");
     let mut used = BTreeSet::new();
     let mut rest = code.as_str();
     while let Some(at) = rest.find("crate::") {
@@ -60,7 +76,8 @@ fn modules_use_only_the_layers_below_them() {
         if top == "lib" || top == "main" {
             continue;
         }
-        let rank = LAYERS.iter().position(|l| *l == top).unwrap_or_else(|| panic!("{top} (from {}) is not in LAYERS: place it", rel.display()));
+        let rank =
+            LAYERS.iter().position(|l| *l == top).unwrap_or_else(|| panic!("{top} (from {}) is not in LAYERS: place it", rel.display()));
         seen.insert(top.clone());
         for used in used_modules(&std::fs::read_to_string(file).unwrap()) {
             if used == top || !LAYERS.contains(&used.as_str()) {

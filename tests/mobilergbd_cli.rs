@@ -72,7 +72,13 @@ fn prepare_reads_a_raw_mobilergbd_recording() {
     // A short depth stream is refused with the file named.
     let bytes = std::fs::read(rec.join("depth/depth.raw")).unwrap();
     std::fs::write(rec.join("depth/depth.raw"), &bytes[..bytes.len() - 10]).unwrap();
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["prepare", "--input"]).arg(&rec).arg("--out").arg(dir.path().join("p2")).output().unwrap();
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["prepare", "--input"])
+        .arg(&rec)
+        .arg("--out")
+        .arg(dir.path().join("p2"))
+        .output()
+        .unwrap();
     assert_eq!(result.status.code(), Some(2));
     let err = String::from_utf8_lossy(&result.stderr);
     assert!(err.contains("depth.raw") && err.contains("short"), "{err}");

@@ -43,7 +43,15 @@ fn odometry_writes_tum_kitti_plot_and_metrics() {
 
     // bf16 convolutions: the same trajectory to bf16's rounding.
     let half = dir.path().join("odo_bf16");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["odometry", "--stride", "2", "--precision", "bf16", "--checkpoint"]).arg(&model).arg("--input").arg(&seq).arg("--out").arg(&half).output().unwrap();
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["odometry", "--stride", "2", "--precision", "bf16", "--checkpoint"])
+        .arg(&model)
+        .arg("--input")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&half)
+        .output()
+        .unwrap();
     assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
     let tum_half = read_tum_trajectory(&half.join("trajectory.tum")).unwrap();
     assert_eq!(tum_half.len(), tum.len());

@@ -5,8 +5,8 @@ mod common;
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use indoor_geonet::data::{Loader, LoaderConfig, SnippetDataset};
-use indoor_geonet::loss::{LossConfig, ScaleBatch, total_loss};
 use indoor_geonet::infer::SnippetBatch;
+use indoor_geonet::loss::{LossConfig, ScaleBatch, total_loss};
 use indoor_geonet::train::intrinsics_at_scale;
 
 #[test]
@@ -29,8 +29,16 @@ fn ground_truth_geometry_minimises_the_photometric_loss() {
             Tensor::<3>::from_data(TensorData::new(m, [b, 4, 4]), (&dev, DType::F32))
         };
         let true_poses: Vec<_> = (0..n - 1).map(pose_of).collect();
-        let identity: Vec<_> = (0..n - 1).map(|_| Tensor::<3>::from_data(TensorData::new([1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.].repeat(b), [b, 4, 4]), &dev)).collect();
-        let scale = ScaleBatch { frames: tb.frames.clone(), disps, intrinsics: intrinsics_at_scale(tb.intrinsics.clone(), 0), depth_gt: None };
+        let identity: Vec<_> = (0..n - 1)
+            .map(|_| {
+                Tensor::<3>::from_data(
+                    TensorData::new([1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.].repeat(b), [b, 4, 4]),
+                    &dev,
+                )
+            })
+            .collect();
+        let scale =
+            ScaleBatch { frames: tb.frames.clone(), disps, intrinsics: intrinsics_at_scale(tb.intrinsics.clone(), 0), depth_gt: None };
         let config = LossConfig::default();
         let good = total_loss(std::slice::from_ref(&scale), &true_poses, &config).photometric.into_scalar::<f64>();
         let bad = total_loss(std::slice::from_ref(&scale), &identity, &config).photometric.into_scalar::<f64>();

@@ -51,10 +51,19 @@ fn predict_writes_every_output_at_the_input_size() {
     }
     // bf16 convolutions: the same depth maps to bf16's rounding.
     let half = dir.path().join("out_bf16");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["predict", "--quiet", "--precision", "bf16", "--outputs", "npy", "--checkpoint"]).arg(&model).arg("--input").arg(&images).arg("--out").arg(&half).output().unwrap();
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["predict", "--quiet", "--precision", "bf16", "--outputs", "npy", "--checkpoint"])
+        .arg(&model)
+        .arg("--input")
+        .arg(&images)
+        .arg("--out")
+        .arg(&half)
+        .output()
+        .unwrap();
     assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
     for k in 0..2 {
-        let (a, b) = (read_depth_npy(&out.join(format!("frame{k}.npy"))).unwrap(), read_depth_npy(&half.join(format!("frame{k}.npy"))).unwrap());
+        let (a, b) =
+            (read_depth_npy(&out.join(format!("frame{k}.npy"))).unwrap(), read_depth_npy(&half.join(format!("frame{k}.npy"))).unwrap());
         let worst = a.data_m.iter().zip(&b.data_m).map(|(x, y)| ((x - y) / x).abs()).fold(0f32, f32::max);
         assert!(worst < 1e-2, "bf16 depth differs from f32 by {worst} (relative)");
     }
@@ -62,11 +71,27 @@ fn predict_writes_every_output_at_the_input_size() {
     let black = dir.path().join("black");
     std::fs::create_dir_all(&black).unwrap();
     write_rgb(&black.join("dark.png"), &vec![0.0; 3 * w * h], w, h).unwrap();
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["predict", "--quiet", "--outputs", "npy", "--checkpoint"]).arg(&model).arg("--input").arg(&black).arg("--out").arg(dir.path().join("out_black")).output().unwrap();
+    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["predict", "--quiet", "--outputs", "npy", "--checkpoint"])
+        .arg(&model)
+        .arg("--input")
+        .arg(&black)
+        .arg("--out")
+        .arg(dir.path().join("out_black"))
+        .output()
+        .unwrap();
     assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
     let stderr = String::from_utf8_lossy(&result.stderr);
     assert!(stderr.contains("warning:") && stderr.contains("dark.png") && stderr.contains("same value"), "{stderr}");
-    let missing = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["predict", "--checkpoint"]).arg(&model).arg("--input").arg(dir.path().join("nothing")).arg("--out").arg(&out).output().unwrap();
+    let missing = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["predict", "--checkpoint"])
+        .arg(&model)
+        .arg("--input")
+        .arg(dir.path().join("nothing"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert_eq!(missing.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nothing"));
 }

@@ -40,7 +40,11 @@ fn report_writes_markdown_html_and_every_figure() {
         let img = image::open(out.join("figures").join(name)).unwrap();
         assert_eq!(img.width(), 4 * 192 + 12, "{name}: 4 panels of 3x64 px");
     }
-    let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["report", "--model", "just-a-path", "--data", "x=y", "--out"]).arg(&out).output().unwrap();
+    let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["report", "--model", "just-a-path", "--data", "x=y", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("NAME=PATH"));
 }

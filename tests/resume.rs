@@ -16,7 +16,9 @@ fn weights(path: &std::path::Path) -> Vec<f32> {
     names.sort();
     names
         .iter()
-        .flat_map(|n| st.tensor(n).unwrap().data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>())
+        .flat_map(|n| {
+            st.tensor(n).unwrap().data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>()
+        })
         .collect()
 }
 

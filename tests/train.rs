@@ -5,8 +5,8 @@ mod common;
 use burn::module::Module;
 use burn::tensor::Device;
 use indoor_geonet::data::{Loader, LoaderConfig, SnippetDataset};
-use indoor_geonet::model::load_checkpoint;
 use indoor_geonet::infer::{SnippetBatch, predict};
+use indoor_geonet::model::load_checkpoint;
 use indoor_geonet::train::{TrainInvocation, TrainMode, Validation, train, validate};
 
 use common::{fast_config, tiny_dataset};
@@ -20,10 +20,7 @@ fn val_loader(data: &std::path::Path) -> Loader {
 }
 
 /// Validation of a checkpoint (or of an untrained model with `None`).
-fn validation_of(
-    path: Option<&std::path::Path>,
-    config: &indoor_geonet::train::TrainConfig,
-) -> Validation {
+fn validation_of(path: Option<&std::path::Path>, config: &indoor_geonet::train::TrainConfig) -> Validation {
     let dev = Device::default();
     let model = match path {
         Some(p) => load_checkpoint(p, &dev, None).unwrap().0,
@@ -51,26 +48,10 @@ fn median_ratio(path: &std::path::Path, data: &std::path::Path) -> f64 {
     let (mut preds, mut gts) = (Vec::new(), Vec::new());
     for batch in val_loader(data).epoch(0) {
         let batch = batch.unwrap();
-        let (b, n, h, w) = (
-            batch.batch_size,
-            batch.snippet_len,
-            batch.height,
-            batch.width,
-        );
-        let tb = SnippetBatch::from_host(
-            &batch.frames,
-            [b, n, 3, h, w],
-            &batch.intrinsics,
-            None,
-            &dev,
-        );
+        let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
+        let tb = SnippetBatch::from_host(&batch.frames, [b, n, 3, h, w], &batch.intrinsics, None, &dev);
         let p = predict(&model, &tb.frames);
-        let depth: Vec<f32> = p.disps[0][n / 2]
-            .clone()
-            .recip()
-            .into_data()
-            .try_into_vec_as::<f32>()
-            .unwrap();
+        let depth: Vec<f32> = p.disps[0][n / 2].clone().recip().into_data().try_into_vec_as::<f32>().unwrap();
         let gt = batch.depth_m.as_ref().unwrap();
         for s in 0..b {
             for i in 0..h * w {
@@ -106,23 +87,12 @@ fn unsupervised_then_weakly_supervised_training() {
         trained.photometric,
         untrained.photometric
     );
-    for f in [
-        "config.toml",
-        "log.jsonl",
-        "loss.png",
-        "model.safetensors",
-        "best.safetensors",
-    ] {
+    for f in ["config.toml", "log.jsonl", "loss.png", "model.safetensors", "best.safetensors"] {
         assert!(unsup.out_dir.join(f).exists(), "{f} missing");
     }
     let log = std::fs::read_to_string(unsup.out_dir.join("log.jsonl")).unwrap();
     assert!(log.lines().any(|l| l.contains("\"kind\":\"validation\"")));
-    assert_eq!(
-        log.lines()
-            .filter(|l| l.contains("\"kind\":\"train\""))
-            .count(),
-        12
-    );
+    assert_eq!(log.lines().filter(|l| l.contains("\"kind\":\"train\"")).count(), 12);
 
     // Weakly supervised from the unsupervised checkpoint: metric depth, far below the
     // untrained network's error, and median(gt) / median(pred) close to 1.
@@ -134,16 +104,10 @@ fn unsupervised_then_weakly_supervised_training() {
     let out_w = train(&wsup, &TrainInvocation::default()).unwrap();
     let trained_w = validation_of(Some(&out_w.model_path), &wsup);
     let (rmse_w, rmse_0) = (trained_w.depth_rmse.unwrap(), untrained.depth_rmse.unwrap());
-    assert!(
-        rmse_w < 0.5 * rmse_0,
-        "wsup depth rmse {rmse_w} vs untrained {rmse_0}"
-    );
+    assert!(rmse_w < 0.5 * rmse_0, "wsup depth rmse {rmse_w} vs untrained {rmse_0}");
     let ratio_w = median_ratio(&out_w.model_path, &data);
     let ratio_u = median_ratio(&out.model_path, &data);
-    assert!(
-        (ratio_w - 1.0).abs() < 0.3,
-        "wsup median ratio {ratio_w} (unsup: {ratio_u})"
-    );
+    assert!((ratio_w - 1.0).abs() < 0.3, "wsup median ratio {ratio_w} (unsup: {ratio_u})");
     eprintln!(
         "photometric: untrained {:.4}, unsup {:.4}; depth rmse: untrained {rmse_0:.3}, unsup {:.3}, wsup {rmse_w:.3}; median ratio unsup {ratio_u:.3}, wsup {ratio_w:.3}",
         untrained.photometric,

@@ -91,7 +91,10 @@ fn real_ffmpeg_round_trip_when_available() {
         .unwrap();
     assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
     // 20 frames, every 2nd kept: 10 frames, 8 snippets of 3.
-    let decoded = std::fs::read_dir(out.join("frames/videos_1_clip")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png")).count();
+    let decoded = std::fs::read_dir(out.join("frames/videos_1_clip"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png"))
+        .count();
     assert_eq!(decoded, 10);
     assert_eq!(std::fs::read_to_string(out.join("train.txt")).unwrap().lines().count(), 8);
 }

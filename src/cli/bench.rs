@@ -54,14 +54,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         if let Some(d) = &args.data {
             child.arg("--data").arg(d);
         }
-        let out = child
-            .output()
-            .map_err(|e| Error::io(&exe, e))?;
+        let out = child.output().map_err(|e| Error::io(&exe, e))?;
         if !out.status.success() {
             return Err(Error::invalid("--cases", format!("case {case} failed: {}", String::from_utf8_lossy(&out.stderr).trim())));
         }
         let line = String::from_utf8_lossy(&out.stdout);
-        let v: serde_json::Value = serde_json::from_str(line.trim()).map_err(|e| Error::invalid("bench", format!("case {case} printed no result: {e}")))?;
+        let v: serde_json::Value =
+            serde_json::from_str(line.trim()).map_err(|e| Error::invalid("bench", format!("case {case} printed no result: {e}")))?;
         let r = BenchResult {
             case: case.clone(),
             seconds: v["seconds"].as_f64().unwrap_or(f64::NAN),
@@ -70,7 +69,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             peak_mib: v["peak_mib"].as_f64(),
             threads: v["threads"].as_u64().unwrap_or(0) as usize,
         };
-        println!("{:<28} {:>10.4} {:>12.2} {:>10}", r.case, r.seconds, r.samples as f64 / r.seconds, r.peak_mib.map(|m| format!("{m:.0}")).unwrap_or_else(|| "-".into()));
+        println!(
+            "{:<28} {:>10.4} {:>12.2} {:>10}",
+            r.case,
+            r.seconds,
+            r.samples as f64 / r.seconds,
+            r.peak_mib.map(|m| format!("{m:.0}")).unwrap_or_else(|| "-".into())
+        );
         results.push(r);
     }
     if let Some(path) = &args.out {

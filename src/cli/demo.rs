@@ -46,7 +46,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     };
     let outcome = run_demo(&options)?;
     println!("{:<40} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
-    let row = |name: &str, s: &crate::demo::DemoScores| println!("{name:<40} {:>12.3} {:>22.3} {:>24.3} {:>10.4}", s.depth_rmse, s.depth_rmse_median_scaled, s.abs_rel_median_scaled, s.pose_ate);
+    let row = |name: &str, s: &crate::demo::DemoScores| {
+        println!(
+            "{name:<40} {:>12.3} {:>22.3} {:>24.3} {:>10.4}",
+            s.depth_rmse, s.depth_rmse_median_scaled, s.abs_rel_median_scaled, s.pose_ate
+        )
+    };
     row("constant depth, zero motion (baseline)", &outcome.constant);
     for (k, (u, w)) in outcome.per_seed.iter().enumerate() {
         let tag = if outcome.per_seed.len() > 1 { format!(" (seed {k})") } else { String::new() };

@@ -88,13 +88,7 @@ fn loss_config(overrides: &[String]) -> Result<crate::loss::LossConfig> {
 
 fn write_json<T: serde::Serialize>(path: &Option<PathBuf>, value: &T) -> Result<()> {
     if let Some(p) = path {
-        crate::io::write_atomic(p, |w| {
-            w.write_all(
-                serde_json::to_string_pretty(value)
-                    .expect("serialises")
-                    .as_bytes(),
-            )
-        })?;
+        crate::io::write_atomic(p, |w| w.write_all(serde_json::to_string_pretty(value).expect("serialises").as_bytes()))?;
     }
     Ok(())
 }
@@ -102,41 +96,19 @@ fn write_json<T: serde::Serialize>(path: &Option<PathBuf>, value: &T) -> Result<
 /// Runs `indoor-geonet diagnose`.
 pub fn run(args: &DiagnoseArgs) -> Result<()> {
     match &args.what {
-        DiagnoseWhat::Landscape {
-            common,
-            split,
-            snippets,
-        } => {
+        DiagnoseWhat::Landscape { common, split, snippets } => {
             let loss = loss_config(&common.overrides)?;
             let set = SnippetDataset::open(&common.data, split, None)?;
             if set.is_empty() {
-                return Err(Error::format(
-                    common.data.join(format!("{split}.txt")),
-                    "the split is empty",
-                ));
+                return Err(Error::format(common.data.join(format!("{split}.txt")), "the split is empty"));
             }
             let width = set.meta().map(|m| m.width).unwrap_or(64);
             let loader = Loader::new(set, LoaderConfig::in_order(4, None))?;
-            let landscape = loss_landscape(
-                &loader,
-                &loss,
-                &default_variants(width),
-                *snippets,
-                &burn::tensor::Device::default(),
-            )?;
+            let landscape = loss_landscape(&loader, &loss, &default_variants(width), *snippets, &burn::tensor::Device::default())?;
             print!("{}", landscape.table());
             write_json(&common.json, &landscape)
         }
-        DiagnoseWhat::Fit {
-            common,
-            target,
-            snippet,
-            steps,
-            lr,
-            batch_size,
-            encoder,
-            seed,
-        } => {
+        DiagnoseWhat::Fit { common, target, snippet, steps, lr, batch_size, encoder, seed } => {
             let options = FitOptions {
                 steps: *steps,
                 lr: *lr,

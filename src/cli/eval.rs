@@ -5,9 +5,7 @@ use std::path::PathBuf;
 use serde_json::json;
 
 use crate::error::Result;
-use crate::eval::{
-    Crop, DepthEvalOptions, evaluate_depth_files, evaluate_pose_files, read_depth_stack,
-};
+use crate::eval::{Crop, DepthEvalOptions, evaluate_depth_files, evaluate_pose_files, read_depth_stack};
 
 /// Arguments of `indoor-geonet eval`.
 #[derive(Debug, clap::Args)]
@@ -55,17 +53,10 @@ fn evaluate_model(a: &ModelEvalArgs) -> Result<crate::eval::SnippetEvaluation> {
     let (model, meta) = crate::model::load_checkpoint(&a.checkpoint, &device, None)?;
     let set = crate::data::SnippetDataset::open(&a.data, &a.split, Some(meta.model.seq_len))?;
     if set.is_empty() {
-        return Err(crate::Error::format(
-            a.data.join(format!("{}.txt", a.split)),
-            "the split is empty",
-        ));
+        return Err(crate::Error::format(a.data.join(format!("{}.txt", a.split)), "the split is empty"));
     }
     let lc = crate::data::LoaderConfig::in_order(4, Some((meta.model.height, meta.model.width)));
-    let options = DepthEvalOptions {
-        min_depth_m: a.min_depth,
-        max_depth_m: a.max_depth,
-        median_scaling: false,
-    };
+    let options = DepthEvalOptions { min_depth_m: a.min_depth, max_depth_m: a.max_depth, median_scaling: false };
     let constant = crate::eval::constant_depth_for(&a.data, &set, meta.model.seq_len, &options)?;
     let loader = crate::data::Loader::new(set, lc)?;
     crate::eval::evaluate_snippets(&model.valid(), &loader, &options, constant, &device)
@@ -144,29 +135,14 @@ pub enum EvalWhat {
 /// Runs `indoor-geonet eval`.
 pub fn run(args: &EvalArgs) -> Result<()> {
     match &args.what {
-        EvalWhat::Depth {
-            pred,
-            gt,
-            scaling,
-            min_depth,
-            max_depth,
-            crop,
-            png_scale,
-            json,
-        } => {
+        EvalWhat::Depth { pred, gt, scaling, min_depth, max_depth, crop, png_scale, json } => {
             if !(min_depth < max_depth) {
-                return Err(crate::Error::invalid(
-                    "--min-depth/--max-depth",
-                    format!("need min < max, found {min_depth} and {max_depth}"),
-                ));
+                return Err(crate::Error::invalid("--min-depth/--max-depth", format!("need min < max, found {min_depth} and {max_depth}")));
             }
             let p = read_depth_stack(pred, *png_scale)?;
             let g = read_depth_stack(gt, *png_scale)?;
-            let options = DepthEvalOptions {
-                min_depth_m: *min_depth,
-                max_depth_m: *max_depth,
-                median_scaling: *scaling == Scaling::Median,
-            };
+            let options =
+                DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: *scaling == Scaling::Median };
             let r = evaluate_depth_files(&p, &g, &options, *crop, pred)?;
             if !r.skipped.is_empty() {
                 let shown: Vec<&str> = r.skipped.iter().take(5).map(String::as_str).collect();
@@ -184,10 +160,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                     json!({"abs_rel": m.abs_rel, "sq_rel": m.sq_rel, "rmse": m.rmse, "rmse_log": m.rmse_log, "a1": m.a1, "a2": m.a2, "a3": m.a3, "count": r.count, "skipped": r.skipped})
                 );
             } else {
-                println!(
-                    "{:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}",
-                    "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"
-                );
+                println!("{:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3");
                 println!(
                     "{:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4} {:>10.4}",
                     m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3
@@ -201,10 +174,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             if a.json {
                 println!("{}", serde_json::to_string(&e).expect("serialises"));
             } else {
-                for (name, m) in [
-                    ("metric", e.depth_metric),
-                    ("median-scaled", e.depth_median_scaled),
-                ] {
+                for (name, m) in [("metric", e.depth_metric), ("median-scaled", e.depth_median_scaled)] {
                     if let Some(m) = m {
                         println!(
                             "depth ({name}): abs_rel {:.4} sq_rel {:.4} rmse {:.4} rmse_log {:.4} a1 {:.4} a2 {:.4} a3 {:.4}",
@@ -212,17 +182,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                         );
                     }
                 }
-                println!(
-                    "{} frames with depth, {} snippets with poses",
-                    e.depth_count, e.pose_count
-                );
+                println!("{} frames with depth, {} snippets with poses", e.depth_count, e.pose_count);
                 if let (Some(m), Some(s)) = (e.ate_mean, e.ate_std) {
                     println!("snippet ATE {m:.4} +- {s:.4} m");
                 }
-                println!(
-                    "reconstruction RMSE {:.2} (0-255), SSIM {:.4}",
-                    e.recon_rmse, e.recon_ssim
-                );
+                println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
                 if let (Some(r), Some(q)) = (e.no_warp_recon_rmse, e.no_warp_recon_ssim) {
                     println!("no warp (baseline): reconstruction RMSE {r:.2}, SSIM {q:.4}");
                 }
@@ -237,28 +201,16 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                     json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim, "no_warp_recon_rmse": e.no_warp_recon_rmse, "no_warp_recon_ssim": e.no_warp_recon_ssim})
                 );
             } else {
-                println!(
-                    "reconstruction RMSE {:.2} (0-255), SSIM {:.4}",
-                    e.recon_rmse, e.recon_ssim
-                );
+                println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
             }
             Ok(())
         }
-        EvalWhat::Trajectory {
-            pred,
-            gt,
-            se3,
-            delta,
-            json,
-        } => {
+        EvalWhat::Trajectory { pred, gt, se3, delta, json } => {
             let p = crate::eval::read_tum_trajectory(pred)?;
             let g = crate::eval::read_tum_trajectory(gt)?;
             let (mut pm, mut gm) = (Vec::new(), Vec::new());
             for (t, m) in &p {
-                let nearest = g
-                    .iter()
-                    .min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()))
-                    .expect("non-empty");
+                let nearest = g.iter().min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs())).expect("non-empty");
                 if (nearest.0 - t).abs() <= 0.02 {
                     pm.push(*m);
                     gm.push(nearest.1);
@@ -267,10 +219,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             if pm.len() < 3 {
                 return Err(crate::Error::format(
                     pred,
-                    format!(
-                        "only {} poses pair with the ground truth within 20 ms; at least 3 are needed",
-                        pm.len()
-                    ),
+                    format!("only {} poses pair with the ground truth within 20 ms; at least 3 are needed", pm.len()),
                 ));
             }
             let (ate, align) = crate::eval::absolute_trajectory_error(&pm, &gm, !*se3);
@@ -293,10 +242,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         EvalWhat::Pose { pred, gt, json } => {
             let r = evaluate_pose_files(pred, gt)?;
             if *json {
-                println!(
-                    "{}",
-                    json!({"ate_mean": r.ate_mean, "ate_std": r.ate_std, "count": r.count})
-                );
+                println!("{}", json!({"ate_mean": r.ate_mean, "ate_std": r.ate_std, "count": r.count}));
             } else {
                 println!(
                     "snippet ATE {:.4} +- {:.4} m over {} snippets; mean rotation error {:.3} deg",

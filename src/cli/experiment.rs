@@ -71,29 +71,14 @@ fn prepare_into(
     for i in inputs {
         words.extend(["--input".into(), i.display().to_string()]);
     }
-    words.extend([
-        "--out".into(),
-        out.display().to_string(),
-        "--snippet-len".into(),
-        recipe.seq_len.to_string(),
-    ]);
-    words.extend([
-        "--stride".into(),
-        recipe.stride.to_string(),
-        "--height".into(),
-        recipe.height.to_string(),
-    ]);
-    words.extend([
-        "--width".into(),
-        recipe.width.to_string(),
-        "--val-fraction".into(),
-        val_fraction.to_string(),
-    ]);
+    words.extend(["--out".into(), out.display().to_string(), "--snippet-len".into(), recipe.seq_len.to_string()]);
+    words.extend(["--stride".into(), recipe.stride.to_string(), "--height".into(), recipe.height.to_string()]);
+    words.extend(["--width".into(), recipe.width.to_string(), "--val-fraction".into(), val_fraction.to_string()]);
     if let Some(f) = frames {
         words.extend(["--frames".into(), f.to_string()]);
     }
-    let parsed = PrepareWords::try_parse_from(&words)
-        .map_err(|e| Error::invalid("experiment", format!("preparing {}: {e}", out.display())))?;
+    let parsed =
+        PrepareWords::try_parse_from(&words).map_err(|e| Error::invalid("experiment", format!("preparing {}: {e}", out.display())))?;
     super::prepare::run(&parsed.args)
 }
 
@@ -109,45 +94,14 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         seed: args.seed,
         ..Default::default()
     };
-    let (train_dir, test_dir) = (
-        args.out.join("prepared/train"),
-        args.out.join("prepared/test"),
-    );
-    eprintln!(
-        "==> preparing the training recording(s) into {}",
-        train_dir.display()
-    );
-    prepare_into(
-        &args.train,
-        args.train_frames.as_deref(),
-        &train_dir,
-        &recipe,
-        0.1,
-    )?;
-    eprintln!(
-        "==> preparing the test recording(s) into {}",
-        test_dir.display()
-    );
+    let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));
+    eprintln!("==> preparing the training recording(s) into {}", train_dir.display());
+    prepare_into(&args.train, args.train_frames.as_deref(), &train_dir, &recipe, 0.1)?;
+    eprintln!("==> preparing the test recording(s) into {}", test_dir.display());
     // Every test snippet lands in train.txt (no validation cut): that split is scored.
-    prepare_into(
-        &args.test,
-        args.test_frames.as_deref(),
-        &test_dir,
-        &recipe,
-        0.0,
-    )?;
-    let outcome = run_experiment(
-        &train_dir,
-        &test_dir,
-        "train",
-        &args.out,
-        &recipe,
-        !args.quiet,
-    )?;
-    println!(
-        "{:<14} {:>12} {:>22} {:>24} {:>10}",
-        "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE"
-    );
+    prepare_into(&args.test, args.test_frames.as_deref(), &test_dir, &recipe, 0.0)?;
+    let outcome = run_experiment(&train_dir, &test_dir, "train", &args.out, &recipe, !args.quiet)?;
+    println!("{:<14} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
     for (name, s) in &outcome.scores {
         println!(
             "{name:<14} {:>12.3} {:>22.3} {:>24.3} {:>10.4}",

@@ -5,7 +5,9 @@ use std::path::PathBuf;
 use burn::tensor::Device;
 
 use crate::error::Result;
-use crate::model::{CheckpointMeta, EncoderKind, ModelConfig, count_parameters, import_torchvision_encoder, load_checkpoint, save_checkpoint, summarize};
+use crate::model::{
+    CheckpointMeta, EncoderKind, ModelConfig, count_parameters, import_torchvision_encoder, load_checkpoint, save_checkpoint, summarize,
+};
 
 /// Arguments of `indoor-geonet model`.
 #[derive(Debug, clap::Args)]
@@ -88,7 +90,10 @@ pub fn run(args: &ModelArgs) -> Result<()> {
                     (config.init(&device), config, "configuration".to_string())
                 }
             };
-            println!("{header}: encoder {}, input {}x{} (HxW), {} frames per snippet", config.depth.encoder, config.height, config.width, config.seq_len);
+            println!(
+                "{header}: encoder {}, input {}x{} (HxW), {} frames per snippet",
+                config.depth.encoder, config.height, config.width, config.seq_len
+            );
             println!("{:<22} {:>24} {:>12}", "layer", "output [B,C,H,W]", "parameters");
             for row in summarize(&model, &config, &device) {
                 println!("{:<22} {:>24} {:>12}", row.name, format!("{:?}", row.output), row.params);

@@ -8,6 +8,7 @@ use nalgebra::Matrix4;
 use rayon::prelude::*;
 use serde_json::json;
 
+use super::load_inference_model;
 use super::prepare::{InputFormat, open_recording};
 use crate::data::{FolderOptions, format_pose_line, resize_rgb_area};
 use crate::error::{Error, Result};
@@ -16,7 +17,6 @@ use crate::geometry::Intrinsics;
 use crate::infer::{chain_poses, consecutive_poses};
 use crate::io::write_curve_png;
 use crate::model::Precision;
-use super::load_inference_model;
 
 /// Arguments of `indoor-geonet odometry`.
 #[derive(Debug, clap::Args)]
@@ -64,7 +64,10 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     let s = args.stride;
     let count = seq.frames.len();
     if count < (n - 1) * s + 1 {
-        return Err(Error::format(&args.input, format!("{count} frames: at least {} are needed for {n}-frame snippets with stride {s}", (n - 1) * s + 1)));
+        return Err(Error::format(
+            &args.input,
+            format!("{count} frames: at least {} are needed for {n}-frame snippets with stride {s}", (n - 1) * s + 1),
+        ));
     }
     // Every s-th frame, resized to the model's input, decoded in parallel.
     let indices: Vec<usize> = (0..count).step_by(s).collect();
@@ -98,9 +101,16 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
         let aligned: Vec<(f64, f64)> = positions(&trajectory).iter().map(|p| align.apply(p)).map(|p| (p.x, -p.z)).collect();
         series.push(([30, 160, 60], top(&gt_rel)));
         series.push(([200, 50, 40], aligned));
-        let metrics = json!({"frames": trajectory.len(), "ate_rmse_sim3": ate, "scale": align.scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r});
-        crate::io::write_atomic(&args.out.join("metrics.json"), |f| f.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
-        println!("ATE (sim(3) aligned) {ate:.4} m, RPE {rpe_t:.4} m / {rpe_r:.3} deg per step, scale {:.3}, {} poses", align.scale, trajectory.len());
+        let metrics =
+            json!({"frames": trajectory.len(), "ate_rmse_sim3": ate, "scale": align.scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r});
+        crate::io::write_atomic(&args.out.join("metrics.json"), |f| {
+            f.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes())
+        })?;
+        println!(
+            "ATE (sim(3) aligned) {ate:.4} m, RPE {rpe_t:.4} m / {rpe_r:.3} deg per step, scale {:.3}, {} poses",
+            align.scale,
+            trajectory.len()
+        );
     } else {
         series.push(([200, 50, 40], top(&trajectory)));
         println!("{} poses (no ground truth to compare with)", trajectory.len());

@@ -4,13 +4,16 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::load_inference_model;
 use crate::data::resize_rgb_area;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::infer::{ASSUMED_HFOV_DEG, point_cloud};
-use crate::io::{extract_video_frames, is_video, ColourMap, DepthMap, colourize_depth, read_rgb, write_depth_npy, write_depth_png, write_ply, write_png_bytes};
+use crate::io::{
+    ColourMap, DepthMap, colourize_depth, extract_video_frames, is_video, read_rgb, write_depth_npy, write_depth_png, write_ply,
+    write_png_bytes,
+};
 use crate::model::Precision;
-use super::load_inference_model;
 
 /// What `predict` writes for each image.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -99,7 +102,10 @@ pub fn run(args: &PredictArgs) -> Result<()> {
             None => eprintln!("warning: {msg}"),
         };
         if img.data.first().is_none_or(|v0| img.data.iter().all(|v| v == v0)) {
-            warn(format!("{}: every pixel has the same value (an empty or black frame): its depth map says nothing of the scene", path.display()));
+            warn(format!(
+                "{}: every pixel has the same value (an empty or black frame): its depth map says nothing of the scene",
+                path.display()
+            ));
         }
         let input: Vec<f32> = resize_rgb_area(&img.data, 3, w, h, mw, mh).iter().map(|v| v * 2.0 - 1.0).collect();
         let x = Tensor::<4>::from_data(TensorData::new(input, [1, 3, mh, mw]), &device);
@@ -114,7 +120,10 @@ pub fn run(args: &PredictArgs) -> Result<()> {
                     let file = args.out.join(format!("{stem}_depth.png"));
                     let beyond = write_depth_png(&file, &depth, 1000.0)?;
                     if beyond > 0 {
-                        warn(format!("{}: {beyond} pixels predicted beyond 65.535 m, written as 0 (no depth); use --outputs npy", file.display()));
+                        warn(format!(
+                            "{}: {beyond} pixels predicted beyond 65.535 m, written as 0 (no depth); use --outputs npy",
+                            file.display()
+                        ));
                     }
                 }
                 Output::Color => {

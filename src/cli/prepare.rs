@@ -4,9 +4,8 @@ use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::data::{
-    INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, FolderOptions, FolderReader, FrameSubset, KittiOdometryReader, KittiRawReader,
-    MobileRgbdReader, PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare,
-    read_frame_list, write_kitti_test_set,
+    FolderOptions, FolderReader, FrameSubset, INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, KittiOdometryReader, KittiRawReader, MobileRgbdReader,
+    PrepareConfig, SequenceReader, SevenScenesReader, TumReader, prepare, read_frame_list, write_kitti_test_set,
 };
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -163,28 +162,13 @@ fn find_videos(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
 
 /// Decodes a video into `<out>/frames/<name>/` (once: a `.complete` marker records a
 /// finished decode) and reads the frames as a plain folder.
-fn open_video(
-    video: &Path,
-    root: &Path,
-    args: &PrepareArgs,
-    k: Option<Intrinsics>,
-) -> Result<Box<dyn SequenceReader>> {
+fn open_video(video: &Path, root: &Path, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
     if args.frame_step == 0 {
         return Err(Error::invalid("--frame-step", "must be at least 1"));
     }
     let rel = video.strip_prefix(root).unwrap_or(video);
-    let name: String = rel
-        .with_extension("")
-        .to_string_lossy()
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
+    let name: String =
+        rel.with_extension("").to_string_lossy().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
     let frames = args.out.join("frames").join(&name);
     let marker = frames.join(".complete");
     if !marker.exists() {
@@ -196,12 +180,7 @@ fn open_video(
     let k = match k {
         Some(k) => k,
         None => {
-            let found = video
-                .ancestors()
-                .skip(1)
-                .take(5)
-                .map(|d| d.join("calibration.txt"))
-                .find(|p| p.is_file());
+            let found = video.ancestors().skip(1).take(5).map(|d| d.join("calibration.txt")).find(|p| p.is_file());
             match found {
                 Some(p) => crate::data::read_calibration(&p)?,
                 None => {
@@ -229,18 +208,13 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     if dir.join("rgb.txt").is_file() {
         return Some(InputFormat::Tum);
     }
-    if dir.join("calib.txt").is_file()
-        && dir.join("times.txt").is_file()
-        && dir.join("image_2").is_dir()
-    {
+    if dir.join("calib.txt").is_file() && dir.join("times.txt").is_file() && dir.join("image_2").is_dir() {
         return Some(InputFormat::KittiOdometry);
     }
     if dir.join("image_02/data").is_dir() {
         return Some(InputFormat::KittiRaw);
     }
-    if crate::data::mobilergbd::is_mobilergbd_raw(dir)
-        || crate::data::mobilergbd::is_mobilergbd_png(dir)
-    {
+    if crate::data::mobilergbd::is_mobilergbd_raw(dir) || crate::data::mobilergbd::is_mobilergbd_png(dir) {
         return Some(InputFormat::Mobilergbd);
     }
     let entries = std::fs::read_dir(dir).ok()?;
@@ -255,12 +229,7 @@ fn detect(dir: &Path) -> Option<InputFormat> {
     images.then_some(InputFormat::Folder)
 }
 
-fn open_one(
-    dir: &Path,
-    format: InputFormat,
-    args: &PrepareArgs,
-    k: Option<Intrinsics>,
-) -> Result<Box<dyn SequenceReader>> {
+fn open_one(dir: &Path, format: InputFormat, args: &PrepareArgs, k: Option<Intrinsics>) -> Result<Box<dyn SequenceReader>> {
     let folder = FolderOptions {
         images: dir.to_path_buf(),
         depth_dir: args.depth_dir.clone(),
@@ -269,9 +238,7 @@ fn open_one(
         intrinsics: k,
         fps: args.fps,
     };
-    if format == InputFormat::Mobilergbd
-        || (format == InputFormat::Auto && detect(dir) == Some(InputFormat::Mobilergbd))
-    {
+    if format == InputFormat::Mobilergbd || (format == InputFormat::Auto && detect(dir) == Some(InputFormat::Mobilergbd)) {
         let reader = MobileRgbdReader::open(dir, args.calibration.as_deref())?;
         return Ok(Box::new(match k {
             Some(k) => reader.with_colour_intrinsics(k),
@@ -283,12 +250,7 @@ fn open_one(
 
 /// Opens one recording folder as `format` (`Auto` detects it); `folder` holds the
 /// options of the plain-folder format.
-pub fn open_recording(
-    dir: &Path,
-    format: InputFormat,
-    k: Option<Intrinsics>,
-    folder: FolderOptions,
-) -> Result<Box<dyn SequenceReader>> {
+pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, folder: FolderOptions) -> Result<Box<dyn SequenceReader>> {
     let format = match format {
         InputFormat::Auto => detect(dir).ok_or_else(|| Error::format(dir, "no recording here: expected rgb.txt (TUM), frame-*.color.* (7-Scenes), video/video.raw or calib_cam.txt (MobileRGBD), KITTI folders or images"))?,
         f => f,
@@ -297,23 +259,14 @@ pub fn open_recording(
         InputFormat::Tum => Box::new(TumReader::open(dir, k)?),
         InputFormat::SevenScenes => Box::new(SevenScenesReader::open(dir, k)?),
         InputFormat::KittiOdometry => {
-            let seq = dir
-                .file_name()
-                .map(|n| n.to_string_lossy().to_string())
-                .unwrap_or_default();
-            let root = dir
-                .parent()
-                .and_then(Path::parent)
-                .ok_or_else(|| Error::format(dir, "expected <root>/sequences/XX"))?;
+            let seq = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            let root = dir.parent().and_then(Path::parent).ok_or_else(|| Error::format(dir, "expected <root>/sequences/XX"))?;
             Box::new(KittiOdometryReader::open(root, &seq)?)
         }
         InputFormat::KittiRaw => Box::new(KittiRawReader::open(dir)?),
         InputFormat::Mobilergbd => Box::new(MobileRgbdReader::open(dir, None)?),
         InputFormat::Video => {
-            return Err(Error::invalid(
-                "--format",
-                "video inputs are opened by open_inputs",
-            ));
+            return Err(Error::invalid("--format", "video inputs are opened by open_inputs"));
         }
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })
@@ -321,16 +274,9 @@ pub fn open_recording(
 
 /// Opens every input as one or more sequences.
 pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
-    let k = args
-        .intrinsics
-        .as_deref()
-        .map(|t| Intrinsics::parse(t, "--intrinsics"))
-        .transpose()?;
+    let k = args.intrinsics.as_deref().map(|t| Intrinsics::parse(t, "--intrinsics")).transpose()?;
     if args.input.len() > 1 && (args.depth_dir.is_some() || args.poses.is_some()) {
-        return Err(Error::invalid(
-            "--depth-dir/--poses",
-            "apply to a single --input folder",
-        ));
+        return Err(Error::invalid("--depth-dir/--poses", "apply to a single --input folder"));
     }
     let mut readers = Vec::new();
     for dir in &args.input {
@@ -342,19 +288,9 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
                 find_videos(dir, 0, &mut videos);
             }
             if videos.is_empty() {
-                return Err(Error::format(
-                    dir,
-                    format!(
-                        "no videos ({}) here",
-                        crate::io::VIDEO_EXTENSIONS.join(", ")
-                    ),
-                ));
+                return Err(Error::format(dir, format!("no videos ({}) here", crate::io::VIDEO_EXTENSIONS.join(", "))));
             }
-            let root = if dir.is_file() {
-                dir.parent().unwrap_or(dir)
-            } else {
-                dir.as_path()
-            };
+            let root = if dir.is_file() { dir.parent().unwrap_or(dir) } else { dir.as_path() };
             for v in videos {
                 readers.push(open_video(&v, root, args, k)?);
             }
@@ -364,11 +300,7 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
             InputFormat::Auto => detect(dir),
             f => {
                 let found = detect(dir);
-                if found.is_some() || f == InputFormat::Folder {
-                    Some(f)
-                } else {
-                    None
-                }
+                if found.is_some() || f == InputFormat::Folder { Some(f) } else { None }
             }
         };
         if let Some(format) = direct {
@@ -392,11 +324,7 @@ pub fn open_inputs(args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
             ));
         }
         for sub in subs {
-            let format = if args.format == InputFormat::Auto {
-                detect(&sub).expect("detected above")
-            } else {
-                args.format
-            };
+            let format = if args.format == InputFormat::Auto { detect(&sub).expect("detected above") } else { args.format };
             readers.push(open_one(&sub, format, args, k)?);
         }
     }
@@ -421,9 +349,7 @@ fn is_kitti(dir: &Path, format: InputFormat) -> bool {
         InputFormat::Auto => detect(d),
         f => Some(f),
     };
-    let k = |f: Option<InputFormat>| {
-        matches!(f, Some(InputFormat::KittiRaw | InputFormat::KittiOdometry))
-    };
+    let k = |f: Option<InputFormat>| matches!(f, Some(InputFormat::KittiRaw | InputFormat::KittiOdometry));
     if detect(dir).is_some() || format != InputFormat::Auto {
         return k(of(dir));
     }
@@ -433,10 +359,7 @@ fn is_kitti(dir: &Path, format: InputFormat) -> bool {
 
 /// Applies `--exclude-drives-of` and `--static-frames` to the opened recordings (matched
 /// by recording name, which for KITTI raw is the drive folder).
-fn apply_frame_lists(
-    readers: Vec<Box<dyn SequenceReader>>,
-    args: &PrepareArgs,
-) -> Result<Vec<Box<dyn SequenceReader>>> {
+fn apply_frame_lists(readers: Vec<Box<dyn SequenceReader>>, args: &PrepareArgs) -> Result<Vec<Box<dyn SequenceReader>>> {
     let excluded: HashSet<String> = match &args.exclude_drives_of {
         Some(p) => read_frame_list(p)?.into_iter().map(|f| f.drive).collect(),
         None => HashSet::new(),
@@ -456,9 +379,7 @@ fn apply_frame_lists(
                     let name = r.sequence().name.clone();
                     let subset = FrameSubset::positions(r, range.clone());
                     if subset.sequence().frames.is_empty() {
-                        eprintln!(
-                            "warning: --frames {spec}: recording {name} has no frame in that range"
-                        );
+                        eprintln!("warning: --frames {spec}: recording {name} has no frame in that range");
                     }
                     Box::new(subset) as Box<dyn SequenceReader>
                 })
@@ -484,25 +405,16 @@ fn apply_frame_lists(
         }
     }
     if args.exclude_drives_of.is_some() {
-        eprintln!(
-            "left out {} of {before} recordings named in the test list",
-            before - out.len()
-        );
+        eprintln!("left out {} of {before} recordings named in the test list", before - out.len());
     }
     if args.static_frames.is_some() {
         eprintln!("removed {removed} static frames");
     }
     if out.iter().all(|r| r.sequence().frames.is_empty()) && args.frames.is_some() {
-        return Err(Error::invalid(
-            "--frames",
-            "no recording has a frame in that range",
-        ));
+        return Err(Error::invalid("--frames", "no recording has a frame in that range"));
     }
     if out.is_empty() {
-        return Err(Error::invalid(
-            "--exclude-drives-of",
-            "every input recording is a test drive: nothing left to prepare",
-        ));
+        return Err(Error::invalid("--exclude-drives-of", "every input recording is a test drive: nothing left to prepare"));
     }
     Ok(out)
 }
@@ -511,21 +423,14 @@ fn apply_frame_lists(
 /// recording's end).
 fn parse_frame_range(spec: &str) -> Result<std::ops::Range<usize>> {
     let bad = |why: &str| {
-        Error::invalid(
-            "--frames",
-            format!(
-                "expected START:END (0-based frame positions, END excluded), found {spec:?}: {why}"
-            ),
-        )
+        Error::invalid("--frames", format!("expected START:END (0-based frame positions, END excluded), found {spec:?}: {why}"))
     };
     let (a, b) = spec.split_once(':').ok_or_else(|| bad("no ':'"))?;
     let num = |t: &str, default: usize| {
         if t.trim().is_empty() {
             Ok(default)
         } else {
-            t.trim()
-                .parse::<usize>()
-                .map_err(|_| bad(&format!("{t:?} is not a frame position")))
+            t.trim().parse::<usize>().map_err(|_| bad(&format!("{t:?} is not a frame position")))
         }
     };
     let (start, end) = (num(a, 0)?, num(b, usize::MAX)?);
@@ -540,10 +445,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     let start = std::time::Instant::now();
     if let Some(list) = &args.test_files {
         let [root] = args.input.as_slice() else {
-            return Err(Error::invalid(
-                "--input",
-                "with --test-files, give one --input: the KITTI raw root holding the date folders",
-            ));
+            return Err(Error::invalid("--input", "with --test-files, give one --input: the KITTI raw root holding the date folders"));
         };
         let frames = read_frame_list(list)?;
         let n = write_kitti_test_set(root, &frames, &args.out, true)?;
@@ -558,10 +460,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     }
     let readers = apply_frame_lists(open_inputs(args)?, args)?;
     let kitti = args.input.iter().all(|dir| is_kitti(dir, args.format));
-    let (height, width) = (
-        args.height.unwrap_or(if kitti { 128 } else { 144 }),
-        args.width.unwrap_or(if kitti { 416 } else { 256 }),
-    );
+    let (height, width) = (args.height.unwrap_or(if kitti { 128 } else { 144 }), args.width.unwrap_or(if kitti { 416 } else { 256 }));
     let config = PrepareConfig {
         out: args.out.clone(),
         snippet_len: args.snippet_len,
@@ -610,7 +509,8 @@ mod tests {
         assert_eq!(parse_frame_range("0:200").unwrap(), 0..200);
         assert_eq!(parse_frame_range("200:").unwrap(), 200..usize::MAX);
         assert_eq!(parse_frame_range(":50").unwrap(), 0..50);
-        for (bad, why) in [("12", "no ':'"), ("a:5", "\"a\" is not a frame position"), ("9:3", "START must be below END"), ("4:4", "below")] {
+        for (bad, why) in [("12", "no ':'"), ("a:5", "\"a\" is not a frame position"), ("9:3", "START must be below END"), ("4:4", "below")]
+        {
             let e = parse_frame_range(bad).unwrap_err().to_string();
             assert!(e.contains("--frames") && e.contains(why), "{bad}: {e}");
         }

@@ -32,9 +32,7 @@ pub struct ReportArgs {
 }
 
 fn pair(text: &str, field: &str) -> Result<(String, PathBuf)> {
-    let (name, path) = text
-        .split_once('=')
-        .ok_or_else(|| Error::invalid(field, format!("expected NAME=PATH, found {text:?}")))?;
+    let (name, path) = text.split_once('=').ok_or_else(|| Error::invalid(field, format!("expected NAME=PATH, found {text:?}")))?;
     if name.is_empty() {
         return Err(Error::invalid(field, format!("empty name in {text:?}")));
     }
@@ -63,48 +61,29 @@ pub fn run(args: &ReportArgs) -> Result<()> {
             ));
         }
     }
-    let named: Vec<(&str, &crate::model::GeoNetModel)> =
-        models.iter().map(|(n, _, m, _)| (n.as_str(), m)).collect();
+    let named: Vec<(&str, &crate::model::GeoNetModel)> = models.iter().map(|(n, _, m, _)| (n.as_str(), m)).collect();
     let mut sections = Vec::new();
     for (i, d) in args.datasets.iter().enumerate() {
         let (name, dir) = pair(d, "--data")?;
         let set = SnippetDataset::open(&dir, &args.split, Some(first.seq_len))?;
         if set.is_empty() {
-            return Err(Error::format(
-                dir.join(format!("{}.txt", args.split)),
-                "the split is empty",
-            ));
+            return Err(Error::format(dir.join(format!("{}.txt", args.split)), "the split is empty"));
         }
         let lc = LoaderConfig::in_order(4, Some((first.height, first.width)));
         let constant = crate::eval::constant_depth_for(&dir, &set, first.seq_len, &DepthEvalOptions::default())?;
         let loader = Loader::new(set, lc)?;
         let evals = named
             .iter()
-            .map(|(_, m)| {
-                evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device)
-            })
+            .map(|(_, m)| evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device))
             .collect::<Result<Vec<_>>>()?;
         eprintln!("evaluated {} model(s) on {name}", named.len());
-        sections.push(build_section(
-            &name,
-            &loader,
-            &named,
-            &evals,
-            &args.out,
-            &format!("d{i}_"),
-            &device,
-        )?);
+        sections.push(build_section(&name, &loader, &named, &evals, &args.out, &format!("d{i}_"), &device)?);
     }
     let intro = format!(
         "Models: {}. Split: {}.",
         models
             .iter()
-            .map(|(n, p, _, meta)| format!(
-                "{n} (`{}`, {} steps, {})",
-                p.display(),
-                meta.step,
-                meta.training_mode
-            ))
+            .map(|(n, p, _, meta)| format!("{n} (`{}`, {} steps, {})", p.display(), meta.step, meta.training_mode))
             .collect::<Vec<_>>()
             .join("; "),
         args.split

@@ -51,7 +51,10 @@ pub fn run(args: &WarpArgs) -> Result<()> {
     let source = read_rgb(&args.source)?;
     let depth = read_depth(&args.depth, args.depth_scale)?;
     if source.width < 2 || source.height < 2 {
-        return Err(Error::format(&args.source, format!("the source image must be at least 2x2, found {}x{}", source.width, source.height)));
+        return Err(Error::format(
+            &args.source,
+            format!("the source image must be at least 2x2, found {}x{}", source.width, source.height),
+        ));
     }
     if !depth.data_m.iter().any(|d| d.is_finite() && *d > 0.0) {
         eprintln!("warning: {}: no valid depth pixel (every value 0 or non-finite): the synthesised view is empty", args.depth.display());

@@ -43,7 +43,11 @@ pub fn retain_freed_memory() -> bool {
 fn apply() -> bool {
     // SAFETY: mallopt only changes the allocator's parameters; it is thread-safe in
     // glibc and takes effect for later allocations.
-    unsafe { libc::mallopt(libc::M_MMAP_MAX, 0) == 1 && libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX) == 1 && libc::mallopt(libc::M_TOP_PAD, TOP_PAD_BYTES) == 1 }
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0) == 1
+            && libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX) == 1
+            && libc::mallopt(libc::M_TOP_PAD, TOP_PAD_BYTES) == 1
+    }
 }
 
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]

@@ -34,7 +34,13 @@ pub trait BatchNormTrainBackend: burn::backend::Backend {
     /// Normalises `x` `[B, C, H, W]` per channel with its batch mean and biased variance,
     /// then scales by `gamma` and shifts by `beta` (`[C]`), then applies a ReLU where
     /// `relu`. Returns the output, the mean and the variance (`[C]`, not differentiated).
-    fn batch_norm_train_planes(x: FloatTensor<Self>, gamma: FloatTensor<Self>, beta: FloatTensor<Self>, relu: bool, epsilon: f64) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+    fn batch_norm_train_planes(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        relu: bool,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 
     /// [`Self::batch_norm_train_planes`] with `residual` (`x`'s shape) added before the
     /// ReLU.
@@ -77,7 +83,9 @@ pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>
     }
     let (x, gamma, beta) = (x.into_dispatch(), bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
     let (out, mean, var) = match residual {
-        Some(r) => <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes_residual(x, gamma, beta, r.into_dispatch(), true, bn.epsilon),
+        Some(r) => {
+            <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes_residual(x, gamma, beta, r.into_dispatch(), true, bn.epsilon)
+        }
         None => <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x, gamma, beta, true, bn.epsilon),
     };
     update_running(bn, mean, var);
@@ -88,7 +96,12 @@ pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>
 fn dedicated(bn: &BatchNorm, x: &Tensor<4>, residual: Option<&Tensor<4>>) -> bool {
     let training = x.device().is_autodiff() && bn.training.is_enabled();
     let residual_fits = residual.is_none_or(|r| r.dims() == x.dims() && r.dtype() == x.dtype() && runs_on_cpu_kernels(&[x, r]));
-    training && !generic_forced() && !crate::cpu::switches::Switch::BurnBn.is_set() && runs_on_cpu_kernels(&[x]) && bn.gamma.val().dtype() == x.dtype() && residual_fits
+    training
+        && !generic_forced()
+        && !crate::cpu::switches::Switch::BurnBn.is_set()
+        && runs_on_cpu_kernels(&[x])
+        && bn.gamma.val().dtype() == x.dtype()
+        && residual_fits
 }
 
 /// Updates `bn`'s running statistics with a batch's mean and variance as burn does.
@@ -216,12 +229,24 @@ fn map_planes<T: Real, const M: usize, G: Fn([T; M]) -> T>(inputs: [&[T]; M], p:
     out
 }
 
-fn forward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, beta: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
+fn forward_typed<T: Real>(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    residual: Option<&FlexTensor>,
+    relu: bool,
+    epsilon: f64,
+) -> (FlexTensor, Vec<f64>, Vec<f64>) {
     let p = Planes::of(x);
     let (xs, gs, bs) = (slice::<T>(x), slice::<T>(gamma), slice::<T>(beta));
     assert!(gs.len() == p.c && bs.len() == p.c, "batch_norm_train_planes: gamma and beta of {} channels", p.c);
     let rs = residual.map_or(&[][..], slice::<T>);
-    assert!(residual.is_none() || rs.len() == xs.len(), "batch_norm_train_planes_residual: a residual of {} values for {}", rs.len(), xs.len());
+    assert!(
+        residual.is_none() || rs.len() == xs.len(),
+        "batch_norm_train_planes_residual: a residual of {} values for {}",
+        rs.len(),
+        xs.len()
+    );
     let (mean, var) = statistics(xs, p);
     let scale: Vec<f64> = (0..p.c).map(|c| gs[c].to_f64() / (var[c] + epsilon).sqrt()).collect();
     let shift: Vec<f64> = (0..p.c).map(|c| bs[c].to_f64() - mean[c] * scale[c]).collect();
@@ -255,24 +280,51 @@ fn stats_tensors(dtype: burn::backend::DType, mean: &[f64], var: &[f64]) -> (Fle
     (by_dtype!(channel_tensor, dtype, mean, dtype), by_dtype!(channel_tensor, dtype, var, dtype))
 }
 
-fn forward(x: &FlexTensor, gamma: &FlexTensor, beta: FlexTensor, residual: Option<FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, Vec<f64>, Vec<f64>) {
+fn forward(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: FlexTensor,
+    residual: Option<FlexTensor>,
+    relu: bool,
+    epsilon: f64,
+) -> (FlexTensor, Vec<f64>, Vec<f64>) {
     let beta = beta.to_contiguous();
     let residual = residual.map(|r| r.to_contiguous());
     by_dtype!(forward_typed, x.dtype(), x, gamma, &beta, residual.as_ref(), relu, epsilon)
 }
 
 impl BatchNormTrainBackend for Flex {
-    fn batch_norm_train_planes(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, relu: bool, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
+    fn batch_norm_train_planes(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        relu: bool,
+        epsilon: f64,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
         plain(x, gamma, beta, None, relu, epsilon)
     }
 
-    fn batch_norm_train_planes_residual(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, residual: FlexTensor, relu: bool, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
+    fn batch_norm_train_planes_residual(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        residual: FlexTensor,
+        relu: bool,
+        epsilon: f64,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
         plain(x, gamma, beta, Some(residual), relu, epsilon)
     }
 }
 
 /// The op without autodiff: the output and the statistics as tensors.
-fn plain(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, residual: Option<FlexTensor>, relu: bool, epsilon: f64) -> (FlexTensor, FlexTensor, FlexTensor) {
+fn plain(
+    x: FlexTensor,
+    gamma: FlexTensor,
+    beta: FlexTensor,
+    residual: Option<FlexTensor>,
+    relu: bool,
+    epsilon: f64,
+) -> (FlexTensor, FlexTensor, FlexTensor) {
     let dtype = x.dtype();
     let (out, mean, var) = forward(&x.to_contiguous(), &gamma.to_contiguous(), beta, residual, relu, epsilon);
     let (mean, var) = stats_tensors(dtype, &mean, &var);
@@ -284,7 +336,13 @@ fn plain(x: FlexTensor, gamma: FlexTensor, beta: FlexTensor, residual: Option<Fl
 /// `dbeta = sum(g)`, with `xhat = (x - mean) / std` per channel and `g` the output
 /// gradient `dy`, or `dy` through the ReLU whose output was `relu_out` (masked in each
 /// pass instead of materialised).
-fn backward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, dy: &FlexTensor, relu_out: Option<&FlexTensor>, stats: &Stats) -> [FlexTensor; 3] {
+fn backward_typed<T: Real>(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    dy: &FlexTensor,
+    relu_out: Option<&FlexTensor>,
+    stats: &Stats,
+) -> [FlexTensor; 3] {
     let p = Planes::of(x);
     let (xs, gs, dys) = (slice::<T>(x), slice::<T>(gamma), slice::<T>(dy));
     let inv: Vec<f64> = stats.var.iter().map(|v| 1.0 / (v + stats.epsilon).sqrt()).collect();
@@ -320,7 +378,11 @@ fn backward_typed<T: Real>(x: &FlexTensor, gamma: &FlexTensor, dy: &FlexTensor, 
         }),
     };
     let (dtype, shape) = (x.dtype(), x.layout().shape());
-    [new_tensor(dx, [shape[0], shape[1], shape[2], shape[3]], dtype), channel_tensor::<T>(&sum_dy_xhat, dtype), channel_tensor::<T>(&sum_dy, dtype)]
+    [
+        new_tensor(dx, [shape[0], shape[1], shape[2], shape[3]], dtype),
+        channel_tensor::<T>(&sum_dy_xhat, dtype),
+        channel_tensor::<T>(&sum_dy, dtype),
+    ]
 }
 
 /// The batch statistics the forward used, in f64.
@@ -387,7 +449,13 @@ fn tracked<C: CheckpointStrategy, const N: usize>(
 }
 
 impl<C: CheckpointStrategy> BatchNormTrainBackend for Autodiff<Flex, C> {
-    fn batch_norm_train_planes(x: FloatTensor<Self>, gamma: FloatTensor<Self>, beta: FloatTensor<Self>, relu: bool, epsilon: f64) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+    fn batch_norm_train_planes(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        relu: bool,
+        epsilon: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let nodes = [x.node(), gamma.node(), beta.node()];
         tracked::<C, 3>(nodes, &x, &gamma, (beta.into_primitive(), None), relu, epsilon)
     }
@@ -457,7 +525,12 @@ mod tests {
             ]
         };
         let (ours, theirs) = (run(true), run(false));
-        for (name, a, b) in ["output", "input gradient", "gamma gradient", "beta gradient", "running mean", "running variance"].iter().zip(&ours).zip(&theirs).map(|((n, a), b)| (n, a, b)) {
+        for (name, a, b) in ["output", "input gradient", "gamma gradient", "beta gradient", "running mean", "running variance"]
+            .iter()
+            .zip(&ours)
+            .zip(&theirs)
+            .map(|((n, a), b)| (n, a, b))
+        {
             let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
             assert!(max_diff(a, b) / scale < tol, "{dtype:?} {name}: differs by {}", max_diff(a, b));
         }
@@ -491,7 +564,13 @@ mod tests {
                         })
                     };
                     let grads = (y.clone() * upstream.clone()).sum().backward();
-                    let mut out = vec![to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(bn.gamma.grad(&grads).unwrap()), to_vec(bn.beta.grad(&grads).unwrap()), to_vec(bn.running_mean.value())];
+                    let mut out = vec![
+                        to_vec(y),
+                        to_vec(x.grad(&grads).unwrap()),
+                        to_vec(bn.gamma.grad(&grads).unwrap()),
+                        to_vec(bn.beta.grad(&grads).unwrap()),
+                        to_vec(bn.running_mean.value()),
+                    ];
                     if with_residual {
                         out.push(to_vec(r.grad(&grads).unwrap()));
                     }

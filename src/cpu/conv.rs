@@ -55,7 +55,14 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
     /// `[C_out]`, then applies a ReLU where `relu`. `stride` and symmetric zero
     /// `padding` are `[rows, columns]`. Output `[B, C_out, (H + 2 pad - kh) / stride + 1,
     /// (W + 2 pad - kw) / stride + 1]`.
-    fn conv2d_gemm(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self>;
+    fn conv2d_gemm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        relu: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self>;
 
     /// [`Self::conv2d_gemm`] with `residual` (the output's shape) added before the ReLU.
     fn conv2d_gemm_residual(
@@ -137,7 +144,11 @@ fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<
     let plain = conv.groups == 1 && conv.dilation == [1, 1];
     let on_kernels = if weight.dtype() == DType::BF16 {
         // Inference only (no backward): the input and residual f32 on flex without autodiff.
-        bf16_available() && x.dtype() == DType::F32 && residual.is_none_or(|r| r.dtype() == DType::F32 && is_plain_flex(&r.device())) && is_plain_flex(&x.device()) && is_plain_flex(&weight.device())
+        bf16_available()
+            && x.dtype() == DType::F32
+            && residual.is_none_or(|r| r.dtype() == DType::F32 && is_plain_flex(&r.device()))
+            && is_plain_flex(&x.device())
+            && is_plain_flex(&weight.device())
     } else {
         match residual {
             Some(r) => runs_on_cpu_kernels(&[x, weight, r]),
@@ -152,9 +163,18 @@ fn burn_conv_selected() -> bool {
     crate::cpu::switches::Switch::BurnConv.is_set()
 }
 
-fn forward(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+fn forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+    residual: Option<&FlexTensor>,
+    relu: bool,
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> FlexTensor {
     let g = Geom::new(x, weight, stride, padding);
-    let (x, weight, bias, residual) = (x.to_contiguous(), weight.to_contiguous(), bias.to_contiguous(), residual.map(|r| r.clone().to_contiguous()));
+    let (x, weight, bias, residual) =
+        (x.to_contiguous(), weight.to_contiguous(), bias.to_contiguous(), residual.map(|r| r.clone().to_contiguous()));
     #[cfg(target_arch = "x86_64")]
     if weight.dtype() == DType::BF16 {
         let ws: &[u16] = bytemuck::cast_slice(weight.as_slice::<burn::tensor::bf16>().expect("contiguous bf16 weight"));
@@ -176,7 +196,15 @@ impl Conv2dGemmBackend for Flex {
         forward(&x, &weight, &bias, None, relu, stride, padding)
     }
 
-    fn conv2d_gemm_residual(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, residual: FlexTensor, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+    fn conv2d_gemm_residual(
+        x: FlexTensor,
+        weight: FlexTensor,
+        bias: FlexTensor,
+        residual: FlexTensor,
+        relu: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FlexTensor {
         forward(&x, &weight, &bias, Some(&residual), relu, stride, padding)
     }
 }
@@ -240,12 +268,21 @@ fn tracked<C: CheckpointStrategy, const N: usize>(
             let out = forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding);
             prep.finish((x, weight, relu.then(|| out.clone()), stride, padding), out)
         }
-        OpsKind::UnTracked(prep) => prep.finish(forward(x.primitive(), weight.primitive(), &bias, residual.as_ref(), relu, stride, padding)),
+        OpsKind::UnTracked(prep) => {
+            prep.finish(forward(x.primitive(), weight.primitive(), &bias, residual.as_ref(), relu, stride, padding))
+        }
     }
 }
 
 impl<C: CheckpointStrategy> Conv2dGemmBackend for Autodiff<Flex, C> {
-    fn conv2d_gemm(x: FloatTensor<Self>, weight: FloatTensor<Self>, bias: FloatTensor<Self>, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self> {
+    fn conv2d_gemm(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        relu: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node(), bias.node()];
         tracked::<C, 3>(nodes, &x, &weight, (bias.into_primitive(), None), relu, stride, padding)
     }

@@ -49,12 +49,13 @@ pub fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
     // An empty input side with padding of half the kernel has windows over padding
     // alone, which burn answers with -inf and no winner: left to burn.
     let [_, _, h, w] = x.dims();
-    let fits = |p: [usize; 2]| h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
+    let fits =
+        |p: [usize; 2]| h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
     let dedicated = !crate::cpu::generic_forced() && !crate::cpu::switches::Switch::BurnPool.is_set() && runs_on_cpu_kernels(&[&x]);
     match padding {
-        Some(padding) if dedicated && fits(padding) && pool.dilation == [1, 1] && !pool.ceil_mode => {
-            Tensor::from_dispatch(<Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(x.into_dispatch(), pool.kernel_size, pool.stride, padding))
-        }
+        Some(padding) if dedicated && fits(padding) && pool.dilation == [1, 1] && !pool.ceil_mode => Tensor::from_dispatch(
+            <Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(x.into_dispatch(), pool.kernel_size, pool.stride, padding),
+        ),
         _ => pool.forward(x),
     }
 }
@@ -76,7 +77,10 @@ struct Pool {
 impl Pool {
     fn new(shape: [usize; 4], kernel: [usize; 2], stride: [usize; 2], pad: [usize; 2]) -> Self {
         let [b, c, h, w] = shape;
-        assert!((0..2).all(|a| kernel[a] > 0 && stride[a] > 0 && 2 * pad[a] <= kernel[a]), "max_pool2d: kernel {kernel:?}, stride {stride:?} and padding {pad:?} need a positive kernel and stride and padding of at most half the kernel");
+        assert!(
+            (0..2).all(|a| kernel[a] > 0 && stride[a] > 0 && 2 * pad[a] <= kernel[a]),
+            "max_pool2d: kernel {kernel:?}, stride {stride:?} and padding {pad:?} need a positive kernel and stride and padding of at most half the kernel"
+        );
         let out = |n: usize, a: usize| if n + 2 * pad[a] < kernel[a] { 0 } else { (n + 2 * pad[a] - kernel[a]) / stride[a] + 1 };
         Self { b, c, h, w, kernel, stride, pad, ho: out(h, 0), wo: out(w, 1) }
     }
@@ -119,7 +123,8 @@ fn pool_plane<T: Real>(x: &[T], p: &Pool, out: &mut [T], mut at: Option<&mut [u3
         for (n, r) in rows.enumerate() {
             let line = &x[r * p.w..][..p.w];
             let base = (r * p.w) as u32;
-            let (v, mut i) = if n == 0 { (&mut *out_v, out_i.as_deref_mut()) } else { (&mut row_v[..], out_i.is_some().then_some(&mut row_i[..])) };
+            let (v, mut i) =
+                if n == 0 { (&mut *out_v, out_i.as_deref_mut()) } else { (&mut row_v[..], out_i.is_some().then_some(&mut row_i[..])) };
             // The row's maximum per output: clamped windows at the edges, then the
             // interior one kernel column at a time.
             for ow in (0..lo).chain(hi..p.wo) {
@@ -309,7 +314,8 @@ mod tests {
             let run = |dedicated: bool| {
                 let x = tensor(&v, [2, 3, h, w], &dev).cast(dtype).require_grad();
                 let y = if dedicated { max_pool2d(&pool, x.clone()) } else { pool.forward(x.clone()) };
-                let weights = tensor(&values(y.shape().num_elements(), 5).iter().map(|v| v + 1.5).collect::<Vec<_>>(), y.dims(), &dev).cast(dtype);
+                let weights =
+                    tensor(&values(y.shape().num_elements(), 5).iter().map(|v| v + 1.5).collect::<Vec<_>>(), y.dims(), &dev).cast(dtype);
                 let grads = (y.clone() * weights).sum().backward();
                 let inference = if dedicated { max_pool2d(&pool, x.clone().inner()) } else { pool.forward(x.clone().inner()) };
                 [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(inference)]

@@ -77,7 +77,9 @@ pub fn generic_forced() -> bool {
 }
 
 /// f32 and f64, the element types the kernels run on (their arithmetic is in f64).
-pub(crate) trait Real: Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod + std::ops::Add<Output = Self> + PartialOrd {
+pub(crate) trait Real:
+    Copy + Send + Sync + Default + burn::backend::Element + bytemuck::Pod + std::ops::Add<Output = Self> + PartialOrd
+{
     fn to_f64(self) -> f64;
     fn from_f64(v: f64) -> Self;
 }
@@ -131,7 +133,8 @@ pub(crate) fn relu_of<T: Real>(v: T) -> T {
 /// where `out` is not positive; `dy`'s shape.
 pub(crate) fn through_relu<T: Real>(dy: &FlexTensor, out: &FlexTensor) -> FlexTensor {
     use rayon::prelude::*;
-    let masked: Vec<T> = slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, &o)| if o > T::default() { d } else { T::default() }).collect();
+    let masked: Vec<T> =
+        slice::<T>(dy).par_iter().zip(slice::<T>(out)).map(|(&d, &o)| if o > T::default() { d } else { T::default() }).collect();
     FlexTensor::new(Bytes::from_elems(masked), Layout::contiguous(dy.layout().shape().clone()), dy.dtype())
 }
 

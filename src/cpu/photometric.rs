@@ -61,7 +61,11 @@ pub fn supported(target: &Tensor<4>, synthesised: &Tensor<4>) -> bool {
 /// Runs the dedicated op; call only where [`supported`] holds. Same contract as
 /// [`crate::loss::photometric_error`].
 pub fn photometric_error_fused(target: Tensor<4>, synthesised: Tensor<4>, ssim_weight: f64) -> Tensor<4> {
-    Tensor::from_dispatch(<Dispatch as PhotometricErrorBackend>::photometric_error_planes(target.into_dispatch(), synthesised.into_dispatch(), ssim_weight))
+    Tensor::from_dispatch(<Dispatch as PhotometricErrorBackend>::photometric_error_planes(
+        target.into_dispatch(),
+        synthesised.into_dispatch(),
+        ssim_weight,
+    ))
 }
 
 /// Image sizes: batch, channels, rows, columns.
@@ -193,7 +197,13 @@ fn forward_typed<T: Real>(target: &FlexTensor, synthesised: &FlexTensor, ssim_we
 
 /// The gradients for `target` and `synthesised` (each when asked) from the output
 /// gradient `grad` `[B, 1, H, W]`.
-fn backward_typed<T: Real>(target: &FlexTensor, synthesised: &FlexTensor, grad: &FlexTensor, ssim_weight: f64, want: [bool; 2]) -> [Option<FlexTensor>; 2] {
+fn backward_typed<T: Real>(
+    target: &FlexTensor,
+    synthesised: &FlexTensor,
+    grad: &FlexTensor,
+    ssim_weight: f64,
+    want: [bool; 2],
+) -> [Option<FlexTensor>; 2] {
     let d = Dims::of(target, synthesised);
     let plane = d.plane();
     let (xs, ys, gs) = (slice::<T>(target), slice::<T>(synthesised), slice::<T>(grad));
@@ -314,7 +324,10 @@ mod tests {
             let x0 = Tensor::<4>::random([b, c, h, w], Distribution::Uniform(-1.0, 1.0), &host).cast(DType::F64);
             let noise = Tensor::<4>::random([b, c, h, w], Distribution::Uniform(-0.3, 0.3), &host).cast(DType::F64);
             // Every fifth value equal in both images.
-            let keep = Tensor::<4>::from_data(burn::tensor::TensorData::new((0..b * c * h * w).map(|i| (i % 5 != 0) as u8 as f64).collect::<Vec<_>>(), [b, c, h, w]), (&host, DType::F64));
+            let keep = Tensor::<4>::from_data(
+                burn::tensor::TensorData::new((0..b * c * h * w).map(|i| (i % 5 != 0) as u8 as f64).collect::<Vec<_>>(), [b, c, h, w]),
+                (&host, DType::F64),
+            );
             let y0 = x0.clone() + noise * keep;
             let weights = Tensor::<4>::random([b, 1, h, w], Distribution::Uniform(0.0, 2.0), &host).cast(DType::F64);
             let run = |fused: bool| {
@@ -322,7 +335,11 @@ mod tests {
                 let y = Tensor::<4>::from_data(y0.to_data(), (&dev, DType::F64)).require_grad();
                 let wts = Tensor::<4>::from_data(weights.to_data(), (&dev, DType::F64));
                 assert!(supported(&x, &y));
-                let pe = if fused { photometric_error_fused(x.clone(), y.clone(), 0.85) } else { photometric_error_composed(x.clone(), y.clone(), 0.85) };
+                let pe = if fused {
+                    photometric_error_fused(x.clone(), y.clone(), 0.85)
+                } else {
+                    photometric_error_composed(x.clone(), y.clone(), 0.85)
+                };
                 assert_eq!(pe.dims(), [b, 1, h, w]);
                 let grads = (pe.clone() * wts).sum().backward();
                 (to_vec(pe), to_vec(x.grad(&grads).unwrap()), to_vec(y.grad(&grads).unwrap()))
@@ -342,10 +359,16 @@ mod tests {
         let t: Vec<f64> = (0..2 * 3 * 4 * 5).map(|i| ((i * 53) % 17) as f64 / 8.5 - 1.0).collect();
         let tt = tensor(&t, [2, 3, 4, 5], &dev);
         let x: Vec<f64> = (0..2 * 3 * 4 * 5).map(|i| ((i * 29 + 5) % 13) as f64 / 6.5 - 1.0).collect();
-        check_gradient(&x, [2, 3, 4, 5], |x| {
-            let target = tt.clone().to_device(&x.device());
-            photometric_error_fused(target, x, 0.85).powi_scalar(2).sum().reshape([1])
-        }, 1e-6, 1e-5);
+        check_gradient(
+            &x,
+            [2, 3, 4, 5],
+            |x| {
+                let target = tt.clone().to_device(&x.device());
+                photometric_error_fused(target, x, 0.85).powi_scalar(2).sum().reshape([1])
+            },
+            1e-6,
+            1e-5,
+        );
     }
 
     #[test]
@@ -356,7 +379,11 @@ mod tests {
         let y0 = (x.clone() + Tensor::random([4, 3, 36, 64], Distribution::Uniform(-0.2, 0.2), &dev)).detach();
         let run = |fused: bool| {
             let y = y0.clone().require_grad();
-            let pe = if fused { photometric_error_fused(x.clone(), y.clone(), 0.85) } else { photometric_error_composed(x.clone(), y.clone(), 0.85) };
+            let pe = if fused {
+                photometric_error_fused(x.clone(), y.clone(), 0.85)
+            } else {
+                photometric_error_composed(x.clone(), y.clone(), 0.85)
+            };
             let grads = pe.clone().sum().backward();
             (to_vec(pe), to_vec(y.grad(&grads).unwrap()))
         };

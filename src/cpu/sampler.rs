@@ -107,7 +107,10 @@ struct Dims {
 fn dims(image: &FlexTensor, pix: &FlexTensor) -> Dims {
     let s = image.layout().shape();
     let p = pix.layout().shape();
-    assert!(s.num_dims() == 4 && p.num_dims() == 4 && p[0] == s[0] && p[1] == 2, "bilinear_sample_pixels: image [B, C, H, W] and pix [B, 2, H, W], got {s:?} and {p:?}");
+    assert!(
+        s.num_dims() == 4 && p.num_dims() == 4 && p[0] == s[0] && p[1] == 2,
+        "bilinear_sample_pixels: image [B, C, H, W] and pix [B, 2, H, W], got {s:?} and {p:?}"
+    );
     Dims { b: s[0], c: s[1], h_in: s[2], w_in: s[3], h_out: p[2], w_out: p[3] }
 }
 
@@ -145,7 +148,13 @@ fn forward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor) -> FlexTensor {
 ///   four taps;
 /// - d(out)/d(pix) (`grad_pix`, when asked): the interpolant's slope along x and y at
 ///   each sample, summed over channels against the output gradient.
-fn backward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor, grad: &FlexTensor, want_image: bool, want_pix: bool) -> (Option<FlexTensor>, Option<FlexTensor>) {
+fn backward_typed<T: Real>(
+    image: &FlexTensor,
+    pix: &FlexTensor,
+    grad: &FlexTensor,
+    want_image: bool,
+    want_pix: bool,
+) -> (Option<FlexTensor>, Option<FlexTensor>) {
     let d = dims(image, pix);
     let (img, pix_s, g) = (slice::<T>(image), slice::<T>(pix), slice::<T>(grad));
     let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
@@ -386,6 +395,12 @@ mod tests {
         };
         let (a, b) = (run(true), run(false));
         let diff = max_abs_diff;
-        assert!(diff(&a.0, &b.0) < 1e-5 && diff(&a.1, &b.1) < 1e-4 && diff(&a.2, &b.2) < 1e-3, "{} {} {}", diff(&a.0, &b.0), diff(&a.1, &b.1), diff(&a.2, &b.2));
+        assert!(
+            diff(&a.0, &b.0) < 1e-5 && diff(&a.1, &b.1) < 1e-4 && diff(&a.2, &b.2) < 1e-3,
+            "{} {} {}",
+            diff(&a.0, &b.0),
+            diff(&a.1, &b.1),
+            diff(&a.2, &b.2)
+        );
     }
 }

@@ -76,7 +76,9 @@ impl Switch {
             Switch::NoDirect => "the im2col + GEMM route for every convolution",
             Switch::NoAmx => "no AMX: --precision bf16 runs in f32 on the bf16-rounded weights (slower than f32), and says so",
             Switch::UnfusedPhotometric => "the photometric error composed from tensor ops",
-            Switch::GenericKernels => "every dedicated kernel off: burn's generic sampling, mean filter, photometric error, convolution, batch norm, max-pool and upsampling",
+            Switch::GenericKernels => {
+                "every dedicated kernel off: burn's generic sampling, mean filter, photometric error, convolution, batch norm, max-pool and upsampling"
+            }
             Switch::DefaultMalloc => "glibc's allocator defaults",
             Switch::BurnAdam => "bench only: burn's Adam",
             Switch::BenchNoFold => "bench only: the depth_infer_* cases time the unfolded f32 network",
@@ -86,7 +88,9 @@ impl Switch {
     /// What runs when it is not (the default).
     pub const fn unset(self) -> &'static str {
         match self {
-            Switch::BurnConv => "the dedicated convolution where it applies (flex device, f32 or f64, one group, no dilation, symmetric padding)",
+            Switch::BurnConv => {
+                "the dedicated convolution where it applies (flex device, f32 or f64, one group, no dilation, symmetric padding)"
+            }
             Switch::BurnBn => "the dedicated batch norm in training mode on the CPU",
             Switch::UnfusedBnRelu => "batch norm, residual add and ReLU in one pass",
             Switch::BurnPool => "the dedicated max-pool",
@@ -94,7 +98,9 @@ impl Switch {
             Switch::NoAmx => "AMX bf16 convolutions where the CPU has AMX-TILE, AMX-BF16 and AVX512-BF16 and Linux grants the tile state",
             Switch::UnfusedPhotometric => "the fused photometric error (cpu::photometric)",
             Switch::GenericKernels => "the dedicated kernels where supported",
-            Switch::DefaultMalloc => "the binary keeps freed memory (mmap off, no trimming, the heap grown in 64 MiB steps), unless glibc's own MALLOC_* variables are set",
+            Switch::DefaultMalloc => {
+                "the binary keeps freed memory (mmap off, no trimming, the heap grown in 64 MiB steps), unless glibc's own MALLOC_* variables are set"
+            }
             Switch::BurnAdam => "the fused Adam (train::FusedAdam)",
             Switch::BenchNoFold => "batch norm folded (and bf16 weights for the _bf16 cases), as predict runs it",
         }

@@ -32,7 +32,8 @@ pub trait Upsample2xBackend: burn::backend::Backend {
 /// value copied into its 2x2 block): the dedicated kernel on the CPU backend (f32,
 /// f64), `None` elsewhere (the caller then uses burn's `interpolate`).
 pub fn upsample2x_dedicated(x: &Tensor<4>) -> Option<Tensor<4>> {
-    (runs_on_cpu_kernels(&[x]) && !crate::cpu::generic_forced()).then(|| Tensor::from_dispatch(<Dispatch as Upsample2xBackend>::upsample2x(x.clone().into_dispatch())))
+    (runs_on_cpu_kernels(&[x]) && !crate::cpu::generic_forced())
+        .then(|| Tensor::from_dispatch(<Dispatch as Upsample2xBackend>::upsample2x(x.clone().into_dispatch())))
 }
 
 fn forward_typed<T: Real>(x: &FlexTensor) -> FlexTensor {
@@ -145,7 +146,10 @@ mod tests {
                 let y = if dedicated {
                     upsample2x_dedicated(&x).expect("the CPU backend runs the dedicated kernel")
                 } else {
-                    interpolate(x.clone(), InterpolateOptions::new(InterpolateMode::Nearest).with_align_corners(false).with_output_size([2 * h, 2 * w]))
+                    interpolate(
+                        x.clone(),
+                        InterpolateOptions::new(InterpolateMode::Nearest).with_align_corners(false).with_output_size([2 * h, 2 * w]),
+                    )
                 };
                 let grads = (y.clone() * weights.clone()).sum().backward();
                 (to_vec(y), to_vec(x.grad(&grads).unwrap()))

@@ -17,8 +17,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::Matrix4;
 
 use super::reader::{
-    DepthFormat, FrameEntry, Sequence, SequenceReader, parse_numbers_at, parse_pose_line, read_calibration, read_text_lines,
-    require_dir, sequence_name,
+    DepthFormat, FrameEntry, Sequence, SequenceReader, parse_numbers_at, parse_pose_line, read_calibration, read_text_lines, require_dir,
+    sequence_name,
 };
 use super::seven_scenes::check_rigid;
 use crate::error::{Error, Result};
@@ -87,7 +87,10 @@ impl FolderReader {
                 match candidates.iter().find(|p| p.exists()) {
                     Some(p) => read_calibration(p)?,
                     None => {
-                        return Err(Error::format(dir, "no intrinsics: add calibration.txt (\"fx fy cx cy\") or pass --intrinsics \"fx fy cx cy\""));
+                        return Err(Error::format(
+                            dir,
+                            "no intrinsics: add calibration.txt (\"fx fy cx cy\") or pass --intrinsics \"fx fy cx cy\"",
+                        ));
                     }
                 }
             }

@@ -56,18 +56,14 @@ pub fn read_frame_list(path: &Path) -> Result<Vec<FrameRef>> {
             [folder, frame, side] if folder.contains('/') => {
                 let (date, drive) = folder.split_once('/').expect("checked");
                 if *side != "l" {
-                    return Err(bad(&format!(
-                        "side {side:?}: only the left camera (l, image_02) is read"
-                    )));
+                    return Err(bad(&format!("side {side:?}: only the left camera (l, image_02) is read")));
                 }
                 (date.to_string(), drive.to_string(), *frame)
             }
             [date, drive, frame] => (date.to_string(), drive.to_string(), *frame),
             _ => return Err(bad(&format!("{} fields", fields.len()))),
         };
-        let frame: u64 = frame
-            .parse()
-            .map_err(|_| bad(&format!("{frame:?} is not a frame number")))?;
+        let frame: u64 = frame.parse().map_err(|_| bad(&format!("{frame:?} is not a frame number")))?;
         if !drive.starts_with(&date) {
             return Err(bad(&format!("drive {drive:?} is not of date {date:?}")));
         }
@@ -94,9 +90,8 @@ impl FrameSubset {
     /// not in `drop`.
     pub fn without(inner: Box<dyn SequenceReader>, drop: &HashSet<u64>) -> Self {
         let seq = inner.sequence();
-        let keep: Vec<usize> = (0..seq.frames.len())
-            .filter(|&i| frame_number(&seq.frames[i].rgb_path).is_none_or(|n| !drop.contains(&n)))
-            .collect();
+        let keep: Vec<usize> =
+            (0..seq.frames.len()).filter(|&i| frame_number(&seq.frames[i].rgb_path).is_none_or(|n| !drop.contains(&n))).collect();
         Self::keeping(inner, keep)
     }
 
@@ -112,11 +107,7 @@ impl FrameSubset {
         let seq = inner.sequence();
         let mut sequence = seq.clone();
         sequence.frames = keep.iter().map(|&i| seq.frames[i].clone()).collect();
-        Self {
-            inner,
-            keep,
-            sequence,
-        }
+        Self { inner, keep, sequence }
     }
 
     /// Frames left out.
@@ -155,18 +146,11 @@ mod tests {
         )
         .unwrap();
         let list = read_frame_list(&p).unwrap();
-        let want = FrameRef {
-            date: "2011_09_26".into(),
-            drive: "2011_09_26_drive_0002_sync".into(),
-            frame: 69,
-        };
+        let want = FrameRef { date: "2011_09_26".into(), drive: "2011_09_26_drive_0002_sync".into(), frame: 69 };
         assert_eq!(list, vec![want.clone(), want.clone(), want]);
         for (bad, what) in [
             ("2011_09_26/2011_09_26_drive_0002_sync 69 r\n", "side"),
-            (
-                "2011_09_26/2011_09_26_drive_0002_sync/image_03/data/0000000069.png\n",
-                "image_03",
-            ),
+            ("2011_09_26/2011_09_26_drive_0002_sync/image_03/data/0000000069.png\n", "image_03"),
             ("2011_09_26 2011_09_26_drive_0002_sync x9\n", "frame number"),
             ("2011_09_26 2011_09_30_drive_0002_sync 9\n", "not of date"),
             ("a b c d\n", "4 fields"),

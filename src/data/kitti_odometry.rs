@@ -89,7 +89,10 @@ impl KittiOdometryReader {
                 .map(|(i, l)| parse_kitti_pose(l, &pose_path, i + 1))
                 .collect::<Result<_>>()?;
             if poses.len() != times.len() {
-                return Err(Error::format(&pose_path, format!("{} poses for {} timestamps in {}", poses.len(), times.len(), times_path.display())));
+                return Err(Error::format(
+                    &pose_path,
+                    format!("{} poses for {} timestamps in {}", poses.len(), times.len(), times_path.display()),
+                ));
             }
             Some(poses)
         } else {
@@ -110,7 +113,9 @@ impl KittiOdometryReader {
                 world_from_cam: poses.as_ref().map(|p| p[i] * cam0_from_cam2),
             })
             .collect();
-        Ok(Self { sequence: Sequence { name: format!("kitti_odometry_{seq}"), intrinsics, depth_format: DepthFormat::millimetres(), frames } })
+        Ok(Self {
+            sequence: Sequence { name: format!("kitti_odometry_{seq}"), intrinsics, depth_format: DepthFormat::millimetres(), frames },
+        })
     }
 }
 

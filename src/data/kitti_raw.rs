@@ -129,7 +129,12 @@ impl KittiRawReader {
         let ts_path = drive.join("image_02/timestamps.txt");
         let times: Vec<f64> = if ts_path.exists() {
             let text = std::fs::read_to_string(&ts_path).map_err(|e| Error::io(&ts_path, e))?;
-            let t: Vec<f64> = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()).map(|(i, l)| parse_time(l, &ts_path, i + 1)).collect::<Result<_>>()?;
+            let t: Vec<f64> = text
+                .lines()
+                .enumerate()
+                .filter(|(_, l)| !l.trim().is_empty())
+                .map(|(i, l)| parse_time(l, &ts_path, i + 1))
+                .collect::<Result<_>>()?;
             if t.len() != images.len() {
                 return Err(Error::format(&ts_path, format!("{} timestamps for {} images", t.len(), images.len())));
             }
@@ -145,9 +150,17 @@ impl KittiRawReader {
                 bin.exists().then_some(bin)
             })
             .collect();
-        let frames = images.iter().zip(&times).map(|(p, &t)| FrameEntry { timestamp_s: t, rgb_path: p.clone(), depth_path: None, world_from_cam: None }).collect();
+        let frames = images
+            .iter()
+            .zip(&times)
+            .map(|(p, &t)| FrameEntry { timestamp_s: t, rgb_path: p.clone(), depth_path: None, world_from_cam: None })
+            .collect();
         let name = drive.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "kitti_raw".into());
-        Ok(Self { sequence: Sequence { name, intrinsics: calib.intrinsics(), depth_format: DepthFormat::millimetres(), frames }, calib, velodyne })
+        Ok(Self {
+            sequence: Sequence { name, intrinsics: calib.intrinsics(), depth_format: DepthFormat::millimetres(), frames },
+            calib,
+            velodyne,
+        })
     }
 
     /// The drive's calibration.
@@ -186,7 +199,11 @@ mod tests {
         let drive = date.join("2011_09_26_drive_0001_sync");
         std::fs::create_dir_all(drive.join("image_02/data")).unwrap();
         std::fs::create_dir_all(drive.join("velodyne_points/data")).unwrap();
-        std::fs::write(date.join("calib_cam_to_cam.txt"), "calib_time: x\nR_rect_00: 1 0 0 0 1 0 0 0 1\nP_rect_02: 10 0 4 0 0 10 3 0 0 0 1 0\n").unwrap();
+        std::fs::write(
+            date.join("calib_cam_to_cam.txt"),
+            "calib_time: x\nR_rect_00: 1 0 0 0 1 0 0 0 1\nP_rect_02: 10 0 4 0 0 10 3 0 0 0 1 0\n",
+        )
+        .unwrap();
         std::fs::write(date.join("calib_velo_to_cam.txt"), "R: 0 -1 0 0 0 -1 1 0 0\nT: 0 0 0\n").unwrap();
         for i in 0..2 {
             crate::io::write_rgb(&drive.join(format!("image_02/data/{i:010}.png")), &[0.5; 3 * 8 * 6], 8, 6).unwrap();
@@ -196,7 +213,8 @@ mod tests {
         // column 3) at 2 m; a nearer one on the same pixel (1.5 m) wins; one 5 m ahead,
         // 1 m left, 0.5 m up -> u = 4 - 10 * 1 / 5 = 2, v = 3 - 10 * 0.5 / 5 = 2, pixel
         // (1, 1); one behind; one outside.
-        let pts: [[f32; 4]; 5] = [[2.0, 0.0, 0.0, 0.1], [1.5, 0.0, 0.0, 0.1], [5.0, 1.0, 0.5, 0.1], [-3.0, 0.0, 0.0, 0.1], [1.0, -5.0, 0.0, 0.1]];
+        let pts: [[f32; 4]; 5] =
+            [[2.0, 0.0, 0.0, 0.1], [1.5, 0.0, 0.0, 0.1], [5.0, 1.0, 0.5, 0.1], [-3.0, 0.0, 0.0, 0.1], [1.0, -5.0, 0.0, 0.1]];
         let bytes: Vec<u8> = pts.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
         std::fs::write(drive.join("velodyne_points/data/0000000000.bin"), bytes).unwrap();
         drive

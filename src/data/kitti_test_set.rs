@@ -36,16 +36,23 @@ pub fn write_kitti_test_set(root: &Path, list: &[FrameRef], out: &Path, progress
         if !drives.contains_key(&f.drive) {
             let dir = root.join(&f.date).join(&f.drive);
             let reader = KittiRawReader::open(&dir)?;
-            let by_number = reader.sequence().frames.iter().enumerate().filter_map(|(i, e)| frame_number(&e.rgb_path).map(|n| (n, i))).collect();
+            let by_number =
+                reader.sequence().frames.iter().enumerate().filter_map(|(i, e)| frame_number(&e.rgb_path).map(|n| (n, i))).collect();
             drives.insert(f.drive.clone(), (reader, by_number));
         }
         let (reader, by_number) = &drives[&f.drive];
         let Some(&i) = by_number.get(&f.frame) else {
-            return Err(Error::format(root.join(&f.date).join(&f.drive).join("image_02/data"), format!("frame {:010} of the test list is not here", f.frame)));
+            return Err(Error::format(
+                root.join(&f.date).join(&f.drive).join("image_02/data"),
+                format!("frame {:010} of the test list is not here", f.frame),
+            ));
         };
         let frame = reader.load_frame(i)?;
         let Some(depth) = frame.depth else {
-            return Err(Error::format(root.join(&f.date).join(&f.drive).join("velodyne_points/data"), format!("no velodyne scan {:010}.bin for the test frame", f.frame)));
+            return Err(Error::format(
+                root.join(&f.date).join(&f.drive).join("velodyne_points/data"),
+                format!("no velodyne scan {:010}.bin for the test frame", f.frame),
+            ));
         };
         let src = &reader.sequence().frames[i].rgb_path;
         let bytes = std::fs::read(src).map_err(|e| Error::io(src, e))?;

@@ -149,7 +149,10 @@ impl Loader {
             return Err(Error::invalid("batch_size", "must be at least 1"));
         }
         if config.drop_last && config.batch_size > dataset.len() {
-            return Err(Error::invalid("batch_size", format!("{} is larger than the {} snippets of the dataset", config.batch_size, dataset.len())));
+            return Err(Error::invalid(
+                "batch_size",
+                format!("{} is larger than the {} snippets of the dataset", config.batch_size, dataset.len()),
+            ));
         }
         Ok(Self { dataset: Arc::new(dataset), config })
     }
@@ -281,7 +284,10 @@ fn build_batch(dataset: &SnippetDataset, config: &LoaderConfig, epoch: u64, indi
             let (seq, id) = &dataset.entries()[i];
             return Err(Error::invalid(
                 "batch",
-                format!("snippet {seq} {id} has frames of {}x{} but {} {} has {w}x{h}; set LoaderConfig::resize_to", s.size.1, s.size.0, samples[0].id.0, samples[0].id.1),
+                format!(
+                    "snippet {seq} {id} has frames of {}x{} but {} {} has {w}x{h}; set LoaderConfig::resize_to",
+                    s.size.1, s.size.0, samples[0].id.0, samples[0].id.1
+                ),
             ));
         }
     }

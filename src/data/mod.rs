@@ -38,19 +38,13 @@ mod tum;
 
 pub use folder::{FolderOptions, FolderReader};
 pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
-pub use kitti_odometry::{
-    KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose,
-    read_kitti_odometry_calib,
-};
+pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
 pub use kitti_test_set::{KITTI_GT_UNITS_PER_M, write_kitti_test_set};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use mobilergbd::MobileRgbdReader;
 pub use prepare::{PrepareConfig, PrepareSummary, prepare};
-pub use reader::{
-    DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line,
-    read_calibration,
-};
+pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
 pub use register::{DepthRays, register_depth};
 pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;

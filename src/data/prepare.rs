@@ -9,7 +9,9 @@ use rayon::prelude::*;
 
 use super::reader::SequenceReader;
 use super::resize::{resize_depth_valid_mean, resize_rgb_area};
-use super::snippet::{INDOOR_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet};
+use super::snippet::{
+    INDOOR_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet,
+};
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
 
@@ -178,7 +180,10 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         let text = std::fs::read_to_string(&meta_path).map_err(|e| Error::io(&meta_path, e))?;
         let old: SnippetMeta = serde_json::from_str(&text).map_err(|e| Error::format_at(&meta_path, e.line(), e.to_string()))?;
         if old != meta {
-            return Err(Error::format(&meta_path, format!("this folder was prepared with other settings ({old:?}); use a new --out or the same settings")));
+            return Err(Error::format(
+                &meta_path,
+                format!("this folder was prepared with other settings ({old:?}); use a new --out or the same settings"),
+            ));
         }
     } else {
         let text = serde_json::to_string_pretty(&meta).expect("metadata serialises");
@@ -208,7 +213,10 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
     }
     bar.finish_and_clear();
     if summary.frames_without_valid_depth > MAX_EMPTY_DEPTH_WARNINGS {
-        let msg = format!("{} frames in all had a depth map without a valid pixel and were used without depth", summary.frames_without_valid_depth);
+        let msg = format!(
+            "{} frames in all had a depth map without a valid pixel and were used without depth",
+            summary.frames_without_valid_depth
+        );
         warn(&bar, &mut summary, msg);
     }
     if summary.depth_out_of_range > 0 {
@@ -253,7 +261,12 @@ fn prepare_sequence(
     let half = config.snippet_len / 2 * config.stride;
     let refs = candidates(seq.frames.len(), config);
     if refs.is_empty() {
-        let msg = format!("sequence {name}: {} frames are too few for one snippet of {} frames at stride {}", seq.frames.len(), config.snippet_len, config.stride);
+        let msg = format!(
+            "sequence {name}: {} frames are too few for one snippet of {} frames at stride {}",
+            seq.frames.len(),
+            config.snippet_len,
+            config.stride
+        );
         warn(bar, summary, msg);
         return Ok(());
     }
@@ -303,7 +316,8 @@ fn prepare_sequence(
         let lowest = todo[0].0 - half;
         cache.retain(|&i, _| i >= lowest);
         let needed: Vec<usize> = {
-            let mut set: Vec<usize> = todo.iter().flat_map(|&(r, _)| (0..config.snippet_len).map(move |k| r - half + k * config.stride)).collect();
+            let mut set: Vec<usize> =
+                todo.iter().flat_map(|&(r, _)| (0..config.snippet_len).map(move |k| r - half + k * config.stride)).collect();
             set.sort_unstable();
             set.dedup();
             set.retain(|i| !cache.contains_key(i));
@@ -332,7 +346,14 @@ fn prepare_sequence(
                 if summary.frames_without_valid_depth <= MAX_EMPTY_DEPTH_WARNINGS {
                     let entry = &seq.frames[*i];
                     let file = entry.depth_path.as_ref().unwrap_or(&entry.rgb_path);
-                    warn(bar, summary, format!("{}: no valid depth pixel (every value 0 or non-finite); frame {i} of {name} is used without depth", file.display()));
+                    warn(
+                        bar,
+                        summary,
+                        format!(
+                            "{}: no valid depth pixel (every value 0 or non-finite); frame {i} of {name} is used without depth",
+                            file.display()
+                        ),
+                    );
                 }
             }
         }
@@ -350,9 +371,8 @@ fn prepare_sequence(
                 let n = frames.len();
                 let any_depth = frames.iter().any(|f| f.depth_m.is_some());
                 let plane = config.height * config.width;
-                let depth_m = any_depth.then(|| {
-                    frames.iter().flat_map(|f| f.depth_m.clone().unwrap_or_else(|| vec![0.0; plane])).collect::<Vec<f32>>()
-                });
+                let depth_m = any_depth
+                    .then(|| frames.iter().flat_map(|f| f.depth_m.clone().unwrap_or_else(|| vec![0.0; plane])).collect::<Vec<f32>>());
                 let poses: Option<Vec<(f64, Matrix4<f64>)>> = frames.iter().map(|f| f.world_from_cam.map(|m| (f.timestamp_s, m))).collect();
                 let snippet = Snippet {
                     seq: name.to_string(),
@@ -416,7 +436,8 @@ fn load_resized(reader: &dyn SequenceReader, i: usize, expected: (usize, usize),
     let (w0, h0) = expected;
     let rgb = resize_rgb_area(&frame.rgb.data, 3, w0, h0, config.width, config.height);
     let empty_depth = frame.depth.as_ref().is_some_and(|d| !d.data_m.iter().any(|v| v.is_finite() && *v > 0.0));
-    let depth_m = frame.depth.filter(|_| !empty_depth).map(|d| resize_depth_valid_mean(&d.data_m, d.width, d.height, config.width, config.height));
+    let depth_m =
+        frame.depth.filter(|_| !empty_depth).map(|d| resize_depth_valid_mean(&d.data_m, d.width, d.height, config.width, config.height));
     Ok(PreparedFrame { rgb, depth_m, empty_depth, timestamp_s: frame.timestamp_s, world_from_cam: frame.world_from_cam })
 }
 

@@ -119,7 +119,9 @@ pub(crate) fn decode_listed_frame(seq: &Sequence, index: usize) -> Result<Frame>
 
 /// The size `(width, height)` of an image file from its header, pixels.
 pub(crate) fn image_header_size(path: &Path) -> Result<(usize, usize)> {
-    image::image_dimensions(path).map(|(w, h)| (w as usize, h as usize)).map_err(|e| Error::format(path, format!("cannot read the image header: {e}")))
+    image::image_dimensions(path)
+        .map(|(w, h)| (w as usize, h as usize))
+        .map_err(|e| Error::format(path, format!("cannot read the image header: {e}")))
 }
 
 /// Decodes a depth file by extension: `.npy` (float metres) or a 16-bit PNG in `format`.
@@ -143,12 +145,7 @@ pub(crate) fn decode_depth(path: &Path, format: &DepthFormat) -> Result<DepthMap
 /// The non-blank, non-comment (`#`) lines of a text file with their 1-based numbers.
 pub(crate) fn read_text_lines(path: &Path) -> Result<Vec<(usize, String)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    Ok(text
-        .lines()
-        .enumerate()
-        .map(|(i, l)| (i + 1, l.trim().to_string()))
-        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
-        .collect())
+    Ok(text.lines().enumerate().map(|(i, l)| (i + 1, l.trim().to_string())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#')).collect())
 }
 
 /// Parses whitespace- or comma-separated finite numbers of line `line` of `path`.
@@ -182,7 +179,12 @@ pub(crate) fn nearest_in_time<T>(sorted: &[T], t: f64, tolerance_s: f64, key: im
 /// calibration, pose and time files).
 pub(crate) fn whitespace_numbers(text: &str, path: &Path, line: usize) -> Result<Vec<f64>> {
     text.split_whitespace()
-        .map(|s| s.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, line, format!("{s:?} is not a finite number"))))
+        .map(|s| {
+            s.parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| Error::format_at(path, line, format!("{s:?} is not a finite number")))
+        })
         .collect()
 }
 
@@ -237,10 +239,7 @@ pub fn format_pose_line(timestamp_s: f64, world_from_cam: &Matrix4<f64>) -> Stri
     let r: nalgebra::Matrix3<f64> = world_from_cam.fixed_view::<3, 3>(0, 0).into_owned();
     let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix(&r));
     let t = world_from_cam.fixed_view::<3, 1>(0, 3);
-    format!(
-        "{timestamp_s:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}",
-        t[0], t[1], t[2], q.i, q.j, q.k, q.w
-    )
+    format!("{timestamp_s:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}", t[0], t[1], t[2], q.i, q.j, q.k, q.w)
 }
 
 /// Reads intrinsics from a calibration file: the numbers of its non-comment lines are

@@ -29,7 +29,10 @@ impl DepthRays {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let need = width * height * 8;
         if bytes.len() != need {
-            return Err(Error::format(path, format!("a {width}x{height} ray table needs {need} bytes (two float32 a pixel), the file has {}", bytes.len())));
+            return Err(Error::format(
+                path,
+                format!("a {width}x{height} ray table needs {need} bytes (two float32 a pixel), the file has {}", bytes.len()),
+            ));
         }
         let f = |c: &[u8]| f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
         let sign = if flip_y { -1.0 } else { 1.0 };

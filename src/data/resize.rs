@@ -95,7 +95,16 @@ pub fn resize_depth_valid_mean(depth_m: &[f32], width: usize, height: usize, out
 }
 
 /// Crops planar images to the `out_w x out_h` window starting at column `x0`, row `y0`.
-pub(crate) fn crop_planar(planar: &[f32], channels: usize, width: usize, height: usize, x0: usize, y0: usize, out_w: usize, out_h: usize) -> Vec<f32> {
+pub(crate) fn crop_planar(
+    planar: &[f32],
+    channels: usize,
+    width: usize,
+    height: usize,
+    x0: usize,
+    y0: usize,
+    out_w: usize,
+    out_h: usize,
+) -> Vec<f32> {
     assert!(x0 + out_w <= width && y0 + out_h <= height, "crop {out_w}x{out_h}+{x0}+{y0} of {width}x{height}");
     let mut out = Vec::with_capacity(channels * out_w * out_h);
     for c in 0..channels {

@@ -65,8 +65,14 @@ mod tests {
 
     #[test]
     fn deterministic_and_uniform_enough() {
-        let a: Vec<u64> = { let mut r = SplitMix64::new(7); (0..5).map(|_| r.next_u64()).collect() };
-        let b: Vec<u64> = { let mut r = SplitMix64::new(7); (0..5).map(|_| r.next_u64()).collect() };
+        let a: Vec<u64> = {
+            let mut r = SplitMix64::new(7);
+            (0..5).map(|_| r.next_u64()).collect()
+        };
+        let b: Vec<u64> = {
+            let mut r = SplitMix64::new(7);
+            (0..5).map(|_| r.next_u64()).collect()
+        };
         assert_eq!(a, b);
         let mut r = SplitMix64::derive(1, &[2, 3]);
         let mean = (0..10000).map(|_| r.next_f64()).sum::<f64>() / 10000.0;

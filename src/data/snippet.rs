@@ -250,7 +250,10 @@ impl SnippetDataset {
             (Some(n), _) => n,
             (None, Some(m)) => m.snippet_len,
             (None, None) => {
-                return Err(Error::format(root, format!("no {META_FILE}: give the snippet length (e.g. --snippet-len 3) for data prepared by other tools")));
+                return Err(Error::format(
+                    root,
+                    format!("no {META_FILE}: give the snippet length (e.g. --snippet-len 3) for data prepared by other tools"),
+                ));
             }
         };
         if snippet_len < 2 {
@@ -314,7 +317,14 @@ impl SnippetDataset {
             if (d.width, d.height) != (strip.width, strip.height) {
                 return Err(Error::format(
                     &paths.depth,
-                    format!("depth strip is {}x{} but the image strip {} is {}x{}", d.width, d.height, paths.image.display(), strip.width, strip.height),
+                    format!(
+                        "depth strip is {}x{} but the image strip {} is {}x{}",
+                        d.width,
+                        d.height,
+                        paths.image.display(),
+                        strip.width,
+                        strip.height
+                    ),
                 ));
             }
             Some(from_strip(&d.data_m, 1, n, h, w))
@@ -330,7 +340,16 @@ impl SnippetDataset {
         } else {
             None
         };
-        Ok(Snippet { seq: seq.clone(), id: id.clone(), height: h, width: w, frames: from_strip(&strip.data, 3, n, h, w), intrinsics, depth_m, poses })
+        Ok(Snippet {
+            seq: seq.clone(),
+            id: id.clone(),
+            height: h,
+            width: w,
+            frames: from_strip(&strip.data, 3, n, h, w),
+            intrinsics,
+            depth_m,
+            poses,
+        })
     }
 }
 

@@ -79,10 +79,7 @@ impl TumReader {
             Some(k) => k,
             None if calib.exists() => read_calibration(&calib)?,
             None => tum_default_intrinsics(&name).ok_or_else(|| {
-                Error::format(
-                    dir,
-                    "no intrinsics: add calibration.txt (\"fx fy cx cy\") or pass --intrinsics \"fx fy cx cy\"",
-                )
+                Error::format(dir, "no intrinsics: add calibration.txt (\"fx fy cx cy\") or pass --intrinsics \"fx fy cx cy\"")
             })?,
         };
         let mut frames: Vec<FrameEntry> = rgb

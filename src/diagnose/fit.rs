@@ -9,15 +9,13 @@ use burn::tensor::{Device, Tensor};
 use super::ground_truth::{DepthVariant, disparity_pyramid, first_id, pose_transforms};
 use crate::data::Batch;
 use crate::error::{Error, Result};
+use crate::infer::{Prediction, SnippetBatch, predict, predict_poses};
 use crate::loss::LossConfig;
 use crate::model::GeoNetModel;
-use crate::infer::{Prediction, SnippetBatch, predict, predict_poses};
 use crate::train::{FusedAdam, block_gradient_norms, losses_of_prediction};
 
 /// Which networks learn.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum FitTarget {
     /// DepthNet and PoseNet, as in training.
@@ -78,48 +76,26 @@ pub fn fit(
             FitTarget::Joint => predict(&model, &tb.frames),
             FitTarget::DepthOnly => {
                 let mut p = predict_depth_only(&model, &tb.frames);
-                p.src_from_ref = pose_transforms(&batch, false, device).ok_or_else(|| {
-                    Error::invalid(where_(), "depth-only fitting needs recorded poses")
-                })?;
+                p.src_from_ref = pose_transforms(&batch, false, device)
+                    .ok_or_else(|| Error::invalid(where_(), "depth-only fitting needs recorded poses"))?;
                 p
             }
             FitTarget::PoseOnly => {
                 let (src_from_ref, pose_vecs) = predict_poses(&model, &tb.frames);
-                let disps =
-                    disparity_pyramid(&batch, DepthVariant::GroundTruth, loss.num_scales, device)
-                        .ok_or_else(|| {
-                        Error::invalid(
-                            where_(),
-                            "pose-only fitting needs recorded depth in every frame",
-                        )
-                    })?;
-                Prediction {
-                    disps,
-                    src_from_ref,
-                    pose_vecs,
-                }
+                let disps = disparity_pyramid(&batch, DepthVariant::GroundTruth, loss.num_scales, device)
+                    .ok_or_else(|| Error::invalid(where_(), "pose-only fitting needs recorded depth in every frame"))?;
+                Prediction { disps, src_from_ref, pose_vecs }
             }
         };
         let terms = losses_of_prediction(&prediction, &tb, &loss);
-        let (photometric, total) = (
-            terms.photometric.clone().into_scalar::<f64>(),
-            terms.total.clone().into_scalar::<f64>(),
-        );
+        let (photometric, total) = (terms.photometric.clone().into_scalar::<f64>(), terms.total.clone().into_scalar::<f64>());
         if !total.is_finite() {
-            return Err(Error::Diverged {
-                step: step + 1,
-                message: format!("the fitting loss is {total} on [{}]", where_()),
-            });
+            return Err(Error::Diverged { step: step + 1, message: format!("the fitting loss is {total} on [{}]", where_()) });
         }
         let grads = GradientsParams::from_grads(terms.total.backward(), &model);
         let grad_norms = block_gradient_norms(&model, &grads);
         if step == 0 || (step + 1) % options.record_every.max(1) == 0 || step + 1 == options.steps {
-            records.push(FitRecord {
-                step: step + 1,
-                photometric,
-                total,
-                grad_norms,
-            });
+            records.push(FitRecord { step: step + 1, photometric, total, grad_norms });
         }
         model = optim.step(options.lr, model, grads);
     }
@@ -129,16 +105,7 @@ pub fn fit(
 /// DepthNet's disparities with PoseNet's output left empty (filled in by the caller).
 fn predict_depth_only(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
     let n = frames.len();
-    let disps = model
-        .depth
-        .forward(Tensor::cat(frames.to_vec(), 0))
-        .into_iter()
-        .map(|d| d.chunk(n, 0))
-        .collect();
+    let disps = model.depth.forward(Tensor::cat(frames.to_vec(), 0)).into_iter().map(|d| d.chunk(n, 0)).collect();
     let [b, _, _, _] = frames[0].dims();
-    Prediction {
-        disps,
-        src_from_ref: Vec::new(),
-        pose_vecs: Tensor::zeros([b, n - 1, 6], &frames[0].device()),
-    }
+    Prediction { disps, src_from_ref: Vec::new(), pose_vecs: Tensor::zeros([b, n - 1, 6], &frames[0].device()) }
 }

@@ -41,19 +41,12 @@ fn median(values: &mut [f32]) -> f32 {
 /// One frame's depth (`h * w`, metres, holes 0 / non-finite) as `variant`, every pixel
 /// finite and positive; `None` when the frame has no valid pixel.
 pub fn depth_as(frame: &[f32], h: usize, w: usize, variant: DepthVariant) -> Option<Vec<f32>> {
-    let mut valid: Vec<f32> = frame
-        .iter()
-        .copied()
-        .filter(|d| d.is_finite() && *d > 0.0)
-        .collect();
+    let mut valid: Vec<f32> = frame.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();
     if valid.is_empty() {
         return None;
     }
     let med = median(&mut valid);
-    let filled: Vec<f32> = frame
-        .iter()
-        .map(|&d| if d.is_finite() && d > 0.0 { d } else { med })
-        .collect();
+    let filled: Vec<f32> = frame.iter().map(|&d| if d.is_finite() && d > 0.0 { d } else { med }).collect();
     Some(match variant {
         DepthVariant::GroundTruth => filled,
         DepthVariant::Constant => vec![med; h * w],
@@ -82,30 +75,16 @@ fn box_blur(v: &[f32], h: usize, w: usize, r: usize) -> Vec<f32> {
 
 /// `seq/id` of a batch's first snippet, to name it in errors.
 pub fn first_id(batch: &Batch) -> String {
-    batch
-        .ids
-        .first()
-        .map(|(s, i)| format!("{s}/{i}"))
-        .unwrap_or_default()
+    batch.ids.first().map(|(s, i)| format!("{s}/{i}")).unwrap_or_default()
 }
 
 /// The disparity pyramid (scales 0..`num_scales`, per frame, `[batch, 1, H_k, W_k]`)
 /// of `variant` for every frame of `batch`, in the layout of
 /// [`crate::train::Prediction::disps`]; coarser scales area-average the full-resolution
 /// depth. `None` when a frame has no ground truth.
-pub fn disparity_pyramid(
-    batch: &Batch,
-    variant: DepthVariant,
-    num_scales: usize,
-    device: &Device,
-) -> Option<Vec<Vec<Tensor<4>>>> {
+pub fn disparity_pyramid(batch: &Batch, variant: DepthVariant, num_scales: usize, device: &Device) -> Option<Vec<Vec<Tensor<4>>>> {
     let gt = batch.depth_m.as_ref()?;
-    let (b, n, h, w) = (
-        batch.batch_size,
-        batch.snippet_len,
-        batch.height,
-        batch.width,
-    );
+    let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
     let mut per_frame = Vec::with_capacity(n);
     for i in 0..n {
         let mut data = Vec::with_capacity(b * h * w);
@@ -113,24 +92,14 @@ pub fn disparity_pyramid(
             let frame = &gt[(s * n + i) * h * w..(s * n + i + 1) * h * w];
             data.extend(depth_as(frame, h, w, variant)?);
         }
-        per_frame.push(Tensor::<4>::from_data(
-            TensorData::new(data, [b, 1, h, w]),
-            device,
-        ));
+        per_frame.push(Tensor::<4>::from_data(TensorData::new(data, [b, 1, h, w]), device));
     }
     Some(
         (0..num_scales)
             .map(|k| {
                 per_frame
                     .iter()
-                    .map(|d| {
-                        if k == 0 {
-                            d.clone()
-                        } else {
-                            adaptive_avg_pool2d(d.clone(), [h >> k, w >> k])
-                        }
-                        .recip()
-                    })
+                    .map(|d| if k == 0 { d.clone() } else { adaptive_avg_pool2d(d.clone(), [h >> k, w >> k]) }.recip())
                     .collect()
             })
             .collect(),
@@ -152,11 +121,7 @@ pub fn pose_transforms(batch: &Batch, identity: bool, device: &Device) -> Option
                 let data: Vec<f32> = per_sample
                     .iter()
                     .flat_map(|m| {
-                        let m = if identity {
-                            nalgebra::Matrix4::identity()
-                        } else {
-                            m[i]
-                        };
+                        let m = if identity { nalgebra::Matrix4::identity() } else { m[i] };
                         (0..16).map(move |k| m[(k / 4, k % 4)] as f32)
                     })
                     .collect();
@@ -174,18 +139,9 @@ mod tests {
     fn variants_of_a_frame() {
         // 2x3 frame with one hole; median of the 5 valid values is 3.
         let f = [1.0, 2.0, 0.0, 3.0, 4.0, 5.0];
-        assert_eq!(
-            depth_as(&f, 2, 3, DepthVariant::GroundTruth).unwrap(),
-            vec![1.0, 2.0, 3.0, 3.0, 4.0, 5.0]
-        );
-        assert_eq!(
-            depth_as(&f, 2, 3, DepthVariant::Constant).unwrap(),
-            vec![3.0; 6]
-        );
-        assert_eq!(
-            depth_as(&f, 2, 3, DepthVariant::Scaled(2.0)).unwrap(),
-            vec![2.0, 4.0, 6.0, 6.0, 8.0, 10.0]
-        );
+        assert_eq!(depth_as(&f, 2, 3, DepthVariant::GroundTruth).unwrap(), vec![1.0, 2.0, 3.0, 3.0, 4.0, 5.0]);
+        assert_eq!(depth_as(&f, 2, 3, DepthVariant::Constant).unwrap(), vec![3.0; 6]);
+        assert_eq!(depth_as(&f, 2, 3, DepthVariant::Scaled(2.0)).unwrap(), vec![2.0, 4.0, 6.0, 6.0, 8.0, 10.0]);
         // A window larger than the frame gives the mean everywhere.
         let b = depth_as(&f, 2, 3, DepthVariant::Blurred(5)).unwrap();
         assert!(b.iter().all(|v| (v - 3.0).abs() < 1e-6), "{b:?}");

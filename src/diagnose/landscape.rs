@@ -8,8 +8,8 @@ use burn::tensor::{Device, Tensor};
 use super::ground_truth::{DepthVariant, disparity_pyramid, first_id, pose_transforms};
 use crate::data::Loader;
 use crate::error::{Error, Result};
-use crate::loss::LossConfig;
 use crate::infer::{Prediction, SnippetBatch};
+use crate::loss::LossConfig;
 use crate::train::losses_of_prediction;
 
 /// One row of the landscape: the loss terms (means over the snippets scored, summed
@@ -48,11 +48,7 @@ impl Landscape {
     /// has to find depth).
     pub fn margin(&self) -> f64 {
         let gt = self.rows[0].objective;
-        self.rows[1..]
-            .iter()
-            .map(|r| r.objective)
-            .fold(f64::INFINITY, f64::min)
-            / gt
+        self.rows[1..].iter().map(|r| r.objective).fold(f64::INFINITY, f64::min) / gt
     }
 
     /// A plain-text table.
@@ -108,35 +104,18 @@ pub fn loss_landscape(
         let batch = batch?;
         let where_ = || first_id(&batch);
         let tb = SnippetBatch::from_batch(&batch, false, device);
-        let poses = pose_transforms(&batch, false, device).ok_or_else(|| {
-            Error::invalid(
-                where_(),
-                "the landscape needs recorded poses for every snippet",
-            )
-        })?;
+        let poses = pose_transforms(&batch, false, device)
+            .ok_or_else(|| Error::invalid(where_(), "the landscape needs recorded poses for every snippet"))?;
         let identity = pose_transforms(&batch, true, device).expect("poses exist");
         let zeros = Tensor::<3>::zeros([batch.batch_size, batch.snippet_len - 1, 6], device);
         for (row, variant) in variants.iter().map(Some).chain([None]).enumerate() {
             let v = variant.copied().unwrap_or(DepthVariant::GroundTruth);
-            let disps = disparity_pyramid(&batch, v, loss.num_scales, device).ok_or_else(|| {
-                Error::invalid(
-                    where_(),
-                    "the landscape needs recorded depth in every frame",
-                )
-            })?;
-            let src_from_ref = if variant.is_some() {
-                poses.clone()
-            } else {
-                identity.clone()
-            };
-            let p = Prediction {
-                disps,
-                src_from_ref,
-                pose_vecs: zeros.clone(),
-            };
+            let disps = disparity_pyramid(&batch, v, loss.num_scales, device)
+                .ok_or_else(|| Error::invalid(where_(), "the landscape needs recorded depth in every frame"))?;
+            let src_from_ref = if variant.is_some() { poses.clone() } else { identity.clone() };
+            let p = Prediction { disps, src_from_ref, pose_vecs: zeros.clone() };
             let t = losses_of_prediction(&p, &tb, &loss);
-            let vals = [t.photometric, t.smoothness, t.consistency, t.total]
-                .map(|x| x.into_scalar::<f64>());
+            let vals = [t.photometric, t.smoothness, t.consistency, t.total].map(|x| x.into_scalar::<f64>());
             for (acc, v) in sums[row].iter_mut().zip(vals) {
                 *acc += v * batch.batch_size as f64;
             }
@@ -156,13 +135,7 @@ pub fn loss_landscape(
         .zip(sums)
         .map(|(depth, s)| {
             let m = s.map(|x| x / snippets as f64);
-            LandscapeRow {
-                depth,
-                photometric: m[0],
-                smoothness: m[1],
-                consistency: m[2],
-                objective: m[3],
-            }
+            LandscapeRow { depth, photometric: m[0], smoothness: m[1], consistency: m[2], objective: m[3] }
         })
         .collect();
     Ok(Landscape { snippets, rows })

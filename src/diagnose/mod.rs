@@ -18,8 +18,8 @@ use burn::tensor::Device;
 use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::eval::{BatchScores, DepthEvalOptions, SnippetEvaluation, score_batch};
-use crate::model::{EncoderKind, ModelConfig};
 use crate::infer::{SnippetBatch, predict};
+use crate::model::{EncoderKind, ModelConfig};
 
 /// What a diagnostic fit left: its record and the scores after it, with the trivial
 /// baselines beside them.
@@ -57,10 +57,7 @@ impl FitReport {
 
     /// A plain-text summary.
     pub fn summary(&self) -> String {
-        let mut s = format!(
-            "fit {:?} on {} for {} steps; scored on {}\n",
-            self.target, self.trained_on, self.steps, self.scored_on
-        );
+        let mut s = format!("fit {:?} on {} for {} steps; scored on {}\n", self.target, self.trained_on, self.steps, self.scored_on);
         s.push_str(&format!(
             "{:>6} {:>12} {:>12} {:>14} {:>14} {:>12}\n",
             "step", "photometric", "objective", "grad encoder", "grad decoder", "grad pose"
@@ -71,10 +68,7 @@ impl FitReport {
                 r.step, r.photometric, r.total, r.grad_norms[0], r.grad_norms[1], r.grad_norms[2]
             ));
         }
-        s.push_str(&format!(
-            "photometric error: last / first = {:.3}\n",
-            self.photometric_ratio()
-        ));
+        s.push_str(&format!("photometric error: last / first = {:.3}\n", self.photometric_ratio()));
         let e = &self.scores;
         if let (Some(m), Some(c)) = (e.depth_median_scaled, e.constant_median_scaled) {
             s.push_str(&format!(
@@ -104,25 +98,13 @@ pub enum FitData {
 /// `data` (its snippet length and size) and scores it: on the fitted snippet for
 /// [`FitData::OneSnippet`], else on the validation split (or the training split when
 /// there is none). `seed` seeds the weights and the data order.
-pub fn run_fit(
-    data: &std::path::Path,
-    encoder: EncoderKind,
-    what: &FitData,
-    options: &FitOptions,
-    seed: u64,
-) -> Result<FitReport> {
+pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, options: &FitOptions, seed: u64) -> Result<FitReport> {
     let train_set = SnippetDataset::open(data, "train", None)?;
     if train_set.is_empty() {
-        return Err(Error::format(
-            data.join("train.txt"),
-            "the training split is empty",
-        ));
+        return Err(Error::format(data.join("train.txt"), "the training split is empty"));
     }
     let meta = train_set.meta().cloned().ok_or_else(|| {
-        Error::format(
-            data.join(crate::data::META_FILE),
-            "a diagnostic fit needs a dataset written by `indoor-geonet prepare`",
-        )
+        Error::format(data.join(crate::data::META_FILE), "a diagnostic fit needs a dataset written by `indoor-geonet prepare`")
     })?;
     let constant = crate::eval::mean_gt_depth(&train_set, &DepthEvalOptions::default())?;
     let mut config = ModelConfig::new(encoder);
@@ -138,27 +120,15 @@ pub fn run_fit(
             if *index >= loader.batches_per_epoch() {
                 return Err(Error::invalid(
                     "--snippet",
-                    format!(
-                        "the training split has {} snippets, index {index} is past its end",
-                        loader.batches_per_epoch()
-                    ),
+                    format!("the training split has {} snippets, index {index} is past its end", loader.batches_per_epoch()),
                 ));
             }
             let batch = loader.load_batch(0, *index)?;
-            let id = batch
-                .ids
-                .first()
-                .map(|(s, i)| format!("{s}/{i}"))
-                .unwrap_or_default();
+            let id = batch.ids.first().map(|(s, i)| format!("{s}/{i}")).unwrap_or_default();
             let (model, records) = fit(model, &mut |_| Ok(batch.clone()), options, &device)?;
             let model = model.valid();
             let tb = SnippetBatch::from_batch(&batch, true, &scoring);
-            let scores = score_batch(
-                &predict(&model, &tb.frames),
-                &batch,
-                &DepthEvalOptions::default(),
-                constant,
-            );
+            let scores = score_batch(&predict(&model, &tb.frames), &batch, &DepthEvalOptions::default(), constant);
             Ok(FitReport {
                 target: options.target,
                 trained_on: id.clone(),
@@ -173,29 +143,13 @@ pub fn run_fit(
             lc.seed = seed;
             let loader = Loader::new(train_set.clone(), lc)?;
             let per_epoch = loader.batches_per_epoch().max(1) as u64;
-            let (model, records) = fit(
-                model,
-                &mut |step| loader.load_batch(step / per_epoch, (step % per_epoch) as usize),
-                options,
-                &device,
-            )?;
-            let val = SnippetDataset::open(data, "val", None)
-                .ok()
-                .filter(|v| !v.is_empty());
-            let scored_on = if val.is_some() {
-                "the validation split"
-            } else {
-                "the training split"
-            };
+            let (model, records) =
+                fit(model, &mut |step| loader.load_batch(step / per_epoch, (step % per_epoch) as usize), options, &device)?;
+            let val = SnippetDataset::open(data, "val", None).ok().filter(|v| !v.is_empty());
+            let scored_on = if val.is_some() { "the validation split" } else { "the training split" };
             let eval_set = val.unwrap_or(train_set);
             let eval_loader = Loader::new(eval_set, LoaderConfig::in_order(4, None))?;
-            let scores = crate::eval::evaluate_snippets(
-                &model.valid(),
-                &eval_loader,
-                &DepthEvalOptions::default(),
-                constant,
-                &scoring,
-            )?;
+            let scores = crate::eval::evaluate_snippets(&model.valid(), &eval_loader, &DepthEvalOptions::default(), constant, &scoring)?;
             Ok(FitReport {
                 target: options.target,
                 trained_on: "the training split".into(),

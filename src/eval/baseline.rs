@@ -1,8 +1,8 @@
 //! The trivial predictors every score is read against: one depth everywhere, and no
 //! camera motion. A model is only as good as its distance from these.
 
-use crate::data::SnippetDataset;
 use super::DepthEvalOptions;
+use crate::data::SnippetDataset;
 use crate::error::Result;
 
 /// Snippets [`mean_gt_depth`] reads at most, spread evenly over the split.
@@ -40,11 +40,7 @@ pub fn mean_gt_depth(dataset: &SnippetDataset, caps: &DepthEvalOptions) -> Resul
 /// (positive = better than the baseline; for "higher is better" scores such as
 /// delta < 1.25, pass them as `1 - score`).
 pub fn improvement(model: f64, baseline: f64) -> f64 {
-    if baseline > 0.0 {
-        1.0 - model / baseline
-    } else {
-        f64::NAN
-    }
+    if baseline > 0.0 { 1.0 - model / baseline } else { f64::NAN }
 }
 
 /// The constant predictor's metric depth for scoring `evaluated` (a split of the

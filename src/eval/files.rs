@@ -58,7 +58,8 @@ pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack>
         if files.is_empty() {
             return Err(Error::format(path, "no .png or .npy depth maps here"));
         }
-        let maps = files.iter().map(|f| if has_npy { read_depth_npy(f) } else { read_depth_png(f, png_units_per_m) }).collect::<Result<_>>()?;
+        let maps =
+            files.iter().map(|f| if has_npy { read_depth_npy(f) } else { read_depth_png(f, png_units_per_m) }).collect::<Result<_>>()?;
         return Ok(DepthStack { maps, sources: files.iter().map(|f| f.display().to_string()).collect() });
     }
     let (shape, data_m) = read_npy_f32(path)?;
@@ -90,7 +91,13 @@ pub struct DepthFileReport {
 /// Scores predictions against ground truth image by image (predictions of another
 /// size are resized to the ground truth's: area when shrinking, linear when
 /// enlarging), within `crop`.
-pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthEvalOptions, crop: Crop, pred_path: &Path) -> Result<DepthFileReport> {
+pub fn evaluate_depth_files(
+    pred: &DepthStack,
+    gt: &DepthStack,
+    options: &DepthEvalOptions,
+    crop: Crop,
+    pred_path: &Path,
+) -> Result<DepthFileReport> {
     if pred.maps.len() != gt.maps.len() {
         return Err(Error::format(pred_path, format!("{} predictions for {} ground-truth maps", pred.maps.len(), gt.maps.len())));
     }
@@ -102,7 +109,11 @@ pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthE
         if pm.data_m.iter().all(|v| !v.is_finite()) {
             return Err(Error::format(pred_path, format!("prediction {} has no finite value", pred.sources[i])));
         }
-        let p = if (pm.height, pm.width) == (h, w) { pm.data_m.clone() } else { crate::data::resize_rgb_area(&pm.data_m, 1, pm.width, pm.height, w, h) };
+        let p = if (pm.height, pm.width) == (h, w) {
+            pm.data_m.clone()
+        } else {
+            crate::data::resize_rgb_area(&pm.data_m, 1, pm.width, pm.height, w, h)
+        };
         let g = &gm.data_m;
         let (mut pc, mut gc) = (Vec::new(), Vec::new());
         for r in r0..r1 {
@@ -114,7 +125,8 @@ pub fn evaluate_depth_files(pred: &DepthStack, gt: &DepthStack, options: &DepthE
             None => skipped.push(gt.sources[i].clone()),
         }
     }
-    let metrics = mean_metrics(&per_image).ok_or_else(|| Error::format(pred_path, "no image has a valid ground-truth pixel within the depth range and crop"))?;
+    let metrics = mean_metrics(&per_image)
+        .ok_or_else(|| Error::format(pred_path, "no image has a valid ground-truth pixel within the depth range and crop"))?;
     Ok(DepthFileReport { metrics, count: per_image.len(), skipped })
 }
 

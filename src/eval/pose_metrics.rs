@@ -69,13 +69,12 @@ mod tests {
     #[test]
     fn predicted_and_true_positions_agree_for_exact_poses() {
         // Cameras moving along a curve: world_from_cam of 5 frames.
-        let world_from_cam: Vec<Matrix4<f64>> =
-            (0..5).map(|i| pose_vec_to_matrix(&[0.1 * i as f64, 0.02 * i as f64, 0.3 * i as f64, 0.01 * i as f64, 0.05 * i as f64, 0.0])).collect();
-        let r = 2;
-        let src_from_ref: Vec<Matrix4<f64>> = (0..5)
-            .filter(|&i| i != r)
-            .map(|i| world_from_cam[i].try_inverse().unwrap() * world_from_cam[r])
+        let world_from_cam: Vec<Matrix4<f64>> = (0..5)
+            .map(|i| pose_vec_to_matrix(&[0.1 * i as f64, 0.02 * i as f64, 0.3 * i as f64, 0.01 * i as f64, 0.05 * i as f64, 0.0]))
             .collect();
+        let r = 2;
+        let src_from_ref: Vec<Matrix4<f64>> =
+            (0..5).filter(|&i| i != r).map(|i| world_from_cam[i].try_inverse().unwrap() * world_from_cam[r]).collect();
         let p = snippet_positions_from_pred(&src_from_ref);
         let g = snippet_positions_from_gt(&world_from_cam);
         for (a, b) in p.iter().zip(&g) {

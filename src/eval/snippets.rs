@@ -4,15 +4,14 @@
 use burn::tensor::{Device, Tensor};
 
 use super::{
-    DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate,
-    snippet_positions_from_gt, snippet_positions_from_pred,
+    DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred,
 };
 use crate::data::{Batch, Loader};
 use crate::error::Result;
 use crate::geometry::{WarpOptions, inverse_warp};
+use crate::infer::{Prediction, SnippetBatch, predict};
 use crate::loss::ssim;
 use crate::model::GeoNetModel;
-use crate::infer::{Prediction, SnippetBatch, predict};
 
 /// Scores of a model on a snippet dataset.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -93,8 +92,7 @@ impl BatchScores {
         self.recon_rmse.extend(other.recon_rmse);
         self.recon_ssim.extend(other.recon_ssim);
         self.constant_metric.extend(other.constant_metric);
-        self.constant_median_scaled
-            .extend(other.constant_median_scaled);
+        self.constant_median_scaled.extend(other.constant_median_scaled);
         self.zero_motion_ate.extend(other.zero_motion_ate);
         self.no_warp_recon_rmse.extend(other.no_warp_recon_rmse);
         self.no_warp_recon_ssim.extend(other.no_warp_recon_ssim);
@@ -104,47 +102,21 @@ impl BatchScores {
 /// Scores a prediction of `batch` against its ground truth (reference-frame depth,
 /// snippet poses), and the trivial predictors beside it: `constant_depth_m` everywhere
 /// (the metric scores; median-scaled, any constant scores the same) and zero motion.
-pub fn score_batch(
-    prediction: &Prediction,
-    batch: &Batch,
-    options: &DepthEvalOptions,
-    constant_depth_m: Option<f64>,
-) -> BatchScores {
-    let (b, n, h, w) = (
-        batch.batch_size,
-        batch.snippet_len,
-        batch.height,
-        batch.width,
-    );
+pub fn score_batch(prediction: &Prediction, batch: &Batch, options: &DepthEvalOptions, constant_depth_m: Option<f64>) -> BatchScores {
+    let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
     let r = n / 2;
     let mut scores = BatchScores::default();
     if let Some(gt) = &batch.depth_m {
-        let depth: Vec<f32> = prediction.disps[0][r]
-            .clone()
-            .recip()
-            .into_data()
-            .try_into_vec_as::<f32>()
-            .expect("float data");
+        let depth: Vec<f32> = prediction.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
         for s in 0..b {
             let pred = &depth[s * h * w..(s + 1) * h * w];
             let gt = &gt[(s * n + r) * h * w..(s * n + r + 1) * h * w];
-            let unscaled = DepthEvalOptions {
-                median_scaling: false,
-                ..*options
-            };
-            let med = DepthEvalOptions {
-                median_scaling: true,
-                ..*options
-            };
-            if let (Some(a), Some(m)) = (
-                depth_metrics(pred, gt, &unscaled),
-                depth_metrics(pred, gt, &med),
-            ) {
+            let unscaled = DepthEvalOptions { median_scaling: false, ..*options };
+            let med = DepthEvalOptions { median_scaling: true, ..*options };
+            if let (Some(a), Some(m)) = (depth_metrics(pred, gt, &unscaled), depth_metrics(pred, gt, &med)) {
                 scores.metric.push(a);
                 scores.median_scaled.push(m);
-                let constant = |c: f64, o: &DepthEvalOptions| {
-                    depth_metrics(&vec![c as f32; h * w], gt, o).expect("the same valid pixels")
-                };
+                let constant = |c: f64, o: &DepthEvalOptions| depth_metrics(&vec![c as f32; h * w], gt, o).expect("the same valid pixels");
                 scores.constant_median_scaled.push(constant(1.0, &med));
                 if let Some(c) = constant_depth_m {
                     scores.constant_metric.push(constant(c, &unscaled));
@@ -152,30 +124,19 @@ pub fn score_batch(
             }
         }
     }
-    let poses: Vec<f64> = prediction
-        .pose_vecs
-        .clone()
-        .into_data()
-        .try_into_vec_as::<f64>()
-        .expect("float data");
+    let poses: Vec<f64> = prediction.pose_vecs.clone().into_data().try_into_vec_as::<f64>().expect("float data");
     for s in 0..b {
         if let Some(world_from_cam) = &batch.world_from_cam[s] {
             let pred: Vec<_> = (0..n - 1)
                 .map(|i| {
-                    let v: [f64; 6] = poses[(s * (n - 1) + i) * 6..(s * (n - 1) + i + 1) * 6]
-                        .try_into()
-                        .expect("6 values");
+                    let v: [f64; 6] = poses[(s * (n - 1) + i) * 6..(s * (n - 1) + i + 1) * 6].try_into().expect("6 values");
                     crate::geometry::pose_vec_to_matrix(&v)
                 })
                 .collect();
             let gt = snippet_positions_from_gt(world_from_cam);
-            scores
-                .ate
-                .push(snippet_ate(&snippet_positions_from_pred(&pred), &gt));
+            scores.ate.push(snippet_ate(&snippet_positions_from_pred(&pred), &gt));
             let still = vec![nalgebra::Matrix4::identity(); n - 1];
-            scores
-                .zero_motion_ate
-                .push(snippet_ate(&snippet_positions_from_pred(&still), &gt));
+            scores.zero_motion_ate.push(snippet_ate(&snippet_positions_from_pred(&still), &gt));
         }
     }
     scores
@@ -224,8 +185,7 @@ fn pairwise_scores(batch: &SnippetBatch, synthesise: impl Fn(usize, usize) -> (T
         let (target, synth) = (to_unit(batch.frames[r].clone()), to_unit(image));
         let count = valid.clone().sum_dims(&[1, 2, 3]).clamp_min(1.0);
         let diff = (target.clone() - synth.clone()).mul_scalar(255.0);
-        let se = (diff.clone() * diff * valid.clone()).sum_dims(&[1, 2, 3])
-            / count.clone().mul_scalar(3.0);
+        let se = (diff.clone() * diff * valid.clone()).sum_dims(&[1, 2, 3]) / count.clone().mul_scalar(3.0);
         let ss = (ssim(target, synth).mean_dim(1) * valid).sum_dims(&[1, 2, 3]) / count;
         let se: Vec<f64> = se.into_data().try_into_vec_as::<f64>().expect("float data");
         let ss: Vec<f64> = ss.into_data().try_into_vec_as::<f64>().expect("float data");
@@ -273,11 +233,7 @@ fn mean_if_any(v: &[f64]) -> Option<f64> {
 }
 
 fn mean_or_nan(v: &[f64]) -> f64 {
-    if v.is_empty() {
-        f64::NAN
-    } else {
-        v.iter().sum::<f64>() / v.len() as f64
-    }
+    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
 }
 
 /// Runs `model` (an inference copy) over every batch of `loader`'s epoch 0, with the
@@ -342,16 +298,8 @@ mod tests {
             tensor(&[1.0, 0.5, 0.25, 1.0], [1, 1, 2, 2], &dev),
             tensor(&[1.0; 4], [1, 1, 2, 2], &dev),
         ]];
-        let pose_vecs = tensor(
-            &[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0],
-            [1, 2, 6],
-            &dev,
-        );
-        let p = Prediction {
-            disps,
-            src_from_ref: Vec::new(),
-            pose_vecs,
-        };
+        let pose_vecs = tensor(&[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0], [1, 2, 6], &dev);
+        let p = Prediction { disps, src_from_ref: Vec::new(), pose_vecs };
         let s = score_batch(&p, &b, &DepthEvalOptions::default(), Some(2.0));
         assert!(s.metric[0].abs_rel < 1e-6 && s.median_scaled[0].abs_rel < 1e-6);
         // Constant 2 m against 1, 2, 4: abs_rel = (1 + 0 + 0.5) / 3, RMSE = sqrt((1 + 0 + 4) / 3).
@@ -363,22 +311,14 @@ mod tests {
         assert!((s.constant_median_scaled[0].abs_rel - 0.5).abs() < 1e-9);
         // Zero motion: positions 0, 0.1, 0.2 m relative to the first frame, none predicted:
         // ATE = sqrt(0.1^2 + 0.2^2) / 3.
-        assert!(
-            (s.zero_motion_ate[0] - (0.05f64).sqrt() / 3.0).abs() < 1e-9,
-            "{}",
-            s.zero_motion_ate[0]
-        );
+        assert!((s.zero_motion_ate[0] - (0.05f64).sqrt() / 3.0).abs() < 1e-9, "{}", s.zero_motion_ate[0]);
         assert!(s.ate[0] < s.zero_motion_ate[0]);
         // Summaries carry the baselines.
         let e = SnippetEvaluation::from_scores(&s);
         assert_eq!(e.constant_metric, Some(c));
         assert_eq!(e.zero_motion_ate, Some(s.zero_motion_ate[0]));
         // Without a known constant depth, only the median-scaled baseline is scored.
-        assert!(
-            score_batch(&p, &b, &DepthEvalOptions::default(), None)
-                .constant_metric
-                .is_empty()
-        );
+        assert!(score_batch(&p, &b, &DepthEvalOptions::default(), None).constant_metric.is_empty());
     }
 
     #[test]

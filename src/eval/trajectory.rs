@@ -99,10 +99,12 @@ mod tests {
     use crate::geometry::pose_vec_to_matrix;
 
     fn trajectory() -> Vec<Matrix4<f64>> {
-        (0..12).map(|i| {
-            let t = i as f64 * 0.3;
-            pose_vec_to_matrix(&[t.sin(), 0.1 * t, t, 0.05 * t, 0.3 * t.sin(), 0.02 * t])
-        }).collect()
+        (0..12)
+            .map(|i| {
+                let t = i as f64 * 0.3;
+                pose_vec_to_matrix(&[t.sin(), 0.1 * t, t, 0.05 * t, 0.3 * t.sin(), 0.02 * t])
+            })
+            .collect()
     }
 
     #[test]

@@ -31,10 +31,7 @@ impl Intrinsics {
     pub fn parse(text: &str, field: &str) -> Result<Self> {
         let values = parse_numbers(text, field)?;
         if values.len() != 4 {
-            return Err(Error::invalid(
-                field,
-                format!("expected 4 numbers \"fx fy cx cy\", found {}: {text:?}", values.len()),
-            ));
+            return Err(Error::invalid(field, format!("expected 4 numbers \"fx fy cx cy\", found {}: {text:?}", values.len())));
         }
         let k = Self::new(values[0], values[1], values[2], values[3]);
         if !(k.fx > 0.0 && k.fy > 0.0) {
@@ -47,12 +44,7 @@ impl Intrinsics {
     /// (new width = sx * old width), with the exact pixel-footprint mapping
     /// `x_new = (x_old + 0.5) * sx - 0.5` that area and half-pixel bilinear resizing use.
     pub fn resized(&self, sx: f64, sy: f64) -> Self {
-        Self {
-            fx: self.fx * sx,
-            fy: self.fy * sy,
-            cx: (self.cx + 0.5) * sx - 0.5,
-            cy: (self.cy + 0.5) * sy - 0.5,
-        }
+        Self { fx: self.fx * sx, fy: self.fy * sy, cx: (self.cx + 0.5) * sx - 0.5, cy: (self.cy + 0.5) * sy - 0.5 }
     }
 
     /// The intrinsics after cropping the image to start at column `x0`, row `y0`.

@@ -163,10 +163,7 @@ mod tests {
         let flat: Vec<f64> = POSES.iter().flatten().copied().collect();
         let t = pose_vec_to_transform(tensor_2d(&flat, [4, 6], &dev));
         let got = to_vec(t.clone());
-        let expect: Vec<f64> = POSES
-            .iter()
-            .flat_map(|p| pose_vec_to_matrix(p).transpose().as_slice().to_vec())
-            .collect();
+        let expect: Vec<f64> = POSES.iter().flat_map(|p| pose_vec_to_matrix(p).transpose().as_slice().to_vec()).collect();
         assert_close_slices(&got, &expect, 1e-12);
         let ident = to_vec(invert_transform(t.clone()).matmul(t));
         let eye: Vec<f64> = (0..4).flat_map(|_| Matrix4::<f64>::identity().as_slice().to_vec()).collect();

@@ -1,7 +1,7 @@
 //! Differentiable inverse warping (view synthesis).
 
-use burn::tensor::{Bool, Tensor};
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+use burn::tensor::{Bool, Tensor};
 
 use super::projection::rigid_flow;
 
@@ -74,9 +74,8 @@ pub fn bilinear_sample_generic(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     let x_norm = x.mul_scalar(2.0 / (w_in - 1) as f64).sub_scalar(1.0);
     let y_norm = y.mul_scalar(2.0 / (h_in - 1) as f64).sub_scalar(1.0);
     let grid = Tensor::cat(vec![x_norm, y_norm], 1).permute([0, 2, 3, 1]);
-    let options = GridSampleOptions::new(InterpolateMode::Bilinear)
-        .with_padding_mode(GridSamplePaddingMode::Zeros)
-        .with_align_corners(true);
+    let options =
+        GridSampleOptions::new(InterpolateMode::Bilinear).with_padding_mode(GridSamplePaddingMode::Zeros).with_align_corners(true);
     image.grid_sample_2d(grid, options)
 }
 
@@ -119,9 +118,8 @@ pub fn inverse_warp(
     let [_, _, height, width] = depth_ref_m.dims();
     let dtype = depth_ref_m.dtype();
     let (flow, depth_in_src) = rigid_flow(depth_ref_m, src_from_ref, k);
-    let grid = super::pixel_grid(height, width, &flow.device(), dtype)
-        .slice([0..1, 0..2, 0..height * width])
-        .reshape([1, 2, height, width]);
+    let grid =
+        super::pixel_grid(height, width, &flow.device(), dtype).slice([0..1, 0..2, 0..height * width]).reshape([1, 2, height, width]);
     let pix_in_src = flow.clone() + grid;
     let image = bilinear_sample(src_image, pix_in_src.clone());
     let valid = if options.validity_mask {
@@ -246,17 +244,41 @@ mod tests {
         let kt = k().to_tensor(1, &dev, DType::F64);
         // With respect to the depth map.
         let pose_t = tensor(&pose, [1, 6], &dev);
-        check_gradient(&depth, [1, 1, H, W], |d| {
-            let device = d.device();
-            let out = inverse_warp(src.clone().to_device(&device), d, pose_vec_to_transform(pose_t.clone().to_device(&device)), kt.clone().to_device(&device), WarpOptions::default());
-            (out.image * wt.clone().to_device(&device)).sum().reshape([1])
-        }, 1e-6, 1e-5);
+        check_gradient(
+            &depth,
+            [1, 1, H, W],
+            |d| {
+                let device = d.device();
+                let out = inverse_warp(
+                    src.clone().to_device(&device),
+                    d,
+                    pose_vec_to_transform(pose_t.clone().to_device(&device)),
+                    kt.clone().to_device(&device),
+                    WarpOptions::default(),
+                );
+                (out.image * wt.clone().to_device(&device)).sum().reshape([1])
+            },
+            1e-6,
+            1e-5,
+        );
         // With respect to each pose component.
         let depth_t = tensor(&depth, [1, 1, H, W], &dev);
-        check_gradient(&pose, [1, 6], |p| {
-            let device = p.device();
-            let out = inverse_warp(src.clone().to_device(&device), depth_t.clone().to_device(&device), pose_vec_to_transform(p), kt.clone().to_device(&device), WarpOptions::default());
-            (out.image * wt.clone().to_device(&device)).sum().reshape([1])
-        }, 1e-6, 1e-5);
+        check_gradient(
+            &pose,
+            [1, 6],
+            |p| {
+                let device = p.device();
+                let out = inverse_warp(
+                    src.clone().to_device(&device),
+                    depth_t.clone().to_device(&device),
+                    pose_vec_to_transform(p),
+                    kt.clone().to_device(&device),
+                    WarpOptions::default(),
+                );
+                (out.image * wt.clone().to_device(&device)).sum().reshape([1])
+            },
+            1e-6,
+            1e-5,
+        );
     }
 }

@@ -33,64 +33,29 @@ impl SnippetBatch {
         device: &burn::tensor::Device,
     ) -> Self {
         let [b, n, c, h, w] = shape;
-        assert_eq!(
-            frames.len(),
-            b * n * c * h * w,
-            "frames do not match shape {shape:?}"
-        );
+        assert_eq!(frames.len(), b * n * c * h * w, "frames do not match shape {shape:?}");
         assert_eq!(intrinsics.len(), b, "one intrinsics per sample");
         let all = Tensor::<5>::from_data(TensorData::new(frames.to_vec(), shape), device);
-        let frames = (0..n)
-            .map(|i| {
-                all.clone()
-                    .slice([0..b, i..i + 1, 0..c, 0..h, 0..w])
-                    .reshape([b, c, h, w])
-            })
-            .collect();
+        let frames = (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..c, 0..h, 0..w]).reshape([b, c, h, w])).collect();
         let k: Vec<f64> = intrinsics.iter().flat_map(|k| k.to_row_major()).collect();
-        let intrinsics =
-            Tensor::<3>::from_data(TensorData::new(k, [b, 3, 3]), (device, DType::F32));
+        let intrinsics = Tensor::<3>::from_data(TensorData::new(k, [b, 3, 3]), (device, DType::F32));
         let depth_gt = depth_m.map(|d| {
-            assert_eq!(
-                d.len(),
-                b * n * h * w,
-                "depth does not match shape {shape:?}"
-            );
+            assert_eq!(d.len(), b * n * h * w, "depth does not match shape {shape:?}");
             let all = Tensor::<4>::from_data(TensorData::new(d.to_vec(), [b, n, h, w]), device);
-            (0..n)
-                .map(|i| all.clone().slice([0..b, i..i + 1, 0..h, 0..w]))
-                .collect()
+            (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..h, 0..w])).collect()
         });
-        Self {
-            frames,
-            intrinsics,
-            depth_gt,
-        }
+        Self { frames, intrinsics, depth_gt }
     }
 }
 
 impl SnippetBatch {
     /// A loader batch on `device`; its ground-truth depth only `with_depth` (weakly
     /// supervised training and evaluation, not unsupervised training).
-    pub fn from_batch(
-        batch: &crate::data::Batch,
-        with_depth: bool,
-        device: &burn::tensor::Device,
-    ) -> Self {
-        let depth = if with_depth {
-            batch.depth_m.as_deref()
-        } else {
-            None
-        };
+    pub fn from_batch(batch: &crate::data::Batch, with_depth: bool, device: &burn::tensor::Device) -> Self {
+        let depth = if with_depth { batch.depth_m.as_deref() } else { None };
         Self::from_host(
             &batch.frames,
-            [
-                batch.batch_size,
-                batch.snippet_len,
-                3,
-                batch.height,
-                batch.width,
-            ],
+            [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width],
             &batch.intrinsics,
             depth,
             device,

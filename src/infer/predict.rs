@@ -23,11 +23,7 @@ pub fn predict(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
     let disps_stacked = model.depth.forward(Tensor::cat(frames.to_vec(), 0));
     let disps = disps_stacked.into_iter().map(|d| d.chunk(n, 0)).collect();
     let (src_from_ref, pose_vecs) = predict_poses(model, frames);
-    Prediction {
-        disps,
-        src_from_ref,
-        pose_vecs,
-    }
+    Prediction { disps, src_from_ref, pose_vecs }
 }
 
 /// PoseNet alone on the snippet: T_{r->s} of each neighbour (`[batch, 4, 4]`, snippet
@@ -36,22 +32,8 @@ pub fn predict_poses(model: &GeoNetModel, frames: &[Tensor<4>]) -> (Vec<Tensor<3
     let n = frames.len();
     let [b, _, _, _] = frames[0].dims();
     let reference = n / 2;
-    let neighbours: Vec<Tensor<4>> = frames
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| *i != reference)
-        .map(|(_, f)| f.clone())
-        .collect();
+    let neighbours: Vec<Tensor<4>> = frames.iter().enumerate().filter(|(i, _)| *i != reference).map(|(_, f)| f.clone()).collect();
     let pose_vecs = model.pose.forward(frames[reference].clone(), &neighbours);
-    let src_from_ref = (0..n - 1)
-        .map(|i| {
-            pose_vec_to_transform(
-                pose_vecs
-                    .clone()
-                    .slice([0..b, i..i + 1, 0..6])
-                    .reshape([b, 6]),
-            )
-        })
-        .collect();
+    let src_from_ref = (0..n - 1).map(|i| pose_vec_to_transform(pose_vecs.clone().slice([0..b, i..i + 1, 0..6]).reshape([b, 6]))).collect();
     (src_from_ref, pose_vecs)
 }

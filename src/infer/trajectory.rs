@@ -14,7 +14,14 @@ const BATCH: usize = 8;
 /// centre of a full snippet: `frames` are the model's inputs (planar RGB in [-1, 1],
 /// `[3, H, W]` each), `seq_len` the model's snippet length N. Returns one transform per
 /// centre `r..len-r` (r = N/2): snippet `c` gives the motion from frame `c` to `c + 1`.
-pub fn consecutive_poses(model: &GeoNetModel, frames: &[Vec<f32>], seq_len: usize, height: usize, width: usize, device: &Device) -> Vec<Matrix4<f64>> {
+pub fn consecutive_poses(
+    model: &GeoNetModel,
+    frames: &[Vec<f32>],
+    seq_len: usize,
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Vec<Matrix4<f64>> {
     let (n, r) = (seq_len, seq_len / 2);
     if frames.len() < n {
         return Vec::new();
@@ -59,7 +66,8 @@ mod tests {
     #[test]
     fn chaining_recovers_a_known_trajectory() {
         // A camera moving 0.1 m forward and yawing 0.05 rad per frame.
-        let world_from: Vec<Matrix4<f64>> = (0..6).map(|t| pose_vec_to_matrix(&[0.0, 0.0, 0.1 * t as f64, 0.0, 0.05 * t as f64, 0.0])).collect();
+        let world_from: Vec<Matrix4<f64>> =
+            (0..6).map(|t| pose_vec_to_matrix(&[0.0, 0.0, 0.1 * t as f64, 0.0, 0.05 * t as f64, 0.0])).collect();
         // T_{t -> t+1} = cam_{t+1}_from_world * world_from_cam_t.
         let steps: Vec<Matrix4<f64>> = world_from.windows(2).map(|p| p[1].try_inverse().unwrap() * p[0]).collect();
         let chained = chain_poses(&steps);

@@ -30,4 +30,3 @@ pub fn synthesize_view(source: &RgbImage, depth: &DepthMap, src_from_ref: &[f64;
     let to_vec = |t: Tensor<4>| t.into_data().try_into_vec_as::<f32>().expect("float tensor data");
     (to_vec(image), to_vec(valid))
 }
-

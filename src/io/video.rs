@@ -26,7 +26,10 @@ pub fn extract_video_frames(video: &Path, step: usize, dir: &Path) -> Result<Vec
         .arg(dir.join("%06d.png"))
         .output()
         .map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => Error::format(video, "decoding video needs an `ffmpeg` executable on the PATH (e.g. `apt-get install ffmpeg`); or pass a folder of frames"),
+            std::io::ErrorKind::NotFound => Error::format(
+                video,
+                "decoding video needs an `ffmpeg` executable on the PATH (e.g. `apt-get install ffmpeg`); or pass a folder of frames",
+            ),
             _ => Error::io(video, e),
         })?;
     if !output.status.success() {
@@ -34,4 +37,3 @@ pub fn extract_video_frames(video: &Path, step: usize, dir: &Path) -> Result<Vec
     }
     super::list_files(dir, &["png"]).map_err(|_| Error::format(video, "ffmpeg decoded no frames"))
 }
-

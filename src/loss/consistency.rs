@@ -84,9 +84,15 @@ mod tests {
         let bwd: Vec<f64> = (0..2 * 4 * 5).map(|i| ((i * 13) % 7) as f64 * 0.1 - 0.3).collect();
         let bt = tensor(&bwd, [1, 2, 4, 5], &dev);
         let fwd: Vec<f64> = (0..2 * 4 * 5).map(|i| ((i * 31) % 11) as f64 * 0.07 + 0.013).collect();
-        check_gradient(&fwd, [1, 2, 4, 5], |f| {
-            let b = bt.clone().to_device(&f.device());
-            flow_consistency(f, b, 0, 3.0, 0.05).error_px.sum().reshape([1])
-        }, 1e-6, 1e-6);
+        check_gradient(
+            &fwd,
+            [1, 2, 4, 5],
+            |f| {
+                let b = bt.clone().to_device(&f.device());
+                flow_consistency(f, b, 0, 3.0, 0.05).error_px.sum().reshape([1])
+            },
+            1e-6,
+            1e-6,
+        );
     }
 }

@@ -72,9 +72,15 @@ mod tests {
         let dev = cpu();
         let y = image(7, 2 * 4 * 5);
         let yt = tensor(&y, [1, 2, 4, 5], &dev);
-        check_gradient(&image(3, 2 * 4 * 5), [1, 2, 4, 5], |x| {
-            let y = yt.clone().to_device(&x.device());
-            ssim(x, y).sum().reshape([1])
-        }, 1e-6, 1e-6);
+        check_gradient(
+            &image(3, 2 * 4 * 5),
+            [1, 2, 4, 5],
+            |x| {
+                let y = yt.clone().to_device(&x.device());
+                ssim(x, y).sum().reshape([1])
+            },
+            1e-6,
+            1e-6,
+        );
     }
 }

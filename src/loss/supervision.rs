@@ -103,7 +103,8 @@ mod tests {
         let dev = cpu();
         let gt: Vec<f64> = (0..8).map(|i| 1.0 + i as f64 * 0.3).collect();
         let pred: Vec<f64> = gt.iter().map(|v| v * 0.37).collect();
-        let loss = supervision_loss(tensor(&pred, [2, 1, 2, 2], &dev), tensor(&gt, [2, 1, 2, 2], &dev), 2, SupervisionVariant::ScaleAligned);
+        let loss =
+            supervision_loss(tensor(&pred, [2, 1, 2, 2], &dev), tensor(&gt, [2, 1, 2, 2], &dev), 2, SupervisionVariant::ScaleAligned);
         assert!(to_vec(loss)[0] < 1e-5);
     }
 
@@ -149,10 +150,16 @@ mod tests {
         let gtt = tensor(&gt, [2, 1, 2, 3], &dev);
         let pred: Vec<f64> = (0..12).map(|i| 0.8 + (i as f64 * 0.53) % 2.5).collect();
         for variant in [SupervisionVariant::Metric, SupervisionVariant::ScaleAligned] {
-            check_gradient(&pred, [2, 1, 2, 3], |p| {
-                let g = gtt.clone().to_device(&p.device());
-                supervision_loss(p, g, 2, variant)
-            }, 1e-6, 1e-6);
+            check_gradient(
+                &pred,
+                [2, 1, 2, 3],
+                |p| {
+                    let g = gtt.clone().to_device(&p.device());
+                    supervision_loss(p, g, 2, variant)
+                },
+                1e-6,
+                1e-6,
+            );
         }
     }
 }

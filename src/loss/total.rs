@@ -2,10 +2,7 @@
 
 use burn::tensor::Tensor;
 
-use super::{
-    SupervisionVariant, edge_aware_smoothness, flow_consistency, masked_mean, photometric_error,
-    supervision_loss,
-};
+use super::{SupervisionVariant, edge_aware_smoothness, flow_consistency, masked_mean, photometric_error, supervision_loss};
 use crate::geometry::{WarpOptions, inverse_warp, invert_transform};
 
 /// Weights and options of the total loss; the defaults are the paper's (SPEC "Losses").
@@ -115,17 +112,10 @@ pub struct LossTerms {
 /// - `scales`: one [`ScaleBatch`] per scale, finest first (scale k = index)
 /// - `src_from_ref`: one `[batch, 4, 4]` transform T_{r->s} per neighbour, in snippet
 ///   order without the reference (N - 1 of them)
-pub fn total_loss(
-    scales: &[ScaleBatch],
-    src_from_ref: &[Tensor<3>],
-    config: &LossConfig,
-) -> LossTerms {
+pub fn total_loss(scales: &[ScaleBatch], src_from_ref: &[Tensor<3>], config: &LossConfig) -> LossTerms {
     assert!(!scales.is_empty(), "total_loss needs at least one scale");
     let n_frames = scales[0].frames.len();
-    assert!(
-        n_frames >= 2 && n_frames % 2 == 1,
-        "a snippet has an odd number of frames >= 3, got {n_frames}"
-    );
+    assert!(n_frames >= 2 && n_frames % 2 == 1, "a snippet has an odd number of frames >= 3, got {n_frames}");
     assert_eq!(src_from_ref.len(), n_frames - 1, "one pose per neighbour");
     let reference = n_frames / 2;
     let n_src = n_frames - 1;
@@ -136,13 +126,8 @@ pub fn total_loss(
     for (k, s) in scales.iter().enumerate() {
         assert_eq!(s.frames.len(), n_frames, "scale {k}: frames");
         assert_eq!(s.disps.len(), n_frames, "scale {k}: disparities");
-        let neighbours = |v: &[Tensor<4>]| -> Vec<Tensor<4>> {
-            v.iter()
-                .enumerate()
-                .filter(|(i, _)| *i != reference)
-                .map(|(_, t)| t.clone())
-                .collect()
-        };
+        let neighbours =
+            |v: &[Tensor<4>]| -> Vec<Tensor<4>> { v.iter().enumerate().filter(|(i, _)| *i != reference).map(|(_, t)| t.clone()).collect() };
         let repeat_ref = |t: &Tensor<4>| Tensor::cat(vec![t.clone(); n_src], 0);
         let img_ref = repeat_ref(&s.frames[reference]);
         let img_src = Tensor::cat(neighbours(&s.frames), 0);
@@ -150,36 +135,12 @@ pub fn total_loss(
         let depth_src = Tensor::cat(neighbours(&s.disps), 0).recip();
         let k_rep = Tensor::cat(vec![s.intrinsics.clone(); n_src], 0);
 
-        let fwd = inverse_warp(
-            img_src.clone(),
-            depth_ref,
-            fwd_pose.clone(),
-            k_rep.clone(),
-            config.warp,
-        );
-        let bwd = inverse_warp(
-            img_ref.clone(),
-            depth_src,
-            bwd_pose.clone(),
-            k_rep,
-            config.warp,
-        );
+        let fwd = inverse_warp(img_src.clone(), depth_ref, fwd_pose.clone(), k_rep.clone(), config.warp);
+        let bwd = inverse_warp(img_ref.clone(), depth_src, bwd_pose.clone(), k_rep, config.warp);
 
         let (mask_fwd, mask_bwd, consistency) = if config.consistency {
-            let c_fwd = flow_consistency(
-                fwd.flow.clone(),
-                bwd.flow.clone(),
-                k,
-                config.consistency_alpha,
-                config.consistency_beta,
-            );
-            let c_bwd = flow_consistency(
-                bwd.flow.clone(),
-                fwd.flow.clone(),
-                k,
-                config.consistency_alpha,
-                config.consistency_beta,
-            );
+            let c_fwd = flow_consistency(fwd.flow.clone(), bwd.flow.clone(), k, config.consistency_alpha, config.consistency_beta);
+            let c_bwd = flow_consistency(bwd.flow.clone(), fwd.flow.clone(), k, config.consistency_alpha, config.consistency_beta);
             let m_fwd = fwd.valid.clone() * c_fwd.non_occluded;
             let m_bwd = bwd.valid.clone() * c_bwd.non_occluded;
             let l_c = (per_neighbour_masked_mean(c_fwd.error_px, m_fwd.clone(), n_src)
@@ -193,39 +154,22 @@ pub fn total_loss(
 
         // The error of each neighbour left unwarped (automask's reference); SSIM and L1
         // are symmetric, so one error serves both directions.
-        let identity = config
-            .automask
-            .then(|| photometric_error(img_ref.clone(), img_src.clone(), config.ssim_weight));
+        let identity = config.automask.then(|| photometric_error(img_ref.clone(), img_src.clone(), config.ssim_weight));
         let pe_fwd = photometric_error(img_ref, fwd.image, config.ssim_weight);
         let pe_bwd = photometric_error(img_src, bwd.image, config.ssim_weight);
-        let fwd_term = reprojection_term(
-            pe_fwd,
-            mask_fwd,
-            identity.clone(),
-            n_src,
-            config.min_reprojection,
-        );
+        let fwd_term = reprojection_term(pe_fwd, mask_fwd, identity.clone(), n_src, config.min_reprojection);
         let bwd_term = reprojection_term(pe_bwd, mask_bwd, identity, n_src, false);
         let photometric = (fwd_term + bwd_term).mul_scalar(n_src as f64 / 2.0);
 
         let all_disp = Tensor::cat(s.disps.clone(), 0);
         let all_img = Tensor::cat(s.frames.clone(), 0);
-        let smooth_disp = if config.smoothness_normalised {
-            normalise_by_mean(all_disp.clone())
-        } else {
-            all_disp.clone()
-        };
+        let smooth_disp = if config.smoothness_normalised { normalise_by_mean(all_disp.clone()) } else { all_disp.clone() };
         let smoothness = edge_aware_smoothness(smooth_disp, all_img).div_scalar((1u64 << k) as f64);
 
         let supervision = match &s.depth_gt {
             Some(gt) => {
                 assert_eq!(gt.len(), n_frames, "scale {k}: ground truth per frame");
-                supervision_loss(
-                    all_disp.recip(),
-                    Tensor::cat(gt.clone(), 0),
-                    n_frames,
-                    config.supervision,
-                )
+                supervision_loss(all_disp.recip(), Tensor::cat(gt.clone(), 0), n_frames, config.supervision)
             }
             None => photometric.clone().zeros_like(),
         };
@@ -244,13 +188,7 @@ pub fn total_loss(
         + smoothness.clone().mul_scalar(config.smoothness_weight)
         + consistency.clone().mul_scalar(config.consistency_weight)
         + supervision.clone().mul_scalar(config.supervision_weight);
-    LossTerms {
-        total,
-        photometric,
-        smoothness,
-        consistency,
-        supervision,
-    }
+    LossTerms { total, photometric, smoothness, consistency, supervision }
 }
 
 /// The photometric mean of one direction: the masked mean of `error` over every
@@ -262,13 +200,7 @@ pub fn total_loss(
 ///
 /// # Shapes
 /// - `error`, `mask`, `identity`: `[n_src * batch, 1, H, W]`, neighbour-major; output `[1]`
-fn reprojection_term(
-    error: Tensor<4>,
-    mask: Tensor<4>,
-    identity: Option<Tensor<4>>,
-    n_src: usize,
-    min_reprojection: bool,
-) -> Tensor<1> {
+fn reprojection_term(error: Tensor<4>, mask: Tensor<4>, identity: Option<Tensor<4>>, n_src: usize, min_reprojection: bool) -> Tensor<1> {
     let [nb, _, h, w] = error.dims();
     let b = nb / n_src;
     let (error, mask, identity) = if min_reprojection && n_src > 1 {
@@ -278,11 +210,7 @@ fn reprojection_term(
         // that they never win the minimum; the mask carries no gradient.
         let lifted = stack(error) + m.clone().neg().add_scalar(1.0).mul_scalar(1e3);
         let back = |t: Tensor<4>| t.reshape([b, 1, h, w]);
-        (
-            back(lifted.min_dim(0)),
-            back(m.max_dim(0)),
-            identity.map(|i| back(stack(i).min_dim(0))),
-        )
+        (back(lifted.min_dim(0)), back(m.max_dim(0)), identity.map(|i| back(stack(i).min_dim(0))))
     } else {
         (error, mask, identity)
     };
@@ -290,14 +218,7 @@ fn reprojection_term(
         // A warp must beat no warp by a hair (Monodepth2 breaks the ties of a
         // near-identity warp with 1e-5 noise on the unwarped error; a fixed margin keeps
         // this deterministic).
-        Some(id) => {
-            mask * error
-                .clone()
-                .detach()
-                .lower(id.sub_scalar(AUTOMASK_MARGIN))
-                .float()
-                .cast(error.dtype())
-        }
+        Some(id) => mask * error.clone().detach().lower(id.sub_scalar(AUTOMASK_MARGIN)).float().cast(error.dtype()),
         None => mask,
     };
     masked_mean(error, mask)
@@ -317,13 +238,8 @@ fn normalise_by_mean(disp: Tensor<4>) -> Tensor<4> {
 fn per_neighbour_masked_mean(values: Tensor<4>, mask: Tensor<4>, n_groups: usize) -> Tensor<1> {
     let [b, _, h, w] = values.dims();
     let per = b / n_groups;
-    let sums = (values * mask.clone())
-        .reshape([n_groups, per * h * w])
-        .sum_dim(1);
-    let counts = mask
-        .reshape([n_groups, per * h * w])
-        .sum_dim(1)
-        .clamp_min(1.0);
+    let sums = (values * mask.clone()).reshape([n_groups, per * h * w]).sum_dim(1);
+    let counts = mask.reshape([n_groups, per * h * w]).sum_dim(1).clamp_min(1.0);
     (sums / counts).mean()
 }
 
@@ -337,10 +253,7 @@ mod tests {
 
     const H: usize = 12;
     const W: usize = 16;
-    const POSES: [[f64; 6]; 2] = [
-        [-0.08, 0.02, -0.05, 0.01, -0.02, 0.005],
-        [0.1, -0.01, 0.06, -0.01, 0.015, 0.0],
-    ];
+    const POSES: [[f64; 6]; 2] = [[-0.08, 0.02, -0.05, 0.01, -0.02, 0.005], [0.1, -0.01, 0.06, -0.01, 0.015, 0.0]];
 
     fn k() -> Intrinsics {
         Intrinsics::new(14.0, 14.0, 7.5, 5.5)
@@ -356,22 +269,10 @@ mod tests {
             let (img, depth) = scene.render(pose, H, W);
             assert!(depth.iter().all(|&d| d > 0.0));
             frames.push(tensor(&img, [1, 3, H, W], dev));
-            disps.push(tensor(
-                &depth.iter().map(|d| 1.0 / d).collect::<Vec<_>>(),
-                [1, 1, H, W],
-                dev,
-            ));
+            disps.push(tensor(&depth.iter().map(|d| 1.0 / d).collect::<Vec<_>>(), [1, 1, H, W], dev));
         }
-        let poses = POSES
-            .iter()
-            .map(|p| pose_vec_to_transform(tensor(p, [1, 6], dev)))
-            .collect();
-        let batch = ScaleBatch {
-            frames,
-            disps,
-            intrinsics: k().to_tensor(1, dev, DType::F64),
-            depth_gt: None,
-        };
+        let poses = POSES.iter().map(|p| pose_vec_to_transform(tensor(p, [1, 6], dev))).collect();
+        let batch = ScaleBatch { frames, disps, intrinsics: k().to_tensor(1, dev, DType::F64), depth_gt: None };
         (batch, poses)
     }
 
@@ -382,20 +283,9 @@ mod tests {
         for (n, pose) in [(0usize, &poses[0]), (2, &poses[1])] {
             let depth_ref = s.disps[1].clone().recip();
             let depth_src = s.disps[n].clone().recip();
-            let fwd = inverse_warp(
-                s.frames[n].clone(),
-                depth_ref,
-                pose.clone(),
-                s.intrinsics.clone(),
-                WarpOptions::default(),
-            );
-            let bwd = inverse_warp(
-                s.frames[1].clone(),
-                depth_src,
-                invert_transform(pose.clone()),
-                s.intrinsics.clone(),
-                WarpOptions::default(),
-            );
+            let fwd = inverse_warp(s.frames[n].clone(), depth_ref, pose.clone(), s.intrinsics.clone(), WarpOptions::default());
+            let bwd =
+                inverse_warp(s.frames[1].clone(), depth_src, invert_transform(pose.clone()), s.intrinsics.clone(), WarpOptions::default());
             let c = flow_consistency(fwd.flow, bwd.flow, 0, 3.0, 0.05);
             let valid = to_vec(fwd.valid);
             let mask = to_vec(c.non_occluded);
@@ -423,21 +313,13 @@ mod tests {
         let good_c = to_vec(good.consistency.clone())[0];
         assert!(good_c < 1e-3, "consistency {good_c}");
         assert_eq!(to_vec(good.supervision.clone())[0], 0.0);
-        let wrong: Vec<_> = POSES
-            .iter()
-            .map(|_| pose_vec_to_transform(tensor(&[0.0; 6], [1, 6], &dev)))
-            .collect();
+        let wrong: Vec<_> = POSES.iter().map(|_| pose_vec_to_transform(tensor(&[0.0; 6], [1, 6], &dev))).collect();
         let bad = total_loss(std::slice::from_ref(&s), &wrong, &config);
         let bad_p = to_vec(bad.photometric)[0];
-        assert!(
-            good_p < 0.3 * bad_p,
-            "photometric with true pose {good_p}, identity pose {bad_p}"
-        );
+        assert!(good_p < 0.3 * bad_p, "photometric with true pose {good_p}, identity pose {bad_p}");
         // The total is the weighted sum of the terms.
         let t = |x: Tensor<1>| to_vec(x)[0];
-        let expect = t(good.photometric.clone())
-            + 0.5 * t(good.smoothness.clone())
-            + 0.2 * t(good.consistency.clone());
+        let expect = t(good.photometric.clone()) + 0.5 * t(good.smoothness.clone()) + 0.2 * t(good.consistency.clone());
         assert!((t(good.total) - expect).abs() < 1e-12);
     }
 
@@ -448,20 +330,8 @@ mod tests {
         let error = tensor(&[0.1, 0.5, 0.3, 0.2], [2, 1, 1, 2], &dev);
         let all = tensor(&[1.0; 4], [2, 1, 1, 2], &dev);
         let t = |x: Tensor<1>| to_vec(x)[0];
-        assert!(
-            (t(reprojection_term(
-                error.clone(),
-                all.clone(),
-                None,
-                2,
-                false
-            )) - 0.275)
-                .abs()
-                < 1e-12
-        );
-        assert!(
-            (t(reprojection_term(error.clone(), all.clone(), None, 2, true)) - 0.15).abs() < 1e-12
-        );
+        assert!((t(reprojection_term(error.clone(), all.clone(), None, 2, false)) - 0.275).abs() < 1e-12);
+        assert!((t(reprojection_term(error.clone(), all.clone(), None, 2, true)) - 0.15).abs() < 1e-12);
         // Pixel 0 invalid in neighbour 0: its minimum comes from neighbour 1.
         let m = tensor(&[0.0, 1.0, 1.0, 1.0], [2, 1, 1, 2], &dev);
         assert!((t(reprojection_term(error.clone(), m, None, 2, true)) - 0.25).abs() < 1e-12);
@@ -470,17 +340,7 @@ mod tests {
         assert!((t(reprojection_term(error.clone(), m, None, 2, true)) - 0.1).abs() < 1e-12);
         // Auto-masking: pixel 0's unwarped error (0.05) beats its best warp (0.1).
         let identity = tensor(&[0.05, 0.9, 0.05, 0.9], [2, 1, 1, 2], &dev);
-        assert!(
-            (t(reprojection_term(
-                error.clone(),
-                all.clone(),
-                Some(identity.clone()),
-                2,
-                true
-            )) - 0.2)
-                .abs()
-                < 1e-12
-        );
+        assert!((t(reprojection_term(error.clone(), all.clone(), Some(identity.clone()), 2, true)) - 0.2).abs() < 1e-12);
         // Without the minimum, per neighbour: 0.5 and 0.2 survive (pixel 1 of both).
         assert!((t(reprojection_term(error, all, Some(identity), 2, false)) - 0.35).abs() < 1e-12);
     }
@@ -489,28 +349,16 @@ mod tests {
     fn remedies_leave_the_true_geometry_cheapest_and_normalised_smoothness_ignores_scale() {
         let dev = cpu();
         let (s, poses) = snippet(&dev);
-        let config = LossConfig {
-            min_reprojection: true,
-            smoothness_normalised: true,
-            ..LossConfig::default()
-        };
-        let photometric = |p: &[Tensor<3>], c: &LossConfig| {
-            to_vec(total_loss(std::slice::from_ref(&s), p, c).photometric)[0]
-        };
-        let still: Vec<_> = POSES
-            .iter()
-            .map(|_| pose_vec_to_transform(tensor(&[0.0; 6], [1, 6], &dev)))
-            .collect();
+        let config = LossConfig { min_reprojection: true, smoothness_normalised: true, ..LossConfig::default() };
+        let photometric = |p: &[Tensor<3>], c: &LossConfig| to_vec(total_loss(std::slice::from_ref(&s), p, c).photometric)[0];
+        let still: Vec<_> = POSES.iter().map(|_| pose_vec_to_transform(tensor(&[0.0; 6], [1, 6], &dev))).collect();
         let (good, bad) = (photometric(&poses, &config), photometric(&still, &config));
         assert!(good < 0.3 * bad, "true pose {good}, identity {bad}");
         // Auto-masking keeps most of the true warp's pixels (dropping the few, at the
         // borders, where no warp happens to match better) and every pixel of the identity
         // warp (its error equals the unwarped one): that term is then 0 and carries no
         // gradient, Monodepth2's behaviour.
-        let masked = LossConfig {
-            automask: true,
-            ..config.clone()
-        };
+        let masked = LossConfig { automask: true, ..config.clone() };
         let kept = photometric(&poses, &masked);
         assert!(kept > 0.0 && kept <= good, "{kept} vs {good}");
         assert_eq!(photometric(&still, &masked), 0.0);
@@ -518,21 +366,11 @@ mod tests {
         // mean-normalised one not at all.
         let mut scaled = s.clone();
         scaled.disps = s.disps.iter().map(|d| d.clone().mul_scalar(3.0)).collect();
-        let smooth = |b: &ScaleBatch, c: &LossConfig| {
-            to_vec(total_loss(std::slice::from_ref(b), &poses, c).smoothness)[0]
-        };
+        let smooth = |b: &ScaleBatch, c: &LossConfig| to_vec(total_loss(std::slice::from_ref(b), &poses, c).smoothness)[0];
         let plain = LossConfig::default();
-        assert!(
-            (smooth(&scaled, &plain) - 3.0 * smooth(&s, &plain)).abs()
-                < 1e-9 * smooth(&s, &plain).max(1.0)
-        );
+        assert!((smooth(&scaled, &plain) - 3.0 * smooth(&s, &plain)).abs() < 1e-9 * smooth(&s, &plain).max(1.0));
         assert!(smooth(&s, &config) > 0.0);
-        assert!(
-            (smooth(&scaled, &config) - smooth(&s, &config)).abs() < 1e-9,
-            "{} vs {}",
-            smooth(&scaled, &config),
-            smooth(&s, &config)
-        );
+        assert!((smooth(&scaled, &config) - smooth(&s, &config)).abs() < 1e-9, "{} vs {}", smooth(&scaled, &config), smooth(&s, &config));
     }
 
     #[test]
@@ -574,11 +412,7 @@ mod tests {
         let (s, poses) = snippet(&dev);
         let reference_disp = to_vec(s.disps[1].clone());
         // Perturb the reference disparity a little so the photometric term is not at a kink.
-        let start: Vec<f64> = reference_disp
-            .iter()
-            .enumerate()
-            .map(|(i, d)| d * (1.0 + 0.03 * ((i % 5) as f64 - 2.0)))
-            .collect();
+        let start: Vec<f64> = reference_disp.iter().enumerate().map(|(i, d)| d * (1.0 + 0.03 * ((i % 5) as f64 - 2.0))).collect();
         check_gradient(
             &start,
             [1, 1, H, W],
@@ -589,12 +423,7 @@ mod tests {
                     frames: s.frames.iter().map(mv).collect(),
                     disps: vec![mv(&s.disps[0]), d, mv(&s.disps[2])],
                     intrinsics: s.intrinsics.clone().to_device(&device),
-                    depth_gt: Some(
-                        s.disps
-                            .iter()
-                            .map(|x| mv(x).recip().mul_scalar(1.1))
-                            .collect(),
-                    ),
+                    depth_gt: Some(s.disps.iter().map(|x| mv(x).recip().mul_scalar(1.1)).collect()),
                 };
                 let poses: Vec<_> = poses.iter().map(|p| p.clone().to_device(&device)).collect();
                 total_loss(&[batch], &poses, &LossConfig::default()).total
@@ -611,38 +440,21 @@ mod tests {
             crate::cpu::force_generic(Some(generic));
             let (mut s, _) = snippet(&dev);
             s.disps[1] = s.disps[1].clone().mul_scalar(1.05).detach().require_grad();
-            let pose_vecs: Vec<Tensor<2>> = POSES
-                .iter()
-                .map(|p| tensor(p, [1, 6], &dev).require_grad())
-                .collect();
-            let poses: Vec<_> = pose_vecs
-                .iter()
-                .map(|p| pose_vec_to_transform(p.clone()))
-                .collect();
+            let pose_vecs: Vec<Tensor<2>> = POSES.iter().map(|p| tensor(p, [1, 6], &dev).require_grad()).collect();
+            let poses: Vec<_> = pose_vecs.iter().map(|p| pose_vec_to_transform(p.clone())).collect();
             let terms = total_loss(std::slice::from_ref(&s), &poses, &LossConfig::default());
             let total = to_vec(terms.total.clone())[0];
             let grads = terms.total.backward();
             let gd = to_vec(s.disps[1].grad(&grads).unwrap());
-            let gp: Vec<f64> = pose_vecs
-                .iter()
-                .flat_map(|p| to_vec(p.grad(&grads).unwrap()))
-                .collect();
+            let gp: Vec<f64> = pose_vecs.iter().flat_map(|p| to_vec(p.grad(&grads).unwrap())).collect();
             crate::cpu::force_generic(None);
             (total, gd, gp)
         };
         let (t_fast, d_fast, p_fast) = run(false);
         let (t_gen, d_gen, p_gen) = run(true);
         assert!((t_fast - t_gen).abs() < 1e-12, "{t_fast} vs {t_gen}");
-        assert!(
-            max_abs_diff(&d_fast, &d_gen) < 1e-10,
-            "disparity gradient {}",
-            max_abs_diff(&d_fast, &d_gen)
-        );
-        assert!(
-            max_abs_diff(&p_fast, &p_gen) < 1e-10,
-            "pose gradient {}",
-            max_abs_diff(&p_fast, &p_gen)
-        );
+        assert!(max_abs_diff(&d_fast, &d_gen) < 1e-10, "disparity gradient {}", max_abs_diff(&d_fast, &d_gen));
+        assert!(max_abs_diff(&p_fast, &p_gen) < 1e-10, "pose gradient {}", max_abs_diff(&p_fast, &p_gen));
         assert!(p_fast.iter().any(|g| g.abs() > 1e-4));
     }
 }

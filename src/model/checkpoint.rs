@@ -73,13 +73,10 @@ pub fn read_checkpoint_meta(path: &Path) -> Result<CheckpointMeta> {
 fn meta_from_bytes(path: &Path, bytes: &[u8]) -> Result<CheckpointMeta> {
     let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated safetensors): {e}")))?;
-    let json = header
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(META_KEY))
-        .ok_or_else(|| Error::format(path, format!("a safetensors file without the {META_KEY:?} header: not an indoor-geonet checkpoint")))?;
-    let meta: CheckpointMeta =
-        serde_json::from_str(json).map_err(|e| Error::format(path, format!("unreadable checkpoint header: {e}")))?;
+    let json = header.metadata().as_ref().and_then(|m| m.get(META_KEY)).ok_or_else(|| {
+        Error::format(path, format!("a safetensors file without the {META_KEY:?} header: not an indoor-geonet checkpoint"))
+    })?;
+    let meta: CheckpointMeta = serde_json::from_str(json).map_err(|e| Error::format(path, format!("unreadable checkpoint header: {e}")))?;
     if meta.format != CHECKPOINT_FORMAT {
         return Err(Error::format(path, format!("checkpoint format {:?}, this build reads {CHECKPOINT_FORMAT:?}", meta.format)));
     }
@@ -100,14 +97,18 @@ pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConf
     meta.model.validate().map_err(|e| Error::format(path, e.to_string()))?;
     let mut model = meta.model.init(device);
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
-    let result = model
-        .load_from(&mut store)
-        .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated): {e}")))?;
+    let result =
+        model.load_from(&mut store).map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated): {e}")))?;
     if !result.errors.is_empty() || !result.missing.is_empty() {
         let missing: Vec<&str> = result.missing.iter().map(|(p, _)| p.as_str()).take(5).collect();
         return Err(Error::format(
             path,
-            format!("checkpoint does not match its own header: {} errors, missing tensors {:?}{}", result.errors.len(), missing, if result.errors.is_empty() { String::new() } else { format!(", first error: {}", result.errors[0]) }),
+            format!(
+                "checkpoint does not match its own header: {} errors, missing tensors {:?}{}",
+                result.errors.len(),
+                missing,
+                if result.errors.is_empty() { String::new() } else { format!(", first error: {}", result.errors[0]) }
+            ),
         ));
     }
     Ok((model, meta))

@@ -42,7 +42,11 @@ fn preview(names: &[String]) -> String {
 
 /// A load failure, shortened: burn lists every mismatching tensor.
 fn load_error(path: &Path, message: String) -> Error {
-    let what = if message.contains("ShapeMismatch") { "weights do not fit the encoder (another depth or width?)" } else { "could not read the weights" };
+    let what = if message.contains("ShapeMismatch") {
+        "weights do not fit the encoder (another depth or width?)"
+    } else {
+        "could not read the weights"
+    };
     let mut short: String = message.chars().take(400).collect();
     if short.len() < message.len() {
         short.push_str(" ...");
@@ -64,10 +68,8 @@ pub fn import_torchvision_encoder(encoder: &mut ResNetEncoder, path: &Path) -> R
     let ext = path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
     let result = match ext.as_deref() {
         Some("safetensors") => {
-            let mut store = SafetensorsStore::from_file(path)
-                .with_from_adapter(PyTorchToBurnAdapter)
-                .allow_partial(true)
-                .skip_enum_variants(true);
+            let mut store =
+                SafetensorsStore::from_file(path).with_from_adapter(PyTorchToBurnAdapter).allow_partial(true).skip_enum_variants(true);
             for (from, to) in REMAP {
                 store = store.with_key_remapping(from, to);
             }

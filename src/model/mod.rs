@@ -57,7 +57,10 @@ impl ModelConfig {
                 let near = (v.max(32) / 8 * 8, v.max(32).div_ceil(8) * 8);
                 return Err(crate::Error::invalid(
                     name,
-                    format!("must be a multiple of 8 and at least 32 (the 4-scale loss pyramid halves it 3 times), found {v}; try {} or {}", near.0, near.1),
+                    format!(
+                        "must be a multiple of 8 and at least 32 (the 4-scale loss pyramid halves it 3 times), found {v}; try {} or {}",
+                        near.0, near.1
+                    ),
                 ));
             }
         }

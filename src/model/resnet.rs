@@ -8,9 +8,9 @@
 use crate::cpu::conv::conv2d;
 use burn::module::Module;
 use burn::nn::BatchNorm;
+use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
-use burn::nn::PaddingConfig2d;
 use burn::tensor::{Device, Tensor};
 
 use super::layers::{apply_bn, batch_norm, conv, conv_bn_relu, fold_conv_bn};
@@ -59,9 +59,10 @@ impl EncoderKind {
 impl std::str::FromStr for EncoderKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|e| e.name() == s).ok_or_else(|| {
-            format!("unknown encoder {s:?}; expected one of {}", Self::ALL.map(|e| e.name()).join(", "))
-        })
+        Self::ALL
+            .into_iter()
+            .find(|e| e.name() == s)
+            .ok_or_else(|| format!("unknown encoder {s:?}; expected one of {}", Self::ALL.map(|e| e.name()).join(", ")))
     }
 }
 
@@ -170,10 +171,8 @@ impl BasicBlock {
             bn1: Some(batch_norm(width, device)),
             conv2: conv(width, width, 3, 1, false, device),
             bn2: Some(batch_norm(width, device)),
-            downsample: (stride != 1 || channels_in != width).then(|| Downsample {
-                conv: conv(channels_in, width, 1, stride, false, device),
-                bn: Some(batch_norm(width, device)),
-            }),
+            downsample: (stride != 1 || channels_in != width)
+                .then(|| Downsample { conv: conv(channels_in, width, 1, stride, false, device), bn: Some(batch_norm(width, device)) }),
         }
     }
 
@@ -223,10 +222,8 @@ impl Bottleneck {
             bn2: Some(batch_norm(width, device)),
             conv3: conv(width, out, 1, 1, false, device),
             bn3: Some(batch_norm(out, device)),
-            downsample: (stride != 1 || channels_in != out).then(|| Downsample {
-                conv: conv(channels_in, out, 1, stride, false, device),
-                bn: Some(batch_norm(out, device)),
-            }),
+            downsample: (stride != 1 || channels_in != out)
+                .then(|| Downsample { conv: conv(channels_in, out, 1, stride, false, device), bn: Some(batch_norm(out, device)) }),
         }
     }
 

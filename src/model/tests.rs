@@ -40,11 +40,20 @@ fn resnet50_depth_net_runs_at_the_paper_size() {
 fn decoder_params(f: [usize; 5], w: [usize; 5]) -> usize {
     let unit = |cin: usize, cout: usize| 9 * cin * cout + 2 * cout;
     let head = |cin: usize| 9 * cin + 1;
-    unit(f[4], w[0]) + unit(w[0] + f[3], w[0])
-        + unit(w[0], w[1]) + unit(w[1] + f[2], w[1]) + head(w[1])
-        + unit(w[1], w[2]) + unit(w[2] + f[1] + 1, w[2]) + head(w[2])
-        + unit(w[2], w[3]) + unit(w[3] + f[0] + 1, w[3]) + head(w[3])
-        + unit(w[3], w[4]) + unit(w[4] + 1, w[4]) + head(w[4])
+    unit(f[4], w[0])
+        + unit(w[0] + f[3], w[0])
+        + unit(w[0], w[1])
+        + unit(w[1] + f[2], w[1])
+        + head(w[1])
+        + unit(w[1], w[2])
+        + unit(w[2] + f[1] + 1, w[2])
+        + head(w[2])
+        + unit(w[2], w[3])
+        + unit(w[3] + f[0] + 1, w[3])
+        + head(w[3])
+        + unit(w[3], w[4])
+        + unit(w[4] + 1, w[4])
+        + head(w[4])
 }
 
 #[test]
@@ -115,7 +124,13 @@ fn bf16_inference_stays_close_to_f32() {
         let bf16_net = f32_net.to_bf16();
         let x = random_images(2, h, w);
         let s = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x.clone().flip([2])], 1);
-        let mut pairs: Vec<(Vec<f64>, Vec<f64>)> = f32_net.depth.forward(x.clone()).into_iter().zip(bf16_net.depth.forward(x.clone())).map(|(a, b)| (to_vec(a), to_vec(b))).collect();
+        let mut pairs: Vec<(Vec<f64>, Vec<f64>)> = f32_net
+            .depth
+            .forward(x.clone())
+            .into_iter()
+            .zip(bf16_net.depth.forward(x.clone()))
+            .map(|(a, b)| (to_vec(a), to_vec(b)))
+            .collect();
         pairs.push((to_vec(f32_net.pose.forward_stacked(s.clone())), to_vec(bf16_net.pose.forward_stacked(s))));
         for (i, (exact, half)) in pairs.iter().enumerate() {
             let scale = exact.iter().fold(0f64, |m, v| m.max(v.abs()));
@@ -370,7 +385,9 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
             (values, g, inference)
         };
         let (fast, generic) = (run(false), run(true));
-        for (name, a, b) in [("outputs", &fast.0, &generic.0), ("parameter gradients", &fast.1, &generic.1), ("folded inference", &fast.2, &generic.2)] {
+        for (name, a, b) in
+            [("outputs", &fast.0, &generic.0), ("parameter gradients", &fast.1, &generic.1), ("folded inference", &fast.2, &generic.2)]
+        {
             assert_eq!(a.len(), b.len(), "{encoder:?} {name}");
             let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
             let diff = max_abs_diff(a, b);

@@ -38,12 +38,20 @@ impl FusedAdam {
 impl Optimizer for FusedAdam {
     type State<const D: usize> = AdamState<D>;
 
-    fn step<const D: usize>(&self, lr: f64, tensor: Tensor<D>, grad: Tensor<D>, state: Option<Self::State<D>>) -> (Tensor<D>, Option<Self::State<D>>) {
+    fn step<const D: usize>(
+        &self,
+        lr: f64,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<D>, Option<Self::State<D>>) {
         let device = tensor.device();
         let fast = crate::cpu::is_flex(&device)
             && tensor.dtype() == DType::F32
             && grad.dtype() == DType::F32
-            && state.as_ref().is_none_or(|s| s.momentum.max_moment_2.is_none() && s.momentum.moment_1.dtype() == DType::F32 && s.momentum.moment_2.dtype() == DType::F32);
+            && state.as_ref().is_none_or(|s| {
+                s.momentum.max_moment_2.is_none() && s.momentum.moment_1.dtype() == DType::F32 && s.momentum.moment_2.dtype() == DType::F32
+            });
         if !fast {
             return self.fallback.step(lr, tensor, grad, state);
         }
@@ -71,16 +79,18 @@ impl Optimizer for FusedAdam {
             let vs = v.as_mut_slice::<f32>().expect("f32 second moment");
             assert!(gs.len() == n && ms.len() == n && vs.len() == n, "Adam: parameter, gradient and moments differ in size");
             const CHUNK: usize = 1 << 14;
-            ps.par_chunks_mut(CHUNK).zip(ms.par_chunks_mut(CHUNK)).zip(vs.par_chunks_mut(CHUNK)).zip(gs.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| {
-                for i in 0..p.len() {
-                    let gi = g[i];
-                    let mi = b1 * m[i] + (1.0 - b1) * gi;
-                    let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
-                    m[i] = mi;
-                    v[i] = vi;
-                    p[i] -= lr * (mi * factor) / (vi.sqrt() + eps);
-                }
-            });
+            ps.par_chunks_mut(CHUNK).zip(ms.par_chunks_mut(CHUNK)).zip(vs.par_chunks_mut(CHUNK)).zip(gs.par_chunks(CHUNK)).for_each(
+                |(((p, m), v), g)| {
+                    for i in 0..p.len() {
+                        let gi = g[i];
+                        let mi = b1 * m[i] + (1.0 - b1) * gi;
+                        let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
+                        m[i] = mi;
+                        v[i] = vi;
+                        p[i] -= lr * (mi * factor) / (vi.sqrt() + eps);
+                    }
+                },
+            );
         }
         let back = |d: TensorData| Tensor::<D>::from_data(d, (&device, DType::F32));
         let state = AdamState::new(AdaptiveMomentumState::new(time, back(m), back(v)));

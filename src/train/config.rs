@@ -261,7 +261,10 @@ impl TrainConfig {
             return Err(Error::invalid("epochs", "set epochs or max_steps"));
         }
         if !(1..=crate::model::NUM_SCALES).contains(&self.loss.num_scales) {
-            return Err(Error::invalid("loss.num_scales", format!("must be 1 to {}, found {}", crate::model::NUM_SCALES, self.loss.num_scales)));
+            return Err(Error::invalid(
+                "loss.num_scales",
+                format!("must be 1 to {}, found {}", crate::model::NUM_SCALES, self.loss.num_scales),
+            ));
         }
         if let Some(m) = self.val_max_depth_m
             && !(m > 0.1 && m.is_finite())
@@ -285,9 +288,8 @@ impl TrainConfig {
 }
 
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
-    let (key, raw) = assignment
-        .split_once('=')
-        .ok_or_else(|| Error::invalid("--set", format!("expected key=value, found {assignment:?}")))?;
+    let (key, raw) =
+        assignment.split_once('=').ok_or_else(|| Error::invalid("--set", format!("expected key=value, found {assignment:?}")))?;
     let key = key.trim();
     let raw = raw.trim();
     let value = match format!("v = {raw}").parse::<toml::Table>() {
@@ -335,7 +337,10 @@ mod tests {
     fn defaults_are_the_papers() {
         let c = TrainConfig::default();
         assert_eq!((c.batch_size, c.epochs, c.model.seq_len, c.model.height, c.model.width), (4, 20, 5, 144, 256));
-        assert_eq!(c.optim, OptimConfig { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0 });
+        assert_eq!(
+            c.optim,
+            OptimConfig { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0 }
+        );
         assert_eq!(c.loss.smoothness_weight, 0.5);
         assert_eq!(c.loss.consistency_weight, 0.2);
         assert_eq!(c.effective_loss().supervision_weight, 0.0);
@@ -360,7 +365,17 @@ mod tests {
 
     #[test]
     fn overrides_and_errors() {
-        let c = TrainConfig::load(None, &["mode=wsup".into(), "model.encoder=tiny".into(), "optim.lr=1e-3".into(), "loss.consistency=false".into(), "data=/tmp/x".into()]).unwrap();
+        let c = TrainConfig::load(
+            None,
+            &[
+                "mode=wsup".into(),
+                "model.encoder=tiny".into(),
+                "optim.lr=1e-3".into(),
+                "loss.consistency=false".into(),
+                "data=/tmp/x".into(),
+            ],
+        )
+        .unwrap();
         assert_eq!(c.mode, TrainMode::Wsup);
         assert_eq!(c.model.encoder, EncoderKind::Tiny);
         assert_eq!(c.optim.lr, 1e-3);

@@ -85,13 +85,7 @@ pub struct StepValues {
 }
 
 /// Names of [`StepValues::terms`].
-pub const TERM_NAMES: [&str; 5] = [
-    "total",
-    "photometric",
-    "smoothness",
-    "consistency",
-    "supervision",
-];
+pub const TERM_NAMES: [&str; 5] = ["total", "photometric", "smoothness", "consistency", "supervision"];
 
 /// One optimisation step: losses, backward, a finiteness check of every term and
 /// gradient, then Adam. On a non-finite value the step stops with
@@ -124,10 +118,7 @@ pub fn optimisation_step(
     if let Some(bad) = (1..5).chain([0]).find(|&i| !values[i].is_finite()) {
         return Err(Error::Diverged {
             step,
-            message: format!(
-                "the {} loss is {} on batch [{batch_ids}]; weights left as they were",
-                TERM_NAMES[bad], values[bad]
-            ),
+            message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], values[bad]),
         });
     }
     let grads = GradientsParams::from_grads(terms.total.backward(), &model);
@@ -136,20 +127,11 @@ pub fn optimisation_step(
     if !grad_sq.is_finite() {
         return Err(Error::Diverged {
             step,
-            message: format!(
-                "a gradient is non-finite on batch [{batch_ids}]; weights left as they were"
-            ),
+            message: format!("a gradient is non-finite on batch [{batch_ids}]; weights left as they were"),
         });
     }
     let model = optim.step(lr, model, grads);
-    Ok((
-        model,
-        StepValues {
-            terms: values.try_into().expect("5 terms"),
-            grad_norm: grad_sq.sqrt(),
-            block_grad_norms: blocks,
-        },
-    ))
+    Ok((model, StepValues { terms: values.try_into().expect("5 terms"), grad_norm: grad_sq.sqrt(), block_grad_norms: blocks }))
 }
 
 /// The depth range validation scores: `val_max_depth_m`, else the dataset's recorded
@@ -165,9 +147,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     config.validate()?;
     if config.threads > 0 {
         // Fails only when the global pool already exists (e.g. a second run in-process).
-        let _ = rayon::ThreadPoolBuilder::new()
-            .num_threads(config.threads)
-            .build_global();
+        let _ = rayon::ThreadPoolBuilder::new().num_threads(config.threads).build_global();
     }
     let out = &config.out_dir;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
@@ -180,26 +160,16 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     // model keeps its input normalisation.
     model_config.depth.imagenet_input = config.imagenet.is_some()
         || match &config.init_from {
-            Some(p) => {
-                crate::model::read_checkpoint_meta(p)?
-                    .model
-                    .depth
-                    .imagenet_input
-            }
+            Some(p) => crate::model::read_checkpoint_meta(p)?.model.depth.imagenet_input,
             None => false,
         };
     let (h, w) = (model_config.height, model_config.width);
     let n = model_config.seq_len;
     let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
     if train_set.is_empty() {
-        return Err(Error::format(
-            config.data.join("train.txt"),
-            "the training split is empty",
-        ));
+        return Err(Error::format(config.data.join("train.txt"), "the training split is empty"));
     }
-    let val_set = SnippetDataset::open(&config.data, "val", Some(n))
-        .ok()
-        .filter(|d| !d.is_empty());
+    let val_set = SnippetDataset::open(&config.data, "val", Some(n)).ok().filter(|d| !d.is_empty());
     let val_caps = validation_caps(config, &train_set);
     let train_mean_depth_m = crate::eval::mean_gt_depth(&train_set, &val_caps)?;
     if config.mode == TrainMode::Wsup && config.loss.supervision_weight > 0.0 && train_mean_depth_m.is_none() {
@@ -226,10 +196,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             Some(Loader::new(v, c)?)
         }
         None => {
-            eprintln!(
-                "note: {} has no val.txt split: validation is skipped",
-                config.data.display()
-            );
+            eprintln!("note: {} has no val.txt split: validation is skipped", config.data.display());
             None
         }
     };
@@ -245,47 +212,27 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
         eprintln!("imported {}: {report}", path.display());
     }
-    let mut optim =
-        FusedAdam::new(config.optim.beta1 as f32, config.optim.beta2 as f32, config.optim.epsilon as f32).init();
-    let mut position = RunPosition {
-        step: 0,
-        epoch: 0,
-        batch_in_epoch: 0,
-        best_score: None,
-    };
+    let mut optim = FusedAdam::new(config.optim.beta1 as f32, config.optim.beta2 as f32, config.optim.epsilon as f32).init();
+    let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };
     if invocation.resume {
         match load_latest(&ckpt_dir, model.clone(), optim.clone())? {
             Some((m, o, p)) => {
-                eprintln!(
-                    "resuming from step {} (epoch {}, batch {})",
-                    p.step,
-                    p.epoch + 1,
-                    p.batch_in_epoch
-                );
+                eprintln!("resuming from step {} (epoch {}, batch {})", p.step, p.epoch + 1, p.batch_in_epoch);
                 (model, optim, position) = (m, o, p);
             }
-            None => eprintln!(
-                "note: no checkpoint in {} to resume from: starting at step 0",
-                ckpt_dir.display()
-            ),
+            None => eprintln!("note: no checkpoint in {} to resume from: starting at step 0", ckpt_dir.display()),
         }
     }
 
     let per_epoch = loader.batches_per_epoch() as u64;
-    let total_steps = if config.max_steps > 0 {
-        config.max_steps
-    } else {
-        per_epoch * config.epochs as u64
-    };
+    let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
     let loss_config = config.effective_loss();
     let mut log = RunLog::open(&out.join("log.jsonl"))?;
     let bar = invocation.progress.then(|| {
         let bar = indicatif::ProgressBar::new(total_steps);
         bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30} step {pos}/{len} eta {eta} {msg}",
-            )
-            .expect("progress template"),
+            indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} step {pos}/{len} eta {eta} {msg}")
+                .expect("progress template"),
         );
         bar.set_position(position.step);
         bar
@@ -293,10 +240,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let meta = |step: u64| CheckpointMeta::new(model_config.clone(), config.mode.name(), step);
     let mut curves: [Vec<(f64, f64)>; 3] = Default::default();
     let mut last_validation = None;
-    let mut best_path = out
-        .join("best.safetensors")
-        .exists()
-        .then(|| out.join("best.safetensors"));
+    let mut best_path = out.join("best.safetensors").exists().then(|| out.join("best.safetensors"));
     let started = Instant::now();
     let mut samples_since = 0usize;
     let mut since = Instant::now();
@@ -307,12 +251,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         for (k, batch) in loader.epoch(epoch).enumerate().skip(skip) {
             let batch = batch?;
             let tb = SnippetBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
-            let ids = batch
-                .ids
-                .iter()
-                .map(|(s, i)| format!("{s}/{i}"))
-                .collect::<Vec<_>>()
-                .join(", ");
+            let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
             let (next, values) = optimisation_step(
                 model,
                 &mut optim,
@@ -368,26 +307,15 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 every => position.step % every == 0,
             } || position.step == total_steps;
             if validate_now && let Some(vl) = &val_loader {
-                let v = validate(
-                    &model.valid(),
-                    vl,
-                    &loss_config,
-                    &Device::default(),
-                    config.max_val_samples,
-                    constant_depth_m,
-                    &val_caps,
-                )?;
+                let v =
+                    validate(&model.valid(), vl, &loss_config, &Device::default(), config.max_val_samples, constant_depth_m, &val_caps)?;
                 match &bar {
                     Some(bar) => bar.println(v.line(position.step)),
                     None => eprintln!("{}", v.line(position.step)),
                 }
                 log.write(&json!({"kind": "validation", "step": position.step, "epoch": epoch + 1, "validation": v}))?;
                 curves[2].push((position.step as f64, v.photometric));
-                let series = [
-                    ([40, 90, 200], curves[0].clone()),
-                    ([230, 120, 30], curves[1].clone()),
-                    ([30, 160, 60], curves[2].clone()),
-                ];
+                let series = [([40, 90, 200], curves[0].clone()), ([230, 120, 30], curves[1].clone()), ([30, 160, 60], curves[2].clone())];
                 crate::io::write_curve_png(&out.join("loss.png"), &series, 640, 360, false)?;
                 if position.best_score.is_none_or(|b| v.score(config.mode) < b) {
                     position.best_score = Some(v.score(config.mode));
@@ -420,12 +348,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     }
     let model_path = out.join("model.safetensors");
     save_checkpoint(&model_path, &model.valid(), &meta(position.step))?;
-    Ok(TrainOutcome {
-        model_path,
-        best_path,
-        steps: position.step,
-        last_validation,
-    })
+    Ok(TrainOutcome { model_path, best_path, steps: position.step, last_validation })
 }
 
 #[cfg(test)]
@@ -436,7 +359,12 @@ mod tests {
 
     #[test]
     fn reported_model_is_the_final_unsup_and_the_best_wsup() {
-        let o = TrainOutcome { model_path: "run/model.safetensors".into(), best_path: Some("run/best.safetensors".into()), steps: 10, last_validation: None };
+        let o = TrainOutcome {
+            model_path: "run/model.safetensors".into(),
+            best_path: Some("run/best.safetensors".into()),
+            steps: 10,
+            last_validation: None,
+        };
         assert_eq!(o.reported_model(TrainMode::Unsup), PathBuf::from("run/model.safetensors"));
         assert_eq!(o.reported_model(TrainMode::Wsup), PathBuf::from("run/best.safetensors"));
         let unvalidated = TrainOutcome { best_path: None, ..o };
@@ -446,52 +374,21 @@ mod tests {
     #[test]
     fn a_non_finite_loss_stops_the_step_and_names_the_term() {
         let device = Device::default().autodiff();
-        let config = ModelConfig {
-            depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny),
-            seq_len: 3,
-            height: 32,
-            width: 32,
-        };
+        let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
         let model = config.init(&device);
         let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
         let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];
         frames[5] = f32::NAN;
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
         let batch = SnippetBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
-        let err = optimisation_step(
-            model,
-            &mut optim,
-            &batch,
-            &crate::loss::LossConfig::default(),
-            1e-3,
-            7,
-            "seq/000001",
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(
-            err.contains("step 7") && err.contains("photometric") && err.contains("seq/000001"),
-            "{err}"
-        );
+        let err = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 7, "seq/000001")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("step 7") && err.contains("photometric") && err.contains("seq/000001"), "{err}");
         // A clean batch steps normally.
         let model = config.init(&device);
-        let batch = SnippetBatch::from_host(
-            &vec![0.1f32; 3 * 3 * 32 * 32],
-            [1, 3, 3, 32, 32],
-            &k,
-            None,
-            &device,
-        );
-        let (_, values) = optimisation_step(
-            model,
-            &mut optim,
-            &batch,
-            &crate::loss::LossConfig::default(),
-            1e-3,
-            1,
-            "x",
-        )
-        .unwrap();
+        let batch = SnippetBatch::from_host(&vec![0.1f32; 3 * 3 * 32 * 32], [1, 3, 3, 32, 32], &k, None, &device);
+        let (_, values) = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 1, "x").unwrap();
         assert!(values.terms.iter().all(|v| v.is_finite()));
     }
 }

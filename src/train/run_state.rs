@@ -80,8 +80,8 @@ pub fn load_latest(dir: &Path, model: GeoNetModel, optim: ModuleOptimizer) -> Re
     };
     let [_, record_path, optim_path, json_path] = checkpoint_paths(dir, step);
     let read = |p: &Path| std::fs::read(p).map_err(|e| Error::io(p, e));
-    let position: RunPosition = serde_json::from_slice(&read(&json_path)?)
-        .map_err(|e| Error::format(&json_path, format!("unreadable checkpoint state: {e}")))?;
+    let position: RunPosition =
+        serde_json::from_slice(&read(&json_path)?).map_err(|e| Error::format(&json_path, format!("unreadable checkpoint state: {e}")))?;
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(read(&record_path)?))
         .map_err(|e| Error::format(&record_path, format!("corrupt model record: {e}")))?;
     let model = model

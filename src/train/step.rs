@@ -36,37 +36,22 @@ pub fn batch_losses(model: &GeoNetModel, batch: &SnippetBatch, config: &LossConf
 }
 
 /// [`batch_losses`] for an existing prediction.
-pub fn losses_of_prediction(
-    prediction: &Prediction,
-    batch: &SnippetBatch,
-    config: &LossConfig,
-) -> LossTerms {
+pub fn losses_of_prediction(prediction: &Prediction, batch: &SnippetBatch, config: &LossConfig) -> LossTerms {
     let [_, _, h, w] = batch.frames[0].dims();
     let scales: Vec<ScaleBatch> = (0..config.num_scales.clamp(1, NUM_SCALES))
         .map(|k| {
             let size = [h >> k, w >> k];
             let resize = |t: &Tensor<4>| {
-                if k == 0 {
-                    t.clone()
-                } else {
-                    adaptive_avg_pool2d(t.clone(), size)
-                }
+                if k == 0 { t.clone() } else { adaptive_avg_pool2d(t.clone(), size) }
             };
             ScaleBatch {
                 frames: batch.frames.iter().map(resize).collect(),
                 disps: prediction.disps[k].clone(),
                 intrinsics: intrinsics_at_scale(batch.intrinsics.clone(), k),
-                depth_gt: batch.depth_gt.as_ref().map(|gt| {
-                    gt.iter()
-                        .map(|d| {
-                            if k == 0 {
-                                d.clone()
-                            } else {
-                                downsample_depth(d.clone(), size)
-                            }
-                        })
-                        .collect()
-                }),
+                depth_gt: batch
+                    .depth_gt
+                    .as_ref()
+                    .map(|gt| gt.iter().map(|d| if k == 0 { d.clone() } else { downsample_depth(d.clone(), size) }).collect()),
             }
         })
         .collect();

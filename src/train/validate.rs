@@ -3,10 +3,10 @@
 use burn::tensor::Device;
 
 use super::step::losses_of_prediction;
-use crate::infer::{SnippetBatch, predict};
 use crate::data::Loader;
 use crate::error::Result;
 use crate::eval::{BatchScores, DepthEvalOptions, score_batch};
+use crate::infer::{SnippetBatch, predict};
 use crate::loss::LossConfig;
 use crate::model::GeoNetModel;
 
@@ -56,34 +56,16 @@ impl Validation {
     /// One line for the console: the photometric error, then each score beside its
     /// trivial baseline (constant depth, zero motion).
     pub fn line(&self, step: u64) -> String {
-        let mut s = format!(
-            "validation at step {step} ({} samples): photometric {:.4}",
-            self.count, self.photometric
-        );
+        let mut s = format!("validation at step {step} ({} samples): photometric {:.4}", self.count, self.photometric);
         let pair = |name: &str, m: Option<f64>, b: Option<f64>, digits: usize| match (m, b) {
-            (Some(m), Some(b)) => format!(
-                "; {name} {m:.digits$} (constant {b:.digits$}, {:+.0}%)",
-                100.0 * crate::eval::improvement(m, b)
-            ),
+            (Some(m), Some(b)) => format!("; {name} {m:.digits$} (constant {b:.digits$}, {:+.0}%)", 100.0 * crate::eval::improvement(m, b)),
             (Some(m), None) => format!("; {name} {m:.digits$}"),
             _ => String::new(),
         };
-        s.push_str(&pair(
-            "abs_rel (median-scaled)",
-            self.depth_abs_rel_median_scaled,
-            self.constant_abs_rel_median_scaled,
-            3,
-        ));
-        s.push_str(&pair(
-            "RMSE (median-scaled)",
-            self.depth_rmse_median_scaled,
-            self.constant_depth_rmse_median_scaled,
-            3,
-        ));
+        s.push_str(&pair("abs_rel (median-scaled)", self.depth_abs_rel_median_scaled, self.constant_abs_rel_median_scaled, 3));
+        s.push_str(&pair("RMSE (median-scaled)", self.depth_rmse_median_scaled, self.constant_depth_rmse_median_scaled, 3));
         s.push_str(&pair("RMSE", self.depth_rmse, self.constant_depth_rmse, 3));
-        s.push_str(
-            &pair("ATE", self.pose_ate, self.zero_motion_ate, 4).replace("constant", "zero motion"),
-        );
+        s.push_str(&pair("ATE", self.pose_ate, self.zero_motion_ate, 4).replace("constant", "zero motion"));
         s
     }
 }
@@ -111,17 +93,8 @@ pub fn validate(
         let batch = batch?;
         let tb = SnippetBatch::from_batch(&batch, true, device);
         let prediction = predict(model, &tb.frames);
-        photometric.push(
-            losses_of_prediction(&prediction, &tb, loss)
-                .photometric
-                .into_scalar::<f64>(),
-        );
-        scores.extend(score_batch(
-            &prediction,
-            &batch,
-            caps,
-            constant_depth_m,
-        ));
+        photometric.push(losses_of_prediction(&prediction, &tb, loss).photometric.into_scalar::<f64>());
+        scores.extend(score_batch(&prediction, &batch, caps, constant_depth_m));
         count += batch.batch_size;
         if max_samples > 0 && count >= max_samples {
             break;
@@ -131,42 +104,12 @@ pub fn validate(
         count,
         photometric: mean(&photometric).unwrap_or(f64::NAN),
         depth_rmse: mean(&scores.metric.iter().map(|m| m.rmse).collect::<Vec<_>>()),
-        depth_rmse_median_scaled: mean(
-            &scores
-                .median_scaled
-                .iter()
-                .map(|m| m.rmse)
-                .collect::<Vec<_>>(),
-        ),
+        depth_rmse_median_scaled: mean(&scores.median_scaled.iter().map(|m| m.rmse).collect::<Vec<_>>()),
         pose_ate: mean(&scores.ate),
-        depth_abs_rel_median_scaled: mean(
-            &scores
-                .median_scaled
-                .iter()
-                .map(|m| m.abs_rel)
-                .collect::<Vec<_>>(),
-        ),
-        constant_depth_rmse: mean(
-            &scores
-                .constant_metric
-                .iter()
-                .map(|m| m.rmse)
-                .collect::<Vec<_>>(),
-        ),
-        constant_depth_rmse_median_scaled: mean(
-            &scores
-                .constant_median_scaled
-                .iter()
-                .map(|m| m.rmse)
-                .collect::<Vec<_>>(),
-        ),
-        constant_abs_rel_median_scaled: mean(
-            &scores
-                .constant_median_scaled
-                .iter()
-                .map(|m| m.abs_rel)
-                .collect::<Vec<_>>(),
-        ),
+        depth_abs_rel_median_scaled: mean(&scores.median_scaled.iter().map(|m| m.abs_rel).collect::<Vec<_>>()),
+        constant_depth_rmse: mean(&scores.constant_metric.iter().map(|m| m.rmse).collect::<Vec<_>>()),
+        constant_depth_rmse_median_scaled: mean(&scores.constant_median_scaled.iter().map(|m| m.rmse).collect::<Vec<_>>()),
+        constant_abs_rel_median_scaled: mean(&scores.constant_median_scaled.iter().map(|m| m.abs_rel).collect::<Vec<_>>()),
         zero_motion_ate: mean(&scores.zero_motion_ate),
     })
 }

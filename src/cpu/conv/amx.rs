@@ -16,7 +16,13 @@ use std::sync::OnceLock;
 /// `INDOOR_GEONET_NO_AMX` is unset (or `0`). Checked once per process.
 pub(crate) fn available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    !crate::cpu::switches::Switch::NoAmx.is_set() && *AVAILABLE.get_or_init(|| cpu_has_amx() && std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16") && request_tile_permission())
+    !crate::cpu::switches::Switch::NoAmx.is_set()
+        && *AVAILABLE.get_or_init(|| {
+            cpu_has_amx()
+                && std::is_x86_feature_detected!("avx512f")
+                && std::is_x86_feature_detected!("avx512bf16")
+                && request_tile_permission()
+        })
 }
 
 /// CPUID leaf 7: EDX bit 22 (AMX-BF16) and bit 24 (AMX-TILE).
@@ -107,7 +113,14 @@ pub(super) unsafe fn release() {
 ///
 /// # Safety
 /// [`configure`] ran on this thread; every address above is readable (`c` writable).
-pub(super) unsafe fn block<const MB: usize, const NB: usize>(a: *const u16, a_stride: usize, b: *const u32, b_stride: usize, steps: usize, c: *mut f32) {
+pub(super) unsafe fn block<const MB: usize, const NB: usize>(
+    a: *const u16,
+    a_stride: usize,
+    b: *const u32,
+    b_stride: usize,
+    steps: usize,
+    c: *mut f32,
+) {
     let a1 = a.wrapping_byte_add(16 * a_stride);
     let b1 = b.wrapping_add(16);
     let c_stride = BLOCK * 4;

@@ -184,7 +184,12 @@ unsafe fn pack_pairs(lo: Option<&[f32]>, hi: Option<&[f32]>, dst: &mut [u32], pa
     let half = |src: Option<&[f32]>, j: usize, mask: __mmask16| -> __m512i {
         match src {
             // SAFETY: the mask keeps the load within `src` (lanes from `len` on off).
-            Some(s) => unsafe { _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(mask, s.as_ptr().wrapping_add(j))))) },
+            Some(s) => unsafe {
+                _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(
+                    mask,
+                    s.as_ptr().wrapping_add(j),
+                ))))
+            },
             None => _mm512_setzero_si512(),
         }
     };

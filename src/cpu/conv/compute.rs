@@ -7,7 +7,14 @@ use super::geom::{Geom, col2im_row_add};
 use super::tiles::{SharedMut, Tiling, View, inner_threads, matmul_raw, tile_view, with_scratch};
 use crate::cpu::{Real, new_tensor, relu_of, slice};
 
-pub(super) fn forward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, bias: &FlexTensor, residual: Option<&FlexTensor>, relu: bool, g: &Geom) -> FlexTensor {
+pub(super) fn forward_typed<T: Real>(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+    residual: Option<&FlexTensor>,
+    relu: bool,
+    g: &Geom,
+) -> FlexTensor {
     let (xs, ws, bs) = (slice::<T>(x), slice::<T>(weight), slice::<T>(bias));
     assert_eq!(bs.len(), g.co, "conv2d_gemm: bias of {} values for {} output channels", bs.len(), g.co);
     let out = convolve(xs, ws, Some(bs), residual.map(slice::<T>), relu, g);
@@ -28,7 +35,15 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
 /// [`convolve`] through im2col tiles and the GEMM, whatever the geometry.
 pub(super) fn convolve_gemm<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, relu: bool, g: &Geom) -> Vec<T> {
     let (n, k) = (g.n(), g.k());
-    assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[T]>::len), g.b, g.co, g.ho, g.wo);
+    assert!(
+        res.is_none_or(|r| r.len() == g.b * g.co * n),
+        "conv2d_gemm: residual of {:?} values for an output [{}, {}, {}, {}]",
+        res.map(<[T]>::len),
+        g.b,
+        g.co,
+        g.ho,
+        g.wo
+    );
     // Left uninitialised: the tasks below write every element (their pixel ranges cover
     // every image's 0..N) before anything reads it.
     let total = g.b * g.co * n;
@@ -54,7 +69,9 @@ pub(super) fn convolve_gemm<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: 
         for c in prefilled {
             let (dst_row, bias) = (row(c), bs.map_or(T::default(), |b| b[c]));
             match res {
-                Some(r) => r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) }),
+                Some(r) => {
+                    r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) })
+                }
                 None => (0..len).for_each(|i| unsafe { dst_row.add(i).write(bias) }),
             }
         }
@@ -109,7 +126,9 @@ pub(super) fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &
                 let len = pixels.len();
                 with_scratch(k * len, |dcol: &mut [T]| {
                     // SAFETY: `dcol` is this task's own K x len buffer.
-                    unsafe { matmul_raw(k, len, g.co, dcol.as_mut_ptr(), len, false, lhs, View::rows(&grad_out(b)[pixels.start..], n), threads) };
+                    unsafe {
+                        matmul_raw(k, len, g.co, dcol.as_mut_ptr(), len, false, lhs, View::rows(&grad_out(b)[pixels.start..], n), threads)
+                    };
                     for (r, row) in dcol.chunks(len).enumerate() {
                         col2im_row_add(row, g, r, pixels.clone(), dx_b);
                     }
@@ -121,7 +140,10 @@ pub(super) fn backward_typed<T: Real>(x: &FlexTensor, weight: &FlexTensor, dy: &
 
     // db [C_out] = sum over images and pixels of dY.
     let db = want[2].then(|| {
-        let db: Vec<T> = (0..g.co).into_par_iter().map(|c| T::from_f64((0..g.b).map(|b| grad_out(b)[c * n..][..n].iter().map(|v| v.to_f64()).sum::<f64>()).sum())).collect();
+        let db: Vec<T> = (0..g.co)
+            .into_par_iter()
+            .map(|c| T::from_f64((0..g.b).map(|b| grad_out(b)[c * n..][..n].iter().map(|v| v.to_f64()).sum::<f64>()).sum()))
+            .collect();
         new_tensor(db, [g.co], dtype)
     });
     Grads { x: dx, weight: dw, bias: db }

@@ -224,7 +224,15 @@ pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Optio
 fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, relu: bool, g: &Geom) -> Vec<f32> {
     let (n, k) = (g.n(), g.k());
     assert_eq!(ws.len(), g.co * k, "direct convolution: weight of {} values for [{}, {k}]", ws.len(), g.co);
-    assert!(res.is_none_or(|r| r.len() == g.b * g.co * n), "direct convolution: residual of {:?} values for an output [{}, {}, {}, {}]", res.map(<[f32]>::len), g.b, g.co, g.ho, g.wo);
+    assert!(
+        res.is_none_or(|r| r.len() == g.b * g.co * n),
+        "direct convolution: residual of {:?} values for an output [{}, {}, {}, {}]",
+        res.map(<[f32]>::len),
+        g.b,
+        g.co,
+        g.ho,
+        g.wo
+    );
     let blocks = channel_blocks(g.co);
     // [block][C_in][kh][kw][cb]: a tap's cb weights side by side.
     let mut packed = vec![0f32; g.co * k];
@@ -247,7 +255,8 @@ fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, 
             let dst = dst;
             for oy in band.rows.clone() {
                 for &(c0, cb) in &blocks {
-                    let row = Row { band, taps, oy, c0, weights: &packed[c0 * k..][..cb * k], bias: bs.map(|b| &b[c0..c0 + cb]), res, relu };
+                    let row =
+                        Row { band, taps, oy, c0, weights: &packed[c0 * k..][..cb * k], bias: bs.map(|b| &b[c0..c0 + cb]), res, relu };
                     // SAFETY: `available()` (checked by `suits`) says the CPU has
                     // AVX-512F; this task alone writes output row oy of image b for
                     // channels c0..c0 + cb, inside `out`'s capacity.
@@ -292,7 +301,10 @@ struct Row<'a> {
 #[target_feature(enable = "avx512f")]
 unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], row: &Row, dst: *mut f32) {
     let band = row.band;
-    assert!(row.weights.len() == CB * g.k() && row.taps.len() == g.k() && xp.len() >= band.floats(g), "direct convolution: packed weights, taps or band of the wrong size");
+    assert!(
+        row.weights.len() == CB * g.k() && row.taps.len() == g.k() && xp.len() >= band.floats(g),
+        "direct convolution: packed weights, taps or band of the wrong size"
+    );
     // Channel row.c0's output row oy; channel c0 + j's follows j planes later.
     let row_start = ((band.b * g.co + row.c0) * g.ho + row.oy) * g.wo;
     assert!(row.res.is_none_or(|r| r.len() >= row_start + ((CB - 1) * g.ho + 1) * g.wo), "direct convolution: residual of the wrong size");
@@ -363,7 +375,16 @@ pub(super) fn weight_grad<T: Real>(xs: &[T], dy: &[T], g: &Geom) -> Option<Vec<T
 
 fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
     let (n, k) = (g.n(), g.k());
-    assert_eq!(dy.len(), g.b * g.co * n, "direct weight gradient: output gradient of {} values for [{}, {}, {}, {}]", dy.len(), g.b, g.co, g.ho, g.wo);
+    assert_eq!(
+        dy.len(),
+        g.b * g.co * n,
+        "direct weight gradient: output gradient of {} values for [{}, {}, {}, {}]",
+        dy.len(),
+        g.b,
+        g.co,
+        g.ho,
+        g.wo
+    );
     let blocks = channel_blocks(g.co);
     // One task per thread suffices (each sums its share of the bands); longer bands cost
     // fewer reductions.
@@ -409,7 +430,10 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
 #[target_feature(enable = "avx512f")]
 unsafe fn weight_grad_band<const CB: usize>(g: &Geom, xp: &[f32], band: &Band, taps: &[usize], dy: &[f32], c0: usize, acc: &mut [f64]) {
     let (n, k) = (g.n(), g.k());
-    assert!(xp.len() >= band.floats(g) && taps.len() == k && dy.len() >= (band.b * g.co + c0 + CB) * n && acc.len() == g.co * k, "direct weight gradient: band, taps, gradient or sums of the wrong size");
+    assert!(
+        xp.len() >= band.floats(g) && taps.len() == k && dy.len() >= (band.b * g.co + c0 + CB) * n && acc.len() == g.co * k,
+        "direct weight gradient: band, taps, gradient or sums of the wrong size"
+    );
     // Channel j's output gradient at the band's first row.
     let dy0 = dy.as_ptr().wrapping_add((band.b * g.co + c0) * n + band.rows.start * g.wo);
     for t0 in (0..k).step_by(3) {

@@ -23,7 +23,10 @@ pub(super) struct Geom {
 impl Geom {
     pub(super) fn new(x: &FlexTensor, weight: &FlexTensor, stride: [usize; 2], pad: [usize; 2]) -> Self {
         let (s, k) = (x.layout().shape(), weight.layout().shape());
-        assert!(s.num_dims() == 4 && k.num_dims() == 4 && s[1] == k[1], "conv2d_gemm: x [B, C, H, W] and weight [C_out, C, kh, kw], got {s:?} and {k:?}");
+        assert!(
+            s.num_dims() == 4 && k.num_dims() == 4 && s[1] == k[1],
+            "conv2d_gemm: x [B, C, H, W] and weight [C_out, C, kh, kw], got {s:?} and {k:?}"
+        );
         Self::from_sizes([s[0], s[1], s[2], s[3]], [k[0], k[2], k[3]], stride, pad)
     }
 
@@ -31,7 +34,10 @@ impl Geom {
     /// (over all input channels), its output size derived.
     pub(super) fn from_sizes(input: [usize; 4], kernel: [usize; 3], stride: [usize; 2], pad: [usize; 2]) -> Self {
         let ([b, ci, h, w], [co, kh, kw]) = (input, kernel);
-        assert!(stride[0] > 0 && stride[1] > 0 && h + 2 * pad[0] >= kh && w + 2 * pad[1] >= kw, "conv2d_gemm: kernel {kh}x{kw} larger than the padded input {h}x{w} (padding {pad:?})");
+        assert!(
+            stride[0] > 0 && stride[1] > 0 && h + 2 * pad[0] >= kh && w + 2 * pad[1] >= kw,
+            "conv2d_gemm: kernel {kh}x{kw} larger than the padded input {h}x{w} (padding {pad:?})"
+        );
         let out = |n: usize, k: usize, p: usize, s: usize| (n + 2 * p - k) / s + 1;
         Self { b, ci, h, w, co, kh, kw, stride, pad, ho: out(h, kh, pad[0], stride[0]), wo: out(w, kw, pad[1], stride[1]) }
     }

@@ -209,7 +209,9 @@ const BF16_CASES: [(usize, usize, [usize; 2], usize, [usize; 2], usize, usize, u
 fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
     let dev = cpu();
     for generic in [false, true] {
-        for (ci, co, k, s, p, b, h, w) in BF16_CASES.into_iter().chain(CASES.into_iter().map(|(ci, co, k, s, p, _, h, w)| (ci, co, k, s, p, 2, h, w))) {
+        for (ci, co, k, s, p, b, h, w) in
+            BF16_CASES.into_iter().chain(CASES.into_iter().map(|(ci, co, k, s, p, _, h, w)| (ci, co, k, s, p, 2, h, w)))
+        {
             #[cfg(target_arch = "x86_64")]
             let on_amx = !super::direct::takes_bf16(&Geom::from_sizes([b, ci, h, w], [co, k[0], k[1]], [s, s], p));
             #[cfg(not(target_arch = "x86_64"))]
@@ -298,7 +300,8 @@ fn direct_kernels_match_an_f64_reference() {
         let dy = values(b * co * g.n(), case + 170);
         let label = format!("case {case}: B {b}, C_in {ci}, C_out {co}, kernel {k:?}, stride {st:?}, pad {p:?}, {h}x{w}");
         for (bias, residual, relu) in [(false, false, false), (true, false, true), (true, true, true), (false, true, false)] {
-            let ours = direct::convolve(&xs, &ws, bias.then_some(&bs[..]), residual.then_some(&res[..]), relu, &g).unwrap_or_else(|| panic!("{label}: the direct kernel did not take it"));
+            let ours = direct::convolve(&xs, &ws, bias.then_some(&bs[..]), residual.then_some(&res[..]), relu, &g)
+                .unwrap_or_else(|| panic!("{label}: the direct kernel did not take it"));
             let reference = compute::convolve_gemm(&x64, &w64, bias.then_some(&b64[..]), residual.then_some(&widened(&res)[..]), relu, &g);
             let d = max_diff(&widened(&ours), &reference);
             assert!(d < 2e-6 * g.k() as f64, "{label}, bias {bias}, residual {residual}, relu {relu}: forward differs from f64 by {d}");
@@ -318,10 +321,18 @@ fn direct_kernels_leave_other_geometries_to_the_gemm() {
     let ws = |co: usize, kh: usize| vec![0f32; co * 2 * kh * kh];
     // Pointwise (the GEMM reads the image in place), narrow rows (also after a stride),
     // too many channels; and f64 values.
-    for (label, geom) in [("1x1", g(4, 1, 1, 64)), ("W_out 16", g(4, 1, 3, 16)), ("W_out 31 at stride 2", g(4, 2, 3, 62)), ("65 channels", g(65, 1, 3, 64))] {
-        assert!(direct::convolve(&xs[..2 * 4 * geom.w], &ws(geom.co, geom.kh), None, None, false, &geom).is_none(), "{label}: the direct forward took it");
+    for (label, geom) in
+        [("1x1", g(4, 1, 1, 64)), ("W_out 16", g(4, 1, 3, 16)), ("W_out 31 at stride 2", g(4, 2, 3, 62)), ("65 channels", g(65, 1, 3, 64))]
+    {
+        assert!(
+            direct::convolve(&xs[..2 * 4 * geom.w], &ws(geom.co, geom.kh), None, None, false, &geom).is_none(),
+            "{label}: the direct forward took it"
+        );
     }
-    assert!(direct::weight_grad(&xs, &vec![0f32; 33 * 4 * 64], &g(33, 1, 3, 64)).is_none(), "33 channels: the direct weight gradient took it");
+    assert!(
+        direct::weight_grad(&xs, &vec![0f32; 33 * 4 * 64], &g(33, 1, 3, 64)).is_none(),
+        "33 channels: the direct weight gradient took it"
+    );
     let x64 = vec![0f64; 2 * 4 * 64];
     assert!(direct::convolve(&x64, &vec![0f64; 4 * 18], None, None, false, &g(4, 1, 3, 64)).is_none(), "f64: the direct forward took it");
 }
@@ -338,10 +349,20 @@ fn f32_gradients_through_the_direct_kernels_match_burns() {
         let x = x0.clone().detach().require_grad();
         let y = if fast { conv2d_relu(&conv, x.clone(), None) } else { burn::tensor::activation::relu(conv.forward(x.clone())) };
         let grads = (y.clone() * upstream.clone()).sum().backward();
-        [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(conv.weight.grad(&grads).unwrap()), to_vec(conv.bias.as_ref().unwrap().grad(&grads).unwrap())]
+        [
+            to_vec(y),
+            to_vec(x.grad(&grads).unwrap()),
+            to_vec(conv.weight.grad(&grads).unwrap()),
+            to_vec(conv.bias.as_ref().unwrap().grad(&grads).unwrap()),
+        ]
     };
     let (ours, theirs) = (run(true), run(false));
-    for (name, a, b) in [("output", &ours[0], &theirs[0]), ("input gradient", &ours[1], &theirs[1]), ("weight gradient", &ours[2], &theirs[2]), ("bias gradient", &ours[3], &theirs[3])] {
+    for (name, a, b) in [
+        ("output", &ours[0], &theirs[0]),
+        ("input gradient", &ours[1], &theirs[1]),
+        ("weight gradient", &ours[2], &theirs[2]),
+        ("bias gradient", &ours[3], &theirs[3]),
+    ] {
         let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
         assert!(max_diff(a, b) < 1e-5 * scale, "{name} differs by {} (scale {scale})", max_diff(a, b));
     }

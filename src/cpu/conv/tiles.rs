@@ -32,7 +32,17 @@ impl<'a, T> View<'a, T> {
 /// `dst` must be valid for writes of every element `i * dst_rs + j` (`i < m`, `j < n`),
 /// and no other thread may touch those elements during the call.
 #[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn matmul_raw<T: Real>(m: usize, n: usize, k: usize, dst: *mut T, dst_rs: usize, accumulate: bool, lhs: View<T>, rhs: View<T>, threads: usize) {
+pub(super) unsafe fn matmul_raw<T: Real>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut T,
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: View<T>,
+    rhs: View<T>,
+    threads: usize,
+) {
     assert!(lhs.fits(m, k) && rhs.fits(k, n), "matmul: operands smaller than {m}x{k} by {k}x{n}");
     if m == 0 || n == 0 {
         return;

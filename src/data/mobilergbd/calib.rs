@@ -119,7 +119,10 @@ impl Default for MobileRgbdCalibration {
         Self {
             colour: CameraCalibration { fx: 1061.12, fy: 1059.26, cx: 927.55, cy: 538.58, width: 1920, height: 1080 },
             depth: CameraCalibration { fx: 365.456, fy: 365.456, cx: 254.878, cy: 205.395, width: 512, height: 424 },
-            colour_from_depth: RigidCalibration { rotation: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], translation_m: [0.052, 0.0, 0.0] },
+            colour_from_depth: RigidCalibration {
+                rotation: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                translation_m: [0.052, 0.0, 0.0],
+            },
             robot_from_camera: RigidCalibration { rotation: [0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0], translation_m: [0.0; 3] },
             timing: TimingCalibration { pair_tolerance_s: 0.033, pose_tolerance_s: 0.5 },
         }

@@ -32,11 +32,13 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix4, Rotation3, Vector3};
 
-pub use calib::{CameraCalibration, MobileRgbdCalibration, RigidCalibration, TimingCalibration, read_p_rect};
 pub use super::register::{DepthRays, register_depth};
+pub use calib::{CameraCalibration, MobileRgbdCalibration, RigidCalibration, TimingCalibration, read_p_rect};
 pub use streams::{StampedFrame, depth_mm_to_m, pair_nearest, read_raw_frame, read_timestamps, yuy2_to_rgb};
 
-use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, image_header_size, read_text_lines, require_dir, sequence_name};
+use super::reader::{
+    DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, image_header_size, read_text_lines, require_dir, sequence_name,
+};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, RgbImage, read_depth_png, read_rgb};
@@ -97,7 +99,10 @@ impl MobileRgbdReader {
         } else if is_mobilergbd_png(dir) {
             Self::open_png(dir, calib, rays)
         } else {
-            Err(Error::format(dir, "not a MobileRGBD recording: expected video/video.raw (SDK layout) or calib_cam.txt with video/*.png (extracted layout)"))
+            Err(Error::format(
+                dir,
+                "not a MobileRGBD recording: expected video/video.raw (SDK layout) or calib_cam.txt with video/*.png (extracted layout)",
+            ))
         }
     }
 
@@ -117,12 +122,18 @@ impl MobileRgbdReader {
         };
         let depth_times: Vec<f64> = depth_ts.iter().map(|s| s.timestamp_s).collect();
         let colour_times: Vec<f64> = colour_ts.iter().map(|s| s.timestamp_s).collect();
-        let depth_pos: Vec<Option<usize>> = pair_nearest(&colour_times, &depth_times, calib.timing.pair_tolerance_s).into_iter().map(|k| k.map(|k| depth_ts[k].position)).collect();
+        let depth_pos: Vec<Option<usize>> = pair_nearest(&colour_times, &depth_times, calib.timing.pair_tolerance_s)
+            .into_iter()
+            .map(|k| k.map(|k| depth_ts[k].position))
+            .collect();
         let loc_path = dir.join("robulab/Localization.timestamp");
         let poses = if loc_path.is_file() {
             let samples = read_localization(&loc_path)?;
             let robot_from_camera = calib.robot_from_camera.matrix();
-            colour_times.iter().map(|&t| interpolate_planar(&samples, t, calib.timing.pose_tolerance_s).map(|m| m * robot_from_camera)).collect()
+            colour_times
+                .iter()
+                .map(|&t| interpolate_planar(&samples, t, calib.timing.pose_tolerance_s).map(|m| m * robot_from_camera))
+                .collect()
         } else {
             vec![None; colour_times.len()]
         };
@@ -130,9 +141,15 @@ impl MobileRgbdReader {
             .iter()
             .zip(&depth_pos)
             .zip(poses)
-            .map(|((s, dp), pose)| FrameEntry { timestamp_s: s.timestamp_s, rgb_path: video.clone(), depth_path: dp.map(|_| depth.clone()), world_from_cam: pose })
+            .map(|((s, dp), pose)| FrameEntry {
+                timestamp_s: s.timestamp_s,
+                rgb_path: video.clone(),
+                depth_path: dp.map(|_| depth.clone()),
+                world_from_cam: pose,
+            })
             .collect();
-        let sequence = Sequence { name: sequence_name(dir), intrinsics: calib.colour.intrinsics(), depth_format: DepthFormat::millimetres(), frames };
+        let sequence =
+            Sequence { name: sequence_name(dir), intrinsics: calib.colour.intrinsics(), depth_format: DepthFormat::millimetres(), frames };
         let colour_pos = colour_ts.iter().map(|s| s.position).collect();
         Ok(Self { sequence, calib, rays, source: Source::Raw { video, depth, colour_pos, depth_pos } })
     }
@@ -148,7 +165,12 @@ impl MobileRgbdReader {
             let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             let number: u64 = stem.parse().map_err(|_| Error::format(&p, "expected a frame number as the file name (%010d.png)"))?;
             let depth = dir.join("depth").join(format!("{stem}.png"));
-            frames.push(FrameEntry { timestamp_s: number as f64 / MOBILERGBD_FPS, rgb_path: p, depth_path: depth.is_file().then_some(depth), world_from_cam: None });
+            frames.push(FrameEntry {
+                timestamp_s: number as f64 / MOBILERGBD_FPS,
+                rgb_path: p,
+                depth_path: depth.is_file().then_some(depth),
+                world_from_cam: None,
+            });
         }
         let sequence = Sequence { name: sequence_name(dir), intrinsics, depth_format: DepthFormat::millimetres(), frames };
         Ok(Self { sequence, calib, rays, source: Source::Png })
@@ -190,7 +212,10 @@ fn check_stream_length(raw: &Path, ts_path: &Path, ts: &[StampedFrame], frame_by
         ));
     }
     if len % frame_bytes != 0 {
-        return Err(Error::format(raw, format!("{len} bytes is not a whole number of {frame_bytes}-byte frames: check the calibration's image size")));
+        return Err(Error::format(
+            raw,
+            format!("{len} bytes is not a whole number of {frame_bytes}-byte frames: check the calibration's image size"),
+        ));
     }
     Ok(())
 }
@@ -230,12 +255,23 @@ pub fn read_localization(path: &Path) -> Result<Vec<PlanarPose>> {
     }
     let mut out: Vec<PlanarPose> = Vec::new();
     for (n, text) in read_text_lines(path)? {
-        let (t, json) = text.split_once(char::is_whitespace).ok_or_else(|| Error::format_at(path, n, "expected \"<sec>.<ms> {\\\"x\\\": .., \\\"y\\\": .., \\\"o\\\": ..}\""))?;
-        let timestamp_s = t.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, n, format!("{t:?} is not a timestamp in seconds")))?;
-        let s: Sample = serde_json::from_str(json.trim()).map_err(|e| Error::format_at(path, n, format!("expected a JSON object with numbers x, y, o: {e}")))?;
+        let (t, json) = text
+            .split_once(char::is_whitespace)
+            .ok_or_else(|| Error::format_at(path, n, "expected \"<sec>.<ms> {\\\"x\\\": .., \\\"y\\\": .., \\\"o\\\": ..}\""))?;
+        let timestamp_s = t
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| Error::format_at(path, n, format!("{t:?} is not a timestamp in seconds")))?;
+        let s: Sample = serde_json::from_str(json.trim())
+            .map_err(|e| Error::format_at(path, n, format!("expected a JSON object with numbers x, y, o: {e}")))?;
         if let Some(prev) = out.last() {
             if timestamp_s < prev.timestamp_s {
-                return Err(Error::format_at(path, n, format!("timestamp {t} is earlier than the previous line's {:.3}: lines out of order", prev.timestamp_s)));
+                return Err(Error::format_at(
+                    path,
+                    n,
+                    format!("timestamp {t} is earlier than the previous line's {:.3}: lines out of order", prev.timestamp_s),
+                ));
             }
         }
         out.push(PlanarPose { timestamp_s, x: s.x, y: s.y, o: s.o });
@@ -287,7 +323,11 @@ impl SequenceReader for MobileRgbdReader {
                 let depth = match depth_pos[index] {
                     Some(pos) => {
                         let raw = depth_mm_to_m(&read_raw_frame(depth, pos, d.width * d.height * 2)?);
-                        Some(DepthMap { width: c.width, height: c.height, data_m: self.register(&raw, &c.intrinsics(), (c.width, c.height)) })
+                        Some(DepthMap {
+                            width: c.width,
+                            height: c.height,
+                            data_m: self.register(&raw, &c.intrinsics(), (c.width, c.height)),
+                        })
                     }
                     None => None,
                 };

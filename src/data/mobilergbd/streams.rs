@@ -70,11 +70,19 @@ pub fn read_timestamps(path: &Path) -> Result<Vec<StampedFrame>> {
         let [t, f] = fields.as_slice() else {
             return Err(Error::format_at(path, *n, format!("expected \"<sec>.<ms> <frame index>\", found {} fields", fields.len())));
         };
-        let timestamp_s = t.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::format_at(path, *n, format!("{t:?} is not a timestamp in seconds")))?;
+        let timestamp_s = t
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| Error::format_at(path, *n, format!("{t:?} is not a timestamp in seconds")))?;
         let frame = f.parse::<u64>().map_err(|_| Error::format_at(path, *n, format!("{f:?} is not a frame index")))?;
         if let Some(prev) = out.last() {
             if timestamp_s < prev.timestamp_s {
-                return Err(Error::format_at(path, *n, format!("timestamp {t} is earlier than the previous line's {:.3}: lines out of order", prev.timestamp_s)));
+                return Err(Error::format_at(
+                    path,
+                    *n,
+                    format!("timestamp {t} is earlier than the previous line's {:.3}: lines out of order", prev.timestamp_s),
+                ));
             }
             if frame <= prev.frame {
                 return Err(Error::format_at(path, *n, format!("frame {frame} does not follow the previous line's frame {}", prev.frame)));

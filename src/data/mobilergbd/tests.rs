@@ -30,7 +30,11 @@ fn write_raw_fixture(dir: &Path) {
     let depth = [depth_frame(|_| 2000), depth_frame(|p| if p == 5 { 0 } else { 1000 + p as u16 })].concat();
     std::fs::write(dir.join("depth/depth.raw"), depth).unwrap();
     std::fs::write(dir.join("depth/depth.timestamp"), "100.010 40\n100.090 41\n").unwrap();
-    std::fs::write(dir.join("robulab/Localization.timestamp"), "99.900 {\"x\": 0.0, \"y\": 0.0, \"o\": 0.0}\n100.100 {\"x\": 0.2, \"y\": 0.0, \"o\": 0.2, \"q\": 1}\n").unwrap();
+    std::fs::write(
+        dir.join("robulab/Localization.timestamp"),
+        "99.900 {\"x\": 0.0, \"y\": 0.0, \"o\": 0.0}\n100.100 {\"x\": 0.2, \"y\": 0.0, \"o\": 0.2, \"q\": 1}\n",
+    )
+    .unwrap();
 }
 
 #[test]

@@ -28,7 +28,9 @@ fn floor_material(rng: &mut SplitMix64) -> Material {
     let style = [FloorStyle::Tiles, FloorStyle::Planks, FloorStyle::Carpet][rng.below(3)];
     let h = rng.next_f64();
     let (a, b) = match style {
-        FloorStyle::Tiles => (hsv(h, rng.uniform(0.0, 0.3), rng.uniform(0.6, 0.85)), hsv(h + 0.5, rng.uniform(0.1, 0.4), rng.uniform(0.25, 0.45))),
+        FloorStyle::Tiles => {
+            (hsv(h, rng.uniform(0.0, 0.3), rng.uniform(0.6, 0.85)), hsv(h + 0.5, rng.uniform(0.1, 0.4), rng.uniform(0.25, 0.45)))
+        }
         FloorStyle::Planks => (hsv(rng.uniform(0.05, 0.1), 0.55, 0.55), hsv(rng.uniform(0.05, 0.1), 0.7, 0.3)),
         FloorStyle::Carpet => (hsv(h, rng.uniform(0.3, 0.6), 0.45), hsv(h + 0.1, rng.uniform(0.3, 0.6), 0.25)),
     };
@@ -176,8 +178,22 @@ pub(crate) fn corridor(rng: &mut SplitMix64) -> (Scene, Trajectory) {
     let wall = wall_material(rng);
     let inner_wall = if rng.next_f64() < 0.5 { wall.clone() } else { wall_material(rng) };
     let mut objects = vec![
-        Object { min: Vector3::zeros(), max: Vector3::new(lx, ly, hc), shell: true, sides: wall, up: floor_material(rng), down: ceiling_material(rng) },
-        Object { min: Vector3::new(w, w, 0.0), max: Vector3::new(lx - w, ly - w, hc), shell: false, sides: inner_wall, up: concrete(rng), down: concrete(rng) },
+        Object {
+            min: Vector3::zeros(),
+            max: Vector3::new(lx, ly, hc),
+            shell: true,
+            sides: wall,
+            up: floor_material(rng),
+            down: ceiling_material(rng),
+        },
+        Object {
+            min: Vector3::new(w, w, 0.0),
+            max: Vector3::new(lx - w, ly - w, hc),
+            shell: false,
+            sides: inner_wall,
+            up: concrete(rng),
+            down: concrete(rng),
+        },
     ];
     // Usable wall stretches: the straight parts, away from the corners.
     let m = 0.3;
@@ -231,10 +247,12 @@ pub(crate) fn corridor(rng: &mut SplitMix64) -> (Scene, Trajectory) {
     let path = Path::RoundedRect { x0: w / 2.0, y0: w / 2.0, x1: lx - w / 2.0, y1: ly - w / 2.0, r: 0.8 };
     let len = path.length();
     let n_lights = (len / 2.5).round() as usize;
-    let lights = (0..n_lights).map(|k| {
-        let (p, _) = path.at(len * k as f64 / n_lights as f64);
-        Vector3::new(p.x, p.y, hc - 0.3)
-    }).collect();
+    let lights = (0..n_lights)
+        .map(|k| {
+            let (p, _) = path.at(len * k as f64 / n_lights as f64);
+            Vector3::new(p.x, p.y, hc - 0.3)
+        })
+        .collect();
     let trajectory = camera_style(rng, path, 1.1, 0.1, 0.0);
     let light_dir = Vector3::new(rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0).normalize();
     (Scene { objects, posters, lights, light_dir }, trajectory)
@@ -253,13 +271,21 @@ pub(crate) fn room(rng: &mut SplitMix64) -> (Scene, Trajectory) {
         up: floor_material(rng),
         down: ceiling_material(rng),
     }];
-    let path = Path::Ellipse { cx: lx / 2.0, cy: ly / 2.0, a: lx / 2.0 - 1.5, b: ly / 2.0 - 1.5, wobble: 0.06, phase: rng.uniform(0.0, TAU) };
+    let path =
+        Path::Ellipse { cx: lx / 2.0, cy: ly / 2.0, a: lx / 2.0 - 1.5, b: ly / 2.0 - 1.5, wobble: 0.06, phase: rng.uniform(0.0, TAU) };
     let trajectory = camera_style(rng, path.clone(), 0.75, 0.15, 0.45);
     let samples: Vec<Vector2<f64>> = (0..400).map(|k| path.at(path.length() * k as f64 / 400.0).0).collect();
     let reach = trajectory.sway + 0.02;
     let clear = |min: &Vector3<f64>, max: &Vector3<f64>| samples.iter().all(|p| point_rect_distance(p, min, max) >= CLEARANCE_M + reach);
     let overlaps = |objects: &[Object], min: &Vector3<f64>, max: &Vector3<f64>| {
-        objects[1..].iter().any(|o| min.x < o.max.x + 0.05 && o.min.x < max.x + 0.05 && min.y < o.max.y + 0.05 && o.min.y < max.y + 0.05 && min.z < o.max.z && o.min.z < max.z)
+        objects[1..].iter().any(|o| {
+            min.x < o.max.x + 0.05
+                && o.min.x < max.x + 0.05
+                && min.y < o.max.y + 0.05
+                && o.min.y < max.y + 0.05
+                && min.z < o.max.z
+                && o.min.z < max.z
+        })
     };
     let mut walls = vec![
         Wall::new(1, 1.0, 0.0, (0.2, lx - 0.2)),
@@ -302,7 +328,14 @@ pub(crate) fn room(rng: &mut SplitMix64) -> (Scene, Trajectory) {
                 if rng.next_f64() < 0.6 {
                     let top = Vector3::new(c.x - 0.2, c.y - 0.1, max.z);
                     let mat = furniture_material(rng);
-                    objects.push(Object { min: top, max: Vector3::new(c.x + 0.2, c.y + 0.1, max.z + 0.3), shell: false, sides: mat.clone(), up: mat.clone(), down: mat });
+                    objects.push(Object {
+                        min: top,
+                        max: Vector3::new(c.x + 0.2, c.y + 0.1, max.z + 0.3),
+                        shell: false,
+                        sides: mat.clone(),
+                        up: mat.clone(),
+                        down: mat,
+                    });
                 }
                 (min, max, furniture_material(rng))
             }

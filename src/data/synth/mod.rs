@@ -271,10 +271,13 @@ mod tests {
         assert_ne!(a.0, c.0);
         // Rich texture: neighbouring pixels differ noticeably on average.
         let img = &a.0;
-        let grad: f32 = (0..img.height * (img.width - 1)).map(|k| {
-            let (i, j) = (k / (img.width - 1), k % (img.width - 1));
-            (img.data[i * img.width + j + 1] - img.data[i * img.width + j]).abs()
-        }).sum::<f32>() / (img.height * (img.width - 1)) as f32;
+        let grad: f32 = (0..img.height * (img.width - 1))
+            .map(|k| {
+                let (i, j) = (k / (img.width - 1), k % (img.width - 1));
+                (img.data[i * img.width + j + 1] - img.data[i * img.width + j]).abs()
+            })
+            .sum::<f32>()
+            / (img.height * (img.width - 1)) as f32;
         assert!(grad > 0.01, "mean gradient {grad}");
     }
 

@@ -298,8 +298,22 @@ mod tests {
         let ceiling = Material::Ceiling { a: [0.9; 3], panel_m: 0.6, seed: 3 };
         Scene {
             objects: vec![
-                Object { min: Vector3::new(0.0, 0.0, 0.0), max: Vector3::new(4.0, 3.0, 2.5), shell: true, sides: wall(), up: floor, down: ceiling },
-                Object { min: Vector3::new(2.0, 1.0, 0.0), max: Vector3::new(2.5, 1.5, 1.0), shell: false, sides: wall(), up: wall(), down: wall() },
+                Object {
+                    min: Vector3::new(0.0, 0.0, 0.0),
+                    max: Vector3::new(4.0, 3.0, 2.5),
+                    shell: true,
+                    sides: wall(),
+                    up: floor,
+                    down: ceiling,
+                },
+                Object {
+                    min: Vector3::new(2.0, 1.0, 0.0),
+                    max: Vector3::new(2.5, 1.5, 1.0),
+                    shell: false,
+                    sides: wall(),
+                    up: wall(),
+                    down: wall(),
+                },
             ],
             posters: vec![],
             lights: vec![Vector3::new(2.0, 1.5, 2.3)],

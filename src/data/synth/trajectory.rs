@@ -97,7 +97,9 @@ impl Trajectory {
     /// Ground position (metres) after `t` seconds.
     fn ground(&self, t: f64) -> (Vector2<f64>, f64) {
         let omega = TAU * 0.15;
-        let s = self.s0 + self.direction * (self.speed * t + 0.12 * self.speed / omega * (1.0 - (omega * t + self.phases[0]).cos() + self.phases[0].cos() - 1.0));
+        let s = self.s0
+            + self.direction
+                * (self.speed * t + 0.12 * self.speed / omega * (1.0 - (omega * t + self.phases[0]).cos() + self.phases[0].cos() - 1.0));
         let (p, mut heading) = self.path.at(s);
         if self.direction < 0.0 {
             heading += PI;
@@ -110,9 +112,8 @@ impl Trajectory {
     pub fn world_from_cam(&self, t: f64) -> Matrix4<f64> {
         let (p, heading) = self.ground(t);
         let ph = &self.phases;
-        let yaw = heading
-            + self.direction * self.yaw.1
-            + self.yaw.0 * ((TAU * 0.13 * t + ph[2]).sin() + 0.4 * (TAU * 0.37 * t + ph[3]).sin());
+        let yaw =
+            heading + self.direction * self.yaw.1 + self.yaw.0 * ((TAU * 0.13 * t + ph[2]).sin() + 0.4 * (TAU * 0.37 * t + ph[3]).sin());
         let pitch = self.pitch.0 + self.pitch.1 * (TAU * 0.11 * t + ph[4]).sin();
         let roll = self.roll * (TAU * 0.19 * t + ph[5]).sin();
         let z = self.height + self.bob.0 * (TAU * self.bob.1 * t + ph[6]).sin();
