@@ -8,8 +8,8 @@
 
 #![deny(missing_docs)]
 // Hand-written kernels live in `cpu`, the one module allowed `unsafe` (its own
-// `#![allow(unsafe_code)]`); everything else is safe Rust.
-#![deny(unsafe_code)]
+// `#![allow(unsafe_code)]`); everything else is safe Rust (`[lints.rust]` in Cargo.toml
+// denies it for every target).
 
 pub mod bench;
 pub mod cli;

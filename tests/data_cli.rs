@@ -361,7 +361,7 @@ fn folder_reader_orders_images_and_matches_depth_and_poses() {
     std::fs::create_dir_all(&images).unwrap();
     std::fs::create_dir_all(&depth).unwrap();
     for (k, name) in ["img10", "img2", "img1"].iter().enumerate() {
-        write_rgb(&images.join(format!("{name}.png")), &vec![0.2 * k as f32; 3 * 4 * 3], 4, 3).unwrap();
+        write_rgb(&images.join(format!("{name}.png")), &[0.2 * k as f32; 3 * 4 * 3], 4, 3).unwrap();
     }
     write_depth_png(&depth.join("img2.png"), &DepthMap { width: 4, height: 3, data_m: vec![3.0; 12] }, 1000.0).unwrap();
     let poses = dir.path().join("poses.txt");

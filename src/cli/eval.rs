@@ -136,6 +136,8 @@ pub enum EvalWhat {
 pub fn run(args: &EvalArgs) -> Result<()> {
     match &args.what {
         EvalWhat::Depth { pred, gt, scaling, min_depth, max_depth, crop, png_scale, json } => {
+            // Written so that NaN fails the check too.
+            #[allow(clippy::neg_cmp_op_on_partial_ord)]
             if !(min_depth < max_depth) {
                 return Err(crate::Error::invalid("--min-depth/--max-depth", format!("need min < max, found {min_depth} and {max_depth}")));
             }

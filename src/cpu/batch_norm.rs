@@ -577,7 +577,7 @@ mod tests {
                     out
                 };
                 let (ours, theirs) = (run(true), run(false));
-                assert!(ours[0].iter().any(|&v| v == 0.0) && ours[0].iter().any(|&v| v > 0.0), "the ReLU clips some outputs");
+                assert!(ours[0].contains(&0.0) && ours[0].iter().any(|&v| v > 0.0), "the ReLU clips some outputs");
                 for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
                     let scale = b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
                     assert!(max_diff(a, b) / scale < tol, "{dtype:?} residual {with_residual} item {i}: differs by {}", max_diff(a, b));

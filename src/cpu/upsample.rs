@@ -63,7 +63,7 @@ fn forward_typed<T: Real>(x: &FlexTensor) -> FlexTensor {
 /// The backward: `dx[b, c, y, x]` = the sum of `dy`'s 2x2 block at `(2 y, 2 x)`.
 fn backward_typed<T: Real>(dy: &FlexTensor) -> FlexTensor {
     let s = dy.layout().shape();
-    assert!(s.num_dims() == 4 && s[2] % 2 == 0 && s[3] % 2 == 0, "upsample2x backward needs [B, C, 2 H, 2 W], got {s:?}");
+    assert!(s.num_dims() == 4 && s[2].is_multiple_of(2) && s[3].is_multiple_of(2), "upsample2x backward needs [B, C, 2 H, 2 W], got {s:?}");
     let (h, w) = (s[2] / 2, s[3] / 2);
     let src = slice::<T>(dy);
     let mut dx: Vec<T> = Vec::with_capacity(src.len() / 4);

@@ -348,12 +348,12 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
         }
         out
     };
-    if let Some((th, tw)) = config.resize_to {
-        if (th, tw) != (h, w) {
-            k = k.resized(tw as f64 / w as f64, th as f64 / h as f64);
-            (frames, depth) = resize_all(&frames, depth.as_ref(), w, h, tw, th);
-            (h, w) = (th, tw);
-        }
+    if let Some((th, tw)) = config.resize_to
+        && (th, tw) != (h, w)
+    {
+        k = k.resized(tw as f64 / w as f64, th as f64 / h as f64);
+        (frames, depth) = resize_all(&frames, depth.as_ref(), w, h, tw, th);
+        (h, w) = (th, tw);
     }
     if let Some(aug) = &config.augment {
         // Random scale then crop back (SfMLearner / GeoNet `random_scaling` + `random_cropping`).

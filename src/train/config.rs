@@ -232,15 +232,16 @@ impl TrainConfig {
     /// 48x64, `steps` steps at lr 1e-3 (short schedules need larger steps than the
     /// paper's 2e-4 over 20 epochs), no checkpoints before the end.
     pub fn small(data: &Path, out_dir: &Path, steps: u64) -> Self {
-        let mut c = Self::default();
-        c.data = data.to_path_buf();
-        c.out_dir = out_dir.to_path_buf();
-        c.model = ModelOptions { encoder: EncoderKind::Tiny, seq_len: 3, height: 48, width: 64 };
-        c.max_steps = steps;
-        c.log_every = 5;
-        c.checkpoint_every = steps.max(1);
-        c.optim.lr = 1e-3;
-        c
+        Self {
+            data: data.to_path_buf(),
+            out_dir: out_dir.to_path_buf(),
+            model: ModelOptions { encoder: EncoderKind::Tiny, seq_len: 3, height: 48, width: 64 },
+            max_steps: steps,
+            log_every: 5,
+            checkpoint_every: steps.max(1),
+            optim: OptimConfig { lr: 1e-3, ..Default::default() },
+            ..Default::default()
+        }
     }
 
     /// The full configuration as TOML.

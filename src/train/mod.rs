@@ -271,7 +271,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             curves[0].push((position.step as f64, values[0]));
             curves[1].push((position.step as f64, values[1]));
 
-            if position.step % config.log_every == 0 || position.step == total_steps {
+            if position.step.is_multiple_of(config.log_every) || position.step == total_steps {
                 let rate = samples_since as f64 / since.elapsed().as_secs_f64().max(1e-9);
                 log.write(&json!({
                     "kind": "train", "step": position.step, "epoch": epoch + 1,
@@ -304,7 +304,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             let end_of_epoch = k + 1 == per_epoch as usize;
             let validate_now = match config.validate_every {
                 0 => end_of_epoch,
-                every => position.step % every == 0,
+                every => position.step.is_multiple_of(every),
             } || position.step == total_steps;
             if validate_now && let Some(vl) = &val_loader {
                 let v =
@@ -329,7 +329,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 position.epoch += 1;
                 position.batch_in_epoch = 0;
             }
-            if position.step % config.checkpoint_every == 0 || position.step == total_steps {
+            if position.step.is_multiple_of(config.checkpoint_every) || position.step == total_steps {
                 save_run_checkpoint(&ckpt_dir, &model, &optim, &meta(position.step), &position)?;
                 prune(&ckpt_dir, config.keep_last.max(1));
             }

@@ -154,7 +154,7 @@ impl MobileRgbdCalibration {
                 return Err((key, "width and height must be positive".into()));
             }
         }
-        if self.colour.width % 2 != 0 {
+        if !self.colour.width.is_multiple_of(2) {
             return Err(("colour.width", format!("YUY2 frames need an even width, found {}", self.colour.width)));
         }
         for (key, t) in [("colour_from_depth", &self.colour_from_depth), ("robot_from_camera", &self.robot_from_camera)] {

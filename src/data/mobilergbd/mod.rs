@@ -211,7 +211,7 @@ fn check_stream_length(raw: &Path, ts_path: &Path, ts: &[StampedFrame], frame_by
             ),
         ));
     }
-    if len % frame_bytes != 0 {
+    if !len.is_multiple_of(frame_bytes) {
         return Err(Error::format(
             raw,
             format!("{len} bytes is not a whole number of {frame_bytes}-byte frames: check the calibration's image size"),
@@ -265,14 +265,14 @@ pub fn read_localization(path: &Path) -> Result<Vec<PlanarPose>> {
             .ok_or_else(|| Error::format_at(path, n, format!("{t:?} is not a timestamp in seconds")))?;
         let s: Sample = serde_json::from_str(json.trim())
             .map_err(|e| Error::format_at(path, n, format!("expected a JSON object with numbers x, y, o: {e}")))?;
-        if let Some(prev) = out.last() {
-            if timestamp_s < prev.timestamp_s {
-                return Err(Error::format_at(
-                    path,
-                    n,
-                    format!("timestamp {t} is earlier than the previous line's {:.3}: lines out of order", prev.timestamp_s),
-                ));
-            }
+        if let Some(prev) = out.last()
+            && timestamp_s < prev.timestamp_s
+        {
+            return Err(Error::format_at(
+                path,
+                n,
+                format!("timestamp {t} is earlier than the previous line's {:.3}: lines out of order", prev.timestamp_s),
+            ));
         }
         out.push(PlanarPose { timestamp_s, x: s.x, y: s.y, o: s.o });
     }

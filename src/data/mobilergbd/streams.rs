@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 /// in [0, 1], `[3, height, width]`. `bytes` must hold `width * height * 2` bytes and
 /// `width` must be even (checked by the callers, which know the file to name).
 pub fn yuy2_to_rgb(bytes: &[u8], width: usize, height: usize) -> Vec<f32> {
-    debug_assert!(width % 2 == 0 && bytes.len() == width * height * 2);
+    debug_assert!(width.is_multiple_of(2) && bytes.len() == width * height * 2);
     let n = width * height;
     let mut out = vec![0f32; 3 * n];
     for (pair, px) in bytes.chunks_exact(4).enumerate() {

@@ -86,7 +86,7 @@ fn malformed_recordings_give_clear_errors() {
     let d = dir.path();
     write_raw_fixture(d);
     // A short colour stream: 2.5 frames for 3 timestamp lines.
-    std::fs::write(d.join("video/video.raw"), yuy2_grey(16, 1).repeat(5)[..96 * 5 / 2].to_vec()).unwrap();
+    std::fs::write(d.join("video/video.raw"), &yuy2_grey(16, 1).repeat(5)[..96 * 5 / 2]).unwrap();
     let e = MobileRgbdReader::open(d, None).err().unwrap().to_string();
     assert!(e.contains("video.raw") && e.contains("holds 2 whole frames") && e.contains("short"), "{e}");
     write_raw_fixture(d);
