@@ -116,3 +116,25 @@ fn unsupervised_then_weakly_supervised_training() {
     );
     assert!(trained_w.depth_rmse.unwrap() < trained.depth_rmse.unwrap());
 }
+
+#[test]
+fn weak_supervision_without_recorded_depth_is_refused_naming_the_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::tiny_dataset(dir.path(), 12);
+    // Strip every depth strip: the snippets keep their frames and poses only.
+    for seq in std::fs::read_dir(&data).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()) {
+        for f in std::fs::read_dir(&seq).unwrap().map(|e| e.unwrap().path()) {
+            if f.to_string_lossy().ends_with("_depth.png") {
+                std::fs::remove_file(f).unwrap();
+            }
+        }
+    }
+    let mut config = common::fast_config(&data, &dir.path().join("wsup"), 2);
+    config.mode = TrainMode::Wsup;
+    let e = train(&config, &TrainInvocation::default()).unwrap_err().to_string();
+    assert!(e.contains("train.txt") && e.contains("weak supervision needs recorded depth"), "{e}");
+    // Unsupervised training needs none.
+    config.mode = TrainMode::Unsup;
+    config.out_dir = dir.path().join("unsup");
+    assert!(train(&config, &TrainInvocation::default()).is_ok());
+}

@@ -19,8 +19,9 @@ mod warp;
 
 use clap::{Parser, Subcommand};
 
+pub use crate::data::InputFormat;
 pub use model::{ArchArgs, ModelAction, ModelArgs};
-pub use prepare::{InputFormat, PrepareArgs};
+pub use prepare::PrepareArgs;
 pub use synth::SynthArgs;
 pub use warp::WarpArgs;
 

@@ -9,8 +9,7 @@ use rayon::prelude::*;
 use serde_json::json;
 
 use super::load_inference_model;
-use super::prepare::{InputFormat, open_recording};
-use crate::data::{FolderOptions, format_pose_line, resize_rgb_area};
+use crate::data::{FolderOptions, InputFormat, format_pose_line, open_recording, resize_rgb_area};
 use crate::error::{Error, Result};
 use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
 use crate::geometry::Intrinsics;

@@ -58,6 +58,14 @@ pub fn supported(target: &Tensor<4>, synthesised: &Tensor<4>) -> bool {
     runs_on_cpu_kernels(&[target, synthesised])
 }
 
+/// The fused op's result where it runs these images ([`supported`], the generic kernels
+/// not forced, `INDOOR_GEONET_UNFUSED_PHOTOMETRIC` unset), `None` where the caller
+/// composes it from tensor operations.
+pub fn try_photometric_error(target: &Tensor<4>, synthesised: &Tensor<4>, ssim_weight: f64) -> Option<Tensor<4>> {
+    let runs = !super::generic_forced() && !super::switches::Switch::UnfusedPhotometric.is_set() && supported(target, synthesised);
+    runs.then(|| photometric_error_fused(target.clone(), synthesised.clone(), ssim_weight))
+}
+
 /// Runs the dedicated op; call only where [`supported`] holds. Same contract as
 /// [`crate::loss::photometric_error`].
 pub fn photometric_error_fused(target: Tensor<4>, synthesised: Tensor<4>, ssim_weight: f64) -> Tensor<4> {

@@ -40,6 +40,12 @@ pub fn supported(image: &Tensor<4>, pix: &Tensor<4>) -> bool {
     runs_on_cpu_kernels(&[image, pix])
 }
 
+/// The dedicated sampler's result where it runs these tensors ([`supported`], and the
+/// generic kernels not forced), `None` where the caller keeps burn's operations.
+pub fn try_sample(image: &Tensor<4>, pix: &Tensor<4>) -> Option<Tensor<4>> {
+    (!super::generic_forced() && supported(image, pix)).then(|| sample(image.clone(), pix.clone()))
+}
+
 /// Runs the dedicated sampler; call only where [`supported`] holds.
 pub fn sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     Tensor::from_dispatch(<Dispatch as BilinearSampleBackend>::bilinear_sample_pixels(image.into_dispatch(), pix.into_dispatch()))

@@ -31,7 +31,7 @@ pub trait Upsample2xBackend: burn::backend::Backend {
 /// Nearest-neighbour 2x upsampling of `x` `[B, C, H, W]` to `[B, C, 2 H, 2 W]` (each
 /// value copied into its 2x2 block): the dedicated kernel on the CPU backend (f32,
 /// f64), `None` elsewhere (the caller then uses burn's `interpolate`).
-pub fn upsample2x_dedicated(x: &Tensor<4>) -> Option<Tensor<4>> {
+pub fn try_upsample2x(x: &Tensor<4>) -> Option<Tensor<4>> {
     (runs_on_cpu_kernels(&[x]) && !crate::cpu::generic_forced())
         .then(|| Tensor::from_dispatch(<Dispatch as Upsample2xBackend>::upsample2x(x.clone().into_dispatch())))
 }
@@ -144,7 +144,7 @@ mod tests {
             let run = |dedicated: bool| {
                 let x = tensor(&values(n, 1), [2, 3, h, w], &dev).cast(dtype).require_grad();
                 let y = if dedicated {
-                    upsample2x_dedicated(&x).expect("the CPU backend runs the dedicated kernel")
+                    try_upsample2x(&x).expect("the CPU backend runs the dedicated kernel")
                 } else {
                     interpolate(
                         x.clone(),
@@ -165,7 +165,7 @@ mod tests {
     fn each_value_fills_its_block_and_the_gradient_sums_it() {
         let dev = cpu().autodiff();
         let x = tensor(&[1.0, 2.0, 3.0, 4.0], [1, 1, 2, 2], &dev).require_grad();
-        let y = upsample2x_dedicated(&x).unwrap();
+        let y = try_upsample2x(&x).unwrap();
         assert_eq!(to_vec(y.clone()), vec![1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 4.0, 3.0, 3.0, 4.0, 4.0]);
         let g = tensor(&(0..16).map(f64::from).collect::<Vec<_>>(), [1, 1, 4, 4], &dev);
         let grads = (y * g).sum().backward();

@@ -20,6 +20,7 @@
 //! (camera-to-world, the TUM and 7-Scenes convention).
 
 mod folder;
+mod formats;
 mod frame_list;
 mod kitti_odometry;
 mod kitti_raw;
@@ -37,6 +38,7 @@ pub mod synth;
 mod tum;
 
 pub use folder::{FolderOptions, FolderReader};
+pub use formats::{InputFormat, detect_format, is_kitti_input, open_recording, recording_subfolders};
 pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
 pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
 pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};

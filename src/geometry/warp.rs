@@ -50,8 +50,8 @@ pub struct InverseWarp {
 /// - output: `[batch, C, H_out, W_out]`
 pub fn bilinear_sample(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     check_sample_shapes(&image, &pix);
-    if !crate::cpu::generic_forced() && crate::cpu::sampler::supported(&image, &pix) {
-        return crate::cpu::sampler::sample(image, pix);
+    if let Some(out) = crate::cpu::sampler::try_sample(&image, &pix) {
+        return out;
     }
     bilinear_sample_generic(image, pix)
 }

@@ -3,8 +3,6 @@
 use burn::tensor::Tensor;
 
 use super::ssim::ssim;
-use crate::cpu::generic_forced;
-use crate::cpu::photometric as photometric_fused;
 
 /// Per-pixel photometric error (SPEC "Losses"):
 /// `F = ssim_weight * clamp((1 - SSIM(a, b)) / 2, 0, 1) + (1 - ssim_weight) * |a - b|`,
@@ -17,11 +15,8 @@ use crate::cpu::photometric as photometric_fused;
 /// - `target`, `synthesised`: `[batch, C, H, W]` in [-1, 1]; output `[batch, 1, H, W]`
 pub fn photometric_error(target: Tensor<4>, synthesised: Tensor<4>, ssim_weight: f64) -> Tensor<4> {
     assert_eq!(target.dims(), synthesised.dims(), "photometric_error: target and synthesised image shapes differ");
-    if !generic_forced()
-        && !crate::cpu::switches::Switch::UnfusedPhotometric.is_set()
-        && photometric_fused::supported(&target, &synthesised)
-    {
-        return photometric_fused::photometric_error_fused(target, synthesised, ssim_weight);
+    if let Some(out) = crate::cpu::photometric::try_photometric_error(&target, &synthesised, ssim_weight) {
+        return out;
     }
     photometric_error_composed(target, synthesised, ssim_weight)
 }

@@ -112,7 +112,7 @@ pub fn resize_nearest(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
         return x;
     }
     if size == [2 * h, 2 * w]
-        && let Some(y) = crate::cpu::upsample::upsample2x_dedicated(&x)
+        && let Some(y) = crate::cpu::upsample::try_upsample2x(&x)
     {
         return y;
     }
