@@ -99,3 +99,28 @@ fn the_scan_sees_grouped_and_inline_paths_and_skips_comments_and_tests() {
     let used: Vec<String> = used_modules(text).into_iter().collect();
     assert_eq!(used, ["geometry", "io", "train"]);
 }
+
+/// Every `unsafe` block and `unsafe impl` under `src/cpu/` (the one module allowed them)
+/// says why it is sound: a `SAFETY:` comment (or a `# Safety` contract) within the 8
+/// lines above it.
+#[test]
+fn every_unsafe_block_states_its_safety_argument() {
+    let mut files = Vec::new();
+    rust_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src/cpu"), &mut files);
+    let mut missing = Vec::new();
+    for file in &files {
+        let text = std::fs::read_to_string(file).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, line) in lines.iter().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            if code.contains("unsafe {") || code.contains("unsafe impl") {
+                let context = lines[i.saturating_sub(8)..=i].join("\n");
+                if !context.contains("SAFETY") && !context.contains("# Safety") {
+                    missing.push(format!("{}:{}", file.display(), i + 1));
+                }
+            }
+        }
+    }
+    assert!(files.len() > 5, "the scan found the kernels");
+    assert!(missing.is_empty(), "unsafe without a SAFETY comment:\n{}", missing.join("\n"));
+}

@@ -124,6 +124,8 @@ pub(super) unsafe fn block<const MB: usize, const NB: usize>(
     let a1 = a.wrapping_byte_add(16 * a_stride);
     let b1 = b.wrapping_add(16);
     let c_stride = BLOCK * 4;
+    // SAFETY: the caller's contract above (tiles configured on this thread, every
+    // address readable, `c` writable for MB x NB blocks).
     unsafe {
         asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
         for s in 0..steps {

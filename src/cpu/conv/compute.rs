@@ -68,6 +68,8 @@ pub(super) fn convolve_gemm<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: 
         let prefilled = if prefill { 0..g.co } else { 0..0 };
         for c in prefilled {
             let (dst_row, bias) = (row(c), bs.map_or(T::default(), |b| b[c]));
+            // SAFETY: `dst_row` starts this task's row c and i < len stays in it; `write`
+            // because the memory is not initialised yet.
             match res {
                 Some(r) => {
                     r[(b * g.co + c) * n + p0..][..len].iter().enumerate().for_each(|(i, &v)| unsafe { dst_row.add(i).write(v + bias) })
@@ -75,7 +77,10 @@ pub(super) fn convolve_gemm<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: 
                 None => (0..len).for_each(|i| unsafe { dst_row.add(i).write(bias) }),
             }
         }
+        // SAFETY: row c's `len` elements belong to this task alone and are initialised by
+        // the GEMM below before `rows` is called (after it).
         let rows = |c: usize| unsafe { std::slice::from_raw_parts_mut(row(c), len) };
+        // SAFETY: the C_out x len destination (stride n) is this task's tile of `out`.
         unsafe { matmul_raw(g.co, len, k, row(0), n, prefill, View::rows(ws, k), rhs, threads) };
         if relu {
             for c in 0..g.co {

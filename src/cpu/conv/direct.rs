@@ -325,7 +325,7 @@ unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], ro
             // rows.start) + ky < height of the band: inside the band (`offset` places
             // tap t's (c, ky, kx) and phase). A fully masked vector reads nothing, and its
             // address (which may lie past the band) is formed with wrapping arithmetic.
-            // Weights: CB of the CB * K.
+            // Weights: CB of the CB * K (t < K).
             unsafe {
                 let x = base.wrapping_add(offset);
                 let w = row.weights.as_ptr().add(t * CB);
