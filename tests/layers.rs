@@ -2,8 +2,10 @@
 //! no reaching up). Read from the `crate::` paths of every non-test source file, with
 //! comments and `#[cfg(test)]` modules left out.
 
+mod common;
+
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Lowest first: a module may use the modules listed before it.
 const LAYERS: &[&str] = &[
@@ -25,19 +27,6 @@ const LAYERS: &[&str] = &[
     "bench",
     "cli",
 ];
-
-fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.is_dir() {
-            if path.file_name().is_some_and(|n| n != "tests") {
-                rust_files(&path, out);
-            }
-        } else if path.extension().is_some_and(|e| e == "rs") && path.file_name().is_some_and(|n| n != "tests.rs") {
-            out.push(path);
-        }
-    }
-}
 
 /// The top-level modules `text` names through `crate::`, outside comments and test modules.
 fn used_modules(text: &str) -> BTreeSet<String> {
@@ -66,8 +55,7 @@ fn used_modules(text: &str) -> BTreeSet<String> {
 #[test]
 fn modules_use_only_the_layers_below_them() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let mut files = Vec::new();
-    rust_files(&src, &mut files);
+    let files = common::rust_files(&src, false);
     let mut violations = Vec::new();
     let mut seen = BTreeSet::new();
     for file in &files {
@@ -105,8 +93,7 @@ fn the_scan_sees_grouped_and_inline_paths_and_skips_comments_and_tests() {
 /// lines above it.
 #[test]
 fn every_unsafe_block_states_its_safety_argument() {
-    let mut files = Vec::new();
-    rust_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src/cpu"), &mut files);
+    let files = common::rust_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src/cpu"), false);
     let mut missing = Vec::new();
     for file in &files {
         let text = std::fs::read_to_string(file).unwrap();

@@ -2,6 +2,8 @@
 //! (`cpu::switches`), the documentation's table lists each, and `bench --list-switches`
 //! prints them.
 
+mod common;
+
 use std::collections::BTreeSet;
 use std::path::Path;
 
@@ -21,23 +23,11 @@ fn names_in(text: &str) -> BTreeSet<String> {
     out
 }
 
-fn rust_sources(dir: &Path, text: &mut String) {
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let p = entry.unwrap().path();
-        if p.is_dir() {
-            rust_sources(&p, text);
-        } else if p.extension().is_some_and(|e| e == "rs") {
-            text.push_str(&std::fs::read_to_string(&p).unwrap());
-        }
-    }
-}
-
 #[test]
 fn the_registry_holds_every_switch_the_code_and_docs_name() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let registry: BTreeSet<String> = Switch::ALL.iter().map(|s| s.name().to_string()).collect();
-    let mut code = String::new();
-    rust_sources(&root.join("src"), &mut code);
+    let code: String = common::rust_files(&root.join("src"), true).iter().map(|f| std::fs::read_to_string(f).unwrap()).collect();
     let named = names_in(&code);
     let unknown: Vec<&String> = named.difference(&registry).collect();
     assert!(unknown.is_empty(), "switches named in src/ but missing from cpu::switches: {unknown:?}");

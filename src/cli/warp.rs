@@ -56,7 +56,7 @@ pub fn run(args: &WarpArgs) -> Result<()> {
             format!("the source image must be at least 2x2, found {}x{}", source.width, source.height),
         ));
     }
-    if !depth.data_m.iter().any(|d| d.is_finite() && *d > 0.0) {
+    if !depth.has_valid_pixel() {
         eprintln!("warning: {}: no valid depth pixel (every value 0 or non-finite): the synthesised view is empty", args.depth.display());
     }
     let (image, valid) = synthesize_view(&source, &depth, &pose, &k);

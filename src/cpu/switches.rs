@@ -34,7 +34,8 @@ pub enum Switch {
 }
 
 impl Switch {
-    /// Every switch, in the order of the documentation's table.
+    /// Every switch, in declaration order (its discriminant indexes [`Self::is_set`]'s
+    /// cache) and the documentation's table's.
     pub const ALL: [Switch; 11] = [
         Switch::BurnConv,
         Switch::BurnBn,
@@ -109,9 +110,8 @@ impl Switch {
     /// Whether the switch is set: the variable exists and is not `0` (the one rule for
     /// every switch). Read once per process.
     pub fn is_set(self) -> bool {
-        static READ: [OnceLock<bool>; 11] = [const { OnceLock::new() }; 11];
-        let k = Switch::ALL.iter().position(|s| *s == self).expect("every switch is in ALL");
-        *READ[k].get_or_init(|| value_sets(std::env::var_os(self.name()).as_deref()))
+        static READ: [OnceLock<bool>; Switch::ALL.len()] = [const { OnceLock::new() }; Switch::ALL.len()];
+        *READ[self as usize].get_or_init(|| value_sets(std::env::var_os(self.name()).as_deref()))
     }
 }
 
@@ -138,6 +138,7 @@ mod tests {
         assert!(!value_sets(None));
         assert!(!value_sets(Some("0".as_ref())));
         assert!(value_sets(Some("1".as_ref())) && value_sets(Some("yes".as_ref())) && value_sets(Some("".as_ref())));
+        assert!(Switch::ALL.iter().enumerate().all(|(k, s)| *s as usize == k), "ALL lists the switches in declaration order");
         let mut names: Vec<&str> = Switch::ALL.iter().map(|s| s.name()).collect();
         names.sort();
         names.dedup();

@@ -224,7 +224,7 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
             "{} depth pixels lie beyond the {:.1} m that the strips' {} units per metre hold and were written as no depth; \
              prepare with a larger --max-depth to keep them",
             summary.depth_out_of_range,
-            65535.0 / meta.depth_units_per_m,
+            crate::io::DEPTH_PNG_MAX_UNITS / meta.depth_units_per_m,
             meta.depth_units_per_m
         );
         warn(&bar, &mut summary, msg);
@@ -435,7 +435,7 @@ fn load_resized(reader: &dyn SequenceReader, i: usize, expected: (usize, usize),
     }
     let (w0, h0) = expected;
     let rgb = resize_rgb_area(&frame.rgb.data, 3, w0, h0, config.width, config.height);
-    let empty_depth = frame.depth.as_ref().is_some_and(|d| !d.data_m.iter().any(|v| v.is_finite() && *v > 0.0));
+    let empty_depth = frame.depth.as_ref().is_some_and(|d| !d.has_valid_pixel());
     let depth_m =
         frame.depth.filter(|_| !empty_depth).map(|d| resize_depth_valid_mean(&d.data_m, d.width, d.height, config.width, config.height));
     Ok(PreparedFrame { rgb, depth_m, empty_depth, timestamp_s: frame.timestamp_s, world_from_cam: frame.world_from_cam })

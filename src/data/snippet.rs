@@ -42,7 +42,11 @@ pub const KITTI_MAX_DEPTH_M: f64 = 80.0;
 /// Units per metre for strips that must hold depths up to `max_depth_m`: millimetres
 /// where they fit 16 bits, else 1/256 m.
 pub fn depth_units_for_range(max_depth_m: f64) -> f64 {
-    if max_depth_m * SNIPPET_DEPTH_UNITS_PER_M <= 65535.0 { SNIPPET_DEPTH_UNITS_PER_M } else { SNIPPET_DEPTH_UNITS_PER_M_FAR }
+    if max_depth_m * SNIPPET_DEPTH_UNITS_PER_M <= crate::io::DEPTH_PNG_MAX_UNITS {
+        SNIPPET_DEPTH_UNITS_PER_M
+    } else {
+        SNIPPET_DEPTH_UNITS_PER_M_FAR
+    }
 }
 
 fn indoor_max_depth() -> f64 {

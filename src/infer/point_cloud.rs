@@ -1,7 +1,7 @@
 //! Coloured point clouds from a depth map and its image.
 
 use crate::geometry::Intrinsics;
-use crate::io::{DepthMap, RgbImage};
+use crate::io::{DepthMap, RgbImage, is_valid_depth};
 
 /// The horizontal field of view assumed for images without intrinsics, degrees: a
 /// typical phone or webcam (60 degrees: fx = W / (2 tan 30 deg) = 0.87 W).
@@ -26,7 +26,7 @@ pub fn point_cloud(depth: &DepthMap, image: &RgbImage, k: &Intrinsics, max_depth
     for v in 0..h {
         for u in 0..w {
             let d = depth.data_m[v * w + u];
-            if !(d.is_finite() && d > 0.0 && d <= max_depth_m) {
+            if !(is_valid_depth(d) && d <= max_depth_m) {
                 continue;
             }
             let p = k.backproject_pixel(u as f64, v as f64, d as f64);

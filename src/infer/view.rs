@@ -3,7 +3,7 @@
 use burn::tensor::{DType, Device, Tensor, TensorData};
 
 use crate::geometry::{Intrinsics, WarpOptions, inverse_warp, pose_vec_to_matrix};
-use crate::io::{DepthMap, RgbImage};
+use crate::io::{DepthMap, RgbImage, is_valid_depth};
 
 /// Synthesises the reference view from `source` (the neighbour image), the reference
 /// depth and `src_from_ref`, on the CPU backend.
@@ -14,7 +14,7 @@ use crate::io::{DepthMap, RgbImage};
 pub fn synthesize_view(source: &RgbImage, depth: &DepthMap, src_from_ref: &[f64; 6], k: &Intrinsics) -> (Vec<f32>, Vec<f32>) {
     let device = Device::default();
     let (h, w) = (depth.height, depth.width);
-    let has_depth: Vec<f32> = depth.data_m.iter().map(|&d| if d.is_finite() && d > 0.0 { 1.0 } else { 0.0 }).collect();
+    let has_depth: Vec<f32> = depth.data_m.iter().map(|&d| if is_valid_depth(d) { 1.0 } else { 0.0 }).collect();
     // Pixels without depth get a dummy depth of 1 m; they are masked out below.
     let depth_filled: Vec<f32> = depth.data_m.iter().zip(&has_depth).map(|(&d, &v)| if v > 0.0 { d } else { 1.0 }).collect();
     let src = Tensor::<4>::from_data(TensorData::new(source.data.clone(), [1, 3, source.height, source.width]), &device);

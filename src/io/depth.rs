@@ -15,6 +15,22 @@ pub struct DepthMap {
     pub data_m: Vec<f32>,
 }
 
+/// The largest value a 16-bit depth PNG holds, in its units (0 means no depth).
+pub const DEPTH_PNG_MAX_UNITS: f64 = 65535.0;
+
+/// Whether `d` (metres) is a depth at all: finite and positive (0 and non-finite mean
+/// "no depth" in every map the project reads or writes).
+pub fn is_valid_depth(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+impl DepthMap {
+    /// Whether any pixel holds a valid depth ([`is_valid_depth`]).
+    pub fn has_valid_pixel(&self) -> bool {
+        self.data_m.iter().any(|&d| is_valid_depth(d))
+    }
+}
+
 /// Reads a depth map by extension: `.npy` (float, metres) or `.png` (16-bit,
 /// `png_units_per_m` units per metre, e.g. 1000 for millimetres, 5000 for TUM RGB-D).
 pub fn read_depth(path: &Path, png_units_per_m: f64) -> Result<DepthMap> {
@@ -109,12 +125,14 @@ pub fn write_depth_png(path: &Path, depth: &DepthMap, units_per_m: f64) -> Resul
     let mut bytes = Vec::with_capacity(depth.data_m.len() * 2);
     let mut out_of_range = 0;
     for &d in &depth.data_m {
-        let units = d as f64 * units_per_m;
-        let v = if d.is_finite() && d > 0.0 && units.round() <= 65535.0 {
-            units.round() as u16
-        } else {
-            out_of_range += (d.is_finite() && d > 0.0) as usize;
-            0
+        let units = (d as f64 * units_per_m).round();
+        let v = match is_valid_depth(d) {
+            true if units <= DEPTH_PNG_MAX_UNITS => units as u16,
+            true => {
+                out_of_range += 1;
+                0
+            }
+            false => 0,
         };
         bytes.extend_from_slice(&v.to_ne_bytes()); // the image crate takes 16-bit samples in native order
     }

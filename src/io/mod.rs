@@ -12,7 +12,10 @@ mod video;
 
 pub use atomic::write_atomic;
 pub use colormap::{ColourMap, colourize_depth};
-pub use depth::{DepthMap, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy, write_depth_png};
+pub use depth::{
+    DEPTH_PNG_MAX_UNITS, DepthMap, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy,
+    write_depth_png,
+};
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
 pub use listing::list_files;
 pub use plot::write_curve_png;

@@ -171,8 +171,14 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     }
     let val_set = SnippetDataset::open(&config.data, "val", Some(n)).ok().filter(|d| !d.is_empty());
     let val_caps = validation_caps(config, &train_set);
-    let train_mean_depth_m = crate::eval::mean_gt_depth(&train_set, &val_caps)?;
-    if config.mode == TrainMode::Wsup && config.loss.supervision_weight > 0.0 && train_mean_depth_m.is_none() {
+    let supervised = config.mode == TrainMode::Wsup && config.loss.supervision_weight > 0.0;
+    // Read (up to 200 snippets) only where it is used: the validation lines' constant
+    // baseline, and the check that weak supervision has depth to learn from.
+    let train_mean_depth_m = match val_set.is_some() || supervised {
+        true => crate::eval::mean_gt_depth(&train_set, &val_caps)?,
+        false => None,
+    };
+    if supervised && train_mean_depth_m.is_none() {
         return Err(Error::format(
             config.data.join("train.txt"),
             format!(

@@ -34,6 +34,25 @@ pub fn tiny_dataset(dir: &Path, frames: usize) -> PathBuf {
     out
 }
 
+/// The `.rs` files under `dir`, recursively, in no particular order; without the test
+/// code (`tests/` folders, `tests.rs` files) unless `with_tests`.
+pub fn rust_files(dir: &Path, with_tests: bool) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        let test_code = path.file_name().is_some_and(|n| n == "tests" || n == "tests.rs");
+        if test_code && !with_tests {
+            continue;
+        }
+        if path.is_dir() {
+            out.extend(rust_files(&path, with_tests));
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+    out
+}
+
 /// A fast configuration: [`TrainConfig::small`] on 2 threads.
 pub fn fast_config(data: &Path, out: &Path, steps: u64) -> TrainConfig {
     let mut c = TrainConfig::small(data, out, steps);
