@@ -10,7 +10,7 @@
 //! Semantics are burn's: the batch mean and the biased batch variance normalise the
 //! input and are what the running statistics are updated with.
 //!
-//! [`batch_norm_relu`] also takes the residual add and the ReLU that follow a batch norm
+//! [`try_batch_norm_relu`] also takes the residual add and the ReLU that follow a batch norm
 //! in every ResNet and decoder unit into the same output pass, and their backward into
 //! the batch norm's: burn's add and ReLU ran on the calling thread, one pass and one
 //! allocation each way (perf: a fifth of a ResNet-50 training step's serial time).
@@ -54,42 +54,44 @@ pub trait BatchNormTrainBackend: burn::backend::Backend {
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
-/// `bn.forward(x)`, through the dedicated kernel where it applies (training mode on an
-/// autodiff flex device, f32 or f64, the generic kernels not forced), with the running
-/// statistics updated as burn does (`running = (1 - momentum) running + momentum batch`).
-/// `INDOOR_GEONET_BURN_BN=1` selects burn's batch norm alone, for before/after timing.
-pub fn batch_norm(bn: &BatchNorm, x: Tensor<4>) -> Tensor<4> {
-    if !dedicated(bn, &x, None) {
-        return bn.forward(x);
+/// `bn.forward(x)` through the dedicated kernel where it applies (training mode on an
+/// autodiff flex device, f32 or f64, the generic kernels not forced,
+/// `INDOOR_GEONET_BURN_BN` unset), with the running statistics updated as burn does
+/// (`running = (1 - momentum) running + momentum batch`); `None` elsewhere (the caller
+/// then runs `bn.forward`: `model::layers::batch_norm_forward`).
+pub fn try_batch_norm(bn: &BatchNorm, x: &Tensor<4>) -> Option<Tensor<4>> {
+    if !dedicated(bn, x, None) {
+        return None;
     }
     let (gamma, beta) = (bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
-    let (out, mean, var) = <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x.into_dispatch(), gamma, beta, false, bn.epsilon);
+    let (out, mean, var) =
+        <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x.clone().into_dispatch(), gamma, beta, false, bn.epsilon);
     update_running(bn, mean, var);
-    Tensor::from_dispatch(out)
+    Some(Tensor::from_dispatch(out))
 }
 
-/// `relu(bn(x) + residual)` (no residual where `None`): in one pass through the
-/// dedicated kernel where [`batch_norm`]'s applies (and the residual is on the same
-/// device and dtype), else through [`batch_norm`], an add and burn's ReLU.
-/// `INDOOR_GEONET_UNFUSED_BN_RELU=1` keeps the separate add and ReLU, for before/after
-/// timing.
-pub fn batch_norm_relu(bn: &BatchNorm, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
-    if !dedicated(bn, &x, residual.as_ref()) || crate::cpu::switches::Switch::UnfusedBnRelu.is_set() {
-        let y = batch_norm(bn, x);
-        return burn::tensor::activation::relu(match residual {
-            Some(r) => y + r,
-            None => y,
-        });
+/// `relu(bn.forward(x) + residual)` (no residual where `None`) in one pass through the
+/// dedicated kernel where [`try_batch_norm`]'s applies (and the residual is on the same
+/// device and dtype), `None` elsewhere and where `INDOOR_GEONET_UNFUSED_BN_RELU` asks
+/// for the separate add and ReLU (for before/after timing).
+pub fn try_batch_norm_relu(bn: &BatchNorm, x: &Tensor<4>, residual: Option<&Tensor<4>>) -> Option<Tensor<4>> {
+    if !dedicated(bn, x, residual) || crate::cpu::switches::Switch::UnfusedBnRelu.is_set() {
+        return None;
     }
-    let (x, gamma, beta) = (x.into_dispatch(), bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
+    let (x, gamma, beta) = (x.clone().into_dispatch(), bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
     let (out, mean, var) = match residual {
-        Some(r) => {
-            <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes_residual(x, gamma, beta, r.into_dispatch(), true, bn.epsilon)
-        }
+        Some(r) => <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes_residual(
+            x,
+            gamma,
+            beta,
+            r.clone().into_dispatch(),
+            true,
+            bn.epsilon,
+        ),
         None => <Dispatch as BatchNormTrainBackend>::batch_norm_train_planes(x, gamma, beta, true, bn.epsilon),
     };
     update_running(bn, mean, var);
-    Tensor::from_dispatch(out)
+    Some(Tensor::from_dispatch(out))
 }
 
 /// Whether the dedicated kernel runs `bn` on `x` (and `residual`).
@@ -512,7 +514,7 @@ mod tests {
         let run = |fast: bool| {
             let bn = make();
             let x = x0.clone().detach().require_grad();
-            let y = if fast { batch_norm(&bn, x.clone()) } else { bn.forward(x.clone()) };
+            let y = if fast { try_batch_norm(&bn, &x).expect("the dedicated batch norm takes it") } else { bn.forward(x.clone()) };
             let grads = (y.clone() * upstream.clone()).sum().backward();
             let g = |t: Option<Tensor<1>>| to_vec(t.unwrap());
             [
@@ -555,7 +557,7 @@ mod tests {
                     let r = r0.clone().detach().require_grad();
                     let residual = with_residual.then(|| r.clone());
                     let y = if fast {
-                        batch_norm_relu(&bn, x.clone(), residual)
+                        try_batch_norm_relu(&bn, &x, residual.as_ref()).expect("the fused batch norm takes it")
                     } else {
                         let y = bn.forward(x.clone());
                         burn::tensor::activation::relu(match residual {
@@ -587,10 +589,10 @@ mod tests {
     }
 
     #[test]
-    fn inference_mode_and_plain_devices_keep_burns_path() {
+    fn plain_devices_are_left_to_burn() {
         let dev = cpu();
         let bn = BatchNormConfig::new(2).init(&dev);
         let x = Tensor::<4>::random([2, 2, 3, 3], Distribution::Normal(1.0, 1.0), &dev);
-        assert_eq!(to_vec(batch_norm(&bn, x.clone())), to_vec(bn.forward(x)));
+        assert!(try_batch_norm(&bn, &x).is_none() && try_batch_norm_relu(&bn, &x, None).is_none());
     }
 }

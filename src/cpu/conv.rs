@@ -20,8 +20,8 @@
 //! stride-1 convolution is the forward convolution of `dY` with the flipped, transposed
 //! kernel, of a strided one `W^T dY` per image followed by col2im. Other backends (wgpu,
 //! CUDA), dtypes other than f32 / f64, and grouped, dilated or asymmetrically padded
-//! convolutions keep burn's `Conv2d::forward`; the results equal it to rounding
-//! (tested).
+//! convolutions are `None` from [`try_conv2d`] and keep burn's `Conv2d::forward`; the
+//! results equal it to rounding (tested).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -76,28 +76,37 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// `conv.forward(x)`, through the dedicated kernel where it applies (flex device, f32 or
-/// f64, one group, no dilation, symmetric padding; and the generic kernels not forced
-/// by [`crate::cpu::force_generic`]), burn's convolution otherwise.
-/// `INDOOR_GEONET_BURN_CONV=1` selects burn's convolution alone, for before/after timing.
+/// `relu(conv.forward(x) + residual)` through the dedicated kernel where it applies,
+/// `None` where it does not (the caller then runs burn's convolution; the networks' one
+/// fallback is `model::layers::conv2d`). No residual where `None`, no ReLU where
+/// `!relu`; with both the pass over the output also adds the residual and applies the
+/// ReLU (the activation and shortcut of an inference-mode, batch-norm-folded network).
 ///
-/// A bf16 weight (an inference network from [`crate::model::GeoNetModel::to_bf16`]) with
-/// an f32 input runs the AMX bf16 kernel where [`bf16_available`] (and the input is on
-/// the flex device without autodiff), but for layers of at most 16 output channels that
-/// the direct kernel takes (the disparity heads, the narrow full-resolution layers),
-/// which run it in f32 with the weight widened (faster there, and their input is not
-/// rounded to bf16); elsewhere the weight is widened to the input's dtype for that call
-/// and the convolution runs as above.
-pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    fused(conv, x, None, false)
-}
-
-/// `relu(conv.forward(x) + residual)` (no residual where `None`) in one pass over the
-/// output where the dedicated kernel applies (see [`conv2d`], and the residual on the
-/// same device and dtype), burn's operations otherwise: the activation and the shortcut
-/// of an inference-mode (batch-norm folded) network.
-pub fn conv2d_relu(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
-    fused(conv, x, residual, true)
+/// It applies on the flex device (with or without autodiff) to f32 or f64 tensors of
+/// one dtype, one group, no dilation, symmetric padding, the residual (if any) of the
+/// same device and dtype, with the generic kernels not forced
+/// ([`crate::cpu::force_generic`]) and `INDOOR_GEONET_BURN_CONV` unset.
+///
+/// A bf16 weight (an inference network from `GeoNetModel::to_bf16`) with an f32 input
+/// runs the AMX bf16 kernel where [`bf16_available`] (and the input is on the flex
+/// device without autodiff), but for layers of at most 16 output channels that the
+/// direct kernel takes (the disparity heads, the narrow full-resolution layers), which
+/// run it in f32 with the weight widened (faster there, and their input is not rounded
+/// to bf16); without AMX a bf16 weight is `None`.
+pub fn try_conv2d(conv: &Conv2d, x: &Tensor<4>, residual: Option<&Tensor<4>>, relu: bool) -> Option<Tensor<4>> {
+    let weight = conv.weight.val();
+    let padding = dedicated(conv, x, &weight, residual)?;
+    let bias = match &conv.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros([conv.weight.dims()[0]], (&x.device(), x.dtype())),
+    };
+    let (x, weight, bias) = (x.clone().into_dispatch(), weight.into_dispatch(), bias.into_dispatch());
+    Some(Tensor::from_dispatch(match residual {
+        Some(r) => {
+            <Dispatch as Conv2dGemmBackend>::conv2d_gemm_residual(x, weight, bias, r.clone().into_dispatch(), relu, conv.stride, padding)
+        }
+        None => <Dispatch as Conv2dGemmBackend>::conv2d_gemm(x, weight, bias, relu, conv.stride, padding),
+    }))
 }
 
 /// Whether this CPU and OS run the bf16 (AMX) convolution: AMX-BF16 and AVX512-BF16,
@@ -109,36 +118,8 @@ pub fn bf16_available() -> bool {
     false
 }
 
-/// The dedicated kernel's result where it applies, burn's operations otherwise.
-fn fused(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>, relu: bool) -> Tensor<4> {
-    let weight = conv.weight.val();
-    let Some(padding) = dedicated(conv, &x, &weight, residual.as_ref()) else {
-        let y = if weight.dtype() == x.dtype() {
-            conv.forward(x)
-        } else {
-            let mut widened = conv.clone();
-            widened.weight = widened.weight.map(|w| w.cast(x.dtype()));
-            widened.forward(x)
-        };
-        let y = match residual {
-            Some(r) => y + r,
-            None => y,
-        };
-        return if relu { burn::tensor::activation::relu(y) } else { y };
-    };
-    let bias = match &conv.bias {
-        Some(b) => b.val(),
-        None => Tensor::zeros([conv.weight.dims()[0]], (&x.device(), x.dtype())),
-    };
-    let (x, weight, bias) = (x.into_dispatch(), weight.into_dispatch(), bias.into_dispatch());
-    Tensor::from_dispatch(match residual {
-        Some(r) => <Dispatch as Conv2dGemmBackend>::conv2d_gemm_residual(x, weight, bias, r.into_dispatch(), relu, conv.stride, padding),
-        None => <Dispatch as Conv2dGemmBackend>::conv2d_gemm(x, weight, bias, relu, conv.stride, padding),
-    })
-}
-
 /// The padding `[rows, columns]` where the dedicated kernel runs this convolution (see
-/// [`conv2d`]), `None` where burn's does.
+/// [`try_conv2d`]), `None` where burn's does.
 fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<&Tensor<4>>) -> Option<[usize; 2]> {
     let padding = super::symmetric_padding(&conv.padding);
     let plain = conv.groups == 1 && conv.dilation == [1, 1];

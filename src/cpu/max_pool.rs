@@ -39,25 +39,26 @@ pub trait MaxPool2dBackend: burn::backend::Backend {
     fn max_pool2d_dedicated(x: FloatTensor<Self>, kernel: [usize; 2], stride: [usize; 2], padding: [usize; 2]) -> FloatTensor<Self>;
 }
 
-/// `pool.forward(x)`: the dedicated kernel on the CPU backend (f32, f64; symmetric
-/// explicit padding of at most half the kernel, no dilation, floor mode, and the
-/// generic kernels not forced by [`crate::cpu::force_generic`]), burn's pooling
-/// otherwise. `INDOOR_GEONET_BURN_POOL=1` selects burn's pooling alone, for before/after
-/// timing.
-pub fn max_pool2d(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
-    let padding = super::symmetric_padding(&pool.padding);
+/// `pool.forward(x)` through the dedicated kernel on the CPU backend (f32, f64;
+/// symmetric explicit padding of at most half the kernel, no dilation, floor mode, the
+/// generic kernels not forced by [`crate::cpu::force_generic`] and
+/// `INDOOR_GEONET_BURN_POOL` unset); `None` elsewhere (the caller then runs
+/// `pool.forward`: `model::layers::max_pool2d`).
+pub fn try_max_pool2d(pool: &MaxPool2d, x: &Tensor<4>) -> Option<Tensor<4>> {
+    let padding = super::symmetric_padding(&pool.padding)?;
     // An empty input side with padding of half the kernel has windows over padding
     // alone, which burn answers with -inf and no winner: left to burn.
     let [_, _, h, w] = x.dims();
-    let fits =
-        |p: [usize; 2]| h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * p[a] <= pool.kernel_size[a]);
-    let dedicated = !crate::cpu::generic_forced() && !crate::cpu::switches::Switch::BurnPool.is_set() && runs_on_cpu_kernels(&[&x]);
-    match padding {
-        Some(padding) if dedicated && fits(padding) && pool.dilation == [1, 1] && !pool.ceil_mode => Tensor::from_dispatch(
-            <Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(x.into_dispatch(), pool.kernel_size, pool.stride, padding),
-        ),
-        _ => pool.forward(x),
-    }
+    let fits = h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * padding[a] <= pool.kernel_size[a]);
+    let dedicated = !crate::cpu::generic_forced() && !crate::cpu::switches::Switch::BurnPool.is_set() && runs_on_cpu_kernels(&[x]);
+    (dedicated && fits && pool.dilation == [1, 1] && !pool.ceil_mode).then(|| {
+        Tensor::from_dispatch(<Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(
+            x.clone().into_dispatch(),
+            pool.kernel_size,
+            pool.stride,
+            padding,
+        ))
+    })
 }
 
 /// The sizes of one pooling: input `[planes, h, w]`, window, stride, padding, output.
@@ -280,6 +281,11 @@ mod tests {
         MaxPool2dConfig::new(kernel).with_strides(stride).with_padding(PaddingConfig2d::Explicit(pad[0], pad[1], pad[0], pad[1])).init()
     }
 
+    /// The dedicated pooling, which must take `x`.
+    fn pooled(pool: &MaxPool2d, x: &Tensor<4>) -> Tensor<4> {
+        try_max_pool2d(pool, x).expect("the dedicated max-pool takes it")
+    }
+
     /// Equal values, NaN equal to NaN.
     fn same(a: &[f64], b: &[f64]) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
@@ -313,11 +319,11 @@ mod tests {
             }
             let run = |dedicated: bool| {
                 let x = tensor(&v, [2, 3, h, w], &dev).cast(dtype).require_grad();
-                let y = if dedicated { max_pool2d(&pool, x.clone()) } else { pool.forward(x.clone()) };
+                let y = if dedicated { pooled(&pool, &x) } else { pool.forward(x.clone()) };
                 let weights =
                     tensor(&values(y.shape().num_elements(), 5).iter().map(|v| v + 1.5).collect::<Vec<_>>(), y.dims(), &dev).cast(dtype);
                 let grads = (y.clone() * weights).sum().backward();
-                let inference = if dedicated { max_pool2d(&pool, x.clone().inner()) } else { pool.forward(x.clone().inner()) };
+                let inference = if dedicated { pooled(&pool, &x.clone().inner()) } else { pool.forward(x.clone().inner()) };
                 [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(inference)]
             };
             crate::cpu::force_generic(Some(false));
@@ -332,7 +338,7 @@ mod tests {
     fn an_empty_input_side_is_left_to_burn() {
         // 2x2 windows with padding 1 over a 0-row input: windows of padding alone.
         let x = Tensor::<4>::zeros([1, 2, 0, 4], &cpu());
-        assert_eq!(max_pool2d(&pool(2, 2, 1), x.clone()).dims(), pool(2, 2, 1).forward(x).dims());
+        assert!(try_max_pool2d(&pool(2, 2, 1), &x).is_none());
     }
 
     #[test]
@@ -340,11 +346,11 @@ mod tests {
         let dev = cpu().autodiff();
         // One 3x3 window over a 2x2 input (padding 1): the ties at 2.0 go to the first.
         let x = tensor(&[1.0, 2.0, 2.0, 0.5], [1, 1, 2, 2], &dev).require_grad();
-        let y = max_pool2d(&pool(3, 2, 1), x.clone());
+        let y = pooled(&pool(3, 2, 1), &x);
         assert_eq!(to_vec(y.clone()), vec![2.0]);
         let grads = (y * 3.0).sum().backward();
         assert_eq!(to_vec(x.grad(&grads).unwrap()), vec![0.0, 3.0, 0.0, 0.0]);
         let x = tensor(&[1.0, f64::NAN, 5.0, 0.5], [1, 1, 2, 2], &cpu());
-        assert!(to_vec(max_pool2d(&pool(3, 2, 1), x))[0].is_nan());
+        assert!(to_vec(pooled(&pool(3, 2, 1), &x))[0].is_nan());
     }
 }

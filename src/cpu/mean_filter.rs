@@ -7,7 +7,8 @@
 //! inside the image, `out = boxsum(x) / count` and `d out / d x = boxsum(g / count)`
 //! (the 3x3 window is symmetric). Both run as one pass per plane over raw slices, as a
 //! burn backend extension for `Flex` and `Autodiff<Flex>`; other backends and dtypes
-//! keep `avg_pool2d`, which it matches to rounding (tested).
+//! are `None` from [`try_mean3x3`] and keep `avg_pool2d`, which it matches to rounding
+//! (tested).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -17,8 +18,6 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Dispatch, Flex, backend_extension};
 use burn::tensor::Tensor;
-use burn::tensor::module::avg_pool2d;
-use burn::tensor::ops::AvgPoolOptions;
 use rayon::prelude::*;
 
 use crate::cpu::{Real, by_dtype, new_tensor, runs_on_cpu_kernels, slice};
@@ -32,22 +31,16 @@ pub trait MeanFilterBackend: burn::backend::Backend {
 }
 
 /// 3x3 mean filter, stride 1, same-size output; border windows average only the pixels
-/// inside the image (TensorFlow SAME pooling, PyTorch `count_include_pad=False`).
-/// Dedicated kernel on the CPU backend, `avg_pool2d` elsewhere.
+/// inside the image (TensorFlow SAME pooling, PyTorch `count_include_pad=False`),
+/// through the dedicated kernel on the CPU backend (f32, f64, the generic kernels not
+/// forced); `None` elsewhere (the caller then runs burn's `avg_pool2d`:
+/// `loss::ssim::mean3x3`).
 ///
 /// # Shapes
 /// - `x`: `[batch, C, H, W]`; output the same
-pub fn mean3x3(x: Tensor<4>) -> Tensor<4> {
-    if runs_on_cpu_kernels(&[&x]) && !crate::cpu::generic_forced() {
-        return Tensor::from_dispatch(<Dispatch as MeanFilterBackend>::mean3x3(x.into_dispatch()));
-    }
-    mean3x3_generic(x)
-}
-
-/// [`mean3x3`] through burn's `avg_pool2d` (any backend).
-pub fn mean3x3_generic(x: Tensor<4>) -> Tensor<4> {
-    let options = AvgPoolOptions::new([3, 3]).with_stride([1, 1]).with_padding([1, 1]).with_count_include_pad(false);
-    avg_pool2d(x, options)
+pub fn try_mean3x3(x: &Tensor<4>) -> Option<Tensor<4>> {
+    (runs_on_cpu_kernels(&[x]) && !crate::cpu::generic_forced())
+        .then(|| Tensor::from_dispatch(<Dispatch as MeanFilterBackend>::mean3x3(x.clone().into_dispatch())))
 }
 
 /// Pixels of the 3-wide window centred at `i` inside `0..n`.
@@ -150,6 +143,18 @@ impl<C: CheckpointStrategy> MeanFilterBackend for Autodiff<Flex, C> {
 mod tests {
     use super::*;
     use crate::test_util::{cpu, max_abs_diff, tensor, to_vec};
+    use burn::tensor::module::avg_pool2d;
+    use burn::tensor::ops::AvgPoolOptions;
+
+    /// The dedicated filter, which must take `x`.
+    fn mean3x3(x: Tensor<4>) -> Tensor<4> {
+        try_mean3x3(&x).expect("the dedicated mean filter takes it")
+    }
+
+    /// burn's 3x3 mean with border windows over inside pixels only.
+    fn avg_pool3x3(x: Tensor<4>) -> Tensor<4> {
+        avg_pool2d(x, AvgPoolOptions::new([3, 3]).with_stride([1, 1]).with_padding([1, 1]).with_count_include_pad(false))
+    }
 
     fn values(n: usize, seed: usize) -> Vec<f64> {
         (0..n).map(|i| ((i * 2654435761 + seed * 97) % 1000) as f64 / 500.0 - 1.0).collect()
@@ -164,7 +169,7 @@ mod tests {
             let weights = tensor(&values(n, 3), [2, 3, h, w], &dev);
             let run = |dedicated: bool| {
                 let x = tensor(&values(n, 1), [2, 3, h, w], &dev).require_grad();
-                let y = if dedicated { mean3x3(x.clone()) } else { mean3x3_generic(x.clone()) };
+                let y = if dedicated { mean3x3(x.clone()) } else { avg_pool3x3(x.clone()) };
                 let grads = (y.clone() * weights.clone()).sum().backward();
                 (to_vec(y), to_vec(x.grad(&grads).unwrap()))
             };

@@ -19,13 +19,13 @@
 //! `INDOOR_GEONET_GENERIC_KERNELS`), raw f32 / f64 views of flex tensors, new tensors
 //! from vectors, and the gradient through a ReLU.
 //!
-//! Two ways in, one rule: where a kernel replaces a burn module's forward (`conv2d`,
-//! `batch_norm`, `max_pool2d`, `mean3x3`), it takes the module and input and falls back
-//! to burn's operation itself; where it replaces a composition the caller owns
-//! (sampling, the photometric error, upsampling), `try_*` returns the kernel's result or
-//! `None`, and the caller keeps its burn path. Either way the decision is the kernel's:
-//! flex tensors of f32 or f64 ([`runs_on_cpu_kernels`]), the generic kernels not forced,
-//! and the kernel's own switch ([`switches`]) unset.
+//! One way in: each kernel's entry point is a `try_*` that returns the kernel's result
+//! where it applies and `None` where it does not, and the caller keeps burn's path for
+//! `None` (the networks' layers in `model::layers`, SSIM's filter in `loss::ssim`, the
+//! photometric error in `loss::photometric`, sampling in `geometry::warp`). Where it
+//! applies is the kernel's decision, by one rule: flex tensors of f32 or f64
+//! ([`runs_on_cpu_kernels`]), the generic kernels not forced, and the kernel's own
+//! switch ([`switches`]) unset.
 #![allow(unsafe_code)]
 
 pub mod allocator;

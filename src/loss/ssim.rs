@@ -1,8 +1,10 @@
 //! Structural similarity with a 3x3 mean filter.
 
 use burn::tensor::Tensor;
+use burn::tensor::module::avg_pool2d;
+use burn::tensor::ops::AvgPoolOptions;
 
-use crate::cpu::mean_filter::mean3x3;
+use crate::cpu::mean_filter::try_mean3x3;
 /// SSIM's constants, defined beside the fused kernel that computes with them too.
 pub use crate::cpu::photometric::{SSIM_C1, SSIM_C2};
 
@@ -20,6 +22,18 @@ pub fn ssim(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
     let numerator = (mu_x.clone() * mu_y.clone()).mul_scalar(2.0).add_scalar(SSIM_C1) * sigma_xy.mul_scalar(2.0).add_scalar(SSIM_C2);
     let denominator = (mu_x.clone() * mu_x + mu_y.clone() * mu_y).add_scalar(SSIM_C1) * (sigma_x + sigma_y).add_scalar(SSIM_C2);
     numerator / denominator
+}
+
+/// 3x3 mean filter, stride 1, same-size output; border windows average only the pixels
+/// inside the image (TensorFlow SAME pooling, PyTorch `count_include_pad=False`): the
+/// dedicated CPU kernel where it applies, burn's `avg_pool2d` elsewhere.
+///
+/// # Shapes
+/// - `x`: `[batch, C, H, W]`; output the same
+pub fn mean3x3(x: Tensor<4>) -> Tensor<4> {
+    try_mean3x3(&x).unwrap_or_else(|| {
+        avg_pool2d(x, AvgPoolOptions::new([3, 3]).with_stride([1, 1]).with_padding([1, 1]).with_count_include_pad(false))
+    })
 }
 
 #[cfg(test)]

@@ -1,12 +1,11 @@
 //! DepthNet: ResNet encoder + GeoNet's multi-scale disparity decoder.
 
-use crate::cpu::conv::conv2d;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::{ConvBnRelu, conv, resize_nearest, upsample2x};
+use super::layers::{ConvBnRelu, conv, conv2d, resize_nearest, upsample2x};
 use super::resnet::{EncoderKind, ResNetEncoder};
 
 /// Number of disparity scales DepthNet predicts (full, 1/2, 1/4, 1/8).

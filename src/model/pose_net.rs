@@ -1,11 +1,10 @@
 //! PoseNet: relative camera motion of a snippet (GeoNet layout).
 
-use crate::cpu::conv::conv2d;
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::{ConvBnRelu, conv};
+use super::layers::{ConvBnRelu, conv, conv2d};
 
 /// Output channels of PoseNet's seven stride-2 convolutions (GeoNet).
 pub const POSE_CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];

@@ -5,7 +5,6 @@
 //! `downsample.conv` / `downsample.bn` for torchvision's `downsample.0` / `downsample.1`
 //! (the importer maps them).
 
-use crate::cpu::conv::conv2d;
 use burn::module::Module;
 use burn::nn::BatchNorm;
 use burn::nn::PaddingConfig2d;
@@ -13,7 +12,7 @@ use burn::nn::conv::Conv2d;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::tensor::{Device, Tensor};
 
-use super::layers::{apply_bn, batch_norm, conv, conv_bn_relu, fold_conv_bn};
+use super::layers::{apply_bn, batch_norm, conv, conv_bn_relu, conv2d, fold_conv_bn, max_pool2d};
 
 /// Which encoder DepthNet uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -298,7 +297,7 @@ impl ResNetEncoder {
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 5] {
         let x0 = conv_bn_relu(&self.conv1, self.bn1.as_ref(), x, None);
         let run = |stage: &[Block], x: Tensor<4>| stage.iter().fold(x, |x, b| b.forward(x));
-        let x1 = run(&self.layer1, crate::cpu::max_pool::max_pool2d(&self.maxpool, x0.clone()));
+        let x1 = run(&self.layer1, max_pool2d(&self.maxpool, x0.clone()));
         let x2 = run(&self.layer2, x1.clone());
         let x3 = run(&self.layer3, x2.clone());
         let x4 = run(&self.layer4, x3.clone());

@@ -5,6 +5,16 @@ use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2dConfig;
 use burn::tensor::{DType, Device, Distribution};
 
+/// The dedicated convolution, which must take `x`.
+fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    try_conv2d(conv, &x, None, false).expect("the dedicated convolution takes it")
+}
+
+/// The dedicated `relu(conv(x) + residual)`, which must take `x`.
+fn conv2d_relu(conv: &Conv2d, x: Tensor<4>, residual: Option<Tensor<4>>) -> Tensor<4> {
+    try_conv2d(conv, &x, residual.as_ref(), true).expect("the dedicated convolution takes it")
+}
+
 /// A convolution with f64 (or f32) weights drawn from `U(-1, 1)`.
 fn make(ci: usize, co: usize, kernel: [usize; 2], stride: usize, pad: [usize; 2], bias: bool, dtype: DType, dev: &Device) -> Conv2d {
     let mut conv = Conv2dConfig::new([ci, co], kernel)
@@ -118,25 +128,25 @@ fn f32_matches_burns_convolution_at_network_size() {
 }
 
 #[test]
-fn grouped_dilated_and_generic_forced_convolutions_take_burns_path() {
+fn grouped_dilated_and_generic_forced_convolutions_are_left_to_burn() {
     let dev = cpu();
     let x = tensor(&(0..2 * 4 * 6 * 7).map(|i| (i % 13) as f64 - 6.0).collect::<Vec<_>>(), [2, 4, 6, 7], &dev);
     let grouped = Conv2dConfig::new([4, 4], [3, 3]).with_groups(2).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(&dev);
     let dilated = Conv2dConfig::new([4, 3], [3, 3]).with_dilation([2, 2]).init(&dev);
     let same = Conv2dConfig::new([4, 3], [2, 2]).with_padding(PaddingConfig2d::Same).init(&dev);
-    for conv in [grouped, dilated, same] {
+    for (name, conv) in [("grouped", grouped), ("dilated", dilated), ("asymmetric padding", same)] {
         let x = x.clone().cast(conv.weight.val().dtype());
-        assert_eq!(to_vec(conv2d(&conv, x.clone())), to_vec(conv.forward(x)));
+        assert!(try_conv2d(&conv, &x, None, false).is_none(), "{name}: the dedicated kernel took it");
     }
     let conv = make(4, 3, [3, 3], 1, [1, 1], true, DType::F64, &dev);
     let residual = Tensor::<4>::random([2, 3, 6, 7], Distribution::Uniform(-5.0, 5.0), (&dev, DType::F64));
+    let other_dtype = residual.clone().cast(DType::F32);
+    assert!(try_conv2d(&conv, &x, Some(&other_dtype), true).is_none(), "a residual of another dtype");
+    assert!(try_conv2d(&conv, &x, Some(&residual), true).is_some());
     crate::cpu::force_generic(Some(true));
-    let generic = to_vec(conv2d(&conv, x.clone()));
-    // The fallback keeps the residual too.
-    let generic_fused = to_vec(conv2d_relu(&conv, x.clone(), Some(residual.clone())));
+    let forced = try_conv2d(&conv, &x, Some(&residual), true).is_none();
     crate::cpu::force_generic(None);
-    assert_eq!(generic, to_vec(conv.forward(x.clone())));
-    assert_eq!(generic_fused, to_vec(burn::tensor::activation::relu(conv.forward(x) + residual)));
+    assert!(forced, "generic kernels forced: the dedicated kernel took it");
 }
 
 #[test]
@@ -202,9 +212,10 @@ const BF16_CASES: [(usize, usize, [usize; 2], usize, [usize; 2], usize, usize, u
 /// The bf16 kernel's output against an f64 convolution of the same operands rounded to
 /// bf16 (what AMX multiplies), with and without residual and ReLU: only the f32
 /// accumulation differs, far below bf16's own rounding (which a wrong rounding mode,
-/// a dropped or shifted tile would exceed). Where this CPU has no AMX, with the
-/// dedicated kernels off, or for the narrow layers the direct f32 kernel takes, the
-/// weight is widened to f32 and the input is not rounded.
+/// a dropped or shifted tile would exceed). For the narrow layers the direct f32 kernel
+/// takes, the weight is widened to f32 and the input is not rounded. Where this CPU has
+/// no AMX or the dedicated kernels are off, the kernel must decline (burn's path, with
+/// the weight widened, is `model::layers`' and tested there).
 #[test]
 fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
     let dev = cpu();
@@ -229,8 +240,13 @@ fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
             let x64 = if rounds_input { x.clone().cast(DType::BF16) } else { x.clone() }.cast(DType::F64);
             for (residual, relu) in [(false, false), (true, true), (false, true)] {
                 crate::cpu::force_generic(Some(generic));
-                let ours = if relu { conv2d_relu(&half, x.clone(), residual.then(|| r.clone())) } else { conv2d(&half, x.clone()) };
+                let ours = try_conv2d(&half, &x, residual.then_some(&r), relu);
                 crate::cpu::force_generic(None);
+                let Some(ours) = ours else {
+                    assert!(generic || !bf16_available(), "the bf16 kernel declined on a CPU with AMX");
+                    continue;
+                };
+                assert!(!generic && bf16_available(), "the bf16 kernel ran without AMX or with the generic kernels forced");
                 let mut expect = exact.forward(x64.clone());
                 if residual {
                     expect = expect + r.clone().cast(DType::F64);
