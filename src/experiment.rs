@@ -12,13 +12,39 @@ use burn::module::Module;
 use burn::tensor::Device;
 use serde_json::json;
 
-use crate::data::{Loader, LoaderConfig, SnippetDataset};
+use crate::data::{
+    FrameLists, FrameRange, InputOptions, Loader, LoaderConfig, PrepareConfig, PrepareSummary, SnippetDataset, prepare_inputs,
+};
 use crate::demo::DemoScores;
 use crate::error::{Error, Result};
 use crate::eval::{DepthEvalOptions, SnippetEvaluation, evaluate_snippets};
 use crate::model::{EncoderKind, load_checkpoint};
 use crate::report;
 use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
+
+/// Prepares the recordings `inputs` (any `prepare` reads, formats detected), their
+/// frames at `frames` only where given, into snippets at `out` with the recipe's snippet
+/// length, stride and size: what `indoor-geonet prepare` with those options writes.
+/// `val_fraction` of each recording's snippets go to `val.txt` (0: all in `train.txt`).
+pub fn prepare_recordings(
+    inputs: &[PathBuf],
+    frames: Option<FrameRange>,
+    out: &Path,
+    recipe: &ExperimentRecipe,
+    val_fraction: f64,
+) -> Result<PrepareSummary> {
+    let inputs = InputOptions::new(inputs.to_vec(), out.join("frames"));
+    let config = PrepareConfig {
+        snippet_len: recipe.seq_len,
+        stride: recipe.stride,
+        height: recipe.height,
+        width: recipe.width,
+        val_fraction,
+        progress: true,
+        ..PrepareConfig::for_dataset(out, inputs.all_kitti())
+    };
+    prepare_inputs(&inputs, &FrameLists { frames, ..Default::default() }, &config)
+}
 
 /// The recipe's settings (written to `<out>/recipe.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

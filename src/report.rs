@@ -317,6 +317,58 @@ pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> Stri
     s
 }
 
+/// `report`'s job: each named checkpoint (inference networks; all of one snippet length
+/// and input size) on split `split` of each named prepared dataset, scored beside the
+/// constant predictor at default depth ranges (0.1-10 m), one section per dataset with
+/// its figures under `<out>/figures/`, written as `<out>/report.md` and `report.html`.
+/// Returns the Markdown path.
+pub fn report_checkpoints(
+    models: &[(String, PathBuf)],
+    datasets: &[(String, PathBuf)],
+    split: &str,
+    out: &Path,
+    title: &str,
+    device: &Device,
+) -> Result<PathBuf> {
+    use burn::module::Module;
+    let mut loaded = Vec::new();
+    for (name, path) in models {
+        let (model, meta) = crate::model::load_checkpoint(path, device, None)?;
+        loaded.push((name.as_str(), path, model.valid(), meta));
+    }
+    let Some(first) = loaded.first().map(|m| m.3.model.clone()) else {
+        return Err(Error::invalid("--model", "no model to report"));
+    };
+    for (name, path, _, meta) in &loaded[1..] {
+        let m = &meta.model;
+        if (m.seq_len, m.height, m.width) != (first.seq_len, first.height, first.width) {
+            return Err(Error::format(
+                path,
+                format!(
+                    "model {name} takes {}-frame snippets at {}x{}, the first model {}-frame at {}x{}: report models on one input size",
+                    m.seq_len, m.height, m.width, first.seq_len, first.height, first.width
+                ),
+            ));
+        }
+    }
+    let named: Vec<(&str, &GeoNetModel)> = loaded.iter().map(|(n, _, m, _)| (*n, m)).collect();
+    let options = crate::eval::DepthEvalOptions::default();
+    let mut sections = Vec::new();
+    for (i, (name, dir)) in datasets.iter().enumerate() {
+        let (loader, constant) = crate::eval::evaluation_loader(dir, split, first.seq_len, [first.height, first.width], &options)?;
+        let evals = named
+            .iter()
+            .map(|(_, m)| crate::eval::evaluate_snippets(m, &loader, &options, constant, device))
+            .collect::<Result<Vec<_>>>()?;
+        eprintln!("evaluated {} model(s) on {name}", named.len());
+        sections.push(build_section(name, &loader, &named, &evals, out, &format!("d{i}_"), device)?);
+    }
+    let described: Vec<String> =
+        loaded.iter().map(|(n, p, _, meta)| format!("{n} (`{}`, {} steps, {})", p.display(), meta.step, meta.training_mode)).collect();
+    let intro = format!("Models: {}. Split: {split}.", described.join("; "));
+    write_report(out, title, &intro, &sections)
+}
+
 /// Writes `<out>/report.md` and `<out>/report.html` atomically; returns the Markdown path.
 pub fn write_report(out: &Path, title: &str, intro: &str, sections: &[ReportSection]) -> Result<PathBuf> {
     let md = out.join("report.md");

@@ -693,3 +693,24 @@ fn loader_throughput() {
     let s = t0.elapsed().as_secs_f64();
     eprintln!("loader: {n} snippets in {s:.2} s = {:.0} snippets/s", n as f64 / s);
 }
+
+/// `prepare --frames START:END` keeps those frame positions of each recording; a
+/// malformed range is refused naming the flag.
+#[test]
+fn prepare_keeps_the_frame_range_and_names_a_bad_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src");
+    synth(&src, "corridor", 3, 12);
+    let out = dir.path().join("out");
+    let log = run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--frames", "2:9", "--val-fraction", "0"]);
+    // Frames 2..9 are 7 frames: 5 three-frame snippets, all in train.txt.
+    assert!(log.contains("5 snippets written") && log.contains("train 5, val 0"), "{log}");
+    let listed = std::fs::read_to_string(out.join("train.txt")).unwrap();
+    assert_eq!(listed.lines().count(), 5, "{listed}");
+    for (bad, why) in [("9:3", "START must be below END"), ("a:5", "is not a frame position"), ("12", "no ':'")] {
+        let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--frames", bad]);
+        assert!(e.contains("--frames") && e.contains(why), "{bad}: {e}");
+    }
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&dir.path().join("none")), "--snippet-len", "3", "--frames", "40:"]);
+    assert!(e.contains("--frames") && e.contains("no recording has a frame in that range"), "{e}");
+}

@@ -2,9 +2,8 @@
 
 use std::path::PathBuf;
 
-use crate::data::{Loader, LoaderConfig, SnippetDataset};
-use crate::diagnose::{FitData, FitOptions, FitTarget, default_variants, loss_landscape, run_fit};
-use crate::error::{Error, Result};
+use crate::diagnose::{FitData, FitOptions, FitTarget, dataset_landscape, run_fit};
+use crate::error::Result;
 use crate::model::EncoderKind;
 use crate::train::TrainConfig;
 
@@ -98,13 +97,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
     match &args.what {
         DiagnoseWhat::Landscape { common, split, snippets } => {
             let loss = loss_config(&common.overrides)?;
-            let set = SnippetDataset::open(&common.data, split, None)?;
-            if set.is_empty() {
-                return Err(Error::format(common.data.join(format!("{split}.txt")), "the split is empty"));
-            }
-            let width = set.meta().map(|m| m.width).unwrap_or(64);
-            let loader = Loader::new(set, LoaderConfig::in_order(4, None))?;
-            let landscape = loss_landscape(&loader, &loss, &default_variants(width), *snippets, &burn::tensor::Device::default())?;
+            let landscape = dataset_landscape(&common.data, split, &loss, *snippets, &burn::tensor::Device::default())?;
             print!("{}", landscape.table());
             write_json(&common.json, &landscape)
         }

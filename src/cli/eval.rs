@@ -5,7 +5,9 @@ use std::path::PathBuf;
 use serde_json::json;
 
 use crate::error::Result;
-use crate::eval::{Crop, DepthEvalOptions, evaluate_depth_files, evaluate_pose_files, read_depth_stack};
+use crate::eval::{
+    Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, read_depth_stack,
+};
 
 /// Arguments of `indoor-geonet eval`.
 #[derive(Debug, clap::Args)]
@@ -47,19 +49,12 @@ pub struct ModelEvalArgs {
     pub json: bool,
 }
 
-fn evaluate_model(a: &ModelEvalArgs) -> Result<crate::eval::SnippetEvaluation> {
-    use burn::module::Module;
-    let device = burn::tensor::Device::default();
-    let (model, meta) = crate::model::load_checkpoint(&a.checkpoint, &device, None)?;
-    let set = crate::data::SnippetDataset::open(&a.data, &a.split, Some(meta.model.seq_len))?;
-    if set.is_empty() {
-        return Err(crate::Error::format(a.data.join(format!("{}.txt", a.split)), "the split is empty"));
+impl ModelEvalArgs {
+    /// Runs the evaluation these arguments name.
+    fn evaluate(&self) -> Result<crate::eval::SnippetEvaluation> {
+        let options = DepthEvalOptions { min_depth_m: self.min_depth, max_depth_m: self.max_depth, median_scaling: false };
+        evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &burn::tensor::Device::default())
     }
-    let lc = crate::data::LoaderConfig::in_order(4, Some((meta.model.height, meta.model.width)));
-    let options = DepthEvalOptions { min_depth_m: a.min_depth, max_depth_m: a.max_depth, median_scaling: false };
-    let constant = crate::eval::constant_depth_for(&a.data, &set, meta.model.seq_len, &options)?;
-    let loader = crate::data::Loader::new(set, lc)?;
-    crate::eval::evaluate_snippets(&model.valid(), &loader, &options, constant, &device)
 }
 
 /// `eval` subcommands.
@@ -136,15 +131,11 @@ pub enum EvalWhat {
 pub fn run(args: &EvalArgs) -> Result<()> {
     match &args.what {
         EvalWhat::Depth { pred, gt, scaling, min_depth, max_depth, crop, png_scale, json } => {
-            // Written so that NaN fails the check too.
-            #[allow(clippy::neg_cmp_op_on_partial_ord)]
-            if !(min_depth < max_depth) {
-                return Err(crate::Error::invalid("--min-depth/--max-depth", format!("need min < max, found {min_depth} and {max_depth}")));
-            }
-            let p = read_depth_stack(pred, *png_scale)?;
-            let g = read_depth_stack(gt, *png_scale)?;
             let options =
                 DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: *scaling == Scaling::Median };
+            options.validate()?;
+            let p = read_depth_stack(pred, *png_scale)?;
+            let g = read_depth_stack(gt, *png_scale)?;
             let r = evaluate_depth_files(&p, &g, &options, *crop, pred)?;
             if !r.skipped.is_empty() {
                 let shown: Vec<&str> = r.skipped.iter().take(5).map(String::as_str).collect();
@@ -172,7 +163,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             Ok(())
         }
         EvalWhat::Model(a) => {
-            let e = evaluate_model(a)?;
+            let e = a.evaluate()?;
             if a.json {
                 println!("{}", serde_json::to_string(&e).expect("serialises"));
             } else {
@@ -196,7 +187,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             Ok(())
         }
         EvalWhat::Recon(a) => {
-            let e = evaluate_model(a)?;
+            let e = a.evaluate()?;
             if a.json {
                 println!(
                     "{}",
@@ -208,35 +199,15 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             Ok(())
         }
         EvalWhat::Trajectory { pred, gt, se3, delta, json } => {
-            let p = crate::eval::read_tum_trajectory(pred)?;
-            let g = crate::eval::read_tum_trajectory(gt)?;
-            let (mut pm, mut gm) = (Vec::new(), Vec::new());
-            for (t, m) in &p {
-                let nearest = g.iter().min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs())).expect("non-empty");
-                if (nearest.0 - t).abs() <= 0.02 {
-                    pm.push(*m);
-                    gm.push(nearest.1);
-                }
-            }
-            if pm.len() < 3 {
-                return Err(crate::Error::format(
-                    pred,
-                    format!("only {} poses pair with the ground truth within 20 ms; at least 3 are needed", pm.len()),
-                ));
-            }
-            let (ate, align) = crate::eval::absolute_trajectory_error(&pm, &gm, !*se3);
-            let (rpe_t, rpe_r) = crate::eval::relative_pose_error(&pm, &gm, *delta, align.scale);
+            let t = evaluate_trajectory_files(pred, gt, !*se3, *delta)?;
+            let (ate, scale, rpe_t, rpe_r) = (t.ate_rmse, t.alignment.scale, t.rpe_trans_rmse, t.rpe_rot_deg);
             if *json {
-                println!(
-                    "{}",
-                    json!({"ate_rmse": ate, "scale": align.scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r, "count": pm.len()})
-                );
+                println!("{}", json!({"ate_rmse": ate, "scale": scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r, "count": t.count}));
             } else {
                 println!(
-                    "ATE {ate:.4} m ({} alignment, scale {:.4}), RPE {rpe_t:.4} m / {rpe_r:.3} deg at delta {delta}, {} poses",
+                    "ATE {ate:.4} m ({} alignment, scale {scale:.4}), RPE {rpe_t:.4} m / {rpe_r:.3} deg at delta {delta}, {} poses",
                     if *se3 { "SE(3)" } else { "sim(3)" },
-                    align.scale,
-                    pm.len()
+                    t.count
                 );
             }
             Ok(())

@@ -2,10 +2,9 @@
 
 use std::path::PathBuf;
 
-use clap::Parser;
-
-use crate::error::{Error, Result};
-use crate::experiment::{ExperimentRecipe, run_experiment};
+use crate::data::FrameRange;
+use crate::error::Result;
+use crate::experiment::{ExperimentRecipe, prepare_recordings, run_experiment};
 use crate::model::EncoderKind;
 
 /// Arguments of `indoor-geonet experiment`.
@@ -22,10 +21,10 @@ pub struct ExperimentArgs {
     pub out: PathBuf,
     /// Frame positions of the training recordings to use, `START:END` (see `prepare --frames`).
     #[arg(long, value_name = "START:END")]
-    pub train_frames: Option<String>,
+    pub train_frames: Option<FrameRange>,
     /// Frame positions of the test recordings to use, `START:END`.
     #[arg(long, value_name = "START:END")]
-    pub test_frames: Option<String>,
+    pub test_frames: Option<FrameRange>,
     /// Source frames between snippet frames.
     #[arg(long, default_value_t = ExperimentRecipe::default().stride)]
     pub stride: usize,
@@ -52,36 +51,6 @@ pub struct ExperimentArgs {
     pub quiet: bool,
 }
 
-/// `prepare`'s own arguments, parsed from words (so both recordings go through exactly
-/// what `indoor-geonet prepare` does, format detection included).
-#[derive(Debug, Parser)]
-struct PrepareWords {
-    #[command(flatten)]
-    args: super::PrepareArgs,
-}
-
-fn prepare_into(
-    inputs: &[PathBuf],
-    frames: Option<&str>,
-    out: &std::path::Path,
-    recipe: &ExperimentRecipe,
-    val_fraction: f64,
-) -> Result<()> {
-    let mut words: Vec<String> = vec!["prepare".into()];
-    for i in inputs {
-        words.extend(["--input".into(), i.display().to_string()]);
-    }
-    words.extend(["--out".into(), out.display().to_string(), "--snippet-len".into(), recipe.seq_len.to_string()]);
-    words.extend(["--stride".into(), recipe.stride.to_string(), "--height".into(), recipe.height.to_string()]);
-    words.extend(["--width".into(), recipe.width.to_string(), "--val-fraction".into(), val_fraction.to_string()]);
-    if let Some(f) = frames {
-        words.extend(["--frames".into(), f.to_string()]);
-    }
-    let parsed =
-        PrepareWords::try_parse_from(&words).map_err(|e| Error::invalid("experiment", format!("preparing {}: {e}", out.display())))?;
-    super::prepare::run(&parsed.args)
-}
-
 /// Runs `indoor-geonet experiment`.
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let recipe = ExperimentRecipe {
@@ -96,10 +65,12 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     };
     let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));
     eprintln!("==> preparing the training recording(s) into {}", train_dir.display());
-    prepare_into(&args.train, args.train_frames.as_deref(), &train_dir, &recipe, 0.1)?;
+    let s = prepare_recordings(&args.train, args.train_frames.clone(), &train_dir, &recipe, 0.1)?;
+    eprintln!("prepared {} sequence(s): {s}", s.sequences);
     eprintln!("==> preparing the test recording(s) into {}", test_dir.display());
     // Every test snippet lands in train.txt (no validation cut): that split is scored.
-    prepare_into(&args.test, args.test_frames.as_deref(), &test_dir, &recipe, 0.0)?;
+    let s = prepare_recordings(&args.test, args.test_frames.clone(), &test_dir, &recipe, 0.0)?;
+    eprintln!("prepared {} sequence(s): {s}", s.sequences);
     let outcome = run_experiment(&train_dir, &test_dir, "train", &args.out, &recipe, !args.quiet)?;
     println!("{:<14} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
     for (name, s) in &outcome.scores {

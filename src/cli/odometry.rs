@@ -5,15 +5,14 @@ use std::path::PathBuf;
 
 use burn::tensor::Device;
 use nalgebra::Matrix4;
-use rayon::prelude::*;
 use serde_json::json;
 
 use super::load_inference_model;
-use crate::data::{FolderOptions, InputFormat, format_pose_line, open_recording, resize_rgb_area};
+use crate::data::{FolderOptions, InputFormat, format_kitti_pose_line, format_pose_line, open_recording};
 use crate::error::{Error, Result};
-use crate::eval::{absolute_trajectory_error, positions, relative_pose_error};
+use crate::eval::{TrajectoryScores, positions, relative_to_first, score_trajectory};
 use crate::geometry::Intrinsics;
-use crate::infer::{chain_poses, consecutive_poses};
+use crate::infer::{Odometry, odometry};
 use crate::io::write_curve_png;
 use crate::model::Precision;
 
@@ -43,47 +42,18 @@ pub struct OdometryArgs {
     pub precision: Precision,
 }
 
-fn kitti_line(m: &Matrix4<f64>) -> String {
-    let v: Vec<String> = (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| format!("{:.9e}", m[(r, c)])).collect();
-    v.join(" ") + "\n"
-}
-
 /// Runs `indoor-geonet odometry`.
 pub fn run(args: &OdometryArgs) -> Result<()> {
-    if args.stride == 0 {
-        return Err(Error::invalid("--stride", "must be at least 1"));
-    }
     let device = Device::default();
     let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
     let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
-    let r = n / 2;
-    let folder = FolderOptions::new(&args.input);
-    let reader = open_recording(&args.input, args.format, None::<Intrinsics>, folder)?;
+    let reader = open_recording(&args.input, args.format, None::<Intrinsics>, FolderOptions::new(&args.input))?;
+    let Odometry { frame_ids, world_from_cam: trajectory } =
+        odometry(&model, reader.as_ref(), &args.input, n, args.stride, [h, w], &device)?;
     let seq = reader.sequence();
-    let s = args.stride;
-    let count = seq.frames.len();
-    if count < (n - 1) * s + 1 {
-        return Err(Error::format(
-            &args.input,
-            format!("{count} frames: at least {} are needed for {n}-frame snippets with stride {s}", (n - 1) * s + 1),
-        ));
-    }
-    // Every s-th frame, resized to the model's input, decoded in parallel.
-    let indices: Vec<usize> = (0..count).step_by(s).collect();
-    let frames: Vec<Vec<f32>> = indices
-        .par_iter()
-        .map(|&i| {
-            let f = reader.load_frame(i)?;
-            Ok(resize_rgb_area(&f.rgb.data, 3, f.rgb.width, f.rgb.height, w, h).iter().map(|v| v * 2.0 - 1.0).collect())
-        })
-        .collect::<Result<_>>()?;
-    // Snippets centred on frames[r..len-r]; each gives T_{t -> t+s}, chained into the
-    // world_from_cam of frames[r], frames[r+1], ... (the first is the identity).
-    let trajectory = chain_poses(&consecutive_poses(&model, &frames, n, h, w, &device));
-    let frame_ids: Vec<usize> = (r..r + trajectory.len()).map(|k| indices[k]).collect();
     std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
     let tum: String = frame_ids.iter().zip(&trajectory).map(|(&i, m)| format_pose_line(seq.frames[i].timestamp_s, m) + "\n").collect();
-    let kitti: String = trajectory.iter().map(kitti_line).collect();
+    let kitti: String = trajectory.iter().map(|m| format_kitti_pose_line(m) + "\n").collect();
     crate::io::write_atomic(&args.out.join("trajectory.tum"), |f| f.write_all(tum.as_bytes()))?;
     crate::io::write_atomic(&args.out.join("trajectory.kitti"), |f| f.write_all(kitti.as_bytes()))?;
 
@@ -93,10 +63,9 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     let mut series = vec![];
     if let Some(gt) = &gt {
         // Ground truth relative to the first frame, and the prediction aligned to it.
-        let first_inv = gt[0].try_inverse().expect("rigid");
-        let gt_rel: Vec<Matrix4<f64>> = gt.iter().map(|m| first_inv * m).collect();
-        let (ate, align) = absolute_trajectory_error(&trajectory, &gt_rel, true);
-        let (rpe_t, rpe_r) = relative_pose_error(&trajectory, &gt_rel, 1, align.scale);
+        let gt_rel = relative_to_first(gt);
+        let TrajectoryScores { ate_rmse: ate, alignment: align, rpe_trans_rmse: rpe_t, rpe_rot_deg: rpe_r, .. } =
+            score_trajectory(&trajectory, &gt_rel, true, 1);
         let aligned: Vec<(f64, f64)> = positions(&trajectory).iter().map(|p| align.apply(p)).map(|p| (p.x, -p.z)).collect();
         series.push(([30, 160, 60], top(&gt_rel)));
         series.push(([200, 50, 40], aligned));

@@ -2,15 +2,14 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 
 use super::load_inference_model;
-use crate::data::resize_rgb_area;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
-use crate::infer::{ASSUMED_HFOV_DEG, point_cloud};
+use crate::infer::{ASSUMED_HFOV_DEG, depth_of_image, point_cloud};
 use crate::io::{
-    ColourMap, DepthMap, colourize_depth, extract_video_frames, is_video, read_rgb, write_depth_npy, write_depth_png, write_ply,
+    ColourMap, colour_range, colourize_depth, extract_video_frames, is_video, read_rgb, write_depth_npy, write_depth_png, write_ply,
     write_png_bytes,
 };
 use crate::model::Precision;
@@ -107,10 +106,7 @@ pub fn run(args: &PredictArgs) -> Result<()> {
                 path.display()
             ));
         }
-        let input: Vec<f32> = resize_rgb_area(&img.data, 3, w, h, mw, mh).iter().map(|v| v * 2.0 - 1.0).collect();
-        let x = Tensor::<4>::from_data(TensorData::new(input, [1, 3, mh, mw]), &device);
-        let depth_small: Vec<f32> = model.predict_depth(x).into_data().try_into_vec_as::<f32>().expect("float data");
-        let depth = DepthMap { width: w, height: h, data_m: resize_rgb_area(&depth_small, 1, mw, mh, w, h) };
+        let depth = depth_of_image(&model, &img, [mh, mw], &device);
         let stem = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "image".into());
         let stem = if is_video(&args.input) { format!("frame{stem}") } else { stem };
         for output in &args.outputs {
@@ -127,12 +123,7 @@ pub fn run(args: &PredictArgs) -> Result<()> {
                     }
                 }
                 Output::Color => {
-                    // The image's own 2nd-98th percentile range (capped at --max-depth).
-                    let mut sorted: Vec<f32> = depth.data_m.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();
-                    sorted.sort_by(|a, b| a.total_cmp(b));
-                    let pick = |q: f64| sorted.get(((sorted.len().saturating_sub(1)) as f64 * q) as usize).copied().unwrap_or(1.0);
-                    let hi = pick(0.98).min(args.max_depth);
-                    let lo = pick(0.02).min(hi - 0.01).max(0.01);
+                    let (lo, hi) = colour_range(&depth.data_m, args.max_depth);
                     let rgb = colourize_depth(&depth.data_m, lo, hi, args.colormap);
                     write_png_bytes(&args.out.join(format!("{stem}_color.png")), &rgb, w, h, 3)?;
                 }

@@ -41,6 +41,13 @@ pub fn parse_kitti_pose(text: &str, path: &Path, line: usize) -> Result<Matrix4<
     Ok(m)
 }
 
+/// A KITTI pose line: the top 3x4 `[R|t]` of `m`, row-major, 12 numbers in `%.9e`
+/// (what [`parse_kitti_pose`] reads), without a newline.
+pub fn format_kitti_pose_line(m: &Matrix4<f64>) -> String {
+    let v: Vec<String> = (0..3).flat_map(|r| (0..4).map(move |c| format!("{:.9e}", m[(r, c)]))).collect();
+    v.join(" ")
+}
+
 /// Reads `P2` of a KITTI odometry `calib.txt`: the intrinsics and `t = K^-1 P2[:, 3]`
 /// (metres), the translation of `cam2_from_cam0`.
 pub fn read_kitti_odometry_calib(path: &Path) -> Result<(Intrinsics, [f64; 3])> {
@@ -128,6 +135,15 @@ impl SequenceReader for KittiOdometryReader {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kitti_pose_lines_round_trip() {
+        let m = crate::geometry::pose_vec_to_matrix(&[0.3, -1.25, 7.5, 0.1, -0.2, 0.05]);
+        let line = format_kitti_pose_line(&m);
+        assert_eq!(line.split_whitespace().count(), 12);
+        let back = parse_kitti_pose(&line, Path::new("poses.txt"), 1).unwrap();
+        assert!((back - m).abs().max() < 1e-9, "{line}");
+    }
 
     const CALIB: &str = "P0: 718.856 0 607.1928 0 0 718.856 185.2157 0 0 0 1 0\nP1: 718.856 0 607.1928 -386.1448 0 718.856 185.2157 0 0 0 1 0\nP2: 718.856 0 607.1928 45.38225 0 718.856 185.2157 -0.1130887 0 0 1 0.003779761\n";
 

@@ -22,6 +22,7 @@
 mod folder;
 mod formats;
 mod frame_list;
+mod inputs;
 mod kitti_odometry;
 mod kitti_raw;
 mod kitti_test_set;
@@ -40,7 +41,10 @@ mod tum;
 pub use folder::{FolderOptions, FolderReader};
 pub use formats::{InputFormat, detect_format, is_kitti_input, open_recording, recording_subfolders};
 pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
-pub use kitti_odometry::{KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, parse_kitti_pose, read_kitti_odometry_calib};
+pub use inputs::{FrameLists, FrameRange, InputOptions, apply_frame_lists, open_inputs, prepare_inputs};
+pub use kitti_odometry::{
+    KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, format_kitti_pose_line, parse_kitti_pose, read_kitti_odometry_calib,
+};
 pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
 pub use kitti_test_set::{KITTI_GT_UNITS_PER_M, write_kitti_test_set};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use super::reader::SequenceReader;
 use super::resize::{resize_depth_valid_mean, resize_rgb_area};
 use super::snippet::{
-    INDOOR_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet,
+    INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet,
 };
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
@@ -80,6 +80,13 @@ impl PrepareConfig {
         }
     }
 
+    /// [`Self::new`] with KITTI's size and range where `kitti` (128x416, as GeoNet
+    /// prepares it, and [`KITTI_MAX_DEPTH_M`]).
+    pub fn for_dataset(out: impl Into<PathBuf>, kitti: bool) -> Self {
+        let config = Self::new(out);
+        if kitti { Self { height: 128, width: 416, max_depth_m: KITTI_MAX_DEPTH_M, ..config } } else { config }
+    }
+
     fn validate(&self) -> Result<()> {
         if self.snippet_len != 3 && self.snippet_len != 5 {
             return Err(Error::invalid("--snippet-len", format!("must be 3 or 5, found {}", self.snippet_len)));
@@ -97,6 +104,27 @@ impl PrepareConfig {
             return Err(Error::invalid("--val-fraction", format!("must be in [0, 1), found {}", self.val_fraction)));
         }
         Ok(())
+    }
+}
+
+/// "N snippets written, ...": every count of a [`PrepareSummary`] but the sequences.
+impl std::fmt::Display for PrepareSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} snippets written, {} already complete, {} dropped as static, {} dropped for bad frames ({} bad frames skipped), \
+             {} dropped at the train/val boundary; train {}, val {}; {} with depth, {} with poses",
+            self.written,
+            self.existing,
+            self.dropped_static,
+            self.dropped_bad_frames,
+            self.bad_frames,
+            self.dropped_split_gap,
+            self.train,
+            self.val,
+            self.with_depth,
+            self.with_poses
+        )
     }
 }
 

@@ -85,6 +85,25 @@ pub fn default_variants(width: usize) -> Vec<DepthVariant> {
     ]
 }
 
+/// `diagnose landscape`'s job: [`loss_landscape`] with the [`default_variants`] on up to
+/// `max_snippets` snippets of split `split` of the prepared dataset `data`, in order,
+/// at the stored size. Errors naming the split's list where it is empty.
+pub fn dataset_landscape(
+    data: &std::path::Path,
+    split: &str,
+    loss: &LossConfig,
+    max_snippets: usize,
+    device: &Device,
+) -> Result<Landscape> {
+    let set = crate::data::SnippetDataset::open(data, split, None)?;
+    if set.is_empty() {
+        return Err(crate::Error::format(data.join(format!("{split}.txt")), "the split is empty"));
+    }
+    let width = set.meta().map(|m| m.width).unwrap_or(64);
+    let loader = Loader::new(set, crate::data::LoaderConfig::in_order(4, None))?;
+    loss_landscape(&loader, loss, &default_variants(width), max_snippets, device)
+}
+
 /// Scores `variants` (the first should be [`DepthVariant::GroundTruth`]) and "no warp"
 /// on up to `max_snippets` snippets of `loader` (epoch 0, every batch needs recorded
 /// depth and poses), under `loss` with its supervision weight ignored.

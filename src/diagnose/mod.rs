@@ -10,7 +10,7 @@ mod landscape;
 
 pub use fit::{FitOptions, FitRecord, FitTarget, fit};
 pub use ground_truth::{DepthVariant, depth_as, disparity_pyramid, pose_transforms};
-pub use landscape::{Landscape, LandscapeRow, default_variants, loss_landscape};
+pub use landscape::{Landscape, LandscapeRow, dataset_landscape, default_variants, loss_landscape};
 
 use burn::module::Module;
 use burn::tensor::Device;

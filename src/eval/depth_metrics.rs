@@ -13,6 +13,17 @@ pub struct DepthEvalOptions {
     pub median_scaling: bool,
 }
 
+impl DepthEvalOptions {
+    /// Errors unless `0 <= min_depth_m < max_depth_m` (NaN fails too).
+    pub fn validate(&self) -> crate::Result<()> {
+        let (lo, hi) = (self.min_depth_m, self.max_depth_m);
+        if lo >= 0.0 && lo < hi {
+            return Ok(());
+        }
+        Err(crate::Error::invalid("--min-depth/--max-depth", format!("need 0 <= min < max, found {lo} and {hi}")))
+    }
+}
+
 impl Default for DepthEvalOptions {
     fn default() -> Self {
         Self { min_depth_m: 0.1, max_depth_m: 10.0, median_scaling: false }
@@ -119,6 +130,16 @@ pub fn mean_metrics(per_image: &[DepthMetrics]) -> Option<DepthMetrics> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn depth_ranges_must_be_ordered_and_non_negative() {
+        let range = |lo: f64, hi: f64| DepthEvalOptions { min_depth_m: lo, max_depth_m: hi, median_scaling: false }.validate();
+        assert!(range(0.1, 10.0).is_ok() && range(0.0, 80.0).is_ok());
+        for (lo, hi) in [(5.0, 5.0), (10.0, 0.1), (-1.0, 10.0), (f64::NAN, 10.0), (0.1, f64::NAN)] {
+            let e = range(lo, hi).unwrap_err().to_string();
+            assert!(e.contains("--min-depth/--max-depth") && e.contains("min < max"), "{lo} {hi}: {e}");
+        }
+    }
 
     #[test]
     fn hand_computed_metrics_with_holes() {

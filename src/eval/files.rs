@@ -5,7 +5,10 @@ use std::path::Path;
 
 use nalgebra::Matrix4;
 
-use super::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt};
+use super::{
+    DepthEvalOptions, DepthMetrics, TrajectoryScores, depth_metrics, mean_metrics, pair_by_timestamp, score_trajectory, snippet_ate,
+    snippet_positions_from_gt,
+};
 use crate::error::{Error, Result};
 use crate::io::{DepthMap, read_depth_npy, read_depth_png, read_npy_f32};
 
@@ -145,6 +148,18 @@ pub fn read_tum_trajectory(path: &Path) -> Result<Vec<(f64, Matrix4<f64>)>> {
         return Err(Error::format(path, "the trajectory file has no poses"));
     }
     Ok(out)
+}
+
+/// Scores the TUM trajectory file `pred` against the TUM file `gt` (both
+/// camera-to-world), poses paired by nearest timestamp within 20 ms: ATE after sim(3)
+/// alignment (SE(3) where `!with_scale`: metric predictions) and RPE over `delta`
+/// frames. Errors where fewer than 3 poses pair.
+pub fn evaluate_trajectory_files(pred: &Path, gt: &Path, with_scale: bool, delta: usize) -> Result<TrajectoryScores> {
+    let (p, g) = pair_by_timestamp(&read_tum_trajectory(pred)?, &read_tum_trajectory(gt)?, 0.02);
+    if p.len() < 3 {
+        return Err(Error::format(pred, format!("only {} poses pair with the ground truth within 20 ms; at least 3 are needed", p.len())));
+    }
+    Ok(score_trajectory(&p, &g, with_scale, delta))
 }
 
 /// The snippet pose scores of [`evaluate_pose_files`].

@@ -10,8 +10,12 @@ mod trajectory;
 pub use baseline::{constant_depth_for, improvement, mean_gt_depth};
 pub use depth_metrics::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics};
 pub use files::{
-    Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, read_depth_stack, read_tum_trajectory,
+    Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files,
+    read_depth_stack, read_tum_trajectory,
 };
 pub use pose_metrics::{snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred};
-pub use snippets::{BatchScores, SnippetEvaluation, evaluate_snippets, score_batch};
-pub use trajectory::{Similarity, absolute_trajectory_error, positions, relative_pose_error, umeyama};
+pub use snippets::{BatchScores, SnippetEvaluation, evaluate_checkpoint, evaluate_snippets, evaluation_loader, score_batch};
+pub use trajectory::{
+    Similarity, TrajectoryScores, absolute_trajectory_error, pair_by_timestamp, positions, relative_pose_error, relative_to_first,
+    score_trajectory, umeyama,
+};

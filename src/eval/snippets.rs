@@ -261,6 +261,43 @@ pub fn evaluate_snippets(
     Ok(e)
 }
 
+/// Split `split` (`train` or `val`) of the prepared dataset `data` of `seq_len`-frame
+/// snippets, ready to evaluate: its loader (in order, four snippets a batch, resized to
+/// `[height, width]`) and the constant predictor's depth ([`super::constant_depth_for`]:
+/// the training split's mean). Errors naming the split's list where it is empty.
+pub fn evaluation_loader(
+    data: &std::path::Path,
+    split: &str,
+    seq_len: usize,
+    [height, width]: [usize; 2],
+    options: &DepthEvalOptions,
+) -> Result<(Loader, Option<f64>)> {
+    let set = crate::data::SnippetDataset::open(data, split, Some(seq_len))?;
+    if set.is_empty() {
+        return Err(crate::Error::format(data.join(format!("{split}.txt")), "the split is empty"));
+    }
+    let constant = super::constant_depth_for(data, &set, seq_len, options)?;
+    Ok((Loader::new(set, crate::data::LoaderConfig::in_order(4, Some((height, width))))?, constant))
+}
+
+/// `eval model`'s job: the checkpoint at `checkpoint` (as an inference network) on
+/// split `split` of the prepared dataset `data` ([`evaluation_loader`]), beside the
+/// constant predictor.
+pub fn evaluate_checkpoint(
+    checkpoint: &std::path::Path,
+    data: &std::path::Path,
+    split: &str,
+    options: &DepthEvalOptions,
+    device: &Device,
+) -> Result<SnippetEvaluation> {
+    use burn::module::Module;
+    options.validate()?;
+    let (model, meta) = crate::model::load_checkpoint(checkpoint, device, None)?;
+    let m = &meta.model;
+    let (loader, constant) = evaluation_loader(data, split, m.seq_len, [m.height, m.width], options)?;
+    evaluate_snippets(&model.valid(), &loader, options, constant, device)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

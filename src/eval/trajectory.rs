@@ -68,6 +68,59 @@ pub fn absolute_trajectory_error(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], wit
     ((se / p.len() as f64).sqrt(), align)
 }
 
+/// The scores of a whole trajectory against the ground truth ([`score_trajectory`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectoryScores {
+    /// ATE after alignment, ground-truth units (metres).
+    pub ate_rmse: f64,
+    /// The alignment of the prediction onto the ground truth (its scale 1 for SE(3)).
+    pub alignment: Similarity,
+    /// RPE translation RMSE at the frame distance, ground-truth units.
+    pub rpe_trans_rmse: f64,
+    /// RPE mean rotation angle at the frame distance, degrees.
+    pub rpe_rot_deg: f64,
+    /// Poses scored.
+    pub count: usize,
+}
+
+/// ATE ([`absolute_trajectory_error`], sim(3) with `with_scale`) and RPE over `delta`
+/// frames ([`relative_pose_error`], the prediction scaled by the alignment's scale) of
+/// `pred` against `gt`, paired by index (`world_from_cam`, the same length).
+pub fn score_trajectory(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], with_scale: bool, delta: usize) -> TrajectoryScores {
+    let (ate_rmse, alignment) = absolute_trajectory_error(pred, gt, with_scale);
+    let (rpe_trans_rmse, rpe_rot_deg) = relative_pose_error(pred, gt, delta, alignment.scale);
+    TrajectoryScores { ate_rmse, alignment, rpe_trans_rmse, rpe_rot_deg, count: pred.len() }
+}
+
+/// `world_from_cam` poses re-expressed with the first camera as the world:
+/// `first^-1 * m` for each (the first becomes the identity).
+pub fn relative_to_first(world_from_cam: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {
+    let Some(first) = world_from_cam.first() else {
+        return Vec::new();
+    };
+    let first_inv = first.try_inverse().expect("rigid transforms are invertible");
+    world_from_cam.iter().map(|m| first_inv * m).collect()
+}
+
+/// Pairs each predicted pose with the ground-truth pose nearest in time, where that is
+/// within `max_gap_s` seconds (TUM's `associate.py` rule); unpaired predictions are
+/// left out. Returns the paired `(pred, gt)` poses, in the prediction's order.
+pub fn pair_by_timestamp(
+    pred: &[(f64, Matrix4<f64>)],
+    gt: &[(f64, Matrix4<f64>)],
+    max_gap_s: f64,
+) -> (Vec<Matrix4<f64>>, Vec<Matrix4<f64>>) {
+    let (mut pm, mut gm) = (Vec::new(), Vec::new());
+    for (t, m) in pred {
+        let nearest = gt.iter().min_by(|a, b| (a.0 - t).abs().total_cmp(&(b.0 - t).abs()));
+        if let Some(nearest) = nearest.filter(|n| (n.0 - t).abs() <= max_gap_s) {
+            pm.push(*m);
+            gm.push(nearest.1);
+        }
+    }
+    (pm, gm)
+}
+
 /// Relative pose error over a frame distance `delta`: RMSE of the translation (in
 /// ground-truth units, the prediction's translations multiplied by `scale`) and mean
 /// of the rotation angle (degrees) of `(gt_i^-1 gt_{i+d})^-1 (pred_i^-1 pred_{i+d})`.
@@ -97,6 +150,41 @@ pub fn relative_pose_error(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], delta: us
 mod tests {
     use super::*;
     use crate::geometry::pose_vec_to_matrix;
+
+    #[test]
+    fn poses_pair_with_the_nearest_timestamp_within_the_gap() {
+        let at = |x: f64| {
+            let mut m = Matrix4::identity();
+            m[(0, 3)] = x;
+            m
+        };
+        let gt: Vec<(f64, Matrix4<f64>)> = [0.0, 0.1, 0.2, 0.3].iter().map(|&t| (t, at(10.0 * t))).collect();
+        // 0.09 pairs with 0.1 (not 0.0), 0.16 with 0.2, 0.5 with nothing.
+        let pred: Vec<(f64, Matrix4<f64>)> = [0.09, 0.16, 0.5].iter().map(|&t| (t, at(-t))).collect();
+        let (p, g) = pair_by_timestamp(&pred, &gt, 0.05);
+        assert_eq!(p.iter().map(|m| m[(0, 3)]).collect::<Vec<_>>(), vec![-0.09, -0.16]);
+        assert_eq!(g.iter().map(|m| m[(0, 3)]).collect::<Vec<_>>(), vec![1.0, 2.0]);
+        assert!(pair_by_timestamp(&pred, &[], 0.05).0.is_empty());
+    }
+
+    #[test]
+    fn a_scaled_and_shifted_trajectory_scores_zero_after_sim3() {
+        let gt: Vec<Matrix4<f64>> =
+            (0..6).map(|i| pose_vec_to_matrix(&[0.1 * i as f64, 0.02 * i as f64, 0.3, 0.01, 0.02 * i as f64, 0.0])).collect();
+        let pred: Vec<Matrix4<f64>> = gt
+            .iter()
+            .map(|m| {
+                let mut p = *m;
+                for r in 0..3 {
+                    p[(r, 3)] = 0.5 * m[(r, 3)];
+                }
+                p
+            })
+            .collect();
+        let s = score_trajectory(&pred, &gt, true, 1);
+        assert!(s.ate_rmse < 1e-9 && (s.alignment.scale - 2.0).abs() < 1e-9 && s.rpe_trans_rmse < 1e-9 && s.count == 6, "{s:?}");
+        assert!(score_trajectory(&pred, &gt, false, 1).ate_rmse > 1e-3, "SE(3) cannot undo the scale");
+    }
 
     fn trajectory() -> Vec<Matrix4<f64>> {
         (0..12)

@@ -12,6 +12,6 @@ mod view;
 
 pub use batch::SnippetBatch;
 pub use point_cloud::{ASSUMED_HFOV_DEG, PointCloud, point_cloud};
-pub use predict::{Prediction, predict, predict_poses};
-pub use trajectory::{chain_poses, consecutive_poses};
+pub use predict::{Prediction, depth_of_image, predict, predict_poses};
+pub use trajectory::{Odometry, chain_poses, consecutive_poses, network_input, odometry};
 pub use view::synthesize_view;

@@ -26,6 +26,21 @@ pub fn predict(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
     Prediction { disps, src_from_ref, pose_vecs }
 }
 
+/// DepthNet's depth of one image, metres, at the image's size: the image resized to the
+/// model's `[height, width]` input, the finest-scale depth resized back (area average).
+pub fn depth_of_image(
+    model: &GeoNetModel,
+    image: &crate::io::RgbImage,
+    [height, width]: [usize; 2],
+    device: &burn::tensor::Device,
+) -> crate::io::DepthMap {
+    let input = super::network_input(image, height, width);
+    let x = Tensor::<4>::from_data(burn::tensor::TensorData::new(input, [1, 3, height, width]), device);
+    let small: Vec<f32> = model.predict_depth(x).into_data().try_into_vec_as::<f32>().expect("float data");
+    let data_m = crate::data::resize_rgb_area(&small, 1, width, height, image.width, image.height);
+    crate::io::DepthMap { width: image.width, height: image.height, data_m }
+}
+
 /// PoseNet alone on the snippet: T_{r->s} of each neighbour (`[batch, 4, 4]`, snippet
 /// order without the reference) and the raw output `[batch, N-1, 6]`.
 pub fn predict_poses(model: &GeoNetModel, frames: &[Tensor<4>]) -> (Vec<Tensor<3>>, Tensor<3>) {

@@ -48,6 +48,57 @@ pub fn consecutive_poses(
     steps
 }
 
+/// A trajectory estimated from a recording ([`odometry`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Odometry {
+    /// The recording's frame index of each pose.
+    pub frame_ids: Vec<usize>,
+    /// Camera-to-world poses, the first camera being the world (identity).
+    pub world_from_cam: Vec<Matrix4<f64>>,
+}
+
+/// Visual odometry on `reader`'s recording: every `stride`-th frame, resized to the
+/// model's `[height, width]` input (frames decoded in parallel), cut into snippets of
+/// the model's `seq_len`, PoseNet's motion between consecutive centres chained
+/// ([`consecutive_poses`], [`chain_poses`]). The poses belong to the frames
+/// `r, r + 1, ...` of that thinned list (r = N/2). Errors naming `source` (the
+/// recording's folder) where it has fewer frames than one snippet needs.
+pub fn odometry(
+    model: &GeoNetModel,
+    reader: &dyn crate::data::SequenceReader,
+    source: &std::path::Path,
+    seq_len: usize,
+    stride: usize,
+    [height, width]: [usize; 2],
+    device: &Device,
+) -> crate::Result<Odometry> {
+    use rayon::prelude::*;
+    if stride == 0 {
+        return Err(crate::Error::invalid("--stride", "must be at least 1"));
+    }
+    let seq = reader.sequence();
+    let count = seq.frames.len();
+    let needed = (seq_len - 1) * stride + 1;
+    if count < needed {
+        return Err(crate::Error::format(
+            source,
+            format!("{count} frames: at least {needed} are needed for {seq_len}-frame snippets with stride {stride}"),
+        ));
+    }
+    let indices: Vec<usize> = (0..count).step_by(stride).collect();
+    let frames: Vec<Vec<f32>> =
+        indices.par_iter().map(|&i| Ok(network_input(&reader.load_frame(i)?.rgb, height, width))).collect::<crate::Result<_>>()?;
+    let world_from_cam = chain_poses(&consecutive_poses(model, &frames, seq_len, height, width, device));
+    let frame_ids = (seq_len / 2..seq_len / 2 + world_from_cam.len()).map(|k| indices[k]).collect();
+    Ok(Odometry { frame_ids, world_from_cam })
+}
+
+/// `image` resized (area average) to `height x width` and mapped to [-1, 1]: a network
+/// input, planar `[3, height, width]`.
+pub fn network_input(image: &crate::io::RgbImage, height: usize, width: usize) -> Vec<f32> {
+    crate::data::resize_rgb_area(&image.data, 3, image.width, image.height, width, height).iter().map(|v| v * 2.0 - 1.0).collect()
+}
+
 /// Chains relative poses `T_{t -> t+1}` into camera-to-world poses, the first camera
 /// being the world: `world_from_0 = I`, `world_from_{t+1} = world_from_t * T_{t -> t+1}^-1`.
 pub fn chain_poses(steps: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {

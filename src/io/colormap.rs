@@ -13,6 +13,18 @@ pub enum ColourMap {
     Turbo,
 }
 
+/// The span `(lo_m, hi_m)` of a depth map's colours: its own 2nd and 98th percentiles
+/// of the valid (finite, positive) depths, the far end capped at `max_m`, the near end
+/// at least 1 cm below it and at least 1 cm. Without valid depth both percentiles are
+/// taken as 1 m.
+pub fn colour_range(depth_m: &[f32], max_m: f32) -> (f32, f32) {
+    let mut sorted: Vec<f32> = depth_m.iter().copied().filter(|d| d.is_finite() && *d > 0.0).collect();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let pick = |q: f64| sorted.get(((sorted.len().saturating_sub(1)) as f64 * q) as usize).copied().unwrap_or(1.0);
+    let hi = pick(0.98).min(max_m);
+    (pick(0.02).min(hi - 0.01).max(0.01), hi)
+}
+
 /// Maps depths to interleaved RGB bytes: `lo_m` and `hi_m` span the map, on inverse
 /// depth so that near structure gets most of the colours: `lo_m` (near) takes the
 /// map's high end (magma's pale yellow, turbo's red), `hi_m` (far) its low end
@@ -39,6 +51,18 @@ pub fn colourize_depth(depth_m: &[f32], lo_m: f32, hi_m: f32, map: ColourMap) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn colour_range_spans_the_percentiles_capped() {
+        // 0.1, 0.2, ..., 10 m with holes: the 2nd percentile is the 2nd value, the 98th the 98th.
+        let mut d: Vec<f32> = (1..=100).map(|i| i as f32 / 10.0).collect();
+        d.extend([0.0, f32::NAN, -1.0]);
+        let close = |(a, b): (f32, f32), (x, y): (f32, f32)| (a - x).abs() < 1e-6 && (b - y).abs() < 1e-6;
+        assert!(close(colour_range(&d, 20.0), (0.2, 9.8)), "{:?}", colour_range(&d, 20.0));
+        assert!(close(colour_range(&d, 5.0), (0.2, 5.0)));
+        assert!(close(colour_range(&[3.0; 10], 20.0), (2.99, 3.0)), "one depth: a 1 cm span");
+        assert!(close(colour_range(&[0.0; 4], 20.0), (0.99, 1.0)), "no depth");
+    }
 
     #[test]
     fn holes_are_black_and_near_differs_from_far() {

@@ -11,7 +11,7 @@ mod ply;
 mod video;
 
 pub use atomic::write_atomic;
-pub use colormap::{ColourMap, colourize_depth};
+pub use colormap::{ColourMap, colour_range, colourize_depth};
 pub use depth::{
     DEPTH_PNG_MAX_UNITS, DepthMap, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy,
     write_depth_png,
