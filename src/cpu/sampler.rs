@@ -391,8 +391,13 @@ mod tests {
     #[test]
     fn f32_matches_the_generic_path_at_training_size() {
         let dev = cpu().autodiff();
-        let img = Tensor::<4>::random([4, 3, 36, 64], Distribution::Uniform(-1.0, 1.0), &dev).require_grad();
-        let base = Tensor::<4>::random([4, 2, 36, 64], Distribution::Uniform(-3.0, 66.0), &dev);
+        // Fixed values; the coordinates keep at least 0.01 px from integers, where the
+        // bilinear weights' derivative jumps and the two f32 paths may floor differently.
+        let img_values: Vec<f64> = (0..4 * 3 * 36 * 64).map(|i| ((i * 7919) % 2001) as f64 / 1000.0 - 1.0).collect();
+        let img = tensor(&img_values, [4, 3, 36, 64], &dev).cast(burn::tensor::DType::F32).require_grad();
+        let coords: Vec<f64> =
+            (0..4 * 2 * 36 * 64).map(|i| ((i * 104_729) % 69) as f64 - 3.0 + 0.01 + 0.98 * ((i * 7907) % 1000) as f64 / 1000.0).collect();
+        let base = tensor(&coords, [4, 2, 36, 64], &dev).cast(burn::tensor::DType::F32);
         let run = |fast: bool| {
             let pix = base.clone().detach().require_grad();
             let out = if fast { sample(img.clone(), pix.clone()) } else { reference(img.clone(), pix.clone()) };
