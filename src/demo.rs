@@ -230,7 +230,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     prepare_split(&dirs[..n_train], &train_data, false, options.progress)?;
     prepare_split(&dirs[n_train..], &heldout_data, true, options.progress)?;
 
-    let device = Device::default();
+    let device = Device::flex();
     let heldout = SnippetDataset::open(&heldout_data, "val", Some(3))?;
     let loader = Loader::new(heldout, LoaderConfig::in_order(4, None))?;
     let options_eval = DepthEvalOptions::default();

@@ -175,7 +175,7 @@ pub fn run_experiment(
     (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
     let sup = train(&sup_config, &invocation)?;
 
-    let device = Device::default();
+    let device = Device::flex();
     let test = SnippetDataset::open(test_data, split, Some(recipe.seq_len))?;
     if test.is_empty() {
         return Err(Error::format(test_data.join(format!("{split}.txt")), "the test split is empty"));

@@ -16,6 +16,7 @@ pub mod cli;
 pub mod cpu;
 pub mod data;
 pub mod demo;
+pub mod device;
 pub mod diagnose;
 pub mod error;
 pub mod eval;

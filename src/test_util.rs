@@ -4,7 +4,7 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 
 /// The CPU (flex) device.
 pub fn cpu() -> Device {
-    Device::default()
+    Device::flex()
 }
 
 /// An f64 tensor of any rank from a flat slice.

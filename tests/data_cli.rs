@@ -81,7 +81,7 @@ fn warp_error(
     src_from_ref: &Matrix4<f64>,
     k: &Intrinsics,
 ) -> (f64, usize) {
-    let dev = Device::default();
+    let dev = Device::flex();
     let (w, h) = (reference.rgb.width, reference.rgb.height);
     let depth_ref = reference.depth.as_ref().unwrap();
     let depth_src = src.depth.as_ref().unwrap();
@@ -495,7 +495,7 @@ fn prepare_round_trip_resume_and_loader() {
         v
     };
     assert_eq!(all_ids(&other).len(), 4);
-    let t = b.to_tensors(&Device::default());
+    let t = b.to_tensors(&Device::flex());
     assert_eq!(t.frames.dims(), [2, 3, 3, 24, 32]);
     assert_eq!(t.intrinsics.dims(), [2, 3, 3]);
     assert_eq!(t.depth_valid.unwrap().dims(), [2, 3, 24, 32]);

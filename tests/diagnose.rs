@@ -36,7 +36,7 @@ fn the_recorded_depth_scores_lowest_in_the_loss_landscape() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path(), 60, 6);
     let loader = Loader::new(SnippetDataset::open(&data, "train", None).unwrap(), LoaderConfig::in_order(4, None)).unwrap();
-    let l = loss_landscape(&loader, &LossConfig::default(), &default_variants(64), 24, &burn::tensor::Device::default()).unwrap();
+    let l = loss_landscape(&loader, &LossConfig::default(), &default_variants(64), 24, &burn::tensor::Device::flex()).unwrap();
     let obj = |label: &str| l.row(label).unwrap_or_else(|| panic!("no row {label}: {}", l.table())).objective;
     let gt = obj("ground truth");
     // With a baseline of 6 frames (0.2-0.4 m), a constant or wrongly scaled depth costs

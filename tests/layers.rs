@@ -11,6 +11,7 @@ use std::path::Path;
 const LAYERS: &[&str] = &[
     "error",
     "cpu",
+    "device",
     "io",
     "geometry",
     "test_util",

@@ -15,7 +15,7 @@ fn ground_truth_geometry_minimises_the_photometric_loss() {
     let data = common::tiny_dataset(dir.path(), 40);
     let set = SnippetDataset::open(&data, "train", Some(3)).unwrap();
     let loader = Loader::new(set, LoaderConfig::new(4)).unwrap();
-    let dev = Device::default();
+    let dev = Device::flex();
     let mut checked = 0;
     for batch in loader.epoch(0).take(6) {
         let batch = batch.unwrap();

@@ -9,7 +9,7 @@ use indoor_geonet::train::run_state::{checkpoint_paths, complete_checkpoints};
 use indoor_geonet::train::{TrainInvocation, train};
 
 fn weights(path: &std::path::Path) -> Vec<f32> {
-    load_checkpoint(path, &Device::default(), None).unwrap();
+    load_checkpoint(path, &Device::flex(), None).unwrap();
     let bytes = std::fs::read(path).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();

@@ -21,7 +21,7 @@ fn val_loader(data: &std::path::Path) -> Loader {
 
 /// Validation of a checkpoint (or of an untrained model with `None`).
 fn validation_of(path: Option<&std::path::Path>, config: &indoor_geonet::train::TrainConfig) -> Validation {
-    let dev = Device::default();
+    let dev = Device::flex();
     let model = match path {
         Some(p) => load_checkpoint(p, &dev, None).unwrap().0,
         None => {
@@ -43,7 +43,7 @@ fn validation_of(path: Option<&std::path::Path>, config: &indoor_geonet::train::
 
 /// median(gt) / median(pred) of the reference frames of the validation split.
 fn median_ratio(path: &std::path::Path, data: &std::path::Path) -> f64 {
-    let dev = Device::default();
+    let dev = Device::flex();
     let model = load_checkpoint(path, &dev, None).unwrap().0.valid();
     let (mut preds, mut gts) = (Vec::new(), Vec::new());
     for batch in val_loader(data).epoch(0) {

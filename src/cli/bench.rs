@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use crate::bench::{BenchResult, CASES, run_case};
+use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 
 /// Arguments of `indoor-geonet bench`.
@@ -25,6 +26,17 @@ pub struct BenchArgs {
     /// runs when not) and exit.
     #[arg(long)]
     pub list_switches: bool,
+    /// The device the cases run on: cpu, wgpu, wgpu:N, wgpu:cpu, cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceSpec,
+    /// Instead of timing, compare this device with `--device` (the reference, default
+    /// cpu): depth predictions, one step's loss terms and gradients, and checkpoints
+    /// carried across, from the same weights and batch; prints JSON (also to `--out`).
+    #[arg(long, value_name = "DEVICE")]
+    pub compare_device: Option<DeviceSpec>,
+    /// Snippet height and width of `--compare-device`'s model, pixels.
+    #[arg(long, num_args = 2, value_names = ["HEIGHT", "WIDTH"], default_values_t = [48, 64])]
+    pub compare_size: Vec<usize>,
     /// Run one case in this process and print its JSON (used by the parent run).
     #[arg(long, hide = true)]
     pub child: Option<String>,
@@ -37,7 +49,22 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         return Ok(());
     }
     if let Some(case) = &args.child {
-        println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1), args.data.as_deref())?).expect("serialises"));
+        let device = args.device.device()?;
+        println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1), args.data.as_deref(), &device)?).expect("serialises"));
+        return Ok(());
+    }
+    if let Some(other) = args.compare_device {
+        let (reference, reference_name) = args.device.open()?;
+        let (device, name) = other.open()?;
+        eprintln!("comparing {name} with {reference_name}");
+        let scratch = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+        let size = [args.compare_size[0], args.compare_size[1]];
+        let c = crate::bench::compare_devices((&reference, &reference_name), (&device, &name), size, 2, scratch.path())?;
+        let json = serde_json::to_string_pretty(&c).expect("serialises");
+        println!("{json}");
+        if let Some(path) = &args.out {
+            crate::io::write_atomic(path, |w| w.write_all(json.as_bytes()))?;
+        }
         return Ok(());
     }
     let cases: Vec<String> = if args.cases.is_empty() { CASES.iter().map(|c| c.to_string()).collect() } else { args.cases.clone() };
@@ -45,12 +72,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(bad) = cases.iter().find(|c| !CASES.contains(&c.as_str())) {
         return Err(Error::invalid("--cases", format!("unknown case {bad:?}; expected one of {}", CASES.join(", "))));
     }
+    eprintln!("device: {}", args.device.open()?.1);
     let exe = std::env::current_exe().map_err(|e| Error::io("indoor-geonet", e))?;
     let mut results: Vec<BenchResult> = Vec::new();
     println!("{:<28} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
     for case in &cases {
         let mut child = std::process::Command::new(&exe);
-        child.args(["bench", "--iterations", &args.iterations.to_string(), "--child", case]);
+        child.args(["bench", "--iterations", &args.iterations.to_string(), "--device", &args.device.to_string(), "--child", case]);
         if let Some(d) = &args.data {
             child.arg("--data").arg(d);
         }

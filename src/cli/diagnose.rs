@@ -97,7 +97,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
     match &args.what {
         DiagnoseWhat::Landscape { common, split, snippets } => {
             let loss = loss_config(&common.overrides)?;
-            let landscape = dataset_landscape(&common.data, split, &loss, *snippets, &burn::tensor::Device::default())?;
+            let landscape = dataset_landscape(&common.data, split, &loss, *snippets, &burn::tensor::Device::flex())?;
             print!("{}", landscape.table());
             write_json(&common.json, &landscape)
         }

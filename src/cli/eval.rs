@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use serde_json::json;
 
+use crate::device::DeviceSpec;
 use crate::error::Result;
 use crate::eval::{
     Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, read_depth_stack,
@@ -47,13 +48,20 @@ pub struct ModelEvalArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// The device: cpu (default), wgpu, wgpu:N, wgpu:cpu, cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceSpec,
 }
 
 impl ModelEvalArgs {
     /// Runs the evaluation these arguments name.
     fn evaluate(&self) -> Result<crate::eval::SnippetEvaluation> {
         let options = DepthEvalOptions { min_depth_m: self.min_depth, max_depth_m: self.max_depth, median_scaling: false };
-        evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &burn::tensor::Device::default())
+        let (device, name) = self.device.open()?;
+        if !self.device.is_cpu() {
+            eprintln!("device: {name}");
+        }
+        evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &device)
     }
 }
 

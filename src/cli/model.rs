@@ -76,7 +76,7 @@ pub enum ModelAction {
 
 /// Runs `indoor-geonet model`.
 pub fn run(args: &ModelArgs) -> Result<()> {
-    let device = Device::default();
+    let device = Device::flex();
     match &args.action {
         ModelAction::Summary { checkpoint, arch } => {
             let (model, config, header) = match checkpoint {

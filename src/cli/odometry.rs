@@ -3,12 +3,12 @@
 
 use std::path::PathBuf;
 
-use burn::tensor::Device;
 use nalgebra::Matrix4;
 use serde_json::json;
 
 use super::load_inference_model;
 use crate::data::{FolderOptions, InputFormat, format_kitti_pose_line, format_pose_line, open_recording};
+use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::eval::{TrajectoryScores, positions, relative_to_first, score_trajectory};
 use crate::geometry::Intrinsics;
@@ -40,11 +40,15 @@ pub struct OdometryArgs {
     /// has them (else in f32 on bf16-rounded weights, slower).
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: Precision,
+    /// The device: cpu (default), wgpu, wgpu:N, wgpu:cpu, cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceSpec,
 }
 
 /// Runs `indoor-geonet odometry`.
 pub fn run(args: &OdometryArgs) -> Result<()> {
-    let device = Device::default();
+    let (device, device_name) = args.device.open()?;
+    eprintln!("device: {device_name}");
     let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
     let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
     let reader = open_recording(&args.input, args.format, None::<Intrinsics>, FolderOptions::new(&args.input))?;

@@ -2,9 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::Device;
-
 use super::load_inference_model;
+use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::infer::{ASSUMED_HFOV_DEG, depth_of_image, point_cloud};
@@ -62,6 +61,9 @@ pub struct PredictArgs {
     /// has them (else in f32 on bf16-rounded weights, slower).
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: Precision,
+    /// The device: cpu (default), wgpu, wgpu:N, wgpu:cpu, cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceSpec,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -76,7 +78,8 @@ fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
 
 /// Runs `indoor-geonet predict`.
 pub fn run(args: &PredictArgs) -> Result<()> {
-    let device = Device::default();
+    let (device, device_name) = args.device.open()?;
+    eprintln!("device: {device_name}");
     let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
     let (mh, mw) = (meta.model.height, meta.model.width);
     let k_given = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;

@@ -39,7 +39,7 @@ fn pair(text: &str, field: &str) -> Result<(String, PathBuf)> {
 pub fn run(args: &ReportArgs) -> Result<()> {
     let models = args.models.iter().map(|m| pair(m, "--model")).collect::<Result<Vec<_>>>()?;
     let datasets = args.datasets.iter().map(|d| pair(d, "--data")).collect::<Result<Vec<_>>>()?;
-    let md = report_checkpoints(&models, &datasets, &args.split, &args.out, &args.title, &Device::default())?;
+    let md = report_checkpoints(&models, &datasets, &args.split, &args.out, &args.title, &Device::flex())?;
     eprintln!("wrote {} and report.html", md.display());
     Ok(())
 }

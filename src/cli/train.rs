@@ -21,6 +21,10 @@ pub struct TrainArgs {
     /// Continue from the newest complete checkpoint in `<out_dir>/checkpoints`.
     #[arg(long)]
     pub resume: bool,
+    /// The device (overrides the configuration's `device`): cpu, wgpu, wgpu:N,
+    /// wgpu:cpu, cuda:N.
+    #[arg(long)]
+    pub device: Option<crate::device::DeviceSpec>,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -28,7 +32,10 @@ pub struct TrainArgs {
 
 /// Runs `indoor-geonet train`.
 pub fn run(args: &TrainArgs) -> Result<()> {
-    let config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    let mut config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
+    if let Some(device) = args.device {
+        config.device = device;
+    }
     if args.print_config {
         print!("{}", config.to_toml());
         return Ok(());

@@ -110,10 +110,10 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     let mut config = ModelConfig::new(encoder);
     (config.seq_len, config.height, config.width) = (meta.snippet_len, meta.height, meta.width);
     config.validate()?;
-    let device = Device::default().autodiff();
+    let device = Device::flex().autodiff();
     device.seed(seed);
     let model = config.init(&device);
-    let scoring = Device::default();
+    let scoring = Device::flex();
     match what {
         FitData::OneSnippet(index) => {
             let loader = Loader::new(train_set.clone(), LoaderConfig::in_order(1, None))?;

@@ -71,9 +71,12 @@ pub fn bilinear_sample_generic(image: Tensor<4>, pix: Tensor<4>) -> Tensor<4> {
     let [_, _, h_out, w_out] = pix.dims();
     let x = pix.clone().slice([0..batch, 0..1, 0..h_out, 0..w_out]);
     let y = pix.slice([0..batch, 1..2, 0..h_out, 0..w_out]);
-    let x_norm = x.mul_scalar(2.0 / (w_in - 1) as f64).sub_scalar(1.0);
-    let y_norm = y.mul_scalar(2.0 / (h_in - 1) as f64).sub_scalar(1.0);
-    let grid = Tensor::cat(vec![x_norm, y_norm], 1).permute([0, 2, 3, 1]);
+    let x_norm = x.mul_scalar(2.0 / (w_in - 1) as f64).sub_scalar(1.0).reshape([batch, h_out, w_out, 1]);
+    let y_norm = y.mul_scalar(2.0 / (h_in - 1) as f64).sub_scalar(1.0).reshape([batch, h_out, w_out, 1]);
+    // Built contiguous (a concatenation on the last axis), not as a permuted view: burn
+    // 0.22.1's wgpu `grid_sample_2d` reads the grid as if contiguous and samples wrong
+    // places from a permuted one (tests/wgpu.rs).
+    let grid = Tensor::cat(vec![x_norm, y_norm], 3);
     let options =
         GridSampleOptions::new(InterpolateMode::Bilinear).with_padding_mode(GridSamplePaddingMode::Zeros).with_align_corners(true);
     image.grid_sample_2d(grid, options)

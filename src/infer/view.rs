@@ -12,7 +12,7 @@ use crate::io::{DepthMap, RgbImage, is_valid_depth};
 /// black where invalid) and the validity mask (`[H, W]`, 1 valid). Pixels without depth
 /// (0 or non-finite) are invalid.
 pub fn synthesize_view(source: &RgbImage, depth: &DepthMap, src_from_ref: &[f64; 6], k: &Intrinsics) -> (Vec<f32>, Vec<f32>) {
-    let device = Device::default();
+    let device = Device::flex();
     let (h, w) = (depth.height, depth.width);
     let has_depth: Vec<f32> = depth.data_m.iter().map(|&d| if is_valid_depth(d) { 1.0 } else { 0.0 }).collect();
     // Pixels without depth get a dummy depth of 1 m; they are masked out below.

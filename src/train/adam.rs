@@ -111,7 +111,7 @@ mod tests {
     }
 
     fn run(fused: bool, steps: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let device = Device::default();
+        let device = Device::flex();
         let t = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [37, 53]), &device);
         let mut p = t(values(37 * 53, 99));
         let mut state = None;

@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
 use crate::model::{EncoderKind, ModelConfig};
@@ -140,6 +141,9 @@ pub struct TrainConfig {
     pub out_dir: PathBuf,
     /// Seed of weight initialisation and data order.
     pub seed: u64,
+    /// The device to train on: `cpu` (burn's flex backend with this crate's kernels),
+    /// `wgpu`, `wgpu:N`, `wgpu:cpu` or `cuda:N` (see [`crate::device::DeviceSpec`]).
+    pub device: DeviceSpec,
     /// Worker threads for the tensor backend and data loading (0 = all cores).
     pub threads: usize,
     /// Samples per batch (paper: 4).
@@ -186,6 +190,7 @@ impl Default for TrainConfig {
             data: PathBuf::from("data/prepared"),
             out_dir: PathBuf::from("runs/unsup"),
             seed: 0,
+            device: DeviceSpec::Cpu,
             threads: 0,
             batch_size: 4,
             epochs: 20,

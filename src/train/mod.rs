@@ -25,7 +25,7 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use serde_json::json;
 
 use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
@@ -207,7 +207,11 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         }
     };
 
-    let device = Device::default().autodiff();
+    let (device, device_name) = config.device.open()?;
+    let (scoring, device) = (device.clone(), device.autodiff());
+    if invocation.progress || !config.device.is_cpu() {
+        eprintln!("device: {device_name}");
+    }
     device.seed(config.seed);
     let mut model = model_config.init(&device);
     if let Some(path) = &config.init_from {
@@ -313,8 +317,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 every => position.step.is_multiple_of(every),
             } || position.step == total_steps;
             if validate_now && let Some(vl) = &val_loader {
-                let v =
-                    validate(&model.valid(), vl, &loss_config, &Device::default(), config.max_val_samples, constant_depth_m, &val_caps)?;
+                let v = validate(&model.valid(), vl, &loss_config, &scoring, config.max_val_samples, constant_depth_m, &val_caps)?;
                 match &bar {
                     Some(bar) => bar.println(v.line(position.step)),
                     None => eprintln!("{}", v.line(position.step)),
@@ -362,6 +365,7 @@ mod tests {
     use super::*;
     use crate::geometry::Intrinsics;
     use crate::model::{EncoderKind, ModelConfig};
+    use burn::tensor::Device;
 
     #[test]
     fn reported_model_is_the_final_unsup_and_the_best_wsup() {
@@ -379,7 +383,7 @@ mod tests {
 
     #[test]
     fn a_non_finite_loss_stops_the_step_and_names_the_term() {
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
         let model = config.init(&device);
         let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();

@@ -119,7 +119,7 @@ mod tests {
 
     #[test]
     fn block_gradient_norms_split_the_whole_norm_by_network() {
-        let device = burn::tensor::Device::default().autodiff();
+        let device = burn::tensor::Device::flex().autodiff();
         device.seed(3);
         let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
         let model = config.init(&device);

@@ -20,6 +20,9 @@ use crate::loss::{LossConfig, ScaleBatch, total_loss};
 use crate::model::{EncoderKind, ModelConfig, Precision};
 use crate::train::{FusedAdam, intrinsics_at_scale, optimisation_step};
 
+mod compare;
+pub use compare::{DeviceComparison, compare_devices};
+
 /// The benchmark cases.
 pub const CASES: [&str; 13] = [
     "depth_infer_resnet50_b1",
@@ -125,10 +128,11 @@ fn random_gradients(module: &impl Module, device: &Device) -> burn::optim::Gradi
     c.grads
 }
 
-/// Runs one case in this process; `data` is the prepared dataset of `data_loading`.
-pub fn run_case(case: &str, iterations: usize, data: Option<&Path>) -> Result<BenchResult> {
+/// Runs one case in this process on `device` (the loader case on the CPU whatever it
+/// is); `data` is the prepared dataset of `data_loading`.
+pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Device) -> Result<BenchResult> {
     let (h, w) = (144, 256);
-    let device = Device::default();
+    let device = device.clone();
     let (seconds, samples) = match case {
         _ if case.starts_with("depth_infer_") && CASES.contains(&case) => {
             let encoder = if case.contains("resnet50") { EncoderKind::Resnet50 } else { EncoderKind::Tiny };
