@@ -37,6 +37,9 @@ pub struct DemoOptions {
     pub wsup_steps: u64,
     /// Training seeds: each trains its own UnSup and WSup pair (weights and data order).
     pub seeds: u64,
+    /// Training-configuration overrides (`key=value`, as `train --set`) applied to both
+    /// runs of every seed, e.g. `loss.full_resolution=true`.
+    pub overrides: Vec<String>,
     /// Progress bars.
     pub progress: bool,
 }
@@ -51,6 +54,7 @@ impl Default for DemoOptions {
             unsup_steps: 600,
             wsup_steps: 300,
             seeds: 1,
+            overrides: Vec::new(),
             progress: true,
         }
     }
@@ -242,10 +246,12 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         let runs = if seed == 0 { out.join("runs") } else { out.join(format!("runs/seed{seed}")) };
         let of = if options.seeds > 1 { format!(", seed {seed}") } else { String::new() };
         stage(&format!("3/5 training the unsupervised model ({} steps{of})", options.unsup_steps));
-        let unsup = run_config(&train_data, &runs.join("unsup"), TrainMode::Unsup, options.unsup_steps, seed);
+        let unsup =
+            run_config(&train_data, &runs.join("unsup"), TrainMode::Unsup, options.unsup_steps, seed).with_overrides(&options.overrides)?;
         let unsup_out = train(&unsup, &invocation)?;
         stage(&format!("4/5 training the weakly supervised model from it ({} steps{of})", options.wsup_steps));
-        let mut wsup = run_config(&train_data, &runs.join("wsup"), TrainMode::Wsup, options.wsup_steps, seed);
+        let mut wsup =
+            run_config(&train_data, &runs.join("wsup"), TrainMode::Wsup, options.wsup_steps, seed).with_overrides(&options.overrides)?;
         wsup.init_from = Some(unsup_out.model_path.clone());
         let wsup_out = train(&wsup, &invocation)?;
 

@@ -30,6 +30,10 @@ pub struct DemoArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// Override a training-configuration field of every run, as `train --set` (e.g.
+    /// `--set loss.full_resolution=true --set loss.num_scales=4`); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
 }
 
 /// Runs `indoor-geonet demo`.
@@ -41,6 +45,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
         seeds: args.seeds,
+        overrides: args.overrides.clone(),
         progress: !args.quiet,
         ..Default::default()
     };

@@ -1,6 +1,8 @@
 //! The multi-scale total loss of one batch of snippets.
 
 use burn::tensor::Tensor;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
 use super::{SupervisionVariant, edge_aware_smoothness, flow_consistency, masked_mean, photometric_error, supervision_loss};
 use crate::geometry::{WarpOptions, inverse_warp, invert_transform};
@@ -45,6 +47,12 @@ pub struct LossConfig {
     /// (valid ones only) instead of their mean, so a pixel occluded or out of view in
     /// one neighbour is explained by another. Off in the paper.
     pub min_reprojection: bool,
+    /// Monodepth2's losses at input resolution: every coarser scale's disparity is
+    /// upsampled (bilinear) to the finest scale's size and its photometric and
+    /// consistency terms are computed there, against the finest frames and intrinsics,
+    /// instead of on downsampled images (the smoothness and supervision terms stay at
+    /// each scale's own size). Off in the paper and in GeoNet.
+    pub full_resolution: bool,
     /// Monodepth2's auto-masking: a pixel whose error without any warp (the neighbour
     /// compared with the reference as it is) is not above its warped error is left out
     /// of the photometric term, which removes static-camera frames and objects moving
@@ -68,6 +76,7 @@ impl Default for LossConfig {
             num_scales: 4,
             smoothness_normalised: false,
             min_reprojection: false,
+            full_resolution: false,
             automask: false,
         }
     }
@@ -129,18 +138,33 @@ pub fn total_loss(scales: &[ScaleBatch], src_from_ref: &[Tensor<3>], config: &Lo
         let neighbours =
             |v: &[Tensor<4>]| -> Vec<Tensor<4>> { v.iter().enumerate().filter(|(i, _)| *i != reference).map(|(_, t)| t.clone()).collect() };
         let repeat_ref = |t: &Tensor<4>| Tensor::cat(vec![t.clone(); n_src], 0);
-        let img_ref = repeat_ref(&s.frames[reference]);
-        let img_src = Tensor::cat(neighbours(&s.frames), 0);
-        let depth_ref = repeat_ref(&s.disps[reference]).recip();
-        let depth_src = Tensor::cat(neighbours(&s.disps), 0).recip();
-        let k_rep = Tensor::cat(vec![s.intrinsics.clone(); n_src], 0);
+        // Where the view synthesis runs: this scale, or (full_resolution) the finest
+        // scale's frames and intrinsics with this scale's disparity upsampled; `level`
+        // is its pyramid level (the consistency test's pixel size).
+        let (frames, disps, intrinsics, level) = if config.full_resolution && k > 0 {
+            let [_, _, h, w] = scales[0].frames[0].dims();
+            let up = |d: &Tensor<4>| {
+                interpolate(
+                    d.clone(),
+                    InterpolateOptions::new(InterpolateMode::Bilinear).with_align_corners(false).with_output_size([h, w]),
+                )
+            };
+            (scales[0].frames.clone(), s.disps.iter().map(up).collect::<Vec<_>>(), scales[0].intrinsics.clone(), 0)
+        } else {
+            (s.frames.clone(), s.disps.clone(), s.intrinsics.clone(), k)
+        };
+        let img_ref = repeat_ref(&frames[reference]);
+        let img_src = Tensor::cat(neighbours(&frames), 0);
+        let depth_ref = repeat_ref(&disps[reference]).recip();
+        let depth_src = Tensor::cat(neighbours(&disps), 0).recip();
+        let k_rep = Tensor::cat(vec![intrinsics; n_src], 0);
 
         let fwd = inverse_warp(img_src.clone(), depth_ref, fwd_pose.clone(), k_rep.clone(), config.warp);
         let bwd = inverse_warp(img_ref.clone(), depth_src, bwd_pose.clone(), k_rep, config.warp);
 
         let (mask_fwd, mask_bwd, consistency) = if config.consistency {
-            let c_fwd = flow_consistency(fwd.flow.clone(), bwd.flow.clone(), k, config.consistency_alpha, config.consistency_beta);
-            let c_bwd = flow_consistency(bwd.flow.clone(), fwd.flow.clone(), k, config.consistency_alpha, config.consistency_beta);
+            let c_fwd = flow_consistency(fwd.flow.clone(), bwd.flow.clone(), level, config.consistency_alpha, config.consistency_beta);
+            let c_bwd = flow_consistency(bwd.flow.clone(), fwd.flow.clone(), level, config.consistency_alpha, config.consistency_beta);
             let m_fwd = fwd.valid.clone() * c_fwd.non_occluded;
             let m_bwd = bwd.valid.clone() * c_bwd.non_occluded;
             let l_c = (per_neighbour_masked_mean(c_fwd.error_px, m_fwd.clone(), n_src)
@@ -301,6 +325,32 @@ mod tests {
             }
             assert!(n_valid > H * W / 2);
         }
+    }
+
+    #[test]
+    fn full_resolution_scales_warp_the_finest_frames_with_upsampled_disparities() {
+        let dev = cpu();
+        let (mut s0, poses) = snippet(&dev);
+        // One disparity everywhere (upsampling leaves it unchanged) at both scales.
+        s0.disps = s0.disps.iter().map(|d| d.zeros_like().add_scalar(0.5)).collect();
+        let half = |t: &Tensor<4>| burn::tensor::module::adaptive_avg_pool2d(t.clone(), [H / 2, W / 2]);
+        let s1 = ScaleBatch {
+            frames: s0.frames.iter().map(half).collect(),
+            disps: s0.disps.iter().map(half).collect(),
+            intrinsics: k().resized(0.5, 0.5).to_tensor(1, &dev, DType::F64),
+            depth_gt: None,
+        };
+        let t = |x: Tensor<1>| to_vec(x)[0];
+        let full = LossConfig { full_resolution: true, ..LossConfig::default() };
+        let one = total_loss(std::slice::from_ref(&s0), &poses, &full);
+        let two = total_loss(&[s0.clone(), s1.clone()], &poses, &full);
+        // Scale 1 repeats scale 0's view synthesis exactly; its smoothness (of a constant) is 0.
+        assert!((t(two.photometric.clone()) - 2.0 * t(one.photometric.clone())).abs() < 1e-12);
+        assert!((t(two.consistency.clone()) - 2.0 * t(one.consistency.clone())).abs() < 1e-12);
+        assert!((t(two.smoothness.clone()) - t(one.smoothness.clone())).abs() < 1e-12);
+        // Without the option scale 1 compares the downsampled frames: another value.
+        let coarse = total_loss(&[s0, s1], &poses, &LossConfig::default());
+        assert!((t(coarse.photometric) - 2.0 * t(one.photometric)).abs() > 1e-4);
     }
 
     #[test]

@@ -254,6 +254,22 @@ impl TrainConfig {
         toml::to_string_pretty(self).expect("config serialises")
     }
 
+    /// This configuration with `key=value` overrides applied (as [`Self::load`] applies
+    /// them to a file), validated.
+    pub fn with_overrides(&self, overrides: &[String]) -> Result<Self> {
+        if overrides.is_empty() {
+            return Ok(self.clone());
+        }
+        let mut table: toml::Table = self.to_toml().parse().expect("a serialised configuration parses");
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let config: TrainConfig =
+            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| Error::invalid("--set", e.message().to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
     /// Checks values that TOML types cannot.
     pub fn validate(&self) -> Result<()> {
         self.model.model_config().validate()?;
@@ -318,6 +334,18 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn overrides_apply_to_an_existing_configuration() {
+        let base = TrainConfig::small(Path::new("data"), Path::new("run"), 40);
+        let set = |o: &[&str]| base.with_overrides(&o.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        let c = set(&["loss.full_resolution=true", "loss.num_scales=4", "device=\"wgpu:cpu\""]).unwrap();
+        assert!(c.loss.full_resolution && c.loss.num_scales == 4 && c.device == DeviceSpec::WgpuCpu);
+        assert_eq!((c.max_steps, c.model.encoder), (40, EncoderKind::Tiny), "the rest kept");
+        assert_eq!(set(&[]).unwrap(), base);
+        assert!(set(&["loss.no_such_field=1"]).unwrap_err().to_string().contains("--set"));
+        assert!(set(&["batch_size=0"]).is_err(), "validated");
+    }
 
     #[test]
     fn learning_rate_schedules() {
