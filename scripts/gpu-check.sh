@@ -77,7 +77,7 @@ step compare 150 "$bin" bench --compare-device "$device" --compare-size "${size[
 step bench_gpu 240 "$bin" bench --device "$device" --cases "$cases" --iterations "$iterations" --out "$out/bench_gpu.json"
 step bench_cpu 150 "$bin" bench --device cpu --cases "$cases" --iterations "$iterations" --out "$out/bench_cpu.json"
 
-json_or_null() { if [ -s "$1" ]; then cat "$1"; else echo null; fi; }
+json_or_null() { if [ -s "$1" ]; then cat "$1"; echo; else echo null; fi; }
 adapter=$(grep -h -m1 '^comparing ' "$out/compare.err" 2>/dev/null | sed 's/^comparing //; s/ with .*//')
 {
     echo "{"
