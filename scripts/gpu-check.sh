@@ -14,8 +14,12 @@
 # $GPU_CHECK_QUICK=1 runs the small cases only (a check of the script itself).
 # A machine without a Vulkan loader: put the loader's .deb files in .gl/ (see
 # docs/training.md#gpu-backends); they are unpacked first. Every step has its own time
-# limit and the whole check stays inside 10 minutes.
+# limit: the three runs stay inside 9 minutes (an offline build first adds up to 7).
 set -uo pipefail
+# Paths the caller gave, absolute before moving to the repository root.
+[ -n "${GPU_CHECK_BIN:-}" ] && GPU_CHECK_BIN="$(realpath -m "$GPU_CHECK_BIN")"
+out_arg="${1:-${OUT:-gpu-check-out}}"
+[ "$out_arg" != "--build-dist" ] && out_arg="$(realpath -m "$out_arg")"
 cd "$(dirname "$0")/.."
 
 if [ "${1:-}" = "--build-dist" ]; then
@@ -26,14 +30,19 @@ if [ "${1:-}" = "--build-dist" ]; then
     exit 0
 fi
 
-out="${1:-${OUT:-gpu-check-out}}"
+out="$out_arg"
 mkdir -p "$out"
+# No result of an earlier check may pass for this one's.
+rm -f "$out"/compare.json "$out"/bench_gpu.json "$out"/bench_cpu.json "$out"/summary.json "$out"/summary.md "$out"/build.log
 device="${GPU_CHECK_DEVICE:-wgpu}"
 start=$(date +%s)
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
 
 # A Vulkan loader where the machine has none.
-if ! ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' && ls .gl/*.deb >/dev/null 2>&1; then
+# (The listing is captured first: `grep -q` would stop reading and, under pipefail,
+# fail the pipeline with SIGPIPE.)
+libraries="$(ldconfig -p 2>/dev/null || true)"
+if ! grep 'libvulkan.so.1' <<<"$libraries" >/dev/null && ls .gl/*.deb >/dev/null 2>&1; then
     for f in .gl/*.deb; do dpkg -x "$f" /; done
     ldconfig
 fi

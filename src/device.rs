@@ -3,7 +3,7 @@
 //! `wgpu` feature), `cuda`, `cuda:N` (the `cuda` feature).
 //!
 //! Written as `--device` on the commands and `device` in a training configuration.
-//! burn's own `Device::flex()` picks the first compiled GPU backend; this crate never
+//! burn's own `Device::default()` picks the first compiled GPU backend; this crate never
 //! relies on it, so a build with `--features wgpu` still runs on the CPU unless asked.
 
 use crate::error::{Error, Result};
@@ -117,12 +117,13 @@ impl std::str::FromStr for DeviceSpec {
 
     fn from_str(text: &str) -> std::result::Result<Self, String> {
         let bad = || format!("expected cpu, wgpu, wgpu:N, wgpu:cpu, cuda or cuda:N, found {text:?}");
-        let (kind, index) = match text.trim().split_once(':') {
+        let lower = text.trim().to_ascii_lowercase();
+        let (kind, index) = match lower.split_once(':') {
             Some((k, i)) => (k, Some(i)),
-            None => (text.trim(), None),
+            None => (lower.as_str(), None),
         };
         let number = |i: &str| i.parse::<usize>().map_err(|_| bad());
-        match (kind.to_ascii_lowercase().as_str(), index) {
+        match (kind, index) {
             ("cpu", None) => Ok(Self::Cpu),
             ("wgpu", None) => Ok(Self::Wgpu(None)),
             ("wgpu", Some("cpu")) => Ok(Self::WgpuCpu),
@@ -166,6 +167,7 @@ mod tests {
             assert_eq!(spec.to_string(), text);
         }
         assert_eq!("CUDA".parse::<DeviceSpec>().unwrap(), DeviceSpec::Cuda(0));
+        assert_eq!("WGPU:CPU".parse::<DeviceSpec>().unwrap(), DeviceSpec::WgpuCpu);
         for bad in ["gpu", "cpu:1", "wgpu:x", "cuda:-1", ""] {
             let e = bad.parse::<DeviceSpec>().unwrap_err();
             assert!(e.contains("expected cpu, wgpu"), "{bad}: {e}");

@@ -103,8 +103,8 @@ fn train_and_predict_run_on_wgpu() {
         let read = |d: &Path| indoor_geonet::io::read_depth_npy(&d.join(&name)).unwrap().data_m;
         let (x, y) = (read(&a), read(&b));
         let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let d = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
-        assert!(d <= 1e-4 * scale, "{name:?}: depth differs by {d} of {scale}");
+        let d = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0f32, |m, d| if d.is_nan() { f32::NAN } else { m.max(d) });
+        assert!(d <= 1e-4 * scale && scale.is_finite(), "{name:?}: depth differs by {d} of {scale}");
         compared += 1;
     }
     assert_eq!(compared, 12);
@@ -129,7 +129,7 @@ fn bilinear_sampling_agrees_with_the_cpu() {
     let reference = run(&cpu);
     for (name, device) in [("plain", gpu.clone()), ("autodiff", gpu.clone().autodiff())] {
         let got = run(&device);
-        let d = reference.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let d = reference.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, |m, d| if d.is_nan() { f32::NAN } else { m.max(d) });
         assert!(d < 1e-5, "{name}: differs by {d}: {:?} vs {:?}", &reference[..8], &got[..8]);
     }
 }

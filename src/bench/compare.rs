@@ -87,7 +87,7 @@ pub fn compare_devices(
         Ok(rmse.into_iter().chain(ssim).collect())
     };
     let (ra, rb) = (recon(reference.0)?, recon(other.0)?);
-    let recon_rel_diff = ra.iter().zip(&rb).map(|(a, b)| (a - b).abs() / a.abs().max(1e-12)).fold(0.0, f64::max);
+    let recon_rel_diff = largest(ra.iter().zip(&rb).map(|(a, b)| (a - b).abs() / a.abs().max(1e-12)));
 
     // One training step's losses and gradients.
     let step = |device: &Device| -> Result<([f64; 4], Vec<Vec<f64>>)> {
@@ -103,9 +103,9 @@ pub fn compare_devices(
     let (loss_reference, grads_reference) = step(reference.0)?;
     let (loss_other, grads_other) = step(other.0)?;
     let loss_rel_diff = loss_reference.iter().zip(&loss_other).map(|(a, b)| (a - b).abs() / a.abs().max(1e-12)).fold(0.0, f64::max);
-    let pairs: Vec<(&Vec<f64>, &Vec<f64>)> =
-        grads_reference.iter().zip(&grads_other).filter(|(a, b)| !a.is_empty() && a.len() == b.len()).collect();
-    if grads_reference.len() != grads_other.len() || pairs.len() != grads_reference.iter().filter(|g| !g.is_empty()).count() {
+    let one_sided = grads_reference.iter().zip(&grads_other).any(|(a, b)| a.len() != b.len());
+    let pairs: Vec<(&Vec<f64>, &Vec<f64>)> = grads_reference.iter().zip(&grads_other).filter(|(a, _)| !a.is_empty()).collect();
+    if grads_reference.len() != grads_other.len() || one_sided {
         return Err(Error::invalid("--compare-device", "the two devices' steps gave gradients to different parameters"));
     }
     let (flat_reference, flat_other): (Vec<f64>, Vec<f64>) =
@@ -153,7 +153,12 @@ fn relative_diff(a: &[f64], b: &[f64]) -> f64 {
         return f64::NAN;
     }
     let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-30);
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f64, |m, d: f64| if d.is_nan() || m.is_nan() { f64::NAN } else { m.max(d) }) / scale
+    largest(a.iter().zip(b).map(|(x, y)| (x - y).abs())) / scale
+}
+
+/// The largest value, NaN where any is NaN (`f64::max` would drop it), 0 for none.
+fn largest(values: impl Iterator<Item = f64>) -> f64 {
+    values.fold(0.0, |m, d| if d.is_nan() || m.is_nan() { f64::NAN } else { m.max(d) })
 }
 
 /// Each float parameter's gradient in visiting order (empty where it has none).
@@ -205,5 +210,6 @@ mod tests {
         assert_eq!(relative_diff(&[2.0, -4.0], &[2.5, -4.0]), 0.125);
         assert!(relative_diff(&[1.0], &[1.0, 2.0]).is_nan());
         assert!(relative_diff(&[1.0], &[f64::NAN]).is_nan());
+        assert!(largest([0.5, f64::NAN, 0.1].into_iter()).is_nan() && largest(std::iter::empty()) == 0.0);
     }
 }

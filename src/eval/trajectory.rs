@@ -103,8 +103,8 @@ pub fn relative_to_first(world_from_cam: &[Matrix4<f64>]) -> Vec<Matrix4<f64>> {
 }
 
 /// Pairs each predicted pose with the ground-truth pose nearest in time, where that is
-/// within `max_gap_s` seconds (TUM's `associate.py` rule); unpaired predictions are
-/// left out. Returns the paired `(pred, gt)` poses, in the prediction's order.
+/// within `max_gap_s` seconds (a ground-truth pose may serve several predictions, unlike
+/// TUM's one-to-one `associate.py`); unpaired predictions are left out. Returns the paired `(pred, gt)` poses, in the prediction's order.
 pub fn pair_by_timestamp(
     pred: &[(f64, Matrix4<f64>)],
     gt: &[(f64, Matrix4<f64>)],
