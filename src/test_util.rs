@@ -31,11 +31,12 @@ pub fn assert_close_slices(a: &[f64], b: &[f64], tol: f64) {
     }
 }
 
-/// `max |a_i - b_i|` over two slices of one length (0 for empty ones).
+/// `max |a_i - b_i|` over two slices of one length (0 for empty ones); NaN where any
+/// difference is NaN (`f64::max` alone would drop it and let a NaN pass a tolerance).
 #[track_caller]
 pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "length differs");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, |m, d| if d.is_nan() || m.is_nan() { f64::NAN } else { m.max(d) })
 }
 
 /// Checks the autodiff gradient of the scalar `f(x)` against central differences in

@@ -28,6 +28,12 @@ fn run_ok(args: &[&str]) -> String {
     stderr
 }
 
+/// `max |a_i - b_i|`, NaN where any difference is NaN (so that NaN fails a tolerance).
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "length differs");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, |m, d| if d.is_nan() || m.is_nan() { f32::NAN } else { m.max(d) })
+}
+
 fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
@@ -103,7 +109,7 @@ fn train_and_predict_run_on_wgpu() {
         let read = |d: &Path| indoor_geonet::io::read_depth_npy(&d.join(&name)).unwrap().data_m;
         let (x, y) = (read(&a), read(&b));
         let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let d = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0f32, |m, d| if d.is_nan() { f32::NAN } else { m.max(d) });
+        let d = max_abs_diff(&x, &y);
         assert!(d <= 1e-4 * scale && scale.is_finite(), "{name:?}: depth differs by {d} of {scale}");
         compared += 1;
     }
@@ -129,7 +135,7 @@ fn bilinear_sampling_agrees_with_the_cpu() {
     let reference = run(&cpu);
     for (name, device) in [("plain", gpu.clone()), ("autodiff", gpu.clone().autodiff())] {
         let got = run(&device);
-        let d = reference.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, |m, d| if d.is_nan() { f32::NAN } else { m.max(d) });
+        let d = max_abs_diff(&reference, &got);
         assert!(d < 1e-5, "{name}: differs by {d}: {:?} vs {:?}", &reference[..8], &got[..8]);
     }
 }

@@ -87,7 +87,7 @@ pub fn compare_devices(
         Ok(rmse.into_iter().chain(ssim).collect())
     };
     let (ra, rb) = (recon(reference.0)?, recon(other.0)?);
-    let recon_rel_diff = largest(ra.iter().zip(&rb).map(|(a, b)| (a - b).abs() / a.abs().max(1e-12)));
+    let recon_rel_diff = each_relative_diff(&ra, &rb);
 
     // One training step's losses and gradients.
     let step = |device: &Device| -> Result<([f64; 4], Vec<Vec<f64>>)> {
@@ -102,7 +102,7 @@ pub fn compare_devices(
     };
     let (loss_reference, grads_reference) = step(reference.0)?;
     let (loss_other, grads_other) = step(other.0)?;
-    let loss_rel_diff = loss_reference.iter().zip(&loss_other).map(|(a, b)| (a - b).abs() / a.abs().max(1e-12)).fold(0.0, f64::max);
+    let loss_rel_diff = each_relative_diff(&loss_reference, &loss_other);
     let one_sided = grads_reference.iter().zip(&grads_other).any(|(a, b)| a.len() != b.len());
     let pairs: Vec<(&Vec<f64>, &Vec<f64>)> = grads_reference.iter().zip(&grads_other).filter(|(a, _)| !a.is_empty()).collect();
     if grads_reference.len() != grads_other.len() || one_sided {
@@ -154,6 +154,11 @@ fn relative_diff(a: &[f64], b: &[f64]) -> f64 {
     }
     let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-30);
     largest(a.iter().zip(b).map(|(x, y)| (x - y).abs())) / scale
+}
+
+/// `max_i |a_i - b_i| / |a_i|`: each value to its own magnitude (NaN where any is).
+fn each_relative_diff(a: &[f64], b: &[f64]) -> f64 {
+    largest(a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1e-12)))
 }
 
 /// The largest value, NaN where any is NaN (`f64::max` would drop it), 0 for none.
@@ -211,5 +216,7 @@ mod tests {
         assert!(relative_diff(&[1.0], &[1.0, 2.0]).is_nan());
         assert!(relative_diff(&[1.0], &[f64::NAN]).is_nan());
         assert!(largest([0.5, f64::NAN, 0.1].into_iter()).is_nan() && largest(std::iter::empty()) == 0.0);
+        assert_eq!(each_relative_diff(&[2.0, -4.0], &[2.5, -5.0]), 0.25);
+        assert!(each_relative_diff(&[2.0, 1.0], &[2.0, f64::NAN]).is_nan());
     }
 }
