@@ -160,12 +160,11 @@ fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -
     c.log_every = 10;
     c.checkpoint_every = 50;
     c.validate_every = (steps / 6).max(1);
-    // Moving the disparity heads to metric scale within a short schedule needs a
-    // larger step still (at 1e-3 WSup's mean abs_rel over 3 seeds was the same, 0.228,
-    // and its ATE no better).
-    if mode == TrainMode::Wsup {
-        c.optim.lr = 3e-3;
-    }
+    // WSup starts from UnSup brought to metric depth (`init_metric_scale`) rather than
+    // moving the scale itself, which took lr 3e-3 to finish in 300 steps: WSup's
+    // held-out abs_rel went from 0.230 / 0.236 / 0.219 (3 seeds) to 0.195 / 0.207 /
+    // 0.187 (docs/diagnostics.md, item 15).
+    c.init_metric_scale = mode == TrainMode::Wsup;
     c
 }
 

@@ -83,6 +83,15 @@ pub struct ExperimentRecipe {
     /// snippets of one room the networks memorise the frames; with it UnSup's final
     /// model went from 1.04x to 0.86x the constant's test abs_rel (seed 0; seed 1: 0.91x).
     pub augment: bool,
+    /// WSup starts from UnSup rescaled to the training split's recorded depth
+    /// (`init_metric_scale`): without it, the weak supervision spends WSup's steps
+    /// moving the depth scale while PoseNet's translations lag (measured in
+    /// docs/diagnostics.md, item 15).
+    pub init_metric_scale: bool,
+    /// Training-configuration overrides applied to every run, as `train --set`
+    /// (`experiment --set`); none by default.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub overrides: Vec<String>,
 }
 
 impl Default for ExperimentRecipe {
@@ -104,12 +113,14 @@ impl Default for ExperimentRecipe {
             seed: 0,
             num_scales: 1,
             augment: true,
+            init_metric_scale: true,
+            overrides: Vec::new(),
         }
     }
 }
 
 impl ExperimentRecipe {
-    fn run(&self, data: &Path, out: &Path, mode: TrainMode, steps: u64) -> TrainConfig {
+    fn run(&self, data: &Path, out: &Path, mode: TrainMode, steps: u64) -> Result<TrainConfig> {
         let mut c = TrainConfig {
             data: data.to_path_buf(),
             out_dir: out.to_path_buf(),
@@ -127,7 +138,8 @@ impl ExperimentRecipe {
         c.loss.smoothness_weight = self.smoothness_weight;
         c.loss.num_scales = self.num_scales;
         c.augment = self.augment;
-        c
+        c.init_metric_scale = self.init_metric_scale;
+        c.with_overrides(&self.overrides)
     }
 }
 
@@ -164,14 +176,14 @@ pub fn run_experiment(
     let invocation = TrainInvocation { resume: true, progress };
 
     eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps)", recipe.unsup_steps);
-    let unsup = train(&recipe.run(train_data, &out.join("runs/unsup"), TrainMode::Unsup, recipe.unsup_steps), &invocation)?;
+    let unsup = train(&recipe.run(train_data, &out.join("runs/unsup"), TrainMode::Unsup, recipe.unsup_steps)?, &invocation)?;
     eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps)", recipe.wsup_steps);
-    let mut wsup_config = recipe.run(train_data, &out.join("runs/wsup"), TrainMode::Wsup, recipe.wsup_steps);
+    let mut wsup_config = recipe.run(train_data, &out.join("runs/wsup"), TrainMode::Wsup, recipe.wsup_steps)?;
     wsup_config.init_from = Some(unsup.model_path.clone());
     let wsup = train(&wsup_config, &invocation)?;
     let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
     eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps)");
-    let mut sup_config = recipe.run(train_data, &out.join("runs/supervised"), TrainMode::Wsup, sup_steps);
+    let mut sup_config = recipe.run(train_data, &out.join("runs/supervised"), TrainMode::Wsup, sup_steps)?;
     (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
     let sup = train(&sup_config, &invocation)?;
 

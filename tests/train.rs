@@ -115,6 +115,33 @@ fn unsupervised_then_weakly_supervised_training() {
         trained.depth_rmse.unwrap()
     );
     assert!(trained_w.depth_rmse.unwrap() < trained.depth_rmse.unwrap());
+
+    // init_metric_scale: WSup starts from the unsupervised model rescaled to the
+    // recorded depth, with its view synthesis unchanged.
+    let mut rescaled = fast_config(&data, &dir.path().join("wsup_rescaled"), 1);
+    rescaled.mode = TrainMode::Wsup;
+    rescaled.init_from = Some(out.model_path.clone());
+    rescaled.init_metric_scale = true;
+    rescaled.optim.lr = 1e-12;
+    train(&rescaled, &TrainInvocation::default()).unwrap();
+    let init = rescaled.out_dir.join("init_metric_scale.safetensors");
+    let log = std::fs::read_to_string(rescaled.out_dir.join("log.jsonl")).unwrap();
+    let line = log.lines().find(|l| l.contains("\"kind\":\"init_metric_scale\"")).expect("the rescale is logged");
+    let logged: serde_json::Value = serde_json::from_str(line).unwrap();
+    let scale = logged["scale"].as_f64().unwrap();
+    assert!((scale / ratio_u - 1.0).abs() < 0.25, "logged scale {scale} vs the unsupervised model's median ratio {ratio_u}");
+    let ratio_init = median_ratio(&init, &data);
+    assert!((ratio_init - 1.0).abs() < 0.2, "rescaled median ratio {ratio_init} (before: {ratio_u})");
+    let at_init = validation_of(Some(&init), &rescaled);
+    assert!(
+        (at_init.photometric - trained.photometric).abs() < 1e-4 * trained.photometric,
+        "photometric {} after rescaling vs {} before",
+        at_init.photometric,
+        trained.photometric
+    );
+    // The run's own checkpoints keep the rescaled heads and load without being told.
+    let (_, meta) = load_checkpoint(&rescaled.out_dir.join("model.safetensors"), &Device::flex(), None).unwrap();
+    assert!((meta.model.depth.disp_scale * scale - unsup.model.model_config().depth.disp_scale).abs() < 1e-9);
 }
 
 #[test]

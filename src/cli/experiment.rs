@@ -46,6 +46,10 @@ pub struct ExperimentArgs {
     /// Seed of weights and data order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Override a training-configuration field of every run, as `train --set` (e.g.
+    /// `--set init_metric_scale=false`); repeatable, recorded in `recipe.toml`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
@@ -61,6 +65,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
         seed: args.seed,
+        overrides: args.overrides.clone(),
         ..Default::default()
     };
     let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));

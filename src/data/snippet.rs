@@ -237,6 +237,14 @@ pub struct SnippetDataset {
 }
 
 impl SnippetDataset {
+    /// The snippets at `indices` (in that order), as a dataset of their own.
+    ///
+    /// # Panics
+    /// When an index is out of range.
+    pub fn subset(&self, indices: &[usize]) -> Self {
+        Self { entries: indices.iter().map(|&i| self.entries[i].clone()).collect(), ..self.clone() }
+    }
+
     /// Opens split `split` (`train` or `val`, i.e. the list `<root>/<split>.txt`).
     /// The snippet length comes from `snippet_len` when given, else from
     /// `snippets.json`. Errors: a missing list or metadata, a malformed list line (with

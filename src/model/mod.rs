@@ -7,6 +7,7 @@ mod depth_net;
 mod import;
 mod layers;
 mod pose_net;
+mod rescale;
 mod resnet;
 mod summary;
 
@@ -16,6 +17,7 @@ pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
 pub use import::{ImportReport, import_torchvision_encoder};
 pub use layers::{ConvBnRelu, fold_batch_norm};
 pub use pose_net::{POSE_CHANNELS, POSE_KERNELS, POSE_OUTPUT_SCALE, PoseNet, PoseNetConfig};
+pub use rescale::rescale_depth;
 pub use resnet::{BasicBlock, Block, Bottleneck, Downsample, EncoderKind, ResNetEncoder, ResNetSpec};
 pub use summary::{LayerSummary, summarize};
 

@@ -173,6 +173,13 @@ pub struct TrainConfig {
     /// Initialise both networks from this checkpoint (e.g. the unsupervised model the
     /// weakly supervised one starts from, as in the paper).
     pub init_from: Option<PathBuf>,
+    /// Before a weakly supervised run from `init_from`, multiply the initial model's
+    /// depth and PoseNet's translations by the median ratio of recorded to predicted
+    /// depth on the training split (`model::rescale_depth`), so that L_W does not have
+    /// to move a self-supervised model's free scale while PoseNet lags behind. Off by
+    /// default (the paper fine-tunes the model as it is); the demo and `experiment`
+    /// turn it on.
+    pub init_metric_scale: bool,
     /// Import a torchvision ResNet state dict (e.g. ImageNet weights) into the encoder.
     pub imagenet: Option<PathBuf>,
     /// Architecture.
@@ -203,6 +210,7 @@ impl Default for TrainConfig {
             max_val_samples: 0,
             val_max_depth_m: None,
             init_from: None,
+            init_metric_scale: false,
             imagenet: None,
             model: ModelOptions::default(),
             loss: LossConfig::default(),

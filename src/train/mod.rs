@@ -10,6 +10,7 @@
 mod adam;
 mod config;
 mod log;
+mod metric_scale;
 pub mod run_state;
 mod step;
 mod validate;
@@ -17,6 +18,7 @@ mod validate;
 pub use adam::FusedAdam;
 pub use config::{LrSchedule, ModelOptions, OptimConfig, TrainConfig, TrainMode};
 pub use log::RunLog;
+pub use metric_scale::{MetricRescale, rescale_to_recorded_depth};
 pub use step::{batch_losses, block_gradient_norms, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction};
 pub use validate::{Validation, validate};
 
@@ -158,11 +160,14 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let mut model_config = config.model.model_config();
     // ImageNet weights expect ImageNet-normalised input; a run initialised from such a
     // model keeps its input normalisation.
-    model_config.depth.imagenet_input = config.imagenet.is_some()
-        || match &config.init_from {
-            Some(p) => crate::model::read_checkpoint_meta(p)?.model.depth.imagenet_input,
-            None => false,
-        };
+    model_config.depth.imagenet_input = config.imagenet.is_some();
+    if let Some(p) = &config.init_from {
+        let init = crate::model::read_checkpoint_meta(p)?.model.depth;
+        model_config.depth.imagenet_input |= init.imagenet_input;
+        // The disparity heads' range is the initial model's (a model rescaled by
+        // `init_metric_scale` has its own).
+        (model_config.depth.disp_scale, model_config.depth.min_disp) = (init.disp_scale, init.min_disp);
+    }
     let (h, w) = (model_config.height, model_config.width);
     let n = model_config.seq_len;
     let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
@@ -214,8 +219,28 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     }
     device.seed(config.seed);
     let mut model = model_config.init(&device);
+    let mut rescaled_init = None;
     if let Some(path) = &config.init_from {
-        model = load_checkpoint(path, &device, Some(&model_config))?.0;
+        let mut init = path.clone();
+        if config.init_metric_scale && supervised {
+            let (m, _) = load_checkpoint(path, &scoring, Some(&model_config))?;
+            match rescale_to_recorded_depth(&m, &model_config, loader.dataset(), (h, w), &val_caps, &scoring)? {
+                Some((m, c, r)) => {
+                    init = out.join("init_metric_scale.safetensors");
+                    save_checkpoint(&init, &m, &CheckpointMeta::new(c.clone(), "init-metric-scale", 0))?;
+                    eprintln!(
+                        "init_metric_scale: depth and translations of {} multiplied by {:.3} (median over {} frames)",
+                        path.display(),
+                        r.scale,
+                        r.frames
+                    );
+                    model_config = c;
+                    rescaled_init = Some(r);
+                }
+                None => eprintln!("warning: init_metric_scale: no sampled training frame has recorded depth; the model is not rescaled"),
+            }
+        }
+        model = load_checkpoint(&init, &device, Some(&model_config))?.0;
         eprintln!("initialised from {}", path.display());
     }
     if let Some(path) = &config.imagenet {
@@ -238,6 +263,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
     let loss_config = config.effective_loss();
     let mut log = RunLog::open(&out.join("log.jsonl"))?;
+    if let Some(r) = &rescaled_init {
+        log.write(&json!({"kind": "init_metric_scale", "scale": r.scale, "frames": r.frames}))?;
+    }
     let bar = invocation.progress.then(|| {
         let bar = indicatif::ProgressBar::new(total_steps);
         bar.set_style(
