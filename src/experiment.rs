@@ -37,6 +37,7 @@ pub fn prepare_recordings(
     let config = PrepareConfig {
         snippet_len: recipe.seq_len,
         stride: recipe.stride,
+        min_baseline_m: recipe.min_baseline_m,
         height: recipe.height,
         width: recipe.width,
         val_fraction,
@@ -51,8 +52,12 @@ pub fn prepare_recordings(
 pub struct ExperimentRecipe {
     /// Frames per snippet.
     pub seq_len: usize,
-    /// Source frames between snippet frames.
+    /// Source frames between snippet frames (with `min_baseline_m`, the fewest).
     pub stride: usize,
+    /// Neighbours chosen by camera travel, metres per snippet step (`prepare
+    /// --min-baseline`), where the recordings have poses; none: the fixed stride.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_baseline_m: Option<f64>,
     /// Snippet height, pixels.
     pub height: usize,
     /// Snippet width, pixels.
@@ -102,6 +107,7 @@ impl Default for ExperimentRecipe {
         Self {
             seq_len: 3,
             stride: 10,
+            min_baseline_m: None,
             height: 48,
             width: 64,
             encoder: EncoderKind::Tiny,

@@ -28,6 +28,10 @@ pub struct ExperimentArgs {
     /// Source frames between snippet frames.
     #[arg(long, default_value_t = ExperimentRecipe::default().stride)]
     pub stride: usize,
+    /// Choose snippet frames by camera travel instead, metres per step (see `prepare
+    /// --min-baseline`; recordings with poses only).
+    #[arg(long, value_name = "METRES")]
+    pub min_baseline: Option<f64>,
     /// Snippet height, pixels.
     #[arg(long, default_value_t = ExperimentRecipe::default().height)]
     pub height: usize,
@@ -59,6 +63,7 @@ pub struct ExperimentArgs {
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let recipe = ExperimentRecipe {
         stride: args.stride,
+        min_baseline_m: args.min_baseline,
         height: args.height,
         width: args.width,
         encoder: args.encoder,

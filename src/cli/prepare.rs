@@ -27,6 +27,14 @@ pub struct PrepareArgs {
     /// Source frames between consecutive frames of a snippet (7-Scenes at 30 Hz: 5-10).
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
+    /// Choose the neighbours by camera travel instead: neighbour k on each side is the
+    /// first frame (at least k strides away) whose camera lies k times this many metres
+    /// from the reference's. Needs every frame's pose (else the stride, with a warning).
+    #[arg(long, value_name = "METRES")]
+    pub min_baseline: Option<f64>,
+    /// With --min-baseline: search at most this many frames per neighbour step.
+    #[arg(long, default_value_t = 60)]
+    pub max_gap: usize,
     /// Source frames between the reference frames of consecutive snippets.
     #[arg(long, default_value_t = 1)]
     pub step: usize,
@@ -139,6 +147,8 @@ impl PrepareArgs {
         PrepareConfig {
             snippet_len: self.snippet_len,
             stride: self.stride,
+            min_baseline_m: self.min_baseline,
+            max_gap: self.max_gap,
             step: self.step,
             height: self.height.unwrap_or(defaults.height),
             width: self.width.unwrap_or(defaults.width),

@@ -7,7 +7,7 @@ use std::sync::Mutex;
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
-use super::reader::SequenceReader;
+use super::reader::{Sequence, SequenceReader};
 use super::resize::{resize_depth_valid_mean, resize_rgb_area};
 use super::snippet::{
     INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet,
@@ -25,8 +25,19 @@ pub struct PrepareConfig {
     pub out: PathBuf,
     /// Frames per snippet, N: 3 or 5 (paper: 5).
     pub snippet_len: usize,
-    /// Source frames between consecutive frames of a snippet (1 = consecutive).
+    /// Source frames between consecutive frames of a snippet (1 = consecutive); with
+    /// `min_baseline_m`, the fewest.
     pub stride: usize,
+    /// Choose each snippet's neighbours by camera travel instead of a fixed stride
+    /// (sequences with every pose known; others keep the stride, with a warning):
+    /// neighbour k on each side of the reference is the first frame at least k
+    /// `stride`s away whose camera centre lies at least k times this many metres from
+    /// the reference's, searched up to k `max_gap` frames away; a reference without
+    /// such neighbours on both sides makes no snippet. Gives every snippet about the
+    /// same parallax where the camera's speed varies (stops, slow turns).
+    pub min_baseline_m: Option<f64>,
+    /// The search limit of `min_baseline_m`, frames per neighbour step.
+    pub max_gap: usize,
     /// Source frames between the reference frames of consecutive snippets (1 = every
     /// frame is a reference once, as SfMLearner does).
     pub step: usize,
@@ -66,6 +77,8 @@ impl PrepareConfig {
             out: out.into(),
             snippet_len: 5,
             stride: 1,
+            min_baseline_m: None,
+            max_gap: 60,
             step: 1,
             height: 144,
             width: 256,
@@ -93,6 +106,14 @@ impl PrepareConfig {
         }
         if self.stride == 0 || self.step == 0 {
             return Err(Error::invalid("--stride/--step", "must be at least 1"));
+        }
+        if let Some(b) = self.min_baseline_m
+            && !(b.is_finite() && b > 0.0)
+        {
+            return Err(Error::invalid("--min-baseline", format!("must be a positive number of metres, found {b}")));
+        }
+        if self.max_gap < self.stride {
+            return Err(Error::invalid("--max-gap", format!("must be at least the stride ({}), found {}", self.stride, self.max_gap)));
         }
         if self.height < 2 || self.width < 2 {
             return Err(Error::invalid("--height/--width", format!("must be at least 2, found {}x{}", self.width, self.height)));
@@ -199,6 +220,7 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         height: config.height,
         width: config.width,
         stride: config.stride,
+        min_baseline_m: config.min_baseline_m,
         depth_units_per_m: depth_units_for_range(config.max_depth_m),
         max_depth_m: config.max_depth_m,
         pose_convention: POSE_CONVENTION.into(),
@@ -218,7 +240,7 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         write_atomic(&meta_path, |f| f.write_all(text.as_bytes()))?;
     }
 
-    let total: usize = readers.iter().map(|r| candidates(r.sequence().frames.len(), config).len()).sum();
+    let total: usize = readers.iter().map(|r| candidates(r.sequence(), config).len()).sum();
     let bar = if config.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} snippets ({eta})")
@@ -267,13 +289,43 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
     Ok(summary)
 }
 
-/// The reference frame indices of all candidate snippets of a sequence of `len` frames.
-fn candidates(len: usize, config: &PrepareConfig) -> Vec<usize> {
-    let half = config.snippet_len / 2 * config.stride;
-    if len < 2 * half + 1 {
-        return Vec::new();
+/// The frame indices of every candidate snippet of `seq` (time order, the reference in
+/// the middle): a fixed stride, or chosen by baseline (`min_baseline_m`) where every
+/// pose is known.
+fn candidates(seq: &Sequence, config: &PrepareConfig) -> Vec<Vec<usize>> {
+    let len = seq.frames.len();
+    let m = config.snippet_len / 2;
+    let centres: Option<Vec<nalgebra::Vector3<f64>>> =
+        seq.frames.iter().map(|f| f.world_from_cam.map(|p| p.fixed_view::<3, 1>(0, 3).into_owned())).collect();
+    let (Some(baseline), Some(centres)) = (config.min_baseline_m, centres) else {
+        let half = m * config.stride;
+        if len < 2 * half + 1 {
+            return Vec::new();
+        }
+        return (half..len - half)
+            .step_by(config.step)
+            .map(|r| (0..config.snippet_len).map(|k| r - half + k * config.stride).collect())
+            .collect();
+    };
+    let mut out = Vec::new();
+    'refs: for r in (0..len).step_by(config.step) {
+        let mut frames = vec![r];
+        for dir in [-1i64, 1] {
+            let mut last = 0i64;
+            for k in 1..=m as i64 {
+                let found = (last + 1..=k * config.max_gap as i64).filter(|d| *d >= k * config.stride as i64).find(|d| {
+                    let j = r as i64 + dir * d;
+                    (0..len as i64).contains(&j) && (centres[j as usize] - centres[r]).norm() >= k as f64 * baseline
+                });
+                let Some(d) = found else { continue 'refs };
+                frames.push((r as i64 + dir * d) as usize);
+                last = d;
+            }
+        }
+        frames.sort_unstable();
+        out.push(frames);
     }
-    (half..len - half).step_by(config.step).collect()
+    out
 }
 
 fn prepare_sequence(
@@ -286,18 +338,26 @@ fn prepare_sequence(
     lists: &mut BTreeMap<&'static str, Vec<(String, String)>>,
 ) -> Result<()> {
     let seq = reader.sequence();
-    let half = config.snippet_len / 2 * config.stride;
-    let refs = candidates(seq.frames.len(), config);
-    if refs.is_empty() {
+    if config.min_baseline_m.is_some() && seq.frames.iter().any(|f| f.world_from_cam.is_none()) {
         let msg = format!(
-            "sequence {name}: {} frames are too few for one snippet of {} frames at stride {}",
-            seq.frames.len(),
-            config.snippet_len,
+            "sequence {name}: --min-baseline needs every frame's pose and some are unknown; its snippets use --stride {}",
             config.stride
         );
         warn(bar, summary, msg);
+    }
+    let snippets = candidates(seq, config);
+    if snippets.is_empty() {
+        let how = match config.min_baseline_m {
+            Some(b) => format!("with {b} m between snippet frames (at most {} frames apart)", config.max_gap),
+            None => format!("at stride {}", config.stride),
+        };
+        let msg =
+            format!("sequence {name}: {} frames are too few for one snippet of {} frames {how}", seq.frames.len(), config.snippet_len);
+        warn(bar, summary, msg);
         return Ok(());
     }
+    let refs: Vec<usize> = snippets.iter().map(|f| f[f.len() / 2]).collect();
+    let frames_of: HashMap<usize, &Vec<usize>> = refs.iter().copied().zip(&snippets).collect();
     // Split: the last val_fraction of the snippets go to val; training snippets must end
     // before the first validation frame.
     let mut split: Vec<Option<&'static str>> = vec![Some("train"); refs.len()];
@@ -306,11 +366,11 @@ fn prepare_sequence(
     } else if config.val_fraction > 0.0 {
         let n_val = ((refs.len() as f64 * config.val_fraction).ceil() as usize).min(refs.len());
         let first_val = refs.len() - n_val;
-        let cut = refs[first_val] - half;
-        for (k, r) in refs.iter().enumerate() {
+        let cut = snippets[first_val][0];
+        for (k, frames) in snippets.iter().enumerate() {
             if k >= first_val {
                 split[k] = Some("val");
-            } else if r + half >= cut {
+            } else if frames[frames.len() - 1] >= cut {
                 split[k] = None;
                 summary.dropped_split_gap += 1;
             }
@@ -341,11 +401,10 @@ fn prepare_sequence(
             continue;
         }
         // Decode the frames this chunk needs that are not cached yet.
-        let lowest = todo[0].0 - half;
+        let lowest = frames_of[&todo[0].0][0];
         cache.retain(|&i, _| i >= lowest);
         let needed: Vec<usize> = {
-            let mut set: Vec<usize> =
-                todo.iter().flat_map(|&(r, _)| (0..config.snippet_len).map(move |k| r - half + k * config.stride)).collect();
+            let mut set: Vec<usize> = todo.iter().flat_map(|&(r, _)| frames_of[&r].iter().copied()).collect();
             set.sort_unstable();
             set.dedup();
             set.retain(|i| !cache.contains_key(i));
@@ -390,8 +449,7 @@ fn prepare_sequence(
         let results: Vec<Result<Outcome>> = todo
             .par_iter()
             .map(|&(r, _)| {
-                let frames: Option<Vec<&PreparedFrame>> =
-                    (0..config.snippet_len).map(|k| cache.get(&(r - half + k * config.stride)).and_then(|f| f.as_ref())).collect();
+                let frames: Option<Vec<&PreparedFrame>> = frames_of[&r].iter().map(|i| cache.get(i).and_then(|f| f.as_ref())).collect();
                 let Some(frames) = frames else { return Ok(Outcome::BadFrame) };
                 if config.drop_static && is_static(&frames, config) {
                     return Ok(Outcome::Static);
@@ -497,17 +555,67 @@ fn is_static(frames: &[&PreparedFrame], config: &PrepareConfig) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::reader::{DepthFormat, FrameEntry};
+    use crate::geometry::Intrinsics;
+
+    fn sequence(len: usize, speed: impl Fn(usize) -> f64) -> Sequence {
+        let mut x = 0.0;
+        let frames = (0..len)
+            .map(|i| {
+                x += speed(i);
+                let mut pose = Matrix4::identity();
+                pose[(0, 3)] = x;
+                FrameEntry { timestamp_s: i as f64, rgb_path: format!("{i}.png").into(), depth_path: None, world_from_cam: Some(pose) }
+            })
+            .collect();
+        Sequence { name: "s".into(), intrinsics: Intrinsics::new(1.0, 1.0, 0.5, 0.5), depth_format: DepthFormat::millimetres(), frames }
+    }
 
     #[test]
     fn candidates_cover_the_sequence() {
+        let refs =
+            |len: usize, c: &PrepareConfig| candidates(&sequence(len, |_| 0.01), c).iter().map(|f| f[f.len() / 2]).collect::<Vec<_>>();
         let mut c = PrepareConfig::new("x");
         c.snippet_len = 3;
-        assert_eq!(candidates(5, &c), vec![1, 2, 3]);
+        assert_eq!(refs(5, &c), vec![1, 2, 3]);
         c.stride = 2;
-        assert_eq!(candidates(5, &c), vec![2]);
+        assert_eq!(refs(5, &c), vec![2]);
+        assert_eq!(candidates(&sequence(5, |_| 0.01), &c), vec![vec![0, 2, 4]]);
         c.step = 2;
         c.snippet_len = 5;
-        assert_eq!(candidates(12, &c), vec![4, 6]);
-        assert!(candidates(3, &c).is_empty());
+        assert_eq!(refs(12, &c), vec![4, 6]);
+        assert!(refs(3, &c).is_empty());
+    }
+
+    #[test]
+    fn neighbours_by_baseline_follow_the_camera_speed() {
+        // 1 cm a frame for 20 frames, then 5 cm a frame (camera centre at frame i is the
+        // sum of the speeds up to i).
+        let seq = sequence(40, |i| if i < 20 { 0.01 } else { 0.05 });
+        let mut c = PrepareConfig::new("x");
+        (c.snippet_len, c.min_baseline_m, c.max_gap) = (3, Some(0.095), 15);
+        let snippets = candidates(&seq, &c);
+        let of = |r: usize| snippets.iter().find(|f| f[1] == r).cloned();
+        // Slow part: 10 frames each way for 10 cm.
+        assert_eq!(of(10), Some(vec![0, 10, 20]));
+        // Fast part: 2 frames for 10 cm.
+        assert_eq!(of(30), Some(vec![28, 30, 32]));
+        // Too close to the start for 10 cm behind it.
+        assert_eq!(of(5), None);
+        // Five frames: the second neighbour on each side needs 2 x the baseline.
+        c.snippet_len = 5;
+        let five = candidates(&seq, &c);
+        assert_eq!(five.iter().find(|f| f[2] == 30).cloned(), Some(vec![26, 28, 30, 32, 34]));
+        // The search stops at max_gap frames per neighbour step.
+        c.max_gap = 5;
+        assert!(candidates(&seq, &c).iter().all(|f| f[2] >= 20), "{:?}", candidates(&seq, &c));
+        // At least `stride` frames apart, however fast the camera.
+        (c.snippet_len, c.stride, c.max_gap) = (3, 4, 15);
+        assert_eq!(candidates(&seq, &c).into_iter().find(|f| f[1] == 30), Some(vec![26, 30, 34]));
+        // Without every pose: the fixed stride.
+        let mut blind = seq.clone();
+        blind.frames[7].world_from_cam = None;
+        assert_eq!(candidates(&blind, &c).into_iter().find(|f| f[1] == 30), Some(vec![26, 30, 34]));
+        assert_eq!(candidates(&blind, &c)[0], vec![0, 4, 8]);
     }
 }

@@ -65,8 +65,13 @@ pub struct SnippetMeta {
     pub height: usize,
     /// Width of one frame, pixels (the strip is N times wider).
     pub width: usize,
-    /// Source frames between consecutive snippet frames (1 = consecutive frames).
+    /// Source frames between consecutive snippet frames (1 = consecutive frames); with
+    /// `min_baseline_m`, the fewest.
     pub stride: usize,
+    /// Neighbours chosen by camera travel, metres per snippet step (`prepare
+    /// --min-baseline`); absent for a fixed stride.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_baseline_m: Option<f64>,
     /// Units per metre of the `_depth.png` strips.
     pub depth_units_per_m: f64,
     /// The dataset's depth range, metres: validation during training scores depth up
