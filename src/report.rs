@@ -113,14 +113,17 @@ pub fn write_figures(
     Ok(rows)
 }
 
-/// Tiles images (rows of file names in `dir`) into one picture, each scaled up 3x.
-pub fn write_montage(dir: &Path, rows: &[Vec<String>], out: &Path) -> Result<()> {
+/// Tiles images (rows of file names in `dir`) into one picture, each scaled up 3x, under
+/// a strip of column `titles` (none when empty).
+pub fn write_montage(dir: &Path, rows: &[Vec<String>], titles: &[String], out: &Path) -> Result<()> {
     const SCALE: usize = 3;
     const GAP: usize = 4;
+    const TITLE: usize = 24;
     let first = read_rgb(&dir.join(&rows[0][0]))?;
     let (tw, th) = (first.width * SCALE, first.height * SCALE);
     let cols = rows.iter().map(|r| r.len()).max().unwrap_or(1);
-    let (w, h) = (cols * (tw + GAP) - GAP, rows.len() * (th + GAP) - GAP);
+    let top = if titles.is_empty() { 0 } else { TITLE };
+    let (w, h) = (cols * (tw + GAP) - GAP, top + rows.len() * (th + GAP) - GAP);
     let mut bytes = vec![255u8; w * h * 3];
     for (r, row) in rows.iter().enumerate() {
         for (c, file) in row.iter().enumerate() {
@@ -129,13 +132,19 @@ pub fn write_montage(dir: &Path, rows: &[Vec<String>], out: &Path) -> Result<()>
             for y in 0..th.min(img.height * SCALE) {
                 for x in 0..tw.min(img.width * SCALE) {
                     let src = (y / SCALE) * img.width + x / SCALE;
-                    let dst = ((r * (th + GAP) + y) * w + c * (tw + GAP) + x) * 3;
+                    let dst = ((top + r * (th + GAP) + y) * w + c * (tw + GAP) + x) * 3;
                     for ch in 0..3 {
                         bytes[dst + ch] = (img.data[ch * n + src] * 255.0).round() as u8;
                     }
                 }
             }
         }
+    }
+    if !titles.is_empty() {
+        let columns: Vec<(String, u32, u32)> =
+            titles.iter().enumerate().map(|(c, t)| (t.clone(), (c * (tw + GAP)) as u32, (c * (tw + GAP) + tw) as u32)).collect();
+        crate::io::draw_column_titles(&mut bytes, w as u32, h as u32, &columns, 5, 15)
+            .map_err(|e| Error::format(out, format!("could not draw the column titles: {e}")))?;
     }
     write_png_bytes(out, &bytes, w, h, 3)
 }
@@ -155,8 +164,10 @@ pub fn build_section(
     let fig1: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.gt_depth.clone()], f.depths.clone()].concat()).collect();
     let fig2: Vec<Vec<String>> = figures.iter().map(|f| [vec![f.input.clone(), f.neighbour.clone()], f.synths.clone()].concat()).collect();
     let (figure1, figure2) = (format!("{prefix}figure1.png"), format!("{prefix}figure2.png"));
-    write_montage(&dir, &fig1, &dir.join(&figure1))?;
-    write_montage(&dir, &fig2, &dir.join(&figure2))?;
+    let names: Vec<String> = models.iter().map(|(n, _)| n.to_string()).collect();
+    let titles = |a: &str, b: &str| [vec![a.to_string(), b.to_string()], names.clone()].concat();
+    write_montage(&dir, &fig1, &titles("input", "ground truth"), &dir.join(&figure1))?;
+    write_montage(&dir, &fig2, &titles("reference", "neighbour"), &dir.join(&figure2))?;
     Ok(ReportSection {
         dataset: dataset.to_string(),
         evaluations: models.iter().map(|(n, _)| n.to_string()).zip(evaluations.iter().cloned()).collect(),
@@ -280,41 +291,24 @@ pub fn render_markdown(title: &str, intro: &str, sections: &[ReportSection]) -> 
     s
 }
 
-fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
-}
-
-/// Renders the report as a self-contained HTML page (images referenced from `figures/`).
+/// Renders the report as a self-contained HTML page (images referenced from `figures/`):
+/// the Markdown of [`render_markdown`] converted by `pulldown-cmark` (tables, code
+/// spans and emphasis as the Markdown shows them), in a page with a small stylesheet.
 pub fn render_html(title: &str, intro: &str, sections: &[ReportSection]) -> String {
-    let mut s = format!(
-        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{t}</title>\n<style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}img{{max-width:100%;image-rendering:pixelated}}</style></head><body>\n<h1>{t}</h1>\n<p>{i}</p>\n",
-        t = html_escape(title),
-        i = html_escape(intro)
-    );
-    for sec in sections {
-        s.push_str(&format!("<h2>{}</h2>\n", html_escape(&sec.dataset)));
-        for (caption, (header, rows)) in ["Table 1: depth and pose", "Table 2: novel view synthesis"].iter().zip(tables(sec)) {
-            s.push_str(&format!("<h3>{caption}</h3>\n<table><tr>"));
-            for h in header {
-                s.push_str(&format!("<th>{}</th>", html_escape(h)));
-            }
-            s.push_str("</tr>\n");
-            for r in rows {
-                s.push_str("<tr>");
-                for c in r {
-                    s.push_str(&format!("<td>{}</td>", html_escape(&c)));
-                }
-                s.push_str("</tr>\n");
-            }
-            s.push_str("</table>\n");
-        }
-        s.push_str(&format!(
-            "<h3>Figure 1</h3><img src=\"figures/{}\" alt=\"Figure 1\">\n<h3>Figure 2</h3><img src=\"figures/{}\" alt=\"Figure 2\">\n",
-            sec.figure1, sec.figure2
-        ));
-    }
-    s.push_str("</body></html>\n");
-    s
+    let md = render_markdown(title, intro, sections);
+    let mut body = String::new();
+    // Names and the intro come from users: raw HTML in them is shown as text.
+    let events = pulldown_cmark::Parser::new_ext(&md, pulldown_cmark::Options::ENABLE_TABLES).map(|e| match e {
+        pulldown_cmark::Event::Html(t) | pulldown_cmark::Event::InlineHtml(t) => pulldown_cmark::Event::Text(t),
+        e => e,
+    });
+    pulldown_cmark::html::push_html(&mut body, events);
+    let escaped = title.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;");
+    format!(
+        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{escaped}</title>\n<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}}\
+         table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:4px 8px}}td{{text-align:right}}td:first-child{{text-align:left}}\
+         code{{background:#f3f3f3;padding:0 3px}}img{{max-width:100%;image-rendering:pixelated}}</style></head><body>\n{body}</body></html>\n"
+    )
 }
 
 /// `report`'s job: each named checkpoint (inference networks; all of one snippet length

@@ -31,8 +31,9 @@ fn demo_writes_report_metrics_and_figures() {
         for name in line.split("](figures/").skip(1).map(|s| s.split(')').next().unwrap()) {
             let img = image::open(out.join("figures").join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             if name.starts_with("figure") {
-                // Montages: 4 panels of 3x-scaled 64x48 images per row, 3 rows.
-                assert_eq!((img.width(), img.height()), (4 * 192 + 12, 3 * 144 + 8), "{name}");
+                // Montages: a 24-pixel strip of column titles over 4 panels of 3x-scaled
+                // 64x48 images per row, 3 rows.
+                assert_eq!((img.width(), img.height()), (4 * 192 + 12, 24 + 3 * 144 + 8), "{name}");
             } else {
                 assert_eq!((img.width(), img.height()), (64, 48), "{name}");
             }

@@ -39,7 +39,13 @@ fn odometry_writes_tum_kitti_plot_and_metrics() {
         assert!(metrics[key].as_f64().unwrap().is_finite(), "{key}");
     }
     let png = image::open(out.join("trajectory.png")).unwrap();
-    assert_eq!((png.width(), png.height()), (480, 480));
+    assert_eq!((png.width(), png.height()), (560, 560));
+    // The SVG twin is labelled: axes in metres, a legend, the ATE in the title.
+    let texts = indoor_geonet::io::svg_texts(&std::fs::read_to_string(out.join("trajectory.svg")).unwrap());
+    for label in ["x (m), right", "z (m), forward", "ground truth"] {
+        assert!(texts.iter().any(|t| t == label), "{label} missing from {texts:?}");
+    }
+    assert!(texts.iter().any(|t| t.starts_with("camera trajectory, 11 poses: ATE")), "{texts:?}");
 
     // bf16 convolutions: the same trajectory to bf16's rounding.
     let half = dir.path().join("odo_bf16");

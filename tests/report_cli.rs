@@ -35,6 +35,10 @@ fn report_writes_markdown_html_and_every_figure() {
         assert!(text.contains("Table 1") && text.contains("Table 2") && text.contains("UnSup") && text.contains("WSup"));
     }
     assert_eq!(md.lines().filter(|l| l.starts_with("| UnSup |") || l.starts_with("| WSup |")).count(), 4);
+    // The HTML renders the Markdown: tables, code spans and images, no literal markup.
+    assert!(html.matches("<table>").count() >= 2 && html.contains("<code>"), "{html}");
+    assert!(!html.contains('`') && !html.contains("|---"), "Markdown left unrendered: {html}");
+    assert!(html.contains("<img src=\"figures/d0_figure1.png\""));
     for name in ["d0_figure1.png", "d0_figure2.png"] {
         assert!(md.contains(name) && html.contains(name));
         let img = image::open(out.join("figures").join(name)).unwrap();

@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::eval::{TrajectoryScores, positions, relative_to_first, score_trajectory};
 use crate::geometry::Intrinsics;
 use crate::infer::{Odometry, odometry};
-use crate::io::write_curve_png;
+use crate::io::{Chart, Series, write_chart};
 use crate::model::Precision;
 
 /// Arguments of `indoor-geonet odometry`.
@@ -31,8 +31,8 @@ pub struct OdometryArgs {
     /// Source frames between consecutive frames of a snippet (as in training).
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
-    /// Output folder: trajectory.tum, trajectory.kitti, trajectory.png (and metrics.json
-    /// when the recording has ground-truth poses).
+    /// Output folder: trajectory.tum, trajectory.kitti, trajectory.png and .svg (a
+    /// top-down plot in metres) and metrics.json when the recording has ground-truth poses.
     #[arg(long)]
     pub out: PathBuf,
     /// Number format of the convolutions: `bf16` runs them on the CPU's AMX bf16 units
@@ -61,8 +61,9 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     crate::io::write_atomic(&args.out.join("trajectory.tum"), |f| f.write_all(tum.as_bytes()))?;
     crate::io::write_atomic(&args.out.join("trajectory.kitti"), |f| f.write_all(kitti.as_bytes()))?;
 
-    // Top-down view: x and z of the first camera's frame (y points down).
-    let top = |m: &[Matrix4<f64>]| positions(m).iter().map(|p| (p.x, -p.z)).collect::<Vec<_>>();
+    // Top-down view: x (right) and z (forward) of the first camera's frame, metres.
+    let top = |m: &[Matrix4<f64>]| positions(m).iter().map(|p| (p.x, p.z)).collect::<Vec<_>>();
+    let mut title = format!("camera trajectory, {} poses", trajectory.len());
     let gt: Option<Vec<Matrix4<f64>>> = frame_ids.iter().map(|&i| seq.frames[i].world_from_cam).collect();
     let mut series = vec![];
     if let Some(gt) = &gt {
@@ -70,9 +71,10 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
         let gt_rel = relative_to_first(gt);
         let TrajectoryScores { ate_rmse: ate, alignment: align, rpe_trans_rmse: rpe_t, rpe_rot_deg: rpe_r, .. } =
             score_trajectory(&trajectory, &gt_rel, true, 1);
-        let aligned: Vec<(f64, f64)> = positions(&trajectory).iter().map(|p| align.apply(p)).map(|p| (p.x, -p.z)).collect();
-        series.push(([30, 160, 60], top(&gt_rel)));
-        series.push(([200, 50, 40], aligned));
+        let aligned: Vec<(f64, f64)> = positions(&trajectory).iter().map(|p| align.apply(p)).map(|p| (p.x, p.z)).collect();
+        series.push(Series::line("ground truth", [30, 160, 60], top(&gt_rel)));
+        series.push(Series::line(format!("predicted, sim(3)-aligned (scale {:.2})", align.scale), [200, 50, 40], aligned));
+        title = format!("camera trajectory, {} poses: ATE {ate:.3} m", trajectory.len());
         let metrics =
             json!({"frames": trajectory.len(), "ate_rmse_sim3": ate, "scale": align.scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r});
         crate::io::write_atomic(&args.out.join("metrics.json"), |f| {
@@ -84,10 +86,22 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
             trajectory.len()
         );
     } else {
-        series.push(([200, 50, 40], top(&trajectory)));
+        series.push(Series::line("predicted (model units)", [200, 50, 40], top(&trajectory)));
         println!("{} poses (no ground truth to compare with)", trajectory.len());
     }
-    write_curve_png(&args.out.join("trajectory.png"), &series, 480, 480, true)?;
-    eprintln!("wrote {}/trajectory.{{tum,kitti,png}}", args.out.display());
+    // Without ground truth the trajectory is in the model's units (metres only for a
+    // weakly supervised model).
+    let unit = if gt.is_some() { "m" } else { "model units" };
+    let chart = Chart {
+        title,
+        x_label: format!("x ({unit}), right"),
+        y_label: format!("z ({unit}), forward"),
+        equal_aspect: true,
+        series,
+        ..Default::default()
+    };
+    write_chart(&args.out.join("trajectory.png"), &chart, 560, 560)?;
+    write_chart(&args.out.join("trajectory.svg"), &chart, 560, 560)?;
+    eprintln!("wrote {}/trajectory.{{tum,kitti,png,svg}}", args.out.display());
     Ok(())
 }

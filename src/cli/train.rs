@@ -18,6 +18,11 @@ pub struct TrainArgs {
     /// Print the full configuration (defaults, file and overrides merged) and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// Redraw the run's plots (`loss` and `validation`, PNG and SVG) from
+    /// `<out_dir>/log.jsonl` and exit, e.g. `--config RUN/config.toml --plot-only --set
+    /// loss_plot_log_y=false` for a linear loss axis.
+    #[arg(long)]
+    pub plot_only: bool,
     /// Continue from the newest complete checkpoint in `<out_dir>/checkpoints`.
     #[arg(long)]
     pub resume: bool,
@@ -38,6 +43,11 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     if args.print_config {
         print!("{}", config.to_toml());
+        return Ok(());
+    }
+    if args.plot_only {
+        crate::train::write_run_plots(&config.out_dir, config.loss_plot_log_y)?;
+        eprintln!("wrote {}/{{loss,validation}}.{{png,svg}}", config.out_dir.display());
         return Ok(());
     }
     let outcome = train(&config, &TrainInvocation { resume: args.resume, progress: !args.quiet })?;

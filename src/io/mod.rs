@@ -18,6 +18,8 @@ pub use depth::{
 };
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
 pub use listing::list_files;
-pub use plot::write_curve_png;
+pub use plot::{
+    Chart, Series, Stroke, draw_column_titles, render_rgb, render_svg, smoothed, smoothing_window, svg_texts, write_chart, write_charts,
+};
 pub use ply::write_ply;
 pub use video::{VIDEO_EXTENSIONS, extract_video_frames, is_video};

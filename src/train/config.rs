@@ -157,6 +157,9 @@ pub struct TrainConfig {
     pub augment: bool,
     /// Log the loss terms every this many steps.
     pub log_every: u64,
+    /// `loss.png` on a logarithmic loss axis (the terms differ by orders of magnitude);
+    /// `false` for a linear one.
+    pub loss_plot_log_y: bool,
     /// Write a checkpoint every this many steps (and at the end).
     pub checkpoint_every: u64,
     /// Checkpoints kept besides the best one.
@@ -204,6 +207,7 @@ impl Default for TrainConfig {
             max_steps: 0,
             augment: false,
             log_every: 10,
+            loss_plot_log_y: true,
             checkpoint_every: 500,
             keep_last: 3,
             validate_every: 0,

@@ -57,6 +57,7 @@ pub fn rescale_to_recorded_depth(
             .filter(|(g, _)| g.is_finite() && f64::from(**g) > caps.min_depth_m && f64::from(**g) < caps.max_depth_m)
             .map(|(g, d)| (f64::from(*g), 1.0 / d))
             .collect();
+        let pairs: Vec<(f64, f64)> = pairs.into_iter().filter(|(_, p)| p.is_finite() && *p > 0.0).collect();
         if pairs.is_empty() {
             continue;
         }
@@ -68,6 +69,12 @@ pub fn rescale_to_recorded_depth(
         return Ok(None);
     }
     let scale = median(&mut ratios);
+    if !(scale.is_finite() && scale > 0.0) {
+        return Err(crate::error::Error::invalid(
+            "init_metric_scale",
+            format!("the initial model's depth gives no usable scale ({scale})"),
+        ));
+    }
     let (rescaled, config) = rescale_depth(model, config, scale);
     Ok(Some((rescaled, config, MetricRescale { scale, frames: ratios.len() })))
 }

@@ -2,8 +2,8 @@
 //! weak depth supervision (SPEC "Training defaults").
 //!
 //! A run directory holds `config.toml` (the full configuration, written before step 1),
-//! `log.jsonl` (every logged step and validation), `loss.png` (the loss curves,
-//! refreshed at each validation), `checkpoints/` (resumable checkpoints, see
+//! `log.jsonl` (every logged step and validation), `loss.{png,svg}` and
+//! `validation.{png,svg}` (the curves, refreshed at each validation and at the end), `checkpoints/` (resumable checkpoints, see
 //! [`run_state`]), `best.safetensors` (best validation score) and `model.safetensors`
 //! (the final model).
 
@@ -11,6 +11,7 @@ mod adam;
 mod config;
 mod log;
 mod metric_scale;
+mod plots;
 pub mod run_state;
 mod step;
 mod validate;
@@ -19,6 +20,7 @@ pub use adam::FusedAdam;
 pub use config::{LrSchedule, ModelOptions, OptimConfig, TrainConfig, TrainMode};
 pub use log::RunLog;
 pub use metric_scale::{MetricRescale, rescale_to_recorded_depth};
+pub use plots::write_run_plots;
 pub use step::{batch_losses, block_gradient_norms, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction};
 pub use validate::{Validation, validate};
 
@@ -62,6 +64,14 @@ impl TrainOutcome {
             (TrainMode::Wsup, Some(best)) => best.clone(),
             _ => self.model_path.clone(),
         }
+    }
+}
+
+/// Redraws the run's plots; a failure is a warning (the run and its checkpoints matter
+/// more than its pictures).
+fn plot_or_warn(run: &std::path::Path, log_y: bool) {
+    if let Err(e) = write_run_plots(run, log_y) {
+        eprintln!("warning: the run's plots were not drawn: {e}");
     }
 }
 
@@ -222,26 +232,47 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let mut rescaled_init = None;
     if let Some(path) = &config.init_from {
         let mut init = path.clone();
-        if config.init_metric_scale && supervised {
-            let (m, _) = load_checkpoint(path, &scoring, Some(&model_config))?;
-            match rescale_to_recorded_depth(&m, &model_config, loader.dataset(), (h, w), &val_caps, &scoring)? {
-                Some((m, c, r)) => {
-                    init = out.join("init_metric_scale.safetensors");
-                    save_checkpoint(&init, &m, &CheckpointMeta::new(c.clone(), "init-metric-scale", 0))?;
-                    eprintln!(
-                        "init_metric_scale: depth and translations of {} multiplied by {:.3} (median over {} frames)",
-                        path.display(),
-                        r.scale,
-                        r.frames
-                    );
-                    model_config = c;
-                    rescaled_init = Some(r);
-                }
-                None => eprintln!("warning: init_metric_scale: no sampled training frame has recorded depth; the model is not rescaled"),
+        // A resumed run keeps the heads its own checkpoints were written with (the
+        // rescale below is not recomputed, so a changed `init_from` cannot slip in).
+        let resumed = match run_state::complete_checkpoints(&ckpt_dir).last() {
+            Some(&step) if invocation.resume => {
+                Some(crate::model::read_checkpoint_meta(&run_state::checkpoint_paths(&ckpt_dir, step)[0])?.model)
             }
+            _ => None,
+        };
+        if let Some(c) = resumed {
+            // The weights come from the run's checkpoint below.
+            if c != model_config {
+                model_config = c;
+                model = model_config.init(&device);
+            }
+        } else {
+            if config.init_metric_scale && supervised {
+                let (m, _) = load_checkpoint(path, &scoring, Some(&model_config))?;
+                match rescale_to_recorded_depth(&m, &model_config, loader.dataset(), (h, w), &val_caps, &scoring)? {
+                    Some((m, c, r)) => {
+                        init = out.join("init_metric_scale.safetensors");
+                        save_checkpoint(&init, &m, &CheckpointMeta::new(c.clone(), "init-metric-scale", 0))?;
+                        eprintln!(
+                            "init_metric_scale: depth and translations of {} multiplied by {:.3} (median over {} frames)",
+                            path.display(),
+                            r.scale,
+                            r.frames
+                        );
+                        model_config = c;
+                        rescaled_init = Some(r);
+                    }
+                    None => {
+                        eprintln!("warning: init_metric_scale: no sampled training frame has recorded depth; the model is not rescaled")
+                    }
+                }
+            }
+            model = load_checkpoint(&init, &device, Some(&model_config))?.0;
+            eprintln!("initialised from {}", path.display());
         }
-        model = load_checkpoint(&init, &device, Some(&model_config))?.0;
-        eprintln!("initialised from {}", path.display());
+    }
+    if config.init_metric_scale && config.init_from.is_some() && !supervised {
+        eprintln!("note: init_metric_scale rescales the initial model of a weakly supervised run only; it does nothing here");
     }
     if let Some(path) = &config.imagenet {
         let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
@@ -276,7 +307,6 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         bar
     });
     let meta = |step: u64| CheckpointMeta::new(model_config.clone(), config.mode.name(), step);
-    let mut curves: [Vec<(f64, f64)>; 3] = Default::default();
     let mut last_validation = None;
     let mut best_path = out.join("best.safetensors").exists().then(|| out.join("best.safetensors"));
     let started = Instant::now();
@@ -306,8 +336,6 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             position.step += 1;
             position.batch_in_epoch = k + 1;
             samples_since += batch.batch_size;
-            curves[0].push((position.step as f64, values[0]));
-            curves[1].push((position.step as f64, values[1]));
 
             if position.step.is_multiple_of(config.log_every) || position.step == total_steps {
                 let rate = samples_since as f64 / since.elapsed().as_secs_f64().max(1e-9);
@@ -351,9 +379,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                     None => eprintln!("{}", v.line(position.step)),
                 }
                 log.write(&json!({"kind": "validation", "step": position.step, "epoch": epoch + 1, "validation": v}))?;
-                curves[2].push((position.step as f64, v.photometric));
-                let series = [([40, 90, 200], curves[0].clone()), ([230, 120, 30], curves[1].clone()), ([30, 160, 60], curves[2].clone())];
-                crate::io::write_curve_png(&out.join("loss.png"), &series, 640, 360, false)?;
+                plot_or_warn(out, config.loss_plot_log_y);
                 if position.best_score.is_none_or(|b| v.score(config.mode) < b) {
                     position.best_score = Some(v.score(config.mode));
                     let p = out.join("best.safetensors");
@@ -385,6 +411,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     }
     let model_path = out.join("model.safetensors");
     save_checkpoint(&model_path, &model.valid(), &meta(position.step))?;
+    plot_or_warn(out, config.loss_plot_log_y);
     Ok(TrainOutcome { model_path, best_path, steps: position.step, last_validation })
 }
 
