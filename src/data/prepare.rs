@@ -107,13 +107,13 @@ impl PrepareConfig {
         if self.stride == 0 || self.step == 0 {
             return Err(Error::invalid("--stride/--step", "must be at least 1"));
         }
-        if let Some(b) = self.min_baseline_m
-            && !(b.is_finite() && b > 0.0)
-        {
-            return Err(Error::invalid("--min-baseline", format!("must be a positive number of metres, found {b}")));
-        }
-        if self.max_gap < self.stride {
-            return Err(Error::invalid("--max-gap", format!("must be at least the stride ({}), found {}", self.stride, self.max_gap)));
+        if let Some(b) = self.min_baseline_m {
+            if !(b.is_finite() && b > 0.0) {
+                return Err(Error::invalid("--min-baseline", format!("must be a positive number of metres, found {b}")));
+            }
+            if self.max_gap < self.stride {
+                return Err(Error::invalid("--max-gap", format!("must be at least the stride ({}), found {}", self.stride, self.max_gap)));
+            }
         }
         if self.height < 2 || self.width < 2 {
             return Err(Error::invalid("--height/--width", format!("must be at least 2, found {}x{}", self.width, self.height)));
@@ -295,9 +295,10 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
 fn candidates(seq: &Sequence, config: &PrepareConfig) -> Vec<Vec<usize>> {
     let len = seq.frames.len();
     let m = config.snippet_len / 2;
-    let centres: Option<Vec<nalgebra::Vector3<f64>>> =
-        seq.frames.iter().map(|f| f.world_from_cam.map(|p| p.fixed_view::<3, 1>(0, 3).into_owned())).collect();
-    let (Some(baseline), Some(centres)) = (config.min_baseline_m, centres) else {
+    let centres = || -> Option<Vec<nalgebra::Vector3<f64>>> {
+        seq.frames.iter().map(|f| f.world_from_cam.map(|p| p.fixed_view::<3, 1>(0, 3).into_owned())).collect()
+    };
+    let Some((baseline, centres)) = config.min_baseline_m.and_then(|b| Some((b, centres()?))) else {
         let half = m * config.stride;
         if len < 2 * half + 1 {
             return Vec::new();
@@ -585,6 +586,11 @@ mod tests {
         c.snippet_len = 5;
         assert_eq!(refs(12, &c), vec![4, 6]);
         assert!(refs(3, &c).is_empty());
+        // --max-gap only bounds --min-baseline: a fixed stride beyond it is valid.
+        c.stride = 100;
+        assert!(c.validate().is_ok());
+        c.min_baseline_m = Some(0.1);
+        assert!(c.validate().unwrap_err().to_string().contains("--max-gap"));
     }
 
     #[test]
