@@ -49,7 +49,9 @@ pub struct DepthMetrics {
     pub a3: f64,
 }
 
-fn median(values: &mut [f64]) -> f64 {
+/// The median of `values` (sorted in place; the mean of the middle two for an even
+/// count).
+pub(crate) fn median(values: &mut [f64]) -> f64 {
     values.sort_by(|a, b| a.total_cmp(b));
     let n = values.len();
     if n % 2 == 1 { values[n / 2] } else { 0.5 * (values[n / 2 - 1] + values[n / 2]) }

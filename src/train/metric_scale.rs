@@ -6,7 +6,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::Result;
-use crate::eval::DepthEvalOptions;
+use crate::eval::{DepthEvalOptions, median};
 use crate::model::{GeoNetModel, ModelConfig, rescale_depth};
 
 /// Reference frames (at most) that the scale is estimated from, spread over the split.
@@ -51,13 +51,14 @@ pub fn rescale_to_recorded_depth(
     let mut ratios = Vec::new();
     for i in 0..b {
         let gt = &depth[(i * n + r) * h * w..(i * n + r + 1) * h * w];
+        // Depth as f64 reciprocals of the f32 disparities: a change in the scale's last
+        // digits (e.g. from f32 reciprocals) changes the whole WSup run after it.
         let pairs: Vec<(f64, f64)> = gt
             .iter()
             .zip(&disp[i * h * w..(i + 1) * h * w])
-            .filter(|(g, _)| g.is_finite() && f64::from(**g) > caps.min_depth_m && f64::from(**g) < caps.max_depth_m)
             .map(|(g, d)| (f64::from(*g), 1.0 / d))
+            .filter(|(g, p)| g.is_finite() && *g > caps.min_depth_m && *g < caps.max_depth_m && p.is_finite() && *p > 0.0)
             .collect();
-        let pairs: Vec<(f64, f64)> = pairs.into_iter().filter(|(_, p)| p.is_finite() && *p > 0.0).collect();
         if pairs.is_empty() {
             continue;
         }
@@ -77,10 +78,4 @@ pub fn rescale_to_recorded_depth(
     }
     let (rescaled, config) = rescale_depth(model, config, scale);
     Ok(Some((rescaled, config, MetricRescale { scale, frames: ratios.len() })))
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    if v.len() % 2 == 1 { v[m] } else { 0.5 * (v[m - 1] + v[m]) }
 }
