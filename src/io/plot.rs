@@ -57,9 +57,9 @@ impl Series {
         Self { label: Some(label.into()), colour, points, stroke: Stroke::Line }
     }
 
-    /// A labelled dashed horizontal line at `y` across `[x0, x1]` (a baseline).
-    pub fn baseline(label: impl Into<String>, colour: [u8; 3], y: f64, x0: f64, x1: f64) -> Self {
-        Self { label: Some(label.into()), colour, points: vec![(x0, y), (x1, y)], stroke: Stroke::Dashed }
+    /// A labelled dashed line (a baseline).
+    pub fn dashed(label: impl Into<String>, colour: [u8; 3], points: Vec<(f64, f64)>) -> Self {
+        Self { stroke: Stroke::Dashed, ..Self::line(label, colour, points) }
     }
 }
 
@@ -304,7 +304,7 @@ mod tests {
             series: vec![
                 Series { label: None, colour: [40, 90, 200], points: raw.clone(), stroke: Stroke::Faint },
                 Series::line("total (smoothed)", [40, 90, 200], smoothed(&raw, smoothing_window(raw.len()))),
-                Series::baseline("constant depth", [120, 120, 120], 0.5, 0.0, 199.0),
+                Series::dashed("constant depth", [120, 120, 120], vec![(0.0, 0.5), (199.0, 0.5)]),
             ],
         }
     }

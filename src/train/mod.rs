@@ -3,9 +3,9 @@
 //!
 //! A run directory holds `config.toml` (the full configuration, written before step 1),
 //! `log.jsonl` (every logged step and validation), `loss.{png,svg}` and
-//! `validation.{png,svg}` (the curves, refreshed at each validation and at the end), `checkpoints/` (resumable checkpoints, see
-//! [`run_state`]), `best.safetensors` (best validation score) and `model.safetensors`
-//! (the final model).
+//! `validation.{png,svg}` (the curves, refreshed at each validation and at the end),
+//! `checkpoints/` (resumable checkpoints, see [`run_state`]), `best.safetensors` (best
+//! validation score) and `model.safetensors` (the final model).
 
 mod adam;
 mod config;

@@ -56,10 +56,10 @@ pub fn write_run_plots(run: &Path, log_y: bool) -> Result<()> {
     photometric.series.push(Series::line("model", TERMS[1].1, val[0].clone()));
     let mut depth = chart("validation depth", "abs_rel (median-scaled)");
     depth.series.push(Series::line("model", TERMS[0].1, val[1].clone()));
-    depth.series.push(Series { stroke: Stroke::Dashed, ..Series::line("constant depth", GREY, val[2].clone()) });
+    depth.series.push(Series::dashed("constant depth", GREY, val[2].clone()));
     let mut pose = chart("validation pose", "snippet ATE (m)");
     pose.series.push(Series::line("model", TERMS[4].1, val[3].clone()));
-    pose.series.push(Series { stroke: Stroke::Dashed, ..Series::line("zero motion", GREY, val[4].clone()) });
+    pose.series.push(Series::dashed("zero motion", GREY, val[4].clone()));
     let charts: Vec<Chart> = [photometric, depth, pose].into_iter().filter(|c| c.series.iter().any(|s| !s.points.is_empty())).collect();
     for ext in ["png", "svg"] {
         write_charts(&run.join(format!("validation.{ext}")), &charts, 400 * charts.len() as u32, 340)?;
