@@ -21,6 +21,7 @@ pub mod diagnose;
 pub mod error;
 pub mod eval;
 pub mod experiment;
+pub mod export;
 pub mod geometry;
 pub mod infer;
 pub mod io;

@@ -19,6 +19,7 @@ const LAYERS: &[&str] = &[
     "data",
     "model",
     "infer",
+    "export",
     "eval",
     "train",
     "diagnose",

@@ -1,10 +1,11 @@
-//! `indoor-geonet model`: inspect and initialise checkpoints.
+//! `indoor-geonet model`: inspect, initialise and export checkpoints.
 
 use std::path::PathBuf;
 
 use burn::tensor::Device;
 
 use crate::error::Result;
+use crate::export::{DEPTH_FILE, POSE_FILE, ReferenceImages, export_onnx};
 use crate::model::{
     CheckpointMeta, EncoderKind, ModelConfig, count_parameters, import_torchvision_encoder, load_checkpoint, save_checkpoint, summarize,
 };
@@ -72,6 +73,34 @@ pub enum ModelAction {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write DepthNet and PoseNet as ONNX files (opset 17, batch norms folded, dynamic
+    /// batch, the trained input size) with a reference set of inputs and this program's
+    /// outputs for them (docs/export.md).
+    Export {
+        /// The checkpoint to export.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The file format (ONNX is the one there is).
+        #[arg(long, value_enum, default_value = "onnx")]
+        format: ExportFormat,
+        /// Output folder: depth_net.onnx, pose_net.onnx and reference/.
+        #[arg(long)]
+        out: PathBuf,
+        /// Images for the reference set (a folder, sorted by name; read as `predict` reads
+        /// them); default: frames of the built-in synthetic corridor.
+        #[arg(long)]
+        reference_images: Option<PathBuf>,
+        /// Snippets in the reference set.
+        #[arg(long, default_value_t = 2)]
+        reference_snippets: usize,
+    },
+}
+
+/// File formats of `model export`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// ONNX (opset 17, IR version 8).
+    Onnx,
 }
 
 /// Runs `indoor-geonet model`.
@@ -118,6 +147,24 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             }
             save_checkpoint(out, &model, &CheckpointMeta::new(config, mode, 0))?;
             eprintln!("wrote {}", out.display());
+            Ok(())
+        }
+        ModelAction::Export { checkpoint, format: ExportFormat::Onnx, out, reference_images, reference_snippets } => {
+            let images = match reference_images {
+                Some(dir) => ReferenceImages::Folder(dir.clone()),
+                None => ReferenceImages::Synthetic,
+            };
+            let summary = export_onnx(checkpoint, out, &images, *reference_snippets)?;
+            let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
+            eprintln!(
+                "wrote {} ({:.1} MiB), {} ({:.1} MiB) and a reference set of {} snippets under {}",
+                DEPTH_FILE,
+                mib(summary.onnx_bytes[0]),
+                POSE_FILE,
+                mib(summary.onnx_bytes[1]),
+                summary.snippets,
+                out.display()
+            );
             Ok(())
         }
     }

@@ -102,16 +102,22 @@ pub fn read_depth_png(path: &Path, units_per_m: f64) -> Result<DepthMap> {
 
 /// Writes a depth map as a float32 `.npy` `[H, W]` in metres, atomically.
 pub fn write_depth_npy(path: &Path, depth: &DepthMap) -> Result<()> {
+    write_npy_f32(path, &[depth.height, depth.width], &depth.data_m)
+}
+
+/// Writes `data` as a float32 C-order `.npy` array of shape `shape`, atomically.
+///
+/// # Panics
+/// If `data` does not hold `shape`'s element count.
+pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
+    assert_eq!(shape.iter().product::<usize>(), data.len(), "npy shape and data disagree");
     let mut bytes = Vec::new();
     {
         use npyz::WriterBuilder;
-        let mut writer = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[depth.height as u64, depth.width as u64])
-            .writer(&mut bytes)
-            .begin_nd()
-            .map_err(|e| Error::io(path, e))?;
-        writer.extend(depth.data_m.iter().copied()).map_err(|e| Error::io(path, e))?;
+        let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+        let mut writer =
+            npyz::WriteOptions::new().default_dtype().shape(&shape).writer(&mut bytes).begin_nd().map_err(|e| Error::io(path, e))?;
+        writer.extend(data.iter().copied()).map_err(|e| Error::io(path, e))?;
         writer.finish().map_err(|e| Error::io(path, e))?;
     }
     super::write_atomic(path, |w| w.write_all(&bytes))

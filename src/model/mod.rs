@@ -6,6 +6,7 @@ mod checkpoint;
 mod depth_net;
 mod import;
 mod layers;
+pub mod onnx;
 mod pose_net;
 mod rescale;
 mod resnet;
