@@ -61,8 +61,9 @@ impl Lcg {
 }
 
 /// Rewrites a checkpoint with batch-norm statistics and affine parameters away from
-/// their initial values (so that folding them is exercised) and PoseNet's prediction
-/// weights scaled up (so that poses are far from zero and a wrong frame order shows).
+/// their initial values (so that folding them is exercised) and PoseNet's weights scaled
+/// up (so that poses are far from zero and follow the images, and a wrong frame order
+/// shows).
 fn perturb_checkpoint(path: &Path) {
     let bytes = std::fs::read(path).unwrap();
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
@@ -82,7 +83,10 @@ fn perturb_checkpoint(path: &Path) {
             } else if name.ends_with("gamma") {
                 *v = 0.7 + 0.6 * u;
             } else if name == "pose.pred.weight" {
-                *v *= 50.0;
+                *v *= 10.0;
+            } else if name.starts_with("pose.convs.") && name.ends_with("conv.weight") {
+                // The images, not the batch-norm offsets, should drive PoseNet's output.
+                *v *= 2.0;
             }
         }
         owned.push((name.to_string(), view.shape().to_vec(), values.iter().flat_map(|v| v.to_le_bytes()).collect()));
@@ -127,8 +131,26 @@ fn export_and_check(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet:
             .args(imagenet.map(|f| vec!["--imagenet".to_string(), fixture(f)]).unwrap_or_default()),
     );
     perturb_checkpoint(&ckpt);
+    // Distinct random images, so that a wrong frame order changes the poses by far more
+    // than the tolerance (consecutive frames of a video are too alike to show it).
+    let images = tmp.path().join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let mut rng = Lcg(11);
+    for i in 0..2 * seq_len {
+        image::RgbImage::from_fn(w as u32, h as u32, |_, _| image::Rgb([0, 0, 0].map(|_: u8| (rng.next() * 255.0) as u8)))
+            .save(images.join(format!("{i:02}.png")))
+            .unwrap();
+    }
     let out = tmp.path().join("onnx");
-    let stderr = run_ok(bin().args(["model", "export", "--format", "onnx", "--checkpoint"]).arg(&ckpt).arg("--out").arg(&out));
+    let stderr = run_ok(
+        bin()
+            .args(["model", "export", "--format", "onnx", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--out")
+            .arg(&out)
+            .arg("--reference-images")
+            .arg(&images),
+    );
     assert!(stderr.contains("depth_net.onnx") && stderr.contains("2 snippets"), "{stderr}");
 
     let depth = read_model(&out.join("depth_net.onnx"));
@@ -171,6 +193,10 @@ fn export_and_check(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet:
     write_model(&out.join("pose_net.onnx"), &wrong);
     let (ok, text) = check(&python, &out);
     assert!(!ok && text.contains("PoseNet pose_abs"), "a PoseNet with the frames out of order passed:\n{text}");
+    // Caught with a margin: far beyond the tolerance, not just over it.
+    let pose_abs: f64 = text.split("\"pose_abs\": ").nth(1).and_then(|t| t.split([',', '}']).next()).unwrap().parse().unwrap();
+    assert!(pose_abs > 1e-4, "the wrong frame order moved the poses by only {pose_abs}:\n{text}");
+    eprintln!("{encoder}, frames out of order: largest pose difference {pose_abs:.3e}");
     write_model(&out.join("pose_net.onnx"), &pose);
 
     // Another: the last decoder concatenation's inputs swapped (same channel count in
