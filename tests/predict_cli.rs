@@ -139,3 +139,35 @@ fn predict_decodes_videos_with_ffmpeg_and_says_when_it_is_missing() {
     let stderr = String::from_utf8_lossy(&missing.stderr);
     assert!(stderr.contains("ffmpeg") && stderr.contains("walk.mp4"), "{stderr}");
 }
+
+/// Without the `rerun` feature, `--rerun` says how to get a build that has it, before any
+/// work is done.
+#[cfg(not(feature = "rerun"))]
+#[test]
+fn rerun_without_the_feature_says_how_to_get_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("m.safetensors");
+    let init = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "32", "--width", "32", "--out"])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(init.status.success());
+    let image = dir.path().join("a.png");
+    write_rgb(&image, &[0.5; 3 * 32 * 32], 32, 32).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["predict", "--quiet", "--checkpoint"])
+        .arg(&ckpt)
+        .arg("--input")
+        .arg(&image)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .arg("--rerun")
+        .arg(dir.path().join("x.rrd"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("--features rerun"), "{stderr}");
+    assert!(!dir.path().join("out/a.npy").exists(), "no depth map was written");
+}

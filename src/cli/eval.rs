@@ -9,6 +9,8 @@ use crate::error::Result;
 use crate::eval::{
     Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, read_depth_stack,
 };
+use crate::infer::recording::record_batch;
+use crate::io::recording::Recording;
 
 /// Arguments of `indoor-geonet eval`.
 #[derive(Debug, clap::Args)]
@@ -51,6 +53,11 @@ pub struct ModelEvalArgs {
     /// The device: cpu (default), wgpu, wgpu:N, wgpu:cpu, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceSpec,
+    /// Also write a Rerun recording (.rrd) of every snippet's reference view: image,
+    /// predicted and ground-truth depth, points, placed by the ground-truth pose (needs a
+    /// build with `--features rerun`).
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rerun: Option<PathBuf>,
 }
 
 impl ModelEvalArgs {
@@ -61,7 +68,20 @@ impl ModelEvalArgs {
         if !self.device.is_cpu() {
             eprintln!("device: {name}");
         }
-        evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &device)
+        let Some(path) = &self.rerun else {
+            return evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &device, &mut |_, _| Ok(()));
+        };
+        let rec = Recording::create(path, "indoor-geonet eval", "snippet")?;
+        let mut step = 0;
+        let max_depth = self.max_depth as f32;
+        let e = evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &device, &mut |batch, p| {
+            record_batch(&rec, step, batch, p, max_depth)?;
+            step += batch.batch_size;
+            Ok(())
+        })?;
+        rec.finish()?;
+        eprintln!("wrote {} ({step} snippets)", path.display());
+        Ok(e)
     }
 }
 

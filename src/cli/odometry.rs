@@ -12,7 +12,9 @@ use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::eval::{TrajectoryScores, positions, relative_to_first, score_trajectory};
 use crate::geometry::Intrinsics;
+use crate::infer::recording::{OdometryPaths, record_odometry};
 use crate::infer::{Odometry, odometry};
+use crate::io::recording::Recording;
 use crate::io::{Chart, Series, write_chart};
 use crate::model::Precision;
 
@@ -43,6 +45,11 @@ pub struct OdometryArgs {
     /// The device: cpu (default), wgpu, wgpu:N, wgpu:cpu, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceSpec,
+    /// Also write a Rerun recording (.rrd): the predicted, aligned and ground-truth camera
+    /// paths, and per frame the image, DepthNet's depth and the point cloud at the camera's
+    /// pose (needs a build with `--features rerun`).
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rerun: Option<PathBuf>,
 }
 
 /// Runs `indoor-geonet odometry`.
@@ -50,6 +57,8 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     let (device, device_name) = args.device.open()?;
     eprintln!("device: {device_name}");
     let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
+    // Opened first: a recording that cannot be written fails before the work.
+    let rec = args.rerun.as_deref().map(|p| Recording::create(p, "indoor-geonet odometry", "frame")).transpose()?;
     let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
     let reader = open_recording(&args.input, args.format, None::<Intrinsics>, FolderOptions::new(&args.input))?;
     let Odometry { frame_ids, world_from_cam: trajectory } =
@@ -66,12 +75,15 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     let mut title = format!("camera trajectory, {} poses", trajectory.len());
     let gt: Option<Vec<Matrix4<f64>>> = frame_ids.iter().map(|&i| seq.frames[i].world_from_cam).collect();
     let mut series = vec![];
+    let mut aligned_poses: Option<(Vec<Matrix4<f64>>, f64)> = None;
+    let mut gt_relative: Option<Vec<Matrix4<f64>>> = None;
     if let Some(gt) = &gt {
         // Ground truth relative to the first frame, and the prediction aligned to it.
         let gt_rel = relative_to_first(gt);
         let TrajectoryScores { ate_rmse: ate, alignment: align, rpe_trans_rmse: rpe_t, rpe_rot_deg: rpe_r, .. } =
             score_trajectory(&trajectory, &gt_rel, true, 1);
         let aligned: Vec<(f64, f64)> = positions(&trajectory).iter().map(|p| align.apply(p)).map(|p| (p.x, p.z)).collect();
+        aligned_poses = Some((trajectory.iter().map(|m| align.apply_to_pose(m)).collect(), align.scale));
         series.push(Series::line("ground truth", [30, 160, 60], top(&gt_rel)));
         series.push(Series::line(format!("predicted, sim(3)-aligned (scale {:.2})", align.scale), [200, 50, 40], aligned));
         title = format!("camera trajectory, {} poses: ATE {ate:.3} m", trajectory.len());
@@ -85,6 +97,7 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
             align.scale,
             trajectory.len()
         );
+        gt_relative = Some(gt_rel);
     } else {
         series.push(Series::line("predicted (model units)", [200, 50, 40], top(&trajectory)));
         println!("{} poses (no ground truth to compare with)", trajectory.len());
@@ -103,5 +116,16 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     write_chart(&args.out.join("trajectory.png"), &chart, 560, 560)?;
     write_chart(&args.out.join("trajectory.svg"), &chart, 560, 560)?;
     eprintln!("wrote {}/trajectory.{{tum,kitti,png,svg}}", args.out.display());
+    if let Some(rec) = rec {
+        let paths = OdometryPaths {
+            predicted: &trajectory,
+            aligned: aligned_poses.as_ref().map(|(p, s)| (p.as_slice(), *s)),
+            ground_truth: gt_relative.as_deref(),
+        };
+        record_odometry(&rec, &model, reader.as_ref(), &frame_ids, &paths, [h, w], &device, 10.0)?;
+        let path = rec.path().to_path_buf();
+        rec.finish()?;
+        eprintln!("wrote {} ({} frames)", path.display(), frame_ids.len());
+    }
     Ok(())
 }

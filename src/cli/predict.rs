@@ -2,11 +2,15 @@
 
 use std::path::{Path, PathBuf};
 
+use nalgebra::Matrix4;
+
 use super::load_inference_model;
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
+use crate::infer::recording::{View, record_view};
 use crate::infer::{ASSUMED_HFOV_DEG, depth_of_image, point_cloud};
+use crate::io::recording::Recording;
 use crate::io::{
     ColourMap, colour_range, colourize_depth, extract_video_frames, is_video, read_rgb, write_depth_npy, write_depth_png, write_ply,
     write_png_bytes,
@@ -67,6 +71,11 @@ pub struct PredictArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Also write a Rerun recording (.rrd): per image the input, the depth with the
+    /// camera's pinhole model and the coloured point cloud (needs a build with
+    /// `--features rerun`).
+    #[arg(long, value_name = "FILE.rrd")]
+    pub rerun: Option<PathBuf>,
 }
 
 fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
@@ -95,8 +104,9 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         list_images(&args.input)?
     };
     std::fs::create_dir_all(&args.out).map_err(|e| Error::io(&args.out, e))?;
+    let rec = args.rerun.as_deref().map(|p| Recording::create(p, "indoor-geonet predict", "image")).transpose()?;
     let bar = (!args.quiet).then(|| indicatif::ProgressBar::new(images.len() as u64));
-    for path in &images {
+    for (step, path) in images.iter().enumerate() {
         let img = read_rgb(path)?;
         let (h, w) = (img.height, img.width);
         let warn = |msg: String| match &bar {
@@ -137,6 +147,11 @@ pub fn run(args: &PredictArgs) -> Result<()> {
                 }
             }
         }
+        if let Some(rec) = &rec {
+            let k = k_given.unwrap_or_else(|| Intrinsics::from_hfov(w, h, ASSUMED_HFOV_DEG));
+            let view = View { image: &img, depth: &depth, ground_truth: None, intrinsics: &k, world_from_cam: Matrix4::identity() };
+            record_view(rec, step, &view, args.max_depth)?;
+        }
         if let Some(b) = &bar {
             b.inc(1);
         }
@@ -145,5 +160,10 @@ pub fn run(args: &PredictArgs) -> Result<()> {
         b.finish();
     }
     eprintln!("wrote depth for {} image(s) to {}", images.len(), args.out.display());
+    if let Some(rec) = rec {
+        let path = rec.path().to_path_buf();
+        rec.finish()?;
+        eprintln!("wrote {}", path.display());
+    }
     Ok(())
 }

@@ -16,7 +16,8 @@ pub use files::{
 };
 pub use pose_metrics::{snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred};
 pub use snippets::{
-    BatchScores, SnippetEvaluation, evaluate_checkpoint, evaluate_snippets, evaluation_loader, reconstruction_scores, score_batch,
+    BatchObserver, BatchScores, SnippetEvaluation, evaluate_checkpoint, evaluate_snippets, evaluate_snippets_observed, evaluation_loader,
+    reconstruction_scores, score_batch,
 };
 pub use trajectory::{
     Similarity, TrajectoryScores, absolute_trajectory_error, pair_by_timestamp, positions, relative_pose_error, relative_to_first,

@@ -246,11 +246,28 @@ pub fn evaluate_snippets(
     constant_depth_m: Option<f64>,
     device: &Device,
 ) -> Result<SnippetEvaluation> {
+    evaluate_snippets_observed(model, loader, options, constant_depth_m, device, &mut |_, _| Ok(()))
+}
+
+/// Sees each batch of an evaluation with the model's prediction for it (e.g. to record
+/// it, [`crate::infer::recording::record_batch`]); an error stops the evaluation.
+pub type BatchObserver<'a> = dyn FnMut(&crate::data::Batch, &Prediction) -> Result<()> + 'a;
+
+/// [`evaluate_snippets`], calling `observe` with every batch and its prediction.
+pub fn evaluate_snippets_observed(
+    model: &GeoNetModel,
+    loader: &Loader,
+    options: &DepthEvalOptions,
+    constant_depth_m: Option<f64>,
+    device: &Device,
+    observe: &mut BatchObserver,
+) -> Result<SnippetEvaluation> {
     let mut scores = BatchScores::default();
     for batch in loader.epoch(0) {
         let batch = batch?;
         let tb = SnippetBatch::from_batch(&batch, true, device);
         let p = predict(model, &tb.frames);
+        observe(&batch, &p)?;
         let mut s = score_batch(&p, &batch, options, constant_depth_m);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
         (s.no_warp_recon_rmse, s.no_warp_recon_ssim) = no_warp_reconstruction_scores(&tb);
@@ -282,20 +299,21 @@ pub fn evaluation_loader(
 
 /// `eval model`'s job: the checkpoint at `checkpoint` (as an inference network) on
 /// split `split` of the prepared dataset `data` ([`evaluation_loader`]), beside the
-/// constant predictor.
+/// constant predictor; `observe` sees every batch with its prediction.
 pub fn evaluate_checkpoint(
     checkpoint: &std::path::Path,
     data: &std::path::Path,
     split: &str,
     options: &DepthEvalOptions,
     device: &Device,
+    observe: &mut BatchObserver,
 ) -> Result<SnippetEvaluation> {
     use burn::module::Module;
     options.validate()?;
     let (model, meta) = crate::model::load_checkpoint(checkpoint, device, None)?;
     let m = &meta.model;
     let (loader, constant) = evaluation_loader(data, split, m.seq_len, [m.height, m.width], options)?;
-    evaluate_snippets(&model.valid(), &loader, options, constant, device)
+    evaluate_snippets_observed(&model.valid(), &loader, options, constant, device, observe)
 }
 
 #[cfg(test)]

@@ -19,6 +19,18 @@ impl Similarity {
     pub fn apply(&self, p: &Vector3<f64>) -> Vector3<f64> {
         self.rotation * p * self.scale + self.translation
     }
+
+    /// Moves a camera pose (camera to world) with the transform: the camera's centre goes
+    /// to [`Self::apply`] of it, its orientation is turned by the rotation (a pose has no
+    /// scale, so the camera frame keeps its units).
+    pub fn apply_to_pose(&self, world_from_cam: &Matrix4<f64>) -> Matrix4<f64> {
+        let r = self.rotation * world_from_cam.fixed_view::<3, 3>(0, 0);
+        let c = self.apply(&world_from_cam.fixed_view::<3, 1>(0, 3).into_owned());
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
+        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&c);
+        m
+    }
 }
 
 /// Umeyama's least-squares alignment of `src` onto `dst` (Umeyama 1991): the
@@ -150,6 +162,26 @@ pub fn relative_pose_error(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], delta: us
 mod tests {
     use super::*;
     use crate::geometry::pose_vec_to_matrix;
+
+    #[test]
+    fn a_similarity_moves_a_pose_as_it_moves_points() {
+        let a = Similarity {
+            scale: 2.0,
+            rotation: pose_vec_to_matrix(&[0.0, 0.0, 0.0, 0.1, -0.2, 0.3]).fixed_view::<3, 3>(0, 0).into_owned(),
+            translation: Vector3::new(1.0, -2.0, 0.5),
+        };
+        let pose = pose_vec_to_matrix(&[0.3, 0.2, -0.1, 0.05, 0.4, -0.2]);
+        let moved = a.apply_to_pose(&pose);
+        // A point at z = 1 in front of the camera lands where the similarity puts the
+        // original point, up to the scale along the viewing ray (the camera keeps units).
+        let centre = a.apply(&pose.fixed_view::<3, 1>(0, 3).into_owned());
+        assert!((moved.fixed_view::<3, 1>(0, 3) - centre).norm() < 1e-12);
+        let ahead = |m: &Matrix4<f64>, z: f64| (m * nalgebra::Vector4::new(0.0, 0.0, z, 1.0)).xyz();
+        let expect = a.apply(&ahead(&pose, 1.0));
+        assert!((ahead(&moved, 2.0) - expect).norm() < 1e-12, "{} vs {expect}", ahead(&moved, 2.0));
+        let r = moved.fixed_view::<3, 3>(0, 0);
+        assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12, "still a rotation");
+    }
 
     #[test]
     fn poses_pair_with_the_nearest_timestamp_within_the_gap() {

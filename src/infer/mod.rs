@@ -15,3 +15,5 @@ pub use point_cloud::{ASSUMED_HFOV_DEG, PointCloud, point_cloud};
 pub use predict::{Prediction, depth_of_image, predict, predict_poses};
 pub use trajectory::{Odometry, chain_poses, consecutive_poses, network_input, odometry};
 pub use view::synthesize_view;
+
+pub mod recording;

@@ -8,6 +8,11 @@ mod image;
 mod listing;
 mod plot;
 mod ply;
+#[cfg(feature = "rerun")]
+pub mod recording;
+#[cfg(not(feature = "rerun"))]
+#[path = "recording_stub.rs"]
+pub mod recording;
 mod video;
 
 pub use atomic::write_atomic;
