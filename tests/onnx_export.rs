@@ -6,22 +6,15 @@
 //! reports a failure on graphs made wrong on purpose. CI sets
 //! `INDOOR_GEONET_REQUIRE_ONNX=1`, which turns a missing Python into a failure.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use common::{bin, run_ok};
+
 use onnx_protobuf::{Message, ModelProto};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(out.status.success(), "{cmd:?} failed: {stderr}");
-    stderr
-}
 
 /// The Python that runs tests/onnx/check_onnx.py, if there is one.
 fn onnx_python() -> Option<PathBuf> {

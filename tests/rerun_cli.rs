@@ -5,20 +5,10 @@
 mod common;
 
 use std::path::Path;
-use std::process::Command;
+
+use common::{bin, run_ok};
 
 use indoor_geonet::io::recording::{RecordingContents, read_recording};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
-
-fn run_ok(cmd: &mut Command) -> String {
-    let out = cmd.output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(out.status.success(), "{cmd:?} failed: {stderr}");
-    stderr
-}
 
 fn tiny_checkpoint(dir: &Path) -> std::path::PathBuf {
     let ckpt = dir.join("tiny.safetensors");

@@ -4,6 +4,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use indoor_geonet::data::{PrepareConfig, SequenceReader, TumReader, prepare};
@@ -59,4 +60,17 @@ pub fn fast_config(data: &Path, out: &Path, steps: u64) -> TrainConfig {
     c.checkpoint_every = 1000;
     c.threads = 2;
     c
+}
+
+/// The `indoor-geonet` binary under test.
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+}
+
+/// Runs `cmd`, asserting success; returns its standard error.
+pub fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{cmd:?} failed: {stderr}");
+    stderr
 }

@@ -121,50 +121,25 @@ impl GraphBuilder {
             let b: Vec<f32> = bias.val().into_data().convert::<f32>().try_into_vec::<f32>().expect("float bias");
             inputs.push(self.constant_f32(&format!("{hint}.bias"), &[b.len()], &b));
         }
-        let [top, left, bottom, right] = explicit_padding(&conv.padding);
-        let [kh, kw] = conv.kernel_size;
-        let attributes = vec![
-            ints("kernel_shape", &[kh, kw]),
-            ints("strides", &conv.stride),
-            ints("pads", &[top, left, bottom, right]),
-            ints("dilations", &conv.dilation),
-            int("group", conv.groups as i64),
-        ];
+        let window =
+            Window { kernel: conv.kernel_size, stride: conv.stride, padding: explicit_padding(&conv.padding), dilation: conv.dilation };
+        let mut attributes = window.attributes();
+        attributes.push(int("group", conv.groups as i64));
         let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
         let name = self.push("Conv", &refs, hint, attributes);
-        let [h, w] = x.size();
-        let out = |n: usize, pad: usize, k: usize, s: usize, d: usize| (n + pad - d * (k - 1) - 1) / s + 1;
-        let dims = vec![
-            weight_dims[0],
-            out(h, top + bottom, kh, conv.stride[0], conv.dilation[0]),
-            out(w, left + right, kw, conv.stride[1], conv.dilation[1]),
-        ];
-        Value { name, dims }
+        let [h, w] = window.output_size(x.size(), false);
+        Value { name, dims: vec![weight_dims[0], h, w] }
     }
 
     /// `MaxPool` with `pool`'s kernel, stride and padding (padding never wins the max).
     pub fn max_pool(&mut self, hint: &str, pool: &MaxPool2d, x: &Value) -> Value {
-        let [top, left, bottom, right] = explicit_padding(&pool.padding);
-        let [kh, kw] = pool.kernel_size;
-        let attributes = vec![
-            ints("kernel_shape", &[kh, kw]),
-            ints("strides", &pool.stride),
-            ints("pads", &[top, left, bottom, right]),
-            ints("dilations", &pool.dilation),
-            int("ceil_mode", pool.ceil_mode as i64),
-        ];
+        let window =
+            Window { kernel: pool.kernel_size, stride: pool.stride, padding: explicit_padding(&pool.padding), dilation: pool.dilation };
+        let mut attributes = window.attributes();
+        attributes.push(int("ceil_mode", pool.ceil_mode as i64));
         let name = self.push("MaxPool", &[&x.name], hint, attributes);
-        let [h, w] = x.size();
-        let out = |n: usize, pad: usize, k: usize, s: usize, d: usize| {
-            let span = n + pad - d * (k - 1) - 1;
-            if pool.ceil_mode { span.div_ceil(s) + 1 } else { span / s + 1 }
-        };
-        let dims = vec![
-            x.channels(),
-            out(h, top + bottom, kh, pool.stride[0], pool.dilation[0]),
-            out(w, left + right, kw, pool.stride[1], pool.dilation[1]),
-        ];
-        Value { name, dims }
+        let [h, w] = window.output_size(x.size(), pool.ceil_mode);
+        Value { name, dims: vec![x.channels(), h, w] }
     }
 
     /// An element-wise operator of one input (`Relu`, `Sigmoid`, `Reciprocal`).
@@ -282,6 +257,38 @@ impl GraphBuilder {
 pub fn nearest_index_map(in_size: usize, out_size: usize) -> Vec<usize> {
     let ratio = in_size as f64 / out_size as f64;
     (0..out_size).map(|o| ((o as f64 * ratio).floor() as usize).min(in_size - 1)).collect()
+}
+
+/// The sliding window of a convolution or pooling: sizes `[height, width]`, padding
+/// `[top, left, bottom, right]` (ONNX's `pads` order, and burn's `Explicit`).
+struct Window {
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    padding: [usize; 4],
+    dilation: [usize; 2],
+}
+
+impl Window {
+    /// `kernel_shape`, `strides`, `pads`, `dilations`.
+    fn attributes(&self) -> Vec<AttributeProto> {
+        vec![
+            ints("kernel_shape", &self.kernel),
+            ints("strides", &self.stride),
+            ints("pads", &self.padding),
+            ints("dilations", &self.dilation),
+        ]
+    }
+
+    /// The output `[height, width]` for an input of `size` (`ceil` for pooling's
+    /// `ceil_mode`).
+    fn output_size(&self, size: [usize; 2], ceil: bool) -> [usize; 2] {
+        let [top, left, bottom, right] = self.padding;
+        let pads = [top + bottom, left + right];
+        [0, 1].map(|a| {
+            let span = size[a] + pads[a] - self.dilation[a] * (self.kernel[a] - 1) - 1;
+            if ceil { span.div_ceil(self.stride[a]) + 1 } else { span / self.stride[a] + 1 }
+        })
+    }
 }
 
 fn explicit_padding(padding: &PaddingConfig2d) -> [usize; 4] {
