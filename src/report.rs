@@ -7,11 +7,11 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 
-use crate::data::{Batch, Loader};
+use crate::data::Loader;
 use crate::error::{Error, Result};
 use crate::eval::SnippetEvaluation;
 use crate::infer::{SnippetBatch, predict, synthesize_view};
-use crate::io::{ColourMap, DepthMap, RgbImage, colourize_depth, read_rgb, write_png_bytes, write_rgb};
+use crate::io::{ColourMap, DepthMap, colourize_depth, read_rgb, write_png_bytes, write_rgb};
 use crate::model::GeoNetModel;
 
 /// The images of one figure row (file names relative to the report's `figures/`).
@@ -44,14 +44,6 @@ pub struct ReportSection {
     pub figure2: String,
 }
 
-/// Planar [-1, 1] frame `f` of sample `s` of a batch as an image in [0, 1].
-fn frame_image(batch: &Batch, s: usize, f: usize) -> RgbImage {
-    let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
-    let start = (s * n + f) * 3 * h * w;
-    let data = batch.frames[start..start + 3 * h * w].iter().map(|v| (v + 1.0) * 0.5).collect();
-    RgbImage { width: w, height: h, data }
-}
-
 fn median(v: &mut [f32]) -> f32 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -82,8 +74,8 @@ pub fn write_figures(
         let lo = valid.iter().copied().fold(f32::MAX, f32::min).clamp(0.05, 10.0);
         let hi = valid.iter().copied().fold(0f32, f32::max).max(lo + 0.1);
         let name = |what: &str| format!("{prefix}sample{k}_{what}.png");
-        let reference = frame_image(&batch, 0, r);
-        let neighbour = frame_image(&batch, 0, 0);
+        let reference = batch.frame_image(0, r);
+        let neighbour = batch.frame_image(0, 0);
         write_rgb(&dir.join(name("input")), &reference.data, w, h)?;
         write_rgb(&dir.join(name("neighbour")), &neighbour.data, w, h)?;
         write_png_bytes(&dir.join(name("gt_depth")), &colourize_depth(&gt, lo, hi, ColourMap::Magma), w, h, 3)?;

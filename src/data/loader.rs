@@ -111,6 +111,14 @@ pub struct BatchTensors {
 }
 
 impl Batch {
+    /// Frame `f` of sample `s` (planar, [-1, 1] in `frames`) as an image in [0, 1].
+    pub fn frame_image(&self, s: usize, f: usize) -> crate::io::RgbImage {
+        let (n, h, w) = (self.snippet_len, self.height, self.width);
+        let start = (s * n + f) * 3 * h * w;
+        let data = self.frames[start..start + 3 * h * w].iter().map(|v| (v + 1.0) * 0.5).collect();
+        crate::io::RgbImage { width: w, height: h, data }
+    }
+
     /// 1 where the ground-truth depth is valid (finite, > 0), `[B, N, H, W]`.
     pub fn depth_valid(&self) -> Option<Vec<f32>> {
         self.depth_m.as_ref().map(|d| d.iter().map(|&v| if v.is_finite() && v > 0.0 { 1.0 } else { 0.0 }).collect())

@@ -66,11 +66,11 @@ pub fn record_trajectory(rec: &Recording, name: &str, world_from_cam: &[Matrix4<
 pub fn record_batch(rec: &Recording, first_step: usize, batch: &Batch, p: &Prediction, max_depth_m: f32) -> Result<()> {
     let (n, h, w) = (batch.snippet_len, batch.height, batch.width);
     let r = n / 2;
-    let disp: Vec<f32> = p.disps[0][r].clone().into_data().convert::<f32>().try_into_vec::<f32>().expect("float disparities");
+    let depth_m: Vec<f32> =
+        crate::geometry::disp_to_depth(p.disps[0][r].clone()).into_data().convert::<f32>().try_into_vec::<f32>().expect("float depths");
     for b in 0..batch.batch_size {
-        let frame = &batch.frames[(b * n + r) * 3 * h * w..(b * n + r + 1) * 3 * h * w];
-        let image = RgbImage { width: w, height: h, data: frame.iter().map(|v| (v + 1.0) * 0.5).collect() };
-        let depth = DepthMap { width: w, height: h, data_m: disp[b * h * w..(b + 1) * h * w].iter().map(|d| 1.0 / d).collect() };
+        let image = batch.frame_image(b, r);
+        let depth = DepthMap { width: w, height: h, data_m: depth_m[b * h * w..(b + 1) * h * w].to_vec() };
         let ground_truth = batch.depth_m.as_ref().map(|d| DepthMap {
             width: w,
             height: h,

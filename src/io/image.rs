@@ -20,6 +20,16 @@ impl RgbImage {
     pub fn to_signed(&self) -> Vec<f32> {
         self.data.iter().map(|v| v * 2.0 - 1.0).collect()
     }
+
+    /// Interleaved 8-bit RGB (`[height, width, 3]`), values clamped and rounded.
+    pub fn to_rgb8(&self) -> Vec<u8> {
+        planar_to_rgb8(&self.data, self.width * self.height)
+    }
+}
+
+/// Planar RGB in [0, 1] of `n` pixels as interleaved 8-bit RGB (clamped, rounded).
+fn planar_to_rgb8(planar: &[f32], n: usize) -> Vec<u8> {
+    (0..n).flat_map(|i| (0..3).map(move |c| to_u8(planar[c * n + i]))).collect()
 }
 
 /// Reads any 8- or 16-bit PNG or JPEG as RGB (grey is replicated, alpha dropped).
@@ -49,13 +59,7 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
 pub fn write_rgb(path: &Path, planar: &[f32], width: usize, height: usize) -> Result<()> {
     let n = width * height;
     assert_eq!(planar.len(), 3 * n, "write_rgb: {} values for a {width}x{height} RGB image", planar.len());
-    let mut bytes = vec![0u8; 3 * n];
-    for i in 0..n {
-        for c in 0..3 {
-            bytes[3 * i + c] = to_u8(planar[c * n + i]);
-        }
-    }
-    write_png(path, &bytes, width, height, image::ExtendedColorType::Rgb8)
+    write_png(path, &planar_to_rgb8(planar, n), width, height, image::ExtendedColorType::Rgb8)
 }
 
 /// Writes a single channel in [0, 1] (clamped, rounded) as an 8-bit grey PNG, atomically.

@@ -93,7 +93,7 @@ impl Recording {
             .with_principal_point([cx as f32 + 0.5, cy as f32 + 0.5]);
         let entity = format!("{camera}/image");
         self.log(&entity, &pinhole)?;
-        self.log(&entity, &Image::from_rgb24(interleaved_rgb8(image), [w as u32, h as u32]))
+        self.log(&entity, &Image::from_rgb24(image.to_rgb8(), [w as u32, h as u32]))
     }
 
     /// A depth map in metres (0 or non-finite: none) as `<camera>/image/<name>`.
@@ -124,12 +124,6 @@ impl Recording {
         drop(self.stream);
         std::fs::rename(&self.partial, &self.path).map_err(|e| Error::io(&self.path, e))
     }
-}
-
-/// Interleaved 8-bit RGB of an image (planar, [0, 1]).
-fn interleaved_rgb8(image: &RgbImage) -> Vec<u8> {
-    let n = image.width * image.height;
-    (0..n).flat_map(|i| (0..3).map(move |c| (image.data[c * n + i] * 255.0).round().clamp(0.0, 255.0) as u8)).collect()
 }
 
 /// What a recording holds, read back from its file: per entity path, the archetypes
