@@ -230,8 +230,7 @@ fn export_errors_name_the_problem() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("none.safetensors"));
-    let ckpt = tmp.path().join("m.safetensors");
-    run_ok(bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "32", "--width", "32", "--out"]).arg(&ckpt));
+    let ckpt = common::init_tiny_checkpoint(&tmp.path().join("m.safetensors"), [32, 32]);
     let images = tmp.path().join("images");
     std::fs::create_dir_all(&images).unwrap();
     image::RgbImage::new(40, 30).save(images.join("a.png")).unwrap();
@@ -255,8 +254,7 @@ fn export_errors_name_the_problem() {
 #[test]
 fn reference_images_from_a_folder_are_used() {
     let tmp = tempfile::tempdir().unwrap();
-    let ckpt = tmp.path().join("m.safetensors");
-    run_ok(bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "32", "--width", "32", "--out"]).arg(&ckpt));
+    let ckpt = common::init_tiny_checkpoint(&tmp.path().join("m.safetensors"), [32, 32]);
     let images = tmp.path().join("images");
     std::fs::create_dir_all(&images).unwrap();
     for i in 0..3u8 {

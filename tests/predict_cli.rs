@@ -146,13 +146,7 @@ fn predict_decodes_videos_with_ffmpeg_and_says_when_it_is_missing() {
 #[test]
 fn rerun_without_the_feature_says_how_to_get_it() {
     let dir = tempfile::tempdir().unwrap();
-    let ckpt = dir.path().join("m.safetensors");
-    let init = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "32", "--width", "32", "--out"])
-        .arg(&ckpt)
-        .output()
-        .unwrap();
-    assert!(init.status.success());
+    let ckpt = common::init_tiny_checkpoint(&dir.path().join("m.safetensors"), [32, 32]);
     let image = dir.path().join("a.png");
     write_rgb(&image, &[0.5; 3 * 32 * 32], 32, 32).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))

@@ -11,10 +11,7 @@ use common::{bin, run_ok};
 use indoor_geonet::io::recording::{RecordingContents, read_recording};
 
 fn tiny_checkpoint(dir: &Path) -> std::path::PathBuf {
-    let ckpt = dir.join("tiny.safetensors");
-    let (h, w) = (common::H.to_string(), common::W.to_string());
-    run_ok(bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", &h, "--width", &w, "--out"]).arg(&ckpt));
-    ckpt
+    common::init_tiny_checkpoint(&dir.join("tiny.safetensors"), [common::H, common::W])
 }
 
 fn assert_view(c: &RecordingContents, steps: usize, ground_truth: bool) {

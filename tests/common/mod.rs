@@ -74,3 +74,11 @@ pub fn run_ok(cmd: &mut Command) -> String {
     assert!(out.status.success(), "{cmd:?} failed: {stderr}");
     stderr
 }
+
+/// Writes a freshly initialised tiny checkpoint (3-frame snippets, `[height, width]`
+/// input) to `path` with `model init`, and returns the path.
+pub fn init_tiny_checkpoint(path: &Path, [height, width]: [usize; 2]) -> PathBuf {
+    let (h, w) = (height.to_string(), width.to_string());
+    run_ok(bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", &h, "--width", &w, "--out"]).arg(path));
+    path.to_path_buf()
+}
