@@ -219,11 +219,23 @@ pub fn run_experiment(
     let mut recon: serde_json::Map<String, serde_json::Value> = ["unsup", "wsup", "supervised"]
         .iter()
         .zip(&evals)
-        .map(|(k, e)| (k.to_string(), json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim})))
+        .map(|(k, e)| {
+            (
+                k.to_string(),
+                json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim, "recon_rmse_recorded_poses": e.recon_rmse_recorded_poses}),
+            )
+        })
         .collect();
     recon.insert("no_warp".into(), json!({"recon_rmse": evals[0].no_warp_recon_rmse, "recon_ssim": evals[0].no_warp_recon_ssim}));
+    recon.insert("constant".into(), json!({"recon_rmse_recorded_poses": evals[0].constant_recon_rmse_recorded_poses}));
+    let mut rotation: serde_json::Map<String, serde_json::Value> =
+        ["unsup", "wsup", "supervised"].iter().zip(&evals).map(|(k, e)| (k.to_string(), json!(e.rotation_error_deg))).collect();
+    rotation.insert("zero_motion".into(), json!(evals[0].zero_motion_rotation_error_deg));
     let models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
-    let metrics = json!({"models": models_json, "view_synthesis": recon, "test_snippets": loader.dataset().len(), "recipe": recipe});
+    let metrics = json!({
+        "models": models_json, "view_synthesis": recon, "rotation_error_deg": rotation,
+        "test_snippets": loader.dataset().len(), "recipe": recipe,
+    });
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let intro = format!(

@@ -202,6 +202,7 @@ fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2]
                 fmt(e.constant_median_scaled.map(|m| m.a1), 3),
                 fmt(e.zero_motion_ate, 4),
                 "-".to_string(),
+                fmt(e.zero_motion_rotation_error_deg, 2),
             ]
         })
         .into_iter()
@@ -217,14 +218,26 @@ fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2]
             fmt(e.depth_median_scaled.map(|m| m.a1), 3),
             fmt(e.ate_mean, 4),
             fmt(e.ate_std, 4),
+            fmt(e.rotation_error_deg, 2),
         ]
     }));
     let mut t2: Vec<Vec<String>> = base
         .filter(|e| e.no_warp_recon_rmse.is_some())
-        .map(|e| vec!["no warp (baseline)".to_string(), fmt(e.no_warp_recon_rmse, 2), fmt(e.no_warp_recon_ssim, 4)])
+        .map(|e| {
+            vec![
+                "no warp; constant depth (baseline)".to_string(),
+                fmt(e.no_warp_recon_rmse, 2),
+                fmt(e.no_warp_recon_ssim, 4),
+                fmt(e.constant_recon_rmse_recorded_poses, 2),
+            ]
+        })
         .into_iter()
         .collect();
-    t2.extend(section.evaluations.iter().map(|(name, e)| vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4)]));
+    t2.extend(
+        section.evaluations.iter().map(|(name, e)| {
+            vec![name.clone(), fmt(Some(e.recon_rmse), 2), fmt(Some(e.recon_ssim), 4), fmt(e.recon_rmse_recorded_poses, 2)]
+        }),
+    );
     [
         (
             vec![
@@ -236,10 +249,11 @@ fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2]
                 "delta<1.25 (median-scaled)",
                 "pose ATE (m)",
                 "ATE std",
+                "rotation error (deg)",
             ],
             t1,
         ),
-        (vec!["model", "reconstruction RMSE (0-255)", "SSIM"], t2),
+        (vec!["model", "reconstruction RMSE (0-255)", "SSIM", "RMSE, depth with the recorded poses"], t2),
     ]
 }
 

@@ -56,10 +56,23 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     // Table 2's no-warp baseline: the test frames compared as they are.
     let no_warp = metrics["view_synthesis"]["no_warp"]["recon_rmse"].as_f64().unwrap();
     assert!(no_warp.is_finite() && no_warp > 0.0, "{metrics}");
+    // The depth's view synthesis with the recorded poses, and the rotation errors.
+    for k in ["unsup", "wsup", "supervised"] {
+        assert!(metrics["view_synthesis"][k]["recon_rmse_recorded_poses"].as_f64().is_some_and(|v| v.is_finite() && v > 0.0), "{metrics}");
+        assert!(metrics["rotation_error_deg"][k].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0), "{metrics}");
+    }
+    let zero = metrics["rotation_error_deg"]["zero_motion"].as_f64().unwrap();
+    assert!(zero > 0.0 && zero < 30.0, "the recorded cameras turn: {metrics}");
+    assert!(metrics["view_synthesis"]["constant"]["recon_rmse_recorded_poses"].as_f64().is_some(), "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for row in
-        ["constant depth, zero motion (baseline)", "IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only", "no warp (baseline)"]
-    {
+    for row in [
+        "constant depth, zero motion (baseline)",
+        "IndoorGeoNet-UnSup",
+        "IndoorGeoNet-WSup",
+        "supervised-only",
+        "no warp; constant depth (baseline)",
+        "rotation error (deg)",
+    ] {
         assert!(report.contains(row), "{row} missing from the report");
     }
     let stdout = String::from_utf8_lossy(&run.stdout);

@@ -207,9 +207,15 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 if let (Some(m), Some(s)) = (e.ate_mean, e.ate_std) {
                     println!("snippet ATE {m:.4} +- {s:.4} m");
                 }
+                if let (Some(r), Some(z)) = (e.rotation_error_deg, e.zero_motion_rotation_error_deg) {
+                    println!("snippet rotation error {r:.3} deg (zero motion {z:.3} deg)");
+                }
                 println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
                 if let (Some(r), Some(q)) = (e.no_warp_recon_rmse, e.no_warp_recon_ssim) {
                     println!("no warp (baseline): reconstruction RMSE {r:.2}, SSIM {q:.4}");
+                }
+                if let (Some(m), Some(c)) = (e.recon_rmse_recorded_poses, e.constant_recon_rmse_recorded_poses) {
+                    println!("with the recorded poses: reconstruction RMSE {m:.2} (median-scaled depth), constant depth {c:.2}");
                 }
             }
             Ok(())

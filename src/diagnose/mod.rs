@@ -81,6 +81,9 @@ impl FitReport {
         if let (Some(a), Some(z)) = (e.ate_mean, e.zero_motion_ate) {
             s.push_str(&format!("snippet ATE {a:.4}, zero motion {z:.4}\n"));
         }
+        if let (Some(r), Some(z)) = (e.rotation_error_deg, e.zero_motion_rotation_error_deg) {
+            s.push_str(&format!("rotation error {r:.3} deg, zero motion {z:.3} deg\n"));
+        }
         s
     }
 }

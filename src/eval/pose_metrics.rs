@@ -50,10 +50,37 @@ pub fn snippet_ate(pred: &[Vector3<f64>], gt: &[Vector3<f64>]) -> f64 {
     se.sqrt() / p.len() as f64
 }
 
+/// Mean relative rotation error of a snippet, degrees: the angle of `R_pred^T R_gt` for
+/// each neighbour's `src_from_ref`, averaged over the neighbours (the "RE" that Bian et
+/// al. 2020 report beside the ATE for hand-held indoor video). The ATE scores only
+/// translations; a PoseNet can place the cameras well and still turn them wrongly.
+pub fn snippet_rotation_error_deg(pred_src_from_ref: &[Matrix4<f64>], gt_src_from_ref: &[Matrix4<f64>]) -> f64 {
+    assert_eq!(pred_src_from_ref.len(), gt_src_from_ref.len(), "prediction and ground truth have different lengths");
+    let angle = |p: &Matrix4<f64>, g: &Matrix4<f64>| {
+        let rel = p.fixed_view::<3, 3>(0, 0).transpose() * g.fixed_view::<3, 3>(0, 0);
+        ((rel.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+    };
+    let n = pred_src_from_ref.len().max(1) as f64;
+    pred_src_from_ref.iter().zip(gt_src_from_ref).map(|(p, g)| angle(p, g)).sum::<f64>() / n
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::geometry::pose_vec_to_matrix;
+
+    /// A neighbour turned 2 degrees about y where the truth turned 5 about y, another
+    /// exact: RE = (3 + 0) / 2 degrees; zero motion against the same truth: (5 + 1) / 2.
+    #[test]
+    fn rotation_error_is_the_mean_angle_between_rotations() {
+        let turn =
+            |deg: f64| Matrix4::from_scaled_axis(Vector3::new(0.0, deg.to_radians(), 0.0)).append_translation(&Vector3::new(0.1, 0.0, 0.0));
+        let gt = [turn(5.0), turn(-1.0)];
+        let pred = [turn(2.0), turn(-1.0)];
+        assert!((snippet_rotation_error_deg(&pred, &gt) - 1.5).abs() < 1e-9);
+        let still = [Matrix4::identity(); 2];
+        assert!((snippet_rotation_error_deg(&still, &gt) - 3.0).abs() < 1e-9);
+    }
 
     #[test]
     fn a_scaled_copy_has_zero_ate() {

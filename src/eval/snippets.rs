@@ -5,6 +5,7 @@ use burn::tensor::{Device, Tensor};
 
 use super::{
     DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics, snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred,
+    snippet_rotation_error_deg,
 };
 use crate::data::{Batch, Loader};
 use crate::error::Result;
@@ -28,6 +29,13 @@ pub struct SnippetEvaluation {
     pub ate_mean: Option<f64>,
     /// Standard deviation (population) of the snippet ATE.
     pub ate_std: Option<f64>,
+    /// Mean relative rotation error of the snippets, degrees
+    /// ([`super::snippet_rotation_error_deg`]).
+    #[serde(default)]
+    pub rotation_error_deg: Option<f64>,
+    /// The same for zero motion (identity rotations): how much the cameras turn.
+    #[serde(default)]
+    pub zero_motion_rotation_error_deg: Option<f64>,
     /// Novel view synthesis (the paper's Table 2): RMSE in 0-255 intensity units between
     /// each reference frame and its neighbours warped into it by the model's depth and
     /// pose, over the valid pixels; mean over snippets.
@@ -55,6 +63,15 @@ pub struct SnippetEvaluation {
     /// Reconstruction SSIM of no warp at all.
     #[serde(default)]
     pub no_warp_recon_ssim: Option<f64>,
+    /// Reconstruction RMSE (0-255) with the model's depth (median-scaled to the recorded
+    /// depth) and the recorded poses instead of PoseNet's: the depth's share of the view
+    /// synthesis, where `recon_rmse` mixes depth and pose. Only where depth and poses are
+    /// recorded.
+    #[serde(default)]
+    pub recon_rmse_recorded_poses: Option<f64>,
+    /// The same for the constant predictor (each frame's median recorded depth).
+    #[serde(default)]
+    pub constant_recon_rmse_recorded_poses: Option<f64>,
 }
 
 /// Per-sample scores of one batch.
@@ -77,10 +94,19 @@ pub struct BatchScores {
     pub constant_median_scaled: Vec<DepthMetrics>,
     /// Snippet ATE of zero motion, for the same samples as `ate`.
     pub zero_motion_ate: Vec<f64>,
+    /// Relative rotation error (degrees) of each sample with ground-truth poses.
+    pub rotation_error_deg: Vec<f64>,
+    /// The same for zero motion.
+    pub zero_motion_rotation_error_deg: Vec<f64>,
     /// No-warp reconstruction RMSE of each sample (when computed).
     pub no_warp_recon_rmse: Vec<f64>,
     /// No-warp reconstruction SSIM of each sample (when computed).
     pub no_warp_recon_ssim: Vec<f64>,
+    /// Reconstruction RMSE with the median-scaled depth and the recorded poses (when
+    /// computed, see [`recorded_pose_reconstruction_scores`]).
+    pub recon_rmse_recorded_poses: Vec<f64>,
+    /// The same for the constant predictor.
+    pub constant_recon_rmse_recorded_poses: Vec<f64>,
 }
 
 impl BatchScores {
@@ -94,8 +120,12 @@ impl BatchScores {
         self.constant_metric.extend(other.constant_metric);
         self.constant_median_scaled.extend(other.constant_median_scaled);
         self.zero_motion_ate.extend(other.zero_motion_ate);
+        self.rotation_error_deg.extend(other.rotation_error_deg);
+        self.zero_motion_rotation_error_deg.extend(other.zero_motion_rotation_error_deg);
         self.no_warp_recon_rmse.extend(other.no_warp_recon_rmse);
         self.no_warp_recon_ssim.extend(other.no_warp_recon_ssim);
+        self.recon_rmse_recorded_poses.extend(other.recon_rmse_recorded_poses);
+        self.constant_recon_rmse_recorded_poses.extend(other.constant_recon_rmse_recorded_poses);
     }
 }
 
@@ -137,6 +167,9 @@ pub fn score_batch(prediction: &Prediction, batch: &Batch, options: &DepthEvalOp
             scores.ate.push(snippet_ate(&snippet_positions_from_pred(&pred), &gt));
             let still = vec![nalgebra::Matrix4::identity(); n - 1];
             scores.zero_motion_ate.push(snippet_ate(&snippet_positions_from_pred(&still), &gt));
+            let gt_rel = crate::data::snippet::src_from_ref(world_from_cam);
+            scores.rotation_error_deg.push(snippet_rotation_error_deg(&pred, &gt_rel));
+            scores.zero_motion_rotation_error_deg.push(snippet_rotation_error_deg(&still, &gt_rel));
         }
     }
     scores
@@ -169,6 +202,55 @@ pub fn no_warp_reconstruction_scores(batch: &SnippetBatch) -> (Vec<f64>, Vec<f64
         let valid = Tensor::ones([b, 1, h, w], &frame.device());
         (frame, valid)
     })
+}
+
+/// Reconstruction RMSE (0-255) of each sample with the recorded poses in PoseNet's place:
+/// the predicted reference depth multiplied by its median ratio to the recorded depth,
+/// then (second vector) a constant depth, the frame's median recorded depth. Empty when
+/// any sample of the batch lacks recorded poses or reference depth.
+pub fn recorded_pose_reconstruction_scores(prediction: &Prediction, batch: &Batch, tb: &SnippetBatch) -> (Vec<f64>, Vec<f64>) {
+    let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
+    let r = n / 2;
+    let (Some(gt), Some(poses)) = (&batch.depth_m, (0..b).map(|s| batch.src_from_ref(s)).collect::<Option<Vec<_>>>()) else {
+        return (Vec::new(), Vec::new());
+    };
+    let pred: Vec<f32> = prediction.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
+    let (mut scaled, mut constant) = (Vec::with_capacity(b * h * w), Vec::with_capacity(b * h * w));
+    for s in 0..b {
+        let g = &gt[(s * n + r) * h * w..(s * n + r + 1) * h * w];
+        let p = &pred[s * h * w..(s + 1) * h * w];
+        let valid = |i: usize| g[i].is_finite() && g[i] > 0.0;
+        let (Some(ratio), Some(g_med)) = (
+            median((0..h * w).filter(|&i| valid(i)).map(|i| g[i] / p[i]).collect()),
+            median((0..h * w).filter(|&i| valid(i)).map(|i| g[i]).collect()),
+        ) else {
+            return (Vec::new(), Vec::new());
+        };
+        scaled.extend(p.iter().map(|d| d * ratio));
+        constant.extend(std::iter::repeat_n(g_med, h * w));
+    }
+    let device = tb.frames[0].device();
+    let pose_tensors: Vec<Tensor<3>> = (0..n - 1)
+        .map(|i| {
+            let rows: Vec<f32> =
+                poses.iter().flat_map(|p| p[i].transpose().as_slice().iter().map(|v| *v as f32).collect::<Vec<_>>()).collect();
+            Tensor::from_data(burn::tensor::TensorData::new(rows, [b, 4, 4]), &device)
+        })
+        .collect();
+    let rmse_with = |depth: Vec<f32>| {
+        let depth = Tensor::<4>::from_data(burn::tensor::TensorData::new(depth, [b, 1, h, w]), &device);
+        pairwise_scores(tb, |i, src| {
+            let warped =
+                inverse_warp(tb.frames[src].clone(), depth.clone(), pose_tensors[i].clone(), tb.intrinsics.clone(), WarpOptions::default());
+            (warped.image, warped.valid)
+        })
+        .0
+    };
+    (rmse_with(scaled), rmse_with(constant))
 }
 
 /// RMSE (0-255) and SSIM between the reference and each neighbour as `synthesise(i,
@@ -215,6 +297,8 @@ impl SnippetEvaluation {
             pose_count: ates.len(),
             ate_mean,
             ate_std,
+            rotation_error_deg: mean_if_any(&scores.rotation_error_deg),
+            zero_motion_rotation_error_deg: mean_if_any(&scores.zero_motion_rotation_error_deg),
             recon_rmse: mean_or_nan(&scores.recon_rmse),
             recon_ssim: mean_or_nan(&scores.recon_ssim),
             constant_depth_m: None,
@@ -223,6 +307,8 @@ impl SnippetEvaluation {
             zero_motion_ate: mean_if_any(&scores.zero_motion_ate),
             no_warp_recon_rmse: mean_if_any(&scores.no_warp_recon_rmse),
             no_warp_recon_ssim: mean_if_any(&scores.no_warp_recon_ssim),
+            recon_rmse_recorded_poses: mean_if_any(&scores.recon_rmse_recorded_poses),
+            constant_recon_rmse_recorded_poses: mean_if_any(&scores.constant_recon_rmse_recorded_poses),
         }
     }
 }
@@ -271,6 +357,7 @@ pub fn evaluate_snippets_observed(
         let mut s = score_batch(&p, &batch, options, constant_depth_m);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
         (s.no_warp_recon_rmse, s.no_warp_recon_ssim) = no_warp_reconstruction_scores(&tb);
+        (s.recon_rmse_recorded_poses, s.constant_recon_rmse_recorded_poses) = recorded_pose_reconstruction_scores(&p, &batch, &tb);
         scores.extend(s);
     }
     let mut e = SnippetEvaluation::from_scores(&scores);
@@ -368,12 +455,51 @@ mod tests {
         // ATE = sqrt(0.1^2 + 0.2^2) / 3.
         assert!((s.zero_motion_ate[0] - (0.05f64).sqrt() / 3.0).abs() < 1e-9, "{}", s.zero_motion_ate[0]);
         assert!(s.ate[0] < s.zero_motion_ate[0]);
+        // The cameras do not turn: zero motion's rotation error is 0, and the predicted
+        // poses (pure translations) have none either.
+        assert!(s.zero_motion_rotation_error_deg[0].abs() < 1e-9 && s.rotation_error_deg[0].abs() < 1e-6, "{s:?}");
         // Summaries carry the baselines.
         let e = SnippetEvaluation::from_scores(&s);
         assert_eq!(e.constant_metric, Some(c));
         assert_eq!(e.zero_motion_ate, Some(s.zero_motion_ate[0]));
         // Without a known constant depth, only the median-scaled baseline is scored.
         assert!(score_batch(&p, &b, &DepthEvalOptions::default(), None).constant_metric.is_empty());
+    }
+
+    /// With the recorded poses, the depth's view synthesis is scale-free (a prediction at
+    /// half the recorded depth scores as one at the recorded depth) and equals the plain
+    /// reconstruction of a model whose PoseNet predicted the recorded poses exactly.
+    #[test]
+    fn recorded_pose_reconstruction_isolates_the_depth() {
+        let dev = cpu();
+        let mut b = batch();
+        for (i, v) in b.frames.iter_mut().enumerate() {
+            *v = ((i * 7919) % 97) as f32 / 48.5 - 1.0;
+        }
+        let tb = SnippetBatch::from_batch(&b, false, &dev);
+        let f32 = burn::tensor::DType::F32;
+        let ones = || tensor(&[1.0; 4], [1, 1, 2, 2], &dev).cast(f32);
+        let with_depth = |ref_depth: [f64; 4], src_from_ref: Vec<Tensor<3>>| Prediction {
+            disps: vec![vec![ones(), tensor(&ref_depth.map(|d| 1.0 / d), [1, 1, 2, 2], &dev).cast(f32), ones()]],
+            src_from_ref,
+            pose_vecs: tensor(&[0.0; 12], [1, 2, 6], &dev),
+        };
+        // Recorded 1, 2, 4 and a hole; predicted at half that (the hole: 3).
+        let half = with_depth([0.5, 1.0, 2.0, 3.0], Vec::new());
+        let (rmse, constant) = recorded_pose_reconstruction_scores(&half, &b, &tb);
+        let scaled = with_depth([1.0, 2.0, 4.0, 6.0], Vec::new());
+        assert!((recorded_pose_reconstruction_scores(&scaled, &b, &tb).0[0] - rmse[0]).abs() < 1e-9);
+        let gt_poses: Vec<Tensor<3>> =
+            b.src_from_ref(0).unwrap().iter().map(|m| tensor(m.transpose().as_slice(), [1, 4, 4], &dev).cast(f32)).collect();
+        let exact = with_depth([1.0, 2.0, 4.0, 6.0], gt_poses.clone());
+        let (plain, _) = reconstruction_scores(&exact, &tb);
+        assert!((plain[0] - rmse[0]).abs() < 1e-4, "{plain:?} vs {rmse:?}");
+        // The constant baseline is the median recorded depth (2 m) everywhere.
+        let (flat, _) = reconstruction_scores(&with_depth([2.0; 4], gt_poses), &tb);
+        assert!((flat[0] - constant[0]).abs() < 1e-4, "{flat:?} vs {constant:?}");
+        // Without recorded poses there is nothing to score.
+        b.world_from_cam[0] = None;
+        assert!(recorded_pose_reconstruction_scores(&half, &b, &tb).0.is_empty());
     }
 
     #[test]
