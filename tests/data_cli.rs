@@ -714,3 +714,94 @@ fn prepare_keeps_the_frame_range_and_names_a_bad_one() {
     let e = run_err(&["prepare", "--input", p(&src), "--out", p(&dir.path().join("none")), "--snippet-len", "3", "--frames", "40:"]);
     assert!(e.contains("--frames") && e.contains("no recording has a frame in that range"), "{e}");
 }
+
+/// The left-right mirror of the loader (`Augmentation::flip_prob`) mirrors a snippet's
+/// frames, depth, principal point and poses together: warping the mirrored neighbour with
+/// the mirrored depth and pose gives the mirror of the plain warp, pixel for pixel. A
+/// principal point off by one pixel (`W - cx`) or unmirrored poses fail this.
+#[test]
+fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    synth(&src, "corridor", 3, 10);
+    let out = dir.path().join("prep");
+    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", "3", "--val-fraction", "0"]);
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    let mut cfg = LoaderConfig::new(2);
+    cfg.shuffle = false;
+    let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    cfg.augment = Some(Augmentation::flip_only(1.0));
+    let flipped = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
+    let mirror = |v: &[f32]| -> Vec<f32> { v.chunks(w).flat_map(|row| row.iter().rev().copied()).collect() };
+    assert_eq!(flipped.frames, mirror(&plain.frames));
+    assert_eq!(flipped.depth_m.as_ref().unwrap(), &mirror(plain.depth_m.as_ref().unwrap()));
+    let (kp, kf) = (plain.intrinsics[0], flipped.intrinsics[0]);
+    assert_eq!((kf.fx, kf.fy, kf.cy), (kp.fx, kp.fy, kp.cy));
+    assert!((kf.cx - (w as f64 - 1.0 - kp.cx)).abs() < 1e-12, "{kf:?} vs {kp:?}");
+
+    let dev = Device::flex();
+    let warp = |b: &indoor_geonet::data::Batch, s: usize| -> (Vec<f32>, Vec<f32>) {
+        let plane = 3 * h * w;
+        let frame = |f: usize| b.frames[(s * n + f) * plane..(s * n + f + 1) * plane].to_vec();
+        let depth = b.depth_m.as_ref().unwrap()[(s * n + 1) * h * w..(s * n + 2) * h * w].to_vec();
+        let pose = b.src_from_ref(s).unwrap()[0];
+        let out = inverse_warp(
+            Tensor::<4>::from_data(TensorData::new(frame(0), [1, 3, h, w]), &dev),
+            Tensor::<4>::from_data(TensorData::new(depth, [1, 1, h, w]), &dev),
+            pose_tensor(&pose, &dev),
+            b.intrinsics[s].to_tensor(1, &dev, DType::F32),
+            WarpOptions::default(),
+        );
+        (out.image.into_data().try_into_vec_as::<f32>().unwrap(), out.valid.into_data().try_into_vec_as::<f32>().unwrap())
+    };
+    for s in 0..plain.batch_size {
+        let (img_p, valid_p) = warp(&plain, s);
+        let (img_f, valid_f) = warp(&flipped, s);
+        let (img_m, valid_m) = (mirror(&img_p), mirror(&valid_p));
+        let (mut worst, mut count) = (0.0f32, 0);
+        for i in 0..h * w {
+            if valid_m[i] > 0.5 && valid_f[i] > 0.5 {
+                count += 1;
+                for c in 0..3 {
+                    worst = worst.max((img_f[c * h * w + i] - img_m[c * h * w + i]).abs());
+                }
+            }
+        }
+        let agree = valid_m.iter().zip(&valid_f).filter(|(a, b)| (**a > 0.5) == (**b > 0.5)).count();
+        assert!(count > h * w / 2 && agree >= h * w - 2 * h, "sample {s}: {count} valid, {agree} agree");
+        assert!(worst < 1e-3, "sample {s}: mirrored warp differs by {worst}");
+    }
+}
+
+/// Time reversal (`Augmentation::reverse_prob`) plays a snippet backwards: frames, depth
+/// and poses in reverse order, the reference in the middle, so the first neighbour's
+/// recorded motion is the plain snippet's last neighbour's.
+#[test]
+fn reversed_snippets_swap_their_neighbours() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    synth(&src, "corridor", 3, 10);
+    let out = dir.path().join("prep");
+    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", "3", "--val-fraction", "0"]);
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    let mut cfg = LoaderConfig::new(2);
+    cfg.shuffle = false;
+    let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    cfg.augment = Some(Augmentation::reverse_only(1.0));
+    let reversed = Loader::new(ds, cfg).unwrap().load_batch(0, 0).unwrap();
+    let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
+    for s in 0..plain.batch_size {
+        for f in 0..n {
+            let frame = |b: &indoor_geonet::data::Batch, f: usize| b.frames[(s * n + f) * 3 * h * w..(s * n + f + 1) * 3 * h * w].to_vec();
+            let depth = |b: &indoor_geonet::data::Batch, f: usize| {
+                b.depth_m.as_ref().unwrap()[(s * n + f) * h * w..(s * n + f + 1) * h * w].to_vec()
+            };
+            assert_eq!(frame(&reversed, f), frame(&plain, n - 1 - f));
+            assert_eq!(depth(&reversed, f), depth(&plain, n - 1 - f));
+        }
+        let (pr, pp) = (reversed.src_from_ref(s).unwrap(), plain.src_from_ref(s).unwrap());
+        assert!((pr[0] - pp[1]).norm() < 1e-12 && (pr[1] - pp[0]).norm() < 1e-12);
+        assert!((pp[0] - pp[1]).norm() > 1e-3, "the neighbours' motions differ");
+    }
+}

@@ -70,3 +70,34 @@ fn resume_continues_where_the_run_stopped() {
     let max_diff = wa.iter().zip(&wb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
     assert!(max_diff < 1e-4, "resumed weights differ from the uninterrupted run by {max_diff}");
 }
+
+/// With a weight average (`optim.ema_decay`), `model.safetensors` is the average, not
+/// the last weights, and a resumed run restores the average from its checkpoint: the
+/// same average as the uninterrupted run.
+#[test]
+fn resume_restores_the_weight_average() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::tiny_dataset(dir.path(), 30);
+    let mut straight = common::fast_config(&data, &dir.path().join("straight"), 8);
+    straight.checkpoint_every = 4;
+    straight.validate_every = 100;
+    straight.optim.ema_decay = 0.9;
+    let a = train(&straight, &TrainInvocation::default()).unwrap();
+    let raw = weights(&checkpoint_paths(&straight.out_dir.join("checkpoints"), 8)[0]);
+    let averaged = weights(&a.model_path);
+    let moved = raw.iter().zip(&averaged).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert!(moved > 1e-4, "the average equals the last weights (largest difference {moved})");
+
+    let mut first = straight.clone();
+    first.out_dir = dir.path().join("resumed");
+    first.max_steps = 4;
+    train(&first, &TrainInvocation::default()).unwrap();
+    let ckpt = first.out_dir.join("checkpoints");
+    assert!(indoor_geonet::train::run_state::average_path(&ckpt, 4).exists());
+    let mut second = first.clone();
+    second.max_steps = 8;
+    let b = train(&second, &TrainInvocation { resume: true, progress: false }).unwrap();
+    let resumed = weights(&b.model_path);
+    let max_diff = averaged.iter().zip(&resumed).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert!(max_diff < 1e-4, "the resumed average differs from the uninterrupted run's by {max_diff}");
+}

@@ -31,11 +31,44 @@ pub struct Augmentation {
     pub brightness: (f64, f64),
     /// Per-channel colour factor range (GeoNet: 0.8-1.2).
     pub colour: (f64, f64),
+    /// Probability of mirroring the whole snippet left to right (Monodepth2: 0.5; GeoNet
+    /// and the default: 0): every frame and depth map, the principal point
+    /// (`cx -> W - 1 - cx`) and the poses (`world_from_cam -> S world_from_cam S`,
+    /// `S = diag(-1, 1, 1, 1)`), so the mirrored snippet is a consistent scene.
+    #[serde(default)]
+    pub flip_prob: f64,
+    /// Probability of playing the snippet backwards: frames, depth maps and poses in
+    /// reverse order (the reference stays in the middle), so each neighbour's motion
+    /// changes sign. Off (0) by default. A PoseNet trained on forward walks can score a
+    /// good ATE from its biases alone (the mean forward step of each neighbour slot);
+    /// reversed snippets take that shortcut away.
+    #[serde(default)]
+    pub reverse_prob: f64,
 }
 
 impl Default for Augmentation {
     fn default() -> Self {
-        Self { max_scale: 1.15, colour_prob: 0.5, gamma: (0.8, 1.2), brightness: (0.5, 2.0), colour: (0.8, 1.2) }
+        Self {
+            max_scale: 1.15,
+            colour_prob: 0.5,
+            gamma: (0.8, 1.2),
+            brightness: (0.5, 2.0),
+            colour: (0.8, 1.2),
+            flip_prob: 0.0,
+            reverse_prob: 0.0,
+        }
+    }
+}
+
+impl Augmentation {
+    /// Only the left-right mirror with probability `prob`: no scaling, no colour changes.
+    pub fn flip_only(prob: f64) -> Self {
+        Self { max_scale: 1.0, colour_prob: 0.0, flip_prob: prob, ..Self::default() }
+    }
+
+    /// Only the time reversal with probability `prob`: no scaling, no colour changes.
+    pub fn reverse_only(prob: f64) -> Self {
+        Self { max_scale: 1.0, colour_prob: 0.0, reverse_prob: prob, ..Self::default() }
     }
 }
 
@@ -335,6 +368,7 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
     let mut k = snippet.intrinsics;
     let mut frames = snippet.frames;
     let mut depth = snippet.depth_m;
+    let mut poses: Option<Vec<Matrix4<f64>>> = snippet.poses.map(|p| p.into_iter().map(|(_, m)| m).collect());
     let resize_all = |frames: &[f32], depth: Option<&Vec<f32>>, w0: usize, h0: usize, w1: usize, h1: usize| {
         let mut f = Vec::with_capacity(n * 3 * w1 * h1);
         for fr in frames.chunks(3 * w0 * h0) {
@@ -394,17 +428,47 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
                 }
             }
         }
+        // Drawn only when asked for, so that runs without it keep their random stream.
+        if aug.flip_prob > 0.0 && rng.next_f64() < aug.flip_prob {
+            mirror_rows(&mut frames, w);
+            if let Some(d) = depth.as_mut() {
+                mirror_rows(d, w);
+            }
+            k = k.mirrored(w);
+            let s = Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, 1.0, 1.0, 1.0));
+            if let Some(p) = poses.as_mut() {
+                for m in p {
+                    *m = s * *m * s;
+                }
+            }
+        }
+        if aug.reverse_prob > 0.0 && rng.next_f64() < aug.reverse_prob {
+            reverse_frames(&mut frames, n);
+            if let Some(d) = depth.as_mut() {
+                reverse_frames(d, n);
+            }
+            if let Some(p) = poses.as_mut() {
+                p.reverse();
+            }
+        }
     }
     for v in &mut frames {
         *v = *v * 2.0 - 1.0;
     }
     debug_assert_eq!(frames.len(), n * 3 * h * w);
-    Sample {
-        frames,
-        intrinsics: k,
-        depth_m: depth,
-        poses: snippet.poses.map(|p| p.into_iter().map(|(_, m)| m).collect()),
-        id: (snippet.seq, snippet.id),
-        size: (h, w),
+    Sample { frames, intrinsics: k, depth_m: depth, poses, id: (snippet.seq, snippet.id), size: (h, w) }
+}
+
+/// Reverses the order of the `n` equal frames of `data` in place.
+fn reverse_frames(data: &mut [f32], n: usize) {
+    let size = data.len() / n.max(1);
+    let reversed: Vec<f32> = data.chunks(size).rev().flatten().copied().collect();
+    data.copy_from_slice(&reversed);
+}
+
+/// Reverses every row of `width` values in place (planar images and depth maps).
+fn mirror_rows(data: &mut [f32], width: usize) {
+    for row in data.chunks_mut(width) {
+        row.reverse();
     }
 }

@@ -52,6 +52,13 @@ impl Intrinsics {
         Self { fx: self.fx, fy: self.fy, cx: self.cx - x0, cy: self.cy - y0 }
     }
 
+    /// The intrinsics of the image mirrored left to right (`width` pixels wide): column
+    /// `u` becomes `width - 1 - u`, so `cx -> width - 1 - cx`. Points keep `fx`; a
+    /// camera-frame point `(x, y, z)` is then seen at the mirror pixel of `(-x, y, z)`.
+    pub fn mirrored(&self, width: usize) -> Self {
+        Self { fx: self.fx, fy: self.fy, cx: (width as f64 - 1.0) - self.cx, cy: self.cy }
+    }
+
     /// The intrinsics at pyramid scale `k` (image H/2^k x W/2^k): fx, fy, cx and cy
     /// divided by 2^k, as the SPEC (and GeoNet) pin it.
     pub fn at_scale(&self, k: usize) -> Self {

@@ -49,11 +49,17 @@ pub struct OptimConfig {
     /// Steps over which the learning rate ramps linearly from `lr / warmup_steps` up to
     /// `lr` before the schedule starts (0 = none, the paper's).
     pub warmup_steps: u64,
+    /// Decay of an exponential moving average of the weights (Polyak averaging; 0 =
+    /// off, the paper's): when set, validation, `best.safetensors` and
+    /// `model.safetensors` use the average, `min(ema_decay, (1 + n) / (10 + n))` after
+    /// n steps; training runs on the raw weights (`train::WeightAverage`). 0.99
+    /// averages over about the last 100 steps.
+    pub ema_decay: f64,
 }
 
 impl Default for OptimConfig {
     fn default() -> Self {
-        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0 }
+        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0, ema_decay: 0.0 }
     }
 }
 
@@ -155,6 +161,15 @@ pub struct TrainConfig {
     /// GeoNet's augmentation (random scale and crop, colour jitter); the authors'
     /// code trains without it.
     pub augment: bool,
+    /// Monodepth2's random left-right mirror of whole snippets (probability 0.5; frames,
+    /// depth, principal point and poses mirrored together, see
+    /// [`crate::data::Augmentation::flip_prob`]), with or without `augment`. Off by
+    /// default: GeoNet does not flip.
+    pub flip: bool,
+    /// Play snippets backwards with probability 0.5 (frames, depth and poses in reverse
+    /// order, see [`crate::data::Augmentation::reverse_prob`]), with or without
+    /// `augment`. Off by default.
+    pub reverse: bool,
     /// Log the loss terms every this many steps.
     pub log_every: u64,
     /// `loss.png` on a logarithmic loss axis (the terms differ by orders of magnitude);
@@ -206,6 +221,8 @@ impl Default for TrainConfig {
             epochs: 20,
             max_steps: 0,
             augment: false,
+            flip: false,
+            reverse: false,
             log_every: 10,
             loss_plot_log_y: true,
             checkpoint_every: 500,
@@ -308,6 +325,9 @@ impl TrainConfig {
         if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) {
             return Err(Error::invalid("optim.lr", format!("must be positive, found {}", self.optim.lr)));
         }
+        if !(0.0..1.0).contains(&self.optim.ema_decay) {
+            return Err(Error::invalid("optim.ema_decay", format!("must be in [0, 1) (0 = off), found {}", self.optim.ema_decay)));
+        }
         Ok(())
     }
 
@@ -385,7 +405,15 @@ mod tests {
         assert_eq!((c.batch_size, c.epochs, c.model.seq_len, c.model.height, c.model.width), (4, 20, 5, 144, 256));
         assert_eq!(
             c.optim,
-            OptimConfig { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0 }
+            OptimConfig {
+                lr: 2e-4,
+                beta1: 0.9,
+                beta2: 0.999,
+                epsilon: 1e-8,
+                schedule: LrSchedule::Constant,
+                warmup_steps: 0,
+                ema_decay: 0.0
+            }
         );
         assert_eq!(c.loss.smoothness_weight, 0.5);
         assert_eq!(c.loss.consistency_weight, 0.2);

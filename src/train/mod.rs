@@ -9,6 +9,7 @@
 
 mod adam;
 mod config;
+mod ema;
 mod log;
 mod metric_scale;
 mod plots;
@@ -18,6 +19,7 @@ mod validate;
 
 pub use adam::FusedAdam;
 pub use config::{LrSchedule, ModelOptions, OptimConfig, TrainConfig, TrainMode};
+pub use ema::WeightAverage;
 pub use log::RunLog;
 pub use metric_scale::{MetricRescale, rescale_to_recorded_depth};
 pub use plots::write_run_plots;
@@ -35,8 +37,8 @@ use serde_json::json;
 use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
-use crate::model::{CheckpointMeta, import_torchvision_encoder, load_checkpoint, save_checkpoint};
-use run_state::{RunPosition, load_latest, prune, save_run_checkpoint};
+use crate::model::{CheckpointMeta, GeoNetModel, import_torchvision_encoder, load_checkpoint, save_checkpoint};
+use run_state::{RunPosition, average_path, load_latest, prune, save_run_checkpoint};
 
 /// What a finished run left behind.
 #[derive(Debug, Clone)]
@@ -208,7 +210,11 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let constant_depth_m = val_set.as_ref().and(train_mean_depth_m);
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
-    loader_config.augment = config.augment.then(Augmentation::default);
+    let half = |on: bool| if on { 0.5 } else { 0.0 };
+    loader_config.augment = (config.augment || config.flip || config.reverse).then(|| {
+        let base = if config.augment { Augmentation::default() } else { Augmentation::flip_only(0.0) };
+        Augmentation { flip_prob: half(config.flip), reverse_prob: half(config.reverse), ..base }
+    });
     loader_config.resize_to = Some((h, w));
     let loader = Loader::new(train_set, loader_config.clone())?;
     let val_loader = match val_set {
@@ -289,6 +295,20 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             None => eprintln!("note: no checkpoint in {} to resume from: starting at step 0", ckpt_dir.display()),
         }
     }
+    let mut average = if config.optim.ema_decay > 0.0 {
+        let saved = average_path(&ckpt_dir, position.step);
+        let start = if position.step > 0 && saved.exists() {
+            load_checkpoint(&saved, &scoring, Some(&model_config))?.0
+        } else {
+            if position.step > 0 {
+                eprintln!("warning: {} is missing: the weight average restarts from the step-{} weights", saved.display(), position.step);
+            }
+            model.valid()
+        };
+        Some(WeightAverage::new(config.optim.ema_decay, start, position.step))
+    } else {
+        None
+    };
 
     let per_epoch = loader.batches_per_epoch() as u64;
     let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
@@ -330,6 +350,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 &ids,
             )?;
             model = next;
+            if let Some(a) = average.as_mut() {
+                a.update(&model.valid());
+            }
             let grad_norm = values.grad_norm;
             let block_norms = values.block_grad_norms;
             let values = values.terms;
@@ -373,7 +396,8 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 every => position.step.is_multiple_of(every),
             } || position.step == total_steps;
             if validate_now && let Some(vl) = &val_loader {
-                let v = validate(&model.valid(), vl, &loss_config, &scoring, config.max_val_samples, constant_depth_m, &val_caps)?;
+                let scored = reported_weights(&model, average.as_ref());
+                let v = validate(&scored, vl, &loss_config, &scoring, config.max_val_samples, constant_depth_m, &val_caps)?;
                 match &bar {
                     Some(bar) => bar.println(v.line(position.step)),
                     None => eprintln!("{}", v.line(position.step)),
@@ -383,7 +407,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 if position.best_score.is_none_or(|b| v.score(config.mode) < b) {
                     position.best_score = Some(v.score(config.mode));
                     let p = out.join("best.safetensors");
-                    save_checkpoint(&p, &model.valid(), &meta(position.step))?;
+                    save_checkpoint(&p, &scored, &meta(position.step))?;
                     best_path = Some(p);
                 }
                 last_validation = Some(v);
@@ -393,7 +417,14 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 position.batch_in_epoch = 0;
             }
             if position.step.is_multiple_of(config.checkpoint_every) || position.step == total_steps {
-                save_run_checkpoint(&ckpt_dir, &model, &optim, &meta(position.step), &position)?;
+                save_run_checkpoint(
+                    &ckpt_dir,
+                    &model,
+                    &optim,
+                    average.as_ref().map(WeightAverage::model).as_ref(),
+                    &meta(position.step),
+                    &position,
+                )?;
                 prune(&ckpt_dir, config.keep_last.max(1));
             }
             if position.step >= total_steps {
@@ -410,9 +441,14 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         bar.finish();
     }
     let model_path = out.join("model.safetensors");
-    save_checkpoint(&model_path, &model.valid(), &meta(position.step))?;
+    save_checkpoint(&model_path, &reported_weights(&model, average.as_ref()), &meta(position.step))?;
     plot_or_warn(out, config.loss_plot_log_y);
     Ok(TrainOutcome { model_path, best_path, steps: position.step, last_validation })
+}
+
+/// The weights a run validates and writes: the average when it keeps one, else its own.
+fn reported_weights(model: &GeoNetModel, average: Option<&WeightAverage>) -> GeoNetModel {
+    average.map(WeightAverage::model).unwrap_or_else(|| model.valid())
 }
 
 #[cfg(test)]

@@ -4,8 +4,10 @@
 //! `step-S.safetensors` (the model, readable by every command), `step-S.record` (the
 //! model with its parameter ids, which the optimizer state refers to), `step-S.optim`
 //! (Adam's moments) and `step-S.json` (step, epoch, position in the epoch, best
-//! validation score). Each file is written atomically and the `.json` last, so a
-//! checkpoint without its `.json` (an interrupted write) is never loaded.
+//! validation score). A run with a weight average (`optim.ema_decay`) adds
+//! `step-S.ema.safetensors`, the average. Each file is written atomically and the
+//! `.json` last, so a checkpoint without its `.json` (an interrupted write) is never
+//! loaded.
 
 use std::path::{Path, PathBuf};
 
@@ -36,17 +38,27 @@ pub fn checkpoint_paths(dir: &Path, step: u64) -> [PathBuf; 4] {
     ["safetensors", "record", "optim", "json"].map(|e| base.with_extension(e))
 }
 
-/// Writes a resumable checkpoint; returns the path of its model file.
+/// The weight average's file of the checkpoint of `step` (present when the run has one).
+pub fn average_path(dir: &Path, step: u64) -> PathBuf {
+    dir.join(format!("step-{step:08}.ema.safetensors"))
+}
+
+/// Writes a resumable checkpoint (with the weight average `average` when the run keeps
+/// one); returns the path of its model file.
 pub fn save_run_checkpoint(
     dir: &Path,
     model: &GeoNetModel,
     optim: &ModuleOptimizer,
+    average: Option<&GeoNetModel>,
     meta: &CheckpointMeta,
     position: &RunPosition,
 ) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let [model_path, record_path, optim_path, json_path] = checkpoint_paths(dir, position.step);
     save_checkpoint(&model_path, model, meta)?;
+    if let Some(a) = average {
+        save_checkpoint(&average_path(dir, position.step), a, meta)?;
+    }
     let record = model.clone().into_record().into_bytes().map_err(|e| Error::format(&record_path, format!("could not serialise: {e}")))?;
     crate::io::write_atomic(&record_path, |w| w.write_all(&record))?;
     let optim_bytes = optim.into_bytes().map_err(|e| Error::format(&optim_path, format!("could not serialise: {e}")))?;
@@ -102,6 +114,7 @@ pub fn prune(dir: &Path, keep: usize) {
             for p in checkpoint_paths(dir, s) {
                 let _ = std::fs::remove_file(p);
             }
+            let _ = std::fs::remove_file(average_path(dir, s));
         }
     }
 }
