@@ -157,6 +157,12 @@ fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -
     // before, 0.66-0.71x after (3 seeds; docs/diagnostics.md).
     c.loss.num_scales = 1;
     c.augment = true;
+    // Validate and report the weights' moving average (decay 0.99, about the last 100
+    // steps): one validation's scores move by 30-60% from the next on these short runs.
+    // 3 seeds: UnSup's held-out abs_rel 0.246 / 0.292 / 0.262 -> 0.280 / 0.244 / 0.244,
+    // and WSup's ATE now beats UnSup's in every seed (0.0147 / 0.0168 / 0.0190 against
+    // 0.0156 / 0.0153 / 0.0149 before; docs/diagnostics.md, item 17).
+    c.optim.ema_decay = 0.99;
     c.log_every = 10;
     c.checkpoint_every = 50;
     c.validate_every = (steps / 6).max(1);
