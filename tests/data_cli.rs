@@ -715,12 +715,9 @@ fn prepare_keeps_the_frame_range_and_names_a_bad_one() {
     assert!(e.contains("--frames") && e.contains("no recording has a frame in that range"), "{e}");
 }
 
-/// The left-right mirror of the loader (`Augmentation::flip_prob`) mirrors a snippet's
-/// frames, depth, principal point and poses together: warping the mirrored neighbour with
-/// the mirrored depth and pose gives the mirror of the plain warp, pixel for pixel. A
-/// principal point off by one pixel (`W - cx`) or unmirrored poses fail this.
-#[test]
-fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
+/// The first batch (2 snippets of 3 frames, 3 source frames apart, in order) of a small
+/// synthetic corridor, plain and with `augmentation`.
+fn plain_and_augmented(augmentation: Augmentation) -> (indoor_geonet::data::Batch, indoor_geonet::data::Batch) {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("syn");
     synth(&src, "corridor", 3, 10);
@@ -730,8 +727,18 @@ fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
     let mut cfg = LoaderConfig::new(2);
     cfg.shuffle = false;
     let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
-    cfg.augment = Some(Augmentation::flip_only(1.0));
-    let flipped = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    cfg.augment = Some(augmentation);
+    let augmented = Loader::new(ds, cfg).unwrap().load_batch(0, 0).unwrap();
+    (plain, augmented)
+}
+
+/// The left-right mirror of the loader (`Augmentation::flip_prob`) mirrors a snippet's
+/// frames, depth, principal point and poses together: warping the mirrored neighbour with
+/// the mirrored depth and pose gives the mirror of the plain warp, pixel for pixel. A
+/// principal point off by one pixel (`W - cx`) or unmirrored poses fail this.
+#[test]
+fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
+    let (plain, flipped) = plain_and_augmented(Augmentation::flip_only(1.0));
     let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
     let mirror = |v: &[f32]| -> Vec<f32> { v.chunks(w).flat_map(|row| row.iter().rev().copied()).collect() };
     assert_eq!(flipped.frames, mirror(&plain.frames));
@@ -779,17 +786,7 @@ fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
 /// recorded motion is the plain snippet's last neighbour's.
 #[test]
 fn reversed_snippets_swap_their_neighbours() {
-    let dir = tempfile::tempdir().unwrap();
-    let src = dir.path().join("syn");
-    synth(&src, "corridor", 3, 10);
-    let out = dir.path().join("prep");
-    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", "3", "--val-fraction", "0"]);
-    let ds = SnippetDataset::open(&out, "train", None).unwrap();
-    let mut cfg = LoaderConfig::new(2);
-    cfg.shuffle = false;
-    let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
-    cfg.augment = Some(Augmentation::reverse_only(1.0));
-    let reversed = Loader::new(ds, cfg).unwrap().load_batch(0, 0).unwrap();
+    let (plain, reversed) = plain_and_augmented(Augmentation::reverse_only(1.0));
     let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
     for s in 0..plain.batch_size {
         for f in 0..n {
