@@ -8,6 +8,11 @@ use indoor_geonet::model::load_checkpoint;
 use indoor_geonet::train::run_state::{checkpoint_paths, complete_checkpoints};
 use indoor_geonet::train::{TrainInvocation, train};
 
+/// Training seeds the tensor backend's generator, which is process-wide: two runs in
+/// parallel test threads would draw their initial weights from it in turn, and neither
+/// would be reproducible. The tests of this file train one at a time.
+static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn weights(path: &std::path::Path) -> Vec<f32> {
     load_checkpoint(path, &Device::flex(), None).unwrap();
     let bytes = std::fs::read(path).unwrap();
@@ -24,6 +29,7 @@ fn weights(path: &std::path::Path) -> Vec<f32> {
 
 #[test]
 fn resume_continues_where_the_run_stopped() {
+    let _serial = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let data = common::tiny_dataset(dir.path(), 30);
 
@@ -76,6 +82,7 @@ fn resume_continues_where_the_run_stopped() {
 /// same average as the uninterrupted run.
 #[test]
 fn resume_restores_the_weight_average() {
+    let _serial = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let data = common::tiny_dataset(dir.path(), 30);
     let mut straight = common::fast_config(&data, &dir.path().join("straight"), 8);
