@@ -9,7 +9,7 @@ use burn::tensor::Device;
 
 use crate::data::Loader;
 use crate::error::{Error, Result};
-use crate::eval::SnippetEvaluation;
+use crate::eval::{SnippetEvaluation, upper_median};
 use crate::infer::{SnippetBatch, predict, synthesize_view};
 use crate::io::{ColourMap, DepthMap, colourize_depth, read_rgb, write_png_bytes, write_rgb};
 use crate::model::GeoNetModel;
@@ -42,11 +42,6 @@ pub struct ReportSection {
     pub figure1: String,
     /// The montage of Figure 2.
     pub figure2: String,
-}
-
-fn median(v: &mut [f32]) -> f32 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
 }
 
 fn slug(s: &str) -> String {
@@ -89,7 +84,7 @@ pub fn write_figures(
             let depth = depth[..h * w].to_vec();
             let mut pd: Vec<f32> = gt.iter().zip(&depth).filter(|(g, _)| **g > 0.0).map(|(_, d)| *d).collect();
             let mut gd = valid.clone();
-            let scale = if pd.is_empty() { 1.0 } else { median(&mut gd) / median(&mut pd) };
+            let scale = if pd.is_empty() { 1.0 } else { upper_median(&mut gd) / upper_median(&mut pd) };
             let shown: Vec<f32> = depth.iter().map(|d| d * scale).collect();
             let (lo_p, hi_p) = if valid.is_empty() { (0.05, 10.0) } else { (lo, hi) };
             write_png_bytes(&dir.join(name(&format!("{label}_depth"))), &colourize_depth(&shown, lo_p, hi_p, ColourMap::Magma), w, h, 3)?;

@@ -27,16 +27,29 @@ fn weights(path: &std::path::Path) -> Vec<f32> {
         .collect()
 }
 
+/// The largest absolute difference between two weight lists of one model.
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+}
+
+/// An 8-step run on a tiny dataset in `dir`, checkpointing every 4 steps, never
+/// validating before its end: the run the tests interrupt and resume.
+fn eight_step_config(dir: &std::path::Path) -> indoor_geonet::train::TrainConfig {
+    let data = common::tiny_dataset(dir, 30);
+    let mut c = common::fast_config(&data, &dir.join("straight"), 8);
+    c.checkpoint_every = 4;
+    c.validate_every = 100;
+    c
+}
+
 #[test]
 fn resume_continues_where_the_run_stopped() {
     let _serial = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
-    let data = common::tiny_dataset(dir.path(), 30);
 
     // One uninterrupted run of 8 steps.
-    let mut straight = common::fast_config(&data, &dir.path().join("straight"), 8);
-    straight.checkpoint_every = 4;
-    straight.validate_every = 100;
+    let straight = eight_step_config(dir.path());
     let a = train(&straight, &TrainInvocation::default()).unwrap();
 
     // The same run stopped after 4 steps, then resumed to 8.
@@ -71,9 +84,7 @@ fn resume_continues_where_the_run_stopped() {
 
     // Same data order and the Adam moments restored: the same weights as the
     // uninterrupted run.
-    let (wa, wb) = (weights(&a.model_path), weights(&b.model_path));
-    assert_eq!(wa.len(), wb.len());
-    let max_diff = wa.iter().zip(&wb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let max_diff = max_abs_diff(&weights(&a.model_path), &weights(&b.model_path));
     assert!(max_diff < 1e-4, "resumed weights differ from the uninterrupted run by {max_diff}");
 }
 
@@ -84,15 +95,12 @@ fn resume_continues_where_the_run_stopped() {
 fn resume_restores_the_weight_average() {
     let _serial = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
-    let data = common::tiny_dataset(dir.path(), 30);
-    let mut straight = common::fast_config(&data, &dir.path().join("straight"), 8);
-    straight.checkpoint_every = 4;
-    straight.validate_every = 100;
+    let mut straight = eight_step_config(dir.path());
     straight.optim.ema_decay = 0.9;
     let a = train(&straight, &TrainInvocation::default()).unwrap();
     let raw = weights(&checkpoint_paths(&straight.out_dir.join("checkpoints"), 8)[0]);
     let averaged = weights(&a.model_path);
-    let moved = raw.iter().zip(&averaged).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let moved = max_abs_diff(&raw, &averaged);
     assert!(moved > 1e-4, "the average equals the last weights (largest difference {moved})");
 
     let mut first = straight.clone();
@@ -105,6 +113,6 @@ fn resume_restores_the_weight_average() {
     second.max_steps = 8;
     let b = train(&second, &TrainInvocation { resume: true, progress: false }).unwrap();
     let resumed = weights(&b.model_path);
-    let max_diff = averaged.iter().zip(&resumed).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let max_diff = max_abs_diff(&averaged, &resumed);
     assert!(max_diff < 1e-4, "the resumed average differs from the uninterrupted run's by {max_diff}");
 }

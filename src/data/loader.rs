@@ -61,14 +61,21 @@ impl Default for Augmentation {
 }
 
 impl Augmentation {
-    /// Only the left-right mirror with probability `prob`: no scaling, no colour changes.
-    pub fn flip_only(prob: f64) -> Self {
-        Self { max_scale: 1.0, colour_prob: 0.0, flip_prob: prob, ..Self::default() }
+    /// No change at all: no scaling, no colour changes, no mirror, no reversal (the base
+    /// that the single-change constructors and `train`'s `flip` / `reverse` without
+    /// `augment` build on).
+    pub fn identity() -> Self {
+        Self { max_scale: 1.0, colour_prob: 0.0, ..Self::default() }
     }
 
-    /// Only the time reversal with probability `prob`: no scaling, no colour changes.
+    /// Only the left-right mirror with probability `prob`.
+    pub fn flip_only(prob: f64) -> Self {
+        Self { flip_prob: prob, ..Self::identity() }
+    }
+
+    /// Only the time reversal with probability `prob`.
     pub fn reverse_only(prob: f64) -> Self {
-        Self { max_scale: 1.0, colour_prob: 0.0, reverse_prob: prob, ..Self::default() }
+        Self { reverse_prob: prob, ..Self::identity() }
     }
 }
 
@@ -161,6 +168,28 @@ impl Batch {
     /// without the reference (see [`super::snippet::src_from_ref`]), when known.
     pub fn src_from_ref(&self, b: usize) -> Option<Vec<Matrix4<f64>>> {
         self.world_from_cam[b].as_deref().map(super::snippet::src_from_ref)
+    }
+
+    /// The recorded `src_from_ref` of each neighbour (snippet order without the
+    /// reference) as `[batch, 4, 4]` f32 tensors on `device`, in PoseNet's place;
+    /// `identity` gives the zero-motion transform instead. `None` when a sample has no
+    /// recorded poses.
+    pub fn src_from_ref_tensors(&self, identity: bool, device: &Device) -> Option<Vec<Tensor<3>>> {
+        let per_sample = (0..self.batch_size).map(|s| self.src_from_ref(s)).collect::<Option<Vec<_>>>()?;
+        Some(
+            (0..self.snippet_len - 1)
+                .map(|i| {
+                    let data: Vec<f32> = per_sample
+                        .iter()
+                        .flat_map(|m| {
+                            let m = if identity { Matrix4::identity() } else { m[i] };
+                            (0..16).map(move |k| m[(k / 4, k % 4)] as f32)
+                        })
+                        .collect();
+                    Tensor::<3>::from_data(TensorData::new(data, [self.batch_size, 4, 4]), device)
+                })
+                .collect(),
+        )
     }
 
     /// The batch as tensors on `device`.

@@ -6,7 +6,7 @@
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 
-use super::ground_truth::{DepthVariant, disparity_pyramid, first_id, pose_transforms};
+use super::ground_truth::{DepthVariant, disparity_pyramid, first_id};
 use crate::data::Batch;
 use crate::error::{Error, Result};
 use crate::infer::{Prediction, SnippetBatch, predict, predict_poses};
@@ -76,7 +76,8 @@ pub fn fit(
             FitTarget::Joint => predict(&model, &tb.frames),
             FitTarget::DepthOnly => {
                 let mut p = predict_depth_only(&model, &tb.frames);
-                p.src_from_ref = pose_transforms(&batch, false, device)
+                p.src_from_ref = batch
+                    .src_from_ref_tensors(false, device)
                     .ok_or_else(|| Error::invalid(where_(), "depth-only fitting needs recorded poses"))?;
                 p
             }

@@ -1,5 +1,6 @@
 //! Ground-truth stand-ins for the networks' outputs: the recorded depth as a disparity
-//! pyramid (and wrong variants of it), the recorded poses as `src_from_ref` transforms.
+//! pyramid (and wrong variants of it); the recorded poses come from
+//! [`Batch::src_from_ref_tensors`].
 
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -33,11 +34,6 @@ impl DepthVariant {
     }
 }
 
-fn median(values: &mut [f32]) -> f32 {
-    values.sort_by(|a, b| a.total_cmp(b));
-    values[values.len() / 2]
-}
-
 /// One frame's depth (`h * w`, metres, holes 0 / non-finite) as `variant`, every pixel
 /// finite and positive; `None` when the frame has no valid pixel.
 pub fn depth_as(frame: &[f32], h: usize, w: usize, variant: DepthVariant) -> Option<Vec<f32>> {
@@ -45,7 +41,7 @@ pub fn depth_as(frame: &[f32], h: usize, w: usize, variant: DepthVariant) -> Opt
     if valid.is_empty() {
         return None;
     }
-    let med = median(&mut valid);
+    let med = crate::eval::upper_median(&mut valid);
     let filled: Vec<f32> = frame.iter().map(|&d| if d.is_finite() && d > 0.0 { d } else { med }).collect();
     Some(match variant {
         DepthVariant::GroundTruth => filled,
@@ -101,31 +97,6 @@ pub fn disparity_pyramid(batch: &Batch, variant: DepthVariant, num_scales: usize
                     .iter()
                     .map(|d| if k == 0 { d.clone() } else { adaptive_avg_pool2d(d.clone(), [h >> k, w >> k]) }.recip())
                     .collect()
-            })
-            .collect(),
-    )
-}
-
-/// The recorded `src_from_ref` of each neighbour (snippet order without the
-/// reference), `[batch, 4, 4]` each; `identity` gives the zero-motion transform
-/// instead. `None` when a sample has no recorded poses.
-pub fn pose_transforms(batch: &Batch, identity: bool, device: &Device) -> Option<Vec<Tensor<3>>> {
-    let (b, n) = (batch.batch_size, batch.snippet_len);
-    let mut per_sample = Vec::with_capacity(b);
-    for s in 0..b {
-        per_sample.push(batch.src_from_ref(s)?);
-    }
-    Some(
-        (0..n - 1)
-            .map(|i| {
-                let data: Vec<f32> = per_sample
-                    .iter()
-                    .flat_map(|m| {
-                        let m = if identity { nalgebra::Matrix4::identity() } else { m[i] };
-                        (0..16).map(move |k| m[(k / 4, k % 4)] as f32)
-                    })
-                    .collect();
-                Tensor::<3>::from_data(TensorData::new(data, [b, 4, 4]), device)
             })
             .collect(),
     )

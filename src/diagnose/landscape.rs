@@ -5,7 +5,7 @@
 
 use burn::tensor::{Device, Tensor};
 
-use super::ground_truth::{DepthVariant, disparity_pyramid, first_id, pose_transforms};
+use super::ground_truth::{DepthVariant, disparity_pyramid, first_id};
 use crate::data::Loader;
 use crate::error::{Error, Result};
 use crate::infer::{Prediction, SnippetBatch};
@@ -123,9 +123,10 @@ pub fn loss_landscape(
         let batch = batch?;
         let where_ = || first_id(&batch);
         let tb = SnippetBatch::from_batch(&batch, false, device);
-        let poses = pose_transforms(&batch, false, device)
+        let poses = batch
+            .src_from_ref_tensors(false, device)
             .ok_or_else(|| Error::invalid(where_(), "the landscape needs recorded poses for every snippet"))?;
-        let identity = pose_transforms(&batch, true, device).expect("poses exist");
+        let identity = batch.src_from_ref_tensors(true, device).expect("poses exist");
         let zeros = Tensor::<3>::zeros([batch.batch_size, batch.snippet_len - 1, 6], device);
         for (row, variant) in variants.iter().map(Some).chain([None]).enumerate() {
             let v = variant.copied().unwrap_or(DepthVariant::GroundTruth);

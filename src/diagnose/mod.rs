@@ -9,7 +9,7 @@ mod ground_truth;
 mod landscape;
 
 pub use fit::{FitOptions, FitRecord, FitTarget, fit};
-pub use ground_truth::{DepthVariant, depth_as, disparity_pyramid, pose_transforms};
+pub use ground_truth::{DepthVariant, depth_as, disparity_pyramid};
 pub use landscape::{Landscape, LandscapeRow, dataset_landscape, default_variants, loss_landscape};
 
 use burn::module::Module;

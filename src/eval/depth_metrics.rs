@@ -57,6 +57,14 @@ pub(crate) fn median(values: &mut [f64]) -> f64 {
     if n % 2 == 1 { values[n / 2] } else { 0.5 * (values[n / 2 - 1] + values[n / 2]) }
 }
 
+/// The upper of the middle two values of `values` (sorted in place) for an even count,
+/// the middle one for an odd count: the median the figures, the reconstruction with the
+/// recorded poses and the diagnostics' stand-ins use. Panics on an empty slice.
+pub(crate) fn upper_median(values: &mut [f32]) -> f32 {
+    values.sort_by(|a, b| a.total_cmp(b));
+    values[values.len() / 2]
+}
+
 /// The metrics of one image. Valid pixels: ground truth finite with
 /// `min < gt < max` and a finite prediction. With median scaling, the prediction is
 /// multiplied by `median(gt) / median(pred)` over the valid pixels; predictions are then

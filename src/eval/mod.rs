@@ -8,8 +8,8 @@ mod snippets;
 mod trajectory;
 
 pub use baseline::{constant_depth_for, improvement, mean_gt_depth};
-pub(crate) use depth_metrics::median;
 pub use depth_metrics::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics};
+pub(crate) use depth_metrics::{median, upper_median};
 pub use files::{
     Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files,
     read_depth_stack, read_tum_trajectory,

@@ -211,14 +211,12 @@ pub fn no_warp_reconstruction_scores(batch: &SnippetBatch) -> (Vec<f64>, Vec<f64
 pub fn recorded_pose_reconstruction_scores(prediction: &Prediction, batch: &Batch, tb: &SnippetBatch) -> (Vec<f64>, Vec<f64>) {
     let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
     let r = n / 2;
-    let (Some(gt), Some(poses)) = (&batch.depth_m, (0..b).map(|s| batch.src_from_ref(s)).collect::<Option<Vec<_>>>()) else {
+    let device = tb.frames[0].device();
+    let (Some(gt), Some(poses)) = (&batch.depth_m, batch.src_from_ref_tensors(false, &device)) else {
         return (Vec::new(), Vec::new());
     };
     let pred: Vec<f32> = prediction.disps[0][r].clone().recip().into_data().try_into_vec_as::<f32>().expect("float data");
-    let median = |mut v: Vec<f32>| {
-        v.sort_by(f32::total_cmp);
-        v.get(v.len() / 2).copied()
-    };
+    let median = |mut v: Vec<f32>| (!v.is_empty()).then(|| super::upper_median(&mut v));
     let (mut scaled, mut constant) = (Vec::with_capacity(b * h * w), Vec::with_capacity(b * h * w));
     for s in 0..b {
         let g = &gt[(s * n + r) * h * w..(s * n + r + 1) * h * w];
@@ -233,19 +231,11 @@ pub fn recorded_pose_reconstruction_scores(prediction: &Prediction, batch: &Batc
         scaled.extend(p.iter().map(|d| d * ratio));
         constant.extend(std::iter::repeat_n(g_med, h * w));
     }
-    let device = tb.frames[0].device();
-    let pose_tensors: Vec<Tensor<3>> = (0..n - 1)
-        .map(|i| {
-            let rows: Vec<f32> =
-                poses.iter().flat_map(|p| p[i].transpose().as_slice().iter().map(|v| *v as f32).collect::<Vec<_>>()).collect();
-            Tensor::from_data(burn::tensor::TensorData::new(rows, [b, 4, 4]), &device)
-        })
-        .collect();
     let rmse_with = |depth: Vec<f32>| {
         let depth = Tensor::<4>::from_data(burn::tensor::TensorData::new(depth, [b, 1, h, w]), &device);
         pairwise_scores(tb, |i, src| {
             let warped =
-                inverse_warp(tb.frames[src].clone(), depth.clone(), pose_tensors[i].clone(), tb.intrinsics.clone(), WarpOptions::default());
+                inverse_warp(tb.frames[src].clone(), depth.clone(), poses[i].clone(), tb.intrinsics.clone(), WarpOptions::default());
             (warped.image, warped.valid)
         })
         .0
