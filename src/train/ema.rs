@@ -10,15 +10,14 @@
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
-use rayon::prelude::*;
 
 use crate::model::GeoNetModel;
 
 /// The running average of a model's float tensors (weights and batch-norm statistics).
 ///
-/// The average lives on the host as one `Vec<f32>` per tensor: the blend is two passes
-/// over plain memory, where a tensor expression per parameter cost the tiny demo model
-/// a quarter of its step time in backend dispatch. [`Self::model`] builds the network
+/// The average lives on the host as one `Vec<f32>` per tensor, blended in place as each
+/// parameter is read: a tensor expression per parameter cost the tiny demo model a
+/// quarter of its step time in backend dispatch. [`Self::model`] builds the network
 /// from it when a run validates or writes a checkpoint.
 #[derive(Debug, Clone)]
 pub struct WeightAverage {
@@ -46,17 +45,13 @@ impl WeightAverage {
     }
 
     /// `average <- d * average + (1 - d) * current` for every float tensor, `d` =
-    /// [`Self::next_decay`]. `current` must have the average's architecture.
+    /// [`Self::next_decay`]. `current` must have the average's architecture (pass the
+    /// inference copy, `model.valid()`).
     pub fn update(&mut self, current: &GeoNetModel) {
         let keep = self.next_decay() as f32;
-        let current = host_values(current);
-        assert_eq!(current.len(), self.values.len(), "the average and the model differ in their tensors");
-        self.values.par_iter_mut().zip(current.par_iter()).for_each(|(avg, cur)| {
-            assert_eq!(avg.len(), cur.len(), "the average and the model differ in a tensor's size");
-            for (a, c) in avg.iter_mut().zip(cur) {
-                *a = keep * *a + (1.0 - keep) * c;
-            }
-        });
+        let mut blend = Blend { values: self.values.iter_mut(), keep };
+        current.visit(&mut blend);
+        assert!(blend.values.next().is_none(), "the model has fewer tensors than the average");
         self.updates += 1;
     }
 
@@ -75,6 +70,32 @@ fn host_values(model: &GeoNetModel) -> Vec<Vec<f32>> {
 }
 
 struct Collect(Vec<Vec<f32>>);
+
+/// Blends each float tensor of the visited model into the next stored average, in place.
+struct Blend<'a> {
+    values: std::slice::IterMut<'a, Vec<f32>>,
+    keep: f32,
+}
+
+impl ModuleVisitor for Blend<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let avg = self.values.next().expect("the model has as many tensors as the average");
+        let data = param.val().into_data();
+        let widened;
+        let current: &[f32] = match data.as_slice::<f32>() {
+            Ok(values) => values,
+            Err(_) => {
+                widened = data.clone().try_into_vec_as::<f32>().expect("float data");
+                &widened
+            }
+        };
+        assert_eq!(avg.len(), current.len(), "the average and the model differ in a tensor's size");
+        let keep = self.keep;
+        for (a, c) in avg.iter_mut().zip(current) {
+            *a = keep * *a + (1.0 - keep) * c;
+        }
+    }
+}
 
 impl ModuleVisitor for Collect {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {

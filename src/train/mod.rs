@@ -212,7 +212,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     loader_config.seed = config.seed;
     let half = |on: bool| if on { 0.5 } else { 0.0 };
     loader_config.augment = (config.augment || config.flip || config.reverse).then(|| {
-        let base = if config.augment { Augmentation::default() } else { Augmentation::flip_only(0.0) };
+        let base = if config.augment { Augmentation::default() } else { Augmentation::identity() };
         Augmentation { flip_prob: half(config.flip), reverse_prob: half(config.reverse), ..base }
     });
     loader_config.resize_to = Some((h, w));
@@ -351,6 +351,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             )?;
             model = next;
             if let Some(a) = average.as_mut() {
+                // The inference copy: it carries the batch-norm running statistics as
+                // validation sees them (visiting the training model reads them otherwise
+                // and changed the demo's results).
                 a.update(&model.valid());
             }
             let grad_norm = values.grad_norm;
