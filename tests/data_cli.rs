@@ -7,7 +7,8 @@ use std::process::{Command, Output};
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use indoor_geonet::data::snippet::{SnippetPaths, rigid_inverse, src_from_ref};
 use indoor_geonet::data::{
-    Augmentation, FolderOptions, FolderReader, Loader, LoaderConfig, SequenceReader, SevenScenesReader, SnippetDataset, TumReader,
+    Augmentation, FolderOptions, FolderReader, Loader, LoaderConfig, Rectification, SequenceReader, SevenScenesReader, SnippetDataset,
+    TumReader,
 };
 use indoor_geonet::geometry::{Intrinsics, WarpOptions, inverse_warp};
 use indoor_geonet::io::{DepthMap, read_depth_png, read_rgb, write_depth_png, write_rgb};
@@ -732,6 +733,97 @@ fn plain_and_augmented(augmentation: Augmentation) -> (indoor_geonet::data::Batc
     (plain, augmented)
 }
 
+/// Sample `s`'s first neighbour of `b` warped into its reference with the batch's own
+/// reference depth and recorded pose: the image (planar RGB) and the valid mask.
+fn warp_first_neighbour(b: &indoor_geonet::data::Batch, s: usize) -> (Vec<f32>, Vec<f32>) {
+    let dev = Device::flex();
+    let (n, h, w) = (b.snippet_len, b.height, b.width);
+    let plane = 3 * h * w;
+    let frame = b.frames[s * n * plane..(s * n + 1) * plane].to_vec();
+    let r = n / 2;
+    let depth = b.depth_m.as_ref().unwrap()[(s * n + r) * h * w..(s * n + r + 1) * h * w].to_vec();
+    let pose = b.src_from_ref(s).unwrap()[0];
+    let out = inverse_warp(
+        Tensor::<4>::from_data(TensorData::new(frame, [1, 3, h, w]), &dev),
+        Tensor::<4>::from_data(TensorData::new(depth, [1, 1, h, w]), &dev),
+        pose_tensor(&pose, &dev),
+        b.intrinsics[s].to_tensor(1, &dev, DType::F32),
+        WarpOptions::default(),
+    );
+    (out.image.into_data().try_into_vec_as::<f32>().unwrap(), out.valid.into_data().try_into_vec_as::<f32>().unwrap())
+}
+
+/// Mean absolute difference ([-1, 1] units) between `image` and sample `s`'s reference
+/// over the pixels where `valid` is set (all pixels without a mask), and their count.
+fn reference_difference(b: &indoor_geonet::data::Batch, s: usize, image: &[f32], valid: Option<&[f32]>) -> (f64, usize) {
+    let (n, h, w) = (b.snippet_len, b.height, b.width);
+    let plane = 3 * h * w;
+    let reference = &b.frames[(s * n + n / 2) * plane..(s * n + n / 2 + 1) * plane];
+    let (mut sum, mut count) = (0.0, 0);
+    for i in 0..h * w {
+        if valid.is_none_or(|v| v[i] > 0.5) {
+            count += 1;
+            for c in 0..3 {
+                sum += (image[c * h * w + i] - reference[c * h * w + i]).abs() as f64;
+            }
+        }
+    }
+    (sum / (3 * count.max(1)) as f64, count)
+}
+
+/// Weak rectification (`LoaderConfig::rectify`) turns each neighbour to its reference's
+/// orientation: with the recorded rotations the rectified neighbour, its depth and its
+/// new pose (the reference's rotation, its own centre) still warp into the reference
+/// as well as the plain ones do, the pose has no rotation left, and the neighbour as
+/// it is lies closer to the reference than before. Rotations the wrong way round, or
+/// poses not rectified with the frames, fail this.
+#[test]
+fn rectified_snippets_keep_their_geometry_and_lose_their_turns() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("syn");
+    synth(&src, "room", 1, 16);
+    let out = dir.path().join("prep");
+    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", "6", "--val-fraction", "0"]);
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    let mut cfg = LoaderConfig::new(2);
+    cfg.shuffle = false;
+    let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    cfg.rectify = Rectification::Recorded;
+    let rectified = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
+    let plane = 3 * h * w;
+    for s in 0..plain.batch_size {
+        let turn = plain.src_from_ref(s).unwrap()[0].fixed_view::<3, 3>(0, 0).into_owned();
+        let angle = ((turn.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!(angle > 1.0, "sample {s}: the fixture's camera turns only {angle:.2} degrees");
+        let rect_pose = rectified.src_from_ref(s).unwrap()[0];
+        assert!((rect_pose.fixed_view::<3, 3>(0, 0).into_owned() - nalgebra::Matrix3::identity()).norm() < 1e-9, "{rect_pose}");
+        let plain_pose = plain.src_from_ref(s).unwrap()[0];
+        // The neighbour's centre in the reference frame is unchanged.
+        let centre = |m: &Matrix4<f64>| -(m.fixed_view::<3, 3>(0, 0).transpose() * m.fixed_view::<3, 1>(0, 3));
+        assert!((centre(&rect_pose) - centre(&plain_pose)).norm() < 1e-9);
+        let (img_p, valid_p) = warp_first_neighbour(&plain, s);
+        let (img_r, valid_r) = warp_first_neighbour(&rectified, s);
+        let (err_p, count_p) = reference_difference(&plain, s, &img_p, Some(&valid_p));
+        let (err_r, count_r) = reference_difference(&rectified, s, &img_r, Some(&valid_r));
+        assert!(count_r > count_p / 2, "sample {s}: {count_r} valid pixels rectified, {count_p} plain");
+        assert!(err_r < 1.3 * err_p + 0.01, "sample {s}: warp error {err_r:.4} rectified, {err_p:.4} plain");
+        let as_is = |b: &indoor_geonet::data::Batch| reference_difference(b, s, &b.frames[s * n * plane..(s * n + 1) * plane], None).0;
+        let (still_p, still_r) = (as_is(&plain), as_is(&rectified));
+        assert!(still_r < 0.9 * still_p, "sample {s}: neighbour vs reference {still_r:.4} rectified, {still_p:.4} plain");
+        // The reference itself is untouched.
+        let reference = |b: &indoor_geonet::data::Batch| b.frames[(s * n + 1) * plane..(s * n + 2) * plane].to_vec();
+        assert_eq!(reference(&plain), reference(&rectified));
+    }
+    // The images alone: the estimated rotations rectify too (less exactly).
+    cfg.rectify = Rectification::Estimated;
+    let estimated = Loader::new(ds, cfg).unwrap().load_batch(0, 0).unwrap();
+    for s in 0..plain.batch_size {
+        let as_is = |b: &indoor_geonet::data::Batch| reference_difference(b, s, &b.frames[s * n * plane..(s * n + 1) * plane], None).0;
+        assert!(as_is(&estimated) < 0.9 * as_is(&plain), "sample {s}");
+    }
+}
+
 /// The left-right mirror of the loader (`Augmentation::flip_prob`) mirrors a snippet's
 /// frames, depth, principal point and poses together: warping the mirrored neighbour with
 /// the mirrored depth and pose gives the mirror of the plain warp, pixel for pixel. A
@@ -739,7 +831,7 @@ fn plain_and_augmented(augmentation: Augmentation) -> (indoor_geonet::data::Batc
 #[test]
 fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
     let (plain, flipped) = plain_and_augmented(Augmentation::flip_only(1.0));
-    let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
+    let (h, w) = (plain.height, plain.width);
     let mirror = |v: &[f32]| -> Vec<f32> { v.chunks(w).flat_map(|row| row.iter().rev().copied()).collect() };
     assert_eq!(flipped.frames, mirror(&plain.frames));
     assert_eq!(flipped.depth_m.as_ref().unwrap(), &mirror(plain.depth_m.as_ref().unwrap()));
@@ -747,24 +839,9 @@ fn mirrored_snippets_warp_as_the_mirror_of_the_plain_ones() {
     assert_eq!((kf.fx, kf.fy, kf.cy), (kp.fx, kp.fy, kp.cy));
     assert!((kf.cx - (w as f64 - 1.0 - kp.cx)).abs() < 1e-12, "{kf:?} vs {kp:?}");
 
-    let dev = Device::flex();
-    let warp = |b: &indoor_geonet::data::Batch, s: usize| -> (Vec<f32>, Vec<f32>) {
-        let plane = 3 * h * w;
-        let frame = |f: usize| b.frames[(s * n + f) * plane..(s * n + f + 1) * plane].to_vec();
-        let depth = b.depth_m.as_ref().unwrap()[(s * n + 1) * h * w..(s * n + 2) * h * w].to_vec();
-        let pose = b.src_from_ref(s).unwrap()[0];
-        let out = inverse_warp(
-            Tensor::<4>::from_data(TensorData::new(frame(0), [1, 3, h, w]), &dev),
-            Tensor::<4>::from_data(TensorData::new(depth, [1, 1, h, w]), &dev),
-            pose_tensor(&pose, &dev),
-            b.intrinsics[s].to_tensor(1, &dev, DType::F32),
-            WarpOptions::default(),
-        );
-        (out.image.into_data().try_into_vec_as::<f32>().unwrap(), out.valid.into_data().try_into_vec_as::<f32>().unwrap())
-    };
     for s in 0..plain.batch_size {
-        let (img_p, valid_p) = warp(&plain, s);
-        let (img_f, valid_f) = warp(&flipped, s);
+        let (img_p, valid_p) = warp_first_neighbour(&plain, s);
+        let (img_f, valid_f) = warp_first_neighbour(&flipped, s);
         let (img_m, valid_m) = (mirror(&img_p), mirror(&valid_p));
         let (mut worst, mut count) = (0.0f32, 0);
         for i in 0..h * w {

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use indoor_geonet::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
-use indoor_geonet::diagnose::{FitData, FitOptions, FitTarget, default_variants, loss_landscape, run_fit};
+use indoor_geonet::diagnose::{FitData, FitOptions, FitTarget, default_variants, loss_landscape, rotation_check, run_fit};
 use indoor_geonet::loss::LossConfig;
 use indoor_geonet::model::EncoderKind;
 
@@ -82,4 +82,22 @@ fn one_snippet_overfits_and_each_half_learns_with_the_other_given() {
     let (ate, still) = (p.scores.ate_mean.unwrap(), p.scores.zero_motion_ate.unwrap());
     assert!(ate < 0.6 * still, "{}", p.summary());
     assert!(p.records.iter().all(|r| r.grad_norms[0] == 0.0 && r.grad_norms[1] == 0.0 && r.grad_norms[2] > 0.0), "{}", p.summary());
+}
+
+/// `diagnose rotation`: the rotation-only image alignment of weak rectification recovers
+/// the synthetic cameras' turns better than assuming none, and rectifying with the
+/// recorded rotations brings every neighbour closer to its reference.
+#[test]
+fn estimated_rotations_beat_zero_motion_and_rectification_removes_the_turns() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 40, 4);
+    let check = rotation_check(&data, "train", 0).unwrap();
+    eprint!("{}", check.summary());
+    assert!(check.snippets > 10, "{check:?}");
+    assert!(check.zero_motion_deg > 0.5, "the fixture's cameras barely turn: {check:?}");
+    assert!(check.estimated_deg < 0.8 * check.zero_motion_deg, "{check:?}");
+    assert!(check.rectified_recorded_l1 < check.no_warp_l1 && check.rectified_estimated_l1 < check.no_warp_l1, "{check:?}");
+    // A split without poses is named in the error.
+    let e = rotation_check(&dir.path().join("nowhere"), "train", 0).unwrap_err().to_string();
+    assert!(e.contains("nowhere"), "{e}");
 }

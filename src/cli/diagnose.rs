@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::diagnose::{FitData, FitOptions, FitTarget, dataset_landscape, run_fit};
+use crate::diagnose::{FitData, FitOptions, FitTarget, dataset_landscape, rotation_check, run_fit};
 use crate::error::Result;
 use crate::model::EncoderKind;
 use crate::train::TrainConfig;
@@ -79,6 +79,23 @@ pub enum DiagnoseWhat {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// How well the images alone give the cameras' turns: the rotation-only alignment
+    /// that weak rectification (`rectify = "estimated"`) uses, against the recorded
+    /// rotations, beside zero motion (how much the cameras turn).
+    Rotation {
+        /// A prepared snippet dataset with recorded poses.
+        #[arg(long)]
+        data: PathBuf,
+        /// Split to score.
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Snippets scored (0 = all).
+        #[arg(long, default_value_t = 0)]
+        snippets: usize,
+        /// Also write the result as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 fn loss_config(overrides: &[String]) -> Result<crate::loss::LossConfig> {
@@ -116,6 +133,11 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
             let report = run_fit(&common.data, *encoder, &what, &options, *seed)?;
             print!("{}", report.summary());
             write_json(&common.json, &report)
+        }
+        DiagnoseWhat::Rotation { data, split, snippets, json } => {
+            let check = rotation_check(data, split, *snippets)?;
+            print!("{}", check.summary());
+            write_json(json, &check)
         }
     }
 }

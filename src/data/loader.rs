@@ -10,6 +10,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
+use super::rectify::{Rectification, rectify_snippet, snippet_rotations};
 use super::resize::{crop_planar, resize_depth_valid_mean, resize_rgb_area};
 use super::rng::SplitMix64;
 use super::snippet::{Snippet, SnippetDataset};
@@ -98,13 +99,25 @@ pub struct LoaderConfig {
     /// Resize every frame to `(height, width)` (intrinsics scaled), e.g. for data
     /// prepared at another size; `None` keeps the stored size.
     pub resize_to: Option<(usize, usize)>,
+    /// Weak rectification of each snippet's neighbours, applied after `resize_to` and
+    /// before augmentation (off by default).
+    pub rectify: Rectification,
 }
 
 impl LoaderConfig {
     /// Shuffled batches of `batch_size` with seed 0, no augmentation, incomplete last
     /// batch dropped, 4 batches of prefetch.
     pub fn new(batch_size: usize) -> Self {
-        Self { batch_size, shuffle: true, seed: 0, augment: None, drop_last: true, prefetch: 4, resize_to: None }
+        Self {
+            batch_size,
+            shuffle: true,
+            seed: 0,
+            augment: None,
+            drop_last: true,
+            prefetch: 4,
+            resize_to: None,
+            rectify: Rectification::Off,
+        }
     }
 
     /// For evaluation: every sample once, in dataset order, no augmentation, frames
@@ -344,7 +357,7 @@ fn build_batch(dataset: &SnippetDataset, config: &LoaderConfig, epoch: u64, indi
         .map(|&i| {
             let snippet = dataset.load(i)?;
             let mut rng = SplitMix64::derive(config.seed, &[epoch, i as u64, 1]);
-            Ok(prepare_sample(snippet, config, scale_crop, &mut rng))
+            prepare_sample(snippet, config, scale_crop, &mut rng)
         })
         .collect::<Result<Vec<_>>>()?;
     let n = dataset.snippet_len();
@@ -391,7 +404,7 @@ fn build_batch(dataset: &SnippetDataset, config: &LoaderConfig, epoch: u64, indi
 
 /// Resizes (when asked), augments (when asked) and maps a snippet to [-1, 1].
 /// `scale_crop`: the batch's `[sx, sy, crop u, crop v]` when augmenting.
-fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f64; 4]>, rng: &mut SplitMix64) -> Sample {
+fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f64; 4]>, rng: &mut SplitMix64) -> Result<Sample> {
     let n = snippet.len();
     let (mut h, mut w) = (snippet.height, snippet.width);
     let mut k = snippet.intrinsics;
@@ -425,6 +438,11 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
         k = k.resized(tw as f64 / w as f64, th as f64 / h as f64);
         (frames, depth) = resize_all(&frames, depth.as_ref(), w, h, tw, th);
         (h, w) = (th, tw);
+    }
+    if config.rectify != Rectification::Off {
+        let what = format!("{} {}", snippet.seq, snippet.id);
+        let rotations = snippet_rotations(config.rectify, &frames, n, (h, w), &k, poses.as_deref(), &what)?;
+        rectify_snippet(&mut frames, depth.as_deref_mut(), poses.as_deref_mut(), (h, w), &k, &rotations);
     }
     if let Some(aug) = &config.augment {
         // Random scale then crop back (SfMLearner / GeoNet `random_scaling` + `random_cropping`).
@@ -485,7 +503,7 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
         *v = *v * 2.0 - 1.0;
     }
     debug_assert_eq!(frames.len(), n * 3 * h * w);
-    Sample { frames, intrinsics: k, depth_m: depth, poses, id: (snippet.seq, snippet.id), size: (h, w) }
+    Ok(Sample { frames, intrinsics: k, depth_m: depth, poses, id: (snippet.seq, snippet.id), size: (h, w) })
 }
 
 /// Reverses the order of the `n` equal frames of `data` in place.

@@ -30,6 +30,7 @@ mod loader;
 pub mod mobilergbd;
 mod prepare;
 mod reader;
+mod rectify;
 mod register;
 mod resize;
 mod rng;
@@ -51,6 +52,7 @@ pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderCon
 pub use mobilergbd::MobileRgbdReader;
 pub use prepare::{PrepareConfig, PrepareSummary, prepare};
 pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
+pub use rectify::{Rectification, rectify_snippet, snippet_rotations};
 pub use register::{DepthRays, register_depth};
 pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;

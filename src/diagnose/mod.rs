@@ -7,10 +7,12 @@
 mod fit;
 mod ground_truth;
 mod landscape;
+mod rotation;
 
 pub use fit::{FitOptions, FitRecord, FitTarget, fit};
 pub use ground_truth::{DepthVariant, depth_as, disparity_pyramid};
 pub use landscape::{Landscape, LandscapeRow, dataset_landscape, default_variants, loss_landscape};
+pub use rotation::{RotationCheck, rotation_check};
 
 use burn::module::Module;
 use burn::tensor::Device;

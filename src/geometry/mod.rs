@@ -19,12 +19,14 @@
 mod intrinsics;
 mod pose;
 mod projection;
+mod rectify;
 mod warp;
 
 pub use intrinsics::Intrinsics;
 pub(crate) use intrinsics::parse_numbers as intrinsics_parse_numbers;
 pub use pose::{euler_to_rotation, invert_transform, matrix_to_pose_vec, pose_vec_to_matrix, pose_vec_to_transform, rotation_to_euler};
 pub use projection::{backproject, pixel_grid, project, rigid_flow};
+pub use rectify::{RotationFit, estimate_rotation, grey, rotate_depth, rotate_image};
 pub use warp::{InverseWarp, WarpOptions, bilinear_sample, bilinear_sample_generic, in_image_mask, inverse_warp};
 
 use burn::tensor::Tensor;

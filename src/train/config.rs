@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::Rectification;
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
@@ -170,6 +171,11 @@ pub struct TrainConfig {
     /// order, see [`crate::data::Augmentation::reverse_prob`]), with or without
     /// `augment`. Off by default.
     pub reverse: bool,
+    /// Weak rectification of the training snippets (Bian et al. 2020): each neighbour
+    /// turned to its reference's orientation before the networks see it, with the
+    /// recording's rotations (`recorded`) or rotations estimated from the images
+    /// (`estimated`); see [`crate::data::Rectification`]. `off` by default (the paper).
+    pub rectify: Rectification,
     /// Log the loss terms every this many steps.
     pub log_every: u64,
     /// `loss.png` on a logarithmic loss axis (the terms differ by orders of magnitude);
@@ -223,6 +229,7 @@ impl Default for TrainConfig {
             augment: false,
             flip: false,
             reverse: false,
+            rectify: Rectification::Off,
             log_every: 10,
             loss_plot_log_y: true,
             checkpoint_every: 500,
@@ -397,6 +404,16 @@ mod tests {
         let c = TrainConfig::load(None, &["optim.schedule=cosine".into(), "optim.warmup_steps=5".into()]).unwrap();
         assert_eq!((c.optim.schedule, c.optim.warmup_steps), (LrSchedule::Cosine, 5));
         assert!(TrainConfig::load(None, &["optim.schedule=linear".into()]).is_err());
+    }
+
+    #[test]
+    fn rectification_parses_by_name() {
+        assert_eq!(TrainConfig::default().rectify, Rectification::Off);
+        let c = TrainConfig::load(None, &["rectify=estimated".into()]).unwrap();
+        assert_eq!(c.rectify, Rectification::Estimated);
+        assert!(c.to_toml().lines().any(|l| l.trim() == "rectify = \"estimated\""), "{}", c.to_toml());
+        let e = TrainConfig::load(None, &["rectify=gyro".into()]).unwrap_err().to_string();
+        assert!(e.contains("gyro") && e.contains("recorded"), "{e}");
     }
 
     #[test]

@@ -216,6 +216,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         Augmentation { flip_prob: half(config.flip), reverse_prob: half(config.reverse), ..base }
     });
     loader_config.resize_to = Some((h, w));
+    loader_config.rectify = config.rectify;
     let loader = Loader::new(train_set, loader_config.clone())?;
     let val_loader = match val_set {
         Some(v) => {
