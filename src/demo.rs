@@ -51,7 +51,7 @@ impl Default for DemoOptions {
             train_sequences: 2,
             train_frames: 240,
             heldout_frames: 90,
-            unsup_steps: 600,
+            unsup_steps: 1200,
             wsup_steps: 300,
             seeds: 1,
             overrides: Vec::new(),
