@@ -716,21 +716,39 @@ fn prepare_keeps_the_frame_range_and_names_a_bad_one() {
     assert!(e.contains("--frames") && e.contains("no recording has a frame in that range"), "{e}");
 }
 
-/// The first batch (2 snippets of 3 frames, 3 source frames apart, in order) of a small
-/// synthetic corridor, plain and with `augmentation`.
-fn plain_and_augmented(augmentation: Augmentation) -> (indoor_geonet::data::Batch, indoor_geonet::data::Batch) {
+/// The first batch (2 snippets of 3 frames, `stride` source frames apart, in order) of a
+/// small synthetic `scene` of `frames` frames, once per loader variant (each a change
+/// to the plain in-order configuration).
+fn first_batches(
+    scene: &str,
+    seed: u64,
+    frames: usize,
+    stride: &str,
+    variants: &[&dyn Fn(&mut LoaderConfig)],
+) -> Vec<indoor_geonet::data::Batch> {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("syn");
-    synth(&src, "corridor", 3, 10);
+    synth(&src, scene, seed, frames);
     let out = dir.path().join("prep");
-    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", "3", "--val-fraction", "0"]);
+    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", stride, "--val-fraction", "0"]);
     let ds = SnippetDataset::open(&out, "train", None).unwrap();
-    let mut cfg = LoaderConfig::new(2);
-    cfg.shuffle = false;
-    let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
-    cfg.augment = Some(augmentation);
-    let augmented = Loader::new(ds, cfg).unwrap().load_batch(0, 0).unwrap();
-    (plain, augmented)
+    variants
+        .iter()
+        .map(|change| {
+            let mut cfg = LoaderConfig::new(2);
+            cfg.shuffle = false;
+            change(&mut cfg);
+            Loader::new(ds.clone(), cfg).unwrap().load_batch(0, 0).unwrap()
+        })
+        .collect()
+}
+
+/// The first batch of a small synthetic corridor (3 source frames between snippet
+/// frames), plain and with `augmentation`.
+fn plain_and_augmented(augmentation: Augmentation) -> (indoor_geonet::data::Batch, indoor_geonet::data::Batch) {
+    let mut b = first_batches("corridor", 3, 10, "3", &[&|_| {}, &|c| c.augment = Some(augmentation.clone())]);
+    let augmented = b.pop().unwrap();
+    (b.pop().unwrap(), augmented)
 }
 
 /// Sample `s`'s first neighbour of `b` warped into its reference with the batch's own
@@ -779,17 +797,9 @@ fn reference_difference(b: &indoor_geonet::data::Batch, s: usize, image: &[f32],
 /// poses not rectified with the frames, fail this.
 #[test]
 fn rectified_snippets_keep_their_geometry_and_lose_their_turns() {
-    let dir = tempfile::tempdir().unwrap();
-    let src = dir.path().join("syn");
-    synth(&src, "room", 1, 16);
-    let out = dir.path().join("prep");
-    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", "6", "--val-fraction", "0"]);
-    let ds = SnippetDataset::open(&out, "train", None).unwrap();
-    let mut cfg = LoaderConfig::new(2);
-    cfg.shuffle = false;
-    let plain = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
-    cfg.rectify = Rectification::Recorded;
-    let rectified = Loader::new(ds.clone(), cfg.clone()).unwrap().load_batch(0, 0).unwrap();
+    let batches =
+        first_batches("room", 1, 16, "6", &[&|_| {}, &|c| c.rectify = Rectification::Recorded, &|c| c.rectify = Rectification::Estimated]);
+    let (plain, rectified, estimated) = (&batches[0], &batches[1], &batches[2]);
     let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
     let plane = 3 * h * w;
     for s in 0..plain.batch_size {
@@ -802,25 +812,23 @@ fn rectified_snippets_keep_their_geometry_and_lose_their_turns() {
         // The neighbour's centre in the reference frame is unchanged.
         let centre = |m: &Matrix4<f64>| -(m.fixed_view::<3, 3>(0, 0).transpose() * m.fixed_view::<3, 1>(0, 3));
         assert!((centre(&rect_pose) - centre(&plain_pose)).norm() < 1e-9);
-        let (img_p, valid_p) = warp_first_neighbour(&plain, s);
-        let (img_r, valid_r) = warp_first_neighbour(&rectified, s);
-        let (err_p, count_p) = reference_difference(&plain, s, &img_p, Some(&valid_p));
-        let (err_r, count_r) = reference_difference(&rectified, s, &img_r, Some(&valid_r));
+        let (img_p, valid_p) = warp_first_neighbour(plain, s);
+        let (img_r, valid_r) = warp_first_neighbour(rectified, s);
+        let (err_p, count_p) = reference_difference(plain, s, &img_p, Some(&valid_p));
+        let (err_r, count_r) = reference_difference(rectified, s, &img_r, Some(&valid_r));
         assert!(count_r > count_p / 2, "sample {s}: {count_r} valid pixels rectified, {count_p} plain");
         assert!(err_r < 1.3 * err_p + 0.01, "sample {s}: warp error {err_r:.4} rectified, {err_p:.4} plain");
         let as_is = |b: &indoor_geonet::data::Batch| reference_difference(b, s, &b.frames[s * n * plane..(s * n + 1) * plane], None).0;
-        let (still_p, still_r) = (as_is(&plain), as_is(&rectified));
+        let (still_p, still_r) = (as_is(plain), as_is(rectified));
         assert!(still_r < 0.9 * still_p, "sample {s}: neighbour vs reference {still_r:.4} rectified, {still_p:.4} plain");
         // The reference itself is untouched.
         let reference = |b: &indoor_geonet::data::Batch| b.frames[(s * n + 1) * plane..(s * n + 2) * plane].to_vec();
-        assert_eq!(reference(&plain), reference(&rectified));
+        assert_eq!(reference(plain), reference(rectified));
     }
     // The images alone: the estimated rotations rectify too (less exactly).
-    cfg.rectify = Rectification::Estimated;
-    let estimated = Loader::new(ds, cfg).unwrap().load_batch(0, 0).unwrap();
     for s in 0..plain.batch_size {
         let as_is = |b: &indoor_geonet::data::Batch| reference_difference(b, s, &b.frames[s * n * plane..(s * n + 1) * plane], None).0;
-        assert!(as_is(&estimated) < 0.9 * as_is(&plain), "sample {s}");
+        assert!(as_is(estimated) < 0.9 * as_is(plain), "sample {s}");
     }
 }
 
