@@ -102,10 +102,8 @@ pub fn rectify_snippet(
     if let Some(poses) = poses {
         // world_from_rect = world_from_src * src_from_rect, with src_from_rect the
         // rotation src_from_ref (the rectified camera has the reference's orientation).
-        for (i, pose) in poses.iter_mut().enumerate() {
-            let mut turn = Matrix4::identity();
-            turn.fixed_view_mut::<3, 3>(0, 0).copy_from(&src_from_ref[i]);
-            *pose *= turn;
+        for (pose, turn) in poses.iter_mut().zip(src_from_ref) {
+            *pose *= turn.to_homogeneous();
         }
     }
 }

@@ -79,16 +79,8 @@ pub fn rotation_check(data: &Path, split: &str, max_snippets: usize) -> Result<R
                 }
                 l1[slot] += neighbour_difference(&f, n, (h, w));
             }
-            let pred: Vec<Matrix4<f64>> = rotations
-                .iter()
-                .enumerate()
-                .filter(|(i, _)| *i != n / 2)
-                .map(|(_, r)| {
-                    let mut m = Matrix4::identity();
-                    m.fixed_view_mut::<3, 3>(0, 0).copy_from(r);
-                    m
-                })
-                .collect();
+            let pred: Vec<Matrix4<f64>> =
+                rotations.iter().enumerate().filter(|(i, _)| *i != n / 2).map(|(_, r)| r.to_homogeneous()).collect();
             estimated += snippet_rotation_error_deg(&pred, &gt);
             still += snippet_rotation_error_deg(&vec![Matrix4::identity(); n - 1], &gt);
             count += 1;

@@ -98,12 +98,11 @@ fn gauss_newton_step(
     let mut used = 0usize;
     for v in 0..h {
         for u in 0..w {
-            let ray = Vector3::new((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
-            let q = r * ray;
+            let q = r * Vector3::from(k.backproject_pixel(u as f64, v as f64, 1.0));
             if q.z <= 1e-6 {
                 continue;
             }
-            let (x, y) = (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy);
+            let (x, y) = k.project_point(q.into());
             if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f64 && y <= (h - 1) as f64) {
                 continue;
             }
@@ -177,8 +176,8 @@ pub fn rotate_depth(depth_m: &[f32], width: usize, height: usize, k: &Intrinsics
 /// Where the turned camera's pixel (`u`, `v`) lies in the original image, or `None` when
 /// its ray points behind the original camera.
 fn map_pixel(k: &Intrinsics, src_from_rect: &Matrix3<f64>, u: usize, v: usize) -> Option<(f64, f64)> {
-    let q = src_from_rect * Vector3::new((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
-    (q.z > 1e-6).then(|| (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy))
+    let q = src_from_rect * Vector3::from(k.backproject_pixel(u as f64, v as f64, 1.0));
+    (q.z > 1e-6).then(|| k.project_point(q.into()))
 }
 
 /// The grey plane of planar RGB (`3 x width x height`): the channels' mean.
