@@ -18,7 +18,7 @@ use crate::geometry::Intrinsics;
 use crate::infer::SnippetBatch;
 use crate::loss::{LossConfig, ScaleBatch, total_loss};
 use crate::model::{EncoderKind, ModelConfig, Precision};
-use crate::train::{FusedAdam, intrinsics_at_scale, optimisation_step};
+use crate::train::{FusedAdam, LearningRates, intrinsics_at_scale, optimisation_step};
 
 mod compare;
 pub use compare::{DeviceComparison, compare_devices};
@@ -193,7 +193,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             let mut failure = None;
             let s = time(iterations, || {
                 let m = model.take().expect("model");
-                match optimisation_step(m.clone(), &mut optim, &batch, &loss, 2e-4, 1, "bench") {
+                match optimisation_step(m.clone(), &mut optim, &batch, &loss, LearningRates::uniform(2e-4), 1, "bench") {
                     Ok((next, _)) => model = Some(next),
                     Err(e) => {
                         failure = Some(e);

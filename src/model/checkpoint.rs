@@ -114,6 +114,20 @@ pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConf
     Ok((model, meta))
 }
 
+/// Loads a checkpoint's weights as the initial weights of a model of configuration
+/// `expected` that may take another input size: the networks' weights do not depend on
+/// it (every layer is convolutional and PoseNet averages its output over the image), so
+/// a model trained at 64x48 can continue at 128x96. Every other field (encoder, snippet
+/// length, decoder, disparity heads) must match, as in [`load_checkpoint`]. The returned
+/// metadata carries `expected`'s height and width.
+pub fn load_checkpoint_any_size(path: &Path, device: &Device, expected: &ModelConfig) -> Result<(GeoNetModel, CheckpointMeta)> {
+    let meta = read_checkpoint_meta(path)?;
+    let sized = ModelConfig { height: meta.model.height, width: meta.model.width, ..expected.clone() };
+    let (model, mut meta) = load_checkpoint(path, device, Some(&sized))?;
+    (meta.model.height, meta.model.width) = (expected.height, expected.width);
+    Ok((model, meta))
+}
+
 /// Human-readable differences between two model configurations (`field: a vs b`).
 pub(crate) fn config_differences(expected: &ModelConfig, found: &ModelConfig) -> Vec<String> {
     let a = serde_json::to_value(expected).expect("config serialises");

@@ -13,7 +13,7 @@ mod resnet;
 mod summary;
 
 pub use crate::cpu::conv::bf16_available;
-pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, read_checkpoint_meta, save_checkpoint};
+pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, load_checkpoint_any_size, read_checkpoint_meta, save_checkpoint};
 pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
 pub use import::{ImportReport, import_torchvision_encoder};
 pub use layers::{ConvBnRelu, fold_batch_norm};

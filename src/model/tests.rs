@@ -396,3 +396,25 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
         }
     }
 }
+
+#[test]
+fn a_checkpoint_initialises_a_model_of_another_input_size() {
+    // The weights do not depend on the input size: a model saved at 64x96 loads as the
+    // initial model of a 128x192 run and gives the same depth on any image.
+    let dev = cpu();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let model = small_config().init(&dev);
+    save_checkpoint(&path, &model, &CheckpointMeta::new(small_config(), "unsup", 3)).unwrap();
+    let larger = ModelConfig { height: 128, width: 192, ..small_config() };
+    let e = load_checkpoint(&path, &dev, Some(&larger)).unwrap_err().to_string();
+    assert!(e.contains("height") && e.contains("width"), "{e}");
+    let (back, meta) = load_checkpoint_any_size(&path, &dev, &larger).unwrap();
+    assert_eq!((meta.model, meta.step), (larger.clone(), 3));
+    let x = random_images(1, 128, 192);
+    assert_eq!(to_vec(model.valid().depth.forward(x.clone()).swap_remove(0)), to_vec(back.valid().depth.forward(x).swap_remove(0)));
+    // Every other field still has to match.
+    let other = ModelConfig { seq_len: 5, ..larger };
+    let e = load_checkpoint_any_size(&path, &dev, &other).unwrap_err().to_string();
+    assert!(e.contains("another architecture") && e.contains("seq_len") && !e.contains("height"), "{e}");
+}

@@ -56,11 +56,41 @@ pub struct OptimConfig {
     /// n steps; training runs on the raw weights (`train::WeightAverage`). 0.99
     /// averages over about the last 100 steps.
     pub ema_decay: f64,
+    /// PoseNet's learning rate as a multiple of DepthNet's (1 = one rate, the paper's;
+    /// 0 = PoseNet frozen). Below 1, a weakly supervised run from a self-supervised
+    /// model refines its poses instead of retraining them.
+    pub pose_lr_scale: f64,
 }
 
 impl Default for OptimConfig {
     fn default() -> Self {
-        Self { lr: 2e-4, beta1: 0.9, beta2: 0.999, epsilon: 1e-8, schedule: LrSchedule::Constant, warmup_steps: 0, ema_decay: 0.0 }
+        Self {
+            lr: 2e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-8,
+            schedule: LrSchedule::Constant,
+            warmup_steps: 0,
+            ema_decay: 0.0,
+            pose_lr_scale: 1.0,
+        }
+    }
+}
+
+/// The learning rates of one step: DepthNet's and PoseNet's (the same unless
+/// `optim.pose_lr_scale` is set).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearningRates {
+    /// DepthNet's learning rate.
+    pub depth: f64,
+    /// PoseNet's learning rate.
+    pub pose: f64,
+}
+
+impl LearningRates {
+    /// One learning rate for both networks.
+    pub fn uniform(lr: f64) -> Self {
+        Self { depth: lr, pose: lr }
     }
 }
 
@@ -102,6 +132,13 @@ impl OptimConfig {
                 floor + (self.lr - floor) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
             }
         }
+    }
+
+    /// DepthNet's and PoseNet's learning rates at step `step` of `total_steps`:
+    /// [`Self::lr_at`], PoseNet's times `pose_lr_scale`.
+    pub fn rates_at(&self, step: u64, total_steps: u64) -> LearningRates {
+        let lr = self.lr_at(step, total_steps);
+        LearningRates { depth: lr, pose: lr * self.pose_lr_scale }
     }
 }
 
@@ -332,6 +369,12 @@ impl TrainConfig {
         if !(self.optim.lr > 0.0 && self.optim.lr.is_finite()) {
             return Err(Error::invalid("optim.lr", format!("must be positive, found {}", self.optim.lr)));
         }
+        if !(self.optim.pose_lr_scale >= 0.0 && self.optim.pose_lr_scale.is_finite()) {
+            return Err(Error::invalid(
+                "optim.pose_lr_scale",
+                format!("must be a multiple of the learning rate, 0 or more, found {}", self.optim.pose_lr_scale),
+            ));
+        }
         if !(0.0..1.0).contains(&self.optim.ema_decay) {
             return Err(Error::invalid("optim.ema_decay", format!("must be in [0, 1) (0 = off), found {}", self.optim.ema_decay)));
         }
@@ -407,6 +450,17 @@ mod tests {
     }
 
     #[test]
+    fn posenet_takes_its_multiple_of_the_learning_rate() {
+        let c =
+            TrainConfig::load(None, &["optim.lr=1e-3".into(), "optim.pose_lr_scale=0.1".into(), "optim.warmup_steps=10".into()]).unwrap();
+        let r = c.optim.rates_at(5, 100);
+        assert!((r.depth - 5e-4).abs() < 1e-15 && (r.pose - 5e-5).abs() < 1e-15, "{r:?}");
+        assert_eq!(TrainConfig::default().optim.rates_at(1, 1), LearningRates::uniform(2e-4));
+        let e = TrainConfig::load(None, &["optim.pose_lr_scale=-1".into()]).unwrap_err().to_string();
+        assert!(e.contains("optim.pose_lr_scale") && e.contains("-1"), "{e}");
+    }
+
+    #[test]
     fn rectification_parses_by_name() {
         assert_eq!(TrainConfig::default().rectify, Rectification::Off);
         let c = TrainConfig::load(None, &["rectify=estimated".into()]).unwrap();
@@ -429,7 +483,8 @@ mod tests {
                 epsilon: 1e-8,
                 schedule: LrSchedule::Constant,
                 warmup_steps: 0,
-                ema_decay: 0.0
+                ema_decay: 0.0,
+                pose_lr_scale: 1.0,
             }
         );
         assert_eq!(c.loss.smoothness_weight, 0.5);

@@ -18,7 +18,7 @@ mod step;
 mod validate;
 
 pub use adam::FusedAdam;
-pub use config::{LrSchedule, ModelOptions, OptimConfig, TrainConfig, TrainMode};
+pub use config::{LearningRates, LrSchedule, ModelOptions, OptimConfig, TrainConfig, TrainMode};
 pub use ema::WeightAverage;
 pub use log::RunLog;
 pub use metric_scale::{MetricRescale, rescale_to_recorded_depth};
@@ -37,7 +37,7 @@ use serde_json::json;
 use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
-use crate::model::{CheckpointMeta, GeoNetModel, import_torchvision_encoder, load_checkpoint, save_checkpoint};
+use crate::model::{CheckpointMeta, GeoNetModel, import_torchvision_encoder, load_checkpoint, load_checkpoint_any_size, save_checkpoint};
 use run_state::{RunPosition, average_path, load_latest, prune, save_run_checkpoint};
 
 /// What a finished run left behind.
@@ -110,7 +110,7 @@ pub fn optimisation_step(
     optim: &mut burn::optim::ModuleOptimizer,
     batch: &SnippetBatch,
     loss: &crate::loss::LossConfig,
-    lr: f64,
+    lr: LearningRates,
     step: u64,
     batch_ids: &str,
 ) -> Result<(crate::model::GeoNetModel, StepValues)> {
@@ -135,8 +135,14 @@ pub fn optimisation_step(
             message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], values[bad]),
         });
     }
-    let grads = GradientsParams::from_grads(terms.total.backward(), &model);
-    let blocks = block_gradient_norms(&model, &grads);
+    let mut raw = terms.total.backward();
+    // Each network's gradients on their own, so that each can take its own rate (Adam's
+    // moments are per parameter either way).
+    let pose_grads = GradientsParams::from_module(&mut raw, &model.pose);
+    let depth_grads = GradientsParams::from_module(&mut raw, &model.depth);
+    let [encoder, decoder, _] = block_gradient_norms(&model, &depth_grads);
+    let [_, _, pose] = block_gradient_norms(&model, &pose_grads);
+    let blocks = [encoder, decoder, pose];
     let grad_sq: f64 = blocks.iter().map(|g| g * g).sum();
     if !grad_sq.is_finite() {
         return Err(Error::Diverged {
@@ -144,7 +150,8 @@ pub fn optimisation_step(
             message: format!("a gradient is non-finite on batch [{batch_ids}]; weights left as they were"),
         });
     }
-    let model = optim.step(lr, model, grads);
+    let model = optim.step(lr.depth, model, depth_grads);
+    let model = if lr.pose > 0.0 { optim.step(lr.pose, model, pose_grads) } else { model };
     Ok((model, StepValues { terms: values.try_into().expect("5 terms"), grad_norm: grad_sq.sqrt(), block_grad_norms: blocks }))
 }
 
@@ -255,7 +262,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             }
         } else {
             if config.init_metric_scale && supervised {
-                let (m, _) = load_checkpoint(path, &scoring, Some(&model_config))?;
+                let (m, _) = load_checkpoint_any_size(path, &scoring, &model_config)?;
                 match rescale_to_recorded_depth(&m, &model_config, loader.dataset(), (h, w), &val_caps, &scoring)? {
                     Some((m, c, r)) => {
                         init = out.join("init_metric_scale.safetensors");
@@ -274,7 +281,8 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                     }
                 }
             }
-            model = load_checkpoint(&init, &device, Some(&model_config))?.0;
+            // The initial model may have been trained at another input size.
+            model = load_checkpoint_any_size(&init, &device, &model_config)?.0;
             eprintln!("initialised from {}", path.display());
         }
     }
@@ -346,7 +354,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 &mut optim,
                 &tb,
                 &loss_config,
-                config.optim.lr_at(position.step + 1, total_steps),
+                config.optim.rates_at(position.step + 1, total_steps),
                 position.step + 1,
                 &ids,
             )?;
@@ -462,6 +470,46 @@ mod tests {
     use crate::model::{EncoderKind, ModelConfig};
     use burn::tensor::Device;
 
+    /// Every float parameter of `m`, flattened in visiting order.
+    fn parameters<M: Module>(m: &M) -> Vec<f32> {
+        struct Collect(Vec<f32>);
+        impl burn::module::ModuleVisitor for Collect {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                self.0.extend(param.val().into_data().try_into_vec_as::<f32>().expect("float data"));
+            }
+        }
+        let mut c = Collect(Vec::new());
+        m.visit(&mut c);
+        c.0
+    }
+
+    fn largest_change(before: &[f32], after: &[f32]) -> f32 {
+        before.iter().zip(after).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn each_network_moves_by_its_own_learning_rate() {
+        // Adam's first step moves every parameter with a gradient by lr * g / (|g| + eps):
+        // by its network's rate, up to eps, whatever the gradient's size.
+        let device = Device::flex().autodiff();
+        let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let frames: Vec<f32> = (0..3 * 3 * 32 * 32).map(|i| ((i * 7919) % 251) as f32 / 250.0).collect();
+        let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
+        let batch = SnippetBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
+        let loss = crate::loss::LossConfig::default();
+        for pose_lr in [1e-4, 0.0] {
+            let model = config.init(&device);
+            let (depth0, pose0) = (parameters(&model.depth), parameters(&model.pose));
+            let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
+            let (model, _) =
+                optimisation_step(model, &mut optim, &batch, &loss, LearningRates { depth: 1e-3, pose: pose_lr }, 1, "x").unwrap();
+            let (depth_moved, pose_moved) =
+                (largest_change(&depth0, &parameters(&model.depth)), largest_change(&pose0, &parameters(&model.pose)));
+            assert!((depth_moved - 1e-3).abs() < 1e-5, "DepthNet moved by {depth_moved}");
+            assert!((pose_moved - pose_lr as f32).abs() < 1e-6, "PoseNet moved by {pose_moved} at rate {pose_lr}");
+        }
+    }
+
     #[test]
     fn reported_model_is_the_final_unsup_and_the_best_wsup() {
         let o = TrainOutcome {
@@ -486,14 +534,24 @@ mod tests {
         frames[5] = f32::NAN;
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
         let batch = SnippetBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
-        let err = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 7, "seq/000001")
-            .unwrap_err()
-            .to_string();
+        let err = optimisation_step(
+            model,
+            &mut optim,
+            &batch,
+            &crate::loss::LossConfig::default(),
+            LearningRates::uniform(1e-3),
+            7,
+            "seq/000001",
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("step 7") && err.contains("photometric") && err.contains("seq/000001"), "{err}");
         // A clean batch steps normally.
         let model = config.init(&device);
         let batch = SnippetBatch::from_host(&vec![0.1f32; 3 * 3 * 32 * 32], [1, 3, 3, 32, 32], &k, None, &device);
-        let (_, values) = optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), 1e-3, 1, "x").unwrap();
+        let (_, values) =
+            optimisation_step(model, &mut optim, &batch, &crate::loss::LossConfig::default(), LearningRates::uniform(1e-3), 1, "x")
+                .unwrap();
         assert!(values.terms.iter().all(|v| v.is_finite()));
     }
 }
