@@ -25,6 +25,9 @@ pub struct ExperimentArgs {
     /// Frame positions of the test recordings to use, `START:END`.
     #[arg(long, value_name = "START:END")]
     pub test_frames: Option<FrameRange>,
+    /// Frames per snippet (3 or 5): the reference and its neighbours.
+    #[arg(long, default_value_t = ExperimentRecipe::default().seq_len)]
+    pub snippet_len: usize,
     /// Source frames between snippet frames.
     #[arg(long, default_value_t = ExperimentRecipe::default().stride)]
     pub stride: usize,
@@ -62,6 +65,7 @@ pub struct ExperimentArgs {
 /// Runs `indoor-geonet experiment`.
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let recipe = ExperimentRecipe {
+        seq_len: args.snippet_len,
         stride: args.stride,
         min_baseline_m: args.min_baseline,
         height: args.height,
