@@ -171,6 +171,13 @@ fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -
     // held-out abs_rel went from 0.230 / 0.236 / 0.219 (3 seeds) to 0.195 / 0.207 /
     // 0.187 (docs/diagnostics.md, item 15).
     c.init_metric_scale = mode == TrainMode::Wsup;
+    // WSup refines UnSup's PoseNet at a tenth of the rate rather than retraining it: at
+    // the full rate its validation ATE rose by half over the 300 steps in every seed
+    // (0.0095 -> 0.0149, 0.0092 -> 0.0157, 0.0095 -> 0.0141), at 0.1x it held (0.0101,
+    // 0.0086, 0.0093; docs/diagnostics.md, item 23).
+    if mode == TrainMode::Wsup {
+        c.optim.pose_lr_scale = 0.1;
+    }
     c
 }
 

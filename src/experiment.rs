@@ -93,6 +93,12 @@ pub struct ExperimentRecipe {
     /// moving the depth scale while PoseNet's translations lag (measured in
     /// docs/diagnostics.md, item 15).
     pub init_metric_scale: bool,
+    /// PoseNet's learning rate in WSup as a multiple of DepthNet's
+    /// (`optim.pose_lr_scale`): UnSup's PoseNet is already trained, and at the full rate
+    /// WSup's fresh Adam retrains it worse (7-Scenes test ATE 0.0203 after UnSup, 0.0413
+    /// after WSup; at 0.1x, 0.0251; docs/diagnostics.md, item 23).
+    #[serde(default = "default_wsup_pose_lr_scale")]
+    pub wsup_pose_lr_scale: f64,
     /// Training-configuration overrides applied to every run, as `train --set`
     /// (`experiment --set`); none by default.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -120,9 +126,14 @@ impl Default for ExperimentRecipe {
             num_scales: 1,
             augment: true,
             init_metric_scale: true,
+            wsup_pose_lr_scale: default_wsup_pose_lr_scale(),
             overrides: Vec::new(),
         }
     }
+}
+
+fn default_wsup_pose_lr_scale() -> f64 {
+    0.1
 }
 
 impl ExperimentRecipe {
@@ -145,6 +156,9 @@ impl ExperimentRecipe {
         c.loss.num_scales = self.num_scales;
         c.augment = self.augment;
         c.init_metric_scale = self.init_metric_scale;
+        if mode == TrainMode::Wsup {
+            c.optim.pose_lr_scale = self.wsup_pose_lr_scale;
+        }
         c.with_overrides(&self.overrides)
     }
 }
@@ -240,7 +254,7 @@ pub fn run_experiment(
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let intro = format!(
         "Training snippets: `{}` ({} train); test snippets: `{}` ({}, split `{split}`). Recipe (`recipe.toml`): {}-frame snippets {} frames apart at {}x{}, \
-         {:?} encoder, lr {}, lambda_D {}; UnSup {} steps, WSup {} steps from it, supervised-only (L_W alone) {} steps; checkpoints chosen on the \
+         {:?} encoder, lr {}, lambda_D {}; UnSup {} steps, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
          training recording's validation split.",
         train_data.display(),
         SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?.len(),
@@ -255,6 +269,7 @@ pub fn run_experiment(
         recipe.smoothness_weight,
         recipe.unsup_steps,
         recipe.wsup_steps,
+        recipe.wsup_pose_lr_scale,
         sup_steps
     );
     let report = report::write_report(out, "indoor-geonet experiment", &intro, &[section])?;
