@@ -15,7 +15,7 @@
 //! with the bias (and residual), the ReLU following while the tile is in cache. Tiles
 //! run in parallel. A 1x1 stride-1 convolution skips im2col. Layers with at most 64
 //! output channels (32 for the weight gradient) and rows of 32 or more outputs run a
-//! direct AVX-512 kernel instead (`direct`), where the CPU has AVX-512F. Backward: the weight
+//! direct kernel instead (`direct`), where the CPU has AVX-512F or AVX2 and FMA. Backward: the weight
 //! gradient sums `dY_tile col_tile^T` in one buffer per thread; the input gradient of a
 //! stride-1 convolution is the forward convolution of `dY` with the flipped, transposed
 //! kernel, of a strided one `W^T dY` per image followed by col2im. Other backends (wgpu,

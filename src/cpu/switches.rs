@@ -95,7 +95,7 @@ impl Switch {
             Switch::BurnBn => "the dedicated batch norm in training mode on the CPU",
             Switch::UnfusedBnRelu => "batch norm, residual add and ReLU in one pass",
             Switch::BurnPool => "the dedicated max-pool",
-            Switch::NoDirect => "the direct convolution for layers with few channels, on CPUs with AVX-512F",
+            Switch::NoDirect => "the direct convolution for layers with few channels, on CPUs with AVX-512F or AVX2 and FMA",
             Switch::NoAmx => "AMX bf16 convolutions where the CPU has AMX-TILE, AMX-BF16 and AVX512-BF16 and Linux grants the tile state",
             Switch::UnfusedPhotometric => "the fused photometric error (cpu::photometric)",
             Switch::GenericKernels => "the dedicated kernels where supported",

@@ -1,6 +1,7 @@
-//! A direct convolution on AVX-512 (no im2col, no GEMM packing) for the layers with few
-//! channels, f32: the forward (and through it the stride-1 input gradient, the forward
-//! convolution with the flipped kernel) and the weight gradient, any stride.
+//! A direct convolution on AVX-512, or AVX2 with FMA (no im2col, no GEMM packing) for the
+//! layers with few channels, f32: the forward (and through it the stride-1 input
+//! gradient, the forward convolution with the flipped kernel) and the weight gradient,
+//! any stride.
 //!
 //! Written by hand because with 1-64 channels the im2col route spends more time copying
 //! than multiplying: each im2col value feeds only C_out (1-64) products, and the `gemm`
@@ -22,6 +23,12 @@
 //! products; the band's `dY` rows stay in L1), then each is reduced and added in f64 to
 //! the thread's buffer; the buffers are added in a fixed order (deterministic for a
 //! given thread count).
+//!
+//! On a CPU with AVX2 and FMA but no AVX-512 (AMD Zen 2, many laptops) the same
+//! kernels run on 8-lane vectors with 16 registers instead of 32: forward blocks of at
+//! most 4 channels by 16 pixels (8 accumulators), weight-gradient blocks of 4 channels
+//! by 2 taps, 2 by 4 or 1 by 6 (at most 8 accumulators), masked loads and stores
+//! (`vmaskmovps`) for a row's last pixels and plain ones elsewhere.
 
 use std::any::TypeId;
 use std::arch::x86_64::*;
@@ -31,6 +38,8 @@ use rayon::prelude::*;
 
 use super::geom::Geom;
 use super::tiles::{SharedMut, with_scratch};
+
+mod avx2;
 use crate::cpu::Real;
 
 /// Most output channels the direct forward takes: above it the GEMM's reuse of each
@@ -63,18 +72,64 @@ const BAND_FLOATS: usize = 1 << 16;
 /// in the L1 cache while every input channel and tap reads them.
 const DW_BAND_PIXELS: usize = 1024;
 
-/// Whether this CPU runs the direct kernels (AVX-512F) and `INDOOR_GEONET_NO_DIRECT`
-/// (not `0`) does not turn them off, for before/after timing.
-pub(super) fn available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    !crate::cpu::switches::Switch::NoDirect.is_set() && *AVAILABLE.get_or_init(|| std::is_x86_feature_detected!("avx512f"))
+/// The vector instructions a direct kernel runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Isa {
+    /// AVX-512F: 16 lanes, 32 registers.
+    Avx512,
+    /// AVX2 with FMA: 8 lanes, 16 registers.
+    Avx2,
 }
 
-/// Whether the direct kernels suit `g`: not pointwise (the GEMM reads that image in
-/// place), 1 to `max_co` output channels, rows of at least [`MIN_WO`] pixels, and
-/// [`available`]. Any stride.
+impl Isa {
+    /// Every kernel set this CPU runs, widest first.
+    pub(super) fn detected() -> Vec<Isa> {
+        let mut isas = Vec::new();
+        if std::is_x86_feature_detected!("avx512f") {
+            isas.push(Isa::Avx512);
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            isas.push(Isa::Avx2);
+        }
+        isas
+    }
+
+    /// Most output channels of one forward or weight-gradient block (its accumulators
+    /// must fit the registers).
+    fn max_block(self) -> usize {
+        match self {
+            Isa::Avx512 => 8,
+            Isa::Avx2 => 4,
+        }
+    }
+}
+
+/// The widest kernel set this CPU runs, unless `INDOOR_GEONET_NO_DIRECT` (not `0`) turns
+/// the direct kernels off, for before/after timing.
+fn isa() -> Option<Isa> {
+    static ISA: OnceLock<Option<Isa>> = OnceLock::new();
+    if crate::cpu::switches::Switch::NoDirect.is_set() {
+        return None;
+    }
+    *ISA.get_or_init(|| Isa::detected().first().copied())
+}
+
+/// Whether this CPU runs the direct kernels (AVX-512F, or AVX2 and FMA) and
+/// `INDOOR_GEONET_NO_DIRECT` does not turn them off.
+pub(super) fn available() -> bool {
+    isa().is_some()
+}
+
+/// Whether the direct kernels' geometry suits `g`: not pointwise (the GEMM reads that
+/// image in place), 1 to `max_co` output channels, rows of at least [`MIN_WO`] pixels.
+/// Any stride.
+fn fits(g: &Geom, max_co: usize) -> bool {
+    !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && g.kh > 0 && g.kw > 0
+}
+
+/// [`fits`], on a CPU that runs the kernels ([`available`]).
 fn suits(g: &Geom, max_co: usize) -> bool {
-    !g.pointwise() && (1..=max_co).contains(&g.co) && g.wo >= MIN_WO && g.b > 0 && g.ci > 0 && g.kh > 0 && g.kw > 0 && available()
+    fits(g, max_co) && available()
 }
 
 /// Whether a convolution of `g` with bf16 weights runs better through the direct f32
@@ -192,12 +247,12 @@ fn bands(g: &Geom, max_rows: usize, per_thread: usize) -> Vec<Band> {
     (0..g.b).flat_map(|b| (0..g.ho).step_by(rows).map(move |y| Band::new(g, b, y..(y + rows).min(g.ho)))).collect()
 }
 
-/// The output channel blocks: as many 8s as fit, then 4, 2, 1.
-fn channel_blocks(co: usize) -> Vec<(usize, usize)> {
+/// The output channel blocks: as many of `max_block` (8 or 4) as fit, then 4, 2, 1.
+fn channel_blocks(co: usize, max_block: usize) -> Vec<(usize, usize)> {
     let mut blocks = Vec::new();
     let mut c0 = 0;
     while c0 < co {
-        let cb = [8, 4, 2, 1].into_iter().find(|&cb| cb <= co - c0).unwrap_or(1);
+        let cb = [8, 4, 2, 1].into_iter().find(|&cb| cb <= max_block && cb <= co - c0).unwrap_or(1);
         blocks.push((c0, cb));
         c0 += cb;
     }
@@ -213,15 +268,32 @@ fn lanes(ox: usize, wo: usize) -> __mmask16 {
 /// `relu?(x * w + bias + residual)` as [`super::compute::convolve`], where the direct
 /// kernel suits `g` (see [`suits`]) and the values are f32; `None` otherwise.
 pub(super) fn convolve<T: Real>(xs: &[T], ws: &[T], bs: Option<&[T]>, res: Option<&[T]>, relu: bool, g: &Geom) -> Option<Vec<T>> {
-    if !suits(g, MAX_CO) {
+    convolve_with(isa()?, xs, ws, bs, res, relu, g)
+}
+
+/// [`convolve`] on the kernels of `isa`.
+///
+/// # Panics
+/// If this CPU does not run `isa` (one of [`Isa::detected`]).
+pub(super) fn convolve_with<T: Real>(
+    isa: Isa,
+    xs: &[T],
+    ws: &[T],
+    bs: Option<&[T]>,
+    res: Option<&[T]>,
+    relu: bool,
+    g: &Geom,
+) -> Option<Vec<T>> {
+    assert!(Isa::detected().contains(&isa), "direct convolution: this CPU does not run {isa:?}");
+    if !fits(g, MAX_CO) {
         return None;
     }
     let (xs, ws) = (as_f32(xs)?, as_f32(ws)?);
     let (bs, res) = (bs.map(|b| as_f32(b).expect("f32 bias")), res.map(|r| as_f32(r).expect("f32 residual")));
-    Some(into_typed(forward_f32(xs, ws, bs, res, relu, g)))
+    Some(into_typed(forward_f32(isa, xs, ws, bs, res, relu, g)))
 }
 
-fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, relu: bool, g: &Geom) -> Vec<f32> {
+fn forward_f32(isa: Isa, xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, relu: bool, g: &Geom) -> Vec<f32> {
     let (n, k) = (g.n(), g.k());
     assert_eq!(ws.len(), g.co * k, "direct convolution: weight of {} values for [{}, {k}]", ws.len(), g.co);
     assert!(
@@ -233,7 +305,7 @@ fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, 
         g.ho,
         g.wo
     );
-    let blocks = channel_blocks(g.co);
+    let blocks = channel_blocks(g.co, isa.max_block());
     // [block][C_in][kh][kw][cb]: a tap's cb weights side by side.
     let mut packed = vec![0f32; g.co * k];
     for &(c0, cb) in &blocks {
@@ -257,15 +329,18 @@ fn forward_f32(xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option<&[f32]>, 
                 for &(c0, cb) in &blocks {
                     let row =
                         Row { band, taps, oy, c0, weights: &packed[c0 * k..][..cb * k], bias: bs.map(|b| &b[c0..c0 + cb]), res, relu };
-                    // SAFETY: `available()` (checked by `suits`) says the CPU has
-                    // AVX-512F; this task alone writes output row oy of image b for
-                    // channels c0..c0 + cb, inside `out`'s capacity.
+                    // SAFETY: the CPU runs `isa` (asserted by `convolve_with`); this task
+                    // alone writes output row oy of image b for channels c0..c0 + cb,
+                    // inside `out`'s capacity.
                     unsafe {
-                        match cb {
-                            8 => forward_row::<8, 2>(g, scratch, &row, dst.0),
-                            4 => forward_row::<4, 2>(g, scratch, &row, dst.0),
-                            2 => forward_row::<2, 2>(g, scratch, &row, dst.0),
-                            _ => forward_row::<1, 2>(g, scratch, &row, dst.0),
+                        match (isa, cb) {
+                            (Isa::Avx512, 8) => forward_row::<8, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx512, 4) => forward_row::<4, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx512, 2) => forward_row::<2, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx512, _) => forward_row::<1, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx2, 4) => avx2::forward_row::<4, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx2, 2) => avx2::forward_row::<2, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx2, _) => avx2::forward_row::<1, 2>(g, scratch, &row, dst.0),
                         }
                     }
                 }
@@ -366,14 +441,23 @@ unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], ro
 /// dY x X_shifted` where the direct kernel suits `g` (see [`suits`]) and the values are
 /// f32; `None` otherwise.
 pub(super) fn weight_grad<T: Real>(xs: &[T], dy: &[T], g: &Geom) -> Option<Vec<T>> {
-    if !suits(g, MAX_CO_WEIGHT_GRAD) {
+    weight_grad_with(isa()?, xs, dy, g)
+}
+
+/// [`weight_grad`] on the kernels of `isa`.
+///
+/// # Panics
+/// If this CPU does not run `isa` (one of [`Isa::detected`]).
+pub(super) fn weight_grad_with<T: Real>(isa: Isa, xs: &[T], dy: &[T], g: &Geom) -> Option<Vec<T>> {
+    assert!(Isa::detected().contains(&isa), "direct weight gradient: this CPU does not run {isa:?}");
+    if !fits(g, MAX_CO_WEIGHT_GRAD) {
         return None;
     }
     let (xs, dy) = (as_f32(xs)?, as_f32(dy)?);
-    Some(into_typed(weight_grad_f32(xs, dy, g)))
+    Some(into_typed(weight_grad_f32(isa, xs, dy, g)))
 }
 
-fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
+fn weight_grad_f32(isa: Isa, xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
     let (n, k) = (g.n(), g.k());
     assert_eq!(
         dy.len(),
@@ -385,7 +469,7 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
         g.ho,
         g.wo
     );
-    let blocks = channel_blocks(g.co);
+    let blocks = channel_blocks(g.co, isa.max_block());
     // One task per thread suffices (each sums its share of the bands); longer bands cost
     // fewer reductions.
     let tasks = bands(g, (DW_BAND_PIXELS / g.wo).max(1), 1);
@@ -397,13 +481,16 @@ fn weight_grad_f32(xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
             for band in &tasks[grp * tasks.len() / groups..(grp + 1) * tasks.len() / groups] {
                 band.filled(g, xs, |scratch, taps| {
                     for &(c0, cb) in &blocks {
-                        // SAFETY: `available()` (checked by `suits`) says the CPU has AVX-512F.
+                        // SAFETY: the CPU runs `isa` (asserted by `weight_grad_with`).
                         unsafe {
-                            match cb {
-                                8 => weight_grad_band::<8>(g, scratch, band, taps, dy, c0, &mut acc),
-                                4 => weight_grad_band::<4>(g, scratch, band, taps, dy, c0, &mut acc),
-                                2 => weight_grad_band::<2>(g, scratch, band, taps, dy, c0, &mut acc),
-                                _ => weight_grad_band::<1>(g, scratch, band, taps, dy, c0, &mut acc),
+                            match (isa, cb) {
+                                (Isa::Avx512, 8) => weight_grad_band::<8>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx512, 4) => weight_grad_band::<4>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx512, 2) => weight_grad_band::<2>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx512, _) => weight_grad_band::<1>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx2, 4) => avx2::weight_grad_band::<4, 2>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx2, 2) => avx2::weight_grad_band::<2, 4>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx2, _) => avx2::weight_grad_band::<1, 6>(g, scratch, band, taps, dy, c0, &mut acc),
                             }
                         }
                     }

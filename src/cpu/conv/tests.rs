@@ -270,7 +270,7 @@ fn bf16_convolution_equals_the_f64_convolution_of_rounded_operands() {
     }
 }
 
-/// Geometries the direct kernels take (x86-64 with AVX-512): (B, C_in, C_out, kernel,
+/// Geometries the direct kernels take (x86-64 with AVX-512, or AVX2 and FMA): (B, C_in, C_out, kernel,
 /// stride, padding, H, W): every channel-block size (8, 4, 2, 1 and their sums), rows
 /// that end in a partial vector (W_out 33, 35, 37, 50), kernels of 1x1 to 7x7 (a last
 /// weight-gradient group of one, two and three taps), unpadded and over-padded, and
@@ -304,28 +304,34 @@ fn values(len: usize, seed: usize) -> Vec<f32> {
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn direct_kernels_match_an_f64_reference() {
-    if !direct::available() {
-        eprintln!("skipped: this CPU has no AVX-512F, the direct kernels do not run");
+    // Every kernel set this CPU runs (AVX-512 and AVX2 on an AVX-512 machine).
+    let isas = direct::Isa::detected();
+    if isas.is_empty() {
+        eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 with FMA, the direct kernels do not run");
         return;
     }
-    for (case, (b, ci, co, k, st, p, h, w)) in DIRECT_CASES.into_iter().enumerate() {
-        let (xs, ws, bs) = (values(b * ci * h * w, case), values(co * ci * k[0] * k[1], case + 50), values(co, case + 90));
-        let g = Geom::from_sizes([b, ci, h, w], [co, k[0], k[1]], st, p);
-        let (x64, w64, b64) = (widened(&xs), widened(&ws), widened(&bs));
-        let res = values(b * co * g.n(), case + 130);
-        let dy = values(b * co * g.n(), case + 170);
-        let label = format!("case {case}: B {b}, C_in {ci}, C_out {co}, kernel {k:?}, stride {st:?}, pad {p:?}, {h}x{w}");
-        for (bias, residual, relu) in [(false, false, false), (true, false, true), (true, true, true), (false, true, false)] {
-            let ours = direct::convolve(&xs, &ws, bias.then_some(&bs[..]), residual.then_some(&res[..]), relu, &g)
-                .unwrap_or_else(|| panic!("{label}: the direct kernel did not take it"));
-            let reference = compute::convolve_gemm(&x64, &w64, bias.then_some(&b64[..]), residual.then_some(&widened(&res)[..]), relu, &g);
+    for isa in isas {
+        for (case, (b, ci, co, k, st, p, h, w)) in DIRECT_CASES.into_iter().enumerate() {
+            let (xs, ws, bs) = (values(b * ci * h * w, case), values(co * ci * k[0] * k[1], case + 50), values(co, case + 90));
+            let g = Geom::from_sizes([b, ci, h, w], [co, k[0], k[1]], st, p);
+            let (x64, w64, b64) = (widened(&xs), widened(&ws), widened(&bs));
+            let res = values(b * co * g.n(), case + 130);
+            let dy = values(b * co * g.n(), case + 170);
+            let label = format!("{isa:?}, case {case}: B {b}, C_in {ci}, C_out {co}, kernel {k:?}, stride {st:?}, pad {p:?}, {h}x{w}");
+            for (bias, residual, relu) in [(false, false, false), (true, false, true), (true, true, true), (false, true, false)] {
+                let ours = direct::convolve_with(isa, &xs, &ws, bias.then_some(&bs[..]), residual.then_some(&res[..]), relu, &g)
+                    .unwrap_or_else(|| panic!("{label}: the direct kernel did not take it"));
+                let reference =
+                    compute::convolve_gemm(&x64, &w64, bias.then_some(&b64[..]), residual.then_some(&widened(&res)[..]), relu, &g);
+                let d = max_diff(&widened(&ours), &reference);
+                assert!(d < 2e-6 * g.k() as f64, "{label}, bias {bias}, residual {residual}, relu {relu}: forward differs from f64 by {d}");
+            }
+            let ours = direct::weight_grad_with(isa, &xs, &dy, &g)
+                .unwrap_or_else(|| panic!("{label}: the direct weight gradient did not take it"));
+            let reference = compute::weight_grad_gemm(&x64, &widened(&dy), &g);
             let d = max_diff(&widened(&ours), &reference);
-            assert!(d < 2e-6 * g.k() as f64, "{label}, bias {bias}, residual {residual}, relu {relu}: forward differs from f64 by {d}");
+            assert!(d < 2e-6 * (b * g.n()) as f64, "{label}: weight gradient differs from f64 by {d}");
         }
-        let ours = direct::weight_grad(&xs, &dy, &g).unwrap_or_else(|| panic!("{label}: the direct weight gradient did not take it"));
-        let reference = compute::weight_grad_gemm(&x64, &widened(&dy), &g);
-        let d = max_diff(&widened(&ours), &reference);
-        assert!(d < 2e-6 * (b * g.n()) as f64, "{label}: weight gradient differs from f64 by {d}");
     }
 }
 
