@@ -367,6 +367,21 @@ struct Row<'a> {
     relu: bool,
 }
 
+impl Row<'_> {
+    /// Checks the sizes a forward kernel of `cb` channels relies on (packed weights,
+    /// taps, band `xp`, residual) and returns where channel `c0`'s output row `oy`
+    /// starts in the output; channel `c0 + j`'s follows `j` planes later.
+    fn checked_start(&self, g: &Geom, xp: &[f32], cb: usize) -> usize {
+        assert!(
+            self.weights.len() == cb * g.k() && self.taps.len() == g.k() && xp.len() >= self.band.floats(g),
+            "direct convolution: packed weights, taps or band of the wrong size"
+        );
+        let start = ((self.band.b * g.co + self.c0) * g.ho + self.oy) * g.wo;
+        assert!(self.res.is_none_or(|r| r.len() >= start + ((cb - 1) * g.ho + 1) * g.wo), "direct convolution: residual of the wrong size");
+        start
+    }
+}
+
 /// Writes output row `row.oy`, channels `row.c0..row.c0 + CB`, of `dst` (`[B, C_out,
 /// H_out, W_out]`) from the filled band `xp`.
 ///
@@ -376,13 +391,7 @@ struct Row<'a> {
 #[target_feature(enable = "avx512f")]
 unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], row: &Row, dst: *mut f32) {
     let band = row.band;
-    assert!(
-        row.weights.len() == CB * g.k() && row.taps.len() == g.k() && xp.len() >= band.floats(g),
-        "direct convolution: packed weights, taps or band of the wrong size"
-    );
-    // Channel row.c0's output row oy; channel c0 + j's follows j planes later.
-    let row_start = ((band.b * g.co + row.c0) * g.ho + row.oy) * g.wo;
-    assert!(row.res.is_none_or(|r| r.len() >= row_start + ((CB - 1) * g.ho + 1) * g.wo), "direct convolution: residual of the wrong size");
+    let row_start = row.checked_start(g, xp, CB);
     for ox in (0..g.wo).step_by(16 * PV) {
         let m: [__mmask16; PV] = std::array::from_fn(|h| lanes(ox + 16 * h, g.wo));
         let mut acc = [[_mm512_setzero_ps(); PV]; CB];

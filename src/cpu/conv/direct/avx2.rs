@@ -53,14 +53,8 @@ unsafe fn sum_lanes(v: __m256) -> f32 {
 /// and no other thread touches them.
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn forward_row<const CB: usize, const PV: usize>(g: &Geom, xp: &[f32], row: &Row, dst: *mut f32) {
-    let band = row.band;
-    assert!(
-        row.weights.len() == CB * g.k() && row.taps.len() == g.k() && xp.len() >= band.floats(g),
-        "direct convolution: packed weights, taps or band of the wrong size"
-    );
-    let row_start = ((band.b * g.co + row.c0) * g.ho + row.oy) * g.wo;
-    assert!(row.res.is_none_or(|r| r.len() >= row_start + ((CB - 1) * g.ho + 1) * g.wo), "direct convolution: residual of the wrong size");
-    let base = xp.as_ptr().wrapping_add(band.row_offset(g, row.oy));
+    let row_start = row.checked_start(g, xp, CB);
+    let base = xp.as_ptr().wrapping_add(row.band.row_offset(g, row.oy));
     for ox in (0..g.wo).step_by(LANES * PV) {
         let full = ox + LANES * PV <= g.wo;
         // SAFETY: AVX2 (the caller's promise).
