@@ -146,6 +146,11 @@ fn prepare_split(sequences: &[PathBuf], out: &Path, all_val: bool, progress: boo
     Ok(())
 }
 
+/// PoseNet's learning rate in a weakly supervised run from a self-supervised model, as a
+/// multiple of DepthNet's (`optim.pose_lr_scale`), in the demo and `experiment`: UnSup's
+/// PoseNet is refined, not retrained (docs/diagnostics.md, item 23).
+pub const WSUP_POSE_LR_SCALE: f64 = 0.1;
+
 fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -> TrainConfig {
     let mut c = TrainConfig::small(data, out, steps);
     c.mode = mode;
@@ -176,7 +181,7 @@ fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -
     // (0.0095 -> 0.0149, 0.0092 -> 0.0157, 0.0095 -> 0.0141), at 0.1x it held (0.0101,
     // 0.0086, 0.0093; docs/diagnostics.md, item 23).
     if mode == TrainMode::Wsup {
-        c.optim.pose_lr_scale = 0.1;
+        c.optim.pose_lr_scale = WSUP_POSE_LR_SCALE;
     }
     c
 }

@@ -133,7 +133,7 @@ impl Default for ExperimentRecipe {
 }
 
 fn default_wsup_pose_lr_scale() -> f64 {
-    0.1
+    crate::demo::WSUP_POSE_LR_SCALE
 }
 
 impl ExperimentRecipe {

@@ -89,11 +89,38 @@ pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConf
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let meta = meta_from_bytes(path, &bytes)?;
     if let Some(expected) = expected {
-        let diffs = config_differences(expected, &meta.model);
-        if !diffs.is_empty() {
-            return Err(Error::format(path, format!("checkpoint of another architecture: {}", diffs.join("; "))));
-        }
+        refuse_other_architecture(path, expected, &meta.model)?;
     }
+    Ok((weights_from_bytes(path, bytes, &meta, device)?, meta))
+}
+
+/// Loads a checkpoint's weights as the initial weights of a model of configuration
+/// `expected` that may take another input size: the networks' weights do not depend on
+/// it (every layer is convolutional and PoseNet averages its output over the image), so
+/// a model trained at 64x48 can continue at 128x96. Every other field (encoder, snippet
+/// length, decoder, disparity heads) must match, as in [`load_checkpoint`]. The returned
+/// metadata carries `expected`'s height and width.
+pub fn load_checkpoint_any_size(path: &Path, device: &Device, expected: &ModelConfig) -> Result<(GeoNetModel, CheckpointMeta)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let mut meta = meta_from_bytes(path, &bytes)?;
+    refuse_other_architecture(path, &ModelConfig { height: meta.model.height, width: meta.model.width, ..expected.clone() }, &meta.model)?;
+    let model = weights_from_bytes(path, bytes, &meta, device)?;
+    (meta.model.height, meta.model.width) = (expected.height, expected.width);
+    Ok((model, meta))
+}
+
+/// An error naming each field in which `found` (the checkpoint's) differs from `expected`.
+fn refuse_other_architecture(path: &Path, expected: &ModelConfig, found: &ModelConfig) -> Result<()> {
+    let diffs = config_differences(expected, found);
+    if diffs.is_empty() {
+        return Ok(());
+    }
+    Err(Error::format(path, format!("checkpoint of another architecture: {}", diffs.join("; "))))
+}
+
+/// The networks of `meta`'s configuration with the weights of the checkpoint file
+/// `bytes` (read from `path`, named in errors).
+fn weights_from_bytes(path: &Path, bytes: Vec<u8>, meta: &CheckpointMeta, device: &Device) -> Result<GeoNetModel> {
     meta.model.validate().map_err(|e| Error::format(path, e.to_string()))?;
     let mut model = meta.model.init(device);
     let mut store = SafetensorsStore::from_bytes(Some(bytes)).skip_enum_variants(true);
@@ -111,21 +138,7 @@ pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConf
             ),
         ));
     }
-    Ok((model, meta))
-}
-
-/// Loads a checkpoint's weights as the initial weights of a model of configuration
-/// `expected` that may take another input size: the networks' weights do not depend on
-/// it (every layer is convolutional and PoseNet averages its output over the image), so
-/// a model trained at 64x48 can continue at 128x96. Every other field (encoder, snippet
-/// length, decoder, disparity heads) must match, as in [`load_checkpoint`]. The returned
-/// metadata carries `expected`'s height and width.
-pub fn load_checkpoint_any_size(path: &Path, device: &Device, expected: &ModelConfig) -> Result<(GeoNetModel, CheckpointMeta)> {
-    let meta = read_checkpoint_meta(path)?;
-    let sized = ModelConfig { height: meta.model.height, width: meta.model.width, ..expected.clone() };
-    let (model, mut meta) = load_checkpoint(path, device, Some(&sized))?;
-    (meta.model.height, meta.model.width) = (expected.height, expected.width);
-    Ok((model, meta))
+    Ok(model)
 }
 
 /// Human-readable differences between two model configurations (`field: a vs b`).

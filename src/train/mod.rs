@@ -141,8 +141,7 @@ pub fn optimisation_step(
     let pose_grads = GradientsParams::from_module(&mut raw, &model.pose);
     let depth_grads = GradientsParams::from_module(&mut raw, &model.depth);
     let [encoder, decoder, _] = block_gradient_norms(&model, &depth_grads);
-    let [_, _, pose] = block_gradient_norms(&model, &pose_grads);
-    let blocks = [encoder, decoder, pose];
+    let blocks = [encoder, decoder, gradient_sq_norm(&model.pose, &pose_grads).sqrt()];
     let grad_sq: f64 = blocks.iter().map(|g| g * g).sum();
     if !grad_sq.is_finite() {
         return Err(Error::Diverged {

@@ -199,6 +199,19 @@ impl Band {
         g.ci * self.height * self.width
     }
 
+    /// Checks the sizes a weight-gradient kernel of `cb` channels from `c0` relies on
+    /// (band `xp`, taps, output gradient `dy`, sums `acc`) and returns where channel
+    /// `c0`'s output gradient starts at the band's first row; channel `c0 + j`'s
+    /// follows `j` planes later.
+    fn checked_grad_start(&self, g: &Geom, xp: &[f32], taps: &[usize], dy: &[f32], c0: usize, cb: usize, acc: &[f64]) -> usize {
+        let (n, k) = (g.n(), g.k());
+        assert!(
+            xp.len() >= self.floats(g) && taps.len() == k && dy.len() >= (self.b * g.co + c0 + cb) * n && acc.len() == g.co * k,
+            "direct weight gradient: band, taps, gradient or sums of the wrong size"
+        );
+        (self.b * g.co + c0) * n + self.rows.start * g.wo
+    }
+
     /// Runs `f` on this band filled from `xs` (in the thread's scratch) and its taps'
     /// offsets.
     fn filled<R>(&self, g: &Geom, xs: &[f32], f: impl FnOnce(&[f32], &[usize]) -> R) -> R {
@@ -526,12 +539,7 @@ fn weight_grad_f32(isa: Isa, xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
 #[target_feature(enable = "avx512f")]
 unsafe fn weight_grad_band<const CB: usize>(g: &Geom, xp: &[f32], band: &Band, taps: &[usize], dy: &[f32], c0: usize, acc: &mut [f64]) {
     let (n, k) = (g.n(), g.k());
-    assert!(
-        xp.len() >= band.floats(g) && taps.len() == k && dy.len() >= (band.b * g.co + c0 + CB) * n && acc.len() == g.co * k,
-        "direct weight gradient: band, taps, gradient or sums of the wrong size"
-    );
-    // Channel j's output gradient at the band's first row.
-    let dy0 = dy.as_ptr().wrapping_add((band.b * g.co + c0) * n + band.rows.start * g.wo);
+    let dy0 = dy.as_ptr().wrapping_add(band.checked_grad_start(g, xp, taps, dy, c0, CB, acc));
     for t0 in (0..k).step_by(3) {
         // A last group of fewer than three taps repeats its last one (discarded below).
         let group: [usize; 3] = std::array::from_fn(|t| taps[(t0 + t).min(k - 1)]);

@@ -129,11 +129,7 @@ pub(super) unsafe fn weight_grad_band<const CB: usize, const TG: usize>(
     acc: &mut [f64],
 ) {
     let (n, k) = (g.n(), g.k());
-    assert!(
-        xp.len() >= band.floats(g) && taps.len() == k && dy.len() >= (band.b * g.co + c0 + CB) * n && acc.len() == g.co * k,
-        "direct weight gradient: band, taps, gradient or sums of the wrong size"
-    );
-    let dy0 = dy.as_ptr().wrapping_add((band.b * g.co + c0) * n + band.rows.start * g.wo);
+    let dy0 = dy.as_ptr().wrapping_add(band.checked_grad_start(g, xp, taps, dy, c0, CB, acc));
     for t0 in (0..k).step_by(TG) {
         // A last group of fewer than TG taps repeats its last one (discarded below).
         let group: [usize; TG] = std::array::from_fn(|t| taps[(t0 + t).min(k - 1)]);
