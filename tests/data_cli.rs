@@ -887,3 +887,70 @@ fn reversed_snippets_swap_their_neighbours() {
         assert!((pp[0] - pp[1]).norm() > 1e-3, "the neighbours' motions differ");
     }
 }
+
+#[test]
+fn prepare_chooses_the_stride_from_the_recorded_parallax() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("corridor");
+    synth(&seq, "corridor", 2, 40);
+    let prepare = |out: &Path, stride: &str| {
+        run_ok(&[
+            "prepare",
+            "--input",
+            p(&seq),
+            "--out",
+            p(out),
+            "--snippet-len",
+            "3",
+            "--height",
+            "48",
+            "--width",
+            "64",
+            "--val-fraction",
+            "0",
+            "--stride",
+            stride,
+            "--target-parallax",
+            "0.5",
+        ])
+    };
+    let auto = dir.path().join("auto");
+    let log = prepare(&auto, "auto");
+    let chosen = log.lines().find(|l| l.ends_with("<- chosen")).unwrap_or_else(|| panic!("no chosen stride in {log}"));
+    let stride: usize = chosen.trim_start_matches("stride").trim().split(':').next().unwrap().parse().unwrap();
+    let parallax: f64 = chosen.split("parallax ").nth(1).unwrap().split(" px").next().unwrap().parse().unwrap();
+    assert!(parallax >= 0.5 && (1..=5).contains(&stride), "{log}");
+    // The stride before it falls short of the target: the fewest frames that reach it.
+    if stride > 1 {
+        let before = log.lines().find(|l| l.starts_with(&format!("stride {:>2}:", stride - 1))).unwrap();
+        let p_before: f64 = before.split("parallax ").nth(1).unwrap().split(" px").next().unwrap().parse().unwrap();
+        assert!(p_before < 0.5 && p_before < parallax, "{log}");
+    }
+    // The same snippets as the explicit stride.
+    let fixed = dir.path().join("fixed");
+    prepare(&fixed, &stride.to_string());
+    assert_eq!(lines(&auto.join("train.txt")), lines(&fixed.join("train.txt")));
+    assert_eq!(lines(&auto.join("train.txt")).len(), 40 - 2 * stride);
+    // A folder of images without poses or depth cannot choose.
+    let plain = dir.path().join("plain");
+    std::fs::create_dir_all(&plain).unwrap();
+    for k in 0..4 {
+        write_rgb(&plain.join(format!("{k:03}.png")), &[0.1 * k as f32; 3 * 8 * 6], 8, 6).unwrap();
+    }
+    let e = run_err(&[
+        "prepare",
+        "--format",
+        "folder",
+        "--input",
+        p(&plain),
+        "--out",
+        p(&dir.path().join("o")),
+        "--intrinsics",
+        "8 8 3.5 2.5",
+        "--stride",
+        "auto",
+    ]);
+    assert!(e.contains("--stride") && e.contains("poses") && e.contains("give a number of frames"), "{e}");
+    let e = run_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "fast"]);
+    assert!(e.contains("neither `auto` nor a number"), "{e}");
+}

@@ -3,7 +3,8 @@
 use std::path::PathBuf;
 
 use crate::data::{
-    FrameLists, FrameRange, InputFormat, InputOptions, PrepareConfig, prepare_inputs, read_frame_list, write_kitti_test_set,
+    DEFAULT_TARGET_PARALLAX_PX, FrameLists, FrameRange, InputFormat, InputOptions, PrepareConfig, SequenceReader, StrideSetting,
+    apply_frame_lists, open_inputs, prepare, read_frame_list, stride_for_parallax, write_kitti_test_set,
 };
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -24,9 +25,16 @@ pub struct PrepareArgs {
     /// Frames per snippet: 3 or 5 (paper: 5).
     #[arg(long, default_value_t = 5)]
     pub snippet_len: usize,
-    /// Source frames between consecutive frames of a snippet (7-Scenes at 30 Hz: 5-10).
-    #[arg(long, default_value_t = 1)]
-    pub stride: usize,
+    /// Source frames between consecutive frames of a snippet (7-Scenes at 30 Hz: 5-10),
+    /// or `auto`: the fewest frames at which the camera's travel moves the image by
+    /// `--target-parallax` pixels at `--width`, measured from the recordings' poses and
+    /// depth (see docs/data.md).
+    #[arg(long, default_value = "1", value_name = "FRAMES|auto")]
+    pub stride: StrideSetting,
+    /// The median translation parallax, pixels at the snippet width, that `--stride auto`
+    /// aims for.
+    #[arg(long, default_value_t = DEFAULT_TARGET_PARALLAX_PX, value_name = "PIXELS")]
+    pub target_parallax: f64,
     /// Choose the neighbours by camera travel instead: neighbour k on each side is the
     /// first frame (at least k strides away) whose camera lies k times this many metres
     /// from the reference's. Needs every frame's pose (else the stride, with a warning).
@@ -146,7 +154,10 @@ impl PrepareArgs {
         let defaults = PrepareConfig::for_dataset(&self.out, kitti);
         PrepareConfig {
             snippet_len: self.snippet_len,
-            stride: self.stride,
+            stride: match self.stride {
+                StrideSetting::Frames(n) => n,
+                StrideSetting::Auto => 1,
+            },
             min_baseline_m: self.min_baseline,
             max_gap: self.max_gap,
             step: self.step,
@@ -163,6 +174,25 @@ impl PrepareArgs {
             ..defaults
         }
     }
+}
+
+/// `--stride auto`: the stride for `target_px` pixels of translation parallax, with
+/// what the strides around it measure on stderr.
+fn auto_stride(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig, target_px: f64) -> Result<usize> {
+    if !(target_px.is_finite() && target_px > 0.0) {
+        return Err(Error::invalid("--target-parallax", format!("must be a positive number of pixels, got {target_px}")));
+    }
+    let Some(choice) = stride_for_parallax(readers, config.snippet_len, config.width, target_px)? else {
+        return Err(Error::invalid(
+            "--stride",
+            "`auto` measures parallax from the recordings' poses and depth maps, and no frame has both; give a number of frames",
+        ));
+    };
+    eprintln!("--stride auto: median translation parallax at {} px wide, target {target_px} px", config.width);
+    for line in choice.table() {
+        eprintln!("{line}");
+    }
+    Ok(choice.chosen.stride)
 }
 
 /// Runs `indoor-geonet prepare`.
@@ -184,8 +214,12 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         return Ok(());
     }
     let inputs = args.input_options()?;
-    let config = args.prepare_config(inputs.all_kitti());
-    let s = prepare_inputs(&inputs, &args.frame_lists(), &config)?;
+    let mut config = args.prepare_config(inputs.all_kitti());
+    let readers = apply_frame_lists(open_inputs(&inputs)?, &args.frame_lists())?;
+    if args.stride == StrideSetting::Auto {
+        config.stride = auto_stride(&readers, &config, args.target_parallax)?;
+    }
+    let s = prepare(&readers, &config)?;
     eprintln!(
         "prepared {} sequence(s) into {} in {:.1} s: {s}; depth range {} m",
         s.sequences,

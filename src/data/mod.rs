@@ -36,6 +36,7 @@ mod resize;
 mod rng;
 mod seven_scenes;
 pub mod snippet;
+mod stride;
 pub mod synth;
 mod tum;
 
@@ -58,4 +59,7 @@ pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;
 pub use seven_scenes::{SEVEN_SCENES_COLOUR_INTRINSICS, SEVEN_SCENES_INTRINSICS, SevenScenesReader};
 pub use snippet::{INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetDataset, SnippetMeta, depth_units_for_range};
+pub use stride::{
+    DEFAULT_TARGET_PARALLAX_PX, MAX_AUTO_STRIDE, StrideChoice, StrideParallax, StrideSetting, measure_stride_parallax, stride_for_parallax,
+};
 pub use tum::{TumReader, tum_default_intrinsics};

@@ -17,6 +17,7 @@
 //! create takes the dtype and device of their inputs.
 
 mod intrinsics;
+mod parallax;
 mod pose;
 mod projection;
 mod rectify;
@@ -24,6 +25,7 @@ mod warp;
 
 pub use intrinsics::Intrinsics;
 pub(crate) use intrinsics::parse_numbers as intrinsics_parse_numbers;
+pub use parallax::{MotionSplit, split_image_motion};
 pub use pose::{euler_to_rotation, invert_transform, matrix_to_pose_vec, pose_vec_to_matrix, pose_vec_to_transform, rotation_to_euler};
 pub use projection::{backproject, pixel_grid, project, rigid_flow};
 pub use rectify::{RotationFit, estimate_rotation, grey, rotate_depth, rotate_image};
