@@ -274,6 +274,16 @@ mod tests {
     }
 
     #[test]
+    fn a_stride_setting_is_auto_or_a_positive_frame_count() {
+        assert_eq!("auto".parse::<StrideSetting>(), Ok(StrideSetting::Auto));
+        assert_eq!("7".parse::<StrideSetting>(), Ok(StrideSetting::Frames(7)));
+        for bad in ["0", "-2", "fast", ""] {
+            let e = bad.parse::<StrideSetting>().unwrap_err();
+            assert!(e.contains("neither `auto` nor a number of frames"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
     fn recordings_without_poses_measure_nothing() {
         let readers: Vec<Box<dyn SequenceReader>> = vec![Box::new(Slide::new(30, 0.01, 2.0, false))];
         let measured = measure_stride_parallax(&readers, 5, 50, 4).unwrap();
