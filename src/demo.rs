@@ -212,7 +212,7 @@ fn scores(e: &SnippetEvaluation) -> Result<DemoScores> {
 }
 
 /// Mean, minimum and maximum of one score over seeds.
-fn spread(values: impl Iterator<Item = f64>) -> serde_json::Value {
+pub(crate) fn spread(values: impl Iterator<Item = f64>) -> serde_json::Value {
     let v: Vec<f64> = values.collect();
     let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
     json!({"mean": mean, "min": v.iter().copied().fold(f64::INFINITY, f64::min), "max": v.iter().copied().fold(f64::NEG_INFINITY, f64::max)})

@@ -13,7 +13,8 @@ use burn::tensor::Device;
 use serde_json::json;
 
 use crate::data::{
-    FrameLists, FrameRange, InputOptions, Loader, LoaderConfig, PrepareConfig, PrepareSummary, SnippetDataset, prepare_inputs,
+    FrameLists, FrameRange, InputOptions, Loader, LoaderConfig, PrepareConfig, PrepareSummary, SnippetDataset, StrideChoice,
+    StrideParallax, apply_frame_lists, open_inputs, prepare_inputs, stride_for_parallax,
 };
 use crate::demo::DemoScores;
 use crate::error::{Error, Result};
@@ -47,13 +48,43 @@ pub fn prepare_recordings(
     prepare_inputs(&inputs, &FrameLists { frames, ..Default::default() }, &config)
 }
 
+/// The stride where it cannot be measured (recordings without poses or depth): 10
+/// frames, what a hand-held camera at 30 Hz needs (5-10 mm a frame).
+pub const FALLBACK_STRIDE: usize = 10;
+
+/// Chooses the stride for `recipe` from the training recordings `inputs` (their frames
+/// at `frames` only, where given; videos decoded into `frames_dir`): the fewest frames
+/// between snippet frames whose median translation parallax reaches `target_px` pixels
+/// at the recipe's width ([`stride_for_parallax`]). `None` when nothing can be
+/// measured: no frame has both a pose and a depth map.
+pub fn choose_recipe_stride(
+    inputs: &[PathBuf],
+    frames: Option<FrameRange>,
+    frames_dir: &Path,
+    recipe: &ExperimentRecipe,
+    target_px: f64,
+) -> Result<Option<StrideChoice>> {
+    let readers =
+        apply_frame_lists(open_inputs(&InputOptions::new(inputs.to_vec(), frames_dir))?, &FrameLists { frames, ..Default::default() })?;
+    stride_for_parallax(&readers, recipe.seq_len, recipe.width, target_px)
+}
+
 /// The recipe's settings (written to `<out>/recipe.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ExperimentRecipe {
     /// Frames per snippet.
     pub seq_len: usize,
-    /// Source frames between snippet frames (with `min_baseline_m`, the fewest).
+    /// Source frames between snippet frames (with `min_baseline_m`, the fewest): the
+    /// one given, or the one chosen for `target_parallax_px`.
     pub stride: usize,
+    /// Where the stride was chosen from the training recordings
+    /// ([`choose_recipe_stride`]): the target translation parallax, pixels at the
+    /// recipe's width. None: the stride was given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_parallax_px: Option<f64>,
+    /// What the chosen stride measured on the training recordings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stride_parallax: Option<StrideParallax>,
     /// Neighbours chosen by camera travel, metres per snippet step (`prepare
     /// --min-baseline`), where the recordings have poses; none: the fixed stride.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -75,8 +106,13 @@ pub struct ExperimentRecipe {
     pub smoothness_weight: f64,
     /// Batch size.
     pub batch_size: usize,
-    /// Seed of weights and data order.
+    /// Seed of weights and data order (of the first seed where `seeds > 1`).
     pub seed: u64,
+    /// Training seeds: `seed`, `seed + 1`, ... each train their own three models; the
+    /// report's tables and figures are the first seed's, with every seed's scores and
+    /// their mean and range beside them.
+    #[serde(default = "one")]
+    pub seeds: u64,
     /// Pyramid scales the loss sums over (`loss.num_scales`; paper: 4). At 64x48 the
     /// three coarse scales (32x24 to 8x6) see almost no depth-dependent motion and only
     /// dilute the signal: on the 7-Scenes excerpt the recorded depth scores 3% below a
@@ -88,6 +124,13 @@ pub struct ExperimentRecipe {
     /// snippets of one room the networks memorise the frames; with it UnSup's final
     /// model went from 1.04x to 0.86x the constant's test abs_rel (seed 0; seed 1: 0.91x).
     pub augment: bool,
+    /// Polyak averaging of the weights (`optim.ema_decay`; validation and the written
+    /// models use the average), as the demo: without it UnSup's depth did not carry over
+    /// from two synthetic corridors to two others (held-out abs_rel 1.27x the
+    /// constant's, seed 0); with it 0.69-0.74x over 3 seeds, and on the 7-Scenes excerpt
+    /// WSup 0.308 against 0.333 (3-seed means; docs/diagnostics.md, item 25).
+    #[serde(default)]
+    pub ema_decay: f64,
     /// WSup starts from UnSup rescaled to the training split's recorded depth
     /// (`init_metric_scale`): without it, the weak supervision spends WSup's steps
     /// moving the depth scale while PoseNet's translations lag (measured in
@@ -107,12 +150,16 @@ pub struct ExperimentRecipe {
 
 impl Default for ExperimentRecipe {
     /// 3-frame snippets 10 frames apart (a hand-held camera at 30 Hz moves 5-10 mm a
-    /// frame), 64x48, tiny encoder, 800 + 400 steps (supervised-only: 1200), lr 1e-3,
-    /// lambda_D 0.05, batch 4, the loss at the finest scale only, augmentation on.
+    /// frame; `experiment --stride auto`, its default, measures the recording instead),
+    /// 64x48, tiny encoder, 800 + 400 steps (supervised-only: 1200), lr 1e-3, lambda_D
+    /// 0.05, batch 4, the loss at the finest scale only, augmentation on, the weights
+    /// averaged (decay 0.99), one seed.
     fn default() -> Self {
         Self {
             seq_len: 3,
-            stride: 10,
+            stride: FALLBACK_STRIDE,
+            target_parallax_px: None,
+            stride_parallax: None,
             min_baseline_m: None,
             height: 48,
             width: 64,
@@ -123,8 +170,10 @@ impl Default for ExperimentRecipe {
             smoothness_weight: 0.05,
             batch_size: 4,
             seed: 0,
+            seeds: 1,
             num_scales: 1,
             augment: true,
+            ema_decay: 0.99,
             init_metric_scale: true,
             wsup_pose_lr_scale: default_wsup_pose_lr_scale(),
             overrides: Vec::new(),
@@ -132,17 +181,21 @@ impl Default for ExperimentRecipe {
     }
 }
 
+fn one() -> u64 {
+    1
+}
+
 fn default_wsup_pose_lr_scale() -> f64 {
     crate::demo::WSUP_POSE_LR_SCALE
 }
 
 impl ExperimentRecipe {
-    fn run(&self, data: &Path, out: &Path, mode: TrainMode, steps: u64) -> Result<TrainConfig> {
+    fn run(&self, data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -> Result<TrainConfig> {
         let mut c = TrainConfig {
             data: data.to_path_buf(),
             out_dir: out.to_path_buf(),
             mode,
-            seed: self.seed,
+            seed,
             batch_size: self.batch_size,
             max_steps: steps,
             log_every: 10,
@@ -155,6 +208,7 @@ impl ExperimentRecipe {
         c.loss.smoothness_weight = self.smoothness_weight;
         c.loss.num_scales = self.num_scales;
         c.augment = self.augment;
+        c.optim.ema_decay = self.ema_decay;
         c.init_metric_scale = self.init_metric_scale;
         if mode == TrainMode::Wsup {
             c.optim.pose_lr_scale = self.wsup_pose_lr_scale;
@@ -171,9 +225,27 @@ pub struct ExperimentOutcome {
     /// `<out>/metrics.json`.
     pub metrics: PathBuf,
     /// Scores of the constant-depth, zero-motion baseline, UnSup, WSup and
-    /// supervised-only on the test snippets.
+    /// supervised-only on the test snippets, the first seed's.
     pub scores: Vec<(String, DemoScores)>,
+    /// Every seed's scores of UnSup, WSup and supervised-only (keys `unsup`, `wsup`,
+    /// `supervised`), in seed order.
+    pub per_seed: Vec<Vec<(String, SeedScores)>>,
 }
+
+/// One seed's scores of one model on the test snippets.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SeedScores {
+    /// Table 1's scores.
+    #[serde(flatten)]
+    pub depth_pose: DemoScores,
+    /// Table 2's reconstruction RMSE (0-255) with the model's own depth and poses.
+    pub recon_rmse: f64,
+    /// Mean rotation error of the neighbours' poses, degrees.
+    pub rotation_error_deg: f64,
+}
+
+/// The keys of the three trained models, in the order they train.
+const MODEL_KEYS: [&str; 3] = ["unsup", "wsup", "supervised"];
 
 fn scores(e: &SnippetEvaluation, constant: bool) -> Result<DemoScores> {
     DemoScores::from_evaluation(e, constant, "experiment")
@@ -194,19 +266,6 @@ pub fn run_experiment(
     let recipe_text = toml::to_string_pretty(recipe).expect("recipe serialises");
     crate::io::write_atomic(&out.join("recipe.toml"), |w| w.write_all(recipe_text.as_bytes()))?;
     let invocation = TrainInvocation { resume: true, progress };
-
-    eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps)", recipe.unsup_steps);
-    let unsup = train(&recipe.run(train_data, &out.join("runs/unsup"), TrainMode::Unsup, recipe.unsup_steps)?, &invocation)?;
-    eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps)", recipe.wsup_steps);
-    let mut wsup_config = recipe.run(train_data, &out.join("runs/wsup"), TrainMode::Wsup, recipe.wsup_steps)?;
-    wsup_config.init_from = Some(unsup.model_path.clone());
-    let wsup = train(&wsup_config, &invocation)?;
-    let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
-    eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps)");
-    let mut sup_config = recipe.run(train_data, &out.join("runs/supervised"), TrainMode::Wsup, sup_steps)?;
-    (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
-    let sup = train(&sup_config, &invocation)?;
-
     let device = Device::flex();
     let test = SnippetDataset::open(test_data, split, Some(recipe.seq_len))?;
     if test.is_empty() {
@@ -215,22 +274,54 @@ pub fn run_experiment(
     let loader = Loader::new(test, LoaderConfig::in_order(4, Some((recipe.height, recipe.width))))?;
     let constant =
         crate::eval::mean_gt_depth(&SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?, &DepthEvalOptions::default())?;
-    let names = ["IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only"];
-    let mut models = Vec::new();
-    for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
-        models.push(load_checkpoint(&o.reported_model(mode), &device, None)?.0.valid());
+    let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
+    let mut first = None;
+    let mut per_seed = Vec::new();
+    for k in 0..recipe.seeds.max(1) {
+        let seed = recipe.seed + k;
+        let runs = if k == 0 { out.join("runs") } else { out.join(format!("runs/seed{seed}")) };
+        let of = if recipe.seeds > 1 { format!(", seed {seed}") } else { String::new() };
+        eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps{of})", recipe.unsup_steps);
+        let unsup = train(&recipe.run(train_data, &runs.join("unsup"), TrainMode::Unsup, recipe.unsup_steps, seed)?, &invocation)?;
+        eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps{of})", recipe.wsup_steps);
+        let mut wsup_config = recipe.run(train_data, &runs.join("wsup"), TrainMode::Wsup, recipe.wsup_steps, seed)?;
+        wsup_config.init_from = Some(unsup.model_path.clone());
+        let wsup = train(&wsup_config, &invocation)?;
+        eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps{of})");
+        let mut sup_config = recipe.run(train_data, &runs.join("supervised"), TrainMode::Wsup, sup_steps, seed)?;
+        (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
+        let sup = train(&sup_config, &invocation)?;
+        let mut models = Vec::new();
+        for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
+            models.push(load_checkpoint(&o.reported_model(mode), &device, None)?.0.valid());
+        }
+        let evals = models
+            .iter()
+            .map(|m| evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device))
+            .collect::<Result<Vec<_>>>()?;
+        let scored = MODEL_KEYS
+            .iter()
+            .zip(&evals)
+            .map(|(key, e)| {
+                let rotation_error_deg = e.rotation_error_deg.unwrap_or(f64::NAN);
+                Ok((key.to_string(), SeedScores { depth_pose: scores(e, false)?, recon_rmse: e.recon_rmse, rotation_error_deg }))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        per_seed.push((seed, scored));
+        if first.is_none() {
+            first = Some((models, evals));
+        }
     }
-    let evals = models
-        .iter()
-        .map(|m| evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device))
-        .collect::<Result<Vec<_>>>()?;
+    let (models, evals) = first.expect("at least one seed");
+
+    let names = ["IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only"];
     let named: Vec<(&str, &crate::model::GeoNetModel)> = names.iter().copied().zip(models.iter()).collect();
     let section = report::build_section("test snippets", &loader, &named, &evals, out, "", &device)?;
     let mut all = vec![("constant".to_string(), scores(&evals[0], true)?)];
-    for (key, e) in ["unsup", "wsup", "supervised"].iter().zip(&evals) {
+    for (key, e) in MODEL_KEYS.iter().zip(&evals) {
         all.push((key.to_string(), scores(e, false)?));
     }
-    let mut recon: serde_json::Map<String, serde_json::Value> = ["unsup", "wsup", "supervised"]
+    let mut recon: serde_json::Map<String, serde_json::Value> = MODEL_KEYS
         .iter()
         .zip(&evals)
         .map(|(k, e)| {
@@ -243,18 +334,31 @@ pub fn run_experiment(
     recon.insert("no_warp".into(), json!({"recon_rmse": evals[0].no_warp_recon_rmse, "recon_ssim": evals[0].no_warp_recon_ssim}));
     recon.insert("constant".into(), json!({"recon_rmse_recorded_poses": evals[0].constant_recon_rmse_recorded_poses}));
     let mut rotation: serde_json::Map<String, serde_json::Value> =
-        ["unsup", "wsup", "supervised"].iter().zip(&evals).map(|(k, e)| (k.to_string(), json!(e.rotation_error_deg))).collect();
+        MODEL_KEYS.iter().zip(&evals).map(|(k, e)| (k.to_string(), json!(e.rotation_error_deg))).collect();
     rotation.insert("zero_motion".into(), json!(evals[0].zero_motion_rotation_error_deg));
     let models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
-    let metrics = json!({
+    let mut metrics = json!({
         "models": models_json, "view_synthesis": recon, "rotation_error_deg": rotation,
         "test_snippets": loader.dataset().len(), "recipe": recipe,
     });
+    if per_seed.len() > 1 {
+        metrics["seeds"] = json!(
+            per_seed
+                .iter()
+                .map(|(seed, scored)| {
+                    let mut m: serde_json::Map<String, serde_json::Value> = scored.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
+                    m.insert("seed".into(), json!(seed));
+                    m
+                })
+                .collect::<Vec<_>>()
+        );
+        metrics["over_seeds"] = over_seeds(&per_seed);
+    }
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let intro = format!(
-        "Training snippets: `{}` ({} train); test snippets: `{}` ({}, split `{split}`). Recipe (`recipe.toml`): {}-frame snippets {} frames apart at {}x{}, \
-         {:?} encoder, lr {}, lambda_D {}; UnSup {} steps, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
+        "Training snippets: `{}` ({} train); test snippets: `{}` ({}, split `{split}`). Recipe (`recipe.toml`): {}-frame snippets {} frames apart{} at {}x{}, \
+         {:?} encoder, lr {}, lambda_D {}{}; UnSup {} steps, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
          training recording's validation split.",
         train_data.display(),
         SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?.len(),
@@ -262,17 +366,82 @@ pub fn run_experiment(
         loader.dataset().len(),
         recipe.seq_len,
         recipe.stride,
+        match (recipe.target_parallax_px, recipe.stride_parallax) {
+            (Some(t), Some(m)) => format!(" (chosen for a {t} px translation parallax; measured {:.2} px)", m.translation_px),
+            _ => String::new(),
+        },
         recipe.width,
         recipe.height,
         recipe.encoder,
         recipe.lr,
         recipe.smoothness_weight,
+        if recipe.ema_decay > 0.0 { format!(", the weights averaged (decay {})", recipe.ema_decay) } else { String::new() },
         recipe.unsup_steps,
         recipe.wsup_steps,
         recipe.wsup_pose_lr_scale,
         sup_steps
     );
+    let mut intro = intro;
+    if per_seed.len() > 1 {
+        intro.push_str(&seed_table(&per_seed, &all[0].1, evals[0].no_warp_recon_rmse));
+    }
     let report = report::write_report(out, "indoor-geonet experiment", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
-    Ok(ExperimentOutcome { report, metrics: metrics_path, scores: all })
+    let per_seed = per_seed.into_iter().map(|(_, scored)| scored).collect();
+    Ok(ExperimentOutcome { report, metrics: metrics_path, scores: all, per_seed })
+}
+
+type SeedScore = fn(&SeedScores) -> f64;
+
+/// The scores summarised over seeds, with their `metrics.json` keys.
+const SEED_SCORES: [(&str, SeedScore); 6] = [
+    ("depth_rmse", |s| s.depth_pose.depth_rmse),
+    ("depth_rmse_median_scaled", |s| s.depth_pose.depth_rmse_median_scaled),
+    ("abs_rel_median_scaled", |s| s.depth_pose.abs_rel_median_scaled),
+    ("pose_ate", |s| s.depth_pose.pose_ate),
+    ("recon_rmse", |s| s.recon_rmse),
+    ("rotation_error_deg", |s| s.rotation_error_deg),
+];
+
+/// `metrics.json`'s `over_seeds`: per model, each score's mean, minimum and maximum.
+fn over_seeds(per_seed: &[(u64, Vec<(String, SeedScores)>)]) -> serde_json::Value {
+    let model = |i: usize| -> serde_json::Map<String, serde_json::Value> {
+        SEED_SCORES.iter().map(|(k, f)| (k.to_string(), crate::demo::spread(per_seed.iter().map(|(_, s)| f(&s[i].1))))).collect()
+    };
+    MODEL_KEYS.iter().enumerate().map(|(i, k)| (k.to_string(), json!(model(i)))).collect::<serde_json::Map<_, _>>().into()
+}
+
+/// The report's table of every seed's test scores (UnSup / WSup / supervised-only), their
+/// means, and the baseline's.
+fn seed_table(per_seed: &[(u64, Vec<(String, SeedScores)>)], constant: &DemoScores, no_warp_recon: Option<f64>) -> String {
+    let mut t = format!(
+        "\n\nTables and figures below are seed {}'s. Test scores of each of {} training seeds (UnSup / WSup / supervised-only):\n\n\
+         | seed | abs_rel, median-scaled | RMSE (m) | RMSE, median-scaled (m) | ATE (m) | recon. RMSE (0-255) |\n|---|---|---|---|---|---|\n",
+        per_seed[0].0,
+        per_seed.len()
+    );
+    // Columns: abs_rel, RMSE, median-scaled RMSE, ATE, recon. RMSE (SEED_SCORES indices)
+    // with their decimals.
+    let columns = [(2usize, 3usize), (0, 3), (1, 3), (3, 4), (4, 2)];
+    let line = |name: String, value: &dyn Fn(usize, SeedScore) -> f64| -> String {
+        let cells: Vec<String> = columns
+            .iter()
+            .map(|&(j, digits)| (0..3).map(|i| format!("{:.digits$}", value(i, SEED_SCORES[j].1))).collect::<Vec<_>>().join(" / "))
+            .collect();
+        format!("| {name} | {} |\n", cells.join(" | "))
+    };
+    for (seed, scored) in per_seed {
+        t.push_str(&line(seed.to_string(), &|i, f| f(&scored[i].1)));
+    }
+    let n = per_seed.len() as f64;
+    t.push_str(&line("mean".into(), &|i, f| per_seed.iter().map(|(_, s)| f(&s[i].1)).sum::<f64>() / n));
+    t.push_str(&format!(
+        "| constant depth, zero motion; no warp | {:.3} | {:.3} | {:.3} | {:.4} | {} |\n",
+        constant.abs_rel_median_scaled,
+        constant.depth_rmse,
+        constant.depth_rmse_median_scaled,
+        constant.pose_ate,
+        no_warp_recon.map_or("-".to_string(), |r| format!("{r:.2}"))
+    ));
+    t
 }

@@ -26,6 +26,10 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
             "--test-frames",
             "30:",
             "--stride",
+            "auto",
+            "--target-parallax",
+            "0.4",
+            "--seeds",
             "2",
             "--unsup-steps",
             "3",
@@ -48,11 +52,26 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
             assert!(v.is_finite() && v >= 0.0, "{model}.{key} = {v}");
         }
     }
-    // Test frames 30-47 at stride 2 give 18 - 4 = 14 snippets, none of them from training frames.
-    assert_eq!(metrics["test_snippets"].as_u64(), Some(14), "{metrics}");
-    let recipe = std::fs::read_to_string(out.join("recipe.toml")).unwrap();
-    assert!(recipe.contains("stride = 2") && recipe.contains("unsup_steps = 3"), "{recipe}");
-    assert!(recipe.contains("num_scales = 1") && recipe.contains("augment = true"), "{recipe}");
+    // The stride chosen from the training frames' poses and depth reaches the target
+    // parallax; test frames 30-47 at that stride give 18 - 2 * stride snippets, none of
+    // them from training frames.
+    let recipe: toml::Table = std::fs::read_to_string(out.join("recipe.toml")).unwrap().parse().unwrap();
+    let stride = recipe["stride"].as_integer().unwrap();
+    assert!((1..=3).contains(&stride), "{recipe}");
+    assert_eq!(recipe["target_parallax_px"].as_float(), Some(0.4), "{recipe}");
+    assert!(recipe["stride_parallax"]["translation_px"].as_float().unwrap() >= 0.4, "{recipe}");
+    assert_eq!(metrics["test_snippets"].as_u64(), Some(18 - 2 * stride as u64), "{metrics}");
+    assert!(recipe["unsup_steps"].as_integer() == Some(3) && recipe["seeds"].as_integer() == Some(2), "{recipe}");
+    assert!(recipe["num_scales"].as_integer() == Some(1) && recipe["augment"].as_bool() == Some(true), "{recipe}");
+    // Two seeds: each seed's scores and their spread, and the seed table in the report.
+    assert_eq!(metrics["seeds"].as_array().map(Vec::len), Some(2), "{metrics}");
+    assert_eq!(metrics["seeds"][1]["seed"].as_u64(), Some(1), "{metrics}");
+    for model in ["unsup", "wsup", "supervised"] {
+        let spread = &metrics["over_seeds"][model]["abs_rel_median_scaled"];
+        let (lo, mean, hi) = (spread["min"].as_f64().unwrap(), spread["mean"].as_f64().unwrap(), spread["max"].as_f64().unwrap());
+        assert!(lo <= mean && mean <= hi, "{metrics}");
+        assert_eq!(metrics["seeds"][0][model]["abs_rel_median_scaled"], metrics["models"][model]["abs_rel_median_scaled"], "{metrics}");
+    }
     // Table 2's no-warp baseline: the test frames compared as they are.
     let no_warp = metrics["view_synthesis"]["no_warp"]["recon_rmse"].as_f64().unwrap();
     assert!(no_warp.is_finite() && no_warp > 0.0, "{metrics}");
@@ -72,9 +91,10 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
         "supervised-only",
         "no warp; constant depth (baseline)",
         "rotation error (deg)",
+        "Test scores of each of 2 training seeds",
     ] {
         assert!(report.contains(row), "{row} missing from the report");
     }
     let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(stdout.contains("supervised") && stdout.contains("constant"), "{stdout}");
+    assert!(stdout.contains("supervised") && stdout.contains("constant") && stdout.contains("mean over 2 seeds"), "{stdout}");
 }

@@ -2,9 +2,9 @@
 
 use std::path::PathBuf;
 
-use crate::data::FrameRange;
-use crate::error::Result;
-use crate::experiment::{ExperimentRecipe, prepare_recordings, run_experiment};
+use crate::data::{DEFAULT_TARGET_PARALLAX_PX, FrameRange, StrideSetting};
+use crate::error::{Error, Result};
+use crate::experiment::{ExperimentRecipe, FALLBACK_STRIDE, choose_recipe_stride, prepare_recordings, run_experiment};
 use crate::model::EncoderKind;
 
 /// Arguments of `indoor-geonet experiment`.
@@ -28,9 +28,14 @@ pub struct ExperimentArgs {
     /// Frames per snippet (3 or 5): the reference and its neighbours.
     #[arg(long, default_value_t = ExperimentRecipe::default().seq_len)]
     pub snippet_len: usize,
-    /// Source frames between snippet frames.
-    #[arg(long, default_value_t = ExperimentRecipe::default().stride)]
-    pub stride: usize,
+    /// Source frames between snippet frames, or `auto`: the fewest frames at which the
+    /// training recordings' camera travel moves the image by `--target-parallax` pixels
+    /// (measured from their poses and depth; 10 where they have none).
+    #[arg(long, default_value = "auto", value_name = "FRAMES|auto")]
+    pub stride: StrideSetting,
+    /// The median translation parallax, pixels at `--width`, that `--stride auto` aims for.
+    #[arg(long, default_value_t = DEFAULT_TARGET_PARALLAX_PX, value_name = "PIXELS")]
+    pub target_parallax: f64,
     /// Choose snippet frames by camera travel instead, metres per step (see `prepare
     /// --min-baseline`; recordings with poses only).
     #[arg(long, value_name = "METRES")]
@@ -50,9 +55,14 @@ pub struct ExperimentArgs {
     /// Steps of the weakly supervised run.
     #[arg(long, default_value_t = ExperimentRecipe::default().wsup_steps)]
     pub wsup_steps: u64,
-    /// Seed of weights and data order.
+    /// Seed of weights and data order (the first seed's, with `--seeds`).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Train this many seeds (`--seed`, `--seed` + 1, ...), each its own three models, and
+    /// report every seed's scores with their mean and range: on a few hundred frames of
+    /// one room the seeds differ by as much as the models (docs/diagnostics.md, item 25).
+    #[arg(long, default_value_t = ExperimentRecipe::default().seeds)]
+    pub seeds: u64,
     /// Override a training-configuration field of every run, as `train --set` (e.g.
     /// `--set init_metric_scale=false`); repeatable, recorded in `recipe.toml`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -62,11 +72,31 @@ pub struct ExperimentArgs {
     pub quiet: bool,
 }
 
+/// `--stride auto`: measures the training recordings and prints what each stride gives.
+fn auto_stride(args: &ExperimentArgs, train_dir: &std::path::Path, recipe: &mut ExperimentRecipe) -> Result<usize> {
+    if !(args.target_parallax.is_finite() && args.target_parallax > 0.0) {
+        return Err(Error::invalid("--target-parallax", format!("must be a positive number of pixels, got {}", args.target_parallax)));
+    }
+    eprintln!("==> choosing the stride: median translation parallax at {} px wide, target {} px", recipe.width, args.target_parallax);
+    let Some(choice) =
+        choose_recipe_stride(&args.train, args.train_frames.clone(), &train_dir.join("frames"), recipe, args.target_parallax)?
+    else {
+        eprintln!("warning: no training frame has both a pose and a depth map to measure parallax on; using --stride {FALLBACK_STRIDE}");
+        return Ok(FALLBACK_STRIDE);
+    };
+    for line in choice.table() {
+        eprintln!("{line}");
+    }
+    let chosen = choice.chosen;
+    recipe.target_parallax_px = Some(args.target_parallax);
+    recipe.stride_parallax = Some(chosen);
+    Ok(chosen.stride)
+}
+
 /// Runs `indoor-geonet experiment`.
 pub fn run(args: &ExperimentArgs) -> Result<()> {
-    let recipe = ExperimentRecipe {
+    let mut recipe = ExperimentRecipe {
         seq_len: args.snippet_len,
-        stride: args.stride,
         min_baseline_m: args.min_baseline,
         height: args.height,
         width: args.width,
@@ -74,10 +104,15 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
         seed: args.seed,
+        seeds: args.seeds,
         overrides: args.overrides.clone(),
         ..Default::default()
     };
     let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));
+    recipe.stride = match args.stride {
+        StrideSetting::Frames(n) => n,
+        StrideSetting::Auto => auto_stride(args, &train_dir, &mut recipe)?,
+    };
     eprintln!("==> preparing the training recording(s) into {}", train_dir.display());
     let s = prepare_recordings(&args.train, args.train_frames.clone(), &train_dir, &recipe, 0.1)?;
     eprintln!("prepared {} sequence(s): {s}", s.sequences);
@@ -92,6 +127,20 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
             "{name:<14} {:>12.3} {:>22.3} {:>24.3} {:>10.4}",
             s.depth_rmse, s.depth_rmse_median_scaled, s.abs_rel_median_scaled, s.pose_ate
         );
+    }
+    if outcome.per_seed.len() > 1 {
+        println!("mean over {} seeds:", outcome.per_seed.len());
+        let n = outcome.per_seed.len() as f64;
+        for (i, (name, _)) in outcome.per_seed[0].iter().enumerate() {
+            let mean = |f: fn(&crate::experiment::SeedScores) -> f64| outcome.per_seed.iter().map(|s| f(&s[i].1)).sum::<f64>() / n;
+            println!(
+                "{name:<14} {:>12.3} {:>22.3} {:>24.3} {:>10.4}",
+                mean(|s| s.depth_pose.depth_rmse),
+                mean(|s| s.depth_pose.depth_rmse_median_scaled),
+                mean(|s| s.depth_pose.abs_rel_median_scaled),
+                mean(|s| s.depth_pose.pose_ate)
+            );
+        }
     }
     println!("report: {}", outcome.report.display());
     Ok(())
