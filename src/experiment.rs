@@ -240,6 +240,12 @@ pub struct SeedScores {
     pub depth_pose: DemoScores,
     /// Table 2's reconstruction RMSE (0-255) with the model's own depth and poses.
     pub recon_rmse: f64,
+    /// Table 2's SSIM with the model's own depth and poses.
+    pub recon_ssim: f64,
+    /// The reconstruction RMSE (0-255) of the model's median-scaled depth with the
+    /// recorded poses in PoseNet's place (NaN, `null` in `metrics.json`, where the test
+    /// snippets have no poses).
+    pub recon_rmse_recorded_poses: f64,
     /// Mean rotation error of the neighbours' poses, degrees.
     pub rotation_error_deg: f64,
 }
@@ -304,7 +310,16 @@ pub fn run_experiment(
             .zip(&evals)
             .map(|(key, e)| {
                 let rotation_error_deg = e.rotation_error_deg.unwrap_or(f64::NAN);
-                Ok((key.to_string(), SeedScores { depth_pose: scores(e, false)?, recon_rmse: e.recon_rmse, rotation_error_deg }))
+                Ok((
+                    key.to_string(),
+                    SeedScores {
+                        depth_pose: scores(e, false)?,
+                        recon_rmse: e.recon_rmse,
+                        recon_ssim: e.recon_ssim,
+                        recon_rmse_recorded_poses: e.recon_rmse_recorded_poses.unwrap_or(f64::NAN),
+                        rotation_error_deg,
+                    },
+                ))
             })
             .collect::<Result<Vec<_>>>()?;
         per_seed.push((seed, scored));
@@ -394,13 +409,15 @@ pub fn run_experiment(
 type SeedScore = fn(&SeedScores) -> f64;
 
 /// The scores summarised over seeds, with their `metrics.json` keys.
-const SEED_SCORES: [(&str, SeedScore); 6] = [
+const SEED_SCORES: [(&str, SeedScore); 8] = [
     ("depth_rmse", |s| s.depth_pose.depth_rmse),
     ("depth_rmse_median_scaled", |s| s.depth_pose.depth_rmse_median_scaled),
     ("abs_rel_median_scaled", |s| s.depth_pose.abs_rel_median_scaled),
     ("pose_ate", |s| s.depth_pose.pose_ate),
     ("recon_rmse", |s| s.recon_rmse),
     ("rotation_error_deg", |s| s.rotation_error_deg),
+    ("recon_ssim", |s| s.recon_ssim),
+    ("recon_rmse_recorded_poses", |s| s.recon_rmse_recorded_poses),
 ];
 
 /// `metrics.json`'s `over_seeds`: per model, each score's mean, minimum and maximum.

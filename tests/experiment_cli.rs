@@ -71,6 +71,12 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
         let (lo, mean, hi) = (spread["min"].as_f64().unwrap(), spread["mean"].as_f64().unwrap(), spread["max"].as_f64().unwrap());
         assert!(lo <= mean && mean <= hi, "{metrics}");
         assert_eq!(metrics["seeds"][0][model]["abs_rel_median_scaled"], metrics["models"][model]["abs_rel_median_scaled"], "{metrics}");
+        // The first seed's Table 2 scores are the ones the report shows.
+        for key in ["recon_rmse", "recon_ssim", "recon_rmse_recorded_poses"] {
+            assert_eq!(metrics["seeds"][0][model][key], metrics["view_synthesis"][model][key], "{model}.{key}: {metrics}");
+        }
+        assert_eq!(metrics["seeds"][0][model]["rotation_error_deg"], metrics["rotation_error_deg"][model], "{metrics}");
+        assert!(metrics["over_seeds"][model]["recon_ssim"]["mean"].as_f64().is_some(), "{metrics}");
     }
     // Table 2's no-warp baseline: the test frames compared as they are.
     let no_warp = metrics["view_synthesis"]["no_warp"]["recon_rmse"].as_f64().unwrap();
