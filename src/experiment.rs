@@ -13,8 +13,8 @@ use burn::tensor::Device;
 use serde_json::json;
 
 use crate::data::{
-    FrameLists, FrameRange, InputOptions, Loader, LoaderConfig, PrepareConfig, PrepareSummary, SnippetDataset, StrideChoice,
-    StrideParallax, apply_frame_lists, open_inputs, prepare_inputs, stride_for_parallax,
+    FrameLists, FrameRange, InputOptions, Loader, LoaderConfig, PrepareConfig, PrepareSummary, SequenceReader, SnippetDataset,
+    StrideChoice, StrideParallax, apply_frame_lists, open_inputs, prepare, stride_for_parallax,
 };
 use crate::demo::DemoScores;
 use crate::error::{Error, Result};
@@ -23,18 +23,27 @@ use crate::model::{EncoderKind, load_checkpoint};
 use crate::report;
 use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
 
-/// Prepares the recordings `inputs` (any `prepare` reads, formats detected), their
-/// frames at `frames` only where given, into snippets at `out` with the recipe's snippet
-/// length, stride and size: what `indoor-geonet prepare` with those options writes.
-/// `val_fraction` of each recording's snippets go to `val.txt` (0: all in `train.txt`).
-pub fn prepare_recordings(
-    inputs: &[PathBuf],
-    frames: Option<FrameRange>,
-    out: &Path,
-    recipe: &ExperimentRecipe,
-    val_fraction: f64,
-) -> Result<PrepareSummary> {
+/// Recordings opened once for `experiment`: their readers, thinned to the frames asked
+/// for, and whether every one is KITTI (which sets `prepare`'s default depth range).
+pub struct OpenRecordings {
+    /// One reader per recording.
+    pub readers: Vec<Box<dyn SequenceReader>>,
+    /// Every input is KITTI.
+    pub kitti: bool,
+}
+
+/// Opens the recordings `inputs` (any `prepare` reads, formats detected), their frames at
+/// `frames` only where given; videos are decoded into `<out>/frames`.
+pub fn open_recordings(inputs: &[PathBuf], frames: Option<FrameRange>, out: &Path) -> Result<OpenRecordings> {
     let inputs = InputOptions::new(inputs.to_vec(), out.join("frames"));
+    let readers = apply_frame_lists(open_inputs(&inputs)?, &FrameLists { frames, ..Default::default() })?;
+    Ok(OpenRecordings { readers, kitti: inputs.all_kitti() })
+}
+
+/// Prepares `recordings` into snippets at `out` with the recipe's snippet length, stride
+/// and size: what `indoor-geonet prepare` with those options writes. `val_fraction` of
+/// each recording's snippets go to `val.txt` (0: all in `train.txt`).
+pub fn prepare_recordings(recordings: &OpenRecordings, out: &Path, recipe: &ExperimentRecipe, val_fraction: f64) -> Result<PrepareSummary> {
     let config = PrepareConfig {
         snippet_len: recipe.seq_len,
         stride: recipe.stride,
@@ -43,30 +52,21 @@ pub fn prepare_recordings(
         width: recipe.width,
         val_fraction,
         progress: true,
-        ..PrepareConfig::for_dataset(out, inputs.all_kitti())
+        ..PrepareConfig::for_dataset(out, recordings.kitti)
     };
-    prepare_inputs(&inputs, &FrameLists { frames, ..Default::default() }, &config)
+    prepare(&recordings.readers, &config)
 }
 
 /// The stride where it cannot be measured (recordings without poses or depth): 10
 /// frames, what a hand-held camera at 30 Hz needs (5-10 mm a frame).
 pub const FALLBACK_STRIDE: usize = 10;
 
-/// Chooses the stride for `recipe` from the training recordings `inputs` (their frames
-/// at `frames` only, where given; videos decoded into `frames_dir`): the fewest frames
+/// Chooses the stride for `recipe` from the training recordings: the fewest frames
 /// between snippet frames whose median translation parallax reaches `target_px` pixels
 /// at the recipe's width ([`stride_for_parallax`]). `None` when nothing can be
 /// measured: no frame has both a pose and a depth map.
-pub fn choose_recipe_stride(
-    inputs: &[PathBuf],
-    frames: Option<FrameRange>,
-    frames_dir: &Path,
-    recipe: &ExperimentRecipe,
-    target_px: f64,
-) -> Result<Option<StrideChoice>> {
-    let readers =
-        apply_frame_lists(open_inputs(&InputOptions::new(inputs.to_vec(), frames_dir))?, &FrameLists { frames, ..Default::default() })?;
-    stride_for_parallax(&readers, recipe.seq_len, recipe.width, target_px)
+pub fn choose_recipe_stride(recordings: &OpenRecordings, recipe: &ExperimentRecipe, target_px: f64) -> Result<Option<StrideChoice>> {
+    stride_for_parallax(&recordings.readers, recipe.seq_len, recipe.width, target_px)
 }
 
 /// The recipe's settings (written to `<out>/recipe.toml`).
@@ -371,7 +371,7 @@ pub fn run_experiment(
     }
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
-    let intro = format!(
+    let mut intro = format!(
         "Training snippets: `{}` ({} train); test snippets: `{}` ({}, split `{split}`). Recipe (`recipe.toml`): {}-frame snippets {} frames apart{} at {}x{}, \
          {:?} encoder, lr {}, lambda_D {}{}; UnSup {} steps, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
          training recording's validation split.",
@@ -396,7 +396,6 @@ pub fn run_experiment(
         recipe.wsup_pose_lr_scale,
         sup_steps
     );
-    let mut intro = intro;
     if per_seed.len() > 1 {
         intro.push_str(&seed_table(&per_seed, &all[0].1, evals[0].no_warp_recon_rmse));
     }
@@ -407,6 +406,20 @@ pub fn run_experiment(
 }
 
 type SeedScore = fn(&SeedScores) -> f64;
+
+/// The mean of `score` over one model's scores of every seed.
+fn seed_mean<'a>(seeds: impl ExactSizeIterator<Item = &'a SeedScores>, score: SeedScore) -> f64 {
+    let n = seeds.len().max(1) as f64;
+    seeds.map(score).sum::<f64>() / n
+}
+
+impl ExperimentOutcome {
+    /// The mean over seeds of `score` of the model at `model` (the order of
+    /// [`ExperimentOutcome::per_seed`]'s entries: UnSup, WSup, supervised-only).
+    pub fn seed_mean(&self, model: usize, score: fn(&SeedScores) -> f64) -> f64 {
+        seed_mean(self.per_seed.iter().map(|s| &s[model].1), score)
+    }
+}
 
 /// The scores summarised over seeds, with their `metrics.json` keys.
 const SEED_SCORES: [(&str, SeedScore); 8] = [
@@ -450,8 +463,7 @@ fn seed_table(per_seed: &[(u64, Vec<(String, SeedScores)>)], constant: &DemoScor
     for (seed, scored) in per_seed {
         t.push_str(&line(seed.to_string(), &|i, f| f(&scored[i].1)));
     }
-    let n = per_seed.len() as f64;
-    t.push_str(&line("mean".into(), &|i, f| per_seed.iter().map(|(_, s)| f(&s[i].1)).sum::<f64>() / n));
+    t.push_str(&line("mean".into(), &|i, f| seed_mean(per_seed.iter().map(|(_, s)| &s[i].1), f)));
     t.push_str(&format!(
         "| constant depth, zero motion; no warp | {:.3} | {:.3} | {:.3} | {:.4} | {} |\n",
         constant.abs_rel_median_scaled,

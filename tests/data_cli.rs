@@ -951,6 +951,8 @@ fn prepare_chooses_the_stride_from_the_recorded_parallax() {
         "auto",
     ]);
     assert!(e.contains("--stride") && e.contains("poses") && e.contains("give a number of frames"), "{e}");
+    let e = run_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "auto", "--target-parallax", "0"]);
+    assert!(e.contains("--target-parallax") && e.contains("positive number of pixels"), "{e}");
     let e = run_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "fast"]);
     assert!(e.contains("neither `auto` nor a number"), "{e}");
 }

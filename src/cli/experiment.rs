@@ -3,8 +3,10 @@
 use std::path::PathBuf;
 
 use crate::data::{DEFAULT_TARGET_PARALLAX_PX, FrameRange, StrideSetting};
-use crate::error::{Error, Result};
-use crate::experiment::{ExperimentRecipe, FALLBACK_STRIDE, choose_recipe_stride, prepare_recordings, run_experiment};
+use crate::error::Result;
+use crate::experiment::{
+    ExperimentRecipe, FALLBACK_STRIDE, OpenRecordings, choose_recipe_stride, open_recordings, prepare_recordings, run_experiment,
+};
 use crate::model::EncoderKind;
 
 /// Arguments of `indoor-geonet experiment`.
@@ -73,24 +75,18 @@ pub struct ExperimentArgs {
 }
 
 /// `--stride auto`: measures the training recordings and prints what each stride gives.
-fn auto_stride(args: &ExperimentArgs, train_dir: &std::path::Path, recipe: &mut ExperimentRecipe) -> Result<usize> {
-    if !(args.target_parallax.is_finite() && args.target_parallax > 0.0) {
-        return Err(Error::invalid("--target-parallax", format!("must be a positive number of pixels, got {}", args.target_parallax)));
-    }
+fn auto_stride(args: &ExperimentArgs, train: &OpenRecordings, recipe: &mut ExperimentRecipe) -> Result<usize> {
     eprintln!("==> choosing the stride: median translation parallax at {} px wide, target {} px", recipe.width, args.target_parallax);
-    let Some(choice) =
-        choose_recipe_stride(&args.train, args.train_frames.clone(), &train_dir.join("frames"), recipe, args.target_parallax)?
-    else {
+    let Some(choice) = choose_recipe_stride(train, recipe, args.target_parallax)? else {
         eprintln!("warning: no training frame has both a pose and a depth map to measure parallax on; using --stride {FALLBACK_STRIDE}");
         return Ok(FALLBACK_STRIDE);
     };
     for line in choice.table() {
         eprintln!("{line}");
     }
-    let chosen = choice.chosen;
     recipe.target_parallax_px = Some(args.target_parallax);
-    recipe.stride_parallax = Some(chosen);
-    Ok(chosen.stride)
+    recipe.stride_parallax = Some(choice.chosen);
+    Ok(choice.chosen.stride)
 }
 
 /// Runs `indoor-geonet experiment`.
@@ -109,16 +105,17 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         ..Default::default()
     };
     let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));
+    let train = open_recordings(&args.train, args.train_frames.clone(), &train_dir)?;
     recipe.stride = match args.stride {
         StrideSetting::Frames(n) => n,
-        StrideSetting::Auto => auto_stride(args, &train_dir, &mut recipe)?,
+        StrideSetting::Auto => auto_stride(args, &train, &mut recipe)?,
     };
     eprintln!("==> preparing the training recording(s) into {}", train_dir.display());
-    let s = prepare_recordings(&args.train, args.train_frames.clone(), &train_dir, &recipe, 0.1)?;
+    let s = prepare_recordings(&train, &train_dir, &recipe, 0.1)?;
     eprintln!("prepared {} sequence(s): {s}", s.sequences);
     eprintln!("==> preparing the test recording(s) into {}", test_dir.display());
     // Every test snippet lands in train.txt (no validation cut): that split is scored.
-    let s = prepare_recordings(&args.test, args.test_frames.clone(), &test_dir, &recipe, 0.0)?;
+    let s = prepare_recordings(&open_recordings(&args.test, args.test_frames.clone(), &test_dir)?, &test_dir, &recipe, 0.0)?;
     eprintln!("prepared {} sequence(s): {s}", s.sequences);
     let outcome = run_experiment(&train_dir, &test_dir, "train", &args.out, &recipe, !args.quiet)?;
     println!("{:<14} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
@@ -130,15 +127,13 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     }
     if outcome.per_seed.len() > 1 {
         println!("mean over {} seeds:", outcome.per_seed.len());
-        let n = outcome.per_seed.len() as f64;
         for (i, (name, _)) in outcome.per_seed[0].iter().enumerate() {
-            let mean = |f: fn(&crate::experiment::SeedScores) -> f64| outcome.per_seed.iter().map(|s| f(&s[i].1)).sum::<f64>() / n;
             println!(
                 "{name:<14} {:>12.3} {:>22.3} {:>24.3} {:>10.4}",
-                mean(|s| s.depth_pose.depth_rmse),
-                mean(|s| s.depth_pose.depth_rmse_median_scaled),
-                mean(|s| s.depth_pose.abs_rel_median_scaled),
-                mean(|s| s.depth_pose.pose_ate)
+                outcome.seed_mean(i, |s| s.depth_pose.depth_rmse),
+                outcome.seed_mean(i, |s| s.depth_pose.depth_rmse_median_scaled),
+                outcome.seed_mean(i, |s| s.depth_pose.abs_rel_median_scaled),
+                outcome.seed_mean(i, |s| s.depth_pose.pose_ate)
             );
         }
     }

@@ -179,9 +179,6 @@ impl PrepareArgs {
 /// `--stride auto`: the stride for `target_px` pixels of translation parallax, with
 /// what the strides around it measure on stderr.
 fn auto_stride(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig, target_px: f64) -> Result<usize> {
-    if !(target_px.is_finite() && target_px > 0.0) {
-        return Err(Error::invalid("--target-parallax", format!("must be a positive number of pixels, got {target_px}")));
-    }
     let Some(choice) = stride_for_parallax(readers, config.snippet_len, config.width, target_px)? else {
         return Err(Error::invalid(
             "--stride",

@@ -9,7 +9,7 @@
 //! training resolution, so a fixed stride suits one kind of recording only
 //! (docs/diagnostics.md, item 25).
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::geometry::split_image_motion;
 
 use super::SequenceReader;
@@ -64,9 +64,11 @@ pub fn measure_stride_parallax(
                 let stride = s + 1;
                 for j in [r.checked_sub(stride), Some(r + stride).filter(|j| *j < n)].into_iter().flatten() {
                     let Some(world_from_b) = seq.frames[j].world_from_cam else { continue };
+                    // The exact inverse, not `rigid_inverse`: recorded rotations are stored
+                    // to a few digits and are not quite orthonormal.
                     let Some(b_from_world) = world_from_b.try_inverse() else { continue };
-                    let split =
-                        split_image_motion(&depth.data_m, depth.width, depth.height, &seq.intrinsics, &(b_from_world * world_from_a), step);
+                    let b_from_a = b_from_world * world_from_a;
+                    let split = split_image_motion(&depth.data_m, depth.width, depth.height, &seq.intrinsics, &b_from_a, step);
                     trans.extend(split.translation_px.iter().map(|p| p * to_training));
                     rot.extend(split.rotation_px.iter().map(|p| p * to_training));
                     *pairs += 1;
@@ -175,13 +177,17 @@ impl StrideChoice {
 /// reaches `target_px`, else the stride with the most. Strides up to
 /// [`MAX_AUTO_STRIDE`] and up to a quarter of the shortest recording over the
 /// snippet's steps are measured. `None` when nothing can be measured: no frame has both
-/// a pose and a depth map.
+/// a pose and a depth map. A target that is not a positive number of pixels is an error
+/// naming `--target-parallax`.
 pub fn stride_for_parallax(
     readers: &[Box<dyn SequenceReader>],
     snippet_len: usize,
     width: usize,
     target_px: f64,
 ) -> Result<Option<StrideChoice>> {
+    if !(target_px.is_finite() && target_px > 0.0) {
+        return Err(Error::invalid("--target-parallax", format!("must be a positive number of pixels, got {target_px}")));
+    }
     let shortest = readers.iter().map(|r| r.sequence().frames.len()).min().unwrap_or(0);
     let max_stride = (shortest / (4 * (snippet_len.max(2) - 1))).clamp(1, MAX_AUTO_STRIDE);
     let measured = measure_stride_parallax(readers, max_stride, width, 24)?;

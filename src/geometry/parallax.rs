@@ -61,16 +61,7 @@ pub fn split_image_motion(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::euler_to_rotation;
-
-    fn pose(r: nalgebra::Matrix3<f64>, t: [f64; 3]) -> Matrix4<f64> {
-        let mut m = Matrix4::identity();
-        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        m[(0, 3)] = t[0];
-        m[(1, 3)] = t[1];
-        m[(2, 3)] = t[2];
-        m
-    }
+    use crate::geometry::pose_vec_to_matrix;
 
     #[test]
     fn a_sidestep_moves_a_plane_by_focal_times_baseline_over_depth() {
@@ -79,7 +70,7 @@ mod tests {
         let (w, h) = (20, 10);
         let k = Intrinsics::new(50.0, 50.0, 9.5, 4.5);
         let depth = vec![2.0f32; w * h];
-        let s = split_image_motion(&depth, w, h, &k, &pose(nalgebra::Matrix3::identity(), [-0.1, 0.0, 0.0]), 1);
+        let s = split_image_motion(&depth, w, h, &k, &pose_vec_to_matrix(&[-0.1, 0.0, 0.0, 0.0, 0.0, 0.0]), 1);
         assert_eq!(s.translation_px.len(), w * h);
         assert!(s.translation_px.iter().all(|p| (p - 2.5).abs() < 1e-9));
         assert!(s.rotation_px.iter().all(|p| p.abs() < 1e-12));
@@ -92,7 +83,7 @@ mod tests {
         let mut depth = vec![3.0f32; w * h];
         depth[0] = 0.0; // a hole is skipped
         let yaw = 0.05f64;
-        let s = split_image_motion(&depth, w, h, &k, &pose(euler_to_rotation(0.0, yaw, 0.0), [0.0; 3]), 1);
+        let s = split_image_motion(&depth, w, h, &k, &pose_vec_to_matrix(&[0.0, 0.0, 0.0, 0.0, yaw, 0.0]), 1);
         assert_eq!(s.translation_px.len(), w * h - 1);
         assert!(s.translation_px.iter().all(|p| p.abs() < 1e-9));
         // The principal point (row 5, column 10; index 5 * 21 + 10 minus the hole).
@@ -106,9 +97,9 @@ mod tests {
         let k = Intrinsics::new(10.0, 10.0, 1.5, 0.0);
         let depth = [1.0f32, 2.0, 4.0, 0.5];
         // Camera b 0.6 m ahead: the 0.5 m point is behind it.
-        let ahead = split_image_motion(&depth, w, h, &k, &pose(nalgebra::Matrix3::identity(), [0.0, 0.0, -0.6]), 1);
+        let ahead = split_image_motion(&depth, w, h, &k, &pose_vec_to_matrix(&[0.0, 0.0, -0.6, 0.0, 0.0, 0.0]), 1);
         assert_eq!(ahead.translation_px.len(), 3);
-        let side = split_image_motion(&depth, w, h, &k, &pose(nalgebra::Matrix3::identity(), [0.2, 0.0, 0.0]), 1);
+        let side = split_image_motion(&depth, w, h, &k, &pose_vec_to_matrix(&[0.2, 0.0, 0.0, 0.0, 0.0, 0.0]), 1);
         assert!((side.translation_px[0] - 2.0).abs() < 1e-9 && (side.translation_px[1] - 1.0).abs() < 1e-9);
         assert!((side.translation_px[2] - 0.5).abs() < 1e-9 && (side.translation_px[3] - 4.0).abs() < 1e-9);
     }
