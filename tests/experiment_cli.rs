@@ -89,8 +89,21 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     let zero = metrics["rotation_error_deg"]["zero_motion"].as_f64().unwrap();
     assert!(zero > 0.0 && zero < 30.0, "the recorded cameras turn: {metrics}");
     assert!(metrics["view_synthesis"]["constant"]["recon_rmse_recorded_poses"].as_f64().is_some(), "{metrics}");
+    // The findings, recounted from the per-seed scores: a model near the constant
+    // (abs_rel above 0.9x its) in how many seeds, WSup ahead of supervised-only on pose.
+    let findings = metrics["findings"].as_array().unwrap_or_else(|| panic!("no findings: {metrics}"));
+    let finding = |key: &str| findings.iter().find(|f| f["key"] == key).unwrap_or_else(|| panic!("no {key}: {metrics}"));
+    let constant = metrics["models"]["constant"]["abs_rel_median_scaled"].as_f64().unwrap();
+    let seeds = metrics["seeds"].as_array().unwrap();
+    let count = |hold: &dyn Fn(&serde_json::Value) -> bool| seeds.iter().filter(|s| hold(s)).count() as u64;
+    let near = count(&|s| s["unsup"]["abs_rel_median_scaled"].as_f64().unwrap() / constant > 0.9);
+    assert_eq!((finding("unsup_near_constant")["holds"].as_u64(), finding("unsup_near_constant")["seeds"].as_u64()), (Some(near), Some(2)));
+    let ahead = count(&|s| s["wsup"]["pose_ate"].as_f64().unwrap() < s["supervised"]["pose_ate"].as_f64().unwrap());
+    assert_eq!(finding("hybrid_pose")["holds"].as_u64(), Some(ahead), "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for row in [
+        "### Findings",
+        "WSup at least as good as supervised-only on depth",
         "constant depth, zero motion (baseline)",
         "IndoorGeoNet-UnSup",
         "IndoorGeoNet-WSup",

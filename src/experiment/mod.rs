@@ -23,6 +23,9 @@ use crate::model::{EncoderKind, load_checkpoint};
 use crate::report;
 use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
 
+mod findings;
+pub use findings::{Baselines, Finding, LEARNED_GAIN, NEAR_CONSTANT_GAIN, findings, findings_markdown};
+
 /// Recordings opened once for `experiment`: their readers, thinned to the frames asked
 /// for, and whether every one is KITTI (which sets `prepare`'s default depth range).
 pub struct OpenRecordings {
@@ -230,6 +233,8 @@ pub struct ExperimentOutcome {
     /// Every seed's scores of UnSup, WSup and supervised-only (keys `unsup`, `wsup`,
     /// `supervised`), in seed order.
     pub per_seed: Vec<Vec<(String, SeedScores)>>,
+    /// What the scores say against the baselines, checked in every seed ([`findings`]).
+    pub findings: Vec<Finding>,
 }
 
 /// One seed's scores of one model on the test snippets.
@@ -369,6 +374,14 @@ pub fn run_experiment(
         );
         metrics["over_seeds"] = over_seeds(&per_seed);
     }
+    let baselines = Baselines {
+        constant: all[0].1.clone(),
+        no_warp_recon_rmse: evals[0].no_warp_recon_rmse,
+        zero_motion_rotation_error_deg: evals[0].zero_motion_rotation_error_deg,
+    };
+    let seed_scores: Vec<Vec<SeedScores>> = per_seed.iter().map(|(_, s)| s.iter().map(|(_, x)| x.clone()).collect()).collect();
+    let found = findings(&seed_scores, &baselines);
+    metrics["findings"] = json!(found);
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let mut intro = format!(
@@ -399,10 +412,14 @@ pub fn run_experiment(
     if per_seed.len() > 1 {
         intro.push_str(&seed_table(&per_seed, &all[0].1, evals[0].no_warp_recon_rmse));
     }
+    intro.push_str(&findings_markdown(&found));
     let report = report::write_report(out, "indoor-geonet experiment", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
+    for f in found.iter().filter(|f| !f.warning || f.holds > 0) {
+        eprintln!("{}", f.line().replace("**warning** ", "warning: "));
+    }
     let per_seed = per_seed.into_iter().map(|(_, scored)| scored).collect();
-    Ok(ExperimentOutcome { report, metrics: metrics_path, scores: all, per_seed })
+    Ok(ExperimentOutcome { report, metrics: metrics_path, scores: all, per_seed, findings: found })
 }
 
 type SeedScore = fn(&SeedScores) -> f64;

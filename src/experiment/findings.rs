@@ -1,0 +1,245 @@
+//! What an experiment's scores say, checked against the baselines in every seed: the
+//! report's "Findings" and `metrics.json`'s `findings`.
+//!
+//! A self-supervised model that learns nothing still prints plausible numbers. These
+//! checks say in words whether each model's depth is clearly better than a constant
+//! depth, whether the paper's hybrid claim (WSup at least as good as supervision alone on
+//! depth, better on view synthesis and pose) holds, and where a model's poses or view
+//! synthesis are worse than not moving at all.
+
+use super::SeedScores;
+use crate::demo::DemoScores;
+
+/// The share of the constant's median-scaled abs_rel a model must remove to count as
+/// having learned depth structure: 0.2, i.e. at most 0.8x the constant's (issue 18's
+/// target for the demo).
+pub const LEARNED_GAIN: f64 = 0.2;
+
+/// Below this share (0.9x the constant's median-scaled abs_rel or worse) a model is
+/// *near the constant*: it has learned little or no depth structure, and no claim
+/// should rest on its depth. On the 7-Scenes excerpt seeds of one recipe differ by
+/// about 0.1x (docs/diagnostics.md, item 25), so a gain under 10% is within one
+/// seed's spread of none.
+pub const NEAR_CONSTANT_GAIN: f64 = 0.1;
+
+/// One statement, checked in every seed.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Finding {
+    /// A stable key for scripts (`metrics.json`), e.g. `unsup_learned_depth`.
+    pub key: String,
+    /// The statement, in words.
+    pub statement: String,
+    /// Seeds in which it holds.
+    pub holds: usize,
+    /// Seeds checked (those where its scores exist).
+    pub seeds: usize,
+    /// A failure to learn (where it holds) rather than a result.
+    pub warning: bool,
+}
+
+impl Finding {
+    /// The report's line: `holds in 2 of 3 seeds: ...`, warnings marked.
+    pub fn line(&self) -> String {
+        let tag = if self.warning { "**warning** " } else { "" };
+        let verdict = match (self.seeds, self.holds) {
+            (1, 1) => "holds".to_string(),
+            (1, _) => "does not hold".to_string(),
+            (n, h) => format!("holds in {h} of {n} seeds"),
+        };
+        format!("{tag}{}: {verdict}", self.statement)
+    }
+}
+
+/// The baselines every finding compares with, on the test snippets.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baselines {
+    /// The constant-depth, zero-motion predictor's Table 1 scores.
+    pub constant: DemoScores,
+    /// Reconstruction RMSE (0-255) of each neighbour compared with its reference as it is.
+    pub no_warp_recon_rmse: Option<f64>,
+    /// Rotation error of zero motion, degrees.
+    pub zero_motion_rotation_error_deg: Option<f64>,
+}
+
+/// Display names of the three models, in [`super::MODEL_KEYS`] order.
+const NAMES: [&str; 3] = ["UnSup", "WSup", "supervised-only"];
+
+/// Checks every statement in every seed. `per_seed`: each seed's scores of UnSup, WSup
+/// and supervised-only, in that order.
+pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> {
+    let mut out = Vec::new();
+    let mut check = |key: String, statement: String, warning: bool, test: &dyn Fn(&[SeedScores]) -> Option<bool>| {
+        let results: Vec<bool> = per_seed.iter().filter_map(|s| test(s)).collect();
+        if !results.is_empty() {
+            out.push(Finding { key, statement, holds: results.iter().filter(|&&h| h).count(), seeds: results.len(), warning });
+        }
+    };
+    let constant = base.constant.abs_rel_median_scaled;
+    let gain = move |s: &SeedScores| 1.0 - s.depth_pose.abs_rel_median_scaled / constant;
+    for (i, name) in NAMES.iter().enumerate() {
+        let key = super::MODEL_KEYS[i];
+        check(
+            format!("{key}_learned_depth"),
+            format!(
+                "{name} learned depth structure (median-scaled abs_rel at most {:.1}x the constant's {constant:.3})",
+                1.0 - LEARNED_GAIN
+            ),
+            false,
+            &|s| Some(gain(&s[i]) >= LEARNED_GAIN),
+        );
+        check(
+            format!("{key}_near_constant"),
+            format!(
+                "{name} is near the constant (abs_rel above {:.1}x the constant's): it learned little or no depth, so no claim rests on its depth",
+                1.0 - NEAR_CONSTANT_GAIN
+            ),
+            true,
+            &|s| Some(gain(&s[i]) < NEAR_CONSTANT_GAIN),
+        );
+    }
+    let (w, sup) = (1, 2);
+    check(
+        "hybrid_depth".into(),
+        "WSup at least as good as supervised-only on depth (median-scaled abs_rel, median-scaled RMSE and metric RMSE)".into(),
+        false,
+        &|s| {
+            let (a, b) = (&s[w].depth_pose, &s[sup].depth_pose);
+            Some(
+                a.abs_rel_median_scaled <= b.abs_rel_median_scaled
+                    && a.depth_rmse_median_scaled <= b.depth_rmse_median_scaled
+                    && a.depth_rmse <= b.depth_rmse,
+            )
+        },
+    );
+    check(
+        "hybrid_view_synthesis".into(),
+        "WSup better than supervised-only on view synthesis (reconstruction RMSE with its own depth and poses)".into(),
+        false,
+        &|s| Some(s[w].recon_rmse < s[sup].recon_rmse),
+    );
+    check("hybrid_pose".into(), "WSup better than supervised-only on pose (snippet ATE)".into(), false, &|s| {
+        Some(s[w].depth_pose.pose_ate < s[sup].depth_pose.pose_ate)
+    });
+    // PoseNet trains in UnSup and WSup only; supervised-only's stays near its start.
+    for (i, name) in NAMES.iter().enumerate().take(2) {
+        let key = super::MODEL_KEYS[i];
+        let zero_ate = base.constant.pose_ate;
+        check(
+            format!("{key}_ate_not_better_than_zero_motion"),
+            format!("{name}'s poses are no better than zero motion (ATE)"),
+            true,
+            &|s| Some(s[i].depth_pose.pose_ate >= zero_ate),
+        );
+        check(
+            format!("{key}_rotation_worse_than_zero_motion"),
+            format!("{name}'s rotations are worse than predicting none (rotation error above zero motion's)"),
+            true,
+            &|s| {
+                base.zero_motion_rotation_error_deg
+                    .filter(|z| z.is_finite() && s[i].rotation_error_deg.is_finite())
+                    .map(|z| s[i].rotation_error_deg > z)
+            },
+        );
+        check(
+            format!("{key}_view_synthesis_worse_than_no_warp"),
+            format!("{name}'s view synthesis is worse than no warp at all (reconstruction RMSE)"),
+            true,
+            &|s| base.no_warp_recon_rmse.map(|n| s[i].recon_rmse > n),
+        );
+    }
+    out
+}
+
+/// The report's "Findings" paragraph: every result, and every warning that holds in
+/// at least one seed.
+pub fn findings_markdown(findings: &[Finding]) -> String {
+    let mut t = String::from(
+        "\n\n### Findings\n\nChecked in every seed against the constant-depth, zero-motion and no-warp baselines \
+         (docs/evaluation.md, \"Findings\"):\n\n",
+    );
+    for f in findings.iter().filter(|f| !f.warning || f.holds > 0) {
+        t.push_str(&format!("- {}\n", f.line()));
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scores(abs_rel: f64, rmse_ms: f64, rmse: f64, ate: f64, recon: f64, rot: f64) -> SeedScores {
+        SeedScores {
+            depth_pose: DemoScores { depth_rmse: rmse, depth_rmse_median_scaled: rmse_ms, pose_ate: ate, abs_rel_median_scaled: abs_rel },
+            recon_rmse: recon,
+            recon_ssim: 0.5,
+            recon_rmse_recorded_poses: 15.0,
+            rotation_error_deg: rot,
+        }
+    }
+
+    fn base() -> Baselines {
+        Baselines {
+            constant: DemoScores { depth_rmse: 0.7, depth_rmse_median_scaled: 0.7, pose_ate: 0.05, abs_rel_median_scaled: 0.4 },
+            no_warp_recon_rmse: Some(40.0),
+            zero_motion_rotation_error_deg: Some(2.0),
+        }
+    }
+
+    fn find<'a>(f: &'a [Finding], key: &str) -> &'a Finding {
+        f.iter().find(|f| f.key == key).unwrap_or_else(|| panic!("no finding {key}"))
+    }
+
+    #[test]
+    fn a_model_near_the_constant_is_flagged_and_the_hybrid_claim_is_counted_per_seed() {
+        // Seed 0: UnSup 0.95x the constant (near), WSup 0.7x and ahead of supervised-only
+        // on every depth score, view synthesis and ATE. Seed 1: UnSup 0.75x, WSup behind
+        // supervised-only on metric RMSE only, and its rotations worse than none.
+        let seeds = vec![
+            vec![
+                scores(0.38, 0.68, 1.4, 0.03, 50.0, 2.5),
+                scores(0.28, 0.55, 0.50, 0.025, 35.0, 1.9),
+                scores(0.30, 0.60, 0.55, 0.05, 39.0, 2.0),
+            ],
+            vec![
+                scores(0.30, 0.62, 1.2, 0.02, 38.0, 1.5),
+                scores(0.29, 0.56, 0.60, 0.030, 45.0, 2.2),
+                scores(0.31, 0.60, 0.55, 0.05, 39.0, 2.0),
+            ],
+        ];
+        let f = findings(&seeds, &base());
+        let holds = |k: &str| (find(&f, k).holds, find(&f, k).seeds);
+        assert_eq!(holds("unsup_near_constant"), (1, 2));
+        assert_eq!(holds("unsup_learned_depth"), (1, 2), "0.75x counts, 0.95x does not");
+        assert_eq!(holds("wsup_learned_depth"), (2, 2));
+        assert_eq!(holds("wsup_near_constant"), (0, 2));
+        assert_eq!(holds("hybrid_depth"), (1, 2), "metric RMSE behind in seed 1");
+        assert_eq!(holds("hybrid_view_synthesis"), (1, 2));
+        assert_eq!(holds("hybrid_pose"), (2, 2));
+        assert_eq!(holds("unsup_rotation_worse_than_zero_motion"), (1, 2));
+        assert_eq!(holds("wsup_rotation_worse_than_zero_motion"), (1, 2));
+        assert_eq!(holds("unsup_view_synthesis_worse_than_no_warp"), (1, 2));
+        assert_eq!(holds("wsup_ate_not_better_than_zero_motion"), (0, 2));
+        assert!(f.iter().all(|f| !f.key.starts_with("supervised_ate")), "supervised-only's PoseNet does not train");
+        let md = findings_markdown(&f);
+        assert!(md.contains("**warning** UnSup is near the constant"), "{md}");
+        assert!(md.contains("holds in 1 of 2 seeds"), "{md}");
+        assert!(!md.contains("WSup is near the constant"), "warnings that never hold are left out: {md}");
+    }
+
+    #[test]
+    fn missing_baselines_skip_their_checks_and_one_seed_reads_as_holds_or_not() {
+        let seeds = vec![vec![
+            scores(0.2, 0.5, 0.5, 0.02, 30.0, f64::NAN),
+            scores(0.2, 0.5, 0.5, 0.02, 30.0, f64::NAN),
+            scores(0.34, 0.6, 0.6, 0.05, 40.0, f64::NAN),
+        ]];
+        let b = Baselines { no_warp_recon_rmse: None, zero_motion_rotation_error_deg: None, ..base() };
+        let f = findings(&seeds, &b);
+        assert!(f.iter().all(|f| !f.key.contains("rotation") && !f.key.contains("no_warp")));
+        assert_eq!(
+            find(&f, "hybrid_depth").line(),
+            "WSup at least as good as supervised-only on depth (median-scaled abs_rel, median-scaled RMSE and metric RMSE): holds"
+        );
+        assert!(find(&f, "supervised_learned_depth").line().ends_with("does not hold"), "0.85x the constant is short of 0.8x");
+    }
+}
