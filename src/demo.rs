@@ -15,7 +15,7 @@ use serde_json::json;
 use crate::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use crate::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
 use crate::error::{Error, Result};
-use crate::eval::{DepthEvalOptions, SnippetEvaluation, evaluate_snippets};
+use crate::eval::{DepthEvalOptions, Finding, SnippetEvaluation, depth_findings, evaluate_snippets, findings_markdown, print_findings};
 use crate::model::load_checkpoint;
 use crate::report;
 use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
@@ -110,6 +110,37 @@ pub struct DemoOutcome {
     pub constant: DemoScores,
     /// The UnSup and WSup scores of every seed, seed 0 first.
     pub per_seed: Vec<(DemoScores, DemoScores)>,
+    /// What the scores say against the baselines, checked in every seed
+    /// ([`demo_findings`]).
+    pub findings: Vec<Finding>,
+}
+
+/// The demo's findings, checked in every seed: each model's depth against the constant
+/// ([`depth_findings`]), WSup ahead of UnSup on metric RMSE, median-scaled RMSE and ATE
+/// (what the weak supervision should add), and a warning where a model's poses are no
+/// better than zero motion. `per_seed`: (UnSup, WSup) of each seed.
+pub fn demo_findings(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> Vec<Finding> {
+    let c = constant.abs_rel_median_scaled;
+    let mut out = depth_findings("unsup", "UnSup", &per_seed.iter().map(|p| p.0.abs_rel_median_scaled).collect::<Vec<_>>(), c);
+    out.extend(depth_findings("wsup", "WSup", &per_seed.iter().map(|p| p.1.abs_rel_median_scaled).collect::<Vec<_>>(), c));
+    let ahead: Vec<Option<bool>> = per_seed
+        .iter()
+        .map(|(u, w)| {
+            Some(w.depth_rmse < u.depth_rmse && w.depth_rmse_median_scaled < u.depth_rmse_median_scaled && w.pose_ate < u.pose_ate)
+        })
+        .collect();
+    out.extend(Finding::from_seeds("wsup_beats_unsup", "WSup better than UnSup on metric RMSE, median-scaled RMSE and ATE", false, &ahead));
+    for (key, name, which) in [("unsup", "UnSup", 0), ("wsup", "WSup", 1)] {
+        let stuck: Vec<Option<bool>> =
+            per_seed.iter().map(|p| Some(if which == 0 { &p.0 } else { &p.1 }.pose_ate >= constant.pose_ate)).collect();
+        out.extend(Finding::from_seeds(
+            format!("{key}_ate_not_better_than_zero_motion"),
+            format!("{name}'s poses are no better than zero motion (ATE)"),
+            true,
+            &stuck,
+        ));
+    }
+    out
 }
 
 fn stage(msg: &str) {
@@ -306,6 +337,8 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         metrics["seeds"] = json!(per_seed.iter().map(|(u, w)| json!({"unsup": u, "wsup": w})).collect::<Vec<_>>());
         metrics["over_seeds"] = json!({"unsup": summary(0), "wsup": summary(1)});
     }
+    let findings = demo_findings(&per_seed, &sc);
+    metrics["findings"] = json!(findings);
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let rel = |p: &Path| p.strip_prefix(out).unwrap_or(p).display().to_string();
@@ -326,9 +359,11 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     if options.seeds > 1 {
         intro.push_str(&seed_table(&per_seed, &sc));
     }
+    intro.push_str(&findings_markdown(&findings));
     let report = report::write_report(out, "indoor-geonet demo report", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
-    Ok(DemoOutcome { report, metrics: metrics_path, unsup: su, wsup: sw, constant: sc, per_seed })
+    print_findings(&findings);
+    Ok(DemoOutcome { report, metrics: metrics_path, unsup: su, wsup: sw, constant: sc, per_seed, findings })
 }
 
 /// The report's table of every seed's held-out scores, with the baseline's last.
@@ -353,4 +388,29 @@ fn seed_table(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> S
     }
     t.push_str(&row("constant depth, zero motion".into(), constant, constant));
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn s(rmse: f64, rmse_ms: f64, abs_rel: f64, ate: f64) -> DemoScores {
+        DemoScores { depth_rmse: rmse, depth_rmse_median_scaled: rmse_ms, pose_ate: ate, abs_rel_median_scaled: abs_rel }
+    }
+
+    #[test]
+    fn demo_findings_count_each_seed() {
+        let constant = s(1.0, 1.0, 0.33, 0.02);
+        // Seed 0: UnSup 0.73x, WSup ahead on all three scores. Seed 1: UnSup 0.94x (near
+        // the constant) and its ATE worse than zero motion; WSup behind it on ATE.
+        let per_seed = [(s(2.0, 0.9, 0.24, 0.018), s(0.8, 0.7, 0.2, 0.017)), (s(2.0, 0.9, 0.31, 0.021), s(0.8, 0.7, 0.2, 0.022))];
+        let f = demo_findings(&per_seed, &constant);
+        let get = |k: &str| f.iter().find(|x| x.key == k).map(|x| (x.holds, x.seeds)).unwrap_or_else(|| panic!("no {k}"));
+        assert_eq!(get("unsup_learned_depth"), (1, 2));
+        assert_eq!(get("unsup_near_constant"), (1, 2));
+        assert_eq!(get("wsup_learned_depth"), (2, 2));
+        assert_eq!(get("wsup_beats_unsup"), (1, 2));
+        assert_eq!(get("unsup_ate_not_better_than_zero_motion"), (1, 2));
+        assert_eq!(get("wsup_ate_not_better_than_zero_motion"), (1, 2));
+    }
 }

@@ -24,7 +24,16 @@ fn demo_writes_report_metrics_and_figures() {
             assert!(v.is_finite() && v >= 0.0, "{model}.{key} = {v}");
         }
     }
+    // The findings, recounted from the scores (one seed): UnSup learned depth iff its
+    // abs_rel is at most 0.8x the constant's.
+    let findings = metrics["findings"].as_array().unwrap_or_else(|| panic!("no findings: {metrics}"));
+    let learned = findings.iter().find(|f| f["key"] == "unsup_learned_depth").expect("unsup_learned_depth");
+    let ratio = metrics["models"]["unsup"]["abs_rel_median_scaled"].as_f64().unwrap()
+        / metrics["models"]["constant"]["abs_rel_median_scaled"].as_f64().unwrap();
+    assert_eq!((learned["holds"].as_u64(), learned["seeds"].as_u64()), (Some(u64::from(ratio <= 0.8)), Some(1)), "{metrics}");
+    assert!(findings.iter().any(|f| f["key"] == "wsup_beats_unsup"), "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("### Findings") && report.contains("WSup better than UnSup on metric RMSE"), "{report}");
     assert!(report.contains("IndoorGeoNet-UnSup") && report.contains("IndoorGeoNet-WSup"));
     assert!(report.contains("constant depth, zero motion (baseline)"), "{report}");
     for line in report.lines().filter(|l| l.contains("](figures/")) {

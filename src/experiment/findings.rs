@@ -1,54 +1,11 @@
-//! What an experiment's scores say, checked against the baselines in every seed: the
-//! report's "Findings" and `metrics.json`'s `findings`.
-//!
-//! A self-supervised model that learns nothing still prints plausible numbers. These
-//! checks say in words whether each model's depth is clearly better than a constant
-//! depth, whether the paper's hybrid claim (WSup at least as good as supervision alone on
-//! depth, better on view synthesis and pose) holds, and where a model's poses or view
+//! What an experiment's scores say (`crate::eval::findings`): each model's depth against
+//! the constant, the paper's hybrid claim (WSup at least as good as supervision alone on
+//! depth, better on view synthesis and pose), and where a model's poses or view
 //! synthesis are worse than not moving at all.
 
 use super::SeedScores;
 use crate::demo::DemoScores;
-
-/// The share of the constant's median-scaled abs_rel a model must remove to count as
-/// having learned depth structure: 0.2, i.e. at most 0.8x the constant's (issue 18's
-/// target for the demo).
-pub const LEARNED_GAIN: f64 = 0.2;
-
-/// Below this share (0.9x the constant's median-scaled abs_rel or worse) a model is
-/// *near the constant*: it has learned little or no depth structure, and no claim
-/// should rest on its depth. On the 7-Scenes excerpt seeds of one recipe differ by
-/// about 0.1x (docs/diagnostics.md, item 25), so a gain under 10% is within one
-/// seed's spread of none.
-pub const NEAR_CONSTANT_GAIN: f64 = 0.1;
-
-/// One statement, checked in every seed.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct Finding {
-    /// A stable key for scripts (`metrics.json`), e.g. `unsup_learned_depth`.
-    pub key: String,
-    /// The statement, in words.
-    pub statement: String,
-    /// Seeds in which it holds.
-    pub holds: usize,
-    /// Seeds checked (those where its scores exist).
-    pub seeds: usize,
-    /// A failure to learn (where it holds) rather than a result.
-    pub warning: bool,
-}
-
-impl Finding {
-    /// The report's line: `holds in 2 of 3 seeds: ...`, warnings marked.
-    pub fn line(&self) -> String {
-        let tag = if self.warning { "**warning** " } else { "" };
-        let verdict = match (self.seeds, self.holds) {
-            (1, 1) => "holds".to_string(),
-            (1, _) => "does not hold".to_string(),
-            (n, h) => format!("holds in {h} of {n} seeds"),
-        };
-        format!("{tag}{}: {verdict}", self.statement)
-    }
-}
+use crate::eval::{Finding, depth_findings};
 
 /// The baselines every finding compares with, on the test snippets.
 #[derive(Debug, Clone, PartialEq)]
@@ -68,35 +25,15 @@ const NAMES: [&str; 3] = ["UnSup", "WSup", "supervised-only"];
 /// and supervised-only, in that order.
 pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> {
     let mut out = Vec::new();
-    let mut check = |key: String, statement: String, warning: bool, test: &dyn Fn(&[SeedScores]) -> Option<bool>| {
-        let results: Vec<bool> = per_seed.iter().filter_map(|s| test(s)).collect();
-        if !results.is_empty() {
-            out.push(Finding { key, statement, holds: results.iter().filter(|&&h| h).count(), seeds: results.len(), warning });
-        }
-    };
     let constant = base.constant.abs_rel_median_scaled;
-    let gain = move |s: &SeedScores| 1.0 - s.depth_pose.abs_rel_median_scaled / constant;
     for (i, name) in NAMES.iter().enumerate() {
-        let key = super::MODEL_KEYS[i];
-        check(
-            format!("{key}_learned_depth"),
-            format!(
-                "{name} learned depth structure (median-scaled abs_rel at most {:.1}x the constant's {constant:.3})",
-                1.0 - LEARNED_GAIN
-            ),
-            false,
-            &|s| Some(gain(&s[i]) >= LEARNED_GAIN),
-        );
-        check(
-            format!("{key}_near_constant"),
-            format!(
-                "{name} is near the constant (abs_rel above {:.1}x the constant's): it learned little or no depth, so no claim rests on its depth",
-                1.0 - NEAR_CONSTANT_GAIN
-            ),
-            true,
-            &|s| Some(gain(&s[i]) < NEAR_CONSTANT_GAIN),
-        );
+        let abs_rel: Vec<f64> = per_seed.iter().map(|s| s[i].depth_pose.abs_rel_median_scaled).collect();
+        out.extend(depth_findings(super::MODEL_KEYS[i], name, &abs_rel, constant));
     }
+    let mut check = |key: String, statement: String, warning: bool, test: &dyn Fn(&[SeedScores]) -> Option<bool>| {
+        let verdicts: Vec<Option<bool>> = per_seed.iter().map(|s| test(s)).collect();
+        out.extend(Finding::from_seeds(key, statement, warning, &verdicts));
+    };
     let (w, sup) = (1, 2);
     check(
         "hybrid_depth".into(),
@@ -150,22 +87,10 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
     out
 }
 
-/// The report's "Findings" paragraph: every result, and every warning that holds in
-/// at least one seed.
-pub fn findings_markdown(findings: &[Finding]) -> String {
-    let mut t = String::from(
-        "\n\n### Findings\n\nChecked in every seed against the constant-depth, zero-motion and no-warp baselines \
-         (docs/evaluation.md, \"Findings\"):\n\n",
-    );
-    for f in findings.iter().filter(|f| !f.warning || f.holds > 0) {
-        t.push_str(&format!("- {}\n", f.line()));
-    }
-    t
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::eval::findings_markdown;
 
     fn scores(abs_rel: f64, rmse_ms: f64, rmse: f64, ate: f64, recon: f64, rot: f64) -> SeedScores {
         SeedScores {
@@ -227,7 +152,7 @@ mod tests {
     }
 
     #[test]
-    fn missing_baselines_skip_their_checks_and_one_seed_reads_as_holds_or_not() {
+    fn missing_baselines_skip_their_checks() {
         let seeds = vec![vec![
             scores(0.2, 0.5, 0.5, 0.02, 30.0, f64::NAN),
             scores(0.2, 0.5, 0.5, 0.02, 30.0, f64::NAN),

@@ -18,13 +18,13 @@ use crate::data::{
 };
 use crate::demo::DemoScores;
 use crate::error::{Error, Result};
-use crate::eval::{DepthEvalOptions, SnippetEvaluation, evaluate_snippets};
+use crate::eval::{DepthEvalOptions, Finding, SnippetEvaluation, evaluate_snippets, findings_markdown, print_findings};
 use crate::model::{EncoderKind, load_checkpoint};
 use crate::report;
 use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
 
 mod findings;
-pub use findings::{Baselines, Finding, LEARNED_GAIN, NEAR_CONSTANT_GAIN, findings, findings_markdown};
+pub use findings::{Baselines, findings};
 
 /// Recordings opened once for `experiment`: their readers, thinned to the frames asked
 /// for, and whether every one is KITTI (which sets `prepare`'s default depth range).
@@ -415,9 +415,7 @@ pub fn run_experiment(
     intro.push_str(&findings_markdown(&found));
     let report = report::write_report(out, "indoor-geonet experiment", &intro, &[section])?;
     eprintln!("wrote {} and {}", report.display(), metrics_path.display());
-    for f in found.iter().filter(|f| !f.warning || f.holds > 0) {
-        eprintln!("{}", f.line().replace("**warning** ", "warning: "));
-    }
+    print_findings(&found);
     let per_seed = per_seed.into_iter().map(|(_, scored)| scored).collect();
     Ok(ExperimentOutcome { report, metrics: metrics_path, scores: all, per_seed, findings: found })
 }
