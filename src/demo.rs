@@ -15,7 +15,9 @@ use serde_json::json;
 use crate::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use crate::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
 use crate::error::{Error, Result};
-use crate::eval::{DepthEvalOptions, Finding, SnippetEvaluation, depth_findings, evaluate_snippets, findings_markdown, print_findings};
+use crate::eval::{
+    DepthEvalOptions, Finding, SnippetEvaluation, ate_finding, depth_findings, evaluate_snippets, findings_markdown, print_findings,
+};
 use crate::model::load_checkpoint;
 use crate::report;
 use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
@@ -130,16 +132,8 @@ pub fn demo_findings(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScore
         })
         .collect();
     out.extend(Finding::from_seeds("wsup_beats_unsup", "WSup better than UnSup on metric RMSE, median-scaled RMSE and ATE", false, &ahead));
-    for (key, name, which) in [("unsup", "UnSup", 0), ("wsup", "WSup", 1)] {
-        let stuck: Vec<Option<bool>> =
-            per_seed.iter().map(|p| Some(if which == 0 { &p.0 } else { &p.1 }.pose_ate >= constant.pose_ate)).collect();
-        out.extend(Finding::from_seeds(
-            format!("{key}_ate_not_better_than_zero_motion"),
-            format!("{name}'s poses are no better than zero motion (ATE)"),
-            true,
-            &stuck,
-        ));
-    }
+    out.extend(ate_finding("unsup", "UnSup", &per_seed.iter().map(|p| p.0.pose_ate).collect::<Vec<_>>(), constant.pose_ate));
+    out.extend(ate_finding("wsup", "WSup", &per_seed.iter().map(|p| p.1.pose_ate).collect::<Vec<_>>(), constant.pose_ate));
     out
 }
 

@@ -95,6 +95,19 @@ pub fn depth_findings(key: &str, name: &str, abs_rel: &[f64], constant: f64) -> 
     .collect()
 }
 
+/// The pose finding of one model, a warning: its snippet ATE at or above zero motion's.
+/// `ate`: the model's ATE in each seed, metres; `zero_motion`: zero motion's on the same
+/// snippets.
+pub fn ate_finding(key: &str, name: &str, ate: &[f64], zero_motion: f64) -> Option<Finding> {
+    let stuck: Vec<Option<bool>> = ate.iter().map(|&a| Some(a >= zero_motion)).collect();
+    Finding::from_seeds(
+        format!("{key}_ate_not_better_than_zero_motion"),
+        format!("{name}'s poses are no better than zero motion (ATE)"),
+        true,
+        &stuck,
+    )
+}
+
 /// The report's "Findings" paragraph (the [`Finding::shown`] ones).
 pub fn findings_markdown(findings: &[Finding]) -> String {
     let mut t = String::from("\n\n### Findings\n\nChecked in every seed against the baselines (docs/evaluation.md, \"Findings\"):\n\n");
@@ -123,6 +136,12 @@ mod tests {
         assert_eq!((f[1].key.as_str(), f[1].holds, f[1].seeds, f[1].warning), ("unsup_near_constant", 1, 3, true));
         assert_eq!(f[1].line().split(": holds").nth(1), Some(" in 1 of 3 seeds"));
         assert!(f[1].line().starts_with("**warning** UnSup is near the constant"));
+    }
+
+    #[test]
+    fn ate_finding_warns_where_the_poses_do_not_beat_zero_motion() {
+        let f = ate_finding("wsup", "WSup", &[0.01, 0.05, 0.06], 0.05).unwrap();
+        assert_eq!((f.key.as_str(), f.holds, f.seeds, f.warning), ("wsup_ate_not_better_than_zero_motion", 2, 3, true));
     }
 
     #[test]

@@ -15,7 +15,7 @@ pub use files::{
     Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files,
     read_depth_stack, read_tum_trajectory,
 };
-pub use findings::{Finding, LEARNED_GAIN, NEAR_CONSTANT_GAIN, depth_findings, findings_markdown, print_findings};
+pub use findings::{Finding, LEARNED_GAIN, NEAR_CONSTANT_GAIN, ate_finding, depth_findings, findings_markdown, print_findings};
 pub use pose_metrics::{snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred, snippet_rotation_error_deg};
 pub use snippets::{
     BatchObserver, BatchScores, SnippetEvaluation, evaluate_checkpoint, evaluate_snippets, evaluate_snippets_observed, evaluation_loader,

@@ -5,7 +5,7 @@
 
 use super::SeedScores;
 use crate::demo::DemoScores;
-use crate::eval::{Finding, depth_findings};
+use crate::eval::{Finding, ate_finding, depth_findings};
 
 /// The baselines every finding compares with, on the test snippets.
 #[derive(Debug, Clone, PartialEq)]
@@ -30,12 +30,12 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
         let abs_rel: Vec<f64> = per_seed.iter().map(|s| s[i].depth_pose.abs_rel_median_scaled).collect();
         out.extend(depth_findings(super::MODEL_KEYS[i], name, &abs_rel, constant));
     }
-    let mut check = |key: String, statement: String, warning: bool, test: &dyn Fn(&[SeedScores]) -> Option<bool>| {
+    let check = |key: String, statement: String, warning: bool, test: &dyn Fn(&[SeedScores]) -> Option<bool>| {
         let verdicts: Vec<Option<bool>> = per_seed.iter().map(|s| test(s)).collect();
-        out.extend(Finding::from_seeds(key, statement, warning, &verdicts));
+        Finding::from_seeds(key, statement, warning, &verdicts)
     };
     let (w, sup) = (1, 2);
-    check(
+    out.extend(check(
         "hybrid_depth".into(),
         "WSup at least as good as supervised-only on depth (median-scaled abs_rel, median-scaled RMSE and metric RMSE)".into(),
         false,
@@ -47,27 +47,22 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
                     && a.depth_rmse <= b.depth_rmse,
             )
         },
-    );
-    check(
+    ));
+    out.extend(check(
         "hybrid_view_synthesis".into(),
         "WSup better than supervised-only on view synthesis (reconstruction RMSE with its own depth and poses)".into(),
         false,
         &|s| Some(s[w].recon_rmse < s[sup].recon_rmse),
-    );
-    check("hybrid_pose".into(), "WSup better than supervised-only on pose (snippet ATE)".into(), false, &|s| {
+    ));
+    out.extend(check("hybrid_pose".into(), "WSup better than supervised-only on pose (snippet ATE)".into(), false, &|s| {
         Some(s[w].depth_pose.pose_ate < s[sup].depth_pose.pose_ate)
-    });
+    }));
     // PoseNet trains in UnSup and WSup only; supervised-only's stays near its start.
     for (i, name) in NAMES.iter().enumerate().take(2) {
         let key = super::MODEL_KEYS[i];
-        let zero_ate = base.constant.pose_ate;
-        check(
-            format!("{key}_ate_not_better_than_zero_motion"),
-            format!("{name}'s poses are no better than zero motion (ATE)"),
-            true,
-            &|s| Some(s[i].depth_pose.pose_ate >= zero_ate),
-        );
-        check(
+        let ate: Vec<f64> = per_seed.iter().map(|s| s[i].depth_pose.pose_ate).collect();
+        out.extend(ate_finding(key, name, &ate, base.constant.pose_ate));
+        out.extend(check(
             format!("{key}_rotation_worse_than_zero_motion"),
             format!("{name}'s rotations are worse than predicting none (rotation error above zero motion's)"),
             true,
@@ -76,13 +71,13 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
                     .filter(|z| z.is_finite() && s[i].rotation_error_deg.is_finite())
                     .map(|z| s[i].rotation_error_deg > z)
             },
-        );
-        check(
+        ));
+        out.extend(check(
             format!("{key}_view_synthesis_worse_than_no_warp"),
             format!("{name}'s view synthesis is worse than no warp at all (reconstruction RMSE)"),
             true,
             &|s| base.no_warp_recon_rmse.map(|n| s[i].recon_rmse > n),
-        );
+        ));
     }
     out
 }
