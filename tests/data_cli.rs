@@ -888,6 +888,39 @@ fn reversed_snippets_swap_their_neighbours() {
     }
 }
 
+/// Random turns of the neighbours (`Augmentation::rotate_deg`) keep each snippet a
+/// consistent scene: the turned neighbour, with the reference's depth and its turned
+/// pose, warps into the reference about as well as the plain one, while its pose now
+/// turns by a different angle and the neighbour as it is no longer equals the plain
+/// one. Frames turned without their poses (or the other way round) fail this.
+#[test]
+fn randomly_turned_neighbours_keep_their_geometry() {
+    let (plain, turned) = plain_and_augmented(Augmentation::rotate_only(4.0));
+    let (n, h, w) = (plain.snippet_len, plain.height, plain.width);
+    let plane = 3 * h * w;
+    let angle = |m: &Matrix4<f64>| ((m.fixed_view::<3, 3>(0, 0).trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    for s in 0..plain.batch_size {
+        let (pp, pt) = (plain.src_from_ref(s).unwrap(), turned.src_from_ref(s).unwrap());
+        for (a, b) in pp.iter().zip(&pt) {
+            assert!((angle(a) - angle(b)).abs() > 0.05 && angle(b) < angle(a) + 4.0 * 3f64.sqrt() + 1e-6, "{a} vs {b}");
+        }
+        let (img_p, valid_p) = warp_first_neighbour(&plain, s);
+        let (img_t, valid_t) = warp_first_neighbour(&turned, s);
+        let (err_p, count_p) = reference_difference(&plain, s, &img_p, Some(&valid_p));
+        let (err_t, count_t) = reference_difference(&turned, s, &img_t, Some(&valid_t));
+        assert!(count_t > count_p / 2, "sample {s}: {count_t} valid pixels turned, {count_p} plain");
+        assert!(err_t < 1.3 * err_p + 0.01, "sample {s}: warp error {err_t:.4} turned, {err_p:.4} plain");
+        // The turned neighbour with the plain pose is misplaced.
+        let mut stale = turned.clone();
+        stale.world_from_cam = plain.world_from_cam.clone();
+        let (img_s, valid_s) = warp_first_neighbour(&stale, s);
+        let (err_s, _) = reference_difference(&stale, s, &img_s, Some(&valid_s));
+        assert!(err_s > 1.3 * err_t, "sample {s}: warp error {err_s:.4} with the plain pose, {err_t:.4} with the turned one");
+        let frame = |b: &indoor_geonet::data::Batch, f: usize| b.frames[(s * n + f) * plane..(s * n + f + 1) * plane].to_vec();
+        assert_eq!(frame(&turned, n / 2), frame(&plain, n / 2), "the reference is untouched");
+    }
+}
+
 #[test]
 fn prepare_chooses_the_stride_from_the_recorded_parallax() {
     let dir = tempfile::tempdir().unwrap();

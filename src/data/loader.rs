@@ -7,7 +7,7 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 
 use burn::tensor::{Device, Tensor, TensorData};
-use nalgebra::Matrix4;
+use nalgebra::{Matrix3, Matrix4};
 use rayon::prelude::*;
 
 use super::rectify::{Rectification, rectify_snippet, snippet_rotations};
@@ -15,7 +15,7 @@ use super::resize::{crop_planar, resize_depth_valid_mean, resize_rgb_area};
 use super::rng::SplitMix64;
 use super::snippet::{Snippet, SnippetDataset};
 use crate::error::{Error, Result};
-use crate::geometry::Intrinsics;
+use crate::geometry::{Intrinsics, euler_to_rotation};
 
 /// GeoNet's data augmentation (SPEC "Training defaults"; off by default in the authors'
 /// code). Drawn once per sample, the same for all its frames.
@@ -45,6 +45,15 @@ pub struct Augmentation {
     /// reversed snippets take that shortcut away.
     #[serde(default)]
     pub reverse_prob: f64,
+    /// Largest random extra turn of each neighbour, degrees (0, the default: none). Each
+    /// neighbour frame is re-rendered as if its camera had turned about its centre by
+    /// `Rx(a) Ry(b) Rz(c)`, each angle uniform in `[-rotate_deg, rotate_deg]` and drawn
+    /// per neighbour, with its depth map and pose turned alike (the homography `K R K^-1`
+    /// of weak rectification, edges repeated), so the snippet stays a consistent scene.
+    /// A PoseNet that fits a few hundred snippets can learn their turns by heart; with
+    /// every neighbour's turn drawn afresh it has to read them from the images.
+    #[serde(default)]
+    pub rotate_deg: f64,
 }
 
 impl Default for Augmentation {
@@ -57,6 +66,7 @@ impl Default for Augmentation {
             colour: (0.8, 1.2),
             flip_prob: 0.0,
             reverse_prob: 0.0,
+            rotate_deg: 0.0,
         }
     }
 }
@@ -77,6 +87,11 @@ impl Augmentation {
     /// Only the time reversal with probability `prob`.
     pub fn reverse_only(prob: f64) -> Self {
         Self { reverse_prob: prob, ..Self::identity() }
+    }
+
+    /// Only the random turns of the neighbours, up to `degrees` about each axis.
+    pub fn rotate_only(degrees: f64) -> Self {
+        Self { rotate_deg: degrees, ..Self::identity() }
     }
 }
 
@@ -445,6 +460,11 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
         rectify_snippet(&mut frames, depth.as_deref_mut(), poses.as_deref_mut(), (h, w), &k, &rotations);
     }
     if let Some(aug) = &config.augment {
+        // Drawn only when asked for, so that runs without it keep their random stream.
+        if aug.rotate_deg > 0.0 {
+            let turns = random_turns(n, aug.rotate_deg, rng);
+            rectify_snippet(&mut frames, depth.as_deref_mut(), poses.as_deref_mut(), (h, w), &k, &turns);
+        }
         // Random scale then crop back (SfMLearner / GeoNet `random_scaling` + `random_cropping`).
         let [sx, sy, ux, uy] = scale_crop.expect("drawn when augmenting");
         let (w1, h1) = (((w as f64 * sx) as usize).max(w), ((h as f64 * sy) as usize).max(h));
@@ -504,6 +524,22 @@ fn prepare_sample(snippet: Snippet, config: &LoaderConfig, scale_crop: Option<[f
     }
     debug_assert_eq!(frames.len(), n * 3 * h * w);
     Ok(Sample { frames, intrinsics: k, depth_m: depth, poses, id: (snippet.seq, snippet.id), size: (h, w) })
+}
+
+/// A random turn `src_from_rect` for each of a snippet's `n` frames (the identity for
+/// the reference, in the middle): `Rx Ry Rz` with each angle uniform in
+/// `[-degrees, degrees]`.
+fn random_turns(n: usize, degrees: f64, rng: &mut SplitMix64) -> Vec<Matrix3<f64>> {
+    let max = degrees.to_radians();
+    (0..n)
+        .map(|i| {
+            if i == n / 2 {
+                return Matrix3::identity();
+            }
+            let [a, b, c] = std::array::from_fn(|_| rng.uniform(-max, max));
+            euler_to_rotation(a, b, c)
+        })
+        .collect()
 }
 
 /// Reverses the order of the `n` equal frames of `data` in place.

@@ -204,7 +204,13 @@ impl ExperimentRecipe {
             log_every: 10,
             checkpoint_every: 100,
             validate_every: (steps / 5).max(1),
-            model: ModelOptions { encoder: self.encoder, seq_len: self.seq_len, height: self.height, width: self.width },
+            model: ModelOptions {
+                encoder: self.encoder,
+                seq_len: self.seq_len,
+                height: self.height,
+                width: self.width,
+                ..Default::default()
+            },
             ..Default::default()
         };
         c.optim.lr = self.lr;

@@ -54,6 +54,13 @@ impl ConvBnRelu {
         conv_bn_relu(&self.conv, self.bn.as_ref(), x, None)
     }
 
+    /// A unit without batch norm: conv with bias + ReLU (SfMLearner's PoseNet). It is
+    /// what [`ConvBnRelu::fold`] makes of a unit with one, so checkpoints, folding and
+    /// ONNX export treat both alike.
+    pub fn without_batch_norm(channels_in: usize, channels_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
+        Self { conv: conv(channels_in, channels_out, kernel, stride, true, device), bn: None }
+    }
+
     /// The same unit with its batch norm (running statistics) folded into the conv.
     pub fn fold(&self) -> Self {
         let (conv, bn) = fold_conv_bn(&self.conv, &self.bn);

@@ -38,12 +38,20 @@ pub struct ModelConfig {
     pub height: usize,
     /// Input width the model is trained for, pixels (paper: 256).
     pub width: usize,
+    /// PoseNet's batch norms ([`PoseNetConfig::batch_norm`]; GeoNet's, on by default).
+    /// Checkpoints written before the field existed had them.
+    #[serde(default = "pose_batch_norm_default")]
+    pub pose_batch_norm: bool,
+}
+
+pub(crate) fn pose_batch_norm_default() -> bool {
+    true
 }
 
 impl ModelConfig {
     /// The paper's model for `encoder`: 5-frame snippets at 144x256.
     pub fn new(encoder: EncoderKind) -> Self {
-        Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256 }
+        Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256, pose_batch_norm: true }
     }
 
     /// Checks the sizes: N in {3, 5}, H and W multiples of 8 and at least 32 (PoseNet's
@@ -72,7 +80,10 @@ impl ModelConfig {
 
     /// Builds both networks with random weights.
     pub fn init(&self, device: &Device) -> GeoNetModel {
-        GeoNetModel { depth: self.depth.init(device), pose: PoseNetConfig { seq_len: self.seq_len }.init(device) }
+        GeoNetModel {
+            depth: self.depth.init(device),
+            pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm }.init(device),
+        }
     }
 }
 

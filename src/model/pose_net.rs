@@ -19,6 +19,10 @@ pub const POSE_OUTPUT_SCALE: f64 = 0.01;
 pub struct PoseNetConfig {
     /// Frames per snippet N (3 or 5; the paper: 5).
     pub seq_len: usize,
+    /// Batch norm after each of the seven convolutions (GeoNet's PoseNet, the default);
+    /// `false` gives SfMLearner's PoseNet, whose convolutions have biases instead.
+    #[serde(default = "super::pose_batch_norm_default")]
+    pub batch_norm: bool,
 }
 
 impl PoseNetConfig {
@@ -33,7 +37,11 @@ impl PoseNetConfig {
             .iter()
             .zip(POSE_KERNELS)
             .map(|(&c, k)| {
-                let unit = ConvBnRelu::new(channels, c, k, 2, device);
+                let unit = if self.batch_norm {
+                    ConvBnRelu::new(channels, c, k, 2, device)
+                } else {
+                    ConvBnRelu::without_batch_norm(channels, c, k, 2, device)
+                };
                 channels = c;
                 unit
             })
@@ -42,8 +50,8 @@ impl PoseNetConfig {
     }
 }
 
-/// PoseNet (SPEC "Networks"): seven stride-2 conv + BN + ReLU units, a 1x1 conv to
-/// 6(N-1) channels, spatial mean, times 0.01.
+/// PoseNet (SPEC "Networks"): seven stride-2 conv + BN + ReLU units (conv + bias + ReLU
+/// without batch norm), a 1x1 conv to 6(N-1) channels, spatial mean, times 0.01.
 #[derive(Module, Debug)]
 pub struct PoseNet {
     /// The seven stride-2 units.

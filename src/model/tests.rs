@@ -66,7 +66,7 @@ fn parameter_counts() {
     assert_eq!(count_parameters(&net), 23_508_032 + decoder_params(f, cfg.decoder_widths));
     // PoseNet: seven conv + BN units and the 1x1 prediction with bias.
     for n in [3usize, 5] {
-        let pose = PoseNetConfig { seq_len: n }.init(&dev);
+        let pose = PoseNetConfig { seq_len: n, batch_norm: true }.init(&dev);
         let mut cin = 3 * n;
         let mut expect = 0;
         for (c, k) in POSE_CHANNELS.iter().zip(POSE_KERNELS) {
@@ -82,7 +82,7 @@ fn parameter_counts() {
 fn pose_net_shapes_for_both_snippet_lengths() {
     let dev = cpu();
     for n in [3usize, 5] {
-        let pose = PoseNetConfig { seq_len: n }.init(&dev).valid();
+        let pose = PoseNetConfig { seq_len: n, batch_norm: true }.init(&dev).valid();
         let frames: Vec<_> = (0..n).map(|_| random_images(2, 144, 256)).collect();
         let out = pose.forward(frames[n / 2].clone(), &[&frames[..n / 2], &frames[n / 2 + 1..]].concat());
         assert_eq!(out.dims(), [2, n - 1, 6]);
@@ -94,7 +94,7 @@ fn pose_net_shapes_for_both_snippet_lengths() {
 #[test]
 fn folded_networks_equal_unfolded_in_inference() {
     let ad = cpu().autodiff();
-    let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96 };
+    let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96, pose_batch_norm: true };
     let model = config.init(&ad);
     // Move the batch-norm running statistics away from their initial values.
     for _ in 0..2 {
@@ -119,7 +119,7 @@ fn folded_networks_equal_unfolded_in_inference() {
 #[test]
 fn bf16_inference_stays_close_to_f32() {
     for (encoder, [h, w]) in [(EncoderKind::Tiny, [64, 96]), (EncoderKind::Resnet50, [64, 96])] {
-        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w };
+        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w, pose_batch_norm: true };
         let f32_net = config.init(&cpu()).for_inference(crate::model::Precision::F32);
         let bf16_net = f32_net.to_bf16();
         let x = random_images(2, h, w);
@@ -145,7 +145,7 @@ fn bf16_inference_stays_close_to_f32() {
 }
 
 fn small_config() -> ModelConfig {
-    ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96 }
+    ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96, pose_batch_norm: true }
 }
 
 #[test]
@@ -364,7 +364,7 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
     // f64, where batch norm over a few pixels per channel (the deepest layers) does not
     // amplify f32 rounding.
     for (encoder, [b, h, w]) in [(EncoderKind::Tiny, [2, 64, 96]), (EncoderKind::Resnet50, [1, 64, 64])] {
-        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w };
+        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w, pose_batch_norm: true };
         let model = config.init(&ad).map(&mut ToF64);
         let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, burn::tensor::DType::F64));
         let snippet = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x.clone().flip([2])], 1);
@@ -417,4 +417,43 @@ fn a_checkpoint_initialises_a_model_of_another_input_size() {
     let other = ModelConfig { seq_len: 5, ..larger };
     let e = load_checkpoint_any_size(&path, &dev, &other).unwrap_err().to_string();
     assert!(e.contains("another architecture") && e.contains("seq_len") && !e.contains("height"), "{e}");
+}
+
+#[test]
+fn pose_net_without_batch_norm_has_biases_and_round_trips() {
+    // SfMLearner's PoseNet: each of the seven units trades its batch norm's gamma and
+    // beta (2C) for a conv bias (C), and folding leaves it as it is.
+    let dev = cpu();
+    for n in [3usize, 5] {
+        let with = PoseNetConfig { seq_len: n, batch_norm: true }.init(&dev);
+        let without = PoseNetConfig { seq_len: n, batch_norm: false }.init(&dev);
+        assert!(without.convs.iter().all(|u| u.bn.is_none() && u.conv.bias.is_some()));
+        assert_eq!(count_parameters(&with) - count_parameters(&without), POSE_CHANNELS.iter().sum::<usize>(), "N = {n}");
+    }
+    let config = ModelConfig { pose_batch_norm: false, ..small_config() };
+    let model = config.init(&dev);
+    let s = Tensor::cat(vec![random_images(2, 64, 96), random_images(2, 64, 96), random_images(2, 64, 96)], 1);
+    let out = to_vec(model.valid().pose.forward_stacked(s.clone()));
+    assert_eq!(out, to_vec(model.valid().fold().pose.forward_stacked(s.clone())));
+    // Without batch norm the training-mode output is the inference one.
+    assert_eq!(out, to_vec(model.pose.forward_stacked(s.clone())));
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    save_checkpoint(&path, &model, &CheckpointMeta::new(config.clone(), "unsup", 2)).unwrap();
+    let (back, meta) = load_checkpoint(&path, &dev, Some(&config)).unwrap();
+    assert!(!meta.model.pose_batch_norm);
+    assert_eq!(out, to_vec(back.valid().pose.forward_stacked(s)));
+    // A run that expects GeoNet's PoseNet refuses it by name.
+    let e = load_checkpoint(&path, &dev, Some(&small_config())).unwrap_err().to_string();
+    assert!(e.contains("another architecture") && e.contains("pose_batch_norm"), "{e}");
+}
+
+#[test]
+fn configs_written_before_the_pose_batch_norm_switch_read_as_geonets() {
+    let mut json = serde_json::to_value(small_config()).unwrap();
+    json.as_object_mut().unwrap().remove("pose_batch_norm");
+    let back: ModelConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(back, small_config());
+    assert!(back.pose_batch_norm);
 }

@@ -154,11 +154,13 @@ pub struct ModelOptions {
     pub height: usize,
     /// Input width (paper: 256).
     pub width: usize,
+    /// Batch norm in PoseNet's convolutions (GeoNet: true; false is SfMLearner's PoseNet).
+    pub pose_batch_norm: bool,
 }
 
 impl Default for ModelOptions {
     fn default() -> Self {
-        Self { encoder: EncoderKind::Resnet50, seq_len: 5, height: 144, width: 256 }
+        Self { encoder: EncoderKind::Resnet50, seq_len: 5, height: 144, width: 256, pose_batch_norm: true }
     }
 }
 
@@ -169,6 +171,7 @@ impl ModelOptions {
         c.seq_len = self.seq_len;
         c.height = self.height;
         c.width = self.width;
+        c.pose_batch_norm = self.pose_batch_norm;
         c
     }
 }
@@ -208,6 +211,11 @@ pub struct TrainConfig {
     /// order, see [`crate::data::Augmentation::reverse_prob`]), with or without
     /// `augment`. Off by default.
     pub reverse: bool,
+    /// Turn each neighbour of a training snippet by a random rotation of up to this
+    /// many degrees about each axis, its depth and pose with it (see
+    /// [`crate::data::Augmentation::rotate_deg`]), with or without `augment`. 0 (off) by
+    /// default.
+    pub rotate_deg: f64,
     /// Weak rectification of the training snippets (Bian et al. 2020): each neighbour
     /// turned to its reference's orientation before the networks see it, with the
     /// recording's rotations (`recorded`) or rotations estimated from the images
@@ -266,6 +274,7 @@ impl Default for TrainConfig {
             augment: false,
             flip: false,
             reverse: false,
+            rotate_deg: 0.0,
             rectify: Rectification::Off,
             log_every: 10,
             loss_plot_log_y: true,
@@ -313,7 +322,7 @@ impl TrainConfig {
         Self {
             data: data.to_path_buf(),
             out_dir: out_dir.to_path_buf(),
-            model: ModelOptions { encoder: EncoderKind::Tiny, seq_len: 3, height: 48, width: 64 },
+            model: ModelOptions { encoder: EncoderKind::Tiny, seq_len: 3, height: 48, width: 64, ..Default::default() },
             max_steps: steps,
             log_every: 5,
             checkpoint_every: steps.max(1),
@@ -373,6 +382,12 @@ impl TrainConfig {
             return Err(Error::invalid(
                 "optim.pose_lr_scale",
                 format!("must be a multiple of the learning rate, 0 or more, found {}", self.optim.pose_lr_scale),
+            ));
+        }
+        if !(0.0..=30.0).contains(&self.rotate_deg) {
+            return Err(Error::invalid(
+                "rotate_deg",
+                format!("must be 0 (off) to 30 degrees, the largest extra turn of a neighbour about each axis; found {}", self.rotate_deg),
             ));
         }
         if !(0.0..1.0).contains(&self.optim.ema_decay) {
@@ -468,6 +483,18 @@ mod tests {
         assert!(c.to_toml().lines().any(|l| l.trim() == "rectify = \"estimated\""), "{}", c.to_toml());
         let e = TrainConfig::load(None, &["rectify=gyro".into()]).unwrap_err().to_string();
         assert!(e.contains("gyro") && e.contains("recorded"), "{e}");
+    }
+
+    #[test]
+    fn random_turns_and_posenet_batch_norm_are_options() {
+        let c = TrainConfig::default();
+        assert!(c.rotate_deg == 0.0 && c.model.pose_batch_norm, "off and GeoNet's PoseNet by default");
+        let c = TrainConfig::load(None, &["rotate_deg=2".into(), "model.pose_batch_norm=false".into()]).unwrap();
+        assert!(c.rotate_deg == 2.0 && !c.model.model_config().pose_batch_norm);
+        for bad in ["-1", "45"] {
+            let e = TrainConfig::load(None, &[format!("rotate_deg={bad}")]).unwrap_err().to_string();
+            assert!(e.contains("rotate_deg") && e.contains(bad) && e.contains("degrees"), "{e}");
+        }
     }
 
     #[test]

@@ -134,7 +134,8 @@ mod tests {
     #[test]
     fn the_average_is_the_closed_form_blend() {
         let dev = cpu();
-        let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let config =
+            ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32, pose_batch_norm: true };
         dev.seed(1);
         let a = config.init(&dev);
         dev.seed(2);

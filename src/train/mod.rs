@@ -217,9 +217,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
     let half = |on: bool| if on { 0.5 } else { 0.0 };
-    loader_config.augment = (config.augment || config.flip || config.reverse).then(|| {
+    loader_config.augment = (config.augment || config.flip || config.reverse || config.rotate_deg > 0.0).then(|| {
         let base = if config.augment { Augmentation::default() } else { Augmentation::identity() };
-        Augmentation { flip_prob: half(config.flip), reverse_prob: half(config.reverse), ..base }
+        Augmentation { flip_prob: half(config.flip), reverse_prob: half(config.reverse), rotate_deg: config.rotate_deg, ..base }
     });
     loader_config.resize_to = Some((h, w));
     loader_config.rectify = config.rectify;
@@ -491,7 +491,13 @@ mod tests {
         // Adam's first step moves every parameter with a gradient by lr * g / (|g| + eps):
         // by its network's rate, up to eps, whatever the gradient's size.
         let device = Device::flex().autodiff();
-        let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let config = ModelConfig {
+            depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny),
+            seq_len: 3,
+            height: 32,
+            width: 32,
+            pose_batch_norm: true,
+        };
         let frames: Vec<f32> = (0..3 * 3 * 32 * 32).map(|i| ((i * 7919) % 251) as f32 / 250.0).collect();
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
         let batch = SnippetBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
@@ -526,7 +532,13 @@ mod tests {
     #[test]
     fn a_non_finite_loss_stops_the_step_and_names_the_term() {
         let device = Device::flex().autodiff();
-        let config = ModelConfig { depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32 };
+        let config = ModelConfig {
+            depth: crate::model::DepthNetConfig::new(EncoderKind::Tiny),
+            seq_len: 3,
+            height: 32,
+            width: 32,
+            pose_batch_norm: true,
+        };
         let model = config.init(&device);
         let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
         let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];

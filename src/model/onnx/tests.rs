@@ -90,3 +90,11 @@ fn pose_graph_puts_the_reference_first() {
     let order: Vec<i64> = indices.raw_data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
     assert_eq!(order, vec![2, 0, 1, 3, 4]);
 }
+
+#[test]
+fn pose_net_without_batch_norm_exports_the_same_graph_shape() {
+    let config = ModelConfig { seq_len: 3, height: 48, width: 64, pose_batch_norm: false, ..ModelConfig::new(EncoderKind::Tiny) };
+    let models = onnx_models(&config.init(&cpu()), &CheckpointMeta::new(config, "unsup", 1));
+    assert_well_formed(&models.pose);
+    assert_eq!(models.pose.graph.node.iter().filter(|n| n.op_type == "Conv").count(), 8);
+}
