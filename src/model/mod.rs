@@ -87,6 +87,13 @@ impl ModelConfig {
     }
 }
 
+/// The small model the unit tests train: the tiny encoder, 3-frame snippets at
+/// `height x width`, GeoNet's PoseNet.
+#[cfg(test)]
+pub(crate) fn tiny_test_model(height: usize, width: usize) -> ModelConfig {
+    ModelConfig { seq_len: 3, height, width, ..ModelConfig::new(EncoderKind::Tiny) }
+}
+
 /// DepthNet and PoseNet together, as trained and checkpointed.
 #[derive(Module, Debug)]
 pub struct GeoNetModel {

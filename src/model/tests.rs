@@ -94,7 +94,7 @@ fn pose_net_shapes_for_both_snippet_lengths() {
 #[test]
 fn folded_networks_equal_unfolded_in_inference() {
     let ad = cpu().autodiff();
-    let config = ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96, pose_batch_norm: true };
+    let config = small_config();
     let model = config.init(&ad);
     // Move the batch-norm running statistics away from their initial values.
     for _ in 0..2 {
@@ -145,7 +145,7 @@ fn bf16_inference_stays_close_to_f32() {
 }
 
 fn small_config() -> ModelConfig {
-    ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 64, width: 96, pose_batch_norm: true }
+    crate::model::tiny_test_model(64, 96)
 }
 
 #[test]

@@ -122,7 +122,6 @@ impl ModuleMapper for Load<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{DepthNetConfig, EncoderKind, ModelConfig};
     use crate::test_util::cpu;
 
     fn floats(m: &GeoNetModel) -> Vec<f32> {
@@ -134,8 +133,7 @@ mod tests {
     #[test]
     fn the_average_is_the_closed_form_blend() {
         let dev = cpu();
-        let config =
-            ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32, pose_batch_norm: true };
+        let config = crate::model::tiny_test_model(32, 32);
         dev.seed(1);
         let a = config.init(&dev);
         dev.seed(2);

@@ -466,7 +466,6 @@ fn reported_weights(model: &GeoNetModel, average: Option<&WeightAverage>) -> Geo
 mod tests {
     use super::*;
     use crate::geometry::Intrinsics;
-    use crate::model::{EncoderKind, ModelConfig};
     use burn::tensor::Device;
 
     /// Every float parameter of `m`, flattened in visiting order.
@@ -482,11 +481,6 @@ mod tests {
         c.0
     }
 
-    /// The tiny-encoder model of 3-frame snippets at 32x32.
-    fn tiny_32x32() -> ModelConfig {
-        ModelConfig { seq_len: 3, height: 32, width: 32, ..ModelConfig::new(EncoderKind::Tiny) }
-    }
-
     fn largest_change(before: &[f32], after: &[f32]) -> f32 {
         before.iter().zip(after).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
     }
@@ -496,7 +490,7 @@ mod tests {
         // Adam's first step moves every parameter with a gradient by lr * g / (|g| + eps):
         // by its network's rate, up to eps, whatever the gradient's size.
         let device = Device::flex().autodiff();
-        let config = tiny_32x32();
+        let config = crate::model::tiny_test_model(32, 32);
         let frames: Vec<f32> = (0..3 * 3 * 32 * 32).map(|i| ((i * 7919) % 251) as f32 / 250.0).collect();
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
         let batch = SnippetBatch::from_host(&frames, [1, 3, 3, 32, 32], &k, None, &device);
@@ -531,7 +525,7 @@ mod tests {
     #[test]
     fn a_non_finite_loss_stops_the_step_and_names_the_term() {
         let device = Device::flex().autodiff();
-        let config = tiny_32x32();
+        let config = crate::model::tiny_test_model(32, 32);
         let model = config.init(&device);
         let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
         let mut frames = vec![0.1f32; 3 * 3 * 32 * 32];

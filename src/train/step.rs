@@ -115,14 +115,12 @@ pub fn block_gradient_norms(model: &GeoNetModel, grads: &GradientsParams) -> [f6
 mod tests {
     use super::*;
     use crate::geometry::Intrinsics;
-    use crate::model::{DepthNetConfig, EncoderKind, ModelConfig};
 
     #[test]
     fn block_gradient_norms_split_the_whole_norm_by_network() {
         let device = burn::tensor::Device::flex().autodiff();
         device.seed(3);
-        let config =
-            ModelConfig { depth: DepthNetConfig::new(EncoderKind::Tiny), seq_len: 3, height: 32, width: 32, pose_batch_norm: true };
+        let config = crate::model::tiny_test_model(32, 32);
         let model = config.init(&device);
         let frames: Vec<f32> = (0..3 * 3 * 32 * 32).map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0).collect();
         let k = [Intrinsics::new(30.0, 30.0, 15.5, 15.5)];
