@@ -113,6 +113,12 @@ pub(crate) fn new_tensor<T: Real, const D: usize>(data: Vec<T>, shape: [usize; D
     FlexTensor::new(Bytes::from_elems(data), Layout::contiguous(Shape::new(shape)), dtype)
 }
 
+/// `s` as f32 where `T` is f32, `None` otherwise (f64), without a copy.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(crate) fn as_f32<T: Real>(s: &[T]) -> Option<&[f32]> {
+    (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()).then(|| bytemuck::cast_slice(s))
+}
+
 /// The elements of a contiguous flex tensor of element type `T`.
 pub(crate) fn slice<T: Real>(t: &FlexTensor) -> &[T] {
     t.as_slice::<T>().expect("contiguous tensor of the kernel's dtype")

@@ -26,9 +26,13 @@
 //!
 //! On a CPU with AVX2 and FMA but no AVX-512 (AMD Zen 2, many laptops) the same
 //! kernels run on 8-lane vectors with 16 registers instead of 32: forward blocks of at
-//! most 4 channels by 16 pixels (8 accumulators), weight-gradient blocks of 4 channels
-//! by 2 taps, 2 by 4 or 1 by 6 (at most 8 accumulators), masked loads and stores
-//! (`vmaskmovps`) for a row's last pixels and plain ones elsewhere.
+//! most 6 channels by 16 pixels (12 accumulators: the fused multiply-add's latency of 5
+//! cycles at 2 per cycle needs 10 independent chains, which the 8 of 4 channels left
+//! short; 2 and 1 channels by 32 pixels), weight-gradient blocks of 6 or 4 channels by
+//! 2 taps, 2 by 4 or 1 by 6, and masked loads and stores (`vmaskmovps`) only in a row's
+//! last partial vector (the vectors inside the row keep no masks in registers). The
+//! blocking changes no result: each output and each weight-gradient sum is accumulated
+//! in the same order whatever the block.
 
 use std::any::TypeId;
 use std::arch::x86_64::*;
@@ -40,7 +44,7 @@ use super::geom::Geom;
 use super::tiles::{SharedMut, with_scratch};
 
 mod avx2;
-use crate::cpu::Real;
+use crate::cpu::{Real, as_f32};
 
 /// Most output channels the direct forward takes: above it the GEMM's reuse of each
 /// loaded pixel across many channels wins (measured at batch 4: 128 channels at 18x32,
@@ -94,12 +98,13 @@ impl Isa {
         isas
     }
 
-    /// Most output channels of one forward or weight-gradient block (its accumulators
-    /// must fit the registers).
-    fn max_block(self) -> usize {
+    /// The channel counts of the forward and weight-gradient kernels' blocks, largest
+    /// first (a block's accumulators must fit the registers: 8 channels x 2 vectors or x
+    /// 3 taps of 32 registers on AVX-512, 6 x 2 of 16 on AVX2).
+    fn block_sizes(self) -> &'static [usize] {
         match self {
-            Isa::Avx512 => 8,
-            Isa::Avx2 => 4,
+            Isa::Avx512 => &[8, 4, 2, 1],
+            Isa::Avx2 => &[6, 4, 2, 1],
         }
     }
 }
@@ -137,11 +142,6 @@ fn suits(g: &Geom, max_co: usize) -> bool {
 /// [`MAX_CO_FOR_BF16`] output channels.
 pub(super) fn takes_bf16(g: &Geom) -> bool {
     suits(g, MAX_CO_FOR_BF16)
-}
-
-/// `s` as f32 where `T` is f32.
-fn as_f32<T: Real>(s: &[T]) -> Option<&[f32]> {
-    (TypeId::of::<T>() == TypeId::of::<f32>()).then(|| bytemuck::cast_slice(s))
 }
 
 /// An f32 vector as a `Vec<T>` for `T` = f32 (checked), without a copy.
@@ -260,12 +260,13 @@ fn bands(g: &Geom, max_rows: usize, per_thread: usize) -> Vec<Band> {
     (0..g.b).flat_map(|b| (0..g.ho).step_by(rows).map(move |y| Band::new(g, b, y..(y + rows).min(g.ho)))).collect()
 }
 
-/// The output channel blocks: as many of `max_block` (8 or 4) as fit, then 4, 2, 1.
-fn channel_blocks(co: usize, max_block: usize) -> Vec<(usize, usize)> {
+/// The output channel blocks `(first channel, channels)`: as many of the largest of
+/// `sizes` (largest first, ending in 1) as fit, then of the next.
+fn channel_blocks(co: usize, sizes: &[usize]) -> Vec<(usize, usize)> {
     let mut blocks = Vec::new();
     let mut c0 = 0;
     while c0 < co {
-        let cb = [8, 4, 2, 1].into_iter().find(|&cb| cb <= max_block && cb <= co - c0).unwrap_or(1);
+        let cb = sizes.iter().copied().find(|&cb| cb <= co - c0).unwrap_or(1);
         blocks.push((c0, cb));
         c0 += cb;
     }
@@ -318,7 +319,7 @@ fn forward_f32(isa: Isa, xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option
         g.ho,
         g.wo
     );
-    let blocks = channel_blocks(g.co, isa.max_block());
+    let blocks = channel_blocks(g.co, isa.block_sizes());
     // [block][C_in][kh][kw][cb]: a tap's cb weights side by side.
     let mut packed = vec![0f32; g.co * k];
     for &(c0, cb) in &blocks {
@@ -351,9 +352,10 @@ fn forward_f32(isa: Isa, xs: &[f32], ws: &[f32], bs: Option<&[f32]>, res: Option
                             (Isa::Avx512, 4) => forward_row::<4, 2>(g, scratch, &row, dst.0),
                             (Isa::Avx512, 2) => forward_row::<2, 2>(g, scratch, &row, dst.0),
                             (Isa::Avx512, _) => forward_row::<1, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx2, 6) => avx2::forward_row::<6, 2>(g, scratch, &row, dst.0),
                             (Isa::Avx2, 4) => avx2::forward_row::<4, 2>(g, scratch, &row, dst.0),
-                            (Isa::Avx2, 2) => avx2::forward_row::<2, 2>(g, scratch, &row, dst.0),
-                            (Isa::Avx2, _) => avx2::forward_row::<1, 2>(g, scratch, &row, dst.0),
+                            (Isa::Avx2, 2) => avx2::forward_row::<2, 4>(g, scratch, &row, dst.0),
+                            (Isa::Avx2, _) => avx2::forward_row::<1, 4>(g, scratch, &row, dst.0),
                         }
                     }
                 }
@@ -491,7 +493,7 @@ fn weight_grad_f32(isa: Isa, xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
         g.ho,
         g.wo
     );
-    let blocks = channel_blocks(g.co, isa.max_block());
+    let blocks = channel_blocks(g.co, isa.block_sizes());
     // One task per thread suffices (each sums its share of the bands); longer bands cost
     // fewer reductions.
     let tasks = bands(g, (DW_BAND_PIXELS / g.wo).max(1), 1);
@@ -510,6 +512,7 @@ fn weight_grad_f32(isa: Isa, xs: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
                                 (Isa::Avx512, 4) => weight_grad_band::<4>(g, scratch, band, taps, dy, c0, &mut acc),
                                 (Isa::Avx512, 2) => weight_grad_band::<2>(g, scratch, band, taps, dy, c0, &mut acc),
                                 (Isa::Avx512, _) => weight_grad_band::<1>(g, scratch, band, taps, dy, c0, &mut acc),
+                                (Isa::Avx2, 6) => avx2::weight_grad_band::<6, 2>(g, scratch, band, taps, dy, c0, &mut acc),
                                 (Isa::Avx2, 4) => avx2::weight_grad_band::<4, 2>(g, scratch, band, taps, dy, c0, &mut acc),
                                 (Isa::Avx2, 2) => avx2::weight_grad_band::<2, 4>(g, scratch, band, taps, dy, c0, &mut acc),
                                 (Isa::Avx2, _) => avx2::weight_grad_band::<1, 6>(g, scratch, band, taps, dy, c0, &mut acc),
