@@ -26,7 +26,10 @@ use burn::nn::BatchNorm;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::cpu::{Real, by_dtype, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
+use crate::cpu::{Real, as_f32, by_dtype, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 
 /// Training-mode batch norm as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -178,6 +181,26 @@ fn channel_sums<T: Real, const M: usize>(data: [&[T]; M], p: Planes, c: usize, t
         plane_sums(data.map(|d| &d[(b * p.c + c) * p.hw..][..p.hw]), &mut acc, term);
     }
     (acc[0].iter().sum(), acc[1].iter().sum())
+}
+
+/// The backward's `(Σ g, Σ g (x - mean))` of channel `c` (`g` the output gradient `dys`,
+/// masked where `relu_out` is not positive) on AVX2: equal bit for bit to
+/// [`channel_sums`] with the backward's terms. `None` where the values are not f32 or the
+/// CPU has no AVX2.
+#[cfg(target_arch = "x86_64")]
+fn backward_channel_sums_avx2<T: Real>(xs: &[T], dys: &[T], relu_out: Option<&[T]>, p: Planes, c: usize, mean: f64) -> Option<(f64, f64)> {
+    let (xs, dys) = (as_f32(xs)?, as_f32(dys)?);
+    let relu_out = relu_out.map(|o| as_f32(o).expect("f32 output beside an f32 input"));
+    if !avx2::available() {
+        return None;
+    }
+    let mut acc = [[0.0; LANES]; 2];
+    for b in 0..p.b {
+        let at = (b * p.c + c) * p.hw;
+        // SAFETY: AVX2 is available (checked above).
+        unsafe { avx2::backward_plane_sums(&xs[at..][..p.hw], &dys[at..][..p.hw], relu_out.map(|o| &o[at..][..p.hw]), mean, &mut acc) };
+    }
+    Some((acc[0].iter().sum(), acc[1].iter().sum()))
 }
 
 /// Per-channel batch mean and biased variance, in one pass of f64 sums of the values
@@ -354,6 +377,10 @@ fn backward_typed<T: Real>(
         .into_par_iter()
         .map(|c| {
             let m = stats.mean[c];
+            #[cfg(target_arch = "x86_64")]
+            if let Some(sums) = backward_channel_sums_avx2(xs, dys, relu_out.map(slice::<T>), p, c, m) {
+                return sums;
+            }
             let term = |g: T, v: T| (g.to_f64(), g.to_f64() * (v.to_f64() - m));
             match relu_out {
                 Some(o) => channel_sums([xs, dys, slice::<T>(o)], p, c, |[v, g, o]| term(masked(g, o), v)),
@@ -493,6 +520,65 @@ mod tests {
             check_against_burn(&ad, dtype, tol, [2, 5, 8, 16], 0.7);
             check_against_burn(&ad, dtype, tol * 10.0, [2, 5, 4, 6], 300.0);
         }
+    }
+
+    /// The AVX2 backward sums equal the generic ones bit for bit (the same lanes, order
+    /// and roundings), with and without the ReLU mask, on planes with and without a
+    /// tail past the last block of eight, a mask with NaN, -0 and 0 outputs, and
+    /// gradients with -0.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_backward_sums_equal_the_generic_ones_exactly() {
+        if !avx2::available() {
+            eprintln!("skipped: no AVX2 on this CPU");
+            return;
+        }
+        let draw = |len: usize, seed: u64| -> Vec<f32> {
+            let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+            (0..len)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state >> 40) as f32 / (1u64 << 24) as f32 * 6.0 - 2.5
+                })
+                .collect()
+        };
+        for (case, (b, c, hw)) in [(2, 3, 16), (3, 2, 37), (1, 4, 7), (2, 1, 1024 + 5)].into_iter().enumerate() {
+            let p = Planes { b, c, hw };
+            let len = b * c * hw;
+            let xs = draw(len, 3 * case as u64 + 1);
+            let mut dys = draw(len, 3 * case as u64 + 2);
+            let mut outs = draw(len, 3 * case as u64 + 3);
+            for (i, o) in outs.iter_mut().enumerate() {
+                match i % 11 {
+                    0 => *o = f32::NAN,
+                    1 => *o = -0.0,
+                    2 => *o = 0.0,
+                    _ => {}
+                }
+            }
+            dys.iter_mut().step_by(13).for_each(|g| *g = -0.0);
+            for ch in 0..c {
+                let m = 0.37 + ch as f64;
+                let term = |g: f32, v: f32| (g.to_f64(), g.to_f64() * (v.to_f64() - m));
+                let masked = |g: f32, o: f32| if o > 0.0 { g } else { 0.0 };
+                let generic_masked = channel_sums([&xs[..], &dys, &outs], p, ch, |[v, g, o]| term(masked(g, o), v));
+                let generic_plain = channel_sums([&xs[..], &dys], p, ch, |[v, g]| term(g, v));
+                let ours_masked = backward_channel_sums_avx2(&xs, &dys, Some(&outs), p, ch, m).expect("f32 on AVX2");
+                let ours_plain = backward_channel_sums_avx2(&xs, &dys, None, p, ch, m).expect("f32 on AVX2");
+                let bits = |s: (f64, f64)| (s.0.to_bits(), s.1.to_bits());
+                assert_eq!(
+                    bits(ours_masked),
+                    bits(generic_masked),
+                    "case {case}, channel {ch}, masked: {ours_masked:?} {generic_masked:?}"
+                );
+                assert_eq!(bits(ours_plain), bits(generic_plain), "case {case}, channel {ch}: {ours_plain:?} {generic_plain:?}");
+            }
+        }
+        // f64 values stay on the generic path.
+        let p = Planes { b: 1, c: 1, hw: 8 };
+        assert!(backward_channel_sums_avx2(&[0f64; 8], &[0f64; 8], None, p, 0, 0.0).is_none());
     }
 
     /// The dedicated batch norm against burn's on `x ~ N(mean, 2²)` of `shape` (5
