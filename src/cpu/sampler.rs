@@ -133,15 +133,12 @@ fn forward_typed<T: Real>(image: &FlexTensor, pix: &FlexTensor) -> FlexTensor {
     let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
     let mut out = vec![T::default(); d.b * d.c * plane_out];
     out.par_chunks_mut(d.c * plane_out).enumerate().for_each(|(b, dst)| {
-        let src = item(img, b, d.c * plane_in);
-        let (xs, ys) = item(pix_s, b, 2 * plane_out).split_at(plane_out);
-        for p in 0..plane_out {
-            let t = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in);
-            for c in 0..d.c {
-                let plane = &src[c * plane_in..(c + 1) * plane_in];
-                let acc: f64 = (0..4).map(|k| t.w[k] * plane[t.idx[k]].to_f64()).sum();
-                dst[c * plane_out + p] = T::from_f64(acc);
-            }
+        let (src, pix) = (item(img, b, d.c * plane_in), item(pix_s, b, 2 * plane_out));
+        // As in the backward: the usual channel counts as constants, their loop unrolled.
+        match d.c {
+            3 => forward_item(src, pix, dst, 3, &d),
+            1 => forward_item(src, pix, dst, 1, &d),
+            c => forward_item(src, pix, dst, c, &d),
         }
     });
     new_tensor(out, [d.b, d.c, d.h_out, d.w_out], image.dtype())
@@ -167,41 +164,93 @@ fn backward_typed<T: Real>(
     let (mut gi, mut gp) = (Vec::<T>::new(), Vec::<T>::new());
     let gi_chunks = wanted_chunks(&mut gi, want_image, d.b, d.c * plane_in);
     let gp_chunks = wanted_chunks(&mut gp, want_pix, d.b, 2 * plane_out);
-    gi_chunks.into_par_iter().zip(gp_chunks).enumerate().for_each(|(b, (mut dst_img, mut dst_pix))| {
-        let src = item(img, b, d.c * plane_in);
-        let gb = item(g, b, d.c * plane_out);
-        let (xs, ys) = item(pix_s, b, 2 * plane_out).split_at(plane_out);
-        for p in 0..plane_out {
-            let t = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in);
-            let (mut sx, mut sy) = (0.0, 0.0);
-            for c in 0..d.c {
-                let gv = gb[c * plane_out + p].to_f64();
-                if gv == 0.0 {
-                    continue;
-                }
-                if let Some(dst_img) = dst_img.as_deref_mut() {
-                    let plane = &mut dst_img[c * plane_in..(c + 1) * plane_in];
-                    for k in 0..4 {
-                        let i = t.idx[k];
-                        plane[i] = T::from_f64(plane[i].to_f64() + gv * t.w[k]);
-                    }
-                }
-                if want_pix {
-                    let plane = &src[c * plane_in..(c + 1) * plane_in];
-                    let v: [f64; 4] = std::array::from_fn(|k| plane[t.idx[k]].to_f64() * t.inside[k]);
-                    sx += gv * ((1.0 - t.fy) * (v[1] - v[0]) + t.fy * (v[3] - v[2]));
-                    sy += gv * ((1.0 - t.fx) * (v[2] - v[0]) + t.fx * (v[3] - v[1]));
-                }
-            }
-            if let Some(dst_pix) = dst_pix.as_deref_mut() {
-                dst_pix[p] = T::from_f64(sx);
-                dst_pix[plane_out + p] = T::from_f64(sy);
-            }
+    gi_chunks.into_par_iter().zip(gp_chunks).enumerate().for_each(|(b, (dst_img, dst_pix))| {
+        let item = Item {
+            src: item(img, b, d.c * plane_in),
+            grad: item(g, b, d.c * plane_out),
+            pix: item(pix_s, b, 2 * plane_out),
+            dst_img,
+            dst_pix,
+            want_pix,
+        };
+        // The image's 3 channels and a depth map's 1 as constants: their channel loop
+        // unrolled keeps a sample's sums in registers (the loop over a run-time count
+        // spilled them, a store and reload per channel).
+        match d.c {
+            3 => backward_item(item, 3, &d),
+            1 => backward_item(item, 1, &d),
+            c => backward_item(item, c, &d),
         }
     });
     let gi = want_image.then(|| new_tensor(gi, [d.b, d.c, d.h_in, d.w_in], image.dtype()));
     let gp = want_pix.then(|| new_tensor(gp, [d.b, 2, d.h_out, d.w_out], pix.dtype()));
     (gi, gp)
+}
+
+/// One batch item of [`forward_typed`]: its `channels` (= `d.c`) image planes `src`
+/// sampled at its coordinates `pix` into `dst`, sample by sample. Always inlined so that
+/// a constant `channels` unrolls the channel loop (the same operations in the same order
+/// for any count).
+#[inline(always)]
+fn forward_item<T: Real>(src: &[T], pix: &[T], dst: &mut [T], channels: usize, d: &Dims) {
+    let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
+    let (xs, ys) = pix.split_at(plane_out);
+    for p in 0..plane_out {
+        let t = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in);
+        for c in 0..channels {
+            let plane = &src[c * plane_in..(c + 1) * plane_in];
+            let acc: f64 = (0..4).map(|k| t.w[k] * plane[t.idx[k]].to_f64()).sum();
+            dst[c * plane_out + p] = T::from_f64(acc);
+        }
+    }
+}
+
+/// One batch item's share of [`backward_typed`]: its image planes, output gradient and
+/// sample coordinates, and the gradients it writes.
+struct Item<'a, T> {
+    src: &'a [T],
+    grad: &'a [T],
+    pix: &'a [T],
+    dst_img: Option<&'a mut [T]>,
+    dst_pix: Option<&'a mut [T]>,
+    want_pix: bool,
+}
+
+/// Both gradients of one batch item of `channels` (= `d.c`) planes, sample by sample in
+/// order. Always inlined so that a constant `channels` unrolls the channel loop (the
+/// operations and their order are the same for any count).
+#[inline(always)]
+fn backward_item<T: Real>(item: Item<'_, T>, channels: usize, d: &Dims) {
+    let Item { src, grad, pix, mut dst_img, mut dst_pix, want_pix } = item;
+    let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
+    let (xs, ys) = pix.split_at(plane_out);
+    for p in 0..plane_out {
+        let t = taps(xs[p].to_f64(), ys[p].to_f64(), d.h_in, d.w_in);
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for c in 0..channels {
+            let gv = grad[c * plane_out + p].to_f64();
+            if gv == 0.0 {
+                continue;
+            }
+            if let Some(dst_img) = dst_img.as_deref_mut() {
+                let plane = &mut dst_img[c * plane_in..(c + 1) * plane_in];
+                for k in 0..4 {
+                    let i = t.idx[k];
+                    plane[i] = T::from_f64(plane[i].to_f64() + gv * t.w[k]);
+                }
+            }
+            if want_pix {
+                let plane = &src[c * plane_in..(c + 1) * plane_in];
+                let v: [f64; 4] = std::array::from_fn(|k| plane[t.idx[k]].to_f64() * t.inside[k]);
+                sx += gv * ((1.0 - t.fy) * (v[1] - v[0]) + t.fy * (v[3] - v[2]));
+                sy += gv * ((1.0 - t.fx) * (v[2] - v[0]) + t.fx * (v[3] - v[1]));
+            }
+        }
+        if let Some(dst_pix) = dst_pix.as_deref_mut() {
+            dst_pix[p] = T::from_f64(sx);
+            dst_pix[plane_out + p] = T::from_f64(sy);
+        }
+    }
 }
 
 fn forward(image: FlexTensor, pix: FlexTensor) -> FlexTensor {
@@ -292,12 +341,15 @@ mod tests {
     #[test]
     fn forward_matches_grid_sample() {
         let dev = cpu();
-        let image = Tensor::<4>::random([2, 3, 9, 13], Distribution::Uniform(-1.0, 1.0), &dev).cast(burn::tensor::DType::F64);
-        let pix = coordinates(2, 7, 11, 9, 13, &dev);
-        assert!(supported(&image, &pix));
-        let (ours, theirs) = (to_vec(sample(image.clone(), pix.clone())), to_vec(reference(image, pix)));
-        let max = max_abs_diff(&ours, &theirs);
-        assert!(max < 1e-12, "max difference {max}");
+        // 3 channels (an image), 1 (a depth map), 4 (a count the loop does not unroll).
+        for channels in [3, 1, 4] {
+            let image = Tensor::<4>::random([2, channels, 9, 13], Distribution::Uniform(-1.0, 1.0), &dev).cast(burn::tensor::DType::F64);
+            let pix = coordinates(2, 7, 11, 9, 13, &dev);
+            assert!(supported(&image, &pix));
+            let (ours, theirs) = (to_vec(sample(image.clone(), pix.clone())), to_vec(reference(image, pix)));
+            let max = max_abs_diff(&ours, &theirs);
+            assert!(max < 1e-12, "{channels} channels: max difference {max}");
+        }
     }
 
     #[test]
@@ -308,13 +360,21 @@ mod tests {
         assert_eq!(to_vec(sample(image, pix)), [0.0, 0.0, 0.0]);
     }
 
+    /// Both gradients against grid_sample's, with 3 channels (an image), 1 (a depth map)
+    /// and 4 (a count the backward does not unroll).
     #[test]
     fn gradients_match_grid_sample_on_autodiff() {
+        for channels in [3, 1, 4] {
+            gradients_match_grid_sample_with(channels);
+        }
+    }
+
+    fn gradients_match_grid_sample_with(channels: usize) {
         let dev = cpu().autodiff();
         let host = cpu();
-        let img0 = Tensor::<4>::random([2, 3, 9, 13], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
+        let img0 = Tensor::<4>::random([2, channels, 9, 13], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
         let pix0 = coordinates(2, 7, 11, 9, 13, &host);
-        let weights = Tensor::<4>::random([2, 3, 7, 11], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
+        let weights = Tensor::<4>::random([2, channels, 7, 11], Distribution::Uniform(-1.0, 1.0), &host).cast(burn::tensor::DType::F64);
         let run = |fast: bool| {
             let img = Tensor::<4>::from_data(img0.to_data(), (&dev, F64)).require_grad();
             let pix = Tensor::<4>::from_data(pix0.to_data(), (&dev, F64)).require_grad();
@@ -326,10 +386,10 @@ mod tests {
         let (gi, gp) = run(true);
         let (ri, rp) = run(false);
         let diff = max_abs_diff;
-        assert!(diff(&gi, &ri) < 1e-12, "image gradient differs by {}", diff(&gi, &ri));
+        assert!(diff(&gi, &ri) < 1e-12, "{channels} channels: image gradient differs by {}", diff(&gi, &ri));
         // grid_sample's coordinate gradient is taken through the normalisation; at the
         // far-outside and exactly-on-the-last-pixel samples both give 0 or agree.
-        assert!(diff(&gp, &rp) < 1e-9, "coordinate gradient differs by {}", diff(&gp, &rp));
+        assert!(diff(&gp, &rp) < 1e-9, "{channels} channels: coordinate gradient differs by {}", diff(&gp, &rp));
         assert!(gp.iter().any(|v| v.abs() > 1e-3));
     }
 
