@@ -26,7 +26,10 @@ use burn::nn::BatchNorm;
 use burn::tensor::Tensor;
 use rayon::prelude::*;
 
-use crate::cpu::{Real, as_f32, by_dtype, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
+use crate::cpu::{Real, by_dtype, generic_forced, new_tensor, relu_of, runs_on_cpu_kernels, slice, through_relu};
+
+#[cfg(target_arch = "x86_64")]
+use crate::cpu::as_f32;
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -181,6 +184,18 @@ fn channel_sums<T: Real, const M: usize>(data: [&[T]; M], p: Planes, c: usize, t
         plane_sums(data.map(|d| &d[(b * p.c + c) * p.hw..][..p.hw]), &mut acc, term);
     }
     (acc[0].iter().sum(), acc[1].iter().sum())
+}
+
+/// The output gradient `g` through a ReLU whose output was `o`: `g` where `o > 0`, else
+/// +0 (NaN outputs included).
+fn relu_masked<T: Real>(g: T, o: T) -> T {
+    if o > T::default() { g } else { T::default() }
+}
+
+/// One value's terms of the backward's per-channel sums: `(g, g (x - mean))` in f64, the
+/// product rounded before it is summed.
+fn backward_terms<T: Real>(g: T, x: T, mean: f64) -> (f64, f64) {
+    (g.to_f64(), g.to_f64() * (x.to_f64() - mean))
 }
 
 /// The backward's `(Σ g, Σ g (x - mean))` of channel `c` (`g` the output gradient `dys`,
@@ -371,7 +386,7 @@ fn backward_typed<T: Real>(
     let p = Planes::of(x);
     let (xs, gs, dys) = (slice::<T>(x), slice::<T>(gamma), slice::<T>(dy));
     let inv: Vec<f64> = stats.var.iter().map(|v| 1.0 / (v + stats.epsilon).sqrt()).collect();
-    let masked = |g: T, o: T| if o > T::default() { g } else { T::default() };
+    let masked = relu_masked::<T>;
     // Σ g and Σ g (x - mean) per channel; Σ g xhat = inv Σ g (x - mean).
     let sums: Vec<(f64, f64)> = (0..p.c)
         .into_par_iter()
@@ -381,7 +396,7 @@ fn backward_typed<T: Real>(
             if let Some(sums) = backward_channel_sums_avx2(xs, dys, relu_out.map(slice::<T>), p, c, m) {
                 return sums;
             }
-            let term = |g: T, v: T| (g.to_f64(), g.to_f64() * (v.to_f64() - m));
+            let term = |g: T, v: T| backward_terms(g, v, m);
             match relu_out {
                 Some(o) => channel_sums([xs, dys, slice::<T>(o)], p, c, |[v, g, o]| term(masked(g, o), v)),
                 None => channel_sums([xs, dys], p, c, |[v, g]| term(g, v)),
@@ -561,10 +576,9 @@ mod tests {
             dys.iter_mut().step_by(13).for_each(|g| *g = -0.0);
             for ch in 0..c {
                 let m = 0.37 + ch as f64;
-                let term = |g: f32, v: f32| (g.to_f64(), g.to_f64() * (v.to_f64() - m));
-                let masked = |g: f32, o: f32| if o > 0.0 { g } else { 0.0 };
-                let generic_masked = channel_sums([&xs[..], &dys, &outs], p, ch, |[v, g, o]| term(masked(g, o), v));
-                let generic_plain = channel_sums([&xs[..], &dys], p, ch, |[v, g]| term(g, v));
+                // The generic path's own terms and mask (as `backward_typed` sums them).
+                let generic_masked = channel_sums([&xs[..], &dys, &outs], p, ch, |[v, g, o]| backward_terms(relu_masked(g, o), v, m));
+                let generic_plain = channel_sums([&xs[..], &dys], p, ch, |[v, g]| backward_terms(g, v, m));
                 let ours_masked = backward_channel_sums_avx2(&xs, &dys, Some(&outs), p, ch, m).expect("f32 on AVX2");
                 let ours_plain = backward_channel_sums_avx2(&xs, &dys, None, p, ch, m).expect("f32 on AVX2");
                 let bits = |s: (f64, f64)| (s.0.to_bits(), s.1.to_bits());

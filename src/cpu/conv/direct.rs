@@ -30,7 +30,7 @@
 //! cycles at 2 per cycle needs 10 independent chains, which the 8 of 4 channels left
 //! short; 2 and 1 channels by 32 pixels), weight-gradient blocks of 6 or 4 channels by
 //! 2 taps, 2 by 4 or 1 by 6, and masked loads and stores (`vmaskmovps`) only in a row's
-//! last partial vector (the vectors inside the row keep no masks in registers). The
+//! last partial block (the blocks before it keep no masks in registers). The
 //! blocking changes no result: each output and each weight-gradient sum is accumulated
 //! in the same order whatever the block.
 

@@ -335,6 +335,36 @@ fn direct_kernels_match_an_f64_reference() {
     }
 }
 
+/// The channel blocks change no bit: each output channel of a direct convolution (and
+/// each channel's weight gradient) equals, bit for bit, the same channel convolved on
+/// its own (a one-channel block), whatever block it fell in, on every kernel set this
+/// CPU runs. (The f64 reference above bounds the error; this pins the order of the
+/// sums, which the results of training depend on.)
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn direct_kernels_channel_blocks_change_no_bit() {
+    for isa in direct::Isa::detected() {
+        for (case, (b, ci, co, k, st, p, h, w)) in DIRECT_CASES.into_iter().enumerate().filter(|(_, c)| c.2 > 1) {
+            let g = Geom::from_sizes([b, ci, h, w], [co, k[0], k[1]], st, p);
+            let (n, kk) = (g.n(), g.k());
+            let (xs, ws, bs) = (values(b * ci * h * w, case), values(co * kk, case + 50), values(co, case + 90));
+            let (res, dy) = (values(b * co * n, case + 130), values(b * co * n, case + 170));
+            let one = Geom::from_sizes([b, ci, h, w], [1, k[0], k[1]], st, p);
+            let channel = |v: &[f32], j: usize| -> Vec<f32> { (0..b).flat_map(|i| v[(i * co + j) * n..][..n].to_vec()).collect() };
+            let all = direct::convolve_with(isa, &xs, &ws, Some(&bs), Some(&res), true, &g).expect("direct forward");
+            let all_dw = direct::weight_grad_with(isa, &xs, &dy, &g).expect("direct weight gradient");
+            for j in 0..co {
+                let alone = direct::convolve_with(isa, &xs, &ws[j * kk..][..kk], Some(&bs[j..=j]), Some(&channel(&res, j)), true, &one)
+                    .expect("direct forward, one channel");
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&channel(&all, j)), bits(&alone), "{isa:?}, case {case}: forward channel {j} of {co}");
+                let alone_dw = direct::weight_grad_with(isa, &xs, &channel(&dy, j), &one).expect("direct weight gradient, one channel");
+                assert_eq!(bits(&all_dw[j * kk..][..kk]), bits(&alone_dw), "{isa:?}, case {case}: weight gradient channel {j} of {co}");
+            }
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn direct_kernels_leave_other_geometries_to_the_gemm() {

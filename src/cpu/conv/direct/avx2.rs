@@ -1,7 +1,8 @@
 //! The direct kernels on AVX2 with FMA: 8-lane vectors and 16 registers, for CPUs
-//! without AVX-512 (see the parent module). A vector's lanes past the end of an output
-//! row are masked (`vmaskmovps`, which neither reads nor faults for masked lanes); the
-//! vectors inside the row use plain unaligned loads and stores.
+//! without AVX-512 (see the parent module). A row's last partial block (the forward's
+//! 16 or 32 pixels, the weight gradient's 8) is masked (`vmaskmovps`, which neither
+//! reads nor faults for masked lanes); the blocks before it use plain unaligned loads
+//! and stores.
 
 use std::arch::x86_64::*;
 
