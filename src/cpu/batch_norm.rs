@@ -386,7 +386,6 @@ fn backward_typed<T: Real>(
     let p = Planes::of(x);
     let (xs, gs, dys) = (slice::<T>(x), slice::<T>(gamma), slice::<T>(dy));
     let inv: Vec<f64> = stats.var.iter().map(|v| 1.0 / (v + stats.epsilon).sqrt()).collect();
-    let masked = relu_masked::<T>;
     // Σ g and Σ g (x - mean) per channel; Σ g xhat = inv Σ g (x - mean).
     let sums: Vec<(f64, f64)> = (0..p.c)
         .into_par_iter()
@@ -396,10 +395,9 @@ fn backward_typed<T: Real>(
             if let Some(sums) = backward_channel_sums_avx2(xs, dys, relu_out.map(slice::<T>), p, c, m) {
                 return sums;
             }
-            let term = |g: T, v: T| backward_terms(g, v, m);
             match relu_out {
-                Some(o) => channel_sums([xs, dys, slice::<T>(o)], p, c, |[v, g, o]| term(masked(g, o), v)),
-                None => channel_sums([xs, dys], p, c, |[v, g]| term(g, v)),
+                Some(o) => channel_sums([xs, dys, slice::<T>(o)], p, c, |[v, g, o]| backward_terms(relu_masked(g, o), v, m)),
+                None => channel_sums([xs, dys], p, c, |[v, g]| backward_terms(g, v, m)),
             }
         })
         .collect();
@@ -414,7 +412,7 @@ fn backward_typed<T: Real>(
     let dx = match relu_out {
         Some(o) => map_planes([xs, dys, slice::<T>(o)], p, |c| {
             let d = dx_of(c);
-            move |[v, g, o]| d(v, masked(g, o))
+            move |[v, g, o]| d(v, relu_masked(g, o))
         }),
         None => map_planes([xs, dys], p, |c| {
             let d = dx_of(c);

@@ -171,7 +171,6 @@ fn backward_typed<T: Real>(
             pix: item(pix_s, b, 2 * plane_out),
             dst_img,
             dst_pix,
-            want_pix,
         };
         // The image's 3 channels and a depth map's 1 as constants: their channel loop
         // unrolled keeps a sample's sums in registers (the loop over a run-time count
@@ -212,8 +211,8 @@ struct Item<'a, T> {
     grad: &'a [T],
     pix: &'a [T],
     dst_img: Option<&'a mut [T]>,
+    /// Where the coordinate gradient goes; `None` where it is not asked for.
     dst_pix: Option<&'a mut [T]>,
-    want_pix: bool,
 }
 
 /// Both gradients of one batch item of `channels` (= `d.c`) planes, sample by sample in
@@ -221,7 +220,8 @@ struct Item<'a, T> {
 /// operations and their order are the same for any count).
 #[inline(always)]
 fn backward_item<T: Real>(item: Item<'_, T>, channels: usize, d: &Dims) {
-    let Item { src, grad, pix, mut dst_img, mut dst_pix, want_pix } = item;
+    let Item { src, grad, pix, mut dst_img, mut dst_pix } = item;
+    let want_pix = dst_pix.is_some();
     let (plane_in, plane_out) = (d.h_in * d.w_in, d.h_out * d.w_out);
     let (xs, ys) = pix.split_at(plane_out);
     for p in 0..plane_out {

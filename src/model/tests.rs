@@ -119,7 +119,7 @@ fn folded_networks_equal_unfolded_in_inference() {
 #[test]
 fn bf16_inference_stays_close_to_f32() {
     for (encoder, [h, w]) in [(EncoderKind::Tiny, [64, 96]), (EncoderKind::Resnet50, [64, 96])] {
-        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w, pose_batch_norm: true };
+        let config = ModelConfig { seq_len: 3, height: h, width: w, ..ModelConfig::new(encoder) };
         let f32_net = config.init(&cpu()).for_inference(crate::model::Precision::F32);
         let bf16_net = f32_net.to_bf16();
         let x = random_images(2, h, w);
@@ -364,7 +364,7 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
     // f64, where batch norm over a few pixels per channel (the deepest layers) does not
     // amplify f32 rounding.
     for (encoder, [b, h, w]) in [(EncoderKind::Tiny, [2, 64, 96]), (EncoderKind::Resnet50, [1, 64, 64])] {
-        let config = ModelConfig { depth: DepthNetConfig::new(encoder), seq_len: 3, height: h, width: w, pose_batch_norm: true };
+        let config = ModelConfig { seq_len: 3, height: h, width: w, ..ModelConfig::new(encoder) };
         let model = config.init(&ad).map(&mut ToF64);
         let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, burn::tensor::DType::F64));
         let snippet = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x.clone().flip([2])], 1);

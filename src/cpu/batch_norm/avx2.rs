@@ -67,19 +67,11 @@ pub(super) unsafe fn backward_plane_sums(x: &[f32], dy: &[f32], relu_out: Option
         _mm256_storeu_pd(acc[1].as_mut_ptr(), sb_lo);
         _mm256_storeu_pd(acc[1].as_mut_ptr().add(4), sb_hi);
     }
+    // The tail through the generic path's own mask and terms.
     for j in full..n {
-        let g = match relu_out {
-            Some(o) => {
-                if o[j] > 0.0 {
-                    dy[j]
-                } else {
-                    0.0
-                }
-            }
-            None => dy[j],
-        };
-        let g = f64::from(g);
-        acc[0][0] += g;
-        acc[1][0] += g * (f64::from(x[j]) - mean);
+        let g = relu_out.map_or(dy[j], |o| super::relu_masked(dy[j], o[j]));
+        let (a, b) = super::backward_terms(g, x[j], mean);
+        acc[0][0] += a;
+        acc[1][0] += b;
     }
 }
