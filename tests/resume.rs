@@ -116,3 +116,35 @@ fn resume_restores_the_weight_average() {
     let max_diff = max_abs_diff(&averaged, &resumed);
     assert!(max_diff < 1e-4, "the resumed average differs from the uninterrupted run's by {max_diff}");
 }
+
+/// A bf16 run (`precision = "bf16"`) records its precision, resumes to the same weights
+/// as its uninterrupted twin, and ends near, but not at, the f32 run's weights.
+#[test]
+fn bf16_training_resumes_and_stays_near_the_f32_run() {
+    let _serial = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let f32_run = eight_step_config(dir.path());
+    let a = train(&f32_run, &TrainInvocation::default()).unwrap();
+    let mut straight = f32_run.clone();
+    straight.precision = indoor_geonet::model::Precision::Bf16;
+    straight.out_dir = dir.path().join("bf16");
+    let b = train(&straight, &TrainInvocation::default()).unwrap();
+    let recorded = std::fs::read_to_string(straight.out_dir.join("config.toml")).unwrap();
+    assert!(recorded.lines().any(|l| l.trim() == "precision = \"bf16\""), "{recorded}");
+    let (w32, w16) = (weights(&a.model_path), weights(&b.model_path));
+    let rms = |a: &[f32], b: &[f32]| (a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
+    let apart = rms(&w32, &w16);
+    let moved = rms(&w32, &weights(&checkpoint_paths(&f32_run.out_dir.join("checkpoints"), 4)[0]));
+    // bf16's weights differ from f32's, by less than f32's last four steps moved them.
+    assert!(apart > 0.0 && apart < moved, "bf16 and f32 weights differ by {apart} (RMS); four steps move them by {moved}");
+
+    let mut first = straight.clone();
+    first.out_dir = dir.path().join("bf16-resumed");
+    first.max_steps = 4;
+    train(&first, &TrainInvocation::default()).unwrap();
+    let mut second = first.clone();
+    second.max_steps = 8;
+    let c = train(&second, &TrainInvocation { resume: true, progress: false }).unwrap();
+    let max_diff = max_abs_diff(&w16, &weights(&c.model_path));
+    assert!(max_diff < 1e-4, "the resumed bf16 run differs from the uninterrupted one by {max_diff}");
+}

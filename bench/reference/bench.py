@@ -37,6 +37,8 @@ CASES = [
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
+    "train_step_resnet50_n5_b4_bf16",
+    "train_step_tiny_n3_b4_bf16",
     "adam_step_resnet50_n5",
 ]
 DATA_CASE = "data_loading"
@@ -144,8 +146,11 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
         seconds, samples = timed(iterations, step), b
         peak = peak_mib()
         gflop = count_gflop(step)
-    elif case in ("train_step_resnet50_n5_b4", "train_step_tiny_n3_b4"):
+    elif case in ("train_step_resnet50_n5_b4", "train_step_tiny_n3_b4", "train_step_resnet50_n5_b4_bf16",
+                  "train_step_tiny_n3_b4_bf16"):
         encoder, n = ("resnet50", 5) if "resnet50" in case else ("tiny", 3)
+        bf16 = case.endswith("_bf16")
+        extra["autocast_bf16"] = bf16
         model = g.GeoNetModel(encoder, n, H, W).train()
         optim = g.make_adam(model, 2e-4, adam_impl)
         extra["adam"] = adam_impl
@@ -153,14 +158,16 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
         config = g.LossConfig()
 
         def step():
-            g.optimisation_step(model, optim, frames, k_full, config)
+            g.optimisation_step(model, optim, frames, k_full, config, bf16=bf16)
 
         seconds, samples = timed(iterations, step), 4
         peak = peak_mib()
 
         def fwd_bwd():
             model.zero_grad(set_to_none=True)
-            g.batch_losses(model, frames, k_full, config)["total"].backward()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                terms = g.batch_losses(model, frames, k_full, config)
+            terms["total"].backward()
 
         gflop = count_gflop(fwd_bwd)
     elif case == "adam_step_resnet50_n5":

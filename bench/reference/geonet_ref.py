@@ -694,10 +694,13 @@ def make_adam(model: nn.Module, lr: float = 2e-4, impl: str = "default"):
     return torch.optim.Adam(model.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0, **kwargs)
 
 
-def optimisation_step(model: GeoNetModel, optim, frames, intrinsics, config: LossConfig, depth_gt=None):
+def optimisation_step(model: GeoNetModel, optim, frames, intrinsics, config: LossConfig, depth_gt=None, bf16=False):
     """mod.rs optimisation_step: losses, the five terms read back and checked finite,
-    backward, the gradient norm checked finite, then Adam. Returns (terms, grad_norm)."""
-    terms = batch_losses(model, frames, intrinsics, config, depth_gt)
+    backward, the gradient norm checked finite, then Adam. Returns (terms, grad_norm).
+    `bf16`: the forward (networks and losses) under CPU autocast to bfloat16, PyTorch's
+    own mixed-precision recipe (the counterpart of `train --precision bf16`)."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        terms = batch_losses(model, frames, intrinsics, config, depth_gt)
     values = torch.stack([terms[n].reshape(()) for n in TERM_NAMES]).tolist()
     for i in (1, 2, 3, 4, 0):
         if not math.isfinite(values[i]):

@@ -97,6 +97,12 @@ if [ -z "$KNOWN" ]; then
 fi
 if [ -z "$CASES" ]; then
   CASES=$(echo "$KNOWN" | tr ',' '\n' | paste -sd, -)
+  # Without AMX, PyTorch's autocast emulates bf16 convolutions (30-90x slower than f32,
+  # a ResNet-50 training step for minutes): the bf16 training cases only where asked.
+  if ! grep -qw amx_bf16 /proc/cpuinfo 2>/dev/null; then
+    CASES=$(echo "$CASES" | tr ',' '\n' | grep -v '^train_step_.*_bf16$' | paste -sd, -)
+    echo "run.sh: no AMX: the bf16 training cases are left out unless named in --cases" >&2
+  fi
   case ",$CASES," in *,data_loading,*) ;; *) CASES="$CASES,data_loading" ;; esac
 fi
 OURS_CASES=$(echo "$CASES" | tr ',' '\n' | grep -Fx -f <(echo "$KNOWN" | tr ',' '\n') | paste -sd, - || true)

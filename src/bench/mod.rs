@@ -24,7 +24,7 @@ mod compare;
 pub use compare::{DeviceComparison, compare_devices};
 
 /// The benchmark cases.
-pub const CASES: [&str; 13] = [
+pub const CASES: [&str; 15] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
@@ -36,6 +36,8 @@ pub const CASES: [&str; 13] = [
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
+    "train_step_resnet50_n5_b4_bf16",
+    "train_step_tiny_n3_b4_bf16",
     "adam_step_resnet50_n5",
     "data_loading",
 ];
@@ -181,7 +183,9 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             });
             (s, b)
         }
-        "train_step_resnet50_n5_b4" | "train_step_tiny_n3_b4" => {
+        "train_step_resnet50_n5_b4" | "train_step_tiny_n3_b4" | "train_step_resnet50_n5_b4_bf16" | "train_step_tiny_n3_b4_bf16" => {
+            // `_bf16`: the products in bf16, as `train --precision bf16`.
+            let bf16 = case.ends_with("_bf16");
             let ad = device.clone().autodiff();
             let (encoder, n) = if case.contains("resnet50") { (EncoderKind::Resnet50, 5) } else { (EncoderKind::Tiny, 3) };
             let mut config = ModelConfig::new(encoder);
@@ -193,7 +197,8 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             let mut failure = None;
             let s = time(iterations, || {
                 let m = model.take().expect("model");
-                match optimisation_step(m.clone(), &mut optim, &batch, &loss, LearningRates::uniform(2e-4), 1, "bench") {
+                let step = || optimisation_step(m.clone(), &mut optim, &batch, &loss, LearningRates::uniform(2e-4), 1, "bench");
+                match crate::model::with_bf16_products(bf16, step) {
                     Ok((next, _)) => model = Some(next),
                     Err(e) => {
                         failure = Some(e);

@@ -30,6 +30,10 @@ pub struct TrainArgs {
     /// wgpu:cpu, cuda:N.
     #[arg(long)]
     pub device: Option<crate::device::DeviceSpec>,
+    /// The convolutions' arithmetic (overrides the configuration's `precision`): f32,
+    /// or bf16 mixed precision (cpu device only).
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::model::Precision>,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -41,6 +45,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if let Some(device) = args.device {
         config.device = device;
     }
+    if let Some(precision) = args.precision {
+        config.precision = precision;
+    }
+    config.validate()?;
     if args.print_config {
         print!("{}", config.to_toml());
         return Ok(());

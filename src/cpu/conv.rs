@@ -21,7 +21,9 @@
 //! kernel, of a strided one `W^T dY` per image followed by col2im. Other backends (wgpu,
 //! CUDA), dtypes other than f32 / f64, and grouped, dilated or asymmetrically padded
 //! convolutions are `None` from [`try_conv2d`] and keep burn's `Conv2d::forward`; the
-//! results equal it to rounding (tested).
+//! results equal it to rounding (tested). Inside [`with_bf16_products`] (`train
+//! --precision bf16`) an f32 convolution rounds its input, weight and output gradient to
+//! bf16 before the same kernels (`rounding`).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -43,10 +45,13 @@ mod compute;
 #[cfg(target_arch = "x86_64")]
 mod direct;
 mod geom;
+mod rounding;
 mod tiles;
 
 use compute::{backward_typed, forward_typed};
 use geom::Geom;
+pub use rounding::with_bf16_products;
+use rounding::{bf16_products, rounded_to_bf16};
 
 /// The convolution as a backend operation.
 #[backend_extension(Flex, Autodiff)]
@@ -54,7 +59,8 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
     /// Convolves `x` `[B, C_in, H, W]` with `weight` `[C_out, C_in, kh, kw]`, adds `bias`
     /// `[C_out]`, then applies a ReLU where `relu`. `stride` and symmetric zero
     /// `padding` are `[rows, columns]`. Output `[B, C_out, (H + 2 pad - kh) / stride + 1,
-    /// (W + 2 pad - kw) / stride + 1]`.
+    /// (W + 2 pad - kw) / stride + 1]`. With `bf16` (f32 tensors) the products are
+    /// formed from bf16-rounded operands, forward and backward ([`with_bf16_products`]).
     fn conv2d_gemm(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -62,6 +68,7 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
         relu: bool,
         stride: [usize; 2],
         padding: [usize; 2],
+        bf16: bool,
     ) -> FloatTensor<Self>;
 
     /// [`Self::conv2d_gemm`] with `residual` (the output's shape) added before the ReLU.
@@ -73,6 +80,7 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
         relu: bool,
         stride: [usize; 2],
         padding: [usize; 2],
+        bf16: bool,
     ) -> FloatTensor<Self>;
 }
 
@@ -93,6 +101,8 @@ pub trait Conv2dGemmBackend: burn::backend::Backend {
 /// direct kernel takes (the disparity heads, the narrow full-resolution layers), which
 /// run it in f32 with the weight widened (faster there, and their input is not rounded
 /// to bf16); without AMX a bf16 weight is `None`.
+///
+/// Inside [`with_bf16_products`] an f32 convolution forms its products in bf16.
 pub fn try_conv2d(conv: &Conv2d, x: &Tensor<4>, residual: Option<&Tensor<4>>, relu: bool) -> Option<Tensor<4>> {
     let weight = conv.weight.val();
     let padding = dedicated(conv, x, &weight, residual)?;
@@ -100,12 +110,14 @@ pub fn try_conv2d(conv: &Conv2d, x: &Tensor<4>, residual: Option<&Tensor<4>>, re
         Some(b) => b.val(),
         None => Tensor::zeros([conv.weight.dims()[0]], (&x.device(), x.dtype())),
     };
+    let bf16 = bf16_products() && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
     let (x, weight, bias) = (x.clone().into_dispatch(), weight.into_dispatch(), bias.into_dispatch());
+    let stride = conv.stride;
     Some(Tensor::from_dispatch(match residual {
         Some(r) => {
-            <Dispatch as Conv2dGemmBackend>::conv2d_gemm_residual(x, weight, bias, r.clone().into_dispatch(), relu, conv.stride, padding)
+            <Dispatch as Conv2dGemmBackend>::conv2d_gemm_residual(x, weight, bias, r.clone().into_dispatch(), relu, stride, padding, bf16)
         }
-        None => <Dispatch as Conv2dGemmBackend>::conv2d_gemm(x, weight, bias, relu, conv.stride, padding),
+        None => <Dispatch as Conv2dGemmBackend>::conv2d_gemm(x, weight, bias, relu, stride, padding, bf16),
     }))
 }
 
@@ -116,6 +128,13 @@ pub fn bf16_available() -> bool {
     return amx::available();
     #[cfg(not(target_arch = "x86_64"))]
     false
+}
+
+/// Whether [`with_bf16_products`] reaches the convolutions: the dedicated kernel not
+/// switched off (`INDOOR_GEONET_GENERIC_KERNELS`, `INDOOR_GEONET_BURN_CONV`), for burn's
+/// convolution has no bf16 products.
+pub fn bf16_products_supported() -> bool {
+    !generic_forced() && !burn_conv_selected()
 }
 
 /// The padding `[rows, columns]` where the dedicated kernel runs this convolution (see
@@ -172,8 +191,22 @@ fn forward(
     by_dtype!(forward_typed, x.dtype(), &x, &weight, &bias, residual.as_ref(), relu, &g)
 }
 
+/// `x` and `weight` rounded to bf16 values where `bf16` (see [`with_bf16_products`]).
+fn operands(x: FlexTensor, weight: FlexTensor, bf16: bool) -> (FlexTensor, FlexTensor) {
+    if bf16 { (rounded_to_bf16(x), rounded_to_bf16(weight)) } else { (x, weight) }
+}
+
 impl Conv2dGemmBackend for Flex {
-    fn conv2d_gemm(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, relu: bool, stride: [usize; 2], padding: [usize; 2]) -> FlexTensor {
+    fn conv2d_gemm(
+        x: FlexTensor,
+        weight: FlexTensor,
+        bias: FlexTensor,
+        relu: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+        bf16: bool,
+    ) -> FlexTensor {
+        let (x, weight) = operands(x, weight, bf16);
         forward(&x, &weight, &bias, None, relu, stride, padding)
     }
 
@@ -185,7 +218,9 @@ impl Conv2dGemmBackend for Flex {
         relu: bool,
         stride: [usize; 2],
         padding: [usize; 2],
+        bf16: bool,
     ) -> FlexTensor {
+        let (x, weight) = operands(x, weight, bf16);
         forward(&x, &weight, &bias, Some(&residual), relu, stride, padding)
     }
 }
@@ -196,26 +231,29 @@ impl Conv2dGemmBackend for Flex {
 struct Conv2dGemmBackward<const N: usize>;
 
 /// What the backward keeps: the input and weight (contiguous, Arc clones of their
-/// storage), the output where a ReLU followed (its mask), stride and padding.
-type SavedConv = (FlexTensor, FlexTensor, Option<FlexTensor>, [usize; 2], [usize; 2]);
+/// storage, or their bf16-rounded copies), the output where a ReLU followed (its mask),
+/// stride, padding and whether the products are bf16 ([`with_bf16_products`]).
+type SavedConv = (FlexTensor, FlexTensor, Option<FlexTensor>, [usize; 2], [usize; 2], bool);
 
 impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
     type State = SavedConv;
 
     fn backward(self, ops: Ops<Self::State, N>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
-        let (x, weight, out, stride, padding) = ops.state;
+        let (x, weight, out, stride, padding, bf16) = ops.state;
         let g = Geom::new(&x, &weight, stride, padding);
         let dtype = x.dtype();
         let dy = match &out {
             Some(out) => by_dtype!(through_relu, dtype, &dy, out),
             None => dy,
         };
+        // The residual's gradient is dY itself; the products take it rounded.
+        let dy_products = if bf16 { rounded_to_bf16(dy.clone()) } else { dy.clone() };
         let parents = ops.parents;
         let want = [parents[0].is_some(), parents[1].is_some(), parents[2].is_some()];
         let result = match dtype {
-            burn::backend::DType::F32 => backward_typed::<f32>(&x, &weight, slice(&dy), &g, want),
-            burn::backend::DType::F64 => backward_typed::<f64>(&x, &weight, slice(&dy), &g, want),
+            burn::backend::DType::F32 => backward_typed::<f32>(&x, &weight, slice(&dy_products), &g, want),
+            burn::backend::DType::F64 => backward_typed::<f64>(&x, &weight, slice(&dy_products), &g, want),
             other => panic!("the CPU kernels support f32 and f64, got {other:?}"),
         };
         let mut pairs = vec![(parents[0].clone(), result.x), (parents[1].clone(), result.weight), (parents[2].clone(), result.bias)];
@@ -231,27 +269,26 @@ impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
 }
 
 /// Runs the forward under autodiff with `N` parents: `nodes` are the parents' graph
-/// nodes, the output kept for the backward where a ReLU follows.
+/// nodes, `[x, weight]` their values, the output kept for the backward where a ReLU
+/// follows.
 fn tracked<C: CheckpointStrategy, const N: usize>(
     nodes: [NodeGuard; N],
-    x: &FloatTensor<Autodiff<Flex, C>>,
-    weight: &FloatTensor<Autodiff<Flex, C>>,
+    [x, weight]: [FlexTensor; 2],
     inputs: (FlexTensor, Option<FlexTensor>),
     relu: bool,
     stride: [usize; 2],
     padding: [usize; 2],
+    bf16: bool,
 ) -> FloatTensor<Autodiff<Flex, C>> {
     let (bias, residual) = inputs;
+    let (x, weight) = operands(x, weight, bf16);
     match Conv2dGemmBackward::<N>.prepare::<C>(nodes).compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
-            let x = x.primitive().to_contiguous();
-            let weight = weight.primitive().to_contiguous();
+            let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
             let out = forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding);
-            prep.finish((x, weight, relu.then(|| out.clone()), stride, padding), out)
+            prep.finish((x, weight, relu.then(|| out.clone()), stride, padding, bf16), out)
         }
-        OpsKind::UnTracked(prep) => {
-            prep.finish(forward(x.primitive(), weight.primitive(), &bias, residual.as_ref(), relu, stride, padding))
-        }
+        OpsKind::UnTracked(prep) => prep.finish(forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding)),
     }
 }
 
@@ -263,9 +300,18 @@ impl<C: CheckpointStrategy> Conv2dGemmBackend for Autodiff<Flex, C> {
         relu: bool,
         stride: [usize; 2],
         padding: [usize; 2],
+        bf16: bool,
     ) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node(), bias.node()];
-        tracked::<C, 3>(nodes, &x, &weight, (bias.into_primitive(), None), relu, stride, padding)
+        tracked::<C, 3>(
+            nodes,
+            [x.primitive().clone(), weight.primitive().clone()],
+            (bias.into_primitive(), None),
+            relu,
+            stride,
+            padding,
+            bf16,
+        )
     }
 
     fn conv2d_gemm_residual(
@@ -276,9 +322,11 @@ impl<C: CheckpointStrategy> Conv2dGemmBackend for Autodiff<Flex, C> {
         relu: bool,
         stride: [usize; 2],
         padding: [usize; 2],
+        bf16: bool,
     ) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node(), bias.node(), residual.node()];
-        tracked::<C, 4>(nodes, &x, &weight, (bias.into_primitive(), Some(residual.into_primitive())), relu, stride, padding)
+        let inputs = (bias.into_primitive(), Some(residual.into_primitive()));
+        tracked::<C, 4>(nodes, [x.primitive().clone(), weight.primitive().clone()], inputs, relu, stride, padding, bf16)
     }
 }
 

@@ -12,7 +12,7 @@ mod rescale;
 mod resnet;
 mod summary;
 
-pub use crate::cpu::conv::bf16_available;
+pub use crate::cpu::conv::{bf16_available, bf16_products_supported, with_bf16_products};
 pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, load_checkpoint_any_size, read_checkpoint_meta, save_checkpoint};
 pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
 pub use import::{ImportReport, import_torchvision_encoder};
@@ -137,15 +137,19 @@ impl GeoNetModel {
     }
 }
 
-/// The number format of an inference network's convolution weights.
+/// The number format of the convolutions: of an inference network's weights
+/// (`predict`, `odometry`), or of a training run's products (`train`, see
+/// [`with_bf16_products`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// f32 weights and arithmetic (the trained network as is).
     #[default]
     F32,
-    /// bf16 convolution weights and products, f32 accumulation and activations
-    /// ([`GeoNetModel::to_bf16`]); about 3 significant digits per weight.
+    /// bf16 convolution products, f32 accumulation and activations. Inference: bf16
+    /// weights ([`GeoNetModel::to_bf16`]), about 3 significant digits each. Training:
+    /// f32 weights, rounded to bf16 with the inputs and output gradients where they
+    /// enter a product.
     Bf16,
 }
 

@@ -8,7 +8,7 @@ use crate::data::Rectification;
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
-use crate::model::{EncoderKind, ModelConfig};
+use crate::model::{EncoderKind, ModelConfig, Precision};
 
 /// Training with or without ground-truth depth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -193,6 +193,11 @@ pub struct TrainConfig {
     pub device: DeviceSpec,
     /// Worker threads for the tensor backend and data loading (0 = all cores).
     pub threads: usize,
+    /// The convolutions' arithmetic: `f32`, or `bf16` mixed precision (products of
+    /// bf16-rounded inputs, weights and output gradients, accumulated in f32; master
+    /// weights, Adam's state, batch norms and the losses f32; no loss scaling, bf16
+    /// having f32's exponent range). `cpu` device only; see `docs/training.md`.
+    pub precision: Precision,
     /// Samples per batch (paper: 4).
     pub batch_size: usize,
     /// Passes over the training split (paper: 20).
@@ -268,6 +273,7 @@ impl Default for TrainConfig {
             seed: 0,
             device: DeviceSpec::Cpu,
             threads: 0,
+            precision: Precision::F32,
             batch_size: 4,
             epochs: 20,
             max_steps: 0,
@@ -390,6 +396,12 @@ impl TrainConfig {
                 format!("must be 0 (off) to 30 degrees, the largest extra turn of a neighbour about each axis; found {}", self.rotate_deg),
             ));
         }
+        if self.precision == Precision::Bf16 && !self.device.is_cpu() {
+            return Err(Error::invalid(
+                "precision",
+                format!("bf16 training runs on the cpu device's kernels only; found device {}", self.device),
+            ));
+        }
         if !(0.0..1.0).contains(&self.optim.ema_decay) {
             return Err(Error::invalid("optim.ema_decay", format!("must be in [0, 1) (0 = off), found {}", self.optim.ema_decay)));
         }
@@ -473,6 +485,18 @@ mod tests {
         assert_eq!(TrainConfig::default().optim.rates_at(1, 1), LearningRates::uniform(2e-4));
         let e = TrainConfig::load(None, &["optim.pose_lr_scale=-1".into()]).unwrap_err().to_string();
         assert!(e.contains("optim.pose_lr_scale") && e.contains("-1"), "{e}");
+    }
+
+    #[test]
+    fn precision_parses_and_bf16_needs_the_cpu_device() {
+        assert_eq!(TrainConfig::default().precision, Precision::F32);
+        let c = TrainConfig::load(None, &["precision=bf16".into()]).unwrap();
+        assert_eq!(c.precision, Precision::Bf16);
+        assert!(c.to_toml().lines().any(|l| l.trim() == "precision = \"bf16\""), "{}", c.to_toml());
+        let e = TrainConfig::load(None, &["precision=fp8".into()]).unwrap_err().to_string();
+        assert!(e.contains("fp8") && e.contains("bf16"), "{e}");
+        let e = TrainConfig::load(None, &["precision=bf16".into(), "device=wgpu".into()]).unwrap_err().to_string();
+        assert!(e.contains("precision") && e.contains("cpu"), "{e}");
     }
 
     #[test]

@@ -37,7 +37,9 @@ use serde_json::json;
 use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
-use crate::model::{CheckpointMeta, GeoNetModel, import_torchvision_encoder, load_checkpoint, load_checkpoint_any_size, save_checkpoint};
+use crate::model::{
+    CheckpointMeta, GeoNetModel, Precision, import_torchvision_encoder, load_checkpoint, load_checkpoint_any_size, save_checkpoint,
+};
 use run_state::{RunPosition, average_path, load_latest, prune, save_run_checkpoint};
 
 /// What a finished run left behind.
@@ -240,6 +242,18 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     if invocation.progress || !config.device.is_cpu() {
         eprintln!("device: {device_name}");
     }
+    if config.precision == Precision::Bf16 {
+        if !crate::model::bf16_products_supported() {
+            return Err(Error::invalid(
+                "precision",
+                "bf16 needs the dedicated convolution, which INDOOR_GEONET_GENERIC_KERNELS or INDOOR_GEONET_BURN_CONV switches off",
+            ));
+        }
+        eprintln!(
+            "note: precision bf16: the convolutions' products use bf16-rounded operands on the f32 kernels (the \
+             numerics of bf16 training; no AMX training kernels yet, so not faster than f32)"
+        );
+    }
     device.seed(config.seed);
     let mut model = model_config.init(&device);
     let mut rescaled_init = None;
@@ -348,15 +362,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             let batch = batch?;
             let tb = SnippetBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
             let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
-            let (next, values) = optimisation_step(
-                model,
-                &mut optim,
-                &tb,
-                &loss_config,
-                config.optim.rates_at(position.step + 1, total_steps),
-                position.step + 1,
-                &ids,
-            )?;
+            let rates = config.optim.rates_at(position.step + 1, total_steps);
+            let (next, values) = crate::model::with_bf16_products(config.precision == Precision::Bf16, || {
+                optimisation_step(model, &mut optim, &tb, &loss_config, rates, position.step + 1, &ids)
+            })?;
             model = next;
             if let Some(a) = average.as_mut() {
                 // The inference copy: it carries the batch-norm running statistics as

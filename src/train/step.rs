@@ -135,4 +135,113 @@ mod tests {
         assert!(close(encoder * encoder + decoder * decoder, gradient_sq_norm(&model.depth, &grads)));
         assert!(close(encoder * encoder + decoder * decoder + pose * pose, gradient_sq_norm(&model, &grads)));
     }
+
+    /// `|a - b|^2` over every parameter gradient of `module`, and `|b|^2`.
+    fn gradient_distance<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> [f64; 2] {
+        struct Distance<'a> {
+            grads: [&'a GradientsParams; 2],
+            sums: [f64; 2],
+        }
+        impl ModuleVisitor for Distance<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                if let (Some(a), Some(b)) = (self.grads[0].get::<D>(param.id), self.grads[1].get::<D>(param.id)) {
+                    let d = a - b.clone();
+                    self.sums[0] += (d.clone() * d).sum().into_scalar::<f64>();
+                    self.sums[1] += (b.clone() * b).sum().into_scalar::<f64>();
+                }
+            }
+        }
+        let mut v = Distance { grads: [a, b], sums: [0.0; 2] };
+        module.visit(&mut v);
+        v.sums
+    }
+
+    /// Three frames of a texture moving right by two pixels a frame, each snippet its own
+    /// texture (batch norm in training mode needs images that differ), for `snippets`
+    /// snippets, `[B, N, 3, 32, 48]` row-major.
+    fn moving_texture(snippets: usize) -> Vec<f32> {
+        (0..snippets * 3 * 3 * 32 * 48)
+            .map(|i| {
+                let (x, y, c, f, b) = (i % 48, i / 48 % 32, i / (48 * 32) % 3, i / (48 * 32 * 3) % 3, i / (48 * 32 * 9));
+                let (fx, fy) = (0.2 + 0.37 * b as f32, 0.9 - 0.29 * b as f32);
+                let (x, y) = ((x + 2 * f) as f32, y as f32);
+                let u = x * fx + y * 0.17 * fy + b as f32;
+                ((u.sin() * (y * fy + c as f32).cos()) + (x * y * 0.013 * fx).sin() * 0.5) * 0.6
+            })
+            .collect()
+    }
+
+    /// `frames` with every value multiplied by `1 + e`, `e` drawn from `U(-2^-9, 2^-9)`
+    /// (half a bf16 step: a perturbation at the resolution of bf16).
+    fn perturbed(frames: &[f32]) -> Vec<f32> {
+        frames.iter().enumerate().map(|(i, v)| v * (1.0 + ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 2f32.powi(-9))).collect()
+    }
+
+    /// `sqrt(|a - b|^2 / |b|^2)` over every parameter gradient of `module`.
+    fn relative_distance<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> f64 {
+        let [d, n] = gradient_distance(module, a, b);
+        assert!(n > 0.0, "no gradient");
+        (d / n).sqrt()
+    }
+
+    // The gradients of a freshly initialised network are ill-conditioned: batch norm in
+    // training mode divides by the spread of a few images' features, the losses' L1
+    // terms and the bilinear warp's derivative jump where a residual changes sign or a
+    // sample crosses a pixel (at initialisation the disparities are nearly flat and the
+    // warps nearly the identity). f32's own gradients move by 10-15% when the frames move
+    // by bf16's resolution (2^-9). So the tests below bound bf16's change by that of
+    // such a perturbation in f32 (1.6-2.2x it, measured; bounded at 4x), not by a fixed
+    // fraction; each kernel's rounding is tested exactly in `cpu::conv`.
+
+    #[test]
+    fn bf16_products_move_depthnets_gradients_as_bf16_noise_in_the_images_does() {
+        // A smooth objective (a fixed weighting of every disparity map) through DepthNet
+        // with its batch norms in training mode.
+        let device = burn::tensor::Device::flex().autodiff();
+        device.seed(6);
+        let model = crate::model::tiny_test_model(32, 48).init(&device);
+        // Six different images (the first frame of six snippets).
+        let frames = moving_texture(6);
+        let first: Vec<f32> = frames.chunks(9 * 32 * 48).flat_map(|s| s[..3 * 32 * 48].to_vec()).collect();
+        let grads = |images: &[f32], bf16: bool| {
+            let images = Tensor::<4>::from_data(TensorData::new(images.to_vec(), [6, 3, 32, 48]), &device);
+            let disps = crate::model::with_bf16_products(bf16, || model.depth.forward(images));
+            let objective = disps
+                .into_iter()
+                .map(|d| {
+                    let weights = d.clone().detach().mul_scalar(0.0).add_scalar(1.0).cumsum(3).sin();
+                    (d * weights).sum()
+                })
+                .reduce(|a, b| a + b)
+                .expect("disparity maps");
+            GradientsParams::from_grads(objective.backward(), &model)
+        };
+        let f32_grads = grads(&first, false);
+        let bf16 = relative_distance(&model.depth, &grads(&first, true), &f32_grads);
+        let noise = relative_distance(&model.depth, &grads(&perturbed(&first), false), &f32_grads);
+        assert!(bf16 > 1e-4 && bf16 < 4.0 * noise, "DepthNet's gradients: bf16 moves them by {bf16}, bf16 noise in the images by {noise}");
+    }
+
+    #[test]
+    fn a_bf16_step_moves_the_gradients_and_loss_as_bf16_noise_in_the_frames_does() {
+        // Measured: gradients 1.26 against 0.56 relative (PoseNet's warp derivatives
+        // dominate), the loss 1.4% against 0.7%.
+        let device = burn::tensor::Device::flex().autodiff();
+        device.seed(5);
+        let model = crate::model::tiny_test_model(32, 48).init(&device);
+        let k = [Intrinsics::new(40.0, 40.0, 23.5, 15.5); 2];
+        let frames = moving_texture(2);
+        let step = |frames: &[f32], bf16: bool| {
+            let batch = SnippetBatch::from_host(frames, [2, 3, 3, 32, 48], &k, None, &device);
+            let terms = crate::model::with_bf16_products(bf16, || batch_losses(&model, &batch, &LossConfig::default()));
+            let total = terms.total.clone().into_scalar::<f64>();
+            (total, GradientsParams::from_grads(terms.total.backward(), &model))
+        };
+        let ((loss32, g32), (loss16, g16), (loss_noisy, g_noisy)) =
+            (step(&frames, false), step(&frames, true), step(&perturbed(&frames), false));
+        let (bf16, noise) = (relative_distance(&model, &g16, &g32), relative_distance(&model, &g_noisy, &g32));
+        assert!(bf16 > 1e-4 && bf16 < 4.0 * noise, "the step's gradients: bf16 moves them by {bf16}, bf16 noise in the frames by {noise}");
+        let (loss_bf16, loss_noise) = ((loss16 - loss32).abs() / loss32, (loss_noisy - loss32).abs() / loss32);
+        assert!(loss_bf16 < 4.0 * loss_noise + 1e-3, "the loss: bf16 moves it by {loss_bf16}, bf16 noise in the frames by {loss_noise}");
+    }
 }

@@ -419,3 +419,62 @@ fn f32_gradients_through_the_direct_kernels_match_burns() {
         assert!(max_diff(a, b) < 1e-5 * scale, "{name} differs by {} (scale {scale})", max_diff(a, b));
     }
 }
+
+/// `t` with every value rounded to the nearest bf16, as f32 (a graph leaf).
+fn rounded(t: Tensor<4>) -> Tensor<4> {
+    t.cast(DType::BF16).cast(DType::F32).detach()
+}
+
+#[test]
+fn bf16_products_equal_the_f32_convolution_of_rounded_operands() {
+    let ad = cpu().autodiff();
+    // Through the GEMM (3x3 stride 1, 1x1 strided: col2im), the direct kernels (rows of
+    // 40) and a strided 3x3; the second with a ReLU (the mask comes before the rounding).
+    let cases = [(3, 5, 3, 1, 1, 9, 13), (4, 6, 3, 1, 1, 6, 40), (5, 7, 1, 2, 0, 9, 11), (4, 6, 3, 2, 1, 9, 12)];
+    for (i, (ci, co, k, s, p, h, w)) in cases.into_iter().enumerate() {
+        let relu = i == 1;
+        let conv = make(ci, co, [k, k], s, [p, p], true, DType::F32, &ad);
+        let x0 = Tensor::<4>::random([2, ci, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, DType::F32));
+        let out_dims = conv.forward(x0.clone()).dims();
+        let upstream = Tensor::<4>::random(out_dims, Distribution::Uniform(-1.0, 1.0), (&ad, DType::F32));
+        let run = |conv: &Conv2d, x0: Tensor<4>, upstream: Tensor<4>, bf16: bool| {
+            let x = x0.detach().require_grad();
+            let y = with_bf16_products(bf16, || try_conv2d(conv, &x, None, relu).expect("the dedicated convolution takes it"));
+            // The backward outside the scope: each convolution keeps its setting.
+            let grads = (y.clone() * upstream).sum().backward();
+            [
+                to_vec(y),
+                to_vec(x.grad(&grads).unwrap()),
+                to_vec(conv.weight.grad(&grads).unwrap()),
+                to_vec(conv.bias.as_ref().unwrap().grad(&grads).unwrap()),
+            ]
+        };
+        let ours = run(&conv, x0.clone(), upstream.clone(), true);
+        let mut conv_rounded = conv.clone();
+        conv_rounded.weight = Param::from_tensor(rounded(conv.weight.val().detach()));
+        let reference = run(&conv_rounded, rounded(x0.clone()), rounded(upstream.clone()), false);
+        let f32_run = run(&conv, x0, upstream, false);
+        for (j, name) in ["output", "input gradient", "weight gradient", "bias gradient"].iter().enumerate() {
+            let label = format!("case {i} ({ci}, {co}, {k}, stride {s})");
+            assert_eq!(ours[j], reference[j], "{label}: the {name} is not the f32 one of bf16-rounded operands");
+            // Rounding happened (the f32 run differs), by about bf16's resolution (but for
+            // the ReLU's gradients: an output near 0 may change sign, and its gradient
+            // with it).
+            if relu && j > 0 {
+                continue;
+            }
+            let scale = f32_run[j].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let d = max_diff(&ours[j], &f32_run[j]);
+            assert!(d > 0.0 && d < 0.02 * scale, "{label}: the {name} differs from f32's by {d} (scale {scale})");
+        }
+    }
+}
+
+#[test]
+fn bf16_products_need_the_dedicated_convolution() {
+    crate::cpu::force_generic(Some(true));
+    assert!(!bf16_products_supported(), "burn's convolution has no bf16 products");
+    crate::cpu::force_generic(Some(false));
+    assert_eq!(bf16_products_supported(), !burn_conv_selected());
+    crate::cpu::force_generic(None);
+}
