@@ -186,6 +186,12 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
         "train_step_resnet50_n5_b4" | "train_step_tiny_n3_b4" | "train_step_resnet50_n5_b4_bf16" | "train_step_tiny_n3_b4_bf16" => {
             // `_bf16`: the products in bf16, as `train --precision bf16`.
             let bf16 = case.ends_with("_bf16");
+            if bf16 && !(crate::model::bf16_products_supported() && crate::cpu::is_flex(&device)) {
+                return Err(Error::invalid(
+                    "--cases",
+                    format!("{case} needs the cpu device's dedicated convolution (not INDOOR_GEONET_GENERIC_KERNELS or _BURN_CONV)"),
+                ));
+            }
             let ad = device.clone().autodiff();
             let (encoder, n) = if case.contains("resnet50") { (EncoderKind::Resnet50, 5) } else { (EncoderKind::Tiny, 3) };
             let mut config = ModelConfig::new(encoder);

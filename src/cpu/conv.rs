@@ -247,13 +247,15 @@ impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
             Some(out) => by_dtype!(through_relu, dtype, &dy, out),
             None => dy,
         };
-        // The residual's gradient is dY itself; the products take it rounded.
-        let dy_products = if bf16 { rounded_to_bf16(dy.clone()) } else { dy.clone() };
+        // The residual's gradient is dY itself; the products (and the bias gradient, the
+        // sum of dY, as a bf16 dY would give under PyTorch's autocast) take it rounded.
+        let rounded = bf16.then(|| rounded_to_bf16(dy.clone()));
+        let dy_products = rounded.as_ref().unwrap_or(&dy);
         let parents = ops.parents;
         let want = [parents[0].is_some(), parents[1].is_some(), parents[2].is_some()];
         let result = match dtype {
-            burn::backend::DType::F32 => backward_typed::<f32>(&x, &weight, slice(&dy_products), &g, want),
-            burn::backend::DType::F64 => backward_typed::<f64>(&x, &weight, slice(&dy_products), &g, want),
+            burn::backend::DType::F32 => backward_typed::<f32>(&x, &weight, slice(dy_products), &g, want),
+            burn::backend::DType::F64 => backward_typed::<f64>(&x, &weight, slice(dy_products), &g, want),
             other => panic!("the CPU kernels support f32 and f64, got {other:?}"),
         };
         let mut pairs = vec![(parents[0].clone(), result.x), (parents[1].clone(), result.weight), (parents[2].clone(), result.bias)];

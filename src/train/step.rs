@@ -136,7 +136,8 @@ mod tests {
         assert!(close(encoder * encoder + decoder * decoder + pose * pose, gradient_sq_norm(&model, &grads)));
     }
 
-    /// `|a - b|^2` over every parameter gradient of `module`, and `|b|^2`.
+    /// `|a - b|^2` over every parameter gradient of `module`, and `|b|^2`; a gradient
+    /// in one set and not the other is an error.
     fn gradient_distance<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> [f64; 2] {
         struct Distance<'a> {
             grads: [&'a GradientsParams; 2],
@@ -144,10 +145,14 @@ mod tests {
         }
         impl ModuleVisitor for Distance<'_> {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                if let (Some(a), Some(b)) = (self.grads[0].get::<D>(param.id), self.grads[1].get::<D>(param.id)) {
-                    let d = a - b.clone();
-                    self.sums[0] += (d.clone() * d).sum().into_scalar::<f64>();
-                    self.sums[1] += (b.clone() * b).sum().into_scalar::<f64>();
+                match (self.grads[0].get::<D>(param.id), self.grads[1].get::<D>(param.id)) {
+                    (Some(a), Some(b)) => {
+                        let d = a - b.clone();
+                        self.sums[0] += (d.clone() * d).sum().into_scalar::<f64>();
+                        self.sums[1] += (b.clone() * b).sum().into_scalar::<f64>();
+                    }
+                    (None, None) => {}
+                    _ => panic!("a parameter {:?} has a gradient in one run only", param.id),
                 }
             }
         }
@@ -171,8 +176,38 @@ mod tests {
             .collect()
     }
 
+    /// The tiny test model at 32x48 with weights that do not depend on the process-wide
+    /// generator (which tests running in parallel draw from, so that a seeded `init` is
+    /// not reproducible under `cargo test`): every convolution weight `U(-b, b)`, `b =
+    /// sqrt(3 / fan_in)`, drawn by a SplitMix64 seeded with its parameter's position;
+    /// convolution biases 0; batch-norm scales 1 and shifts 0, as `init` makes them.
+    fn fixed_weights_model(device: &burn::tensor::Device) -> GeoNetModel {
+        struct Fixed(u64);
+        impl burn::module::ModuleMapper for Fixed {
+            fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                self.0 += 1;
+                let k = self.0;
+                param.map(|t| {
+                    let (dims, device) = (t.dims(), t.device());
+                    let len = dims.iter().product::<usize>();
+                    let values: Vec<f32> = if D == 4 {
+                        let bound = (3.0 / (dims[1] * dims[2] * dims[3]) as f64).sqrt();
+                        let mut rng = crate::data::SplitMix64::new(k);
+                        (0..len).map(|_| rng.uniform(-bound, bound) as f32).collect()
+                    } else {
+                        let ones = t.clone().into_data().iter::<f32>().all(|v| v == 1.0);
+                        vec![if ones { 1.0 } else { 0.0 }; len]
+                    };
+                    Tensor::<D>::from_data(TensorData::new(values, dims), &device).require_grad()
+                })
+            }
+        }
+        let model = crate::model::tiny_test_model(32, 48).init(device);
+        model.map(&mut Fixed(0))
+    }
+
     /// `frames` with every value multiplied by `1 + e`, `e` drawn from `U(-2^-9, 2^-9)`
-    /// (half a bf16 step: a perturbation at the resolution of bf16).
+    /// (up to half of bf16's unit roundoff 2^-8: a perturbation below bf16's resolution).
     fn perturbed(frames: &[f32]) -> Vec<f32> {
         frames.iter().enumerate().map(|(i, v)| v * (1.0 + ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 2f32.powi(-9))).collect()
     }
@@ -188,18 +223,19 @@ mod tests {
     // training mode divides by the spread of a few images' features, the losses' L1
     // terms and the bilinear warp's derivative jump where a residual changes sign or a
     // sample crosses a pixel (at initialisation the disparities are nearly flat and the
-    // warps nearly the identity). f32's own gradients move by 10-15% when the frames move
-    // by bf16's resolution (2^-9). So the tests below bound bf16's change by that of
-    // such a perturbation in f32 (1.6-2.2x it, measured; bounded at 4x), not by a fixed
-    // fraction; each kernel's rounding is tested exactly in `cpu::conv`.
+    // warps nearly the identity). DepthNet's f32 gradients move by 11-15% when the frames
+    // move by up to 2^-9, PoseNet's by 77% (the warp's kinks). So the tests below bound
+    // bf16's change of DepthNet's gradients by that of such a perturbation in f32
+    // (2.0-2.5x it, measured; bounded at 4x) and by half their size
+    // (a sign flip, zeros or an unrelated gradient fail), and leave PoseNet's to the
+    // loss; each kernel's rounding is tested exactly in `cpu::conv`.
 
     #[test]
     fn bf16_products_move_depthnets_gradients_as_bf16_noise_in_the_images_does() {
         // A smooth objective (a fixed weighting of every disparity map) through DepthNet
         // with its batch norms in training mode.
         let device = burn::tensor::Device::flex().autodiff();
-        device.seed(6);
-        let model = crate::model::tiny_test_model(32, 48).init(&device);
+        let model = fixed_weights_model(&device);
         // Six different images (the first frame of six snippets).
         let frames = moving_texture(6);
         let first: Vec<f32> = frames.chunks(9 * 32 * 48).flat_map(|s| s[..3 * 32 * 48].to_vec()).collect();
@@ -219,16 +255,19 @@ mod tests {
         let f32_grads = grads(&first, false);
         let bf16 = relative_distance(&model.depth, &grads(&first, true), &f32_grads);
         let noise = relative_distance(&model.depth, &grads(&perturbed(&first), false), &f32_grads);
-        assert!(bf16 > 1e-4 && bf16 < 4.0 * noise, "DepthNet's gradients: bf16 moves them by {bf16}, bf16 noise in the images by {noise}");
+        // Measured: 0.27 against 0.11.
+        assert!(
+            bf16 > 1e-4 && bf16 < 4.0 * noise && bf16 < 0.5,
+            "DepthNet's gradients: bf16 moves them by {bf16}, bf16 noise in the images by {noise}"
+        );
     }
 
     #[test]
-    fn a_bf16_step_moves_the_gradients_and_loss_as_bf16_noise_in_the_frames_does() {
-        // Measured: gradients 1.26 against 0.56 relative (PoseNet's warp derivatives
-        // dominate), the loss 1.4% against 0.7%.
+    fn a_bf16_step_moves_depthnets_gradients_and_the_loss_as_bf16_noise_in_the_frames_does() {
+        // Measured: DepthNet's gradients 0.31 against 0.15 relative, the loss 3.1%
+        // against 1.7%.
         let device = burn::tensor::Device::flex().autodiff();
-        device.seed(5);
-        let model = crate::model::tiny_test_model(32, 48).init(&device);
+        let model = fixed_weights_model(&device);
         let k = [Intrinsics::new(40.0, 40.0, 23.5, 15.5); 2];
         let frames = moving_texture(2);
         let step = |frames: &[f32], bf16: bool| {
@@ -239,8 +278,11 @@ mod tests {
         };
         let ((loss32, g32), (loss16, g16), (loss_noisy, g_noisy)) =
             (step(&frames, false), step(&frames, true), step(&perturbed(&frames), false));
-        let (bf16, noise) = (relative_distance(&model, &g16, &g32), relative_distance(&model, &g_noisy, &g32));
-        assert!(bf16 > 1e-4 && bf16 < 4.0 * noise, "the step's gradients: bf16 moves them by {bf16}, bf16 noise in the frames by {noise}");
+        let (bf16, noise) = (relative_distance(&model.depth, &g16, &g32), relative_distance(&model.depth, &g_noisy, &g32));
+        assert!(
+            bf16 > 1e-4 && bf16 < 4.0 * noise && bf16 < 0.5,
+            "the step's DepthNet gradients: bf16 moves them by {bf16}, bf16 noise in the frames by {noise}"
+        );
         let (loss_bf16, loss_noise) = ((loss16 - loss32).abs() / loss32, (loss_noisy - loss32).abs() / loss32);
         assert!(loss_bf16 < 4.0 * loss_noise + 1e-3, "the loss: bf16 moves it by {loss_bf16}, bf16 noise in the frames by {loss_noise}");
     }

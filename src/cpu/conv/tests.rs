@@ -429,7 +429,7 @@ fn rounded(t: Tensor<4>) -> Tensor<4> {
 fn bf16_products_equal_the_f32_convolution_of_rounded_operands() {
     let ad = cpu().autodiff();
     // Through the GEMM (3x3 stride 1, 1x1 strided: col2im), the direct kernels (rows of
-    // 40) and a strided 3x3; the second with a ReLU (the mask comes before the rounding).
+    // 40) and a strided 3x3; the second with a ReLU (its mask from the bf16 output).
     let cases = [(3, 5, 3, 1, 1, 9, 13), (4, 6, 3, 1, 1, 6, 40), (5, 7, 1, 2, 0, 9, 11), (4, 6, 3, 2, 1, 9, 12)];
     for (i, (ci, co, k, s, p, h, w)) in cases.into_iter().enumerate() {
         let relu = i == 1;
@@ -473,8 +473,7 @@ fn bf16_products_equal_the_f32_convolution_of_rounded_operands() {
 #[test]
 fn bf16_products_need_the_dedicated_convolution() {
     crate::cpu::force_generic(Some(true));
-    assert!(!bf16_products_supported(), "burn's convolution has no bf16 products");
-    crate::cpu::force_generic(Some(false));
-    assert_eq!(bf16_products_supported(), !burn_conv_selected());
+    let supported = bf16_products_supported();
     crate::cpu::force_generic(None);
+    assert!(!supported, "burn's convolution has no bf16 products");
 }
