@@ -231,7 +231,7 @@ impl Conv2dGemmBackend for Flex {
 struct Conv2dGemmBackward<const N: usize>;
 
 /// What the backward keeps: the input and weight (contiguous, Arc clones of their
-/// storage, or their bf16-rounded copies), the output where a ReLU followed (its mask),
+/// storage; unrounded also under bf16), the output where a ReLU followed (its mask),
 /// stride, padding and whether the products are bf16 ([`with_bf16_products`]).
 type SavedConv = (FlexTensor, FlexTensor, Option<FlexTensor>, [usize; 2], [usize; 2], bool);
 
@@ -241,6 +241,12 @@ impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
     fn backward(self, ops: Ops<Self::State, N>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
         let dy = grads.consume::<Flex>(&ops.node).to_contiguous();
         let (x, weight, out, stride, padding, bf16) = ops.state;
+        let parents = ops.parents;
+        let want = [parents[0].is_some(), parents[1].is_some(), parents[2].is_some()];
+        // Under bf16 the products take the operands rounded as the forward did (the input
+        // only where the weight gradient reads it).
+        let x = if bf16 && want[1] { rounded_to_bf16(x) } else { x };
+        let weight = if bf16 { rounded_to_bf16(weight) } else { weight };
         let g = Geom::new(&x, &weight, stride, padding);
         let dtype = x.dtype();
         let dy = match &out {
@@ -251,8 +257,6 @@ impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
         // sum of dY, as a bf16 dY would give under PyTorch's autocast) take it rounded.
         let rounded = bf16.then(|| rounded_to_bf16(dy.clone()));
         let dy_products = rounded.as_ref().unwrap_or(&dy);
-        let parents = ops.parents;
-        let want = [parents[0].is_some(), parents[1].is_some(), parents[2].is_some()];
         let result = match dtype {
             burn::backend::DType::F32 => backward_typed::<f32>(&x, &weight, slice(dy_products), &g, want),
             burn::backend::DType::F64 => backward_typed::<f64>(&x, &weight, slice(dy_products), &g, want),
@@ -283,14 +287,20 @@ fn tracked<C: CheckpointStrategy, const N: usize>(
     bf16: bool,
 ) -> FloatTensor<Autodiff<Flex, C>> {
     let (bias, residual) = inputs;
-    let (x, weight) = operands(x, weight, bf16);
     match Conv2dGemmBackward::<N>.prepare::<C>(nodes).compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
             let (x, weight) = (x.to_contiguous(), weight.to_contiguous());
-            let out = forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding);
+            // The backward keeps the operands unrounded (storage the graph mostly holds
+            // anyway) and rounds them again: keeping the bf16 copies instead had cost 820
+            // MiB at the ResNet-50 step's peak.
+            let (xr, wr) = operands(x.clone(), weight.clone(), bf16);
+            let out = forward(&xr, &wr, &bias, residual.as_ref(), relu, stride, padding);
             prep.finish((x, weight, relu.then(|| out.clone()), stride, padding, bf16), out)
         }
-        OpsKind::UnTracked(prep) => prep.finish(forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding)),
+        OpsKind::UnTracked(prep) => {
+            let (x, weight) = operands(x, weight, bf16);
+            prep.finish(forward(&x, &weight, &bias, residual.as_ref(), relu, stride, padding))
+        }
     }
 }
 
