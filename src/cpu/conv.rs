@@ -243,10 +243,10 @@ impl<const N: usize> Backward<Flex, N> for Conv2dGemmBackward<N> {
         let (x, weight, out, stride, padding, bf16) = ops.state;
         let parents = ops.parents;
         let want = [parents[0].is_some(), parents[1].is_some(), parents[2].is_some()];
-        // Under bf16 the products take the operands rounded as the forward did (the input
-        // only where the weight gradient reads it).
+        // Under bf16 the products take the operands rounded as the forward did, each only
+        // where a gradient reads it: the input for the weight's, the weight for the input's.
         let x = if bf16 && want[1] { rounded_to_bf16(x) } else { x };
-        let weight = if bf16 { rounded_to_bf16(weight) } else { weight };
+        let weight = if bf16 && want[0] { rounded_to_bf16(weight) } else { weight };
         let g = Geom::new(&x, &weight, stride, padding);
         let dtype = x.dtype();
         let dy = match &out {

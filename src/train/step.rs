@@ -136,29 +136,30 @@ mod tests {
         assert!(close(encoder * encoder + decoder * decoder + pose * pose, gradient_sq_norm(&model, &grads)));
     }
 
-    /// `|a - b|^2` over every parameter gradient of `module`, and `|b|^2`; a gradient
-    /// in one set and not the other is an error.
-    fn gradient_distance<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> [f64; 2] {
+    /// `sqrt(|a - b|^2 / |b|^2)` over every parameter gradient of `module` (`|b|^2` from
+    /// [`gradient_sq_norm`]); a gradient in one set and not the other is an error.
+    fn relative_distance<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> f64 {
         struct Distance<'a> {
             grads: [&'a GradientsParams; 2],
-            sums: [f64; 2],
+            sum: f64,
         }
         impl ModuleVisitor for Distance<'_> {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
                 match (self.grads[0].get::<D>(param.id), self.grads[1].get::<D>(param.id)) {
                     (Some(a), Some(b)) => {
-                        let d = a - b.clone();
-                        self.sums[0] += (d.clone() * d).sum().into_scalar::<f64>();
-                        self.sums[1] += (b.clone() * b).sum().into_scalar::<f64>();
+                        let d = a - b;
+                        self.sum += (d.clone() * d).sum().into_scalar::<f64>();
                     }
                     (None, None) => {}
                     _ => panic!("a parameter {:?} has a gradient in one run only", param.id),
                 }
             }
         }
-        let mut v = Distance { grads: [a, b], sums: [0.0; 2] };
+        let mut v = Distance { grads: [a, b], sum: 0.0 };
         module.visit(&mut v);
-        v.sums
+        let norm_sq = gradient_sq_norm(module, b);
+        assert!(norm_sq > 0.0, "no gradient");
+        (v.sum / norm_sq).sqrt()
     }
 
     /// Three frames of a texture moving right by two pixels a frame, each snippet its own
@@ -210,13 +211,6 @@ mod tests {
     /// (up to half of bf16's unit roundoff 2^-8: a perturbation below bf16's resolution).
     fn perturbed(frames: &[f32]) -> Vec<f32> {
         frames.iter().enumerate().map(|(i, v)| v * (1.0 + ((i * 7919 % 1000) as f32 / 500.0 - 1.0) * 2f32.powi(-9))).collect()
-    }
-
-    /// `sqrt(|a - b|^2 / |b|^2)` over every parameter gradient of `module`.
-    fn relative_distance<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> f64 {
-        let [d, n] = gradient_distance(module, a, b);
-        assert!(n > 0.0, "no gradient");
-        (d / n).sqrt()
     }
 
     // The gradients of a freshly initialised network are ill-conditioned: batch norm in

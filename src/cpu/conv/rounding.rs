@@ -40,13 +40,13 @@ pub(super) fn bf16_products() -> bool {
     BF16_PRODUCTS.with(Cell::get)
 }
 
-/// `t` (contiguous) with every value rounded to the nearest bf16 (ties to even; NaN
-/// stays NaN, infinities and values beyond bf16's range become infinite), still f32.
-/// Other dtypes are returned as they are.
+/// f32 `t` with every value rounded to the nearest bf16 (ties to even; NaN stays NaN,
+/// infinities and values beyond bf16's range become infinite), still f32.
+///
+/// # Panics
+/// Where `t` is not f32 (the callers ask for bf16 products on f32 convolutions only).
 pub(super) fn rounded_to_bf16(t: FlexTensor) -> FlexTensor {
-    if t.dtype() != DType::F32 {
-        return t;
-    }
+    assert_eq!(t.dtype(), DType::F32, "rounded_to_bf16: an f32 tensor expected");
     let t = t.to_contiguous();
     let values: Vec<f32> = slice::<f32>(&t).par_iter().with_min_len(1 << 14).map(|&v| round_bf16(v)).collect();
     FlexTensor::new(Bytes::from_elems(values), Layout::contiguous(t.layout().shape().clone()), DType::F32)
