@@ -28,7 +28,7 @@ fn onnx_python() -> Option<PathBuf> {
         return Some(candidate);
     }
     assert!(
-        std::env::var_os("INDOOR_GEONET_REQUIRE_ONNX").is_none(),
+        std::env::var_os("INDOOR_GEONET_REQUIRE_ONNX").is_none_or(|v| v == "0"),
         "INDOOR_GEONET_REQUIRE_ONNX is set but {} cannot import onnxruntime, onnx and numpy",
         candidate.display()
     );

@@ -27,10 +27,10 @@ pub struct ArchArgs {
     /// Frames per snippet (3 or 5).
     #[arg(long, default_value_t = 5)]
     pub seq_len: usize,
-    /// Input height, pixels (even, >= 32).
+    /// Input height, pixels (a multiple of 8, >= 32).
     #[arg(long, default_value_t = 144)]
     pub height: usize,
-    /// Input width, pixels (even, >= 32).
+    /// Input width, pixels (a multiple of 8, >= 32).
     #[arg(long, default_value_t = 256)]
     pub width: usize,
 }

@@ -27,8 +27,11 @@ pub struct OdometryArgs {
     /// One recording: a TUM RGB-D or 7-Scenes folder, or a folder of images.
     #[arg(long)]
     pub input: PathBuf,
-    /// The recording's format.
-    #[arg(long, value_enum, default_value = "auto")]
+    /// The recording's format: auto (detected as `prepare` detects it), tum, 7scenes,
+    /// folder (a plain folder of ordered images), kitti-odometry, kitti-raw or
+    /// mobilergbd (Kinect v2 calibration); `prepare --help` describes each layout. Not
+    /// video: decode it with `prepare --format video` and pass its frames/ folder.
+    #[arg(long, value_enum, default_value = "auto", hide_possible_values = true)]
     pub format: InputFormat,
     /// Source frames between consecutive frames of a snippet (as in training).
     #[arg(long, default_value_t = 1)]
@@ -38,7 +41,7 @@ pub struct OdometryArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Number format of the convolutions: `bf16` runs them on the CPU's AMX bf16 units
-    /// (about 1.7x faster on ResNet-50; results within about 0.1% of f32), where the CPU
+    /// (about 1.8x faster on ResNet-50; results within about 0.1% of f32), where the CPU
     /// has them (else in f32 on bf16-rounded weights, slower).
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: Precision,

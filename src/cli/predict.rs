@@ -61,7 +61,7 @@ pub struct PredictArgs {
     #[arg(long, default_value_t = 10.0)]
     pub max_depth: f32,
     /// Number format of the convolutions: `bf16` runs them on the CPU's AMX bf16 units
-    /// (about 1.7x faster on ResNet-50; results within about 0.1% of f32), where the CPU
+    /// (about 1.8x faster on ResNet-50; results within about 0.1% of f32), where the CPU
     /// has them (else in f32 on bf16-rounded weights, slower).
     #[arg(long, value_enum, default_value = "f32")]
     pub precision: Precision,

@@ -88,7 +88,10 @@ pub fn open_recording(dir: &Path, format: InputFormat, k: Option<Intrinsics>, fo
         InputFormat::KittiRaw => Box::new(KittiRawReader::open(dir)?),
         InputFormat::Mobilergbd => Box::new(MobileRgbdReader::open(dir, None)?),
         InputFormat::Video => {
-            return Err(Error::invalid("--format", "video inputs are opened by open_inputs"));
+            return Err(Error::invalid(
+                "--format",
+                "video is read by `prepare` only: decode the frames first (`prepare --format video` writes them to OUT/frames/) and pass that folder",
+            ));
         }
         InputFormat::Folder | InputFormat::Auto => Box::new(FolderReader::open(&folder)?),
     })

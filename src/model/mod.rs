@@ -150,6 +150,9 @@ pub enum Precision {
     /// weights ([`GeoNetModel::to_bf16`]), about 3 significant digits each. Training:
     /// f32 weights, rounded to bf16 with the inputs and output gradients where they
     /// enter a product.
+    #[value(
+        help = "bf16 convolution products, f32 accumulation and activations. Inference: bf16 weights, about 3 significant digits each. Training: f32 weights, rounded to bf16 with the inputs and output gradients where they enter a product"
+    )]
     Bf16,
 }
 
