@@ -465,13 +465,23 @@ fn prepare_round_trip_resume_and_loader() {
 
     // Resume: nothing rewritten; a removed snippet is written again.
     let log = run_ok(&args);
-    assert!(log.contains("0 snippets written, 6 already complete"), "{log}");
+    assert!(log.contains("0 snippets written, 6 already complete") && log.contains("6 with depth, 6 with poses"), "{log}");
     std::fs::remove_file(&paths.image).unwrap();
     let log = run_ok(&args);
     assert!(log.contains("1 snippets written, 5 already complete"), "{log}");
     // Other settings into the same folder are refused.
     let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "5"]);
     assert!(e.contains("snippets.json") && e.contains("other settings"), "{e}");
+    // A held-out sequence name that no input has, a frame size beyond any use and an
+    // output that is the input are refused before anything is written.
+    let fresh = dir.path().join("fresh");
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--val-sequence", "nosuch"]);
+    assert!(e.contains("--val-sequence") && e.contains("\"nosuch\"") && e.contains("syn"), "{e}");
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--height", "100000", "--width", "100000"]);
+    assert!(e.contains("--height/--width") && e.contains("8192"), "{e}");
+    assert!(!fresh.join("snippets.json").exists());
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&src)]);
+    assert!(e.contains("--out") && e.contains("--input"), "{e}");
 
     // Loader: shapes, determinism, augmentation, tensors.
     let ds = SnippetDataset::open(&out, "train", None).unwrap();
@@ -598,7 +608,8 @@ fn prepare_skips_bad_frames_with_a_warning() {
     std::fs::write(&files[5], &bytes[..bytes.len() / 2]).unwrap(); // truncated
     write_rgb(&files[8], &vec![0.5; 3 * 32 * 20], 32, 20).unwrap(); // another size
     let out = dir.path().join("out");
-    let log = run_ok(&[
+    // Nothing is left to train on: an error (status 2) after the warnings, not a success.
+    let log = run_err(&[
         "prepare",
         "--input",
         p(&src),
@@ -613,6 +624,7 @@ fn prepare_skips_bad_frames_with_a_warning() {
         "--val-fraction",
         "0",
     ]);
+    assert!(log.contains("prepared no snippet") && log.contains("of 8 candidate snippets none was kept"), "{log}");
     assert!(
         log.contains("warning: skipped frame 2") && log.contains(&files[2].file_name().unwrap().to_string_lossy().to_string()),
         "{log}"
@@ -988,4 +1000,30 @@ fn prepare_chooses_the_stride_from_the_recorded_parallax() {
     assert!(e.contains("--target-parallax") && e.contains("positive number of pixels"), "{e}");
     let e = run_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "fast"]);
     assert!(e.contains("neither `auto` nor a number"), "{e}");
+}
+
+/// A depth list or trajectory whose timestamps pair with no colour frame (a clock
+/// offset) is warned about, naming the file, instead of being dropped in silence.
+#[test]
+fn tum_lists_that_pair_with_no_frame_are_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("shifted");
+    synth(&src, "corridor", 1, 6);
+    for list in ["depth.txt", "groundtruth.txt"] {
+        let path = src.join(list);
+        let shifted: String = std::fs::read_to_string(&path)
+            .unwrap()
+            .lines()
+            .map(|l| match l.split_once(' ') {
+                Some((t, rest)) if !l.starts_with('#') => format!("{} {rest}\n", t.parse::<f64>().unwrap() + 100.0),
+                _ => format!("{l}\n"),
+            })
+            .collect();
+        std::fs::write(&path, shifted).unwrap();
+    }
+    let out = dir.path().join("out");
+    let log = run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32"]);
+    assert!(log.contains("depth.txt: none of its 6 depth maps lies within 20 ms"), "{log}");
+    assert!(log.contains("groundtruth.txt: none of its 6 poses lies within 20 ms"), "{log}");
+    assert!(log.contains("0 with depth, 0 with poses"), "{log}");
 }

@@ -136,6 +136,34 @@ fn depth_bad_input_is_reported() {
     write_npy(&p, &[0, 2, 2], &[]);
     let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("empty"));
+    let out =
+        bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--png-scale", "0"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--png-scale"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// Folders pair by file name (`predict`'s `_depth` suffix dropped), whatever their
+/// order; a map without its partner is refused.
+#[test]
+fn depth_folders_pair_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pred, gt) = (dir.path().join("pred"), dir.path().join("gt"));
+    std::fs::create_dir(&pred).unwrap();
+    std::fs::create_dir(&gt).unwrap();
+    let map = |d: f32| indoor_geonet::io::DepthMap { width: 4, height: 2, data_m: vec![d; 8] };
+    // GT "a" 2 m and "b" 4 m; predictions "a" 2 m (exact) and "b" 2 m (abs_rel 0.5).
+    indoor_geonet::io::write_depth_png(&gt.join("a.png"), &map(2.0), 1000.0).unwrap();
+    indoor_geonet::io::write_depth_png(&gt.join("b.png"), &map(4.0), 1000.0).unwrap();
+    indoor_geonet::io::write_depth_png(&pred.join("a_depth.png"), &map(2.0), 1000.0).unwrap();
+    indoor_geonet::io::write_depth_png(&pred.join("b_depth.png"), &map(2.0), 1000.0).unwrap();
+    let args = ["eval", "depth", "--pred", pred.to_str().unwrap(), "--gt", gt.to_str().unwrap(), "--json"];
+    let v = eval_json(&args);
+    assert!((v["abs_rel"].as_f64().unwrap() - 0.25).abs() < 1e-6, "{v}");
+    std::fs::rename(gt.join("b.png"), gt.join("c.png")).unwrap();
+    let out = bin().args(args).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("b_depth.png") && stderr.contains("paired by file name"), "{stderr}");
 }
 
 fn write_tum(path: &Path, positions: &[[f64; 3]]) {
@@ -198,6 +226,16 @@ fn trajectory_ate_and_rpe_after_alignment() {
     assert!(v["rpe_trans_rmse"].as_f64().unwrap() < 1e-5 && v["rpe_rot_deg"].as_f64().unwrap() < 1e-3, "{v}");
     let v = eval_json(&["eval", "trajectory", "--se3", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap(), "--json"]);
     assert!(v["ate_rmse"].as_f64().unwrap() > 0.05, "SE(3) cannot undo the scale: {v}");
+    // A pose gap of 0, or of at least the trajectory's length, is refused.
+    for (delta, expect) in [("0", "at least 1"), ("10", "found 10")] {
+        let out = bin()
+            .args(["eval", "trajectory", "--delta", delta, "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        assert!(stderr.contains("--delta") && stderr.contains(expect), "{stderr}");
+    }
     // Nothing pairs within 20 ms: a clear error.
     std::fs::write(&pf, line(100.0, &gt[0])).unwrap();
     let out = bin().args(["eval", "trajectory", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap()]).output().unwrap();

@@ -27,6 +27,39 @@ fn init_then_summary_of_the_checkpoint() {
     assert!(stdout.contains("encoder tiny") && stdout.contains("init-imagenet"), "{stdout}");
     assert!(stdout.contains("depth.disp1") && stdout.contains("[1, 1, 64, 96]"), "{stdout}");
     assert!(stdout.contains("pose.pred") && stdout.contains("[1, 12, 1, 1]"), "{stdout}");
+    // An existing file is never overwritten, whether a checkpoint or the import's input.
+    let before = std::fs::read(&ckpt).unwrap();
+    for out_path in [&ckpt, &fixture] {
+        let out = bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--out"]).arg(out_path).output().unwrap();
+        assert_eq!(out.status.code(), Some(2));
+        assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    assert_eq!(std::fs::read(&ckpt).unwrap(), before);
+}
+
+/// A state dict none of whose tensors the encoder has is refused, not imported as nothing.
+#[test]
+fn an_import_that_matches_nothing_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let foreign = dir.path().join("foreign.safetensors");
+    let data: Vec<u8> = [1.0f32, 2.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![2], &data).unwrap();
+    std::fs::write(&foreign, safetensors::serialize([("classifier.weight", view)], None).unwrap()).unwrap();
+    let ckpt = dir.path().join("init.safetensors");
+    let out = bin()
+        .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--imagenet"])
+        .arg(&foreign)
+        .arg("--out")
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("foreign.safetensors") && stderr.contains("no tensor in it matches") && stderr.contains("classifier.weight"),
+        "{stderr}"
+    );
+    assert!(!ckpt.exists());
 }
 
 #[test]

@@ -94,6 +94,30 @@ fn predict_writes_every_output_at_the_input_size() {
         .unwrap();
     assert_eq!(missing.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nothing"));
+    // Outputs into the input folder (they would overwrite, and be read as, images there),
+    // and a depth range with nothing in it, are refused before any work.
+    let frame0 = std::fs::read(images.join("frame0.png")).unwrap();
+    for (extra, out_dir, expect) in [
+        (vec![], images.clone(), "--input"),
+        (vec!["--max-depth", "0"], dir.path().join("out_zero"), "--max-depth"),
+        (vec!["--max-depth", "NaN"], dir.path().join("out_nan"), "--max-depth"),
+    ] {
+        let refused = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+            .args(["predict", "--quiet", "--outputs", "npy,png16", "--checkpoint"])
+            .arg(&model)
+            .arg("--input")
+            .arg(&images)
+            .arg("--out")
+            .arg(&out_dir)
+            .args(extra)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert_eq!(refused.status.code(), Some(2), "{stderr}");
+        assert!(stderr.contains(expect), "{stderr}");
+    }
+    assert_eq!(std::fs::read(images.join("frame0.png")).unwrap(), frame0);
+    assert!(!images.join("frame0.npy").exists());
 }
 
 #[test]

@@ -51,6 +51,11 @@ fn resume_continues_where_the_run_stopped() {
     // One uninterrupted run of 8 steps.
     let straight = eight_step_config(dir.path());
     let a = train(&straight, &TrainInvocation::default()).unwrap();
+    // A fresh run into that folder would overwrite it: refused, the run kept.
+    let model_bytes = std::fs::read(&a.model_path).unwrap();
+    let e = train(&straight, &TrainInvocation::default()).unwrap_err().to_string();
+    assert!(e.contains("already holds a run") && e.contains("step 8") && e.contains("--resume"), "{e}");
+    assert_eq!(std::fs::read(&a.model_path).unwrap(), model_bytes);
 
     // The same run stopped after 4 steps, then resumed to 8.
     let mut first = straight.clone();

@@ -104,4 +104,25 @@ fn warp_reports_bad_input_clearly() {
     assert!(empty.status.success());
     let stderr = String::from_utf8_lossy(&empty.stderr);
     assert!(stderr.contains("warning:") && stderr.contains("zeros.npy") && stderr.contains("no valid depth pixel"), "{stderr}");
+    // An output that names an input (or the other output) is refused, the input kept.
+    let src_bytes = std::fs::read(dir.path().join("src.png")).unwrap();
+    for (out, mask, expect) in
+        [("src.png", "m.png", "--source"), ("d.npy", "m.png", "--depth"), ("o.png", "src.png", "--source"), ("o.png", "o.png", "--out")]
+    {
+        let refused = bin()
+            .args(["warp", "--source"])
+            .arg(dir.path().join("src.png"))
+            .arg("--depth")
+            .arg(dir.path().join("d.npy"))
+            .args(["--pose", "0.5 0 0 0 0 0", "--intrinsics", "8 8 9.5 4.5", "--out"])
+            .arg(dir.path().join(out))
+            .arg("--mask")
+            .arg(dir.path().join(mask))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert_eq!(refused.status.code(), Some(2), "{stderr}");
+        assert!(stderr.contains(expect) && stderr.contains("overwrite"), "{out} {mask}: {stderr}");
+    }
+    assert_eq!(std::fs::read(dir.path().join("src.png")).unwrap(), src_bytes);
 }

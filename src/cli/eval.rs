@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use serde_json::json;
 
 use crate::device::DeviceSpec;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::eval::{
     Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, read_depth_stack,
 };
@@ -162,8 +162,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             let options =
                 DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: *scaling == Scaling::Median };
             options.validate()?;
+            if !(png_scale.is_finite() && *png_scale > 0.0) {
+                return Err(Error::invalid("--png-scale", format!("must be a positive number of units per metre, found {png_scale}")));
+            }
             let p = read_depth_stack(pred, *png_scale)?;
-            let g = read_depth_stack(gt, *png_scale)?;
+            let mut g = read_depth_stack(gt, *png_scale)?;
+            if pred.is_dir() && gt.is_dir() {
+                g = crate::eval::pair_by_name(&p, g, pred, gt)?;
+            }
             let r = evaluate_depth_files(&p, &g, &options, *crop, pred)?;
             if !r.skipped.is_empty() {
                 let shown: Vec<&str> = r.skipped.iter().take(5).map(String::as_str).collect();

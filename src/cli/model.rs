@@ -136,6 +136,15 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             Ok(())
         }
         ModelAction::Init { arch, imagenet, out } => {
+            if out.exists() {
+                return Err(crate::Error::io(
+                    out,
+                    std::io::Error::new(
+                        std::io::ErrorKind::AlreadyExists,
+                        "already exists (model init writes a new file only; remove it or choose another --out)",
+                    ),
+                ));
+            }
             let mut config = arch.config()?;
             config.depth.imagenet_input = imagenet.is_some();
             let mut model = config.init(&device);

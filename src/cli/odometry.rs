@@ -57,6 +57,7 @@ pub struct OdometryArgs {
 
 /// Runs `indoor-geonet odometry`.
 pub fn run(args: &OdometryArgs) -> Result<()> {
+    crate::io::refuse_aliased_outputs(&[("--input", &args.input), ("--checkpoint", &args.checkpoint)], &[("--out", &args.out)])?;
     let (device, device_name) = args.device.open()?;
     eprintln!("device: {device_name}");
     let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;

@@ -87,6 +87,9 @@ fn list_images(input: &Path) -> Result<Vec<PathBuf>> {
 
 /// Runs `indoor-geonet predict`.
 pub fn run(args: &PredictArgs) -> Result<()> {
+    // Outputs named `<stem>_depth.png` written into the input folder would overwrite
+    // (and be read as) images there.
+    crate::io::refuse_aliased_outputs(&[("--input", &args.input), ("--checkpoint", &args.checkpoint)], &[("--out", &args.out)])?;
     let (device, device_name) = args.device.open()?;
     eprintln!("device: {device_name}");
     let (model, meta) = load_inference_model(&args.checkpoint, &device, args.precision)?;
@@ -94,6 +97,9 @@ pub fn run(args: &PredictArgs) -> Result<()> {
     let k_given = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;
     if args.frame_step == 0 {
         return Err(Error::invalid("--frame-step", "must be at least 1"));
+    }
+    if !(args.max_depth.is_finite() && args.max_depth > 0.0) {
+        return Err(Error::invalid("--max-depth", format!("must be a positive number of metres, found {}", args.max_depth)));
     }
     let frames_dir = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
     let images = if is_video(&args.input) {

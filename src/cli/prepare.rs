@@ -126,6 +126,12 @@ pub struct PrepareArgs {
 impl PrepareArgs {
     /// The inputs as the library's options (videos decoded into `<out>/frames`).
     pub fn input_options(&self) -> Result<InputOptions> {
+        if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
+            return Err(Error::invalid(
+                "--depth-scale",
+                format!("must be a positive number of units per metre, found {}", self.depth_scale),
+            ));
+        }
         Ok(InputOptions {
             paths: self.input.clone(),
             format: self.format,
@@ -195,6 +201,8 @@ fn auto_stride(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig, targ
 /// Runs `indoor-geonet prepare`.
 pub fn run(args: &PrepareArgs) -> Result<()> {
     let start = std::time::Instant::now();
+    let inputs: Vec<(&str, &std::path::Path)> = args.input.iter().map(|p| ("--input", p.as_path())).collect();
+    crate::io::refuse_aliased_outputs(&inputs, &[("--out", &args.out)])?;
     if let Some(list) = &args.test_files {
         let [root] = args.input.as_slice() else {
             return Err(Error::invalid("--input", "with --test-files, give one --input: the KITTI raw root holding the date folders"));

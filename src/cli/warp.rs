@@ -48,6 +48,9 @@ pub fn parse_pose(text: &str, field: &str) -> Result<[f64; 6]> {
 pub fn run(args: &WarpArgs) -> Result<()> {
     let k = Intrinsics::parse(&args.intrinsics, "--intrinsics")?;
     let pose = parse_pose(&args.pose, "--pose")?;
+    let mut outputs = vec![("--out", args.out.as_path())];
+    outputs.extend(args.mask.as_deref().map(|m| ("--mask", m)));
+    crate::io::refuse_aliased_outputs(&[("--source", &args.source), ("--depth", &args.depth)], &outputs)?;
     let source = read_rgb(&args.source)?;
     let depth = read_depth(&args.depth, args.depth_scale)?;
     if source.width < 2 || source.height < 2 {

@@ -51,7 +51,7 @@ pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
 pub use kitti_test_set::{KITTI_GT_UNITS_PER_M, write_kitti_test_set};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use mobilergbd::MobileRgbdReader;
-pub use prepare::{PrepareConfig, PrepareSummary, prepare};
+pub use prepare::{MAX_SIDE, PrepareConfig, PrepareSummary, prepare};
 pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
 pub use rectify::{Rectification, rectify_snippet, snippet_rotations};
 pub use register::{DepthRays, register_depth};

@@ -115,8 +115,11 @@ impl PrepareConfig {
                 return Err(Error::invalid("--max-gap", format!("must be at least the stride ({}), found {}", self.stride, self.max_gap)));
             }
         }
-        if self.height < 2 || self.width < 2 {
-            return Err(Error::invalid("--height/--width", format!("must be at least 2, found {}x{}", self.width, self.height)));
+        if !(2..=MAX_SIDE).contains(&self.height) || !(2..=MAX_SIDE).contains(&self.width) {
+            return Err(Error::invalid(
+                "--height/--width",
+                format!("must each be 2 to {MAX_SIDE} pixels, found {}x{}", self.width, self.height),
+            ));
         }
         if !(self.max_depth_m.is_finite() && self.max_depth_m > 0.0) {
             return Err(Error::invalid("--max-depth", format!("must be a positive number of metres, found {}", self.max_depth_m)));
@@ -199,6 +202,10 @@ struct PreparedFrame {
 /// Frames without a valid depth pixel warned about one by one; the rest are counted.
 const MAX_EMPTY_DEPTH_WARNINGS: usize = 10;
 
+/// Largest snippet frame side, pixels: far above any network input here, and low
+/// enough that a typo (an extra zero or two) is refused instead of aborting on memory.
+pub const MAX_SIDE: usize = 8192;
+
 /// Snippets per decoding chunk (bounds memory: each chunk's frames are held at once).
 const CHUNK: usize = 64;
 
@@ -213,6 +220,14 @@ const CHUNK: usize = 64;
 /// output.
 pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> Result<PrepareSummary> {
     config.validate()?;
+    let names = output_names(readers);
+    let known = |s: &String| names.contains(s) || readers.iter().any(|r| r.sequence().name == *s);
+    if let Some(unknown) = config.val_sequences.iter().find(|s| !known(s)) {
+        return Err(Error::invalid(
+            "--val-sequence",
+            format!("no input sequence is named {unknown:?}; the sequences are: {}", names.join(", ")),
+        ));
+    }
     let out = &config.out;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let meta = SnippetMeta {
@@ -249,16 +264,9 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
     );
     let mut summary = PrepareSummary::default();
     let mut lists: BTreeMap<&'static str, Vec<(String, String)>> = BTreeMap::new();
-    let mut used_names = HashSet::new();
-    for reader in readers {
-        let mut name = reader.sequence().name.clone();
-        let mut k = 2;
-        while !used_names.insert(name.clone()) {
-            name = format!("{}_{k}", reader.sequence().name);
-            k += 1;
-        }
+    for (reader, name) in readers.iter().zip(&names) {
         bar.set_message(name.clone());
-        prepare_sequence(reader.as_ref(), &name, config, &meta, &bar, &mut summary, &mut lists)?;
+        prepare_sequence(reader.as_ref(), name, config, &meta, &bar, &mut summary, &mut lists)?;
         summary.sequences += 1;
     }
     bar.finish_and_clear();
@@ -286,7 +294,33 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         write_atomic(&out.join(format!("{split}.txt")), |f| f.write_all(text.as_bytes()))?;
         if split == "train" { summary.train = entries.len() } else { summary.val = entries.len() }
     }
+    if summary.train + summary.val == 0 {
+        let why = if total == 0 {
+            "every sequence is too short for one snippet at these settings (see the warnings above)".to_string()
+        } else {
+            format!("of {total} candidate snippets none was kept ({summary}; see the warnings above)")
+        };
+        return Err(Error::format(out, format!("prepared no snippet: {why}")));
+    }
     Ok(summary)
+}
+
+/// Each sequence's folder name in the output: its own, with `_2`, `_3`, ... added to
+/// repeats.
+fn output_names(readers: &[Box<dyn SequenceReader>]) -> Vec<String> {
+    let mut used = HashSet::new();
+    readers
+        .iter()
+        .map(|reader| {
+            let mut name = reader.sequence().name.clone();
+            let mut k = 2;
+            while !used.insert(name.clone()) {
+                name = format!("{}_{k}", reader.sequence().name);
+                k += 1;
+            }
+            name
+        })
+        .collect()
 }
 
 /// The frame indices of every candidate snippet of `seq` (time order, the reference in
@@ -392,6 +426,9 @@ fn prepare_sequence(
         for &(r, s) in chunk {
             if is_written(&config.out, name, &id_of(r)) {
                 summary.existing += 1;
+                let paths = super::snippet::SnippetPaths::new(&config.out, name, &id_of(r));
+                summary.with_depth += paths.depth.is_file() as usize;
+                summary.with_poses += paths.pose.is_file() as usize;
                 lists.entry(s).or_default().push((name.to_string(), id_of(r)));
                 bar.inc(1);
             } else {

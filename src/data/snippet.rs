@@ -251,9 +251,9 @@ impl SnippetDataset {
     }
 
     /// Opens split `split` (`train` or `val`, i.e. the list `<root>/<split>.txt`).
-    /// The snippet length comes from `snippet_len` when given, else from
-    /// `snippets.json`. Errors: a missing list or metadata, a malformed list line (with
-    /// its line number), an empty list.
+    /// The snippet length comes from `snippets.json`, or from `snippet_len` for data
+    /// without it. Errors: a missing list or metadata, a malformed list line (with its
+    /// line number), an empty list, a `snippet_len` other than the metadata's.
     pub fn open(root: &Path, split: &str, snippet_len: Option<usize>) -> Result<Self> {
         let list = root.join(format!("{split}.txt"));
         let meta_path = root.join(META_FILE);
@@ -264,6 +264,16 @@ impl SnippetDataset {
             None
         };
         let snippet_len = match (snippet_len, &meta) {
+            (Some(n), Some(m)) if n != m.snippet_len => {
+                return Err(Error::format(
+                    &meta_path,
+                    format!(
+                        "snippet_len is {m}: the data was prepared as {m}-frame snippets, but {n}-frame ones are asked for \
+                         (the model's seq_len); prepare it with --snippet-len {n}, or use a model with seq_len = {m}",
+                        m = m.snippet_len
+                    ),
+                ));
+            }
             (Some(n), _) => n,
             (None, Some(m)) => m.snippet_len,
             (None, None) => {
@@ -383,6 +393,29 @@ mod tests {
         assert_eq!(&strip[0..4], &frames[0..4]);
         assert_eq!(&strip[4..8], &frames[c * h * w..c * h * w + 4]);
         assert_eq!(from_strip(&strip, c, n, h, w), frames);
+    }
+
+    /// A length other than the metadata's is refused (cutting 5-frame strips into 3
+    /// frames would train on garbage); the same length, or none, opens the split.
+    #[test]
+    fn a_snippet_length_other_than_the_metadatas_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let meta = SnippetMeta {
+            snippet_len: 5,
+            height: 8,
+            width: 8,
+            stride: 1,
+            min_baseline_m: None,
+            depth_units_per_m: 1000.0,
+            max_depth_m: 10.0,
+            pose_convention: "src_from_ref".into(),
+        };
+        std::fs::write(dir.path().join(META_FILE), serde_json::to_string(&meta).unwrap()).unwrap();
+        std::fs::write(dir.path().join("train.txt"), "seq 000000\n").unwrap();
+        let err = SnippetDataset::open(dir.path(), "train", Some(3)).unwrap_err().to_string();
+        assert!(err.contains(META_FILE) && err.contains("snippet_len is 5") && err.contains("--snippet-len 3"), "{err}");
+        assert_eq!(SnippetDataset::open(dir.path(), "train", Some(5)).unwrap().snippet_len(), 5);
+        assert_eq!(SnippetDataset::open(dir.path(), "train", None).unwrap().snippet_len(), 5);
     }
 
     #[test]

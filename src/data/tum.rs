@@ -92,6 +92,31 @@ impl TumReader {
             })
             .collect();
         frames.sort_by(|a, b| a.timestamp_s.total_cmp(&b.timestamp_s));
+        // A list none of whose entries pairs with a colour frame is almost always a
+        // clock offset or another recording's file: say so rather than go on without.
+        let span = |ts: &mut dyn Iterator<Item = f64>| {
+            let (lo, hi) = ts.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| (lo.min(t), hi.max(t)));
+            format!("{lo:.3}-{hi:.3} s")
+        };
+        let rgb_span = span(&mut frames.iter().map(|f| f.timestamp_s));
+        if !depth.is_empty() && frames.iter().all(|f| f.depth_path.is_none()) {
+            eprintln!(
+                "warning: {}: none of its {} depth maps lies within {} ms of a colour frame (depth {}, colour {rgb_span}); the frames are used without depth",
+                depth_list.display(),
+                depth.len(),
+                TUM_MAX_TIME_DIFFERENCE_S * 1e3,
+                span(&mut depth.iter().map(|d| d.0))
+            );
+        }
+        if !poses.is_empty() && frames.iter().all(|f| f.world_from_cam.is_none()) {
+            eprintln!(
+                "warning: {}: none of its {} poses lies within {} ms of a colour frame (poses {}, colour {rgb_span}); the frames are used without poses",
+                gt_path.display(),
+                poses.len(),
+                TUM_MAX_TIME_DIFFERENCE_S * 1e3,
+                span(&mut poses.iter().map(|p| p.0))
+            );
+        }
         Ok(Self {
             sequence: Sequence {
                 name,

@@ -79,6 +79,37 @@ pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack>
     Ok(DepthStack { maps, sources })
 }
 
+/// Pairs two folders' depth maps by file name (stems equal once a `_depth` suffix,
+/// which `predict` adds to its PNGs, is dropped): `gt` reordered to `pred`'s order, for
+/// [`evaluate_depth_files`]. Errors: a prediction without its ground truth, a
+/// ground-truth map without its prediction. Both stacks must come from folders.
+pub fn pair_by_name(pred: &DepthStack, gt: DepthStack, pred_dir: &Path, gt_dir: &Path) -> Result<DepthStack> {
+    let stem = |s: &String| -> String {
+        let stem = Path::new(s).file_stem().map(|x| x.to_string_lossy().into_owned()).unwrap_or_default();
+        stem.strip_suffix("_depth").map(str::to_string).unwrap_or(stem)
+    };
+    let mut by_stem: std::collections::HashMap<String, (DepthMap, String)> =
+        gt.maps.into_iter().zip(gt.sources).map(|(m, s)| (stem(&s), (m, s))).collect();
+    let mut paired = DepthStack { maps: Vec::new(), sources: Vec::new() };
+    for s in &pred.sources {
+        let Some((m, source)) = by_stem.remove(&stem(s)) else {
+            return Err(Error::format(
+                pred_dir,
+                format!("{s} has no ground truth named {}.png or .npy in {}: folders are paired by file name", stem(s), gt_dir.display()),
+            ));
+        };
+        paired.maps.push(m);
+        paired.sources.push(source);
+    }
+    if let Some((_, source)) = by_stem.values().next() {
+        return Err(Error::format(
+            gt_dir,
+            format!("{source} has no prediction in {}: folders are paired by file name", pred_dir.display()),
+        ));
+    }
+    Ok(paired)
+}
+
 /// The result of [`evaluate_depth_files`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct DepthFileReport {
@@ -155,9 +186,15 @@ pub fn read_tum_trajectory(path: &Path) -> Result<Vec<(f64, Matrix4<f64>)>> {
 /// alignment (SE(3) where `!with_scale`: metric predictions) and RPE over `delta`
 /// frames. Errors where fewer than 3 poses pair.
 pub fn evaluate_trajectory_files(pred: &Path, gt: &Path, with_scale: bool, delta: usize) -> Result<TrajectoryScores> {
+    if delta == 0 {
+        return Err(Error::invalid("--delta", "must be at least 1 (poses between the two ends of each relative motion)"));
+    }
     let (p, g) = pair_by_timestamp(&read_tum_trajectory(pred)?, &read_tum_trajectory(gt)?, 0.02);
     if p.len() < 3 {
         return Err(Error::format(pred, format!("only {} poses pair with the ground truth within 20 ms; at least 3 are needed", p.len())));
+    }
+    if delta >= p.len() {
+        return Err(Error::invalid("--delta", format!("{delta} needs more than {delta} paired poses, found {}", p.len())));
     }
     Ok(score_trajectory(&p, &g, with_scale, delta))
 }

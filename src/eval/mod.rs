@@ -12,7 +12,7 @@ pub use baseline::{constant_depth_for, improvement, mean_gt_depth};
 pub use depth_metrics::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics};
 pub(crate) use depth_metrics::{median, upper_median};
 pub use files::{
-    Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files,
+    Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, pair_by_name,
     read_depth_stack, read_tum_trajectory,
 };
 pub use findings::{Finding, LEARNED_GAIN, NEAR_CONSTANT_GAIN, ate_finding, depth_findings, findings_markdown, print_findings};

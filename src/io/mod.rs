@@ -1,6 +1,7 @@
 //! File codecs: images, depth maps, atomic writes. Units are converted here and nowhere
 //! else: depth leaves this module in metres.
 
+mod aliasing;
 mod atomic;
 mod colormap;
 mod depth;
@@ -15,6 +16,7 @@ pub mod recording;
 pub mod recording;
 mod video;
 
+pub use aliasing::{refuse_aliased_outputs, same_path};
 pub use atomic::write_atomic;
 pub use colormap::{ColourMap, colour_range, colourize_depth};
 pub use depth::{

@@ -87,6 +87,16 @@ pub fn import_torchvision_encoder(encoder: &mut ResNetEncoder, path: &Path) -> R
     if let Some(err) = result.errors.first() {
         return Err(Error::format(path, format!("weights do not fit the encoder ({} errors), first: {err}", result.errors.len())));
     }
+    if result.applied.is_empty() {
+        return Err(Error::format(
+            path,
+            format!(
+                "no tensor in it matches the encoder: expected a torchvision ResNet state dict (conv1.weight, bn1.weight, \
+                 layer1.0.conv1.weight, ...), found {}",
+                if result.unused.is_empty() { "no tensors".to_string() } else { preview(&result.unused) }
+            ),
+        ));
+    }
     Ok(ImportReport {
         loaded: result.applied.clone(),
         missing: result.missing.iter().map(|(p, _)| p.clone()).collect(),

@@ -302,21 +302,22 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// Reads a TOML file (missing fields take their defaults), then applies `key=value`
     /// overrides (dotted keys, TOML values; bare words are taken as strings).
+    /// Errors name the file and line of a bad field (type, unknown key), or the
+    /// `--set` assignment that brought it in.
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
-        let mut value = match path {
+        let value = match path {
             Some(p) => {
                 let text = std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?;
-                text.parse::<toml::Table>().map_err(|e| Error::format(p, format!("invalid TOML: {e}")))?
+                let table = text.parse::<toml::Table>().map_err(|e| Error::format(p, format!("invalid TOML: {e}")))?;
+                // Parsed from the text, an error keeps its place in the file.
+                if let Err(e) = toml::from_str::<TrainConfig>(&text) {
+                    return Err(file_field_error(p, &text, &e));
+                }
+                table
             }
             None => toml::Table::new(),
         };
-        for o in overrides {
-            apply_override(&mut value, o)?;
-        }
-        let config: TrainConfig = toml::Value::Table(value).try_into().map_err(|e: toml::de::Error| {
-            let place = path.map(|p| p.display().to_string()).unwrap_or_else(|| "--set".into());
-            Error::invalid(place, e.message().to_string())
-        })?;
+        let config = with_assignments(value, overrides)?;
         config.validate()?;
         Ok(config)
     }
@@ -348,12 +349,8 @@ impl TrainConfig {
         if overrides.is_empty() {
             return Ok(self.clone());
         }
-        let mut table: toml::Table = self.to_toml().parse().expect("a serialised configuration parses");
-        for o in overrides {
-            apply_override(&mut table, o)?;
-        }
-        let config: TrainConfig =
-            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| Error::invalid("--set", e.message().to_string()))?;
+        let table: toml::Table = self.to_toml().parse().expect("a serialised configuration parses");
+        let config = with_assignments(table, overrides)?;
         config.validate()?;
         Ok(config)
     }
@@ -374,6 +371,26 @@ impl TrainConfig {
             return Err(Error::invalid(
                 "loss.num_scales",
                 format!("must be 1 to {}, found {}", crate::model::NUM_SCALES, self.loss.num_scales),
+            ));
+        }
+        let l = &self.loss;
+        let weights = [
+            ("loss.photometric_weight", l.photometric_weight),
+            ("loss.smoothness_weight", l.smoothness_weight),
+            ("loss.consistency_weight", l.consistency_weight),
+            ("loss.supervision_weight", l.supervision_weight),
+            ("loss.consistency_alpha", l.consistency_alpha),
+            ("loss.consistency_beta", l.consistency_beta),
+        ];
+        for (name, v) in weights {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(Error::invalid(name, format!("must be 0 or more, found {v}")));
+            }
+        }
+        if !(0.0..=1.0).contains(&l.ssim_weight) {
+            return Err(Error::invalid(
+                "loss.ssim_weight",
+                format!("must be 0 to 1 (the SSIM share of the photometric error; 1 - it goes to L1), found {}", l.ssim_weight),
             ));
         }
         if let Some(m) = self.val_max_depth_m
@@ -418,6 +435,33 @@ impl TrainConfig {
     }
 }
 
+/// A field error of `text` (the file `path`): "path:line: message (in `line`)".
+fn file_field_error(path: &Path, text: &str, e: &toml::de::Error) -> Error {
+    match e.span() {
+        Some(span) => {
+            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+            let shown = text.lines().nth(line - 1).unwrap_or("").trim();
+            Error::format_at(path, line, format!("{} (in `{shown}`)", e.message()))
+        }
+        None => Error::format(path, e.message().to_string()),
+    }
+}
+
+/// `table` with the `key=value` assignments applied, as a configuration. A field
+/// error is blamed on the first assignment after which it appears (`--set key=value`),
+/// else on the table (the caller's file was checked already).
+fn with_assignments(table: toml::Table, assignments: &[String]) -> Result<TrainConfig> {
+    let as_config = |t: &toml::Table| toml::Value::Table(t.clone()).try_into::<TrainConfig>();
+    let mut current = table;
+    for a in assignments {
+        apply_override(&mut current, a)?;
+        if let Err(e) = as_config(&current) {
+            return Err(Error::invalid(format!("--set {a}"), e.message().to_string()));
+        }
+    }
+    as_config(&current).map_err(|e| Error::invalid("configuration", e.message().to_string()))
+}
+
 fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
     let (key, raw) =
         assignment.split_once('=').ok_or_else(|| Error::invalid("--set", format!("expected key=value, found {assignment:?}")))?;
@@ -452,8 +496,31 @@ mod tests {
         assert!(c.loss.full_resolution && c.loss.num_scales == 4 && c.device == DeviceSpec::WgpuCpu);
         assert_eq!((c.max_steps, c.model.encoder), (40, EncoderKind::Tiny), "the rest kept");
         assert_eq!(set(&[]).unwrap(), base);
-        assert!(set(&["loss.no_such_field=1"]).unwrap_err().to_string().contains("--set"));
+        let e = set(&["loss.full_resolution=true", "loss.no_such_field=1"]).unwrap_err().to_string();
+        assert!(e.contains("--set loss.no_such_field=1") && e.contains("no_such_field"), "{e}");
         assert!(set(&["batch_size=0"]).is_err(), "validated");
+        for bad in ["loss.ssim_weight=2", "loss.consistency_alpha=-1", "loss.smoothness_weight=nan"] {
+            let e = set(&[bad]).unwrap_err().to_string();
+            assert!(e.contains(bad.split('=').next().unwrap()), "{bad}: {e}");
+        }
+    }
+
+    /// A bad field in a file is named by line; one brought in by `--set` by that
+    /// assignment, not by the file.
+    #[test]
+    fn field_errors_name_their_line_or_assignment() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("base.toml");
+        std::fs::write(&file, "max_steps = 10\n\n[optim]\nlr = \"fast\"\n").unwrap();
+        let e = TrainConfig::load(Some(&file), &[]).unwrap_err().to_string();
+        assert!(e.contains("base.toml:4") && e.contains("lr = \"fast\"") && e.contains("expected"), "{e}");
+        std::fs::write(&file, "batch_size = \"x\"\n").unwrap();
+        let e = TrainConfig::load(Some(&file), &[]).unwrap_err().to_string();
+        assert!(e.contains("base.toml:1") && e.contains("batch_size"), "{e}");
+        std::fs::write(&file, "max_steps = 10\n").unwrap();
+        let e = TrainConfig::load(Some(&file), &["bogus=1".into()]).unwrap_err().to_string();
+        assert!(e.contains("--set bogus=1") && e.contains("bogus") && !e.contains("base.toml"), "{e}");
+        assert_eq!(TrainConfig::load(Some(&file), &[]).unwrap().max_steps, 10);
     }
 
     #[test]

@@ -172,10 +172,25 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         let _ = rayon::ThreadPoolBuilder::new().num_threads(config.threads).build_global();
     }
     let out = &config.out_dir;
+    let ckpt_dir = out.join("checkpoints");
+    // A fresh run would overwrite an earlier run's model, log and configuration.
+    if !invocation.resume {
+        let last = run_state::complete_checkpoints(&ckpt_dir).last().copied();
+        let model_path = out.join("model.safetensors");
+        if last.is_some() || model_path.exists() {
+            let what = last.map_or_else(|| model_path.display().to_string(), |s| format!("checkpoints up to step {s}"));
+            return Err(Error::invalid(
+                "out_dir",
+                format!(
+                    "{} already holds a run ({what}): resume it (train --resume), or choose another out_dir or remove that folder",
+                    out.display()
+                ),
+            ));
+        }
+    }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let config_path = out.join("config.toml");
     crate::io::write_atomic(&config_path, |w| w.write_all(config.to_toml().as_bytes()))?;
-    let ckpt_dir = out.join("checkpoints");
 
     let mut model_config = config.model.model_config();
     // ImageNet weights expect ImageNet-normalised input; a run initialised from such a

@@ -105,11 +105,16 @@ pub struct SynthSequence {
 }
 
 impl SynthSequence {
-    /// Builds the scene and trajectory of `config`. Errors: a zero size or frame count,
+    /// Builds the scene and trajectory of `config`. Errors: a side outside 2 to
+    /// [`crate::data::MAX_SIDE`] pixels, a zero frame count,
     /// a field of view outside (10, 150) degrees, a non-positive frame rate.
     pub fn new(config: SynthConfig) -> Result<Self> {
-        if config.width < 2 || config.height < 2 {
-            return Err(Error::invalid("--width/--height", format!("must be at least 2, found {}x{}", config.width, config.height)));
+        let side = 2..=crate::data::MAX_SIDE;
+        if !side.contains(&config.width) || !side.contains(&config.height) {
+            return Err(Error::invalid(
+                "--width/--height",
+                format!("must each be 2 to {} pixels, found {}x{}", side.end(), config.width, config.height),
+            ));
         }
         if config.frames == 0 {
             return Err(Error::invalid("--frames", "must be at least 1"));
