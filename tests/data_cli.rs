@@ -175,6 +175,11 @@ fn synth_is_deterministic_and_writes_the_tum_layout() {
     assert_eq!(gt.lines().filter(|l| !l.starts_with('#')).count(), 3);
     let e = run_err(&["synth", "--out", p(&dir.path().join("c")), "--scene", "garden"]);
     assert!(e.contains("garden"), "{e}");
+    // Never over an existing recording: its frames would mix with the new ones.
+    let before = std::fs::read(a.join("rgb.txt")).unwrap();
+    let e = run_err(&["synth", "--out", p(&a), "--frames", "2", "--seed", "1"]);
+    assert!(e.contains("rgb.txt") && e.contains("already holds a recording"), "{e}");
+    assert_eq!(std::fs::read(a.join("rgb.txt")).unwrap(), before);
 }
 
 /// A tiny TUM folder: 3 colour frames, depth 10 ms off (one 30 ms off: no depth), poses
@@ -482,6 +487,11 @@ fn prepare_round_trip_resume_and_loader() {
     assert!(!fresh.join("snippets.json").exists());
     let e = run_err(&["prepare", "--input", p(&src), "--out", p(&src)]);
     assert!(e.contains("--out") && e.contains("--input"), "{e}");
+    // A report written over one of the dataset's own files is refused.
+    let list = std::fs::read(out.join("train.txt")).unwrap();
+    let e = run_err(&["diagnose", "rotation", "--data", p(&out), "--json", p(&out.join("train.txt"))]);
+    assert!(e.contains("--json") && e.contains("--data"), "{e}");
+    assert_eq!(std::fs::read(out.join("train.txt")).unwrap(), list);
 
     // Loader: shapes, determinism, augmentation, tensors.
     let ds = SnippetDataset::open(&out, "train", None).unwrap();

@@ -116,4 +116,22 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     }
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(stdout.contains("supervised") && stdout.contains("constant") && stdout.contains("mean over 2 seeds"), "{stdout}");
+    assert!(recipe["train_frames"].as_str() == Some("0:30") && recipe["test_frames"].as_str() == Some("30:"), "{recipe}");
+    // The same folder with other frames: a warning that training and test frames now
+    // overlap, then a refusal, since its models would be resumed as this recipe's.
+    let model = std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap();
+    let again = Command::new(bin)
+        .args(["experiment", "--quiet", "--train-frames", "0:35", "--test-frames", "30:", "--stride", "auto", "--target-parallax", "0.4"])
+        .args(["--seeds", "2", "--unsup-steps", "3", "--wsup-steps", "3", "--train"])
+        .arg(&seq)
+        .arg("--test")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert_eq!(again.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("frames in common") && stderr.contains("another recipe") && stderr.contains("train_frames"), "{stderr}");
+    assert_eq!(std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap(), model);
 }

@@ -51,4 +51,12 @@ fn report_writes_markdown_html_and_every_figure() {
         .unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("NAME=PATH"));
+    // Two models of one name would share their figures' files.
+    let twice = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        .args(["report", "--model", "U=a.safetensors", "--model", "u=b.safetensors", "--data", "x=y", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(twice.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&twice.stderr).contains("given twice"), "{}", String::from_utf8_lossy(&twice.stderr));
 }

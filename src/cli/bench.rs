@@ -13,7 +13,7 @@ pub struct BenchArgs {
     #[arg(long, value_delimiter = ',')]
     pub cases: Vec<String>,
     /// Timed iterations per case (after one warm-up); the median is reported.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub iterations: usize,
     /// Also write the results as JSON here.
     #[arg(long)]
@@ -47,6 +47,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if args.list_switches {
         print!("{}", crate::cpu::switches::switch_table());
         return Ok(());
+    }
+    if let (Some(out), Some(data)) = (&args.out, &args.data) {
+        crate::io::refuse_overwriting_inside(("--out", out), ("--data", data))?;
     }
     if let Some(case) = &args.child {
         let device = args.device.device()?;
@@ -84,7 +87,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         }
         let out = child.output().map_err(|e| Error::io(&exe, e))?;
         if !out.status.success() {
-            return Err(Error::invalid("--cases", format!("case {case} failed: {}", String::from_utf8_lossy(&out.stderr).trim())));
+            // The child's own error line, without its program prefix.
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            let why = stderr.trim().trim_start_matches("indoor-geonet: error: ");
+            return Err(Error::invalid(format!("case {case}"), why.to_string()));
         }
         let line = String::from_utf8_lossy(&out.stdout);
         let v: serde_json::Value =

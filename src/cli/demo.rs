@@ -14,14 +14,14 @@ pub struct DemoArgs {
     /// Steps of the unsupervised run (600 left UnSup at 0.84x the constant's held-out
     /// abs_rel in one seed of three; 1200 at 0.74-0.76x in all three when chosen, and at
     /// 0.67-0.74x in the README's run).
-    #[arg(long, default_value_t = 1200)]
+    #[arg(long, default_value_t = 1200, value_parser = clap::value_parser!(u64).range(1..))]
     pub unsup_steps: u64,
     /// Steps of the weakly supervised run.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
     pub wsup_steps: u64,
     /// Train this many seeds (each its own UnSup and WSup pair) and report every seed's
     /// held-out scores with their mean and range; tables and figures show seed 0.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
     /// Frames per training sequence.
     #[arg(long, default_value_t = 240)]

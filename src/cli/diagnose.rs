@@ -64,7 +64,7 @@ pub enum DiagnoseWhat {
         #[arg(long)]
         snippet: Option<usize>,
         /// Optimisation steps.
-        #[arg(long, default_value_t = 300)]
+        #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
         steps: u64,
         /// Adam's learning rate.
         #[arg(long, default_value_t = 1e-3)]
@@ -111,6 +111,13 @@ fn write_json<T: serde::Serialize>(path: &Option<PathBuf>, value: &T) -> Result<
 
 /// Runs `indoor-geonet diagnose`.
 pub fn run(args: &DiagnoseArgs) -> Result<()> {
+    let (data, json) = match &args.what {
+        DiagnoseWhat::Landscape { common, .. } | DiagnoseWhat::Fit { common, .. } => (&common.data, &common.json),
+        DiagnoseWhat::Rotation { data, json, .. } => (data, json),
+    };
+    if let Some(json) = json {
+        crate::io::refuse_overwriting_inside(("--json", json), ("--data", data))?;
+    }
     match &args.what {
         DiagnoseWhat::Landscape { common, split, snippets } => {
             let loss = loss_config(&common.overrides)?;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use crate::data::{DEFAULT_TARGET_PARALLAX_PX, FrameRange, StrideSetting};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::experiment::{
     ExperimentRecipe, FALLBACK_STRIDE, OpenRecordings, choose_recipe_stride, open_recordings, prepare_recordings, run_experiment,
 };
@@ -52,10 +52,10 @@ pub struct ExperimentArgs {
     #[arg(long, default_value = "tiny")]
     pub encoder: EncoderKind,
     /// Steps of the unsupervised run (supervised-only trains for both runs' steps).
-    #[arg(long, default_value_t = ExperimentRecipe::default().unsup_steps)]
+    #[arg(long, default_value_t = ExperimentRecipe::default().unsup_steps, value_parser = clap::value_parser!(u64).range(1..))]
     pub unsup_steps: u64,
     /// Steps of the weakly supervised run.
-    #[arg(long, default_value_t = ExperimentRecipe::default().wsup_steps)]
+    #[arg(long, default_value_t = ExperimentRecipe::default().wsup_steps, value_parser = clap::value_parser!(u64).range(1..))]
     pub wsup_steps: u64,
     /// Seed of weights and data order (the first seed's, with `--seeds`).
     #[arg(long, default_value_t = 0)]
@@ -63,7 +63,7 @@ pub struct ExperimentArgs {
     /// Train this many seeds (`--seed`, `--seed` + 1, ...), each its own three models, and
     /// report every seed's scores with their mean and range: on a few hundred frames of
     /// one room the seeds differ by as much as the models (docs/diagnostics.md, item 25).
-    #[arg(long, default_value_t = ExperimentRecipe::default().seeds)]
+    #[arg(long, default_value_t = ExperimentRecipe::default().seeds, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
     /// Override a training-configuration field of every run, as `train --set` (e.g.
     /// `--set init_metric_scale=false`); repeatable, recorded in `recipe.toml`.
@@ -89,6 +89,48 @@ fn auto_stride(args: &ExperimentArgs, train: &OpenRecordings, recipe: &mut Exper
     Ok(choice.chosen.stride)
 }
 
+/// Warns where a recording is both trained and tested on with overlapping frames: its
+/// test scores are then partly scores on training frames.
+fn warn_of_overlap(args: &ExperimentArgs) {
+    let range = |f: &Option<FrameRange>| f.as_ref().map_or(0..usize::MAX, |f| f.0.clone());
+    let (a, b) = (range(&args.train_frames), range(&args.test_frames));
+    if a.start.max(b.start) >= a.end.min(b.end) {
+        return;
+    }
+    for test in &args.test {
+        if args.train.iter().any(|train| crate::io::same_path(train, test)) {
+            let show = |f: &Option<FrameRange>| f.as_ref().map_or("all".to_string(), |f| f.to_string());
+            eprintln!(
+                "warning: {} is trained on (frames {}) and tested on (frames {}) with frames in common: its test scores are \
+                 partly scores on training frames; give --train-frames and --test-frames that do not overlap",
+                test.display(),
+                show(&args.train_frames),
+                show(&args.test_frames)
+            );
+        }
+    }
+}
+
+/// Refuses an `out` that holds an experiment of another recipe: its prepared data and
+/// models would be resumed as if they were this one's.
+fn refuse_another_recipe(out: &std::path::Path, recipe: &ExperimentRecipe) -> Result<()> {
+    let path = out.join("recipe.toml");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
+    let old: ExperimentRecipe = toml::from_str(&text).map_err(|e| Error::format(&path, e.message().to_string()))?;
+    if &old != recipe {
+        let (old_t, new_t) = (toml::to_string(&old).unwrap_or_default(), toml::to_string(recipe).unwrap_or_default());
+        let changed: Vec<&str> = new_t.lines().filter(|l| !old_t.lines().any(|o| o == *l)).collect();
+        return Err(Error::format(
+            &path,
+            format!(
+                "this folder holds an experiment with another recipe (now: {}); rerun with its settings to resume it, or use a new --out",
+                changed.join("; ")
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Runs `indoor-geonet experiment`.
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let mut recipe = ExperimentRecipe {
@@ -102,14 +144,18 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         seed: args.seed,
         seeds: args.seeds,
         overrides: args.overrides.clone(),
+        train_frames: args.train_frames.as_ref().map(|f| f.to_string()),
+        test_frames: args.test_frames.as_ref().map(|f| f.to_string()),
         ..Default::default()
     };
+    warn_of_overlap(args);
     let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));
     let train = open_recordings(&args.train, args.train_frames.clone(), &train_dir)?;
     recipe.stride = match args.stride {
         StrideSetting::Frames(n) => n,
         StrideSetting::Auto => auto_stride(args, &train, &mut recipe)?,
     };
+    refuse_another_recipe(&args.out, &recipe)?;
     eprintln!("==> preparing the training recording(s) into {}", train_dir.display());
     let s = prepare_recordings(&train, &train_dir, &recipe, 0.1)?;
     eprintln!("prepared {} sequence(s): {s}", s.sequences);
@@ -117,6 +163,15 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     // Every test snippet lands in train.txt (no validation cut): that split is scored.
     let s = prepare_recordings(&open_recordings(&args.test, args.test_frames.clone(), &test_dir)?, &test_dir, &recipe, 0.0)?;
     eprintln!("prepared {} sequence(s): {s}", s.sequences);
+    // Scored against recorded depth and poses: found out now, not after the training.
+    if s.with_depth == 0 || s.with_poses == 0 {
+        let lacks = if s.with_depth == 0 { "recorded depth" } else { "recorded poses" };
+        let names: Vec<String> = args.test.iter().map(|p| p.display().to_string()).collect();
+        return Err(Error::invalid(
+            "--test",
+            format!("no test snippet of {} has {lacks}: experiment scores depth and poses against them", names.join(", ")),
+        ));
+    }
     let outcome = run_experiment(&train_dir, &test_dir, "train", &args.out, &recipe, !args.quiet)?;
     println!("{:<14} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
     for (name, s) in &outcome.scores {

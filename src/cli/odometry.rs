@@ -36,6 +36,11 @@ pub struct OdometryArgs {
     /// Source frames between consecutive frames of a snippet (as in training).
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
+    /// Intrinsics "fx fy cx cy" of the input images, pixels, instead of the recording's
+    /// own (a plain image folder without calibration.txt needs them); they place the
+    /// Rerun recording's point clouds, PoseNet itself does not read them.
+    #[arg(long)]
+    pub intrinsics: Option<String>,
     /// Output folder: trajectory.tum, trajectory.kitti, trajectory.png and .svg (a
     /// top-down plot in metres) and metrics.json when the recording has ground-truth poses.
     #[arg(long)]
@@ -64,7 +69,9 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     // Opened first: a recording that cannot be written fails before the work.
     let rec = args.rerun.as_deref().map(|p| Recording::create(p, "indoor-geonet odometry", "frame")).transpose()?;
     let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
-    let reader = open_recording(&args.input, args.format, None::<Intrinsics>, FolderOptions::new(&args.input))?;
+    let k = args.intrinsics.as_deref().map(|s| Intrinsics::parse(s, "--intrinsics")).transpose()?;
+    let folder = FolderOptions { intrinsics: k, ..FolderOptions::new(&args.input) };
+    let reader = open_recording(&args.input, args.format, k, folder)?;
     let Odometry { frame_ids, world_from_cam: trajectory } =
         odometry(&model, reader.as_ref(), &args.input, n, args.stride, [h, w], &device)?;
     let seq = reader.sequence();
@@ -81,6 +88,17 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
     let mut series = vec![];
     let mut aligned_poses: Option<(Vec<Matrix4<f64>>, f64)> = None;
     let mut gt_relative: Option<Vec<Matrix4<f64>>> = None;
+    // A sim(3) alignment fits any two positions exactly: an ATE needs three or more.
+    let gt = gt.filter(|_| {
+        let enough = trajectory.len() >= 3;
+        if !enough {
+            eprintln!(
+                "warning: only {} poses (fewer frames or a larger --stride would give more): too few to score against the ground truth",
+                trajectory.len()
+            );
+        }
+        enough
+    });
     if let Some(gt) = &gt {
         // Ground truth relative to the first frame, and the prediction aligned to it.
         let gt_rel = relative_to_first(gt);

@@ -35,10 +35,23 @@ fn pair(text: &str, field: &str) -> Result<(String, PathBuf)> {
     Ok((name.to_string(), PathBuf::from(path)))
 }
 
+/// Refuses two entries whose names differ only in case: the report's rows would be
+/// ambiguous and its figures, named by the lower-cased name, would overwrite each other.
+fn distinct(entries: &[(String, PathBuf)], field: &str) -> Result<()> {
+    for (i, (a, _)) in entries.iter().enumerate() {
+        if let Some((b, _)) = entries[..i].iter().find(|(b, _)| b.to_lowercase() == a.to_lowercase()) {
+            return Err(Error::invalid(field, format!("the name {a:?} is given twice (as {b:?} too): give each a name of its own")));
+        }
+    }
+    Ok(())
+}
+
 /// Runs `indoor-geonet report`.
 pub fn run(args: &ReportArgs) -> Result<()> {
     let models = args.models.iter().map(|m| pair(m, "--model")).collect::<Result<Vec<_>>>()?;
     let datasets = args.datasets.iter().map(|d| pair(d, "--data")).collect::<Result<Vec<_>>>()?;
+    distinct(&models, "--model")?;
+    distinct(&datasets, "--data")?;
     let md = report_checkpoints(&models, &datasets, &args.split, &args.out, &args.title, &Device::flex())?;
     eprintln!("wrote {} and report.html", md.display());
     Ok(())

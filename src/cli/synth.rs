@@ -41,6 +41,14 @@ pub struct SynthArgs {
 /// Runs `indoor-geonet synth`.
 pub fn run(args: &SynthArgs) -> Result<()> {
     let start = std::time::Instant::now();
+    // Rendering over a recording would mix its frames with the new ones.
+    let existing = args.out.join("rgb.txt");
+    if existing.exists() {
+        return Err(crate::Error::io(
+            &existing,
+            std::io::Error::new(std::io::ErrorKind::AlreadyExists, "already holds a recording: remove the folder or choose another --out"),
+        ));
+    }
     let config = SynthConfig {
         frames: args.frames,
         width: args.width,

@@ -302,6 +302,13 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         };
         return Err(Error::format(out, format!("prepared no snippet: {why}")));
     }
+    if summary.train == 0 {
+        let msg = format!(
+            "no training snippet: all {} went to val.txt (too few frames for --val-fraction {}, or every sequence named by --val-sequence)",
+            summary.val, config.val_fraction
+        );
+        warn(&bar, &mut summary, msg);
+    }
     Ok(summary)
 }
 

@@ -255,6 +255,13 @@ impl SnippetDataset {
     /// without it. Errors: a missing list or metadata, a malformed list line (with its
     /// line number), an empty list, a `snippet_len` other than the metadata's.
     pub fn open(root: &Path, split: &str, snippet_len: Option<usize>) -> Result<Self> {
+        if !root.is_dir() {
+            let why = if root.exists() { "not a folder" } else { "no such folder" };
+            return Err(Error::io(
+                root,
+                std::io::Error::new(std::io::ErrorKind::NotFound, format!("{why} (expected a dataset written by `indoor-geonet prepare`)")),
+            ));
+        }
         let list = root.join(format!("{split}.txt"));
         let meta_path = root.join(META_FILE);
         let meta: Option<SnippetMeta> = if meta_path.exists() {
@@ -279,7 +286,7 @@ impl SnippetDataset {
             (None, None) => {
                 return Err(Error::format(
                     root,
-                    format!("no {META_FILE}: give the snippet length (e.g. --snippet-len 3) for data prepared by other tools"),
+                    format!("no {META_FILE}: not a dataset written by `indoor-geonet prepare` (its snippet length is read from there)"),
                 ));
             }
         };

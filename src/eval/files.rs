@@ -241,6 +241,10 @@ pub fn evaluate_pose_files(pred_dir: &Path, gt_dir: &Path) -> Result<PoseFileRep
         if pred.len() != gt.len() {
             return Err(Error::format(&pp, format!("{} poses, the ground truth has {}", pred.len(), gt.len())));
         }
+        if pred.len() < 2 {
+            // Positions relative to the first frame: one pose has no motion to score.
+            return Err(Error::format(&pp, format!("{} pose: a snippet needs at least 2 to score", pred.len())));
+        }
         let pm: Vec<Matrix4<f64>> = pred.iter().map(|p| p.1).collect();
         let gm: Vec<Matrix4<f64>> = gt.iter().map(|p| p.1).collect();
         ates.push(snippet_ate(&snippet_positions_from_gt(&pm), &snippet_positions_from_gt(&gm)));

@@ -43,6 +43,21 @@ pub fn refuse_aliased_outputs(inputs: &[(&str, &Path)], outputs: &[(&str, &Path)
     Ok(())
 }
 
+/// Refuses an output (option name, path) that is an existing file inside an input
+/// folder (option name, path), e.g. a report written over a dataset's `train.txt`. New
+/// files in the folder are allowed.
+pub fn refuse_overwriting_inside(output: (&str, &Path), folder: (&str, &Path)) -> Result<()> {
+    let ((out_name, out), (folder_name, dir)) = (output, folder);
+    let inside = out.exists() && matches!((resolved(out), resolved(dir)), (Some(o), Some(d)) if o.starts_with(&d));
+    if inside {
+        return Err(Error::invalid(
+            out_name,
+            format!("{} is a file of {folder_name} {}: writing it would overwrite it; choose another path", out.display(), dir.display()),
+        ));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -64,5 +79,10 @@ mod tests {
         let err = refuse_aliased_outputs(&[("--source", &src)], &[("--out", &new), ("--mask", &new)]).unwrap_err().to_string();
         assert!(err.contains("--mask") && err.contains("--out"), "{err}");
         assert!(refuse_aliased_outputs(&[("--source", &src)], &[("--out", &new)]).is_ok());
+        // Inside a folder: an existing file is refused, a new one allowed.
+        let err = refuse_overwriting_inside(("--json", &src), ("--data", dir.path())).unwrap_err().to_string();
+        assert!(err.contains("--json") && err.contains("--data"), "{err}");
+        assert!(refuse_overwriting_inside(("--json", &new), ("--data", dir.path())).is_ok());
+        assert!(refuse_overwriting_inside(("--json", &src), ("--data", &dir.path().join("sub"))).is_ok());
     }
 }

@@ -64,6 +64,12 @@ impl ModelConfig {
             return Err(crate::Error::invalid("seq_len", format!("must be 3 or 5, found {}", self.seq_len)));
         }
         for (name, v) in [("height", self.height), ("width", self.width)] {
+            if v > MAX_INPUT_SIDE {
+                return Err(crate::Error::invalid(
+                    name,
+                    format!("must be at most {MAX_INPUT_SIDE} pixels (a network input side; the paper's is 144x256), found {v}"),
+                ));
+            }
             if v < 32 || v % 8 != 0 {
                 let near = (v.max(32) / 8 * 8, v.max(32).div_ceil(8) * 8);
                 return Err(crate::Error::invalid(
@@ -86,6 +92,10 @@ impl ModelConfig {
         }
     }
 }
+
+/// Largest network input side, pixels: sixteen times the paper's width, and small
+/// enough that a mistyped size is refused instead of aborting on memory.
+pub const MAX_INPUT_SIDE: usize = 4096;
 
 /// The small model the unit tests train: the tiny encoder, 3-frame snippets at
 /// `height x width`, GeoNet's PoseNet.

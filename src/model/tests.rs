@@ -163,6 +163,10 @@ fn sizes_the_loss_pyramid_cannot_halve_exactly_are_refused() {
     assert!(e.contains("height") && e.contains("found 34") && e.contains("32 or 40"), "{e}");
     (c.height, c.width) = (24, 64);
     assert!(c.validate().unwrap_err().to_string().contains("at least 32"));
+    // A mistyped size is refused, not allocated.
+    (c.height, c.width) = (48000, 64000);
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("height") && e.contains("at most 4096") && e.contains("found 48000"), "{e}");
 }
 
 #[test]
