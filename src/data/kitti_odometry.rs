@@ -110,6 +110,18 @@ impl KittiOdometryReader {
             cam0_from_cam2[(r, 3)] = -t[r];
         }
         let image = |i: usize| -> PathBuf { dir.join("image_2").join(format!("{i:06}.png")) };
+        let images = std::fs::read_dir(dir.join("image_2"))
+            .map(|d| d.flatten().filter(|e| e.path().extension().is_some_and(|x| x.eq_ignore_ascii_case("png"))).count())
+            .unwrap_or(0);
+        if images != times.len() {
+            eprintln!(
+                "warning: {} holds {images} images and {} lists {} frames: the frames are those {} lists",
+                dir.join("image_2").display(),
+                times_path.display(),
+                times.len(),
+                times_path.display()
+            );
+        }
         let frames = times
             .iter()
             .enumerate()
