@@ -17,33 +17,19 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
         .unwrap();
     assert!(synth.status.success(), "{}", String::from_utf8_lossy(&synth.stderr));
     let out = dir.path().join("exp");
-    let run = Command::new(bin)
-        .args([
-            "experiment",
-            "--quiet",
-            "--train-frames",
-            "0:30",
-            "--test-frames",
-            "30:",
-            "--stride",
-            "auto",
-            "--target-parallax",
-            "0.4",
-            "--seeds",
-            "2",
-            "--unsup-steps",
-            "3",
-            "--wsup-steps",
-            "3",
-            "--train",
-        ])
-        .arg(&seq)
-        .arg("--test")
-        .arg(&seq)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let experiment = |train_frames: &str| {
+        Command::new(bin)
+            .args(["experiment", "--quiet", "--train-frames", train_frames, "--test-frames", "30:", "--stride", "auto"])
+            .args(["--target-parallax", "0.4", "--seeds", "2", "--unsup-steps", "3", "--wsup-steps", "3", "--train"])
+            .arg(&seq)
+            .arg("--test")
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let run = experiment("0:30");
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
     let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
     for model in ["constant", "unsup", "wsup", "supervised"] {
@@ -120,16 +106,11 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     // The same folder with other frames: a warning that training and test frames now
     // overlap, then a refusal, since its models would be resumed as this recipe's.
     let model = std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap();
-    let again = Command::new(bin)
-        .args(["experiment", "--quiet", "--train-frames", "0:35", "--test-frames", "30:", "--stride", "auto", "--target-parallax", "0.4"])
-        .args(["--seeds", "2", "--unsup-steps", "3", "--wsup-steps", "3", "--train"])
-        .arg(&seq)
-        .arg("--test")
-        .arg(&seq)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    // The same command again resumes (nothing left to train) instead of refusing.
+    let same = experiment("0:30");
+    assert!(same.status.success(), "{}", String::from_utf8_lossy(&same.stderr));
+    assert_eq!(std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap(), model);
+    let again = experiment("0:35");
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert_eq!(again.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("frames in common") && stderr.contains("another recipe") && stderr.contains("train_frames"), "{stderr}");
