@@ -44,7 +44,9 @@ pub struct ReportSection {
     pub figure2: String,
 }
 
-fn slug(s: &str) -> String {
+/// `s` as it appears in figure file names: ASCII letters and digits lower-cased, any
+/// other character `-`.
+pub fn slug(s: &str) -> String {
     s.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
 }
 

@@ -476,7 +476,7 @@ fn prepare_round_trip_resume_and_loader() {
     assert!(log.contains("1 snippets written, 5 already complete"), "{log}");
     // Other settings into the same folder are refused.
     let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "5"]);
-    assert!(e.contains("snippets.json") && e.contains("other settings"), "{e}");
+    assert!(e.contains("snippets.json") && e.contains("other settings") && e.contains("snippet_len 3 there, 5 now"), "{e}");
     // A held-out sequence name that no input has, a frame size beyond any use and an
     // output that is the input are refused before anything is written.
     let fresh = dir.path().join("fresh");
@@ -487,6 +487,11 @@ fn prepare_round_trip_resume_and_loader() {
     assert!(!fresh.join("snippets.json").exists());
     let e = run_err(&["prepare", "--input", p(&src), "--out", p(&src)]);
     assert!(e.contains("--out") && e.contains("--input"), "{e}");
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--stride", "100"]);
+    assert!(e.contains("--stride") && e.contains("no sequence is long enough") && e.contains("syn 10"), "{e}");
+    assert!(!fresh.join("snippets.json").exists());
+    let e = run_err(&["prepare", "--input", p(&src), "--out", p(src.parent().unwrap())]);
+    assert!(e.contains("--out") && e.contains("recording's own folder"), "{e}");
     // A report written over one of the dataset's own files is refused.
     let list = std::fs::read(out.join("train.txt")).unwrap();
     let e = run_err(&["diagnose", "rotation", "--data", p(&out), "--json", p(&out.join("train.txt"))]);
@@ -635,6 +640,7 @@ fn prepare_skips_bad_frames_with_a_warning() {
         "0",
     ]);
     assert!(log.contains("prepared no snippet") && log.contains("of 8 candidate snippets none was kept"), "{log}");
+    assert!(!out.join("snippets.json").exists(), "a folder this run made keeps no metadata that would refuse a retry");
     assert!(
         log.contains("warning: skipped frame 2") && log.contains(&files[2].file_name().unwrap().to_string_lossy().to_string()),
         "{log}"

@@ -164,6 +164,17 @@ fn depth_folders_pair_by_name() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("b_depth.png") && stderr.contains("paired by file name"), "{stderr}");
+    // A `predict` folder as written: the .npy maps are scored, the 16-bit copies and the
+    // colour maps beside them skipped.
+    let (pred2, gt2) = (dir.path().join("pred2"), dir.path().join("gt2"));
+    std::fs::create_dir(&pred2).unwrap();
+    std::fs::create_dir(&gt2).unwrap();
+    indoor_geonet::io::write_depth_npy(&pred2.join("a.npy"), &map(2.0)).unwrap();
+    indoor_geonet::io::write_depth_png(&pred2.join("a_depth.png"), &map(9.0), 1000.0).unwrap();
+    indoor_geonet::io::write_rgb(&pred2.join("a_color.png"), &[0.5; 24], 4, 2).unwrap();
+    indoor_geonet::io::write_depth_png(&gt2.join("a.png"), &map(2.0), 1000.0).unwrap();
+    let v = eval_json(&["eval", "depth", "--pred", pred2.to_str().unwrap(), "--gt", gt2.to_str().unwrap(), "--json"]);
+    assert!(v["abs_rel"].as_f64().unwrap() < 1e-6 && v["count"] == 1, "{v}");
 }
 
 fn write_tum(path: &Path, positions: &[[f64; 3]]) {

@@ -103,13 +103,15 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(stdout.contains("supervised") && stdout.contains("constant") && stdout.contains("mean over 2 seeds"), "{stdout}");
     assert!(recipe["train_frames"].as_str() == Some("0:30") && recipe["test_frames"].as_str() == Some("30:"), "{recipe}");
-    // The same folder with other frames: a warning that training and test frames now
-    // overlap, then a refusal, since its models would be resumed as this recipe's.
-    let model = std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap();
+    let canonical = seq.canonicalize().unwrap().display().to_string();
+    assert!(recipe["train"][0].as_str() == Some(canonical.as_str()) && recipe["test"][0].as_str() == Some(canonical.as_str()), "{recipe}");
     // The same command again resumes (nothing left to train) instead of refusing.
+    let model = std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap();
     let same = experiment("0:30");
     assert!(same.status.success(), "{}", String::from_utf8_lossy(&same.stderr));
     assert_eq!(std::fs::read(out.join("runs/unsup/model.safetensors")).unwrap(), model);
+    // The same folder with other frames: a warning that training and test frames now
+    // overlap, then a refusal, since its models would be resumed as this recipe's.
     let again = experiment("0:35");
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert_eq!(again.status.code(), Some(2), "{stderr}");

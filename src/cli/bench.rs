@@ -49,7 +49,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         return Ok(());
     }
     if let (Some(out), Some(data)) = (&args.out, &args.data) {
-        crate::io::refuse_overwriting_inside(("--out", out), ("--data", data))?;
+        crate::io::refuse_overwriting_inside(("--out", out), ("--data", data), &crate::data::DATASET_FILES)?;
     }
     if let Some(case) = &args.child {
         let device = args.device.device()?;

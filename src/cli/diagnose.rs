@@ -116,7 +116,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
         DiagnoseWhat::Rotation { data, json, .. } => (data, json),
     };
     if let Some(json) = json {
-        crate::io::refuse_overwriting_inside(("--json", json), ("--data", data))?;
+        crate::io::refuse_overwriting_inside(("--json", json), ("--data", data), &crate::data::DATASET_FILES)?;
     }
     match &args.what {
         DiagnoseWhat::Landscape { common, split, snippets } => {

@@ -89,6 +89,11 @@ fn auto_stride(args: &ExperimentArgs, train: &OpenRecordings, recipe: &mut Exper
     Ok(choice.chosen.stride)
 }
 
+/// `paths` made absolute with links resolved (as given where that fails), for the recipe.
+fn absolute(paths: &[PathBuf]) -> Vec<String> {
+    paths.iter().map(|p| p.canonicalize().unwrap_or_else(|_| p.clone()).display().to_string()).collect()
+}
+
 /// Warns where a recording is both trained and tested on with overlapping frames: its
 /// test scores are then partly scores on training frames.
 fn warn_of_overlap(args: &ExperimentArgs) {
@@ -112,19 +117,25 @@ fn warn_of_overlap(args: &ExperimentArgs) {
 }
 
 /// Refuses an `out` that holds an experiment of another recipe: its prepared data and
-/// models would be resumed as if they were this one's.
+/// models would be resumed as if they were this one's. The number of seeds may grow or
+/// shrink (each seed trains into its own folder).
 fn refuse_another_recipe(out: &std::path::Path, recipe: &ExperimentRecipe) -> Result<()> {
     let path = out.join("recipe.toml");
     let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
-    let old: ExperimentRecipe = toml::from_str(&text).map_err(|e| Error::format(&path, e.message().to_string()))?;
+    let mut old: ExperimentRecipe = toml::from_str(&text).map_err(|e| Error::format(&path, e.message().to_string()))?;
+    old.seeds = recipe.seeds;
     if &old != recipe {
         let (old_t, new_t) = (toml::to_string(&old).unwrap_or_default(), toml::to_string(recipe).unwrap_or_default());
-        let changed: Vec<&str> = new_t.lines().filter(|l| !old_t.lines().any(|o| o == *l)).collect();
+        let only_in = |a: &str, b: &str| -> String {
+            let lines: Vec<&str> = a.lines().filter(|l| !b.lines().any(|o| o == *l)).collect();
+            if lines.is_empty() { "-".to_string() } else { lines.join("; ") }
+        };
         return Err(Error::format(
             &path,
             format!(
-                "this folder holds an experiment with another recipe (now: {}); rerun with its settings to resume it, or use a new --out",
-                changed.join("; ")
+                "this folder holds an experiment with another recipe (was: {}; now: {}); rerun with its settings to resume it, or use a new --out",
+                only_in(&old_t, &new_t),
+                only_in(&new_t, &old_t)
             ),
         ));
     }
@@ -144,6 +155,8 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         seed: args.seed,
         seeds: args.seeds,
         overrides: args.overrides.clone(),
+        train: absolute(&args.train),
+        test: absolute(&args.test),
         train_frames: args.train_frames.as_ref().map(|f| f.to_string()),
         test_frames: args.test_frames.as_ref().map(|f| f.to_string()),
         ..Default::default()

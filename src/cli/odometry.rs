@@ -37,8 +37,9 @@ pub struct OdometryArgs {
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
     /// Intrinsics "fx fy cx cy" of the input images, pixels, instead of the recording's
-    /// own (a plain image folder without calibration.txt needs them); they place the
-    /// Rerun recording's point clouds, PoseNet itself does not read them.
+    /// own for TUM, 7-Scenes and image folders (a folder without calibration.txt needs
+    /// them; KITTI and MobileRGBD read their calibration files); they place the Rerun
+    /// recording's point clouds, PoseNet itself does not read them.
     #[arg(long)]
     pub intrinsics: Option<String>,
     /// Output folder: trajectory.tum, trajectory.kitti, trajectory.png and .svg (a
@@ -93,7 +94,7 @@ pub fn run(args: &OdometryArgs) -> Result<()> {
         let enough = trajectory.len() >= 3;
         if !enough {
             eprintln!(
-                "warning: only {} poses (fewer frames or a larger --stride would give more): too few to score against the ground truth",
+                "warning: only {} poses (more frames or a smaller --stride would give more): too few to score against the ground truth",
                 trajectory.len()
             );
         }

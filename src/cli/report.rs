@@ -35,11 +35,12 @@ fn pair(text: &str, field: &str) -> Result<(String, PathBuf)> {
     Ok((name.to_string(), PathBuf::from(path)))
 }
 
-/// Refuses two entries whose names differ only in case: the report's rows would be
-/// ambiguous and its figures, named by the lower-cased name, would overwrite each other.
+/// Refuses two entries whose names are one in figure file names ([`crate::report::slug`]:
+/// case and punctuation aside): the report's rows and sections would be ambiguous, and a
+/// model's figures would overwrite the other's.
 fn distinct(entries: &[(String, PathBuf)], field: &str) -> Result<()> {
     for (i, (a, _)) in entries.iter().enumerate() {
-        if let Some((b, _)) = entries[..i].iter().find(|(b, _)| b.to_lowercase() == a.to_lowercase()) {
+        if let Some((b, _)) = entries[..i].iter().find(|(b, _)| crate::report::slug(b) == crate::report::slug(a)) {
             return Err(Error::invalid(field, format!("the name {a:?} is given twice (as {b:?} too): give each a name of its own")));
         }
     }

@@ -229,6 +229,39 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         ));
     }
     let out = &config.out;
+    // Sequence `name`'s snippets go to `out/name`: not among its own frames.
+    for (reader, name) in readers.iter().zip(&names) {
+        if let Some(first) = reader.sequence().frames.first()
+            && crate::io::is_inside(&first.rgb_path, &out.join(name))
+        {
+            return Err(Error::invalid(
+                "--out",
+                format!(
+                    "{} is the recording's own folder (it holds {}): the snippets of sequence {name} would be written among its frames; choose another --out",
+                    out.join(name).display(),
+                    first.rgb_path.display()
+                ),
+            ));
+        }
+    }
+    // Nothing to cut: said before anything is written, so that other settings can be
+    // tried in the same folder.
+    let total: usize = readers.iter().map(|r| candidates(r.sequence(), config).len()).sum();
+    if total == 0 {
+        let how = match config.min_baseline_m {
+            Some(b) => format!("with {b} m between snippet frames (at most {} frames apart)", config.max_gap),
+            None => format!("at stride {}", config.stride),
+        };
+        let lengths: Vec<String> = readers.iter().zip(&names).map(|(r, n)| format!("{n} {}", r.sequence().frames.len())).collect();
+        return Err(Error::invalid(
+            if config.min_baseline_m.is_some() { "--min-baseline" } else { "--stride" },
+            format!(
+                "no sequence is long enough for one {}-frame snippet {how} (frames per sequence: {})",
+                config.snippet_len,
+                lengths.join(", ")
+            ),
+        ));
+    }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let meta = SnippetMeta {
         snippet_len: config.snippet_len,
@@ -241,13 +274,23 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         pose_convention: POSE_CONVENTION.into(),
     };
     let meta_path = out.join(META_FILE);
-    if meta_path.exists() {
+    let fresh = !meta_path.exists();
+    if !fresh {
         let text = std::fs::read_to_string(&meta_path).map_err(|e| Error::io(&meta_path, e))?;
         let old: SnippetMeta = serde_json::from_str(&text).map_err(|e| Error::format_at(&meta_path, e.line(), e.to_string()))?;
         if old != meta {
+            let (was, now) = (serde_json::to_value(&old).expect("json"), serde_json::to_value(&meta).expect("json"));
+            let keys: std::collections::BTreeSet<&String> =
+                was.as_object().into_iter().chain(now.as_object()).flat_map(|o| o.keys()).collect();
+            let show = |v: Option<&serde_json::Value>| v.map_or("none".to_string(), |v| v.to_string());
+            let differ: Vec<String> = keys
+                .into_iter()
+                .filter(|k| was.get(k.as_str()) != now.get(k.as_str()))
+                .map(|k| format!("{k} {} there, {} now", show(was.get(k.as_str())), show(now.get(k.as_str()))))
+                .collect();
             return Err(Error::format(
                 &meta_path,
-                format!("this folder was prepared with other settings ({old:?}); use a new --out or the same settings"),
+                format!("this folder was prepared with other settings ({}); use a new --out or the same settings", differ.join(", ")),
             ));
         }
     } else {
@@ -255,7 +298,6 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         write_atomic(&meta_path, |f| f.write_all(text.as_bytes()))?;
     }
 
-    let total: usize = readers.iter().map(|r| candidates(r.sequence(), config).len()).sum();
     let bar = if config.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} snippets ({eta})")
@@ -295,14 +337,20 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         if split == "train" { summary.train = entries.len() } else { summary.val = entries.len() }
     }
     if summary.train + summary.val == 0 {
-        let why = if total == 0 {
-            "every sequence is too short for one snippet at these settings (see the warnings above)".to_string()
-        } else {
-            format!("of {total} candidate snippets none was kept ({summary}; see the warnings above)")
-        };
-        return Err(Error::format(out, format!("prepared no snippet: {why}")));
+        // A folder this run made holds nothing worth keeping: its metadata would only
+        // refuse a retry with other settings.
+        if fresh {
+            for f in crate::data::DATASET_FILES {
+                let _ = std::fs::remove_file(out.join(f));
+            }
+        }
+        return Err(Error::format(
+            out,
+            format!("prepared no snippet: of {total} candidate snippets none was kept ({summary}; see the warnings above)"),
+        ));
     }
-    if summary.train == 0 {
+    let every_sequence_held_out = names.iter().all(|n| config.val_sequences.contains(n));
+    if summary.train == 0 && !every_sequence_held_out {
         let msg = format!(
             "no training snippet: all {} went to val.txt (too few frames for --val-fraction {}, or every sequence named by --val-sequence)",
             summary.val, config.val_fraction

@@ -56,6 +56,10 @@ fn indoor_max_depth() -> f64 {
 /// The name of the metadata file at the root of a prepared dataset.
 pub const META_FILE: &str = "snippets.json";
 
+/// The files a prepared dataset holds directly in its folder (its snippets lie in one
+/// subfolder per sequence).
+pub const DATASET_FILES: [&str; 3] = [META_FILE, "train.txt", "val.txt"];
+
 /// What a prepared dataset holds, written by `prepare` as `snippets.json`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SnippetMeta {

@@ -1,7 +1,7 @@
 //! Evaluation of depth maps and trajectories stored in files, so that any method's
 //! outputs can be scored (`indoor-geonet eval depth|pose`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
@@ -49,14 +49,22 @@ pub struct DepthStack {
 
 /// Reads depth maps: a float `.npy` of shape `[N, H, W]` or `[H, W]` in metres, or a
 /// folder of 16-bit PNGs (`png_units_per_m` units per metre) or of float32 `[H, W]`
-/// `.npy` files (what `predict --outputs npy` writes), in name order.
+/// `.npy` files (what `predict --outputs npy` writes), in name order. In a folder,
+/// `*_color.png` files (`predict`'s colour maps) are skipped, and where `.npy` and
+/// `.png` maps lie side by side the `.npy` ones are read.
 pub fn read_depth_stack(path: &Path, png_units_per_m: f64) -> Result<DepthStack> {
     if path.is_dir() {
-        let files = crate::io::list_files(path, &["png", "npy"])?;
-        let has_npy = files.iter().any(|f| f.extension().is_some_and(|e| e.eq_ignore_ascii_case("npy")));
-        let has_png = files.iter().any(|f| f.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")));
-        if has_npy && has_png {
-            return Err(Error::format(path, "holds both .png and .npy depth maps: keep one kind per folder"));
+        let is = |f: &Path, ext: &str| f.extension().is_some_and(|e| e.eq_ignore_ascii_case(ext));
+        // `predict`'s colour maps are images, not depth.
+        let mut files: Vec<PathBuf> = crate::io::list_files(path, &["png", "npy"])?
+            .into_iter()
+            .filter(|f| !f.file_stem().is_some_and(|s| s.to_string_lossy().ends_with("_color")))
+            .collect();
+        let has_npy = files.iter().any(|f| is(f, "npy"));
+        if has_npy && files.iter().any(|f| is(f, "png")) {
+            // `predict --outputs npy,png16`: the float metres, not their millimetre copy.
+            eprintln!("note: {} holds .npy and .png depth maps: scoring the .npy ones", path.display());
+            files.retain(|f| is(f, "npy"));
         }
         if files.is_empty() {
             return Err(Error::format(path, "no .png or .npy depth maps here"));
@@ -88,14 +96,26 @@ pub fn pair_by_name(pred: &DepthStack, gt: DepthStack, pred_dir: &Path, gt_dir: 
         let stem = Path::new(s).file_stem().map(|x| x.to_string_lossy().into_owned()).unwrap_or_default();
         stem.strip_suffix("_depth").map(str::to_string).unwrap_or(stem)
     };
+    for (sources, dir) in [(&pred.sources, pred_dir), (&gt.sources, gt_dir)] {
+        let mut seen = std::collections::HashMap::new();
+        for s in sources {
+            if let Some(other) = seen.insert(stem(s), s) {
+                return Err(Error::format(dir, format!("{other} and {s} pair with the same name {:?}: keep one", stem(s))));
+            }
+        }
+    }
     let mut by_stem: std::collections::HashMap<String, (DepthMap, String)> =
         gt.maps.into_iter().zip(gt.sources).map(|(m, s)| (stem(&s), (m, s))).collect();
     let mut paired = DepthStack { maps: Vec::new(), sources: Vec::new() };
     for s in &pred.sources {
         let Some((m, source)) = by_stem.remove(&stem(s)) else {
+            let n = stem(s);
             return Err(Error::format(
                 pred_dir,
-                format!("{s} has no ground truth named {}.png or .npy in {}: folders are paired by file name", stem(s), gt_dir.display()),
+                format!(
+                    "{s} has no ground truth named {n}.png, {n}_depth.png or .npy in {}: folders are paired by file name",
+                    gt_dir.display()
+                ),
             ));
         };
         paired.maps.push(m);

@@ -149,6 +149,12 @@ pub struct ExperimentRecipe {
     /// (`experiment --set`); none by default.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub overrides: Vec<String>,
+    /// The training recordings (`--train`), as absolute paths.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub train: Vec<String>,
+    /// The test recordings (`--test`), as absolute paths.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub test: Vec<String>,
     /// The training recordings' frames used (`--train-frames START:END`); none: all.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub train_frames: Option<String>,
@@ -186,6 +192,8 @@ impl Default for ExperimentRecipe {
             init_metric_scale: true,
             wsup_pose_lr_scale: default_wsup_pose_lr_scale(),
             overrides: Vec::new(),
+            train: Vec::new(),
+            test: Vec::new(),
             train_frames: None,
             test_frames: None,
         }

@@ -27,6 +27,12 @@ pub fn same_path(a: &Path, b: &Path) -> bool {
     }
 }
 
+/// Whether `path` lies inside the folder `dir` (or is it), links and `..` resolved;
+/// false where either does not resolve.
+pub fn is_inside(path: &Path, dir: &Path) -> bool {
+    matches!((resolved(path), resolved(dir)), (Some(p), Some(d)) if p.starts_with(&d))
+}
+
 /// Refuses when an output (option name, path) names an input or another output:
 /// writing it would destroy the input, or one output the other. The error names both
 /// options and the path.
@@ -43,13 +49,22 @@ pub fn refuse_aliased_outputs(inputs: &[(&str, &Path)], outputs: &[(&str, &Path)
     Ok(())
 }
 
-/// Refuses an output (option name, path) that is an existing file inside an input
-/// folder (option name, path), e.g. a report written over a dataset's `train.txt`. New
-/// files in the folder are allowed.
-pub fn refuse_overwriting_inside(output: (&str, &Path), folder: (&str, &Path)) -> Result<()> {
+/// Refuses an output (option name, path) that would overwrite a file of an input
+/// folder (option name, path): `folder/<name>` for a name in `own_files`, or anything
+/// in a subfolder of it (e.g. a report written over a dataset's `train.txt` or one of
+/// its snippets). Other files directly in the folder (a report beside the data) are
+/// allowed.
+pub fn refuse_overwriting_inside(output: (&str, &Path), folder: (&str, &Path), own_files: &[&str]) -> Result<()> {
     let ((out_name, out), (folder_name, dir)) = (output, folder);
-    let inside = out.exists() && matches!((resolved(out), resolved(dir)), (Some(o), Some(d)) if o.starts_with(&d));
-    if inside {
+    let clash = match (resolved(out), resolved(dir)) {
+        (Some(o), Some(d)) => match o.strip_prefix(&d) {
+            Ok(rel) if rel.components().count() > 1 => true,
+            Ok(rel) => own_files.iter().any(|f| rel == Path::new(f)),
+            Err(_) => false,
+        },
+        _ => false,
+    };
+    if clash {
         return Err(Error::invalid(
             out_name,
             format!("{} is a file of {folder_name} {}: writing it would overwrite it; choose another path", out.display(), dir.display()),
@@ -79,10 +94,13 @@ mod tests {
         let err = refuse_aliased_outputs(&[("--source", &src)], &[("--out", &new), ("--mask", &new)]).unwrap_err().to_string();
         assert!(err.contains("--mask") && err.contains("--out"), "{err}");
         assert!(refuse_aliased_outputs(&[("--source", &src)], &[("--out", &new)]).is_ok());
-        // Inside a folder: an existing file is refused, a new one allowed.
-        let err = refuse_overwriting_inside(("--json", &src), ("--data", dir.path())).unwrap_err().to_string();
+        // Inside a folder: its own files and anything in its subfolders are refused,
+        // whether they exist yet or not; other files beside them are allowed.
+        let own = ["src.png"];
+        let err = refuse_overwriting_inside(("--json", &src), ("--data", dir.path()), &own).unwrap_err().to_string();
         assert!(err.contains("--json") && err.contains("--data"), "{err}");
-        assert!(refuse_overwriting_inside(("--json", &new), ("--data", dir.path())).is_ok());
-        assert!(refuse_overwriting_inside(("--json", &src), ("--data", &dir.path().join("sub"))).is_ok());
+        assert!(refuse_overwriting_inside(("--json", &dir.path().join("sub/x.json")), ("--data", dir.path()), &own).is_err());
+        assert!(refuse_overwriting_inside(("--json", &new), ("--data", dir.path()), &own).is_ok());
+        assert!(refuse_overwriting_inside(("--json", &src), ("--data", &dir.path().join("sub")), &own).is_ok());
     }
 }

@@ -16,7 +16,7 @@ pub mod recording;
 pub mod recording;
 mod video;
 
-pub use aliasing::{refuse_aliased_outputs, refuse_overwriting_inside, same_path};
+pub use aliasing::{is_inside, refuse_aliased_outputs, refuse_overwriting_inside, same_path};
 pub use atomic::write_atomic;
 pub use colormap::{ColourMap, colour_range, colourize_depth};
 pub use depth::{
