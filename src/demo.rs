@@ -167,6 +167,15 @@ fn prepare_split(sequences: &[PathBuf], out: &Path, all_val: bool, progress: boo
         p.val_sequences = names;
     }
     let summary = prepare(&readers, &p)?;
+    if !all_val && summary.train == 0 {
+        return Err(Error::invalid(
+            "--frames",
+            format!(
+                "the training corridors give no training snippet ({} went to validation): render more frames per corridor",
+                summary.val
+            ),
+        ));
+    }
     eprintln!("    {} snippets in {}", summary.written + summary.existing, out.display());
     Ok(())
 }

@@ -472,8 +472,12 @@ fn prepare_round_trip_resume_and_loader() {
     let log = run_ok(&args);
     assert!(log.contains("0 snippets written, 6 already complete") && log.contains("6 with depth, 6 with poses"), "{log}");
     std::fs::remove_file(&paths.image).unwrap();
+    // As a run killed mid-write leaves it: the resume clears its temporary file too.
+    let stale = paths.image.with_file_name(".000004.png.x7Yq2a.tmp");
+    std::fs::write(&stale, b"partial").unwrap();
     let log = run_ok(&args);
     assert!(log.contains("1 snippets written, 5 already complete"), "{log}");
+    assert!(!stale.exists());
     // Other settings into the same folder are refused.
     let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "5"]);
     assert!(e.contains("snippets.json") && e.contains("other settings") && e.contains("snippet_len 3 there, 5 now"), "{e}");

@@ -263,6 +263,7 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         ));
     }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    crate::io::remove_stale_temporaries(out);
     let meta = SnippetMeta {
         snippet_len: config.snippet_len,
         height: config.height,
@@ -307,6 +308,8 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
     let mut summary = PrepareSummary::default();
     let mut lists: BTreeMap<&'static str, Vec<(String, String)>> = BTreeMap::new();
     for (reader, name) in readers.iter().zip(&names) {
+        // What an interrupted run was writing when it stopped.
+        crate::io::remove_stale_temporaries(&out.join(name));
         bar.set_message(name.clone());
         prepare_sequence(reader.as_ref(), name, config, &meta, &bar, &mut summary, &mut lists)?;
         summary.sequences += 1;

@@ -17,7 +17,7 @@ pub mod recording;
 mod video;
 
 pub use aliasing::{is_inside, refuse_aliased_outputs, refuse_overwriting_inside, same_path};
-pub use atomic::write_atomic;
+pub use atomic::{remove_stale_temporaries, write_atomic};
 pub use colormap::{ColourMap, colour_range, colourize_depth};
 pub use depth::{
     DEPTH_PNG_MAX_UNITS, DepthMap, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy,

@@ -324,6 +324,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let mut optim = FusedAdam::new(config.optim.beta1 as f32, config.optim.beta2 as f32, config.optim.epsilon as f32).init();
     let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };
     if invocation.resume {
+        for dir in [out.as_path(), ckpt_dir.as_path()] {
+            crate::io::remove_stale_temporaries(dir);
+        }
         match load_latest(&ckpt_dir, model.clone(), optim.clone())? {
             Some((m, o, p)) => {
                 eprintln!("resuming from step {} (epoch {}, batch {})", p.step, p.epoch + 1, p.batch_in_epoch);
