@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use serde_json::json;
 
 use crate::device::DeviceSpec;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::eval::{
     Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, read_depth_stack,
 };
@@ -162,9 +162,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             let options =
                 DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: *scaling == Scaling::Median };
             options.validate()?;
-            if !(png_scale.is_finite() && *png_scale > 0.0) {
-                return Err(Error::invalid("--png-scale", format!("must be a positive number of units per metre, found {png_scale}")));
-            }
+            crate::io::check_units_per_m("--png-scale", *png_scale)?;
             let p = read_depth_stack(pred, *png_scale)?;
             let mut g = read_depth_stack(gt, *png_scale)?;
             if pred.is_dir() && gt.is_dir() {

@@ -126,12 +126,7 @@ pub struct PrepareArgs {
 impl PrepareArgs {
     /// The inputs as the library's options (videos decoded into `<out>/frames`).
     pub fn input_options(&self) -> Result<InputOptions> {
-        if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
-            return Err(Error::invalid(
-                "--depth-scale",
-                format!("must be a positive number of units per metre, found {}", self.depth_scale),
-            ));
-        }
+        crate::io::check_units_per_m("--depth-scale", self.depth_scale)?;
         Ok(InputOptions {
             paths: self.input.clone(),
             format: self.format,

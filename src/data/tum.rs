@@ -99,23 +99,19 @@ impl TumReader {
             format!("{lo:.3}-{hi:.3} s")
         };
         let rgb_span = span(&mut frames.iter().map(|f| f.timestamp_s));
-        if !depth.is_empty() && frames.iter().all(|f| f.depth_path.is_none()) {
+        let unpaired = |list: &Path, count: usize, what: &str, list_span: String| {
             eprintln!(
-                "warning: {}: none of its {} depth maps lies within {} ms of a colour frame (depth {}, colour {rgb_span}); the frames are used without depth",
-                depth_list.display(),
-                depth.len(),
+                "warning: {}: none of its {count} {what} lies within {} ms of a colour frame ({what} {list_span}, colour {rgb_span}); \
+                 the frames are used without {what}",
+                list.display(),
                 TUM_MAX_TIME_DIFFERENCE_S * 1e3,
-                span(&mut depth.iter().map(|d| d.0))
-            );
+            )
+        };
+        if !depth.is_empty() && frames.iter().all(|f| f.depth_path.is_none()) {
+            unpaired(&depth_list, depth.len(), "depth maps", span(&mut depth.iter().map(|d| d.0)));
         }
         if !poses.is_empty() && frames.iter().all(|f| f.world_from_cam.is_none()) {
-            eprintln!(
-                "warning: {}: none of its {} poses lies within {} ms of a colour frame (poses {}, colour {rgb_span}); the frames are used without poses",
-                gt_path.display(),
-                poses.len(),
-                TUM_MAX_TIME_DIFFERENCE_S * 1e3,
-                span(&mut poses.iter().map(|p| p.0))
-            );
+            unpaired(&gt_path, poses.len(), "poses", span(&mut poses.iter().map(|p| p.0)));
         }
         Ok(Self {
             sequence: Sequence {

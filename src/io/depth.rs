@@ -77,12 +77,20 @@ pub fn read_depth_npy(path: &Path) -> Result<DepthMap> {
     Ok(DepthMap { width, height, data_m })
 }
 
-/// Reads a 16-bit grey PNG depth map with `units_per_m` units per metre; 0 stays 0
-/// (no depth).
-pub fn read_depth_png(path: &Path, units_per_m: f64) -> Result<DepthMap> {
+/// Checks a depth PNG's units per metre, given by the option `option`: positive and
+/// finite.
+pub fn check_units_per_m(option: &str, units_per_m: f64) -> Result<()> {
     if !(units_per_m > 0.0 && units_per_m.is_finite()) {
-        return Err(Error::invalid("--depth-scale", format!("must be a positive number of units per metre, found {units_per_m}")));
+        return Err(Error::invalid(option, format!("must be a positive number of units per metre, found {units_per_m}")));
     }
+    Ok(())
+}
+
+/// Reads a 16-bit grey PNG depth map with `units_per_m` units per metre; 0 stays 0
+/// (no depth). Commands whose option is not `--depth-scale` check it first with
+/// [`check_units_per_m`].
+pub fn read_depth_png(path: &Path, units_per_m: f64) -> Result<DepthMap> {
+    check_units_per_m("--depth-scale", units_per_m)?;
     let img = image::ImageReader::open(path)
         .map_err(|e| Error::io(path, e))?
         .with_guessed_format()

@@ -20,8 +20,8 @@ pub use aliasing::{is_inside, refuse_aliased_outputs, refuse_overwriting_inside,
 pub use atomic::{remove_stale_temporaries, write_atomic};
 pub use colormap::{ColourMap, colour_range, colourize_depth};
 pub use depth::{
-    DEPTH_PNG_MAX_UNITS, DepthMap, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32, write_depth_npy,
-    write_depth_png, write_npy_f32,
+    DEPTH_PNG_MAX_UNITS, DepthMap, check_units_per_m, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32,
+    write_depth_npy, write_depth_png, write_npy_f32,
 };
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
 pub use listing::list_files;
