@@ -16,6 +16,7 @@
 //! device (CPU `flex`, autodiff, GPU) and float dtype (f32, f64): every constant they
 //! create takes the dtype and device of their inputs.
 
+mod direct_align;
 mod intrinsics;
 mod parallax;
 mod pose;
@@ -23,6 +24,7 @@ mod projection;
 mod rectify;
 mod warp;
 
+pub use direct_align::{PoseFit, PoseSearch, align_pose};
 pub use intrinsics::Intrinsics;
 pub(crate) use intrinsics::parse_numbers as intrinsics_parse_numbers;
 pub use parallax::{MotionSplit, split_image_motion};

@@ -188,7 +188,7 @@ pub fn grey(rgb: &[f32], width: usize, height: usize) -> Vec<f32> {
 }
 
 /// Bilinear sample at (`x`, `y`) inside `[0, w-1] x [0, h-1]`.
-fn sample(plane: &[f32], w: usize, h: usize, x: f64, y: f64) -> f64 {
+pub(super) fn sample(plane: &[f32], w: usize, h: usize, x: f64, y: f64) -> f64 {
     let (x0, y0) = ((x.floor() as usize).min(w - 1), (y.floor() as usize).min(h - 1));
     let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
     let (fx, fy) = (x - x0 as f64, y - y0 as f64);
@@ -199,7 +199,7 @@ fn sample(plane: &[f32], w: usize, h: usize, x: f64, y: f64) -> f64 {
 }
 
 /// Central-difference gradients (one-sided at the borders), per pixel.
-fn gradients(plane: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
+pub(super) fn gradients(plane: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
     let mut gx = vec![0.0; plane.len()];
     let mut gy = vec![0.0; plane.len()];
     for v in 0..h {
@@ -214,7 +214,7 @@ fn gradients(plane: &[f32], w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
 }
 
 /// Zero mean, unit variance (a flat plane is only centred).
-fn normalised(plane: &[f32]) -> Vec<f32> {
+pub(super) fn normalised(plane: &[f32]) -> Vec<f32> {
     let n = plane.len().max(1) as f64;
     let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / n;
     let var = plane.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
@@ -224,7 +224,7 @@ fn normalised(plane: &[f32]) -> Vec<f32> {
 
 /// 2x2 box downsampling (an odd last row or column is dropped), so that the new
 /// intrinsics are exactly `k.resized(0.5, 0.5)`.
-fn half_size(plane: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
+pub(super) fn half_size(plane: &[f32], w: usize, h: usize) -> (Vec<f32>, usize, usize) {
     let (w2, h2) = (w / 2, h / 2);
     let mut out = Vec::with_capacity(w2 * h2);
     for v in 0..h2 {

@@ -227,6 +227,61 @@ mod tests {
     }
 
     #[test]
+    fn photometric_gradient_in_the_pose_matches_finite_differences_at_the_recipes_size() {
+        // What PoseNet learns from: d(masked mean photometric error)/d(pose) through the
+        // warp, at 48x64 (the 7-Scenes and demo recipe), for every rotation and
+        // translation component, at a pose off the optimum (the source rendered 2
+        // degrees and a few cm away from the pose differentiated at).
+        let (h, w) = (48, 64);
+        let k = Intrinsics::new(52.5, 52.5, 31.5, 23.5);
+        let scene = PlaneScene::new(k, 2.0);
+        let truth = [0.04, -0.02, 0.03, 0.015, -0.035, 0.01];
+        // Every component non-zero: at a pure x-translation every sample's y would be an
+        // integer, where bilinear sampling has a kink (autodiff takes one side of it,
+        // a central difference the mean of both).
+        let at = [0.01, 0.005, -0.01, 0.003, 0.004, -0.002];
+        let dev = cpu();
+        let (src_img, _) = scene.render(&truth, h, w);
+        let (ref_img, depth) = scene.render(&[0.0; 6], h, w);
+        let src = tensor(&src_img, [1, 3, h, w], &dev);
+        let reference = tensor(&ref_img, [1, 3, h, w], &dev);
+        let depth_t = tensor(&depth, [1, 1, h, w], &dev);
+        let kt = k.to_tensor(1, &dev, DType::F64);
+        let warp = |p: Tensor<2>| {
+            let device = p.device();
+            inverse_warp(
+                src.clone().to_device(&device),
+                depth_t.clone().to_device(&device),
+                pose_vec_to_transform(p),
+                kt.clone().to_device(&device),
+                WarpOptions::default(),
+            )
+        };
+        // The validity mask carries no gradient (as in the loss); held at the pose
+        // differentiated at, so that a pixel crossing the border within a finite
+        // difference's step does not make the mean jump.
+        let valid = warp(tensor(&at, [1, 6], &dev)).valid;
+        let objective = |p: Tensor<2>| {
+            let device = p.device();
+            let out = warp(p);
+            let error = crate::loss::photometric_error(reference.clone().to_device(&device), out.image, 0.85);
+            let mask = valid.clone().to_device(&device);
+            (error * mask.clone()).sum().div(mask.sum()).reshape([1])
+        };
+        check_gradient(&at, [1, 6], objective, 1e-6, 1e-4);
+        // And the gradient points the right way: a small step against it lowers the error.
+        let ad = cpu().autodiff();
+        let p = tensor(&at, [1, 6], &ad).require_grad();
+        let e0 = objective(p.clone());
+        let g = to_vec(p.grad(&e0.backward()).expect("gradient"));
+        let norm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(norm > 0.0);
+        let stepped: Vec<f64> = at.iter().zip(&g).map(|(a, gi)| a - 1e-3 * gi / norm).collect();
+        let (before, after) = (to_vec(objective(tensor(&at, [1, 6], &dev)))[0], to_vec(objective(tensor(&stepped, [1, 6], &dev)))[0]);
+        assert!(after < before, "a step down the gradient raised the error: {before} -> {after}");
+    }
+
+    #[test]
     fn behind_the_camera_is_invalid() {
         let scene = PlaneScene::new(k(), 1.0);
         // Move the source camera 2 m forward: the plane at 1 m is behind it.
