@@ -317,7 +317,7 @@ fn seven_scenes_sample_reads_and_prepares() {
     let Some(dir) = redkitchen() else { return };
     let reader = SevenScenesReader::open(&dir, None).unwrap();
     let seq = reader.sequence();
-    assert_eq!(seq.frames.len(), 300);
+    assert_eq!(seq.frames.len(), 600);
     assert_eq!(seq.intrinsics, Intrinsics::new(525.0, 525.0, 320.0, 240.0));
     assert_eq!(reader.depth_intrinsics(), Intrinsics::new(585.0, 585.0, 320.0, 240.0));
     assert!(seq.frames.iter().all(|f| f.depth_path.is_some() && f.world_from_cam.is_some()));
@@ -349,8 +349,8 @@ fn seven_scenes_sample_reads_and_prepares() {
         "--val-fraction",
         "0",
     ]);
-    // References 5, 45, ..., 285.
-    assert!(log.contains("8 snippets written"), "{log}");
+    // References 5, 45, ..., 565 (frames 0-599).
+    assert!(log.contains("15 snippets written"), "{log}");
     let ds = SnippetDataset::open(out.path(), "train", None).unwrap();
     let s = ds.load(0).unwrap();
     assert_eq!((s.width, s.height, s.len()), (256, 144, 3));
