@@ -290,6 +290,11 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let loader = Loader::new(heldout, LoaderConfig::in_order(4, None))?;
     let options_eval = DepthEvalOptions::default();
     let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, &options_eval)?;
+    // The mean-depth-map predictor: the training corridors' per-pixel mean depth.
+    let mean_map = match crate::eval::mean_map_for(&train_data, 3, &options_eval, [48, 64])? {
+        Some(map) => crate::eval::score_mean_map(&loader, &map, &options_eval)?,
+        None => (None, None),
+    };
     let invocation = TrainInvocation { resume: true, progress: options.progress };
     let mut per_seed = Vec::new();
     let mut first = None;
@@ -310,8 +315,10 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         let (unsup_path, wsup_path) = (unsup_out.reported_model(TrainMode::Unsup), wsup_out.reported_model(TrainMode::Wsup));
         let unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
         let wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
-        let eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, constant, &device)?;
-        let eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, constant, &device)?;
+        let mut eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, constant, &device)?;
+        let mut eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, constant, &device)?;
+        (eval_u.mean_map_metric, eval_u.mean_map_median_scaled) = mean_map;
+        (eval_w.mean_map_metric, eval_w.mean_map_median_scaled) = mean_map;
         per_seed.push((scores(&eval_u)?, scores(&eval_w)?));
         if first.is_none() {
             first = Some((unsup_model, wsup_model, eval_u, eval_w, unsup_path, wsup_path));
@@ -326,6 +333,20 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         report::build_section("held-out synthetic corridors", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
 
     let mut metrics = json!({"models": {"unsup": su, "wsup": sw, "constant": sc}});
+    if let (Some(metric), Some(scaled)) = mean_map {
+        metrics["models"]["mean_map"] =
+            json!({"depth_rmse": metric.rmse, "depth_rmse_median_scaled": scaled.rmse, "abs_rel_median_scaled": scaled.abs_rel});
+        eprintln!(
+            "mean depth map (the training corridors' per-pixel mean, one map for every frame): abs_rel (median-scaled) {:.3}, constant {:.3}",
+            scaled.abs_rel, sc.abs_rel_median_scaled
+        );
+    }
+    metrics["depth_metrics"] = json!({
+        "unsup": {"metric": eval_u.depth_metric, "median_scaled": eval_u.depth_median_scaled},
+        "wsup": {"metric": eval_w.depth_metric, "median_scaled": eval_w.depth_median_scaled},
+        "constant": {"metric": eval_u.constant_metric, "median_scaled": eval_u.constant_median_scaled},
+        "mean_map": {"metric": mean_map.0, "median_scaled": mean_map.1},
+    });
     if per_seed.len() > 1 {
         type Score = fn(&DemoScores) -> f64;
         let keys: [(&str, Score); 4] = [

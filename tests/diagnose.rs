@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 
 use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
 use indoor_geonet::data::{Loader, LoaderConfig, PrepareConfig, SequenceReader, SnippetDataset, TumReader, prepare};
-use indoor_geonet::diagnose::{FitData, FitOptions, FitTarget, default_variants, loss_landscape, rotation_check, run_fit};
+use indoor_geonet::diagnose::{
+    FitData, FitOptions, FitTarget, default_variants, loss_landscape, pose_search_check, rotation_check, run_fit,
+};
+use indoor_geonet::geometry::PoseSearch;
 use indoor_geonet::loss::LossConfig;
 use indoor_geonet::model::EncoderKind;
 
@@ -28,7 +31,7 @@ fn dataset(dir: &Path, frames: usize, stride: usize) -> PathBuf {
 }
 
 fn fit_options(target: FitTarget, steps: u64) -> FitOptions {
-    FitOptions { steps, lr: 1e-3, target, loss: LossConfig::default(), record_every: 10 }
+    FitOptions { steps, lr: 1e-3, target, loss: LossConfig::default(), record_every: 10, pose_refine_iterations: 0, pose_batch_norm: true }
 }
 
 #[test]
@@ -100,4 +103,36 @@ fn estimated_rotations_beat_zero_motion_and_rectification_removes_the_turns() {
     // A split without poses is named in the error.
     let e = rotation_check(&dir.path().join("nowhere"), "train", 0).unwrap_err().to_string();
     assert!(e.contains("nowhere"), "{e}");
+}
+
+/// `diagnose pose-search`: the six pose parameters searched directly through the
+/// recorded depth recover the synthetic cameras' motion (scored by the evaluation as a
+/// model's poses: rotation error and ATE well below zero motion's, view synthesis at
+/// least as good as the recorded poses'), and a pose-only fit whose PoseNet is refined
+/// by the search scores as the search does, with PoseNet alone reported beside it.
+#[test]
+fn the_direct_pose_search_recovers_the_motion_and_refines_posenet() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 40, 4);
+    let check = pose_search_check(&data, "train", 0, &PoseSearch::default()).unwrap();
+    eprint!("{}", check.summary());
+    let e = &check.scores;
+    let (rot, still) = (e.rotation_error_deg.unwrap(), e.zero_motion_rotation_error_deg.unwrap());
+    assert!(still > 0.5 && rot < 0.3 * still, "{}", check.summary());
+    assert!(e.ate_mean.unwrap() < 0.3 * e.zero_motion_ate.unwrap(), "{}", check.summary());
+    assert!(check.gap_closed().unwrap() > 0.8, "{}", check.summary());
+    // A split without depth is refused, naming the snippet.
+    let e = pose_search_check(&dir.path().join("nowhere"), "train", 0, &PoseSearch::default()).unwrap_err().to_string();
+    assert!(e.contains("nowhere"), "{e}");
+    // Pose-only, refined: the poses scored are the refined ones; PoseNet alone is kept.
+    let options = FitOptions { pose_refine_iterations: 20, ..fit_options(FitTarget::PoseOnly, 40) };
+    let p = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &options, 0).unwrap();
+    let (rot, still) = (p.scores.rotation_error_deg.unwrap(), p.scores.zero_motion_rotation_error_deg.unwrap());
+    assert!(rot < 0.3 * still, "{}", p.summary());
+    let alone = p.posenet_alone.as_ref().expect("PoseNet alone is scored beside the refined poses");
+    assert!(alone.rotation_error_deg.unwrap() > rot, "{}", p.summary());
+    assert!(p.train_scores.is_some() && p.posenet_alone_train.is_some(), "{}", p.summary());
+    // DepthNet is not trained (pose-only); PoseNet learns (its translation from the
+    // photometric loss, its rotation from the teacher term).
+    assert!(p.records.iter().all(|r| r.grad_norms[0] == 0.0 && r.grad_norms[2] > 0.0), "{}", p.summary());
 }

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use crate::diagnose::{FitData, FitOptions, FitTarget, dataset_landscape, rotation_check, run_fit};
+use crate::diagnose::{FitData, FitOptions, FitTarget, dataset_landscape, pose_search_check, rotation_check, run_fit};
 use crate::error::Result;
 use crate::model::EncoderKind;
 use crate::train::TrainConfig;
@@ -22,7 +22,8 @@ pub struct CommonArgs {
     #[arg(long)]
     pub data: PathBuf,
     /// Loss options as in `train`'s configuration, e.g. `--set loss.smoothness_normalised=true`
-    /// (repeatable; only `loss.*` keys matter here).
+    /// (repeatable; only `loss.*` keys matter here, and for `fit` also
+    /// `model.pose_batch_norm`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Also write the result as JSON to this file.
@@ -78,6 +79,36 @@ pub enum DiagnoseWhat {
         /// Seed of the weights and the data order.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Refine PoseNet's poses by the direct photometric search through the depth,
+        /// this many iterations per pyramid level (0 = PoseNet alone); the default is
+        /// training's (`model.pose_refine_iterations`).
+        #[arg(long, default_value_t = crate::train::ModelOptions::default().pose_refine_iterations)]
+        pose_refine: usize,
+    },
+    /// Does the photometric objective carry the cameras' motion, with no network in the
+    /// way: each neighbour's 6 pose parameters searched directly (from zero motion,
+    /// coarse to fine, Levenberg-Marquardt on the image gradients) through the recorded
+    /// depth, scored like a model's poses beside zero motion, no warp and the recorded
+    /// poses.
+    PoseSearch {
+        /// A prepared snippet dataset with recorded depth and poses.
+        #[arg(long)]
+        data: PathBuf,
+        /// Split to score.
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Snippets scored (0 = all).
+        #[arg(long, default_value_t = 0)]
+        snippets: usize,
+        /// Iterations per pyramid level.
+        #[arg(long, default_value_t = crate::geometry::PoseSearch::default().iterations as u64, value_parser = clap::value_parser!(u64).range(1..))]
+        iterations: u64,
+        /// Smallest pyramid level's width, pixels.
+        #[arg(long, default_value_t = crate::geometry::PoseSearch::default().min_width)]
+        min_width: usize,
+        /// Also write the result as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// How well the images alone give the cameras' turns: the rotation-only alignment
     /// that weak rectification (`rectify = "estimated"`) uses, against the recorded
@@ -113,7 +144,7 @@ fn write_json<T: serde::Serialize>(path: &Option<PathBuf>, value: &T) -> Result<
 pub fn run(args: &DiagnoseArgs) -> Result<()> {
     let (data, json) = match &args.what {
         DiagnoseWhat::Landscape { common, .. } | DiagnoseWhat::Fit { common, .. } => (&common.data, &common.json),
-        DiagnoseWhat::Rotation { data, json, .. } => (data, json),
+        DiagnoseWhat::Rotation { data, json, .. } | DiagnoseWhat::PoseSearch { data, json, .. } => (data, json),
     };
     if let Some(json) = json {
         crate::io::refuse_overwriting_inside(("--json", json), ("--data", data), &crate::data::DATASET_FILES)?;
@@ -125,13 +156,16 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
             print!("{}", landscape.table());
             write_json(&common.json, &landscape)
         }
-        DiagnoseWhat::Fit { common, target, snippet, steps, lr, batch_size, encoder, seed } => {
+        DiagnoseWhat::Fit { common, target, snippet, steps, lr, batch_size, encoder, seed, pose_refine } => {
+            let train_config = TrainConfig::load(None, &common.overrides)?;
             let options = FitOptions {
                 steps: *steps,
                 lr: *lr,
                 target: *target,
-                loss: loss_config(&common.overrides)?,
+                pose_batch_norm: train_config.model.pose_batch_norm,
+                loss: train_config.loss,
                 record_every: (steps / 10).max(1),
+                pose_refine_iterations: *pose_refine,
             };
             let what = match snippet {
                 Some(i) => FitData::OneSnippet(*i),
@@ -140,6 +174,12 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
             let report = run_fit(&common.data, *encoder, &what, &options, *seed)?;
             print!("{}", report.summary());
             write_json(&common.json, &report)
+        }
+        DiagnoseWhat::PoseSearch { data, split, snippets, iterations, min_width, json } => {
+            let search = crate::geometry::PoseSearch { iterations: *iterations as usize, min_width: *min_width, ..Default::default() };
+            let check = pose_search_check(data, split, *snippets, &search)?;
+            print!("{}", check.summary());
+            write_json(json, &check)
         }
         DiagnoseWhat::Rotation { data, split, snippets, json } => {
             let check = rotation_check(data, split, *snippets)?;

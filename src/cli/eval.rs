@@ -58,6 +58,11 @@ pub struct ModelEvalArgs {
     /// build with `--features rerun`).
     #[arg(long, value_name = "FILE.rrd")]
     pub rerun: Option<PathBuf>,
+    /// Refine PoseNet's poses at test time by the direct photometric search through the
+    /// model's depth, this many iterations per pyramid level (0 = PoseNet's poses as they
+    /// are); default: as the checkpoint was trained (`model.pose_refine_iterations`).
+    #[arg(long, value_name = "ITERATIONS")]
+    pub pose_refine: Option<usize>,
 }
 
 impl ModelEvalArgs {
@@ -69,12 +74,12 @@ impl ModelEvalArgs {
             eprintln!("device: {name}");
         }
         let Some(path) = &self.rerun else {
-            return evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &device, &mut |_, _| Ok(()));
+            return evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, self.pose_refine, &device, &mut |_, _| Ok(()));
         };
         let rec = Recording::create(path, "indoor-geonet eval", "snippet")?;
         let mut step = 0;
         let max_depth = self.max_depth as f32;
-        let e = evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, &device, &mut |batch, p| {
+        let e = evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, self.pose_refine, &device, &mut |batch, p| {
             record_batch(&rec, step, batch, p, max_depth)?;
             step += batch.batch_size;
             Ok(())
@@ -199,13 +204,21 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             if a.json {
                 println!("{}", serde_json::to_string(&e).expect("serialises"));
             } else {
-                for (name, m) in [("metric", e.depth_metric), ("median-scaled", e.depth_median_scaled)] {
+                for (name, m) in [
+                    ("metric", e.depth_metric),
+                    ("median-scaled", e.depth_median_scaled),
+                    ("constant, median-scaled", e.constant_median_scaled),
+                    ("mean depth map, median-scaled", e.mean_map_median_scaled),
+                ] {
                     if let Some(m) = m {
                         println!(
                             "depth ({name}): abs_rel {:.4} sq_rel {:.4} rmse {:.4} rmse_log {:.4} a1 {:.4} a2 {:.4} a3 {:.4}",
                             m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.a1, m.a2, m.a3
                         );
                     }
+                }
+                if e.mean_map_median_scaled.is_none() && e.depth_count > 0 {
+                    println!("no mean-depth-map baseline: the dataset has no training split with recorded depth (or this is it)");
                 }
                 println!("{} frames with depth, {} snippets with poses", e.depth_count, e.pose_count);
                 if let (Some(m), Some(s)) = (e.ate_mean, e.ate_std) {

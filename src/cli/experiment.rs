@@ -57,6 +57,11 @@ pub struct ExperimentArgs {
     /// Steps of the weakly supervised run.
     #[arg(long, default_value_t = ExperimentRecipe::default().wsup_steps, value_parser = clap::value_parser!(u64).range(1..))]
     pub wsup_steps: u64,
+    /// Refine every model's poses at test time by the direct photometric search through
+    /// its depth, this many iterations per pyramid level (0 = PoseNet's poses as they
+    /// are); PoseNet's own scores are in `metrics.json` (`posenet_alone`).
+    #[arg(long, default_value_t = crate::experiment::DEFAULT_TEST_POSE_REFINE)]
+    pub pose_refine: usize,
     /// Seed of weights and data order (the first seed's, with `--seeds`).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -152,6 +157,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         encoder: args.encoder,
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
+        test_pose_refine: args.pose_refine,
         seed: args.seed,
         seeds: args.seeds,
         overrides: args.overrides.clone(),

@@ -60,6 +60,7 @@ pub use rng::SplitMix64;
 pub use seven_scenes::{SEVEN_SCENES_COLOUR_INTRINSICS, SEVEN_SCENES_INTRINSICS, SevenScenesReader};
 pub use snippet::{
     DATASET_FILES, INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetDataset, SnippetMeta, depth_units_for_range,
+    write_snippet,
 };
 pub use stride::{
     DEFAULT_TARGET_PARALLAX_PX, MAX_AUTO_STRIDE, StrideChoice, StrideParallax, StrideSetting, measure_stride_parallax, stride_for_parallax,

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor};
 use super::ground_truth::{DepthVariant, disparity_pyramid, first_id};
 use crate::data::Batch;
 use crate::error::{Error, Result};
-use crate::infer::{Prediction, SnippetBatch, predict, predict_poses};
+use crate::infer::{Prediction, SnippetBatch, predict, predict_poses, refined_as_asked};
 use crate::loss::LossConfig;
 use crate::model::GeoNetModel;
 use crate::train::{FusedAdam, block_gradient_norms, losses_of_prediction};
@@ -39,6 +39,12 @@ pub struct FitOptions {
     pub loss: LossConfig,
     /// Record every this many steps (and the first and last).
     pub record_every: u64,
+    /// PoseNet's poses refined by the direct search, iterations per pyramid level (0 =
+    /// PoseNet alone; [`crate::model::ModelConfig::pose_refine_iterations`]): trained
+    /// through the refined poses with PoseNet as the student, and scored with them.
+    pub pose_refine_iterations: usize,
+    /// Batch norm in PoseNet ([`crate::model::ModelConfig::pose_batch_norm`]).
+    pub pose_batch_norm: bool,
 }
 
 /// One recorded step.
@@ -85,7 +91,7 @@ pub fn fit(
                 let (src_from_ref, pose_vecs) = predict_poses(&model, &tb.frames);
                 let disps = disparity_pyramid(&batch, DepthVariant::GroundTruth, loss.num_scales, device)
                     .ok_or_else(|| Error::invalid(where_(), "pose-only fitting needs recorded depth in every frame"))?;
-                Prediction { disps, src_from_ref, pose_vecs }
+                refined_as_asked(&model, Prediction { disps, src_from_ref, pose_vecs, posenet_vecs: None }, &tb)
             }
         };
         let terms = losses_of_prediction(&prediction, &tb, &loss);
@@ -108,5 +114,5 @@ fn predict_depth_only(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
     let n = frames.len();
     let disps = model.depth.forward(Tensor::cat(frames.to_vec(), 0)).into_iter().map(|d| d.chunk(n, 0)).collect();
     let [b, _, _, _] = frames[0].dims();
-    Prediction { disps, src_from_ref: Vec::new(), pose_vecs: Tensor::zeros([b, n - 1, 6], &frames[0].device()) }
+    Prediction { disps, src_from_ref: Vec::new(), pose_vecs: Tensor::zeros([b, n - 1, 6], &frames[0].device()), posenet_vecs: None }
 }

@@ -133,7 +133,7 @@ pub fn loss_landscape(
             let disps = disparity_pyramid(&batch, v, loss.num_scales, device)
                 .ok_or_else(|| Error::invalid(where_(), "the landscape needs recorded depth in every frame"))?;
             let src_from_ref = if variant.is_some() { poses.clone() } else { identity.clone() };
-            let p = Prediction { disps, src_from_ref, pose_vecs: zeros.clone() };
+            let p = Prediction { disps, src_from_ref, pose_vecs: zeros.clone(), posenet_vecs: None };
             let t = losses_of_prediction(&p, &tb, &loss);
             let vals = [t.photometric, t.smoothness, t.consistency, t.total].map(|x| x.into_scalar::<f64>());
             for (acc, v) in sums[row].iter_mut().zip(vals) {

@@ -7,11 +7,13 @@
 mod fit;
 mod ground_truth;
 mod landscape;
+mod pose_search;
 mod rotation;
 
 pub use fit::{FitOptions, FitRecord, FitTarget, fit};
 pub use ground_truth::{DepthVariant, depth_as, disparity_pyramid};
 pub use landscape::{Landscape, LandscapeRow, dataset_landscape, default_variants, loss_landscape};
+pub use pose_search::{PoseSearchCheck, gap_closed, pose_search_check, view_synthesis_line};
 pub use rotation::{RotationCheck, rotation_check};
 
 use burn::module::Module;
@@ -21,7 +23,7 @@ use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::eval::{BatchScores, DepthEvalOptions, SnippetEvaluation, score_batch};
 use crate::infer::{SnippetBatch, predict};
-use crate::model::{EncoderKind, ModelConfig};
+use crate::model::{EncoderKind, GeoNetModel, ModelConfig};
 
 /// What a diagnostic fit left: its record and the scores after it, with the trivial
 /// baselines beside them.
@@ -40,6 +42,17 @@ pub struct FitReport {
     pub scores: SnippetEvaluation,
     /// What it was scored on.
     pub scored_on: String,
+    /// Scores on up to 64 snippets of the training split, where `scores` are the
+    /// validation split's (memorising against learning).
+    #[serde(default)]
+    pub train_scores: Option<SnippetEvaluation>,
+    /// Where PoseNet's poses were refined by the direct search: PoseNet's own poses,
+    /// unrefined, on the same snippets as `scores` (what the student learned).
+    #[serde(default)]
+    pub posenet_alone: Option<SnippetEvaluation>,
+    /// The same on the training snippets of `train_scores`.
+    #[serde(default)]
+    pub posenet_alone_train: Option<SnippetEvaluation>,
 }
 
 impl FitReport {
@@ -72,7 +85,9 @@ impl FitReport {
         }
         s.push_str(&format!("photometric error: last / first = {:.3}\n", self.photometric_ratio()));
         let e = &self.scores;
-        if let (Some(m), Some(c)) = (e.depth_median_scaled, e.constant_median_scaled) {
+        if let (Some(m), Some(c)) = (e.depth_median_scaled, e.constant_median_scaled)
+            && self.target != FitTarget::PoseOnly
+        {
             s.push_str(&format!(
                 "depth abs_rel (median-scaled) {:.3}, constant depth {:.3} (ratio {:.3})\n",
                 m.abs_rel,
@@ -84,7 +99,30 @@ impl FitReport {
             s.push_str(&format!("snippet ATE {a:.4}, zero motion {z:.4}\n"));
         }
         if let (Some(r), Some(z)) = (e.rotation_error_deg, e.zero_motion_rotation_error_deg) {
-            s.push_str(&format!("rotation error {r:.3} deg, zero motion {z:.3} deg\n"));
+            s.push_str(&format!("rotation error {r:.3} deg, zero motion {z:.3} deg (ratio {:.2})\n", r / z));
+        }
+        if self.target != FitTarget::DepthOnly {
+            s.push_str(&view_synthesis_line(e));
+        }
+        let others = [
+            ("on the training split", &self.train_scores),
+            ("PoseNet alone (unrefined)", &self.posenet_alone),
+            ("PoseNet alone on the training split", &self.posenet_alone_train),
+        ];
+        for (what, scores) in others {
+            let Some(e) = scores else { continue };
+            s.push_str(&format!("{what}:\n"));
+            if let (Some(m), Some(c)) = (e.depth_median_scaled, e.constant_median_scaled)
+                && self.target != FitTarget::PoseOnly
+            {
+                s.push_str(&format!("  depth abs_rel (median-scaled) {:.3}, constant depth {:.3}\n", m.abs_rel, c.abs_rel));
+            }
+            if let (Some(r), Some(z)) = (e.rotation_error_deg, e.zero_motion_rotation_error_deg) {
+                s.push_str(&format!("  rotation error {r:.3} deg, zero motion {z:.3} deg (ratio {:.2})\n", r / z));
+            }
+            if self.target != FitTarget::DepthOnly {
+                s.push_str(&view_synthesis_line(e));
+            }
         }
         s
     }
@@ -114,6 +152,8 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     let constant = crate::eval::mean_gt_depth(&train_set, &DepthEvalOptions::default())?;
     let mut config = ModelConfig::new(encoder);
     (config.seq_len, config.height, config.width) = (meta.snippet_len, meta.height, meta.width);
+    config.pose_refine_iterations = options.pose_refine_iterations;
+    config.pose_batch_norm = options.pose_batch_norm;
     config.validate()?;
     let device = Device::flex().autodiff();
     device.seed(seed);
@@ -141,6 +181,9 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
                 records,
                 scores: summary(&scores, constant),
                 scored_on: id,
+                train_scores: None,
+                posenet_alone: None,
+                posenet_alone_train: None,
             })
         }
         FitData::TrainSplit(batch_size) => {
@@ -152,16 +195,48 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
                 fit(model, &mut |step| loader.load_batch(step / per_epoch, (step % per_epoch) as usize), options, &device)?;
             let val = SnippetDataset::open(data, "val", None).ok().filter(|v| !v.is_empty());
             let scored_on = if val.is_some() { "the validation split" } else { "the training split" };
-            let eval_set = val.unwrap_or(train_set);
-            let eval_loader = Loader::new(eval_set, LoaderConfig::in_order(4, None))?;
-            let scores = crate::eval::evaluate_snippets(&model.valid(), &eval_loader, &DepthEvalOptions::default(), constant, &scoring)?;
+            let has_val = val.is_some();
+            let eval_set = val.unwrap_or_else(|| train_set.clone());
+            let model = model.valid();
+            let target = options.target;
+            // Pose-only trains with the recorded depth in DepthNet's place, and is scored
+            // with it too (the untrained DepthNet's depth would blur PoseNet's view
+            // synthesis).
+            let score = |set: &SnippetDataset, model: &GeoNetModel| -> Result<SnippetEvaluation> {
+                let loader = Loader::new(set.clone(), LoaderConfig::in_order(4, None))?;
+                crate::eval::evaluate_predictions(
+                    &loader,
+                    &DepthEvalOptions::default(),
+                    constant,
+                    &scoring,
+                    &mut |batch, tb| {
+                        let mut p = predict(model, &tb.frames);
+                        if target == FitTarget::PoseOnly {
+                            p.disps = disparity_pyramid(batch, DepthVariant::GroundTruth, 1, &scoring)
+                                .ok_or_else(|| Error::invalid(ground_truth::first_id(batch), "pose-only scoring needs recorded depth"))?;
+                        }
+                        Ok(crate::infer::refined_as_asked(model, p, tb))
+                    },
+                    &mut |_, _| Ok(()),
+                )
+            };
+            // The training split too (up to 64 snippets spread over it): a PoseNet that
+            // scores well there and not on the validation split memorised.
+            let picked: Vec<usize> = (0..train_set.len().min(64)).map(|k| k * train_set.len() / train_set.len().min(64)).collect();
+            let train_part = train_set.subset(&picked);
+            let mut alone = model.clone();
+            alone.pose.refine_iterations = 0;
+            let refined = model.pose.refine_iterations > 0 && target != FitTarget::DepthOnly;
             Ok(FitReport {
                 target: options.target,
                 trained_on: "the training split".into(),
                 steps: options.steps,
                 records,
-                scores,
+                scores: score(&eval_set, &model)?,
                 scored_on: scored_on.into(),
+                train_scores: if has_val { Some(score(&train_part, &model)?) } else { None },
+                posenet_alone: if refined { Some(score(&eval_set, &alone)?) } else { None },
+                posenet_alone_train: if refined && has_val { Some(score(&train_part, &alone)?) } else { None },
             })
         }
     }

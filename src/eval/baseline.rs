@@ -61,3 +61,143 @@ pub fn constant_depth_for(
     }
     mean_gt_depth(evaluated, caps)
 }
+
+/// The mean-depth-map predictor: one depth map for every frame, the per-pixel mean of
+/// the recorded depth of the reference frames of up to 200 snippets of `dataset`
+/// (spread evenly over it; valid pixels within `caps`), at `[height, width]` (area
+/// resized where the dataset's frames are another size). A pixel never valid takes the
+/// mean over all valid pixels. Scored like a model (median-scaled per frame), it is
+/// the room's average layout: a model that does not beat it has not learned depth from
+/// the image. `None` when no snippet has recorded depth.
+pub fn mean_depth_map(dataset: &SnippetDataset, caps: &DepthEvalOptions, [height, width]: [usize; 2]) -> Result<Option<Vec<f32>>> {
+    let n = dataset.len();
+    let take = n.min(MEAN_DEPTH_SNIPPETS);
+    let (mut sum, mut count, mut size) = (Vec::<f64>::new(), Vec::<u32>::new(), (0, 0));
+    for k in 0..take {
+        let snippet = dataset.load(k * n / take.max(1))?;
+        let Some(depth) = &snippet.depth_m else { continue };
+        let hw = snippet.height * snippet.width;
+        if sum.is_empty() {
+            (sum, count, size) = (vec![0.0; hw], vec![0; hw], (snippet.height, snippet.width));
+        }
+        if (snippet.height, snippet.width) != size {
+            continue;
+        }
+        let r = snippet.len() / 2;
+        for (i, &d) in depth[r * hw..(r + 1) * hw].iter().enumerate() {
+            let d = d as f64;
+            if d.is_finite() && d > caps.min_depth_m && d < caps.max_depth_m {
+                sum[i] += d;
+                count[i] += 1;
+            }
+        }
+    }
+    let total: u64 = count.iter().map(|&c| c as u64).sum();
+    if total == 0 {
+        return Ok(None);
+    }
+    let overall = sum.iter().sum::<f64>() / total as f64;
+    let map: Vec<f32> = sum.iter().zip(&count).map(|(s, &c)| if c > 0 { (s / c as f64) as f32 } else { overall as f32 }).collect();
+    Ok(Some(crate::data::resize_rgb_area(&map, 1, size.1, size.0, width, height)))
+}
+
+/// The mean-depth-map predictor's scores on every reference frame with recorded depth
+/// that `loader` gives (epoch 0): `(unscaled, median-scaled)` mean metrics, as a model's
+/// ([`super::SnippetEvaluation::depth_metric`] and `depth_median_scaled`). `map` is
+/// [`mean_depth_map`] at the loader's frame size.
+pub fn score_mean_map(
+    loader: &crate::data::Loader,
+    map: &[f32],
+    options: &DepthEvalOptions,
+) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
+    let (mut metric, mut scaled) = (Vec::new(), Vec::new());
+    for batch in loader.epoch(0) {
+        let batch = batch?;
+        let (n, hw) = (batch.snippet_len, batch.height * batch.width);
+        let Some(gt) = &batch.depth_m else { continue };
+        assert_eq!(map.len(), hw, "the mean depth map is not at the loader's size");
+        for s in 0..batch.batch_size {
+            let g = &gt[(s * n + n / 2) * hw..(s * n + n / 2 + 1) * hw];
+            let unscaled = DepthEvalOptions { median_scaling: false, ..*options };
+            let med = DepthEvalOptions { median_scaling: true, ..*options };
+            if let (Some(a), Some(m)) = (super::depth_metrics(map, g, &unscaled), super::depth_metrics(map, g, &med)) {
+                metric.push(a);
+                scaled.push(m);
+            }
+        }
+    }
+    Ok((super::mean_metrics(&metric), super::mean_metrics(&scaled)))
+}
+
+/// [`mean_depth_map`] of the training split of the prepared dataset `data` at
+/// `[height, width]`, for scoring another split of it: `None` (say so) where it has no
+/// training split with recorded depth. Never the evaluated split's own mean: that would
+/// be the test frames' layout.
+pub fn mean_map_for(data: &std::path::Path, seq_len: usize, caps: &DepthEvalOptions, size: [usize; 2]) -> Result<Option<Vec<f32>>> {
+    match SnippetDataset::open(data, "train", Some(seq_len)) {
+        Ok(train) if !train.is_empty() => mean_depth_map(&train, caps, size),
+        _ => Ok(None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Snippet, write_snippet};
+    use crate::geometry::Intrinsics;
+
+    /// A GeoNet-format dataset (no metadata) of 3-frame 1x2 snippets whose reference
+    /// frames have the depths `refs` (0 = hole), listed in `train.txt`.
+    fn dataset(refs: &[[f32; 2]]) -> (tempfile::TempDir, SnippetDataset) {
+        let dir = tempfile::tempdir().unwrap();
+        let mut list = String::new();
+        for (i, r) in refs.iter().enumerate() {
+            let s = Snippet {
+                seq: "s".into(),
+                id: format!("{i:03}"),
+                height: 1,
+                width: 2,
+                frames: vec![0.5; 3 * 3 * 2],
+                intrinsics: Intrinsics::new(2.0, 2.0, 0.5, 0.0),
+                depth_m: Some([[1.0, 1.0], *r, [1.0, 1.0]].concat()),
+                poses: None,
+            };
+            write_snippet(dir.path(), &s, 1000.0).unwrap();
+            list.push_str(&format!("s {i:03}\n"));
+        }
+        std::fs::write(dir.path().join("train.txt"), list).unwrap();
+        let set = SnippetDataset::open(dir.path(), "train", Some(3)).unwrap();
+        (dir, set)
+    }
+
+    #[test]
+    fn the_mean_map_is_the_per_pixel_mean_of_the_reference_depths() {
+        // Reference frames [1, 3], [3, hole], [2, 6]: map [2, 4.5].
+        let (_dir, set) = dataset(&[[1.0, 3.0], [3.0, 0.0], [2.0, 6.0]]);
+        let map = mean_depth_map(&set, &DepthEvalOptions::default(), [1, 2]).unwrap().unwrap();
+        assert!((map[0] - 2.0).abs() < 1e-3 && (map[1] - 4.5).abs() < 1e-3, "{map:?}");
+        // A pixel never valid takes the mean over all valid pixels: (1 + 3 + 2) / 3.
+        let (_dir, set) = dataset(&[[1.0, 0.0], [3.0, 0.0], [2.0, 0.0]]);
+        let map = mean_depth_map(&set, &DepthEvalOptions::default(), [1, 2]).unwrap().unwrap();
+        assert!((map[1] - 2.0).abs() < 1e-3, "{map:?}");
+        // No depth at all: no map.
+        let (_dir, set) = dataset(&[[0.0, 0.0]]);
+        assert!(mean_depth_map(&set, &DepthEvalOptions::default(), [1, 2]).unwrap().is_none());
+    }
+
+    #[test]
+    fn the_mean_map_scores_zero_on_frames_shaped_like_it_and_more_elsewhere() {
+        // Every reference frame a scaled copy of the mean layout: median scaling makes the
+        // map exact. A frame with the layout reversed is scored off.
+        let (_dir, set) = dataset(&[[1.0, 2.0], [2.0, 4.0]]);
+        let map = mean_depth_map(&set, &DepthEvalOptions::default(), [1, 2]).unwrap().unwrap();
+        let loader = crate::data::Loader::new(set, crate::data::LoaderConfig::in_order(2, None)).unwrap();
+        let (metric, scaled) = score_mean_map(&loader, &map, &DepthEvalOptions::default()).unwrap();
+        assert!(scaled.unwrap().abs_rel < 1e-3, "{scaled:?}");
+        assert!(metric.unwrap().abs_rel > 0.1, "unscaled, the map (1.5, 3) misses 1x and 2x copies: {metric:?}");
+        let (_dir, other) = dataset(&[[4.0, 2.0]]);
+        let loader = crate::data::Loader::new(other, crate::data::LoaderConfig::in_order(1, None)).unwrap();
+        let (_, scaled) = score_mean_map(&loader, &map, &DepthEvalOptions::default()).unwrap();
+        assert!(scaled.unwrap().abs_rel > 0.3, "{scaled:?}");
+    }
+}

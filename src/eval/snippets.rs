@@ -10,7 +10,7 @@ use super::{
 use crate::data::{Batch, Loader};
 use crate::error::Result;
 use crate::geometry::{WarpOptions, inverse_warp};
-use crate::infer::{Prediction, SnippetBatch, predict};
+use crate::infer::{Prediction, SnippetBatch, predict_batch};
 use crate::loss::ssim;
 use crate::model::GeoNetModel;
 
@@ -72,6 +72,15 @@ pub struct SnippetEvaluation {
     /// The same for the constant predictor (each frame's median recorded depth).
     #[serde(default)]
     pub constant_recon_rmse_recorded_poses: Option<f64>,
+    /// The mean-depth-map predictor's unscaled metrics on the same frames (one map for
+    /// every frame: the training split's per-pixel mean recorded depth,
+    /// [`super::mean_depth_map`]); `None` where it was not scored (no training split with
+    /// recorded depth, or a caller that does not score it).
+    #[serde(default)]
+    pub mean_map_metric: Option<DepthMetrics>,
+    /// The mean-depth-map predictor's median-scaled metrics on the same frames.
+    #[serde(default)]
+    pub mean_map_median_scaled: Option<DepthMetrics>,
 }
 
 /// Per-sample scores of one batch.
@@ -299,6 +308,8 @@ impl SnippetEvaluation {
             no_warp_recon_ssim: mean_if_any(&scores.no_warp_recon_ssim),
             recon_rmse_recorded_poses: mean_if_any(&scores.recon_rmse_recorded_poses),
             constant_recon_rmse_recorded_poses: mean_if_any(&scores.constant_recon_rmse_recorded_poses),
+            mean_map_metric: None,
+            mean_map_median_scaled: None,
         }
     }
 }
@@ -338,11 +349,28 @@ pub fn evaluate_snippets_observed(
     device: &Device,
     observe: &mut BatchObserver,
 ) -> Result<SnippetEvaluation> {
+    evaluate_predictions(loader, options, constant_depth_m, device, &mut |_, tb| Ok(predict_batch(model, tb)), observe)
+}
+
+/// Makes the prediction of a batch (the loader's batch and its tensors) for
+/// [`evaluate_predictions`]: a model, or stand-ins for one (e.g. the recorded depth with
+/// searched poses, `diagnose pose-search`).
+pub type BatchPredictor<'a> = dyn FnMut(&crate::data::Batch, &SnippetBatch) -> Result<Prediction> + 'a;
+
+/// [`evaluate_snippets_observed`] with the prediction of each batch made by `predict`.
+pub fn evaluate_predictions(
+    loader: &Loader,
+    options: &DepthEvalOptions,
+    constant_depth_m: Option<f64>,
+    device: &Device,
+    predict: &mut BatchPredictor,
+    observe: &mut BatchObserver,
+) -> Result<SnippetEvaluation> {
     let mut scores = BatchScores::default();
     for batch in loader.epoch(0) {
         let batch = batch?;
         let tb = SnippetBatch::from_batch(&batch, true, device);
-        let p = predict(model, &tb.frames);
+        let p = predict(&batch, &tb)?;
         observe(&batch, &p)?;
         let mut s = score_batch(&p, &batch, options, constant_depth_m);
         (s.recon_rmse, s.recon_ssim) = reconstruction_scores(&p, &tb);
@@ -376,21 +404,34 @@ pub fn evaluation_loader(
 
 /// `eval model`'s job: the checkpoint at `checkpoint` (as an inference network) on
 /// split `split` of the prepared dataset `data` ([`evaluation_loader`]), beside the
-/// constant predictor; `observe` sees every batch with its prediction.
+/// constant and mean-depth-map predictors; `observe` sees every batch with its
+/// prediction. `pose_refine` overrides the checkpoint's
+/// [`crate::model::ModelConfig::pose_refine_iterations`] (test-time refinement of its
+/// poses by the direct search; 0 = PoseNet's poses as they are).
 pub fn evaluate_checkpoint(
     checkpoint: &std::path::Path,
     data: &std::path::Path,
     split: &str,
     options: &DepthEvalOptions,
+    pose_refine: Option<usize>,
     device: &Device,
     observe: &mut BatchObserver,
 ) -> Result<SnippetEvaluation> {
     use burn::module::Module;
     options.validate()?;
-    let (model, meta) = crate::model::load_checkpoint(checkpoint, device, None)?;
+    let (mut model, meta) = crate::model::load_checkpoint(checkpoint, device, None)?;
+    if let Some(iterations) = pose_refine {
+        model.pose.refine_iterations = iterations;
+    }
     let m = &meta.model;
     let (loader, constant) = evaluation_loader(data, split, m.seq_len, [m.height, m.width], options)?;
-    evaluate_snippets_observed(&model.valid(), &loader, options, constant, device, observe)
+    let mut e = evaluate_snippets_observed(&model.valid(), &loader, options, constant, device, observe)?;
+    if split != "train"
+        && let Some(map) = super::mean_map_for(data, m.seq_len, options, [m.height, m.width])?
+    {
+        (e.mean_map_metric, e.mean_map_median_scaled) = super::score_mean_map(&loader, &map, options)?;
+    }
+    Ok(e)
 }
 
 #[cfg(test)]
@@ -431,7 +472,7 @@ mod tests {
             tensor(&[1.0; 4], [1, 1, 2, 2], &dev),
         ]];
         let pose_vecs = tensor(&[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0], [1, 2, 6], &dev);
-        let p = Prediction { disps, src_from_ref: Vec::new(), pose_vecs };
+        let p = Prediction { disps, src_from_ref: Vec::new(), pose_vecs, posenet_vecs: None };
         let s = score_batch(&p, &b, &DepthEvalOptions::default(), Some(2.0));
         assert!(s.metric[0].abs_rel < 1e-6 && s.median_scaled[0].abs_rel < 1e-6);
         // Constant 2 m against 1, 2, 4: abs_rel = (1 + 0 + 0.5) / 3, RMSE = sqrt((1 + 0 + 4) / 3).
@@ -473,6 +514,7 @@ mod tests {
             disps: vec![vec![ones(), tensor(&ref_depth.map(|d| 1.0 / d), [1, 1, 2, 2], &dev).cast(f32), ones()]],
             src_from_ref,
             pose_vecs: tensor(&[0.0; 12], [1, 2, 6], &dev),
+            posenet_vecs: None,
         };
         // Recorded 1, 2, 4 and a hole; predicted at half that (the hole: 3).
         let half = with_depth([0.5, 1.0, 2.0, 3.0], Vec::new());

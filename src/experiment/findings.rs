@@ -16,7 +16,19 @@ pub struct Baselines {
     pub no_warp_recon_rmse: Option<f64>,
     /// Rotation error of zero motion, degrees.
     pub zero_motion_rotation_error_deg: Option<f64>,
+    /// Median-scaled abs_rel of the mean-depth-map predictor (one map for every frame,
+    /// the training split's per-pixel mean recorded depth), where the training split has
+    /// recorded depth.
+    pub mean_map_abs_rel: Option<f64>,
 }
+
+/// A model "learned depth from the image" where its median-scaled abs_rel is at most
+/// this fraction of the mean-depth-map predictor's (issue 38's bar).
+pub const IMAGE_DEPTH_GAIN: f64 = 0.8;
+
+/// "PoseNet learned motion" where the rotation error is at most this fraction of zero
+/// motion's (and the own-pose view synthesis beats no warp).
+pub const LEARNED_MOTION_GAIN: f64 = 0.8;
 
 /// Display names of the three models, in [`super::MODEL_KEYS`] order.
 const NAMES: [&str; 3] = ["UnSup", "WSup", "supervised-only"];
@@ -57,9 +69,34 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
     out.extend(check("hybrid_pose".into(), "WSup better than supervised-only on pose (snippet ATE)".into(), false, &|s| {
         Some(s[w].depth_pose.pose_ate < s[sup].depth_pose.pose_ate)
     }));
+    for (i, name) in NAMES.iter().enumerate() {
+        let key = super::MODEL_KEYS[i];
+        out.extend(check(
+            format!("{key}_learned_depth_from_the_image"),
+            format!(
+                "{name} learned depth from the image: median-scaled abs_rel at most {IMAGE_DEPTH_GAIN}x the mean depth map's \
+                 (the training frames' per-pixel mean depth, one map for every frame)"
+            ),
+            false,
+            &|s| base.mean_map_abs_rel.map(|m| s[i].depth_pose.abs_rel_median_scaled <= IMAGE_DEPTH_GAIN * m),
+        ));
+    }
     // PoseNet trains in UnSup and WSup only; supervised-only's stays near its start.
     for (i, name) in NAMES.iter().enumerate().take(2) {
         let key = super::MODEL_KEYS[i];
+        out.extend(check(
+            format!("{key}_posenet_learned_motion"),
+            format!(
+                "{name}'s PoseNet learned motion: rotation error at most {LEARNED_MOTION_GAIN}x zero motion's and its own-pose view \
+                 synthesis better than no warp"
+            ),
+            false,
+            &|s| {
+                let (z, n) = (base.zero_motion_rotation_error_deg?, base.no_warp_recon_rmse?);
+                (z.is_finite() && s[i].rotation_error_deg.is_finite())
+                    .then(|| s[i].rotation_error_deg <= LEARNED_MOTION_GAIN * z && s[i].recon_rmse < n)
+            },
+        ));
         let ate: Vec<f64> = per_seed.iter().map(|s| s[i].depth_pose.pose_ate).collect();
         out.extend(ate_finding(key, name, &ate, base.constant.pose_ate));
         out.extend(check(
@@ -102,6 +139,7 @@ mod tests {
             constant: DemoScores { depth_rmse: 0.7, depth_rmse_median_scaled: 0.7, pose_ate: 0.05, abs_rel_median_scaled: 0.4 },
             no_warp_recon_rmse: Some(40.0),
             zero_motion_rotation_error_deg: Some(2.0),
+            mean_map_abs_rel: Some(0.35),
         }
     }
 

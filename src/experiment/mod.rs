@@ -145,6 +145,13 @@ pub struct ExperimentRecipe {
     /// after WSup; at 0.1x, 0.0251; docs/diagnostics.md, item 23).
     #[serde(default = "default_wsup_pose_lr_scale")]
     pub wsup_pose_lr_scale: f64,
+    /// Test-time refinement of every model's poses by the direct photometric search
+    /// through its own depth, iterations per pyramid level (0 = PoseNet's poses as they
+    /// are; `model.pose_refine_iterations` at evaluation, `experiment --pose-refine`).
+    /// The models train as the paper's; PoseNet's own scores are reported beside.
+    /// Recipes written before the field existed read as 0.
+    #[serde(default)]
+    pub test_pose_refine: usize,
     /// Training-configuration overrides applied to every run, as `train --set`
     /// (`experiment --set`); none by default.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -191,6 +198,7 @@ impl Default for ExperimentRecipe {
             ema_decay: 0.99,
             init_metric_scale: true,
             wsup_pose_lr_scale: default_wsup_pose_lr_scale(),
+            test_pose_refine: DEFAULT_TEST_POSE_REFINE,
             overrides: Vec::new(),
             train: Vec::new(),
             test: Vec::new(),
@@ -199,6 +207,10 @@ impl Default for ExperimentRecipe {
         }
     }
 }
+
+/// [`ExperimentRecipe::test_pose_refine`]'s default: the search's iterations per level
+/// ([`crate::geometry::PoseSearch`]).
+pub const DEFAULT_TEST_POSE_REFINE: usize = 20;
 
 fn one() -> u64 {
     1
@@ -280,6 +292,20 @@ pub struct SeedScores {
 /// The keys of the three trained models, in the order they train.
 const MODEL_KEYS: [&str; 3] = ["unsup", "wsup", "supervised"];
 
+/// The full Eigen metric sets, unscaled (`metric`) and median-scaled, of each model and
+/// of the constant and mean-depth-map predictors, for `metrics.json` (`depth_metrics`).
+pub fn full_depth_metrics(evals: &[SnippetEvaluation]) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for (k, e) in MODEL_KEYS.iter().zip(evals) {
+        m.insert(k.to_string(), json!({"metric": e.depth_metric, "median_scaled": e.depth_median_scaled}));
+    }
+    if let Some(e) = evals.first() {
+        m.insert("constant".into(), json!({"metric": e.constant_metric, "median_scaled": e.constant_median_scaled}));
+        m.insert("mean_map".into(), json!({"metric": e.mean_map_metric, "median_scaled": e.mean_map_median_scaled}));
+    }
+    serde_json::Value::Object(m)
+}
+
 fn scores(e: &SnippetEvaluation, constant: bool) -> Result<DemoScores> {
     DemoScores::from_evaluation(e, constant, "experiment")
 }
@@ -307,6 +333,16 @@ pub fn run_experiment(
     let loader = Loader::new(test, LoaderConfig::in_order(4, Some((recipe.height, recipe.width))))?;
     let constant =
         crate::eval::mean_gt_depth(&SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?, &DepthEvalOptions::default())?;
+    // The mean-depth-map predictor: the training frames' per-pixel mean depth for every
+    // test frame, scored once (it does not depend on the models).
+    let mean_map = crate::eval::mean_map_for(train_data, recipe.seq_len, &DepthEvalOptions::default(), [recipe.height, recipe.width])?;
+    let mean_map_scores = match &mean_map {
+        Some(map) => crate::eval::score_mean_map(&loader, map, &DepthEvalOptions::default())?,
+        None => {
+            eprintln!("note: the training recording has no recorded depth: no mean-depth-map baseline");
+            (None, None)
+        }
+    };
     let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
     let mut first = None;
     let mut per_seed = Vec::new();
@@ -328,9 +364,25 @@ pub fn run_experiment(
         for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
             models.push(load_checkpoint(&o.reported_model(mode), &device, None)?.0.valid());
         }
+        // PoseNet alone, then (the models' reported poses) refined at test time.
+        let alone = models
+            .iter()
+            .map(|m| {
+                let mut m = m.clone();
+                m.pose.refine_iterations = 0;
+                evaluate_snippets(&m, &loader, &DepthEvalOptions::default(), constant, &device)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for m in &mut models {
+            m.pose.refine_iterations = recipe.test_pose_refine;
+        }
         let evals = models
             .iter()
-            .map(|m| evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device))
+            .map(|m| {
+                let mut e = evaluate_snippets(m, &loader, &DepthEvalOptions::default(), constant, &device)?;
+                (e.mean_map_metric, e.mean_map_median_scaled) = mean_map_scores;
+                Ok(e)
+            })
             .collect::<Result<Vec<_>>>()?;
         let scored = MODEL_KEYS
             .iter()
@@ -351,10 +403,10 @@ pub fn run_experiment(
             .collect::<Result<Vec<_>>>()?;
         per_seed.push((seed, scored));
         if first.is_none() {
-            first = Some((models, evals));
+            first = Some((models, evals, alone));
         }
     }
-    let (models, evals) = first.expect("at least one seed");
+    let (models, evals, alone) = first.expect("at least one seed");
 
     let names = ["IndoorGeoNet-UnSup", "IndoorGeoNet-WSup", "supervised-only"];
     let named: Vec<(&str, &crate::model::GeoNetModel)> = names.iter().copied().zip(models.iter()).collect();
@@ -378,9 +430,22 @@ pub fn run_experiment(
     let mut rotation: serde_json::Map<String, serde_json::Value> =
         MODEL_KEYS.iter().zip(&evals).map(|(k, e)| (k.to_string(), json!(e.rotation_error_deg))).collect();
     rotation.insert("zero_motion".into(), json!(evals[0].zero_motion_rotation_error_deg));
-    let models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
+    // PoseNet's own poses, unrefined (what PoseNet learned), beside the refined ones.
+    let posenet_alone: serde_json::Map<String, serde_json::Value> = MODEL_KEYS
+        .iter()
+        .zip(&alone)
+        .map(|(k, e)| (k.to_string(), json!({"rotation_error_deg": e.rotation_error_deg, "ate": e.ate_mean, "recon_rmse": e.recon_rmse})))
+        .collect();
+    let mut models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
+    if let (Some(metric), Some(scaled)) = mean_map_scores {
+        models_json.insert(
+            "mean_map".into(),
+            json!({"depth_rmse": metric.rmse, "depth_rmse_median_scaled": scaled.rmse, "abs_rel_median_scaled": scaled.abs_rel}),
+        );
+    }
     let mut metrics = json!({
-        "models": models_json, "view_synthesis": recon, "rotation_error_deg": rotation,
+        "models": models_json, "depth_metrics": full_depth_metrics(&evals), "view_synthesis": recon, "rotation_error_deg": rotation,
+        "posenet_alone": posenet_alone, "test_pose_refine": recipe.test_pose_refine,
         "test_snippets": loader.dataset().len(), "recipe": recipe,
     });
     if per_seed.len() > 1 {
@@ -400,6 +465,7 @@ pub fn run_experiment(
         constant: all[0].1.clone(),
         no_warp_recon_rmse: evals[0].no_warp_recon_rmse,
         zero_motion_rotation_error_deg: evals[0].zero_motion_rotation_error_deg,
+        mean_map_abs_rel: mean_map_scores.1.map(|m| m.abs_rel),
     };
     let seed_scores: Vec<Vec<SeedScores>> = per_seed.iter().map(|(_, s)| s.iter().map(|(_, x)| x.clone()).collect()).collect();
     let found = findings(&seed_scores, &baselines);
@@ -431,6 +497,28 @@ pub fn run_experiment(
         recipe.wsup_pose_lr_scale,
         sup_steps
     );
+    if let (Some(metric), Some(scaled)) = mean_map_scores {
+        intro.push_str(&format!(
+            "\n\nMean depth map (one map for every test frame: the training frames' per-pixel mean recorded depth, scored like a model): \
+             depth RMSE {:.3} m, median-scaled {:.3} m, abs_rel (median-scaled) {:.3}; the constant's abs_rel {:.3}.",
+            metric.rmse, scaled.rmse, scaled.abs_rel, all[0].1.abs_rel_median_scaled
+        ));
+    }
+    if recipe.test_pose_refine > 0 {
+        intro.push_str(&format!(
+            "\n\nPoses: PoseNet's, refined at test time by the direct photometric search through each model's own depth ({} iterations \
+             per pyramid level); PoseNet alone (seed {}, rotation error in degrees): {} (zero motion {:.2}).",
+            recipe.test_pose_refine,
+            recipe.seed,
+            MODEL_KEYS
+                .iter()
+                .zip(&alone)
+                .map(|(k, e)| format!("{k} {:.2}", e.rotation_error_deg.unwrap_or(f64::NAN)))
+                .collect::<Vec<_>>()
+                .join(", "),
+            evals[0].zero_motion_rotation_error_deg.unwrap_or(f64::NAN)
+        ));
+    }
     if per_seed.len() > 1 {
         intro.push_str(&seed_table(&per_seed, &all[0].1, evals[0].no_warp_recon_rmse));
     }

@@ -16,6 +16,10 @@ pub struct SnippetBatch {
     /// Ground-truth depth of each frame, each `[batch, 1, H, W]` in metres (0 = none),
     /// or `None` when no sample of the batch has any.
     pub depth_gt: Option<Vec<Tensor<4>>>,
+    /// The loader's batch these tensors were made from ([`SnippetBatch::from_batch`]),
+    /// for the host-side pose refinement ([`super::predict_batch`]); `None` from
+    /// [`SnippetBatch::from_host`].
+    pub host: Option<std::sync::Arc<crate::data::Batch>>,
 }
 
 impl SnippetBatch {
@@ -44,7 +48,7 @@ impl SnippetBatch {
             let all = Tensor::<4>::from_data(TensorData::new(d.to_vec(), [b, n, h, w]), device);
             (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..h, 0..w])).collect()
         });
-        Self { frames, intrinsics, depth_gt }
+        Self { frames, intrinsics, depth_gt, host: None }
     }
 }
 
@@ -53,12 +57,14 @@ impl SnippetBatch {
     /// supervised training and evaluation, not unsupervised training).
     pub fn from_batch(batch: &crate::data::Batch, with_depth: bool, device: &burn::tensor::Device) -> Self {
         let depth = if with_depth { batch.depth_m.as_deref() } else { None };
-        Self::from_host(
+        let mut tensors = Self::from_host(
             &batch.frames,
             [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width],
             &batch.intrinsics,
             depth,
             device,
-        )
+        );
+        tensors.host = Some(std::sync::Arc::new(batch.clone()));
+        tensors
     }
 }

@@ -6,13 +6,15 @@
 
 mod batch;
 mod point_cloud;
+mod pose_refine;
 mod predict;
 mod trajectory;
 mod view;
 
 pub use batch::SnippetBatch;
 pub use point_cloud::{ASSUMED_HFOV_DEG, PointCloud, point_cloud};
-pub use predict::{Prediction, depth_of_image, predict, predict_poses};
+pub use pose_refine::{pose_tensors, pose_vec_matrices, refine_batch_poses, refine_prediction};
+pub use predict::{Prediction, depth_of_image, predict, predict_batch, predict_poses, refined_as_asked};
 pub use trajectory::{Odometry, chain_poses, consecutive_poses, network_input, odometry};
 pub use view::synthesize_view;
 

@@ -13,8 +13,12 @@ pub struct Prediction {
     pub disps: Vec<Vec<Tensor<4>>>,
     /// Per neighbour (snippet order without the reference), `[batch, 4, 4]`.
     pub src_from_ref: Vec<Tensor<3>>,
-    /// PoseNet's raw output, `[batch, N-1, 6]`.
+    /// The pose vectors of `src_from_ref`, `[batch, N-1, 6]`: PoseNet's raw output, or
+    /// the refined poses' where they were refined.
     pub pose_vecs: Tensor<3>,
+    /// PoseNet's own output where the poses were refined ([`predict_batch`]), `[batch,
+    /// N-1, 6]`; training pulls it towards the refined poses. `None` otherwise.
+    pub posenet_vecs: Option<Tensor<3>>,
 }
 
 /// Runs DepthNet on every frame (stacked on the batch axis) and PoseNet on the snippet.
@@ -23,7 +27,31 @@ pub fn predict(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
     let disps_stacked = model.depth.forward(Tensor::cat(frames.to_vec(), 0));
     let disps = disps_stacked.into_iter().map(|d| d.chunk(n, 0)).collect();
     let (src_from_ref, pose_vecs) = predict_poses(model, frames);
-    Prediction { disps, src_from_ref, pose_vecs }
+    Prediction { disps, src_from_ref, pose_vecs, posenet_vecs: None }
+}
+
+/// [`predict`] on a batch, with PoseNet's poses refined by the direct photometric
+/// search (6 parameters, from PoseNet's poses) through the reference frame's predicted
+/// depth where the model asks for it ([`crate::model::PoseNet::refine_iterations`]) and
+/// the batch has its loader data ([`SnippetBatch::host`]): the views are synthesised
+/// with the searched rotation and translation direction (constants) and PoseNet's
+/// translation length (with its gradient; [`super::refine_prediction`]). PoseNet's own
+/// output is kept in [`Prediction::posenet_vecs`].
+pub fn predict_batch(model: &GeoNetModel, batch: &super::SnippetBatch) -> Prediction {
+    refined_as_asked(model, predict(model, &batch.frames), batch)
+}
+
+/// `prediction` (of `model` on `batch`, its depths possibly replaced, e.g. by the
+/// recorded ones) with its poses refined as [`predict_batch`] refines them.
+pub fn refined_as_asked(model: &GeoNetModel, prediction: Prediction, batch: &super::SnippetBatch) -> Prediction {
+    let (iterations, Some(host)) = (model.pose.refine_iterations, batch.host.as_deref()) else { return prediction };
+    if iterations == 0 {
+        return prediction;
+    }
+    let search = crate::geometry::PoseSearch { iterations, ..Default::default() };
+    let mut refined = super::refine_prediction(&prediction, host, &search);
+    refined.posenet_vecs = Some(prediction.pose_vecs);
+    refined
 }
 
 /// DepthNet's depth of one image, metres, at the image's size: the image resized to the

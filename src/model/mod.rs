@@ -42,6 +42,12 @@ pub struct ModelConfig {
     /// Checkpoints written before the field existed had them.
     #[serde(default = "pose_batch_norm_default")]
     pub pose_batch_norm: bool,
+    /// Iterations per pyramid level of the direct photometric search that refines
+    /// PoseNet's poses through DepthNet's depth (0 = PoseNet's poses as they are, the
+    /// paper's; see [`PoseNet::refine_iterations`]). Checkpoints written before the field
+    /// existed read as 0.
+    #[serde(default)]
+    pub pose_refine_iterations: usize,
 }
 
 pub(crate) fn pose_batch_norm_default() -> bool {
@@ -51,7 +57,7 @@ pub(crate) fn pose_batch_norm_default() -> bool {
 impl ModelConfig {
     /// The paper's model for `encoder`: 5-frame snippets at 144x256.
     pub fn new(encoder: EncoderKind) -> Self {
-        Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256, pose_batch_norm: true }
+        Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256, pose_batch_norm: true, pose_refine_iterations: 0 }
     }
 
     /// Checks the sizes: N in {3, 5}, H and W multiples of 8 and at least 32 (PoseNet's
@@ -88,7 +94,9 @@ impl ModelConfig {
     pub fn init(&self, device: &Device) -> GeoNetModel {
         GeoNetModel {
             depth: self.depth.init(device),
-            pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm }.init(device),
+            pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm }
+                .init(device)
+                .with_refinement(self.pose_refine_iterations),
         }
     }
 }

@@ -46,7 +46,7 @@ impl PoseNetConfig {
                 unit
             })
             .collect();
-        PoseNet { convs, pred: conv(channels, 6 * (self.seq_len - 1), 1, 1, true, device), seq_len: self.seq_len }
+        PoseNet { convs, pred: conv(channels, 6 * (self.seq_len - 1), 1, 1, true, device), seq_len: self.seq_len, refine_iterations: 0 }
     }
 }
 
@@ -60,6 +60,12 @@ pub struct PoseNet {
     pub pred: Conv2d,
     /// Frames per snippet.
     pub seq_len: usize,
+    /// Iterations per pyramid level of the direct photometric search
+    /// ([`crate::geometry::align_pose`]) that refines this network's poses through the
+    /// reference depth wherever a snippet's frames and intrinsics are at hand
+    /// ([`crate::infer::predict_batch`]); 0 = the network's poses as they are. Not a
+    /// weight: it comes from [`super::ModelConfig::pose_refine_iterations`].
+    pub refine_iterations: usize,
 }
 
 impl PoseNet {
@@ -100,6 +106,18 @@ impl PoseNet {
 
     /// The same network with batch norms folded into the convolutions.
     pub fn fold(&self) -> Self {
-        Self { convs: self.convs.iter().map(ConvBnRelu::fold).collect(), pred: self.pred.clone(), seq_len: self.seq_len }
+        Self {
+            convs: self.convs.iter().map(ConvBnRelu::fold).collect(),
+            pred: self.pred.clone(),
+            seq_len: self.seq_len,
+            refine_iterations: self.refine_iterations,
+        }
+    }
+
+    /// The same network with its poses refined by `iterations` per pyramid level of the
+    /// direct search ([`PoseNet::refine_iterations`]; 0 = none).
+    pub fn with_refinement(mut self, iterations: usize) -> Self {
+        self.refine_iterations = iterations;
+        self
     }
 }

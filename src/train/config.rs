@@ -156,11 +156,14 @@ pub struct ModelOptions {
     pub width: usize,
     /// Batch norm in PoseNet's convolutions (GeoNet: true; false is SfMLearner's PoseNet).
     pub pose_batch_norm: bool,
+    /// Direct photometric refinement of PoseNet's poses (iterations per pyramid level, 0
+    /// = off, the paper's): see [`ModelConfig::pose_refine_iterations`].
+    pub pose_refine_iterations: usize,
 }
 
 impl Default for ModelOptions {
     fn default() -> Self {
-        Self { encoder: EncoderKind::Resnet50, seq_len: 5, height: 144, width: 256, pose_batch_norm: true }
+        Self { encoder: EncoderKind::Resnet50, seq_len: 5, height: 144, width: 256, pose_batch_norm: true, pose_refine_iterations: 0 }
     }
 }
 
@@ -172,6 +175,7 @@ impl ModelOptions {
         c.height = self.height;
         c.width = self.width;
         c.pose_batch_norm = self.pose_batch_norm;
+        c.pose_refine_iterations = self.pose_refine_iterations;
         c
     }
 }

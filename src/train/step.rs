@@ -6,7 +6,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::module::adaptive_avg_pool2d;
 use burn::tensor::{Tensor, TensorData};
 
-use crate::infer::{Prediction, SnippetBatch, predict};
+use crate::infer::{Prediction, SnippetBatch, predict_batch};
 use crate::loss::{LossConfig, LossTerms, ScaleBatch, downsample_depth, total_loss};
 use crate::model::{GeoNetModel, NUM_SCALES};
 
@@ -30,13 +30,40 @@ pub fn intrinsics_at_scale(k_full: Tensor<3>, scale: usize) -> Tensor<3> {
 /// The losses of a batch: predictions, the area-resized image pyramid (SPEC
 /// "Geometry"), intrinsics and hole-aware ground truth per scale, then
 /// [`total_loss`].
+///
+/// Where the model refines its poses ([`crate::infer::predict_batch`]) the views are
+/// synthesised with the refined poses (PoseNet's translation length, the search's
+/// rotation and direction), and PoseNet learns the rest from a teacher term added to the
+/// total: the mean absolute difference between its rotation angles and the refined ones
+/// (radians) plus that between the unit vectors of its translation and the refined one,
+/// weighted by [`POSE_TEACHER_WEIGHT`].
 pub fn batch_losses(model: &GeoNetModel, batch: &SnippetBatch, config: &LossConfig) -> LossTerms {
-    let prediction = predict(model, &batch.frames);
+    let prediction = predict_batch(model, batch);
     losses_of_prediction(&prediction, batch, config)
 }
 
+/// Weight of the teacher term of [`batch_losses`], against the photometric gradient
+/// that PoseNet's translation gets (its rotation gets none from the warp: the refined
+/// rotation is a constant there).
+pub const POSE_TEACHER_WEIGHT: f64 = 1.0;
+
 /// [`batch_losses`] for an existing prediction.
 pub fn losses_of_prediction(prediction: &Prediction, batch: &SnippetBatch, config: &LossConfig) -> LossTerms {
+    let mut terms = losses_of_warps(prediction, batch, config);
+    if let Some(own) = &prediction.posenet_vecs {
+        let [b, n_src, _] = own.dims();
+        let part = |v: &Tensor<3>, r: std::ops::Range<usize>| v.clone().slice([0..b, 0..n_src, r]);
+        let unit = |t: Tensor<3>| t.clone() / (t.clone() * t).sum_dim(2).sqrt().clamp_min(1e-6);
+        let refined = prediction.pose_vecs.clone().detach();
+        let rotation = (part(own, 3..6) - part(&refined, 3..6)).abs().mean();
+        let direction = (unit(part(own, 0..3)) - unit(part(&refined, 0..3))).abs().mean();
+        let teacher = (rotation + direction).mul_scalar(POSE_TEACHER_WEIGHT);
+        terms.total = terms.total + teacher;
+    }
+    terms
+}
+
+fn losses_of_warps(prediction: &Prediction, batch: &SnippetBatch, config: &LossConfig) -> LossTerms {
     let [_, _, h, w] = batch.frames[0].dims();
     let scales: Vec<ScaleBatch> = (0..config.num_scales.clamp(1, NUM_SCALES))
         .map(|k| {
