@@ -44,6 +44,10 @@ pub struct DemoOptions {
     pub overrides: Vec<String>,
     /// Progress bars.
     pub progress: bool,
+    /// Test-time refinement of both models' poses by the direct photometric search
+    /// through their own depth, iterations per pyramid level (0 = PoseNet's poses as
+    /// they are; as `experiment --pose-refine`).
+    pub pose_refine: usize,
 }
 
 impl Default for DemoOptions {
@@ -58,6 +62,7 @@ impl Default for DemoOptions {
             seeds: 1,
             overrides: Vec::new(),
             progress: true,
+            pose_refine: crate::geometry::DEFAULT_SEARCH_ITERATIONS,
         }
     }
 }
@@ -134,6 +139,52 @@ pub fn demo_findings(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScore
     out.extend(Finding::from_seeds("wsup_beats_unsup", "WSup better than UnSup on metric RMSE, median-scaled RMSE and ATE", false, &ahead));
     out.extend(ate_finding("unsup", "UnSup", &per_seed.iter().map(|p| p.0.pose_ate).collect::<Vec<_>>(), constant.pose_ate));
     out.extend(ate_finding("wsup", "WSup", &per_seed.iter().map(|p| p.1.pose_ate).collect::<Vec<_>>(), constant.pose_ate));
+    out
+}
+
+/// Rotation error (degrees) and own-pose view synthesis (reconstruction RMSE, 0-255) of
+/// one model on the held-out snippets; for zero motion, its rotation error and no warp's
+/// reconstruction RMSE.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MotionScores {
+    /// Mean snippet rotation error, degrees.
+    pub rotation_error_deg: Option<f64>,
+    /// Reconstruction RMSE with the model's own depth and poses (0-255).
+    pub recon_rmse: Option<f64>,
+}
+
+impl MotionScores {
+    fn of(e: &crate::eval::SnippetEvaluation) -> Self {
+        Self { rotation_error_deg: e.rotation_error_deg, recon_rmse: Some(e.recon_rmse) }
+    }
+}
+
+/// "PoseNet learned motion" for UnSup and WSup in every seed (`motion`: per seed
+/// `[UnSup, WSup, ...]` as reported): rotation error at most
+/// [`crate::eval::LEARNED_MOTION_GAIN`] x zero motion's and the own-pose view
+/// synthesis below no warp's.
+pub fn motion_findings(motion: &[[MotionScores; 4]], zero_motion: &MotionScores) -> Vec<Finding> {
+    let mut out = Vec::new();
+    for (i, (key, name)) in [("unsup", "UnSup"), ("wsup", "WSup")].into_iter().enumerate() {
+        let verdicts: Vec<Option<bool>> = motion
+            .iter()
+            .map(|m| {
+                let (r, v) = (m[i].rotation_error_deg?, m[i].recon_rmse?);
+                let (z, n) = (zero_motion.rotation_error_deg?, zero_motion.recon_rmse?);
+                Some(r <= crate::eval::LEARNED_MOTION_GAIN * z && v < n)
+            })
+            .collect();
+        out.extend(Finding::from_seeds(
+            format!("{key}_posenet_learned_motion"),
+            format!(
+                "{name}'s poses read the motion (PoseNet's, refined by the direct search where the demo refines them): rotation error \
+                 at most {}x zero motion's and its own-pose view synthesis better than no warp",
+                crate::eval::LEARNED_MOTION_GAIN
+            ),
+            false,
+            &verdicts,
+        ));
+    }
     out
 }
 
@@ -297,6 +348,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     };
     let invocation = TrainInvocation { resume: true, progress: options.progress };
     let mut per_seed = Vec::new();
+    let mut motion = Vec::new();
     let mut first = None;
     for seed in 0..options.seeds.max(1) {
         let runs = if seed == 0 { out.join("runs") } else { out.join(format!("runs/seed{seed}")) };
@@ -313,10 +365,16 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
 
         stage(&format!("5/5 evaluating both on the held-out sequences{of}"));
         let (unsup_path, wsup_path) = (unsup_out.reported_model(TrainMode::Unsup), wsup_out.reported_model(TrainMode::Wsup));
-        let unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
-        let wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
+        let mut unsup_model = load_checkpoint(&unsup_path, &device, None)?.0.valid();
+        let mut wsup_model = load_checkpoint(&wsup_path, &device, None)?.0.valid();
+        // PoseNet alone first, then the poses refined at test time (what is reported).
+        let alone_u = evaluate_snippets(&unsup_model, &loader, &options_eval, constant, &device)?;
+        let alone_w = evaluate_snippets(&wsup_model, &loader, &options_eval, constant, &device)?;
+        unsup_model.pose.refine_iterations = options.pose_refine;
+        wsup_model.pose.refine_iterations = options.pose_refine;
         let mut eval_u = evaluate_snippets(&unsup_model, &loader, &options_eval, constant, &device)?;
         let mut eval_w = evaluate_snippets(&wsup_model, &loader, &options_eval, constant, &device)?;
+        motion.push([&eval_u, &eval_w, &alone_u, &alone_w].map(MotionScores::of));
         (eval_u.mean_map_metric, eval_u.mean_map_median_scaled) = mean_map;
         (eval_w.mean_map_metric, eval_w.mean_map_median_scaled) = mean_map;
         per_seed.push((scores(&eval_u)?, scores(&eval_w)?));
@@ -361,7 +419,17 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         metrics["seeds"] = json!(per_seed.iter().map(|(u, w)| json!({"unsup": u, "wsup": w})).collect::<Vec<_>>());
         metrics["over_seeds"] = json!({"unsup": summary(0), "wsup": summary(1)});
     }
-    let findings = demo_findings(&per_seed, &sc);
+    let mut findings = demo_findings(&per_seed, &sc);
+    let zero_motion = MotionScores { rotation_error_deg: eval_u.zero_motion_rotation_error_deg, recon_rmse: eval_u.no_warp_recon_rmse };
+    findings.extend(motion_findings(&motion, &zero_motion));
+    metrics["pose_refine"] = json!(options.pose_refine);
+    metrics["motion"] = json!(
+        motion
+            .iter()
+            .map(|[u, w, au, aw]| json!({"unsup": u, "wsup": w, "unsup_posenet_alone": au, "wsup_posenet_alone": aw}))
+            .collect::<Vec<_>>()
+    );
+    metrics["zero_motion"] = json!(zero_motion);
     metrics["findings"] = json!(findings);
     let metrics_path = out.join("metrics.json");
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
@@ -436,5 +504,20 @@ mod tests {
         assert_eq!(get("wsup_beats_unsup"), (1, 2));
         assert_eq!(get("unsup_ate_not_better_than_zero_motion"), (1, 2));
         assert_eq!(get("wsup_ate_not_better_than_zero_motion"), (1, 2));
+    }
+
+    #[test]
+    fn motion_findings_need_the_rotation_below_zero_motions_and_a_better_view_synthesis() {
+        let m = |r: f64, v: f64| MotionScores { rotation_error_deg: Some(r), recon_rmse: Some(v) };
+        let zero = m(1.0, 35.0);
+        // Seed 0: UnSup 0.7x and better than no warp, WSup 0.9x. Seed 1: UnSup 0.5x but
+        // its view synthesis worse than no warp, WSup 0.6x and better.
+        let motion = [[m(0.7, 20.0), m(0.9, 20.0), m(1.0, 30.0), m(1.0, 30.0)], [m(0.5, 36.0), m(0.6, 19.0), m(1.0, 30.0), m(1.0, 30.0)]];
+        let f = motion_findings(&motion, &zero);
+        let get = |k: &str| f.iter().find(|x| x.key == k).map(|x| (x.holds, x.seeds)).unwrap_or_else(|| panic!("no {k}"));
+        assert_eq!(get("unsup_posenet_learned_motion"), (1, 2));
+        assert_eq!(get("wsup_posenet_learned_motion"), (1, 2));
+        // Without zero motion's scores nothing is checked.
+        assert!(motion_findings(&motion, &MotionScores { rotation_error_deg: None, recon_rmse: None }).is_empty());
     }
 }

@@ -183,7 +183,8 @@ fn gain(model: Option<f64>, baseline: Option<f64>) -> String {
 }
 
 /// The tables of a section as (header, rows) pairs: Table 1 (with the constant-depth,
-/// zero-motion baseline as its first row) then Table 2.
+/// zero-motion baseline as its first row and the mean depth map's next, where scored)
+/// then Table 2.
 fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2] {
     let base = section.evaluations.first().map(|(_, e)| e);
     let base_abs_rel = base.and_then(|e| e.constant_median_scaled.map(|m| m.abs_rel));
@@ -204,6 +205,20 @@ fn tables(section: &ReportSection) -> [(Vec<&'static str>, Vec<Vec<String>>); 2]
         })
         .into_iter()
         .collect();
+    // The mean depth map (one map for every frame), where it was scored.
+    if let Some((e, scaled)) = base.and_then(|e| Some((e, e.mean_map_median_scaled?))) {
+        t1.push(vec![
+            "mean depth map (training frames' per-pixel mean)".to_string(),
+            fmt(e.mean_map_metric.map(|m| m.rmse), 3),
+            fmt(Some(scaled.rmse), 3),
+            fmt(Some(scaled.abs_rel), 3),
+            gain(Some(scaled.abs_rel), base_abs_rel),
+            fmt(Some(scaled.a1), 3),
+            "-".to_string(),
+            "-".to_string(),
+            "-".to_string(),
+        ]);
+    }
     t1.extend(section.evaluations.iter().map(|(name, e)| {
         let abs_rel = e.depth_median_scaled.map(|m| m.abs_rel);
         vec![
@@ -353,9 +368,17 @@ pub fn report_checkpoints(
     let mut sections = Vec::new();
     for (i, (name, dir)) in datasets.iter().enumerate() {
         let (loader, constant) = crate::eval::evaluation_loader(dir, split, first.seq_len, [first.height, first.width], &options)?;
+        let mean_map = match crate::eval::mean_map_for(dir, first.seq_len, &options, [first.height, first.width])? {
+            Some(map) if split != "train" => crate::eval::score_mean_map(&loader, &map, &options)?,
+            _ => (None, None),
+        };
         let evals = named
             .iter()
-            .map(|(_, m)| crate::eval::evaluate_snippets(m, &loader, &options, constant, device))
+            .map(|(_, m)| {
+                let mut e = crate::eval::evaluate_snippets(m, &loader, &options, constant, device)?;
+                (e.mean_map_metric, e.mean_map_median_scaled) = mean_map;
+                Ok(e)
+            })
             .collect::<Result<Vec<_>>>()?;
         eprintln!("evaluated {} model(s) on {name}", named.len());
         sections.push(build_section(name, &loader, &named, &evals, out, &format!("d{i}_"), device)?);

@@ -32,6 +32,16 @@ fn demo_writes_report_metrics_and_figures() {
         / metrics["models"]["constant"]["abs_rel_median_scaled"].as_f64().unwrap();
     assert_eq!((learned["holds"].as_u64(), learned["seeds"].as_u64()), (Some(u64::from(ratio <= 0.8)), Some(1)), "{metrics}");
     assert!(findings.iter().any(|f| f["key"] == "wsup_beats_unsup"), "{metrics}");
+    // The poses refined at test time, PoseNet alone beside them, and the motion finding
+    // recounted from them.
+    let motion = &metrics["motion"][0];
+    let (rot, still) =
+        (motion["unsup"]["rotation_error_deg"].as_f64().unwrap(), metrics["zero_motion"]["rotation_error_deg"].as_f64().unwrap());
+    let (recon, none) = (motion["unsup"]["recon_rmse"].as_f64().unwrap(), metrics["zero_motion"]["recon_rmse"].as_f64().unwrap());
+    let moved = findings.iter().find(|f| f["key"] == "unsup_posenet_learned_motion").expect("unsup_posenet_learned_motion");
+    assert_eq!(moved["holds"].as_u64(), Some(u64::from(rot <= 0.8 * still && recon < none)), "{metrics}");
+    assert!(motion["unsup_posenet_alone"]["rotation_error_deg"].is_number(), "{metrics}");
+    assert!(metrics["models"]["mean_map"]["abs_rel_median_scaled"].as_f64().unwrap() > 0.0, "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("### Findings") && report.contains("WSup better than UnSup on metric RMSE"), "{report}");
     assert!(report.contains("IndoorGeoNet-UnSup") && report.contains("IndoorGeoNet-WSup"));

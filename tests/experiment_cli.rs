@@ -86,6 +86,16 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     assert_eq!((finding("unsup_near_constant")["holds"].as_u64(), finding("unsup_near_constant")["seeds"].as_u64()), (Some(near), Some(2)));
     let ahead = count(&|s| s["wsup"]["pose_ate"].as_f64().unwrap() < s["supervised"]["pose_ate"].as_f64().unwrap());
     assert_eq!(finding("hybrid_pose")["holds"].as_u64(), Some(ahead), "{metrics}");
+    // The mean depth map beside the constant, the motion findings, PoseNet alone beside
+    // its refined poses.
+    let mean_map = metrics["models"]["mean_map"]["abs_rel_median_scaled"].as_f64().unwrap_or_else(|| panic!("no mean map: {metrics}"));
+    assert!(mean_map > 0.0 && metrics["depth_metrics"]["mean_map"]["median_scaled"]["a1"].is_number(), "{metrics}");
+    for key in ["unsup_learned_depth_from_the_image", "unsup_posenet_learned_motion", "wsup_posenet_learned_motion"] {
+        assert_eq!(finding(key)["seeds"].as_u64(), Some(2), "{key}: {metrics}");
+    }
+    let depth_ok = count(&|s| s["unsup"]["abs_rel_median_scaled"].as_f64().unwrap() <= 0.8 * mean_map);
+    assert_eq!(finding("unsup_learned_depth_from_the_image")["holds"].as_u64(), Some(depth_ok), "{metrics}");
+    assert!(metrics["posenet_alone"]["unsup"]["rotation_error_deg"].is_number() && metrics["test_pose_refine"] == 20, "{metrics}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for row in [
         "### Findings",
@@ -95,6 +105,7 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
         "IndoorGeoNet-WSup",
         "supervised-only",
         "no warp; constant depth (baseline)",
+        "mean depth map (training frames' per-pixel mean)",
         "rotation error (deg)",
         "Test scores of each of 2 training seeds",
     ] {

@@ -36,6 +36,11 @@ pub struct DemoArgs {
     /// `--set loss.full_resolution=true --set loss.num_scales=4`); repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
+    /// Refine both models' poses at test time by the direct photometric search through
+    /// their depth, this many iterations per pyramid level (0 = PoseNet's poses as they
+    /// are); PoseNet alone is in `metrics.json` (`motion`).
+    #[arg(long, default_value_t = crate::geometry::DEFAULT_SEARCH_ITERATIONS)]
+    pub pose_refine: usize,
 }
 
 /// Runs `indoor-geonet demo`.
@@ -48,6 +53,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         wsup_steps: args.wsup_steps,
         seeds: args.seeds,
         overrides: args.overrides.clone(),
+        pose_refine: args.pose_refine,
         progress: !args.quiet,
         ..Default::default()
     };

@@ -11,6 +11,10 @@
 /// target for the demo).
 pub const LEARNED_GAIN: f64 = 0.2;
 
+/// A model's poses "learned motion" where their rotation error is at most this multiple
+/// of zero motion's and their own-pose view synthesis beats no warp (issue 38).
+pub const LEARNED_MOTION_GAIN: f64 = 0.8;
+
 /// Below this share (above 0.9x the constant's median-scaled abs_rel) a model is *near
 /// the constant*: it has learned little or no depth structure, and no claim should rest
 /// on its depth. On the 7-Scenes excerpt seeds of one recipe differ by about 0.1x

@@ -15,7 +15,9 @@ pub use files::{
     Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, pair_by_name,
     read_depth_stack, read_tum_trajectory,
 };
-pub use findings::{Finding, LEARNED_GAIN, NEAR_CONSTANT_GAIN, ate_finding, depth_findings, findings_markdown, print_findings};
+pub use findings::{
+    Finding, LEARNED_GAIN, LEARNED_MOTION_GAIN, NEAR_CONSTANT_GAIN, ate_finding, depth_findings, findings_markdown, print_findings,
+};
 pub use pose_metrics::{snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred, snippet_rotation_error_deg};
 pub use snippets::{
     BatchObserver, BatchPredictor, BatchScores, SnippetEvaluation, evaluate_checkpoint, evaluate_predictions, evaluate_snippets,

@@ -26,10 +26,6 @@ pub struct Baselines {
 /// this fraction of the mean-depth-map predictor's (issue 38's bar).
 pub const IMAGE_DEPTH_GAIN: f64 = 0.8;
 
-/// "PoseNet learned motion" where the rotation error is at most this fraction of zero
-/// motion's (and the own-pose view synthesis beats no warp).
-pub const LEARNED_MOTION_GAIN: f64 = 0.8;
-
 /// Display names of the three models, in [`super::MODEL_KEYS`] order.
 const NAMES: [&str; 3] = ["UnSup", "WSup", "supervised-only"];
 
@@ -87,14 +83,15 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
         out.extend(check(
             format!("{key}_posenet_learned_motion"),
             format!(
-                "{name}'s PoseNet learned motion: rotation error at most {LEARNED_MOTION_GAIN}x zero motion's and its own-pose view \
-                 synthesis better than no warp"
+                "{name}'s poses read the motion (PoseNet's, refined by the direct search where the run refines them): rotation \
+                 error at most {}x zero motion's and its own-pose view synthesis better than no warp",
+                crate::eval::LEARNED_MOTION_GAIN
             ),
             false,
             &|s| {
                 let (z, n) = (base.zero_motion_rotation_error_deg?, base.no_warp_recon_rmse?);
                 (z.is_finite() && s[i].rotation_error_deg.is_finite())
-                    .then(|| s[i].rotation_error_deg <= LEARNED_MOTION_GAIN * z && s[i].recon_rmse < n)
+                    .then(|| s[i].rotation_error_deg <= crate::eval::LEARNED_MOTION_GAIN * z && s[i].recon_rmse < n)
             },
         ));
         let ate: Vec<f64> = per_seed.iter().map(|s| s[i].depth_pose.pose_ate).collect();

@@ -210,7 +210,7 @@ impl Default for ExperimentRecipe {
 
 /// [`ExperimentRecipe::test_pose_refine`]'s default: the search's iterations per level
 /// ([`crate::geometry::PoseSearch`]).
-pub const DEFAULT_TEST_POSE_REFINE: usize = 20;
+pub const DEFAULT_TEST_POSE_REFINE: usize = crate::geometry::DEFAULT_SEARCH_ITERATIONS;
 
 fn one() -> u64 {
     1

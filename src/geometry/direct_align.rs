@@ -47,9 +47,13 @@ pub struct PoseSearch {
     pub fixed_translation: bool,
 }
 
+/// [`PoseSearch::iterations`]' default, also the default of the test-time refinement
+/// of `experiment --pose-refine` and `demo --pose-refine`.
+pub const DEFAULT_SEARCH_ITERATIONS: usize = 20;
+
 impl Default for PoseSearch {
     fn default() -> Self {
-        Self { iterations: 20, min_width: 16, huber: 0.5, fixed_translation: false }
+        Self { iterations: DEFAULT_SEARCH_ITERATIONS, min_width: 16, huber: 0.5, fixed_translation: false }
     }
 }
 

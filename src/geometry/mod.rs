@@ -24,7 +24,7 @@ mod projection;
 mod rectify;
 mod warp;
 
-pub use direct_align::{PoseFit, PoseSearch, align_pose};
+pub use direct_align::{DEFAULT_SEARCH_ITERATIONS, PoseFit, PoseSearch, align_pose};
 pub use intrinsics::Intrinsics;
 pub(crate) use intrinsics::parse_numbers as intrinsics_parse_numbers;
 pub use parallax::{MotionSplit, split_image_motion};
