@@ -169,18 +169,13 @@ pub fn motion_findings(motion: &[[MotionScores; 4]], zero_motion: &MotionScores)
         let verdicts: Vec<Option<bool>> = motion
             .iter()
             .map(|m| {
-                let (r, v) = (m[i].rotation_error_deg?, m[i].recon_rmse?);
                 let (z, n) = (zero_motion.rotation_error_deg?, zero_motion.recon_rmse?);
-                Some(r <= crate::eval::LEARNED_MOTION_GAIN * z && v < n)
+                crate::eval::reads_motion(m[i].rotation_error_deg?, m[i].recon_rmse?, z, n)
             })
             .collect();
         out.extend(Finding::from_seeds(
             format!("{key}_posenet_learned_motion"),
-            format!(
-                "{name}'s poses read the motion (PoseNet's, refined by the direct search where the demo refines them): rotation error \
-                 at most {}x zero motion's and its own-pose view synthesis better than no warp",
-                crate::eval::LEARNED_MOTION_GAIN
-            ),
+            crate::eval::reads_motion_statement(name),
             false,
             &verdicts,
         ));
@@ -342,10 +337,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let options_eval = DepthEvalOptions::default();
     let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, &options_eval)?;
     // The mean-depth-map predictor: the training corridors' per-pixel mean depth.
-    let mean_map = match crate::eval::mean_map_for(&train_data, 3, &options_eval, [48, 64])? {
-        Some(map) => crate::eval::score_mean_map(&loader, &map, &options_eval)?,
-        None => (None, None),
-    };
+    let mean_map = crate::eval::score_mean_map_of(&train_data, 3, &options_eval, [H, W], &loader)?;
     let invocation = TrainInvocation { resume: true, progress: options.progress };
     let mut per_seed = Vec::new();
     let mut motion = Vec::new();
@@ -391,20 +383,14 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
         report::build_section("held-out synthetic corridors", &loader, &models, &[eval_u.clone(), eval_w.clone()], out, "", &device)?;
 
     let mut metrics = json!({"models": {"unsup": su, "wsup": sw, "constant": sc}});
-    if let (Some(metric), Some(scaled)) = mean_map {
-        metrics["models"]["mean_map"] =
-            json!({"depth_rmse": metric.rmse, "depth_rmse_median_scaled": scaled.rmse, "abs_rel_median_scaled": scaled.abs_rel});
+    if let (Some(summary), Some(scaled)) = (crate::eval::mean_map_summary(mean_map), mean_map.1) {
+        metrics["models"]["mean_map"] = summary;
         eprintln!(
             "mean depth map (the training corridors' per-pixel mean, one map for every frame): abs_rel (median-scaled) {:.3}, constant {:.3}",
             scaled.abs_rel, sc.abs_rel_median_scaled
         );
     }
-    metrics["depth_metrics"] = json!({
-        "unsup": {"metric": eval_u.depth_metric, "median_scaled": eval_u.depth_median_scaled},
-        "wsup": {"metric": eval_w.depth_metric, "median_scaled": eval_w.depth_median_scaled},
-        "constant": {"metric": eval_u.constant_metric, "median_scaled": eval_u.constant_median_scaled},
-        "mean_map": {"metric": mean_map.0, "median_scaled": mean_map.1},
-    });
+    metrics["depth_metrics"] = crate::eval::depth_metrics_json(&[("unsup", &eval_u), ("wsup", &eval_w)]);
     if per_seed.len() > 1 {
         type Score = fn(&DemoScores) -> f64;
         let keys: [(&str, Score); 4] = [

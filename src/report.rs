@@ -368,9 +368,10 @@ pub fn report_checkpoints(
     let mut sections = Vec::new();
     for (i, (name, dir)) in datasets.iter().enumerate() {
         let (loader, constant) = crate::eval::evaluation_loader(dir, split, first.seq_len, [first.height, first.width], &options)?;
-        let mean_map = match crate::eval::mean_map_for(dir, first.seq_len, &options, [first.height, first.width])? {
-            Some(map) if split != "train" => crate::eval::score_mean_map(&loader, &map, &options)?,
-            _ => (None, None),
+        let mean_map = if split == "train" {
+            (None, None)
+        } else {
+            crate::eval::score_mean_map_of(dir, first.seq_len, &options, [first.height, first.width], &loader)?
         };
         let evals = named
             .iter()

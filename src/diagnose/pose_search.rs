@@ -14,7 +14,7 @@ use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::eval::{DepthEvalOptions, SnippetEvaluation, evaluate_predictions};
 use crate::geometry::PoseSearch;
-use crate::infer::{Prediction, pose_tensors, refine_batch_poses};
+use crate::infer::{Prediction, SnippetBatch, pose_tensors, refine_batch_poses};
 
 /// What the direct search found on a split.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -99,9 +99,9 @@ pub fn pose_search_check(data: &Path, split: &str, max_snippets: usize, search: 
         &DepthEvalOptions::default(),
         constant,
         &device,
-        &mut |batch, _| {
+        &mut |batch, tb| {
             size = [batch.height, batch.width];
-            searched_prediction(batch, search, &device)
+            searched_prediction(batch, tb, search, &device)
         },
         &mut |_, _| Ok(()),
     )?;
@@ -109,7 +109,7 @@ pub fn pose_search_check(data: &Path, split: &str, max_snippets: usize, search: 
 }
 
 /// The recorded depth with each neighbour's pose searched from zero motion.
-fn searched_prediction(batch: &crate::data::Batch, search: &PoseSearch, device: &Device) -> Result<Prediction> {
+fn searched_prediction(batch: &crate::data::Batch, tb: &SnippetBatch, search: &PoseSearch, device: &Device) -> Result<Prediction> {
     let disps = disparity_pyramid(batch, DepthVariant::GroundTruth, 1, device)
         .ok_or_else(|| Error::invalid(first_id(batch), "the pose search needs recorded depth in every frame"))?;
     let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
@@ -117,7 +117,7 @@ fn searched_prediction(batch: &crate::data::Batch, search: &PoseSearch, device: 
     let r = n / 2;
     // The raw recorded depth (holes left out of the search, not filled).
     let depth: Vec<f32> = (0..b).flat_map(|s| gt[(s * n + r) * h * w..(s * n + r + 1) * h * w].to_vec()).collect();
-    let poses = refine_batch_poses(batch, &depth, &vec![Matrix4::identity(); b * (n - 1)], search);
+    let poses = refine_batch_poses(tb, &depth, &vec![Matrix4::identity(); b * (n - 1)], search);
     let (src_from_ref, pose_vecs) = pose_tensors(&poses, b, n - 1, device);
     Ok(Prediction { disps, src_from_ref, pose_vecs, posenet_vecs: None })
 }

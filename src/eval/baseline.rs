@@ -129,6 +129,29 @@ pub fn score_mean_map(
     Ok((super::mean_metrics(&metric), super::mean_metrics(&scaled)))
 }
 
+/// The mean-depth-map predictor of `train_data`'s training split ([`mean_map_for`])
+/// scored on every frame `loader` gives ([`score_mean_map`]): `(unscaled,
+/// median-scaled)`, both `None` where that split has no recorded depth.
+pub fn score_mean_map_of(
+    train_data: &std::path::Path,
+    seq_len: usize,
+    caps: &DepthEvalOptions,
+    size: [usize; 2],
+    loader: &crate::data::Loader,
+) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
+    match mean_map_for(train_data, seq_len, caps, size)? {
+        Some(map) => score_mean_map(loader, &map, caps),
+        None => Ok((None, None)),
+    }
+}
+
+/// The mean-depth-map predictor's Table 1 scores for `metrics.json` (`models.mean_map`:
+/// `depth_rmse`, `depth_rmse_median_scaled`, `abs_rel_median_scaled`), where scored.
+pub fn mean_map_summary((metric, scaled): (Option<super::DepthMetrics>, Option<super::DepthMetrics>)) -> Option<serde_json::Value> {
+    let (metric, scaled) = (metric?, scaled?);
+    Some(serde_json::json!({"depth_rmse": metric.rmse, "depth_rmse_median_scaled": scaled.rmse, "abs_rel_median_scaled": scaled.abs_rel}))
+}
+
 /// [`mean_depth_map`] of the training split of the prepared dataset `data` at
 /// `[height, width]`, for scoring another split of it: `None` (say so) where it has no
 /// training split with recorded depth. Never the evaluated split's own mean: that would

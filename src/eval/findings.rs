@@ -15,6 +15,22 @@ pub const LEARNED_GAIN: f64 = 0.2;
 /// of zero motion's and their own-pose view synthesis beats no warp (issue 38).
 pub const LEARNED_MOTION_GAIN: f64 = 0.8;
 
+/// Whether a model's poses read the motion ([`LEARNED_MOTION_GAIN`]): rotation error at
+/// most that multiple of zero motion's and own-pose view synthesis (reconstruction RMSE)
+/// below no warp's; `None` (not checkable) where either rotation error is not finite.
+pub fn reads_motion(rotation_deg: f64, recon_rmse: f64, zero_motion_deg: f64, no_warp_rmse: f64) -> Option<bool> {
+    (rotation_deg.is_finite() && zero_motion_deg.is_finite())
+        .then_some(rotation_deg <= LEARNED_MOTION_GAIN * zero_motion_deg && recon_rmse < no_warp_rmse)
+}
+
+/// The statement of the `*_posenet_learned_motion` finding of the model `name`.
+pub fn reads_motion_statement(name: &str) -> String {
+    format!(
+        "{name}'s poses read the motion (PoseNet's, refined by the direct search where the run refines them): rotation error at \
+         most {LEARNED_MOTION_GAIN}x zero motion's and its own-pose view synthesis better than no warp"
+    )
+}
+
 /// Below this share (above 0.9x the constant's median-scaled abs_rel) a model is *near
 /// the constant*: it has learned little or no depth structure, and no claim should rest
 /// on its depth. On the 7-Scenes excerpt seeds of one recipe differ by about 0.1x

@@ -8,7 +8,9 @@ mod pose_metrics;
 mod snippets;
 mod trajectory;
 
-pub use baseline::{constant_depth_for, improvement, mean_depth_map, mean_gt_depth, mean_map_for, score_mean_map};
+pub use baseline::{
+    constant_depth_for, improvement, mean_depth_map, mean_gt_depth, mean_map_for, mean_map_summary, score_mean_map, score_mean_map_of,
+};
 pub use depth_metrics::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics};
 pub(crate) use depth_metrics::{median, upper_median};
 pub use files::{
@@ -17,11 +19,12 @@ pub use files::{
 };
 pub use findings::{
     Finding, LEARNED_GAIN, LEARNED_MOTION_GAIN, NEAR_CONSTANT_GAIN, ate_finding, depth_findings, findings_markdown, print_findings,
+    reads_motion, reads_motion_statement,
 };
 pub use pose_metrics::{snippet_ate, snippet_positions_from_gt, snippet_positions_from_pred, snippet_rotation_error_deg};
 pub use snippets::{
-    BatchObserver, BatchPredictor, BatchScores, SnippetEvaluation, evaluate_checkpoint, evaluate_predictions, evaluate_snippets,
-    evaluate_snippets_observed, evaluation_loader, reconstruction_scores, score_batch,
+    BatchObserver, BatchPredictor, BatchScores, SnippetEvaluation, depth_metrics_json, evaluate_checkpoint, evaluate_predictions,
+    evaluate_snippets, evaluate_snippets_observed, evaluation_loader, reconstruction_scores, score_batch,
 };
 pub use trajectory::{
     Similarity, TrajectoryScores, absolute_trajectory_error, pair_by_timestamp, positions, relative_pose_error, relative_to_first,

@@ -323,6 +323,21 @@ fn mean_or_nan(v: &[f64]) -> f64 {
     if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
 }
 
+/// The full Eigen metric sets, unscaled (`metric`) and median-scaled, of each named
+/// evaluation and of the constant and mean-depth-map predictors (from the first), for
+/// `metrics.json` (`depth_metrics`).
+pub fn depth_metrics_json(named: &[(&str, &SnippetEvaluation)]) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for (k, e) in named {
+        m.insert(k.to_string(), serde_json::json!({"metric": e.depth_metric, "median_scaled": e.depth_median_scaled}));
+    }
+    if let Some((_, e)) = named.first() {
+        m.insert("constant".into(), serde_json::json!({"metric": e.constant_metric, "median_scaled": e.constant_median_scaled}));
+        m.insert("mean_map".into(), serde_json::json!({"metric": e.mean_map_metric, "median_scaled": e.mean_map_median_scaled}));
+    }
+    serde_json::Value::Object(m)
+}
+
 /// Runs `model` (an inference copy) over every batch of `loader`'s epoch 0, with the
 /// constant predictor at `constant_depth_m` (see [`score_batch`]) and zero motion
 /// scored beside it.
@@ -426,10 +441,8 @@ pub fn evaluate_checkpoint(
     let m = &meta.model;
     let (loader, constant) = evaluation_loader(data, split, m.seq_len, [m.height, m.width], options)?;
     let mut e = evaluate_snippets_observed(&model.valid(), &loader, options, constant, device, observe)?;
-    if split != "train"
-        && let Some(map) = super::mean_map_for(data, m.seq_len, options, [m.height, m.width])?
-    {
-        (e.mean_map_metric, e.mean_map_median_scaled) = super::score_mean_map(&loader, &map, options)?;
+    if split != "train" {
+        (e.mean_map_metric, e.mean_map_median_scaled) = super::score_mean_map_of(data, m.seq_len, options, [m.height, m.width], &loader)?;
     }
     Ok(e)
 }

@@ -80,20 +80,14 @@ pub fn findings(per_seed: &[Vec<SeedScores>], base: &Baselines) -> Vec<Finding> 
     // PoseNet trains in UnSup and WSup only; supervised-only's stays near its start.
     for (i, name) in NAMES.iter().enumerate().take(2) {
         let key = super::MODEL_KEYS[i];
-        out.extend(check(
-            format!("{key}_posenet_learned_motion"),
-            format!(
-                "{name}'s poses read the motion (PoseNet's, refined by the direct search where the run refines them): rotation \
-                 error at most {}x zero motion's and its own-pose view synthesis better than no warp",
-                crate::eval::LEARNED_MOTION_GAIN
-            ),
-            false,
-            &|s| {
-                let (z, n) = (base.zero_motion_rotation_error_deg?, base.no_warp_recon_rmse?);
-                (z.is_finite() && s[i].rotation_error_deg.is_finite())
-                    .then(|| s[i].rotation_error_deg <= crate::eval::LEARNED_MOTION_GAIN * z && s[i].recon_rmse < n)
-            },
-        ));
+        out.extend(check(format!("{key}_posenet_learned_motion"), crate::eval::reads_motion_statement(name), false, &|s| {
+            crate::eval::reads_motion(
+                s[i].rotation_error_deg,
+                s[i].recon_rmse,
+                base.zero_motion_rotation_error_deg?,
+                base.no_warp_recon_rmse?,
+            )
+        }));
         let ate: Vec<f64> = per_seed.iter().map(|s| s[i].depth_pose.pose_ate).collect();
         out.extend(ate_finding(key, name, &ate, base.constant.pose_ate));
         out.extend(check(

@@ -292,20 +292,6 @@ pub struct SeedScores {
 /// The keys of the three trained models, in the order they train.
 const MODEL_KEYS: [&str; 3] = ["unsup", "wsup", "supervised"];
 
-/// The full Eigen metric sets, unscaled (`metric`) and median-scaled, of each model and
-/// of the constant and mean-depth-map predictors, for `metrics.json` (`depth_metrics`).
-pub fn full_depth_metrics(evals: &[SnippetEvaluation]) -> serde_json::Value {
-    let mut m = serde_json::Map::new();
-    for (k, e) in MODEL_KEYS.iter().zip(evals) {
-        m.insert(k.to_string(), json!({"metric": e.depth_metric, "median_scaled": e.depth_median_scaled}));
-    }
-    if let Some(e) = evals.first() {
-        m.insert("constant".into(), json!({"metric": e.constant_metric, "median_scaled": e.constant_median_scaled}));
-        m.insert("mean_map".into(), json!({"metric": e.mean_map_metric, "median_scaled": e.mean_map_median_scaled}));
-    }
-    serde_json::Value::Object(m)
-}
-
 fn scores(e: &SnippetEvaluation, constant: bool) -> Result<DemoScores> {
     DemoScores::from_evaluation(e, constant, "experiment")
 }
@@ -335,14 +321,11 @@ pub fn run_experiment(
         crate::eval::mean_gt_depth(&SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?, &DepthEvalOptions::default())?;
     // The mean-depth-map predictor: the training frames' per-pixel mean depth for every
     // test frame, scored once (it does not depend on the models).
-    let mean_map = crate::eval::mean_map_for(train_data, recipe.seq_len, &DepthEvalOptions::default(), [recipe.height, recipe.width])?;
-    let mean_map_scores = match &mean_map {
-        Some(map) => crate::eval::score_mean_map(&loader, map, &DepthEvalOptions::default())?,
-        None => {
-            eprintln!("note: the training recording has no recorded depth: no mean-depth-map baseline");
-            (None, None)
-        }
-    };
+    let mean_map_scores =
+        crate::eval::score_mean_map_of(train_data, recipe.seq_len, &DepthEvalOptions::default(), [recipe.height, recipe.width], &loader)?;
+    if mean_map_scores.1.is_none() {
+        eprintln!("note: the training recording has no recorded depth: no mean-depth-map baseline");
+    }
     let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
     let mut first = None;
     let mut per_seed = Vec::new();
@@ -364,15 +347,20 @@ pub fn run_experiment(
         for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
             models.push(load_checkpoint(&o.reported_model(mode), &device, None)?.0.valid());
         }
-        // PoseNet alone, then (the models' reported poses) refined at test time.
-        let alone = models
-            .iter()
-            .map(|m| {
-                let mut m = m.clone();
-                m.pose.refine_iterations = 0;
-                evaluate_snippets(&m, &loader, &DepthEvalOptions::default(), constant, &device)
-            })
-            .collect::<Result<Vec<_>>>()?;
+        // PoseNet alone (reported for the first seed), then the poses refined at test
+        // time (what every seed reports).
+        let alone = if first.is_none() {
+            models
+                .iter()
+                .map(|m| {
+                    let mut m = m.clone();
+                    m.pose.refine_iterations = 0;
+                    evaluate_snippets(&m, &loader, &DepthEvalOptions::default(), constant, &device)
+                })
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            Vec::new()
+        };
         for m in &mut models {
             m.pose.refine_iterations = recipe.test_pose_refine;
         }
@@ -437,14 +425,11 @@ pub fn run_experiment(
         .map(|(k, e)| (k.to_string(), json!({"rotation_error_deg": e.rotation_error_deg, "ate": e.ate_mean, "recon_rmse": e.recon_rmse})))
         .collect();
     let mut models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
-    if let (Some(metric), Some(scaled)) = mean_map_scores {
-        models_json.insert(
-            "mean_map".into(),
-            json!({"depth_rmse": metric.rmse, "depth_rmse_median_scaled": scaled.rmse, "abs_rel_median_scaled": scaled.abs_rel}),
-        );
+    if let Some(summary) = crate::eval::mean_map_summary(mean_map_scores) {
+        models_json.insert("mean_map".into(), summary);
     }
     let mut metrics = json!({
-        "models": models_json, "depth_metrics": full_depth_metrics(&evals), "view_synthesis": recon, "rotation_error_deg": rotation,
+        "models": models_json, "depth_metrics": crate::eval::depth_metrics_json(&MODEL_KEYS.iter().copied().zip(&evals).collect::<Vec<_>>()), "view_synthesis": recon, "rotation_error_deg": rotation,
         "posenet_alone": posenet_alone, "test_pose_refine": recipe.test_pose_refine,
         "test_snippets": loader.dataset().len(), "recipe": recipe,
     });

@@ -40,11 +40,6 @@ pub struct PoseSearch {
     pub min_width: usize,
     /// Huber threshold on the residual of the normalised images (unit variance).
     pub huber: f64,
-    /// Search the rotation only, keeping the start's translation (the refinement that
-    /// training uses: PoseNet's translation keeps its photometric gradient and with it
-    /// the depth's scale, see [`crate::infer::predict_batch`]).
-    #[serde(default)]
-    pub fixed_translation: bool,
 }
 
 /// [`PoseSearch::iterations`]' default, also the default of the test-time refinement
@@ -53,7 +48,7 @@ pub const DEFAULT_SEARCH_ITERATIONS: usize = 20;
 
 impl Default for PoseSearch {
     fn default() -> Self {
-        Self { iterations: DEFAULT_SEARCH_ITERATIONS, min_width: 16, huber: 0.5, fixed_translation: false }
+        Self { iterations: DEFAULT_SEARCH_ITERATIONS, min_width: 16, huber: 0.5 }
     }
 }
 
@@ -119,7 +114,7 @@ pub fn align_pose(
     let mut last = (f64::NAN, 0);
     for l in levels.iter().rev() {
         let mut lambda = 1e-4;
-        let Some(mut current) = normal_equations(l, &pose, brightness, search) else { continue };
+        let Some(mut current) = normal_equations(l, &pose, brightness, search.huber) else { continue };
         for _ in 0..search.iterations {
             let mut accepted = false;
             for _ in 0..6 {
@@ -127,17 +122,11 @@ pub fn align_pose(
                 for i in 0..PARAMS {
                     damped[(i, i)] += lambda * current.hessian[(i, i)].max(1e-9);
                 }
-                if search.fixed_translation {
-                    // The translation's rows and columns are zero: keep them regular.
-                    for i in 0..3 {
-                        damped[(i, i)] = 1.0;
-                    }
-                }
                 let Some(step) = damped.cholesky().map(|c| -c.solve(&current.gradient)) else { break };
                 let xi = Vector6::new(step[0], step[1], step[2], step[3], step[4], step[5]);
-                let candidate = if search.fixed_translation { rotated(&xi, &pose) } else { exp_se3(&xi) * pose };
+                let candidate = exp_se3(&xi) * pose;
                 let candidate_brightness = (brightness.0 + step[6], brightness.1 + step[7]);
-                match normal_equations(l, &candidate, candidate_brightness, search) {
+                match normal_equations(l, &candidate, candidate_brightness, search.huber) {
                     Some(next) if next.cost <= current.cost => {
                         pose = candidate;
                         brightness = candidate_brightness;
@@ -177,8 +166,7 @@ struct Normal {
 /// than this is refused, so that it cannot win by moving the image away).
 const MIN_PIXELS: usize = 32;
 
-fn normal_equations(l: &Level, pose: &Matrix4<f64>, (gain, offset): (f64, f64), search: &PoseSearch) -> Option<Normal> {
-    let huber = search.huber;
+fn normal_equations(l: &Level, pose: &Matrix4<f64>, (gain, offset): (f64, f64), huber: f64) -> Option<Normal> {
     let r = pose.fixed_view::<3, 3>(0, 0).into_owned();
     let t = Vector3::new(pose[(0, 3)], pose[(1, 3)], pose[(2, 3)]);
     let (mut hessian, mut gradient) = (Hessian::zeros(), Params::zeros());
@@ -189,8 +177,7 @@ fn normal_equations(l: &Level, pose: &Matrix4<f64>, (gain, offset): (f64, f64), 
             if d <= 0.0 {
                 continue;
             }
-            let turned = r * Vector3::from(l.k.backproject_pixel(u as f64, v as f64, d));
-            let q = turned + t;
+            let q = r * Vector3::from(l.k.backproject_pixel(u as f64, v as f64, d)) + t;
             if q.z <= 1e-3 {
                 continue;
             }
@@ -204,14 +191,8 @@ fn normal_equations(l: &Level, pose: &Matrix4<f64>, (gain, offset): (f64, f64), 
             // rotation): a^T [I | -[q]x] = (a, q x a); then the gain and the offset.
             let (ix, iy) = (sample(&l.gx, l.w, l.h, x, y), sample(&l.gy, l.w, l.h, x, y));
             let a = Vector3::new(ix * l.k.fx / q.z, iy * l.k.fy / q.z, -(ix * l.k.fx * q.x + iy * l.k.fy * q.y) / (q.z * q.z));
-            let jacobian = if search.fixed_translation {
-                // R <- exp(w) R with t kept: d q / d w = -[R p]x.
-                let b = turned.cross(&a);
-                Params::from([0.0, 0.0, 0.0, b.x, b.y, b.z, -reference, -1.0])
-            } else {
-                let b = q.cross(&a);
-                Params::from([a.x, a.y, a.z, b.x, b.y, b.z, -reference, -1.0])
-            };
+            let b = q.cross(&a);
+            let jacobian = Params::from([a.x, a.y, a.z, b.x, b.y, b.z, -reference, -1.0]);
             let abs = residual.abs();
             let (weight, rho) = if abs <= huber { (1.0, 0.5 * abs * abs) } else { (huber / abs, huber * (abs - 0.5 * huber)) };
             hessian += weight * jacobian * jacobian.transpose();
@@ -227,16 +208,6 @@ fn normal_equations(l: &Level, pose: &Matrix4<f64>, (gain, offset): (f64, f64), 
     let n = used as f64;
     // Mean cost, so that a pose that loses pixels off the border is not favoured for it.
     Some(Normal { hessian: hessian / n, gradient: gradient / n, cost: cost / n, rms: (sq / n).sqrt(), pixels: used })
-}
-
-/// `pose` with its rotation turned on the left by the axis-angle part of `xi`, its
-/// translation kept.
-fn rotated(xi: &Vector6<f64>, pose: &Matrix4<f64>) -> Matrix4<f64> {
-    let turn = Rotation3::new(Vector3::new(xi[3], xi[4], xi[5]));
-    let mut m = *pose;
-    let r = turn.matrix() * pose.fixed_view::<3, 3>(0, 0);
-    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    m
 }
 
 /// `exp(xi)` of a left update `xi = (translation, axis-angle)`: the rotation by the
@@ -382,21 +353,6 @@ mod tests {
         // The pose vector convention round-trips through the fit.
         let v = matrix_to_pose_vec(&fit.src_from_ref);
         assert!((v[4] - (-0.035)).abs() < 0.002, "{v:?}");
-    }
-
-    #[test]
-    fn with_the_translation_fixed_only_the_rotation_moves() {
-        let truth = pose_vec_to_matrix(&[0.05, -0.02, 0.04, 0.03, -0.02, 0.01]);
-        let (reference, depth) = render(&Matrix4::identity());
-        let (source, _) = render(&truth);
-        let search = PoseSearch { fixed_translation: true, ..Default::default() };
-        // Started at the true translation and no rotation: the rotation is found and the
-        // translation kept exactly.
-        let mut start = Matrix4::identity();
-        start.fixed_view_mut::<3, 1>(0, 3).copy_from(&translation(&truth));
-        let fit = align_pose(&reference, &source, &depth, W, H, &k(), &start, &search);
-        assert_eq!(translation(&fit.src_from_ref), translation(&truth));
-        assert!(rotation_error_deg(&fit.src_from_ref, &truth) < 0.1, "{fit:?}");
     }
 
     #[test]

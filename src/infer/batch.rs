@@ -16,10 +16,9 @@ pub struct SnippetBatch {
     /// Ground-truth depth of each frame, each `[batch, 1, H, W]` in metres (0 = none),
     /// or `None` when no sample of the batch has any.
     pub depth_gt: Option<Vec<Tensor<4>>>,
-    /// The loader's batch these tensors were made from ([`SnippetBatch::from_batch`]),
-    /// for the host-side pose refinement ([`super::predict_batch`]); `None` from
-    /// [`SnippetBatch::from_host`].
-    pub host: Option<std::sync::Arc<crate::data::Batch>>,
+    /// The intrinsics of `intrinsics`, as given (f64; the tensor holds them in f32), for
+    /// the host-side pose refinement ([`super::refine_batch_poses`]).
+    pub intrinsics_host: Vec<Intrinsics>,
 }
 
 impl SnippetBatch {
@@ -41,6 +40,7 @@ impl SnippetBatch {
         assert_eq!(intrinsics.len(), b, "one intrinsics per sample");
         let all = Tensor::<5>::from_data(TensorData::new(frames.to_vec(), shape), device);
         let frames = (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..c, 0..h, 0..w]).reshape([b, c, h, w])).collect();
+        let intrinsics_host = intrinsics.to_vec();
         let k: Vec<f64> = intrinsics.iter().flat_map(|k| k.to_row_major()).collect();
         let intrinsics = Tensor::<3>::from_data(TensorData::new(k, [b, 3, 3]), (device, DType::F32));
         let depth_gt = depth_m.map(|d| {
@@ -48,7 +48,7 @@ impl SnippetBatch {
             let all = Tensor::<4>::from_data(TensorData::new(d.to_vec(), [b, n, h, w]), device);
             (0..n).map(|i| all.clone().slice([0..b, i..i + 1, 0..h, 0..w])).collect()
         });
-        Self { frames, intrinsics, depth_gt, host: None }
+        Self { frames, intrinsics, depth_gt, intrinsics_host }
     }
 }
 
@@ -57,14 +57,12 @@ impl SnippetBatch {
     /// supervised training and evaluation, not unsupervised training).
     pub fn from_batch(batch: &crate::data::Batch, with_depth: bool, device: &burn::tensor::Device) -> Self {
         let depth = if with_depth { batch.depth_m.as_deref() } else { None };
-        let mut tensors = Self::from_host(
+        Self::from_host(
             &batch.frames,
             [batch.batch_size, batch.snippet_len, 3, batch.height, batch.width],
             &batch.intrinsics,
             depth,
             device,
-        );
-        tensors.host = Some(std::sync::Arc::new(batch.clone()));
-        tensors
+        )
     }
 }

@@ -6,29 +6,31 @@ use burn::tensor::{Device, Tensor, TensorData};
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
-use super::Prediction;
-use crate::data::Batch;
+use super::{Prediction, SnippetBatch};
 use crate::geometry::{PoseSearch, align_pose, grey, matrix_to_pose_vec, pose_vec_to_matrix};
 
 /// Each neighbour's pose searched from `init` (`batch * (N-1)` transforms, sample-major,
 /// neighbours in snippet order without the reference) through `depth_ref` (the
 /// reference frame's depth of each sample, `[batch, H, W]`, any units; 0 or
-/// non-finite = unknown) on `batch`'s frames at their stored size. The translations
-/// come out in the depth's units. Pairs run in parallel.
-pub fn refine_batch_poses(batch: &Batch, depth_ref: &[f32], init: &[Matrix4<f64>], search: &PoseSearch) -> Vec<Matrix4<f64>> {
-    let (b, n, h, w) = (batch.batch_size, batch.snippet_len, batch.height, batch.width);
+/// non-finite = unknown) on `batch`'s frames (read back from the tensors: only a
+/// refining caller pays for the copy) with its intrinsics. The translations come out in
+/// the depth's units. Pairs run in parallel.
+pub fn refine_batch_poses(batch: &SnippetBatch, depth_ref: &[f32], init: &[Matrix4<f64>], search: &PoseSearch) -> Vec<Matrix4<f64>> {
+    let n = batch.frames.len();
+    let [b, _, h, w] = batch.frames[0].dims();
     assert_eq!(depth_ref.len(), b * h * w, "one reference depth map per sample");
     assert_eq!(init.len(), b * (n - 1), "one start per neighbour");
     let r = n / 2;
-    let plane = 3 * h * w;
-    let frame = |s: usize, i: usize| grey(&batch.frames[(s * n + i) * plane..(s * n + i + 1) * plane], w, h);
+    let host = |t: &Tensor<4>| t.clone().detach().into_data().try_into_vec_as::<f32>().expect("float data");
+    // Grey planes per frame, sample-major within each: `greys[i][s]`.
+    let greys: Vec<Vec<Vec<f32>>> = batch.frames.iter().map(|f| host(f).chunks(3 * h * w).map(|rgb| grey(rgb, w, h)).collect()).collect();
     (0..b * (n - 1))
         .into_par_iter()
         .map(|pair| {
             let (s, slot) = (pair / (n - 1), pair % (n - 1));
             let src = if slot < r { slot } else { slot + 1 };
             let depth = &depth_ref[s * h * w..(s + 1) * h * w];
-            align_pose(&frame(s, r), &frame(s, src), depth, w, h, &batch.intrinsics[s], &init[pair], search).src_from_ref
+            align_pose(&greys[r][s], &greys[src][s], depth, w, h, &batch.intrinsics_host[s], &init[pair], search).src_from_ref
         })
         .collect()
 }
@@ -64,39 +66,32 @@ pub fn pose_tensors(poses: &[Matrix4<f64>], batch: usize, n_src: usize, device: 
 /// (which keeps its gradient): the depth's free scale stays tied to PoseNet's
 /// translation as without refinement. Taking the searched translation whole let the
 /// depth grow without bound on real frames (the search re-scales its translation to
-/// any depth; docs/diagnostics.md, item 28). With `search.fixed_translation` the
-/// translation is the prediction's own, whole. [`Prediction::pose_vecs`] are the
-/// searched poses (what is scored).
-pub fn refine_prediction(prediction: &Prediction, batch: &Batch, search: &PoseSearch) -> Prediction {
-    let r = batch.snippet_len / 2;
+/// any depth; docs/diagnostics.md, item 28). [`Prediction::pose_vecs`] are the searched
+/// poses (what is scored).
+pub fn refine_prediction(prediction: &Prediction, batch: &SnippetBatch, search: &PoseSearch) -> Prediction {
+    let r = batch.frames.len() / 2;
     let depth: Vec<f32> = prediction.disps[0][r].clone().detach().recip().into_data().try_into_vec_as::<f32>().expect("float data");
     let start = pose_vec_matrices(&prediction.pose_vecs.clone().detach());
     let refined = refine_batch_poses(batch, &depth, &start, search);
-    let (b, n_src) = (batch.batch_size, batch.snippet_len - 1);
-    let (mut src_from_ref, pose_vecs) = pose_tensors(&refined, b, n_src, &prediction.pose_vecs.device());
-    if prediction.src_from_ref.len() == n_src {
-        src_from_ref = src_from_ref
-            .into_iter()
-            .zip(&prediction.src_from_ref)
-            .map(|(searched, own)| {
-                let rotation = searched.clone().slice([0..b, 0..3, 0..3]);
-                let own_t = own.clone().slice([0..b, 0..3, 3..4]);
-                let translation = if search.fixed_translation {
-                    own_t
-                } else {
-                    let searched_t = searched.slice([0..b, 0..3, 3..4]);
-                    let length = |t: Tensor<3>| (t.clone() * t).sum_dim(1).sqrt();
-                    // Where the search found (almost) no translation, its direction is
-                    // noise: keep the prediction's own translation there.
-                    let found = length(searched_t.clone()).greater_elem(1e-6).float().cast(own_t.dtype()).detach();
-                    let direction = searched_t.clone() / length(searched_t).clamp_min(1e-6);
-                    let scaled = direction * length(own_t.clone());
-                    scaled * found.clone() + own_t * found.neg().add_scalar(1.0)
-                };
-                let bottom = own.clone().slice([0..b, 3..4, 0..4]).detach();
-                Tensor::cat(vec![Tensor::cat(vec![rotation, translation], 2), bottom], 1)
-            })
-            .collect();
-    }
+    let [b, n_src, _] = prediction.pose_vecs.dims();
+    assert_eq!(prediction.src_from_ref.len(), n_src, "one transform per neighbour");
+    let (searched, pose_vecs) = pose_tensors(&refined, b, n_src, &prediction.pose_vecs.device());
+    let src_from_ref = searched
+        .into_iter()
+        .zip(&prediction.src_from_ref)
+        .map(|(searched, own)| {
+            let rotation = searched.clone().slice([0..b, 0..3, 0..3]);
+            let own_t = own.clone().slice([0..b, 0..3, 3..4]);
+            let searched_t = searched.slice([0..b, 0..3, 3..4]);
+            let length = |t: Tensor<3>| (t.clone() * t).sum_dim(1).sqrt();
+            // Where the search found (almost) no translation, its direction is noise:
+            // keep the prediction's own translation there.
+            let found = length(searched_t.clone()).greater_elem(1e-6).float().cast(own_t.dtype()).detach();
+            let direction = searched_t.clone() / length(searched_t).clamp_min(1e-6);
+            let translation = direction * length(own_t.clone()) * found.clone() + own_t * found.neg().add_scalar(1.0);
+            let bottom = own.clone().slice([0..b, 3..4, 0..4]).detach();
+            Tensor::cat(vec![Tensor::cat(vec![rotation, translation], 2), bottom], 1)
+        })
+        .collect();
     Prediction { disps: prediction.disps.clone(), src_from_ref, pose_vecs, posenet_vecs: None }
 }

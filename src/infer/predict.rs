@@ -32,8 +32,8 @@ pub fn predict(model: &GeoNetModel, frames: &[Tensor<4>]) -> Prediction {
 
 /// [`predict`] on a batch, with PoseNet's poses refined by the direct photometric
 /// search (6 parameters, from PoseNet's poses) through the reference frame's predicted
-/// depth where the model asks for it ([`crate::model::PoseNet::refine_iterations`]) and
-/// the batch has its loader data ([`SnippetBatch::host`]): the views are synthesised
+/// depth where the model asks for it ([`crate::model::PoseNet::refine_iterations`]):
+/// the views are synthesised
 /// with the searched rotation and translation direction (constants) and PoseNet's
 /// translation length (with its gradient; [`super::refine_prediction`]). PoseNet's own
 /// output is kept in [`Prediction::posenet_vecs`].
@@ -44,12 +44,12 @@ pub fn predict_batch(model: &GeoNetModel, batch: &super::SnippetBatch) -> Predic
 /// `prediction` (of `model` on `batch`, its depths possibly replaced, e.g. by the
 /// recorded ones) with its poses refined as [`predict_batch`] refines them.
 pub fn refined_as_asked(model: &GeoNetModel, prediction: Prediction, batch: &super::SnippetBatch) -> Prediction {
-    let (iterations, Some(host)) = (model.pose.refine_iterations, batch.host.as_deref()) else { return prediction };
+    let iterations = model.pose.refine_iterations;
     if iterations == 0 {
         return prediction;
     }
     let search = crate::geometry::PoseSearch { iterations, ..Default::default() };
-    let mut refined = super::refine_prediction(&prediction, host, &search);
+    let mut refined = super::refine_prediction(&prediction, batch, &search);
     refined.posenet_vecs = Some(prediction.pose_vecs);
     refined
 }
