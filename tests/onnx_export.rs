@@ -75,9 +75,21 @@ fn perturb_checkpoint(path: &Path) {
                 *v = 0.2 * (u - 0.5);
             } else if name.ends_with("gamma") {
                 *v = 0.7 + 0.6 * u;
+            } else if name == "pose.lite.encoder.conv_stem.weight" {
+                // The stacked stem starts with the same weights for every frame (blind to
+                // their order until trained): made different per frame (and scaled as
+                // the blocks' below).
+                *v *= 2.45 * (0.5 + u);
+            } else if name.contains("encoder.blocks.") || name.ends_with("encoder.conv_stem.weight") {
+                // EfficientNet-Lite0's sixteen blocks shrink burn's Kaiming-uniform
+                // activations layer by layer until the fixed batch-norm statistics alone
+                // set the output: sqrt(6) keeps their scale, so the images drive it.
+                *v *= 2.45;
             } else if name == "pose.pred.weight" {
                 *v *= 10.0;
-            } else if name.starts_with("pose.convs.") && name.ends_with("conv.weight") {
+            } else if (name.starts_with("pose.convs.") && name.ends_with("conv.weight"))
+                || (name.starts_with("pose.lite.") && !name.starts_with("pose.lite.encoder.") && name.ends_with("weight"))
+            {
                 // The images, not the batch-norm offsets, should drive PoseNet's output.
                 *v *= 2.0;
             }
@@ -114,6 +126,11 @@ fn dims(info: &onnx_protobuf::ValueInfoProto) -> Vec<i64> {
 /// Exports a perturbed fresh model of `encoder` and checks the files; with a Python, runs
 /// ONNX Runtime on them and on two wrong graphs.
 fn export_and_check(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet: Option<&str>) {
+    export_and_check_with(encoder, seq_len, [h, w], imagenet, &[]);
+}
+
+/// [`export_and_check`] with more `model init` options.
+fn export_and_check_with(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet: Option<&str>, init_options: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let ckpt = tmp.path().join("model.safetensors");
     run_ok(
@@ -121,6 +138,7 @@ fn export_and_check(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet:
             .args(["model", "init", "--encoder", encoder, "--seq-len", &seq_len.to_string()])
             .args(["--height", &h.to_string(), "--width", &w.to_string(), "--out"])
             .arg(&ckpt)
+            .args(init_options)
             .args(imagenet.map(|f| vec!["--imagenet".to_string(), fixture(f)]).unwrap_or_default()),
     );
     perturb_checkpoint(&ckpt);
@@ -216,6 +234,13 @@ fn tiny_model_exports_and_onnx_runtime_agrees() {
 #[test]
 fn resnet50_model_exports_and_onnx_runtime_agrees() {
     export_and_check("resnet50", 5, [144, 256], None);
+}
+
+#[test]
+fn lite0_model_exports_and_onnx_runtime_agrees() {
+    // EfficientNet-Lite0 in DepthNet and PoseNet: depthwise convolutions (`group`),
+    // ReLU6 (`Clip`) and TensorFlow's "same" padding written as explicit pads.
+    export_and_check_with("efficientnet-lite0", 3, [64, 96], None, &["--pose-encoder", "efficientnet-lite0"]);
 }
 
 #[test]

@@ -24,7 +24,7 @@ mod compare;
 pub use compare::{DeviceComparison, compare_devices};
 
 /// The benchmark cases.
-pub const CASES: [&str; 15] = [
+pub const CASES: [&str; 17] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
@@ -33,11 +33,13 @@ pub const CASES: [&str; 15] = [
     "depth_infer_resnet50_b4_bf16",
     "depth_infer_tiny_b1_bf16",
     "depth_infer_tiny_b4_bf16",
+    "depth_infer_lite0_b1",
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
     "train_step_resnet50_n5_b4_bf16",
     "train_step_tiny_n3_b4_bf16",
+    "train_step_lite0_n3_b4",
     "adam_step_resnet50_n5",
     "data_loading",
 ];
@@ -130,6 +132,21 @@ fn random_gradients(module: &impl Module, device: &Device) -> burn::optim::Gradi
     c.grads
 }
 
+/// The model of a `depth_infer_*` or `train_step_*` case: ResNet-50 with N = 5, the
+/// tiny encoder with N = 3, or EfficientNet-Lite0 for DepthNet and PoseNet with N = 3.
+fn case_model(case: &str) -> ModelConfig {
+    if case.contains("resnet50") {
+        return ModelConfig::new(EncoderKind::Resnet50);
+    }
+    let lite = case.contains("lite0");
+    let mut config = ModelConfig::new(if lite { EncoderKind::EfficientnetLite0 } else { EncoderKind::Tiny });
+    config.seq_len = 3;
+    if lite {
+        config.pose_encoder = crate::model::PoseEncoderKind::EfficientnetLite0;
+    }
+    config
+}
+
 /// Runs one case in this process on `device` (the loader case on the CPU whatever it
 /// is); `data` is the prepared dataset of `data_loading`.
 pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Device) -> Result<BenchResult> {
@@ -137,9 +154,8 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
     let device = device.clone();
     let (seconds, samples) = match case {
         _ if case.starts_with("depth_infer_") && CASES.contains(&case) => {
-            let encoder = if case.contains("resnet50") { EncoderKind::Resnet50 } else { EncoderKind::Tiny };
             let b = if case.contains("_b4") { 4 } else { 1 };
-            let model = ModelConfig::new(encoder).init(&device).valid();
+            let model = case_model(case).init(&device).valid();
             // Batch norm folded into the convolutions, as `predict` runs it (and the
             // convolution weights in bf16 for the `_bf16` cases, as `predict --precision
             // bf16`); INDOOR_GEONET_BENCH_NO_FOLD=1 times the unfolded f32 network.
@@ -183,7 +199,11 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             });
             (s, b)
         }
-        "train_step_resnet50_n5_b4" | "train_step_tiny_n3_b4" | "train_step_resnet50_n5_b4_bf16" | "train_step_tiny_n3_b4_bf16" => {
+        "train_step_resnet50_n5_b4"
+        | "train_step_tiny_n3_b4"
+        | "train_step_resnet50_n5_b4_bf16"
+        | "train_step_tiny_n3_b4_bf16"
+        | "train_step_lite0_n3_b4" => {
             // `_bf16`: the products in bf16, as `train --precision bf16`.
             let bf16 = case.ends_with("_bf16");
             if bf16 && !(crate::model::bf16_products_supported() && crate::cpu::is_flex(&device)) {
@@ -193,9 +213,8 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
                 ));
             }
             let ad = device.clone().autodiff();
-            let (encoder, n) = if case.contains("resnet50") { (EncoderKind::Resnet50, 5) } else { (EncoderKind::Tiny, 3) };
-            let mut config = ModelConfig::new(encoder);
-            config.seq_len = n;
+            let config = case_model(case);
+            let n = config.seq_len;
             let mut model = Some(config.init(&ad));
             let mut optim = adam_for_bench();
             let batch = snippet_batch(n, 4, h, w, &ad);

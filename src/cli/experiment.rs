@@ -48,9 +48,17 @@ pub struct ExperimentArgs {
     /// Snippet width, pixels.
     #[arg(long, default_value_t = ExperimentRecipe::default().width)]
     pub width: usize,
-    /// DepthNet encoder.
+    /// DepthNet encoder: tiny (the default), resnet18/34/50 or efficientnet-lite0.
     #[arg(long, default_value = "tiny")]
     pub encoder: EncoderKind,
+    /// PoseNet's encoder: geonet (the paper's) or efficientnet-lite0 (Monodepth2's
+    /// stacked-frame encoder); the same as `--set model.pose_encoder=...`.
+    #[arg(long, default_value = "geonet")]
+    pub pose_encoder: crate::model::PoseEncoderKind,
+    /// ImageNet weights for the encoders (scripts/fetch-imagenet-weights.sh prints the
+    /// EfficientNet-Lite0 file's path); the same as `--set imagenet=FILE`.
+    #[arg(long, value_name = "FILE")]
+    pub imagenet: Option<PathBuf>,
     /// Steps of the unsupervised run (supervised-only trains for both runs' steps).
     #[arg(long, default_value_t = ExperimentRecipe::default().unsup_steps, value_parser = clap::value_parser!(u64).range(1..))]
     pub unsup_steps: u64,
@@ -77,6 +85,20 @@ pub struct ExperimentArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// `--set` overrides with `--pose-encoder` and `--imagenet` first (a later `--set` wins).
+fn experiment_overrides(args: &ExperimentArgs) -> Vec<String> {
+    let mut out = Vec::new();
+    if args.pose_encoder != crate::model::PoseEncoderKind::Geonet {
+        out.push(format!("model.pose_encoder={}", args.pose_encoder));
+    }
+    if let Some(file) = &args.imagenet {
+        let file = file.canonicalize().unwrap_or_else(|_| file.clone());
+        out.push(format!("imagenet={}", file.display()));
+    }
+    out.extend(args.overrides.iter().cloned());
+    out
 }
 
 /// `--stride auto`: measures the training recordings and prints what each stride gives.
@@ -160,7 +182,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         test_pose_refine: args.pose_refine,
         seed: args.seed,
         seeds: args.seeds,
-        overrides: args.overrides.clone(),
+        overrides: experiment_overrides(args),
         train: absolute(&args.train),
         test: absolute(&args.test),
         train_frames: args.train_frames.as_ref().map(|f| f.to_string()),

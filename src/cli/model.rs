@@ -7,7 +7,8 @@ use burn::tensor::Device;
 use crate::error::Result;
 use crate::export::{DEPTH_FILE, POSE_FILE, ReferenceImages, export_onnx};
 use crate::model::{
-    CheckpointMeta, EncoderKind, ModelConfig, count_parameters, import_torchvision_encoder, load_checkpoint, save_checkpoint, summarize,
+    CheckpointMeta, EncoderKind, ModelConfig, PoseEncoderKind, count_parameters, import_imagenet, load_checkpoint, save_checkpoint,
+    summarize,
 };
 
 /// Arguments of `indoor-geonet model`.
@@ -21,9 +22,14 @@ pub struct ModelArgs {
 /// The architecture options shared by `model summary` and `model init`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ArchArgs {
-    /// DepthNet's encoder: resnet50 (the paper's), resnet34, resnet18 or tiny.
+    /// DepthNet's encoder: resnet50 (the paper's), resnet34, resnet18, tiny or
+    /// efficientnet-lite0.
     #[arg(long, default_value = "resnet50")]
     pub encoder: EncoderKind,
+    /// PoseNet's encoder: geonet (the paper's) or efficientnet-lite0 (the snippet stacked
+    /// on channels, Monodepth2's pose decoder).
+    #[arg(long, default_value = "geonet")]
+    pub pose_encoder: PoseEncoderKind,
     /// Frames per snippet (3 or 5).
     #[arg(long, default_value_t = 5)]
     pub seq_len: usize,
@@ -42,6 +48,7 @@ impl ArchArgs {
         c.seq_len = self.seq_len;
         c.height = self.height;
         c.width = self.width;
+        c.pose_encoder = self.pose_encoder;
         c.validate()?;
         Ok(c)
     }
@@ -146,12 +153,13 @@ pub fn run(args: &ModelArgs) -> Result<()> {
                 ));
             }
             let mut config = arch.config()?;
-            config.depth.imagenet_input = imagenet.is_some();
+            config.depth.imagenet_input = imagenet.is_some() && config.depth.imagenet_weights_normalise();
             let mut model = config.init(&device);
             let mut mode = "init";
             if let Some(path) = imagenet {
-                let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
-                eprintln!("imported {}: {report}", path.display());
+                for line in import_imagenet(&mut model, path)? {
+                    eprintln!("imported {}: {line}", path.display());
+                }
                 mode = "init-imagenet";
             }
             save_checkpoint(out, &model, &CheckpointMeta::new(config, mode, 0))?;

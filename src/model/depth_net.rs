@@ -1,12 +1,13 @@
-//! DepthNet: ResNet encoder + GeoNet's multi-scale disparity decoder.
+//! DepthNet: ResNet or EfficientNet-Lite0 encoder + GeoNet's multi-scale disparity decoder.
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
 
+use super::efficientnet::LitePadding;
+use super::encoder::{Encoder, EncoderKind};
 use super::layers::{ConvBnRelu, conv, conv2d, resize_nearest, upsample2x};
-use super::resnet::{EncoderKind, ResNetEncoder};
 
 /// Number of disparity scales DepthNet predicts (full, 1/2, 1/4, 1/8).
 pub const NUM_SCALES: usize = 4;
@@ -30,6 +31,14 @@ pub struct DepthNetConfig {
     /// "Networks"). PoseNet and the losses always see [-1, 1].
     #[serde(default)]
     pub imagenet_input: bool,
+    /// Padding of EfficientNet-Lite0's stride-2 convolutions (TensorFlow's "same", what
+    /// its ImageNet weights expect); unused by the ResNets.
+    #[serde(default, skip_serializing_if = "is_default_padding")]
+    pub lite_padding: LitePadding,
+}
+
+fn is_default_padding(p: &LitePadding) -> bool {
+    *p == LitePadding::default()
 }
 
 impl DepthNetConfig {
@@ -39,17 +48,23 @@ impl DepthNetConfig {
             EncoderKind::Tiny => [64, 32, 16, 16, 8],
             _ => [256, 128, 64, 32, 16],
         };
-        Self { encoder, decoder_widths, disp_scale: 5.0, min_disp: 0.01, imagenet_input: false }
+        Self { encoder, decoder_widths, disp_scale: 5.0, min_disp: 0.01, imagenet_input: false, lite_padding: LitePadding::default() }
+    }
+
+    /// Whether ImageNet weights for this encoder expect torchvision's mean/std
+    /// normalisation (the ResNets) rather than [-1, 1] (EfficientNet-Lite0, trained on
+    /// `(x - 127) / 128`): what [`DepthNetConfig::imagenet_input`] is set to on import.
+    pub fn imagenet_weights_normalise(&self) -> bool {
+        self.encoder != EncoderKind::EfficientnetLite0
     }
 
     /// Builds DepthNet with random weights.
     pub fn init(&self, device: &Device) -> DepthNet {
-        let spec = self.encoder.spec();
-        let f = spec.feature_channels();
+        let f = self.encoder.feature_channels();
         let w = self.decoder_widths;
         let head = |c: usize| conv(c, 1, 3, 1, true, device);
         DepthNet {
-            encoder: spec.init(device),
+            encoder: self.encoder.init(self.lite_padding, device),
             upconv5: ConvBnRelu::new(f[4], w[0], 3, 1, device),
             iconv5: ConvBnRelu::new(w[0] + f[3], w[0], 3, 1, device),
             upconv4: ConvBnRelu::new(w[0], w[1], 3, 1, device),
@@ -81,8 +96,8 @@ pub(crate) const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
 /// iconv; disparity heads after the last four iconvs.
 #[derive(Module, Debug)]
 pub struct DepthNet {
-    /// The ResNet encoder.
-    pub encoder: ResNetEncoder,
+    /// The encoder.
+    pub encoder: Encoder,
     /// Upconv to H/16.
     pub upconv5: ConvBnRelu,
     /// Iconv at H/16 (skip x3).

@@ -4,6 +4,8 @@
 
 mod checkpoint;
 mod depth_net;
+mod efficientnet;
+mod encoder;
 mod import;
 mod layers;
 pub mod onnx;
@@ -15,11 +17,13 @@ mod summary;
 pub use crate::cpu::conv::{bf16_available, bf16_products_supported, with_bf16_products};
 pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, load_checkpoint_any_size, read_checkpoint_meta, save_checkpoint};
 pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
-pub use import::{ImportReport, import_torchvision_encoder};
+pub use efficientnet::{LiteEncoder, LitePadding, MbConv};
+pub use encoder::{Encoder, EncoderKind};
+pub use import::{ImportReport, import_imagenet, import_imagenet_encoder, import_lite0, import_torchvision_encoder};
 pub use layers::{ConvBnRelu, fold_batch_norm};
-pub use pose_net::{POSE_CHANNELS, POSE_KERNELS, POSE_OUTPUT_SCALE, PoseNet, PoseNetConfig};
+pub use pose_net::{LITE_POSE_WIDTH, LitePose, POSE_CHANNELS, POSE_KERNELS, POSE_OUTPUT_SCALE, PoseEncoderKind, PoseNet, PoseNetConfig};
 pub use rescale::rescale_depth;
-pub use resnet::{BasicBlock, Block, Bottleneck, Downsample, EncoderKind, ResNetEncoder, ResNetSpec};
+pub use resnet::{BasicBlock, Block, Bottleneck, Downsample, ResNetEncoder, ResNetSpec};
 pub use summary::{LayerSummary, summarize};
 
 use burn::module::Module;
@@ -48,6 +52,14 @@ pub struct ModelConfig {
     /// existed read as 0.
     #[serde(default)]
     pub pose_refine_iterations: usize,
+    /// PoseNet's encoder ([`PoseEncoderKind`]; GeoNet's by default). Checkpoints written
+    /// before the field existed read as GeoNet's.
+    #[serde(default, skip_serializing_if = "is_geonet_pose")]
+    pub pose_encoder: PoseEncoderKind,
+}
+
+fn is_geonet_pose(kind: &PoseEncoderKind) -> bool {
+    *kind == PoseEncoderKind::Geonet
 }
 
 pub(crate) fn pose_batch_norm_default() -> bool {
@@ -57,7 +69,15 @@ pub(crate) fn pose_batch_norm_default() -> bool {
 impl ModelConfig {
     /// The paper's model for `encoder`: 5-frame snippets at 144x256.
     pub fn new(encoder: EncoderKind) -> Self {
-        Self { depth: DepthNetConfig::new(encoder), seq_len: 5, height: 144, width: 256, pose_batch_norm: true, pose_refine_iterations: 0 }
+        Self {
+            depth: DepthNetConfig::new(encoder),
+            seq_len: 5,
+            height: 144,
+            width: 256,
+            pose_batch_norm: true,
+            pose_refine_iterations: 0,
+            pose_encoder: PoseEncoderKind::Geonet,
+        }
     }
 
     /// Checks the sizes: N in {3, 5}, H and W multiples of 8 and at least 32 (PoseNet's
@@ -94,7 +114,7 @@ impl ModelConfig {
     pub fn init(&self, device: &Device) -> GeoNetModel {
         GeoNetModel {
             depth: self.depth.init(device),
-            pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm }
+            pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm, encoder: self.pose_encoder }
                 .init(device)
                 .with_refinement(self.pose_refine_iterations),
         }

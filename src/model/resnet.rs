@@ -14,63 +14,6 @@ use burn::tensor::{Device, Tensor};
 
 use super::layers::{apply_bn, batch_norm, conv, conv_bn_relu, conv2d, fold_conv_bn, max_pool2d};
 
-/// Which encoder DepthNet uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum EncoderKind {
-    /// ResNet-50 (bottleneck blocks [3, 4, 6, 3]), the paper's encoder.
-    #[default]
-    Resnet50,
-    /// ResNet-34 (basic blocks [3, 4, 6, 3]).
-    Resnet34,
-    /// ResNet-18 (basic blocks [2, 2, 2, 2]).
-    Resnet18,
-    /// A small fast ResNet (basic blocks [1, 1, 1, 1], widths 16/16/32/64/128) for CPU
-    /// demos and tests; not an ImageNet architecture.
-    Tiny,
-}
-
-impl EncoderKind {
-    /// All encoders, for help texts and parsing.
-    pub const ALL: [EncoderKind; 4] = [EncoderKind::Resnet50, EncoderKind::Resnet34, EncoderKind::Resnet18, EncoderKind::Tiny];
-
-    /// The lower-case name used in configs and on the command line.
-    pub fn name(&self) -> &'static str {
-        match self {
-            EncoderKind::Resnet50 => "resnet50",
-            EncoderKind::Resnet34 => "resnet34",
-            EncoderKind::Resnet18 => "resnet18",
-            EncoderKind::Tiny => "tiny",
-        }
-    }
-
-    /// The architecture of this encoder.
-    pub fn spec(&self) -> ResNetSpec {
-        match self {
-            EncoderKind::Resnet50 => ResNetSpec { bottleneck: true, blocks: [3, 4, 6, 3], stem: 64, widths: [64, 128, 256, 512] },
-            EncoderKind::Resnet34 => ResNetSpec { bottleneck: false, blocks: [3, 4, 6, 3], stem: 64, widths: [64, 128, 256, 512] },
-            EncoderKind::Resnet18 => ResNetSpec { bottleneck: false, blocks: [2, 2, 2, 2], stem: 64, widths: [64, 128, 256, 512] },
-            EncoderKind::Tiny => ResNetSpec { bottleneck: false, blocks: [1, 1, 1, 1], stem: 16, widths: [16, 32, 64, 128] },
-        }
-    }
-}
-
-impl std::str::FromStr for EncoderKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|e| e.name() == s)
-            .ok_or_else(|| format!("unknown encoder {s:?}; expected one of {}", Self::ALL.map(|e| e.name()).join(", ")))
-    }
-}
-
-impl std::fmt::Display for EncoderKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
 /// A torchvision-style ResNet architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ResNetSpec {
@@ -323,6 +266,7 @@ impl ResNetEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::EncoderKind;
     use crate::test_util::cpu;
 
     #[test]
@@ -330,15 +274,15 @@ mod tests {
         // torchvision resnet50 / resnet34 / resnet18 without the fc layer (independently
         // known values: 25,557,032 - 2,049,000; 21,797,672 - 513,000; 11,689,512 - 513,000).
         let dev = cpu();
-        assert_eq!(crate::model::count_parameters(&EncoderKind::Resnet50.spec().init(&dev)), 23_508_032);
-        assert_eq!(crate::model::count_parameters(&EncoderKind::Resnet34.spec().init(&dev)), 21_284_672);
-        assert_eq!(crate::model::count_parameters(&EncoderKind::Resnet18.spec().init(&dev)), 11_176_512);
+        assert_eq!(crate::model::count_parameters(&EncoderKind::Resnet50.resnet_spec().unwrap().init(&dev)), 23_508_032);
+        assert_eq!(crate::model::count_parameters(&EncoderKind::Resnet34.resnet_spec().unwrap().init(&dev)), 21_284_672);
+        assert_eq!(crate::model::count_parameters(&EncoderKind::Resnet18.resnet_spec().unwrap().init(&dev)), 11_176_512);
     }
 
     #[test]
     fn feature_sizes_at_144x256() {
         let dev = cpu();
-        let enc = EncoderKind::Tiny.spec().init(&dev);
+        let enc = EncoderKind::Tiny.resnet_spec().unwrap().init(&dev);
         let f = enc.forward(Tensor::zeros([2, 3, 144, 256], &dev));
         let dims: Vec<[usize; 4]> = f.iter().map(|t| t.dims()).collect();
         assert_eq!(dims, vec![[2, 16, 72, 128], [2, 16, 36, 64], [2, 32, 18, 32], [2, 64, 9, 16], [2, 128, 5, 8]]);

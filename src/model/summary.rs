@@ -3,7 +3,8 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-use super::{GeoNetModel, ModelConfig, count_parameters};
+use super::efficientnet::LITE0_TAPS;
+use super::{Encoder, GeoNetModel, ModelConfig, count_parameters};
 
 /// One line of a summary: a named layer (or group), its output shape for the
 /// configured input, and its parameter count.
@@ -23,14 +24,11 @@ pub fn summarize(model: &GeoNetModel, config: &ModelConfig, device: &Device) -> 
     let model = model.valid();
     let mut rows = Vec::new();
     let depth = &model.depth;
-    let enc = &depth.encoder;
     let stage_params = |name: &str| -> usize {
+        if let Some(tap) = name.strip_prefix("encoder.x").and_then(|i| i.parse::<usize>().ok()) {
+            return encoder_stage_params(&depth.encoder, tap);
+        }
         match name {
-            "encoder.x0" => count_parameters(&enc.conv1) + count_parameters(&enc.bn1),
-            "encoder.x1" => count_parameters(&enc.layer1),
-            "encoder.x2" => count_parameters(&enc.layer2),
-            "encoder.x3" => count_parameters(&enc.layer3),
-            "encoder.x4" => count_parameters(&enc.layer4),
             "upconv5" => count_parameters(&depth.upconv5),
             "iconv5" => count_parameters(&depth.iconv5),
             "upconv4" => count_parameters(&depth.upconv4),
@@ -62,4 +60,22 @@ pub fn summarize(model: &GeoNetModel, config: &ModelConfig, device: &Device) -> 
         rows.push(LayerSummary { name: format!("pose.{name}"), output: t.dims(), params });
     });
     rows
+}
+
+/// Parameters of the encoder stage that ends at feature `tap` (0..4).
+fn encoder_stage_params(encoder: &Encoder, tap: usize) -> usize {
+    match encoder {
+        Encoder::ResNet(e) => match tap {
+            0 => count_parameters(&e.conv1) + count_parameters(&e.bn1),
+            1 => count_parameters(&e.layer1),
+            2 => count_parameters(&e.layer2),
+            3 => count_parameters(&e.layer3),
+            _ => count_parameters(&e.layer4),
+        },
+        Encoder::Lite(e) => {
+            let first = if tap == 0 { 0 } else { LITE0_TAPS[tap - 1] + 1 };
+            let blocks: usize = e.blocks[first..=LITE0_TAPS[tap]].iter().map(count_parameters).sum();
+            blocks + if tap == 0 { count_parameters(&e.conv_stem) + count_parameters(&e.bn0) } else { 0 }
+        }
+    }
 }

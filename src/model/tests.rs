@@ -61,12 +61,12 @@ fn parameter_counts() {
     let dev = cpu();
     let cfg = DepthNetConfig::new(EncoderKind::Resnet50);
     let net = cfg.init(&dev);
-    let f = EncoderKind::Resnet50.spec().feature_channels();
+    let f = EncoderKind::Resnet50.resnet_spec().unwrap().feature_channels();
     assert_eq!(f, [64, 256, 512, 1024, 2048]);
     assert_eq!(count_parameters(&net), 23_508_032 + decoder_params(f, cfg.decoder_widths));
     // PoseNet: seven conv + BN units and the 1x1 prediction with bias.
     for n in [3usize, 5] {
-        let pose = PoseNetConfig { seq_len: n, batch_norm: true }.init(&dev);
+        let pose = PoseNetConfig { seq_len: n, batch_norm: true, encoder: Default::default() }.init(&dev);
         let mut cin = 3 * n;
         let mut expect = 0;
         for (c, k) in POSE_CHANNELS.iter().zip(POSE_KERNELS) {
@@ -82,7 +82,7 @@ fn parameter_counts() {
 fn pose_net_shapes_for_both_snippet_lengths() {
     let dev = cpu();
     for n in [3usize, 5] {
-        let pose = PoseNetConfig { seq_len: n, batch_norm: true }.init(&dev).valid();
+        let pose = PoseNetConfig { seq_len: n, batch_norm: true, encoder: Default::default() }.init(&dev).valid();
         let frames: Vec<_> = (0..n).map(|_| random_images(2, 144, 256)).collect();
         let out = pose.forward(frames[n / 2].clone(), &[&frames[..n / 2], &frames[n / 2 + 1..]].concat());
         assert_eq!(out.dims(), [2, n - 1, 6]);
@@ -276,13 +276,13 @@ fn check_import(name: &str, spec: ResNetSpec, extension: &str) {
 
 #[test]
 fn torchvision_import_reproduces_the_numpy_reference_basic_blocks() {
-    check_import("basic", EncoderKind::Tiny.spec(), "safetensors");
+    check_import("basic", EncoderKind::Tiny.resnet_spec().unwrap(), "safetensors");
 }
 
 #[test]
 fn torchvision_import_of_a_pytorch_pth_file() {
     // The same state dict as a torch.save zip (scripts/make_pth_fixture.py).
-    check_import("basic", EncoderKind::Tiny.spec(), "pth");
+    check_import("basic", EncoderKind::Tiny.resnet_spec().unwrap(), "pth");
 }
 
 #[test]
@@ -293,7 +293,7 @@ fn torchvision_import_reproduces_the_numpy_reference_bottlenecks() {
 #[test]
 fn import_of_the_wrong_architecture_is_refused() {
     let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
-    let mut encoder = EncoderKind::Resnet18.spec().init(&cpu());
+    let mut encoder = EncoderKind::Resnet18.resnet_spec().unwrap().init(&cpu());
     let e = import_torchvision_encoder(&mut encoder, &fixtures.join("resnet_basic_state.safetensors")).unwrap_err().to_string();
     assert!(e.contains("resnet_basic_state.safetensors") && e.contains("do not fit"), "{e}");
 }
@@ -429,8 +429,8 @@ fn pose_net_without_batch_norm_has_biases_and_round_trips() {
     // beta (2C) for a conv bias (C), and folding leaves it as it is.
     let dev = cpu();
     for n in [3usize, 5] {
-        let with = PoseNetConfig { seq_len: n, batch_norm: true }.init(&dev);
-        let without = PoseNetConfig { seq_len: n, batch_norm: false }.init(&dev);
+        let with = PoseNetConfig { seq_len: n, batch_norm: true, encoder: Default::default() }.init(&dev);
+        let without = PoseNetConfig { seq_len: n, batch_norm: false, encoder: Default::default() }.init(&dev);
         assert!(without.convs.iter().all(|u| u.bn.is_none() && u.conv.bias.is_some()));
         assert_eq!(count_parameters(&with) - count_parameters(&without), POSE_CHANNELS.iter().sum::<usize>(), "N = {n}");
     }

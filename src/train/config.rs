@@ -8,7 +8,7 @@ use crate::data::Rectification;
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
-use crate::model::{EncoderKind, ModelConfig, Precision};
+use crate::model::{EncoderKind, ModelConfig, PoseEncoderKind, Precision};
 
 /// Training with or without ground-truth depth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -159,11 +159,22 @@ pub struct ModelOptions {
     /// Direct photometric refinement of PoseNet's poses (iterations per pyramid level, 0
     /// = off, the paper's): see [`ModelConfig::pose_refine_iterations`].
     pub pose_refine_iterations: usize,
+    /// PoseNet's encoder: `geonet` (the paper's) or `efficientnet-lite0` (Monodepth2's
+    /// stacked-frame ImageNet encoder; see [`crate::model::PoseEncoderKind`]).
+    pub pose_encoder: PoseEncoderKind,
 }
 
 impl Default for ModelOptions {
     fn default() -> Self {
-        Self { encoder: EncoderKind::Resnet50, seq_len: 5, height: 144, width: 256, pose_batch_norm: true, pose_refine_iterations: 0 }
+        Self {
+            encoder: EncoderKind::Resnet50,
+            seq_len: 5,
+            height: 144,
+            width: 256,
+            pose_batch_norm: true,
+            pose_refine_iterations: 0,
+            pose_encoder: PoseEncoderKind::Geonet,
+        }
     }
 }
 
@@ -176,6 +187,7 @@ impl ModelOptions {
         c.width = self.width;
         c.pose_batch_norm = self.pose_batch_norm;
         c.pose_refine_iterations = self.pose_refine_iterations;
+        c.pose_encoder = self.pose_encoder;
         c
     }
 }
@@ -258,7 +270,10 @@ pub struct TrainConfig {
     /// default (the paper fine-tunes the model as it is); the demo and `experiment`
     /// turn it on.
     pub init_metric_scale: bool,
-    /// Import a torchvision ResNet state dict (e.g. ImageNet weights) into the encoder.
+    /// ImageNet weights for the encoders of a fresh model: a torchvision ResNet state dict
+    /// or the EfficientNet-Lite0 file (scripts/fetch-imagenet-weights.sh), imported into
+    /// DepthNet's encoder and, with `model.pose_encoder = "efficientnet-lite0"`, PoseNet's.
+    /// Ignored (with a note) when `init_from` is set: that run keeps its initial weights.
     pub imagenet: Option<PathBuf>,
     /// Architecture.
     pub model: ModelOptions,

@@ -37,9 +37,7 @@ use serde_json::json;
 use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
-use crate::model::{
-    CheckpointMeta, GeoNetModel, Precision, import_torchvision_encoder, load_checkpoint, load_checkpoint_any_size, save_checkpoint,
-};
+use crate::model::{CheckpointMeta, GeoNetModel, Precision, import_imagenet, load_checkpoint, load_checkpoint_any_size, save_checkpoint};
 use run_state::{RunPosition, average_path, load_latest, prune, save_run_checkpoint};
 
 /// What a finished run left behind.
@@ -195,7 +193,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let mut model_config = config.model.model_config();
     // ImageNet weights expect ImageNet-normalised input; a run initialised from such a
     // model keeps its input normalisation.
-    model_config.depth.imagenet_input = config.imagenet.is_some();
+    model_config.depth.imagenet_input = config.imagenet.is_some() && model_config.depth.imagenet_weights_normalise();
     if let Some(p) = &config.init_from {
         let init = crate::model::read_checkpoint_meta(p)?.model.depth;
         model_config.depth.imagenet_input |= init.imagenet_input;
@@ -317,9 +315,16 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     if config.init_metric_scale && config.init_from.is_some() && !supervised {
         eprintln!("note: init_metric_scale rescales the initial model of a weakly supervised run only; it does nothing here");
     }
-    if let Some(path) = &config.imagenet {
-        let report = import_torchvision_encoder(&mut model.depth.encoder, path)?;
-        eprintln!("imported {}: {report}", path.display());
+    if let (Some(path), Some(init)) = (&config.imagenet, &config.init_from) {
+        eprintln!(
+            "note: imagenet {} not imported: the run starts from {} (init_from), whose weights it keeps",
+            path.display(),
+            init.display()
+        );
+    } else if let Some(path) = &config.imagenet {
+        for line in import_imagenet(&mut model, path)? {
+            eprintln!("imported {}: {line}", path.display());
+        }
     }
     let mut optim = FusedAdam::new(config.optim.beta1 as f32, config.optim.beta2 as f32, config.optim.epsilon as f32).init();
     let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };

@@ -110,8 +110,8 @@ impl GraphBuilder {
 
     /// `Conv` with `conv`'s weight, bias, stride, padding, dilation and groups.
     ///
-    /// # Panics
-    /// On `Same` or `Valid` padding, which the networks do not use.
+    /// `Same` padding (EfficientNet-Lite0's stride-2 convolutions) is written as the
+    /// explicit pads it gives for `x`'s size (TensorFlow's: the remainder after).
     pub fn conv(&mut self, hint: &str, conv: &Conv2d, x: &Value) -> Value {
         let weight_dims = conv.weight.dims();
         let weight: Vec<f32> = conv.weight.val().into_data().convert::<f32>().try_into_vec::<f32>().expect("float weights");
@@ -121,8 +121,11 @@ impl GraphBuilder {
             let b: Vec<f32> = bias.val().into_data().convert::<f32>().try_into_vec::<f32>().expect("float bias");
             inputs.push(self.constant_f32(&format!("{hint}.bias"), &[b.len()], &b));
         }
-        let window =
-            Window { kernel: conv.kernel_size, stride: conv.stride, padding: explicit_padding(&conv.padding), dilation: conv.dilation };
+        let padding = match conv.padding {
+            PaddingConfig2d::Same => same_padding(conv.kernel_size, conv.stride, x.size()),
+            ref p => explicit_padding(p),
+        };
+        let window = Window { kernel: conv.kernel_size, stride: conv.stride, padding, dilation: conv.dilation };
         let mut attributes = window.attributes();
         attributes.push(int("group", conv.groups as i64));
         let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
@@ -140,6 +143,13 @@ impl GraphBuilder {
         let name = self.push("MaxPool", &[&x.name], hint, attributes);
         let [h, w] = window.output_size(x.size(), pool.ceil_mode);
         Value { name, dims: vec![x.channels(), h, w] }
+    }
+
+    /// `Clip(x, 0, 6)`: ReLU6.
+    pub fn relu6(&mut self, x: &Value) -> Value {
+        let (lo, hi) = (self.constant_f32("relu6_min", &[], &[0.0]), self.constant_f32("relu6_max", &[], &[6.0]));
+        let name = self.push("Clip", &[&x.name, &lo, &hi], "relu6", vec![]);
+        Value { name, dims: x.dims.clone() }
     }
 
     /// An element-wise operator of one input (`Relu`, `Sigmoid`, `Reciprocal`).
@@ -295,8 +305,19 @@ fn explicit_padding(padding: &PaddingConfig2d) -> [usize; 4] {
     match padding {
         PaddingConfig2d::Explicit(top, left, bottom, right) => [*top, *left, *bottom, *right],
         PaddingConfig2d::Valid => [0; 4],
-        PaddingConfig2d::Same => panic!("ONNX export: `Same` padding is not used by the networks"),
+        PaddingConfig2d::Same => panic!("ONNX export: `Same` pooling is not used by the networks"),
     }
+}
+
+/// TensorFlow's "same" pads `[top, left, bottom, right]` for an input of `size`: the
+/// output is `ceil(size / stride)`, the padding it needs split with the remainder after
+/// (burn's `PaddingConfig2d::Same`).
+fn same_padding(kernel: [usize; 2], stride: [usize; 2], size: [usize; 2]) -> [usize; 4] {
+    let [(top, bottom), (left, right)] = [0, 1].map(|a| {
+        let total = ((size[a].div_ceil(stride[a]) - 1) * stride[a] + kernel[a]).saturating_sub(size[a]);
+        (total / 2, total - total / 2)
+    });
+    [top, left, bottom, right]
 }
 
 fn node(op: &str, inputs: &[&str], output: &str, attributes: Vec<AttributeProto>) -> NodeProto {

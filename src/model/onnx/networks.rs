@@ -6,7 +6,9 @@ use onnx_protobuf::GraphProto;
 
 use super::builder::{GraphBuilder, Value};
 use super::{DEPTH_INPUT, POSE_INPUT};
+use crate::model::Encoder;
 use crate::model::depth_net::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::model::efficientnet::{LITE0_TAPS, LiteEncoder};
 use crate::model::layers::ConvBnRelu;
 use crate::model::resnet::{Block, ResNetEncoder};
 use crate::model::{DepthNet, ModelConfig, POSE_OUTPUT_SCALE, PoseNet};
@@ -46,7 +48,42 @@ fn block(g: &mut GraphBuilder, hint: &str, b: &Block, x: &Value) -> Value {
 }
 
 /// The encoder's features x0..x4.
-fn encoder(g: &mut GraphBuilder, e: &ResNetEncoder, x: &Value) -> [Value; 5] {
+fn encoder(g: &mut GraphBuilder, e: &Encoder, x: &Value) -> [Value; 5] {
+    match e {
+        Encoder::ResNet(e) => resnet(g, e, x),
+        Encoder::Lite(e) => lite(g, e, x),
+    }
+}
+
+/// A folded EfficientNet-Lite0's features (`LiteEncoder::forward`).
+///
+/// # Panics
+/// If a batch norm is left (the caller folds first).
+fn lite(g: &mut GraphBuilder, e: &LiteEncoder, x: &Value) -> [Value; 5] {
+    assert!(e.bn0.is_none(), "ONNX export: fold the batch norms first");
+    let y = g.conv("encoder.conv_stem", &e.conv_stem, x);
+    let mut y = g.relu6(&y);
+    let mut features = Vec::new();
+    for (i, b) in e.blocks.iter().enumerate() {
+        let hint = format!("encoder.blocks.{i}");
+        let mut z = y.clone();
+        if let Some(conv) = &b.expand_conv {
+            z = g.conv(&format!("{hint}.expand_conv"), conv, &z);
+            z = g.relu6(&z);
+        }
+        z = g.conv(&format!("{hint}.depthwise_conv"), &b.depthwise_conv, &z);
+        z = g.relu6(&z);
+        z = g.conv(&format!("{hint}.project_conv"), &b.project_conv, &z);
+        y = if b.skip { g.binary("Add", &z, &y) } else { z };
+        if LITE0_TAPS.contains(&i) {
+            features.push(y.clone());
+        }
+    }
+    features.try_into().expect("five features")
+}
+
+/// A folded ResNet's features (`ResNetEncoder::forward`).
+fn resnet(g: &mut GraphBuilder, e: &ResNetEncoder, x: &Value) -> [Value; 5] {
     let x0 = conv_relu(g, "encoder.conv1", &e.conv1, x);
     let mut y = g.max_pool("encoder.maxpool", &e.maxpool, &x0);
     let mut features = vec![x0];
@@ -126,6 +163,13 @@ pub fn pose_graph(net: &PoseNet, config: &ModelConfig) -> GraphProto {
     let order: Vec<usize> = std::iter::once(reference).chain((0..n).filter(|&i| i != reference)).collect();
     let ordered = g.gather(&frames, 0, &order);
     let mut x = g.reshape(&ordered, &[3 * n, h, w]);
+    if let Some(lite) = &net.lite {
+        let [.., top] = self::lite(&mut g, &lite.encoder, &x);
+        x = top;
+        for (name, conv) in [("lite.squeeze", &lite.squeeze), ("lite.pose0", &lite.pose0), ("lite.pose1", &lite.pose1)] {
+            x = conv_relu(&mut g, name, conv, &x);
+        }
+    }
     for (i, u) in net.convs.iter().enumerate() {
         x = unit(&mut g, &format!("convs.{i}"), u, &x);
     }
