@@ -31,7 +31,17 @@ fn dataset(dir: &Path, frames: usize, stride: usize) -> PathBuf {
 }
 
 fn fit_options(target: FitTarget, steps: u64) -> FitOptions {
-    FitOptions { steps, lr: 1e-3, target, loss: LossConfig::default(), record_every: 10, pose_refine_iterations: 0, pose_batch_norm: true }
+    FitOptions {
+        steps,
+        lr: 1e-3,
+        target,
+        loss: LossConfig::default(),
+        record_every: 10,
+        pose_refine_iterations: 0,
+        pose_batch_norm: true,
+        pose_encoder: Default::default(),
+        imagenet: None,
+    }
 }
 
 #[test]

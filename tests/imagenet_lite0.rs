@@ -129,11 +129,11 @@ fn imagenet_import_fills_depth_and_stacked_pose_encoders() {
         _ => unreachable!(),
     };
     assert_eq!(max_abs(depth_stem - stem), 0.0);
-    // A ResNet DepthNet with the Lite0 pose encoder is refused with a reason.
+    // A tiny DepthNet with the Lite0 pose encoder: PoseNet's is imported, DepthNet's kept.
     let mut mixed = ModelConfig { pose_encoder: PoseEncoderKind::EfficientnetLite0, ..ModelConfig::new(EncoderKind::Tiny) };
     (mixed.seq_len, mixed.height, mixed.width) = (3, 64, 96);
-    let e = import_imagenet(&mut mixed.init(&device), &path).unwrap_err().to_string();
-    assert!(e.contains("cannot initialise both"), "{e}");
+    let lines = import_imagenet(&mut mixed.init(&device), &path).unwrap();
+    assert!(lines[0].starts_with("PoseNet encoder: loaded 240") && lines[1].contains("not imported"), "{lines:?}");
 }
 
 #[test]

@@ -23,7 +23,7 @@ pub struct CommonArgs {
     pub data: PathBuf,
     /// Loss options as in `train`'s configuration, e.g. `--set loss.smoothness_normalised=true`
     /// (repeatable; only `loss.*` keys matter here, and for `fit` also
-    /// `model.pose_batch_norm`).
+    /// `model.pose_batch_norm`, `model.pose_encoder` and `imagenet`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Also write the result as JSON to this file.
@@ -163,6 +163,8 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
                 lr: *lr,
                 target: *target,
                 pose_batch_norm: train_config.model.pose_batch_norm,
+                pose_encoder: train_config.model.pose_encoder,
+                imagenet: train_config.imagenet.clone(),
                 loss: train_config.loss,
                 record_every: (steps / 10).max(1),
                 pose_refine_iterations: *pose_refine,

@@ -5,6 +5,7 @@
 //! - [`conv`]: every convolution of both networks (im2col + GEMM in cache tiles, a direct
 //!   AVX-512 kernel for layers with few channels, AMX bf16 for inference), fused with the
 //!   bias, a residual and a ReLU;
+//! - [`depthwise`]: depthwise convolutions (EfficientNet-Lite0's), forward and backward;
 //! - [`batch_norm`]: training-mode batch norm (with the residual add and ReLU);
 //! - [`max_pool`], [`upsample`]: the encoder's max-pool and the decoder's 2x nearest
 //!   upsampling;
@@ -31,6 +32,7 @@
 pub mod allocator;
 pub mod batch_norm;
 pub mod conv;
+pub mod depthwise;
 pub mod max_pool;
 pub mod mean_filter;
 pub mod photometric;

@@ -70,7 +70,7 @@ impl Switch {
     /// What runs when the switch is set.
     pub const fn when_set(self) -> &'static str {
         match self {
-            Switch::BurnConv => "burn's convolution instead of the dedicated one (cpu::conv)",
+            Switch::BurnConv => "burn's convolution instead of the dedicated ones (cpu::conv, cpu::depthwise)",
             Switch::BurnBn => "burn's batch norm instead of the dedicated training-mode one (cpu::batch_norm)",
             Switch::UnfusedBnRelu => "burn's add and ReLU after the dedicated batch norm",
             Switch::BurnPool => "burn's max-pool instead of the dedicated one (cpu::max_pool)",
@@ -90,7 +90,8 @@ impl Switch {
     pub const fn unset(self) -> &'static str {
         match self {
             Switch::BurnConv => {
-                "the dedicated convolution where it applies (flex device, f32 or f64, one group, no dilation, symmetric padding)"
+                "the dedicated convolution where it applies (flex device, f32 or f64, one group, no dilation, symmetric padding), \
+                 and the depthwise one for depthwise convolutions (any padding)"
             }
             Switch::BurnBn => "the dedicated batch norm in training mode on the CPU",
             Switch::UnfusedBnRelu => "batch norm, residual add and ReLU in one pass",

@@ -45,6 +45,10 @@ pub struct FitOptions {
     pub pose_refine_iterations: usize,
     /// Batch norm in PoseNet ([`crate::model::ModelConfig::pose_batch_norm`]).
     pub pose_batch_norm: bool,
+    /// PoseNet's encoder ([`crate::model::ModelConfig::pose_encoder`]).
+    pub pose_encoder: crate::model::PoseEncoderKind,
+    /// ImageNet weights imported into the fresh model ([`crate::model::import_imagenet`]).
+    pub imagenet: Option<std::path::PathBuf>,
 }
 
 /// One recorded step.

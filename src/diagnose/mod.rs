@@ -154,10 +154,16 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     (config.seq_len, config.height, config.width) = (meta.snippet_len, meta.height, meta.width);
     config.pose_refine_iterations = options.pose_refine_iterations;
     config.pose_batch_norm = options.pose_batch_norm;
+    config.pose_encoder = options.pose_encoder;
     config.validate()?;
     let device = Device::flex().autodiff();
     device.seed(seed);
-    let model = config.init(&device);
+    let mut model = config.init(&device);
+    if let Some(path) = &options.imagenet {
+        for line in crate::model::import_imagenet(&mut model, path)? {
+            eprintln!("imported {}: {line}", path.display());
+        }
+    }
     let scoring = Device::flex();
     match what {
         FitData::OneSnippet(index) => {

@@ -26,8 +26,13 @@ impl std::fmt::Display for ImportReport {
         if !self.missing.is_empty() {
             write!(f, "; missing: {}", preview(&self.missing))?;
         }
-        if !self.unused.is_empty() {
-            write!(f, "; unused: {}", preview(&self.unused))?;
+        // PyTorch's batch-norm step counters are never used: counted, not listed.
+        let (counters, named): (Vec<String>, Vec<String>) = self.unused.iter().cloned().partition(|k| k.ends_with("num_batches_tracked"));
+        if !named.is_empty() {
+            write!(f, "; unused: {}", preview(&named))?;
+        }
+        if !counters.is_empty() {
+            write!(f, "; {} unused num_batches_tracked counters", counters.len())?;
         }
         Ok(())
     }
@@ -94,22 +99,14 @@ pub fn import_imagenet_encoder(encoder: &mut Encoder, path: &Path) -> Result<Imp
     }
 }
 
-/// Imports one ImageNet file into every encoder of `model` it is for: DepthNet's
-/// (a torchvision ResNet or EfficientNet-Lite0 file, as the encoder is) and, when
-/// PoseNet has the Lite0 encoder, PoseNet's (the stem repeated over the snippet's frames
-/// and divided by their number, Monodepth2's scheme). Returns a line per encoder.
+/// Imports one ImageNet file into the encoders of `model` it is for: with PoseNet's
+/// EfficientNet-Lite0 encoder, a Lite0 file into PoseNet's (the stem repeated over the
+/// snippet's frames and divided by their number, Monodepth2's scheme) and into
+/// DepthNet's where it is Lite0 too (a ResNet or tiny DepthNet keeps its weights, and a
+/// line says so); otherwise a torchvision ResNet or Lite0 file into DepthNet's. Returns
+/// a line per encoder.
 pub fn import_imagenet(model: &mut GeoNetModel, path: &Path) -> Result<Vec<String>> {
-    let depth_is_lite = matches!(model.depth.encoder, Encoder::Lite(_));
     let mut lines = Vec::new();
-    if model.pose.lite.is_some() && !depth_is_lite {
-        return Err(Error::format(
-            path,
-            "one ImageNet file cannot initialise both a ResNet DepthNet and PoseNet's EfficientNet-Lite0 encoder: \
-             use encoder = efficientnet-lite0 with pose_encoder = efficientnet-lite0, or pose_encoder = geonet",
-        ));
-    }
-    let report = import_imagenet_encoder(&mut model.depth.encoder, path)?;
-    lines.push(format!("DepthNet encoder: {report}"));
     let seq_len = model.pose.seq_len;
     if let Some(lite) = model.pose.lite.as_mut() {
         let device = lite.encoder.conv_stem.weight.device();
@@ -117,7 +114,13 @@ pub fn import_imagenet(model: &mut GeoNetModel, path: &Path) -> Result<Vec<Strin
         let report = import_lite0(&mut single, path)?;
         lite.encoder = single.stacked(seq_len);
         lines.push(format!("PoseNet encoder: {report} (stem stacked over {seq_len} frames)"));
+        if !matches!(model.depth.encoder, Encoder::Lite(_)) {
+            lines.push("DepthNet encoder: not imported (an EfficientNet-Lite0 file; DepthNet's encoder is not Lite0)".to_string());
+            return Ok(lines);
+        }
     }
+    let report = import_imagenet_encoder(&mut model.depth.encoder, path)?;
+    lines.insert(0, format!("DepthNet encoder: {report}"));
     Ok(lines)
 }
 

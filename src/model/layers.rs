@@ -3,6 +3,7 @@
 
 use crate::cpu::batch_norm::{try_batch_norm, try_batch_norm_relu};
 use crate::cpu::conv::try_conv2d;
+use crate::cpu::depthwise::try_depthwise_conv2d;
 use crate::cpu::max_pool::try_max_pool2d;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -95,6 +96,11 @@ pub fn apply_bn(x: Tensor<4>, bn: Option<&BatchNorm>) -> Tensor<4> {
 /// # Shapes
 /// - `x`: `[batch, C_in, H, W]`; output `[batch, C_out, H_out, W_out]`
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    if conv.groups > 1
+        && let Some(y) = try_depthwise_conv2d(conv, &x)
+    {
+        return y;
+    }
     try_conv2d(conv, &x, None, false).unwrap_or_else(|| burn_conv2d(conv, x))
 }
 

@@ -55,6 +55,7 @@ pub fn summarize(model: &GeoNetModel, config: &ModelConfig, device: &Device) -> 
     pose.trace(snippet, &mut |name, t| {
         let params = match name.strip_prefix("convs.").and_then(|i| i.parse::<usize>().ok()) {
             Some(i) => count_parameters(&pose.convs[i]),
+            None if name == "lite" => count_parameters(&pose.lite),
             None => count_parameters(&pose.pred),
         };
         rows.push(LayerSummary { name: format!("pose.{name}"), output: t.dims(), params });

@@ -310,6 +310,19 @@ fn summary_lists_every_layer_with_shapes() {
     assert_eq!(find("pose.pred").output, [1, 24, 2, 2]);
     let total: usize = rows.iter().map(|r| r.params).sum();
     assert_eq!(total, count_parameters(&model));
+    // EfficientNet-Lite0 in both networks: every parameter counted once too.
+    let config = ModelConfig {
+        seq_len: 3,
+        height: 64,
+        width: 96,
+        pose_encoder: PoseEncoderKind::EfficientnetLite0,
+        ..ModelConfig::new(EncoderKind::EfficientnetLite0)
+    };
+    let model = config.init(&dev);
+    let rows = summarize(&model, &config, &dev);
+    assert_eq!(rows.iter().find(|r| r.name == "depth.encoder.x4").unwrap().output, [1, 320, 2, 3]);
+    assert_eq!(rows.iter().find(|r| r.name == "pose.lite").unwrap().output, [1, 256, 2, 3]);
+    assert_eq!(rows.iter().map(|r| r.params).sum::<usize>(), count_parameters(&model));
 }
 
 #[test]
