@@ -10,10 +10,9 @@
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::relu6;
 use burn::tensor::{Device, Tensor};
 
-use super::layers::{apply_bn, conv2d, fold_conv_bn};
+use super::layers::{apply_bn, conv_bn_relu, conv2d, fold_conv_bn};
 
 /// Lite0's MBConv stages: (repeats, kernel, stride of the first block, expansion, output
 /// channels). 16 blocks in all.
@@ -63,9 +62,10 @@ fn lite_conv(c_in: usize, c_out: usize, kernel: usize, stride: usize, groups: us
         .init(device)
 }
 
-/// `relu6(bn(conv(x)))`.
+/// `relu6(bn(conv(x)))`, as `min(relu(bn(conv(x))), 6)`: the ReLU runs fused into the
+/// batch norm (or, folded, the convolution), leaving one clamp instead of two.
 fn conv_bn_relu6(conv: &Conv2d, bn: Option<&BatchNorm>, x: Tensor<4>) -> Tensor<4> {
-    relu6(apply_bn(conv2d(conv, x), bn))
+    conv_bn_relu(conv, bn, x, None).clamp_max(6.0)
 }
 
 /// One MBConv block without squeeze-excitation: 1x1 expansion (absent at expansion 1),

@@ -165,16 +165,12 @@ pub struct ModelOptions {
 }
 
 impl Default for ModelOptions {
+    /// The paper's model ([`ModelConfig::new`] with ResNet-50), the one place its
+    /// defaults are written.
     fn default() -> Self {
-        Self {
-            encoder: EncoderKind::Resnet50,
-            seq_len: 5,
-            height: 144,
-            width: 256,
-            pose_batch_norm: true,
-            pose_refine_iterations: 0,
-            pose_encoder: PoseEncoderKind::Geonet,
-        }
+        let ModelConfig { depth, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder } =
+            ModelConfig::new(EncoderKind::Resnet50);
+        Self { encoder: depth.encoder, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder }
     }
 }
 
