@@ -93,6 +93,14 @@ fn unsupervised_then_weakly_supervised_training() {
     let log = std::fs::read_to_string(unsup.out_dir.join("log.jsonl")).unwrap();
     assert!(log.lines().any(|l| l.contains("\"kind\":\"validation\"")));
     assert_eq!(log.lines().filter(|l| l.contains("\"kind\":\"train\"")).count(), 12);
+    // Every validation has the mean-depth-map baseline beside the constant.
+    for line in log.lines().filter(|l| l.contains("\"kind\":\"validation\"")) {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let (map, constant) =
+            (v["validation"]["mean_map_abs_rel_median_scaled"].as_f64(), v["validation"]["constant_abs_rel_median_scaled"].as_f64());
+        let (map, constant) = (map.expect("the mean map's abs_rel"), constant.unwrap());
+        assert!(map > 0.0 && map < 1.0 && map != constant, "mean map {map}, constant {constant}");
+    }
 
     // Weakly supervised from the unsupervised checkpoint: metric depth, far below the
     // untrained network's error, and median(gt) / median(pred) close to 1.

@@ -110,9 +110,25 @@ pub fn score_mean_map(
     map: &[f32],
     options: &DepthEvalOptions,
 ) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
+    score_mean_map_upto(loader, map, options, 0)
+}
+
+/// [`score_mean_map`] on the batches that hold the first `max_samples` snippets (0:
+/// all), the samples a capped validation scores.
+pub fn score_mean_map_upto(
+    loader: &crate::data::Loader,
+    map: &[f32],
+    options: &DepthEvalOptions,
+    max_samples: usize,
+) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
     let (mut metric, mut scaled) = (Vec::new(), Vec::new());
+    let mut count = 0;
     for batch in loader.epoch(0) {
+        if max_samples > 0 && count >= max_samples {
+            break;
+        }
         let batch = batch?;
+        count += batch.batch_size;
         let (n, hw) = (batch.snippet_len, batch.height * batch.width);
         let Some(gt) = &batch.depth_m else { continue };
         assert_eq!(map.len(), hw, "the mean depth map is not at the loader's size");

@@ -229,6 +229,12 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     // The constant-depth baseline of the validation lines knows the training split's
     // mean depth and nothing else.
     let constant_depth_m = val_set.as_ref().and(train_mean_depth_m);
+    // The mean-depth-map baseline of the validation lines: scored once, on the snippets
+    // every validation scores.
+    let mean_map = match &val_set {
+        Some(_) => crate::eval::mean_depth_map(&train_set, &val_caps, [h, w])?,
+        None => None,
+    };
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
     let half = |on: bool| if on { 0.5 } else { 0.0 };
@@ -248,6 +254,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             eprintln!("note: {} has no val.txt split: validation is skipped", config.data.display());
             None
         }
+    };
+    let mean_map_abs_rel = match (&mean_map, &val_loader) {
+        (Some(map), Some(vl)) => crate::eval::score_mean_map_upto(vl, map, &val_caps, config.max_val_samples)?.1.map(|m| m.abs_rel),
+        _ => None,
     };
 
     let (device, device_name) = config.device.open()?;
@@ -440,7 +450,8 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             } || position.step == total_steps;
             if validate_now && let Some(vl) = &val_loader {
                 let scored = reported_weights(&model, average.as_ref());
-                let v = validate(&scored, vl, &loss_config, &scoring, config.max_val_samples, constant_depth_m, &val_caps)?;
+                let mut v = validate(&scored, vl, &loss_config, &scoring, config.max_val_samples, constant_depth_m, &val_caps)?;
+                v.mean_map_abs_rel_median_scaled = mean_map_abs_rel;
                 match &bar {
                     Some(bar) => bar.println(v.line(position.step)),
                     None => eprintln!("{}", v.line(position.step)),

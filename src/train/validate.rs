@@ -38,6 +38,11 @@ pub struct Validation {
     /// The snippet ATE of predicting no motion.
     #[serde(default)]
     pub zero_motion_ate: Option<f64>,
+    /// The mean-depth-map predictor's median-scaled abs_rel (one map for every frame:
+    /// the training split's per-pixel mean recorded depth, `eval::mean_depth_map`), on
+    /// the same snippets.
+    #[serde(default)]
+    pub mean_map_abs_rel_median_scaled: Option<f64>,
 }
 
 impl Validation {
@@ -63,6 +68,9 @@ impl Validation {
             _ => String::new(),
         };
         s.push_str(&pair("abs_rel (median-scaled)", self.depth_abs_rel_median_scaled, self.constant_abs_rel_median_scaled, 3));
+        if let (Some(m), Some(b)) = (self.depth_abs_rel_median_scaled, self.mean_map_abs_rel_median_scaled) {
+            s.push_str(&format!(" (mean depth map {b:.3}, {:+.0}%)", 100.0 * crate::eval::improvement(m, b)));
+        }
         s.push_str(&pair("RMSE (median-scaled)", self.depth_rmse_median_scaled, self.constant_depth_rmse_median_scaled, 3));
         s.push_str(&pair("RMSE", self.depth_rmse, self.constant_depth_rmse, 3));
         s.push_str(&pair("ATE", self.pose_ate, self.zero_motion_ate, 4).replace("constant", "zero motion"));
@@ -111,5 +119,6 @@ pub fn validate(
         constant_depth_rmse_median_scaled: mean(&scores.constant_median_scaled.iter().map(|m| m.rmse).collect::<Vec<_>>()),
         constant_abs_rel_median_scaled: mean(&scores.constant_median_scaled.iter().map(|m| m.abs_rel).collect::<Vec<_>>()),
         zero_motion_ate: mean(&scores.zero_motion_ate),
+        mean_map_abs_rel_median_scaled: None,
     })
 }
