@@ -66,7 +66,8 @@ pub struct PoseNetConfig {
     /// Frames per snippet N (3 or 5; the paper: 5).
     pub seq_len: usize,
     /// Batch norm after each of the seven convolutions (GeoNet's PoseNet, the default);
-    /// `false` gives SfMLearner's PoseNet, whose convolutions have biases instead.
+    /// `false` gives SfMLearner's PoseNet, whose convolutions have biases instead. No
+    /// effect with the EfficientNet-Lite0 encoder (its batch norms are the encoder's).
     #[serde(default = "super::pose_batch_norm_default")]
     pub batch_norm: bool,
     /// The encoder (GeoNet's by default).
