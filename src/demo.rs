@@ -335,9 +335,10 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     let heldout = SnippetDataset::open(&heldout_data, "val", Some(3))?;
     let loader = Loader::new(heldout, LoaderConfig::in_order(4, None))?;
     let options_eval = DepthEvalOptions::default();
-    let constant = crate::eval::mean_gt_depth(&SnippetDataset::open(&train_data, "train", Some(3))?, &options_eval)?;
-    // The mean-depth-map predictor: the training corridors' per-pixel mean depth.
-    let mean_map = crate::eval::score_mean_map_of(&train_data, 3, &options_eval, [H, W], &loader)?;
+    // The constant's depth and the mean-depth-map predictor (the training corridors'
+    // per-pixel mean depth), from one read of the training split.
+    let (constant, map) = crate::eval::mean_depth_and_map(&SnippetDataset::open(&train_data, "train", Some(3))?, &options_eval, [H, W])?;
+    let mean_map = crate::eval::score_mean_map_if(&loader, map.as_deref(), &options_eval)?;
     let invocation = TrainInvocation { resume: true, progress: options.progress };
     let mut per_seed = Vec::new();
     let mut motion = Vec::new();

@@ -5,8 +5,76 @@ use super::DepthEvalOptions;
 use crate::data::SnippetDataset;
 use crate::error::Result;
 
-/// Snippets [`mean_gt_depth`] reads at most, spread evenly over the split.
+/// Snippets the depth baselines ([`mean_gt_depth`], [`mean_depth_map`]) read at most,
+/// spread evenly over the split.
 const MEAN_DEPTH_SNIPPETS: usize = 200;
+
+/// The recorded depths of the reference frames of up to 200 snippets of a split,
+/// spread evenly over it, restricted to valid pixels (finite, inside the caps
+/// `min_depth_m`..`max_depth_m`): the one pass both depth baselines are computed from.
+struct ReferenceDepths {
+    /// Sum and count over every sampled snippet's valid pixels.
+    sum: f64,
+    count: usize,
+    /// Per-pixel sums and counts over the sampled snippets of the first one's size.
+    pixel_sum: Vec<f64>,
+    pixel_count: Vec<u32>,
+    /// `(height, width)` of those.
+    size: (usize, usize),
+}
+
+impl ReferenceDepths {
+    fn read(dataset: &SnippetDataset, caps: &DepthEvalOptions) -> Result<Self> {
+        let (min_m, max_m) = (caps.min_depth_m, caps.max_depth_m);
+        let n = dataset.len();
+        let take = n.min(MEAN_DEPTH_SNIPPETS);
+        let mut out = Self { sum: 0.0, count: 0, pixel_sum: Vec::new(), pixel_count: Vec::new(), size: (0, 0) };
+        for k in 0..take {
+            let snippet = dataset.load(k * n / take.max(1))?;
+            let Some(depth) = &snippet.depth_m else { continue };
+            let hw = snippet.height * snippet.width;
+            if out.pixel_sum.is_empty() {
+                (out.pixel_sum, out.pixel_count, out.size) = (vec![0.0; hw], vec![0; hw], (snippet.height, snippet.width));
+            }
+            let same_size = (snippet.height, snippet.width) == out.size;
+            let r = snippet.len() / 2;
+            for (i, &d) in depth[r * hw..(r + 1) * hw].iter().enumerate() {
+                let d = d as f64;
+                if d.is_finite() && d > min_m && d < max_m {
+                    out.sum += d;
+                    out.count += 1;
+                    if same_size {
+                        out.pixel_sum[i] += d;
+                        out.pixel_count[i] += 1;
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The mean over every valid pixel read; `None` without one.
+    fn mean(&self) -> Option<f64> {
+        (self.count > 0).then(|| self.sum / self.count as f64)
+    }
+
+    /// The per-pixel mean at `[height, width]` (see [`mean_depth_map`]); `None` without
+    /// a valid pixel.
+    fn map(&self, [height, width]: [usize; 2]) -> Option<Vec<f32>> {
+        let total: u64 = self.pixel_count.iter().map(|&c| c as u64).sum();
+        if total == 0 {
+            return None;
+        }
+        let overall = self.pixel_sum.iter().sum::<f64>() / total as f64;
+        let map: Vec<f32> = self
+            .pixel_sum
+            .iter()
+            .zip(&self.pixel_count)
+            .map(|(s, &c)| if c > 0 { (s / c as f64) as f32 } else { overall as f32 })
+            .collect();
+        Some(crate::data::resize_rgb_area(&map, 1, self.size.1, self.size.0, width, height))
+    }
+}
 
 /// The mean recorded depth (metres) over the valid pixels (finite, inside the caps
 /// `min_depth_m`..`max_depth_m` of `caps`) of the reference frames of up to 200
@@ -14,26 +82,14 @@ const MEAN_DEPTH_SNIPPETS: usize = 200;
 /// is the training split's mean, so that it knows no more than a trained model could.
 /// `None` when no snippet has recorded depth.
 pub fn mean_gt_depth(dataset: &SnippetDataset, caps: &DepthEvalOptions) -> Result<Option<f64>> {
-    let (min_m, max_m) = (caps.min_depth_m, caps.max_depth_m);
-    let n = dataset.len();
-    let take = n.min(MEAN_DEPTH_SNIPPETS);
-    let (mut sum, mut count) = (0.0f64, 0usize);
-    for k in 0..take {
-        let snippet = dataset.load(k * n / take.max(1))?;
-        let Some(depth) = &snippet.depth_m else {
-            continue;
-        };
-        let hw = snippet.height * snippet.width;
-        let r = snippet.len() / 2;
-        for &d in &depth[r * hw..(r + 1) * hw] {
-            let d = d as f64;
-            if d.is_finite() && d > min_m && d < max_m {
-                sum += d;
-                count += 1;
-            }
-        }
-    }
-    Ok((count > 0).then(|| sum / count as f64))
+    Ok(ReferenceDepths::read(dataset, caps)?.mean())
+}
+
+/// [`mean_gt_depth`] and [`mean_depth_map`] of one split from one read of its
+/// snippets.
+pub fn mean_depth_and_map(dataset: &SnippetDataset, caps: &DepthEvalOptions, size: [usize; 2]) -> Result<(Option<f64>, Option<Vec<f32>>)> {
+    let depths = ReferenceDepths::read(dataset, caps)?;
+    Ok((depths.mean(), depths.map(size)))
 }
 
 /// `1 - model / baseline`: the fraction of the baseline's error a model removes
@@ -69,36 +125,8 @@ pub fn constant_depth_for(
 /// mean over all valid pixels. Scored like a model (median-scaled per frame), it is
 /// the room's average layout: a model that does not beat it has not learned depth from
 /// the image. `None` when no snippet has recorded depth.
-pub fn mean_depth_map(dataset: &SnippetDataset, caps: &DepthEvalOptions, [height, width]: [usize; 2]) -> Result<Option<Vec<f32>>> {
-    let n = dataset.len();
-    let take = n.min(MEAN_DEPTH_SNIPPETS);
-    let (mut sum, mut count, mut size) = (Vec::<f64>::new(), Vec::<u32>::new(), (0, 0));
-    for k in 0..take {
-        let snippet = dataset.load(k * n / take.max(1))?;
-        let Some(depth) = &snippet.depth_m else { continue };
-        let hw = snippet.height * snippet.width;
-        if sum.is_empty() {
-            (sum, count, size) = (vec![0.0; hw], vec![0; hw], (snippet.height, snippet.width));
-        }
-        if (snippet.height, snippet.width) != size {
-            continue;
-        }
-        let r = snippet.len() / 2;
-        for (i, &d) in depth[r * hw..(r + 1) * hw].iter().enumerate() {
-            let d = d as f64;
-            if d.is_finite() && d > caps.min_depth_m && d < caps.max_depth_m {
-                sum[i] += d;
-                count[i] += 1;
-            }
-        }
-    }
-    let total: u64 = count.iter().map(|&c| c as u64).sum();
-    if total == 0 {
-        return Ok(None);
-    }
-    let overall = sum.iter().sum::<f64>() / total as f64;
-    let map: Vec<f32> = sum.iter().zip(&count).map(|(s, &c)| if c > 0 { (s / c as f64) as f32 } else { overall as f32 }).collect();
-    Ok(Some(crate::data::resize_rgb_area(&map, 1, size.1, size.0, width, height)))
+pub fn mean_depth_map(dataset: &SnippetDataset, caps: &DepthEvalOptions, size: [usize; 2]) -> Result<Option<Vec<f32>>> {
+    Ok(ReferenceDepths::read(dataset, caps)?.map(size))
 }
 
 /// The mean-depth-map predictor's scores on every reference frame with recorded depth
@@ -155,8 +183,18 @@ pub fn score_mean_map_of(
     size: [usize; 2],
     loader: &crate::data::Loader,
 ) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
-    match mean_map_for(train_data, seq_len, caps, size)? {
-        Some(map) => score_mean_map(loader, &map, caps),
+    score_mean_map_if(loader, mean_map_for(train_data, seq_len, caps, size)?.as_deref(), caps)
+}
+
+/// [`score_mean_map`] of `map` where there is one (the training split had recorded
+/// depth), both `None` otherwise.
+pub fn score_mean_map_if(
+    loader: &crate::data::Loader,
+    map: Option<&[f32]>,
+    caps: &DepthEvalOptions,
+) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
+    match map {
+        Some(map) => score_mean_map(loader, map, caps),
         None => Ok((None, None)),
     }
 }

@@ -9,8 +9,8 @@ mod snippets;
 mod trajectory;
 
 pub use baseline::{
-    constant_depth_for, improvement, mean_depth_map, mean_gt_depth, mean_map_for, mean_map_summary, score_mean_map, score_mean_map_of,
-    score_mean_map_upto,
+    constant_depth_for, improvement, mean_depth_and_map, mean_depth_map, mean_gt_depth, mean_map_for, mean_map_summary, score_mean_map,
+    score_mean_map_if, score_mean_map_of, score_mean_map_upto,
 };
 pub use depth_metrics::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metrics};
 pub(crate) use depth_metrics::{median, upper_median};

@@ -317,12 +317,12 @@ pub fn run_experiment(
         return Err(Error::format(test_data.join(format!("{split}.txt")), "the test split is empty"));
     }
     let loader = Loader::new(test, LoaderConfig::in_order(4, Some((recipe.height, recipe.width))))?;
-    let constant =
-        crate::eval::mean_gt_depth(&SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?, &DepthEvalOptions::default())?;
-    // The mean-depth-map predictor: the training frames' per-pixel mean depth for every
-    // test frame, scored once (it does not depend on the models).
-    let mean_map_scores =
-        crate::eval::score_mean_map_of(train_data, recipe.seq_len, &DepthEvalOptions::default(), [recipe.height, recipe.width], &loader)?;
+    // The constant's depth and the mean-depth-map predictor (the training frames'
+    // per-pixel mean depth for every test frame), from one read of the training split;
+    // the map is scored once (it does not depend on the models).
+    let train_split = SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?;
+    let (constant, map) = crate::eval::mean_depth_and_map(&train_split, &DepthEvalOptions::default(), [recipe.height, recipe.width])?;
+    let mean_map_scores = crate::eval::score_mean_map_if(&loader, map.as_deref(), &DepthEvalOptions::default())?;
     if mean_map_scores.1.is_none() {
         eprintln!("note: the training recording has no recorded depth: no mean-depth-map baseline");
     }

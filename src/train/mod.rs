@@ -210,11 +210,13 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let val_set = SnippetDataset::open(&config.data, "val", Some(n)).ok().filter(|d| !d.is_empty());
     let val_caps = validation_caps(config, &train_set);
     let supervised = config.mode == TrainMode::Wsup && config.loss.supervision_weight > 0.0;
-    // Read (up to 200 snippets) only where it is used: the validation lines' constant
-    // baseline, and the check that weak supervision has depth to learn from.
-    let train_mean_depth_m = match val_set.is_some() || supervised {
-        true => crate::eval::mean_gt_depth(&train_set, &val_caps)?,
-        false => None,
+    // Read (up to 200 snippets, once) only where used: the validation lines' constant
+    // and mean-depth-map baselines, and the check that weak supervision has depth to
+    // learn from.
+    let (train_mean_depth_m, mean_map) = match (&val_set, supervised) {
+        (Some(_), _) => crate::eval::mean_depth_and_map(&train_set, &val_caps, [h, w])?,
+        (None, true) => (crate::eval::mean_gt_depth(&train_set, &val_caps)?, None),
+        (None, false) => (None, None),
     };
     if supervised && train_mean_depth_m.is_none() {
         return Err(Error::format(
@@ -229,12 +231,6 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     // The constant-depth baseline of the validation lines knows the training split's
     // mean depth and nothing else.
     let constant_depth_m = val_set.as_ref().and(train_mean_depth_m);
-    // The mean-depth-map baseline of the validation lines: scored once, on the snippets
-    // every validation scores.
-    let mean_map = match &val_set {
-        Some(_) => crate::eval::mean_depth_map(&train_set, &val_caps, [h, w])?,
-        None => None,
-    };
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
     let half = |on: bool| if on { 0.5 } else { 0.0 };
@@ -255,6 +251,8 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             None
         }
     };
+    // The mean-depth-map baseline of the validation lines: scored once, on the snippets
+    // every validation scores.
     let mean_map_abs_rel = match (&mean_map, &val_loader) {
         (Some(map), Some(vl)) => crate::eval::score_mean_map_upto(vl, map, &val_caps, config.max_val_samples)?.1.map(|m| m.abs_rel),
         _ => None,
