@@ -31,17 +31,7 @@ fn dataset(dir: &Path, frames: usize, stride: usize) -> PathBuf {
 }
 
 fn fit_options(target: FitTarget, steps: u64) -> FitOptions {
-    FitOptions {
-        steps,
-        lr: 1e-3,
-        target,
-        loss: LossConfig::default(),
-        record_every: 10,
-        pose_refine_iterations: 0,
-        pose_batch_norm: true,
-        pose_encoder: Default::default(),
-        imagenet: None,
-    }
+    FitOptions { record_every: 10, ..FitOptions::new(target, steps) }
 }
 
 #[test]
@@ -145,4 +135,28 @@ fn the_direct_pose_search_recovers_the_motion_and_refines_posenet() {
     // DepthNet is not trained (pose-only); PoseNet learns (its translation from the
     // photometric loss, its rotation from the teacher term).
     assert!(p.records.iter().all(|r| r.grad_norms[0] == 0.0 && r.grad_norms[2] > 0.0), "{}", p.summary());
+}
+
+/// `diagnose fit`'s optimiser and augmentation options reach the optimiser and the
+/// loader: a huge Adam epsilon stalls the fit of one snippet that the default's fits, a
+/// warm-up over every step fits less of it, and augmenting changes the training batches.
+#[test]
+fn fit_options_reach_the_optimiser_and_the_loader() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 40, 4);
+    let one = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, 0).unwrap();
+    let fast = FitOptions { lr: 1e-2, ..fit_options(FitTarget::PoseOnly, 40) };
+    let base = one(fast.clone());
+    let stalled = one(FitOptions { adam_epsilon: 1e3, ..fast.clone() });
+    let warm = one(FitOptions { warmup_steps: 40, ..fast });
+    // Measured: 0.956, 0.99999 and 0.970.
+    assert!(base.photometric_ratio() < 0.97, "{}", base.summary());
+    assert!(stalled.photometric_ratio() > 0.9999, "{}", stalled.summary());
+    assert!(warm.photometric_ratio() > base.photometric_ratio(), "{} {}", warm.summary(), base.summary());
+    let split = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &options, 0).unwrap();
+    let plain = split(fit_options(FitTarget::PoseOnly, 3));
+    let augment = Some(indoor_geonet::data::Augmentation::default());
+    let augmented = split(FitOptions { augment, ..fit_options(FitTarget::PoseOnly, 3) });
+    assert_ne!(plain.records[0].photometric, augmented.records[0].photometric);
+    assert!(augmented.records.iter().all(|r| r.photometric.is_finite()));
 }

@@ -23,7 +23,9 @@ pub struct CommonArgs {
     pub data: PathBuf,
     /// Loss options as in `train`'s configuration, e.g. `--set loss.smoothness_normalised=true`
     /// (repeatable; only `loss.*` keys matter here, and for `fit` also
-    /// `model.pose_batch_norm`, `model.pose_encoder` and `imagenet`).
+    /// `model.pose_batch_norm`, `model.pose_encoder`, `model.pose_output_scale`,
+    /// `imagenet`, `optim.epsilon`, `optim.warmup_steps`, `augment`, `flip`, `reverse` and
+    /// `rotate_deg`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Also write the result as JSON to this file.
@@ -165,6 +167,10 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
                 pose_batch_norm: train_config.model.pose_batch_norm,
                 pose_encoder: train_config.model.pose_encoder,
                 imagenet: train_config.imagenet.clone(),
+                pose_output_scale: train_config.model.pose_output_scale,
+                augment: train_config.augmentation(),
+                adam_epsilon: train_config.optim.epsilon,
+                warmup_steps: train_config.optim.warmup_steps,
                 loss: train_config.loss,
                 record_every: (steps / 10).max(1),
                 pose_refine_iterations: *pose_refine,

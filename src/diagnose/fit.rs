@@ -49,6 +49,39 @@ pub struct FitOptions {
     pub pose_encoder: crate::model::PoseEncoderKind,
     /// ImageNet weights imported into the fresh model ([`crate::model::import_imagenet`]).
     pub imagenet: Option<std::path::PathBuf>,
+    /// The factor on PoseNet's raw output ([`crate::model::ModelConfig::pose_output_scale`]).
+    pub pose_output_scale: f64,
+    /// Augmentation of the training split's snippets (`train`'s `augment`, `flip`,
+    /// `reverse`, `rotate_deg`: [`crate::train::TrainConfig::augmentation`]); `None`
+    /// trains on them as stored. Not applied with `--snippet`.
+    pub augment: Option<crate::data::Augmentation>,
+    /// Adam's epsilon (`optim.epsilon`; PyTorch's 1e-8).
+    pub adam_epsilon: f64,
+    /// Steps of a linear learning-rate warm-up from `lr / warmup_steps` (`optim.warmup_steps`; 0 = none).
+    pub warmup_steps: u64,
+}
+
+impl FitOptions {
+    /// `steps` steps of `target` at lr 1e-3 with the paper's loss and model (GeoNet's
+    /// PoseNet, output scale 0.01, no refinement), no augmentation, Adam's epsilon 1e-8,
+    /// no warm-up, a record every tenth of the steps.
+    pub fn new(target: FitTarget, steps: u64) -> Self {
+        Self {
+            steps,
+            lr: 1e-3,
+            target,
+            loss: LossConfig::default(),
+            record_every: (steps / 10).max(1),
+            pose_refine_iterations: 0,
+            pose_batch_norm: true,
+            pose_encoder: Default::default(),
+            imagenet: None,
+            pose_output_scale: crate::model::POSE_OUTPUT_SCALE,
+            augment: None,
+            adam_epsilon: 1e-8,
+            warmup_steps: 0,
+        }
+    }
 }
 
 /// One recorded step.
@@ -65,8 +98,9 @@ pub struct FitRecord {
 }
 
 /// Trains `model` (on an autodiff `device`) for `options.steps` steps on the batches
-/// `next_batch(step)` gives (step counted from 0), with Adam (beta 0.9 / 0.999, eps
-/// 1e-8). Batches need recorded poses (depth-only) or depth (pose-only).
+/// `next_batch(step)` gives (step counted from 0), with Adam (beta 0.9 / 0.999, epsilon
+/// `options.adam_epsilon`) at `options.lr` after the warm-up. Batches need recorded
+/// poses (depth-only) or depth (pose-only).
 pub fn fit(
     model: GeoNetModel,
     next_batch: &mut dyn FnMut(u64) -> Result<Batch>,
@@ -75,7 +109,8 @@ pub fn fit(
 ) -> Result<(GeoNetModel, Vec<FitRecord>)> {
     let mut loss = options.loss.clone();
     loss.supervision_weight = 0.0;
-    let mut optim = FusedAdam::new(0.9, 0.999, 1e-8).init();
+    let mut optim = FusedAdam::new(0.9, 0.999, options.adam_epsilon as f32).init();
+    let schedule = crate::train::OptimConfig { lr: options.lr, warmup_steps: options.warmup_steps, ..Default::default() };
     let mut model = model;
     let mut records = Vec::new();
     for step in 0..options.steps {
@@ -108,7 +143,7 @@ pub fn fit(
         if step == 0 || (step + 1) % options.record_every.max(1) == 0 || step + 1 == options.steps {
             records.push(FitRecord { step: step + 1, photometric, total, grad_norms });
         }
-        model = optim.step(options.lr, model, grads);
+        model = optim.step(schedule.lr_at(step + 1, options.steps), model, grads);
     }
     Ok((model, records))
 }

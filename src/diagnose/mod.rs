@@ -21,8 +21,8 @@ use burn::tensor::Device;
 
 use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
-use crate::eval::{BatchScores, DepthEvalOptions, SnippetEvaluation, score_batch};
-use crate::infer::{SnippetBatch, predict};
+use crate::eval::{DepthEvalOptions, SnippetEvaluation};
+use crate::infer::predict;
 use crate::model::{EncoderKind, GeoNetModel, ModelConfig};
 
 /// What a diagnostic fit left: its record and the scores after it, with the trivial
@@ -155,6 +155,7 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     config.pose_refine_iterations = options.pose_refine_iterations;
     config.pose_batch_norm = options.pose_batch_norm;
     config.pose_encoder = options.pose_encoder;
+    config.pose_output_scale = options.pose_output_scale;
     config.validate()?;
     let device = Device::flex().autodiff();
     device.seed(seed);
@@ -177,15 +178,13 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
             let batch = loader.load_batch(0, *index)?;
             let id = batch.ids.first().map(|(s, i)| format!("{s}/{i}")).unwrap_or_default();
             let (model, records) = fit(model, &mut |_| Ok(batch.clone()), options, &device)?;
-            let model = model.valid();
-            let tb = SnippetBatch::from_batch(&batch, true, &scoring);
-            let scores = score_batch(&predict(&model, &tb.frames), &batch, &DepthEvalOptions::default(), constant);
+            let scores = score_fit(&train_set.subset(&[*index]), &model.valid(), options.target, constant, &scoring)?;
             Ok(FitReport {
                 target: options.target,
                 trained_on: id.clone(),
                 steps: options.steps,
                 records,
-                scores: summary(&scores, constant),
+                scores,
                 scored_on: id,
                 train_scores: None,
                 posenet_alone: None,
@@ -195,6 +194,7 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
         FitData::TrainSplit(batch_size) => {
             let mut lc = LoaderConfig::new(*batch_size);
             lc.seed = seed;
+            lc.augment = options.augment.clone();
             let loader = Loader::new(train_set.clone(), lc)?;
             let per_epoch = loader.batches_per_epoch().max(1) as u64;
             let (model, records) =
@@ -205,27 +205,7 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
             let eval_set = val.unwrap_or_else(|| train_set.clone());
             let model = model.valid();
             let target = options.target;
-            // Pose-only trains with the recorded depth in DepthNet's place, and is scored
-            // with it too (the untrained DepthNet's depth would blur PoseNet's view
-            // synthesis).
-            let score = |set: &SnippetDataset, model: &GeoNetModel| -> Result<SnippetEvaluation> {
-                let loader = Loader::new(set.clone(), LoaderConfig::in_order(4, None))?;
-                crate::eval::evaluate_predictions(
-                    &loader,
-                    &DepthEvalOptions::default(),
-                    constant,
-                    &scoring,
-                    &mut |batch, tb| {
-                        let mut p = predict(model, &tb.frames);
-                        if target == FitTarget::PoseOnly {
-                            p.disps = disparity_pyramid(batch, DepthVariant::GroundTruth, 1, &scoring)
-                                .ok_or_else(|| Error::invalid(ground_truth::first_id(batch), "pose-only scoring needs recorded depth"))?;
-                        }
-                        Ok(crate::infer::refined_as_asked(model, p, tb))
-                    },
-                    &mut |_, _| Ok(()),
-                )
-            };
+            let score = |set: &SnippetDataset, model: &GeoNetModel| score_fit(set, model, target, constant, &scoring);
             // The training split too (up to 64 snippets spread over it): a PoseNet that
             // scores well there and not on the validation split memorised.
             let picked: Vec<usize> = (0..train_set.len().min(64)).map(|k| k * train_set.len() / train_set.len().min(64)).collect();
@@ -248,8 +228,30 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     }
 }
 
-fn summary(scores: &BatchScores, constant: Option<f64>) -> SnippetEvaluation {
-    let mut e = SnippetEvaluation::from_scores(scores);
-    e.constant_depth_m = constant;
-    e
+/// Scores a fitted `model` on `set` as the evaluation scores a model, except that
+/// pose-only fits, trained with the recorded depth in DepthNet's place, are scored with
+/// it too (the untrained DepthNet's depth would blur PoseNet's view synthesis).
+fn score_fit(
+    set: &SnippetDataset,
+    model: &GeoNetModel,
+    target: FitTarget,
+    constant: Option<f64>,
+    device: &Device,
+) -> Result<SnippetEvaluation> {
+    let loader = Loader::new(set.clone(), LoaderConfig::in_order(4, None))?;
+    crate::eval::evaluate_predictions(
+        &loader,
+        &DepthEvalOptions::default(),
+        constant,
+        device,
+        &mut |batch, tb| {
+            let mut p = predict(model, &tb.frames);
+            if target == FitTarget::PoseOnly {
+                p.disps = disparity_pyramid(batch, DepthVariant::GroundTruth, 1, device)
+                    .ok_or_else(|| Error::invalid(ground_truth::first_id(batch), "pose-only scoring needs recorded depth"))?;
+            }
+            Ok(crate::infer::refined_as_asked(model, p, tb))
+        },
+        &mut |_, _| Ok(()),
+    )
 }

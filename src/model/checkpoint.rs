@@ -160,6 +160,12 @@ fn diff_values(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: 
                     None => out.push(format!("{key}: expected {va}, missing")),
                 }
             }
+            // Fields left out when at their defaults (e.g. `pose_encoder`) are missing
+            // from the expected side only.
+            for (k, vb) in y.iter().filter(|(k, _)| !x.contains_key(*k)) {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                out.push(format!("{key}: expected the default, checkpoint has {vb}"));
+            }
         }
         _ if a != b => out.push(format!("{prefix}: expected {a}, checkpoint has {b}")),
         _ => {}

@@ -33,9 +33,11 @@ pub const LITE_BN_EPSILON: f64 = 1e-3;
 /// Batch-norm momentum in PyTorch's sense (TensorFlow's decay 0.99).
 pub const LITE_BN_MOMENTUM: f64 = 0.01;
 
-/// How the stride-2 convolutions pad: TensorFlow's static "same" (nothing before, the
-/// remainder after: what the ImageNet weights were trained with, see
-/// `docs/training.md`) or symmetric `k / 2` on both sides. Stride-1 convolutions pad
+/// How the stride-2 convolutions pad: TensorFlow's static "same" (the total padding
+/// `max((ceil(n / 2) - 1) * 2 + k - n, 0)` split with the smaller half before, e.g.
+/// 0 before and 1 after for a 3x3 on an even side, 1 and 2 for a 5x5 on 18: what the
+/// ImageNet weights were trained with, see `docs/training.md`) or symmetric `k / 2` on
+/// both sides. Stride-1 convolutions pad
 /// `k / 2` either way (the two agree there).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]

@@ -56,6 +56,18 @@ pub struct ModelConfig {
     /// before the field existed read as GeoNet's.
     #[serde(default, skip_serializing_if = "is_geonet_pose")]
     pub pose_encoder: PoseEncoderKind,
+    /// The factor on PoseNet's raw output ([`PoseNet::output_scale`]; GeoNet's 0.01 by
+    /// default). Checkpoints written before the field existed read as 0.01.
+    #[serde(default = "pose_output_scale_default", skip_serializing_if = "is_default_pose_output_scale")]
+    pub pose_output_scale: f64,
+}
+
+fn pose_output_scale_default() -> f64 {
+    POSE_OUTPUT_SCALE
+}
+
+fn is_default_pose_output_scale(scale: &f64) -> bool {
+    *scale == POSE_OUTPUT_SCALE
 }
 
 fn is_geonet_pose(kind: &PoseEncoderKind) -> bool {
@@ -77,6 +89,7 @@ impl ModelConfig {
             pose_batch_norm: true,
             pose_refine_iterations: 0,
             pose_encoder: PoseEncoderKind::Geonet,
+            pose_output_scale: POSE_OUTPUT_SCALE,
         }
     }
 
@@ -86,6 +99,12 @@ impl ModelConfig {
     /// exact only when 8 divides both: at W = 250 the coarsest scale would be 31 pixels
     /// wide with K scaled for 31.25, a 0.8% focal error, at H = 34 6%).
     pub fn validate(&self) -> crate::Result<()> {
+        if !(self.pose_output_scale.is_finite() && self.pose_output_scale > 0.0) {
+            return Err(crate::Error::invalid(
+                "pose_output_scale",
+                format!("must be a positive number (GeoNet's is 0.01), found {}", self.pose_output_scale),
+            ));
+        }
         if self.seq_len != 3 && self.seq_len != 5 {
             return Err(crate::Error::invalid("seq_len", format!("must be 3 or 5, found {}", self.seq_len)));
         }
@@ -116,7 +135,8 @@ impl ModelConfig {
             depth: self.depth.init(device),
             pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm, encoder: self.pose_encoder }
                 .init(device)
-                .with_refinement(self.pose_refine_iterations),
+                .with_refinement(self.pose_refine_iterations)
+                .with_output_scale(self.pose_output_scale),
         }
     }
 }

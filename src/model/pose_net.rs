@@ -13,7 +13,8 @@ use super::layers::{ConvBnRelu, conv, conv2d};
 pub const POSE_CHANNELS: [usize; 7] = [16, 32, 64, 128, 256, 256, 256];
 /// Kernel sizes of PoseNet's seven convolutions (GeoNet).
 pub const POSE_KERNELS: [usize; 7] = [7, 5, 3, 3, 3, 3, 3];
-/// The scale applied to PoseNet's raw output (GeoNet: 0.01), keeping initial poses small.
+/// The scale applied to PoseNet's raw output by default (GeoNet: 0.01), keeping
+/// initial poses small ([`PoseNet::output_scale`]).
 pub const POSE_OUTPUT_SCALE: f64 = 0.01;
 
 /// Which encoder PoseNet uses.
@@ -97,6 +98,7 @@ impl PoseNetConfig {
                 pred: conv(w, outputs, 1, 1, true, device),
                 seq_len: self.seq_len,
                 refine_iterations: 0,
+                output_scale: POSE_OUTPUT_SCALE,
             };
         }
         let mut channels = 3 * self.seq_len;
@@ -113,7 +115,14 @@ impl PoseNetConfig {
                 unit
             })
             .collect();
-        PoseNet { convs, lite: None, pred: conv(channels, outputs, 1, 1, true, device), seq_len: self.seq_len, refine_iterations: 0 }
+        PoseNet {
+            convs,
+            lite: None,
+            pred: conv(channels, outputs, 1, 1, true, device),
+            seq_len: self.seq_len,
+            refine_iterations: 0,
+            output_scale: POSE_OUTPUT_SCALE,
+        }
     }
 }
 
@@ -160,6 +169,10 @@ pub struct PoseNet {
     /// ([`crate::infer::predict_batch`]); 0 = the network's poses as they are. Not a
     /// weight: it comes from [`super::ModelConfig::pose_refine_iterations`].
     pub refine_iterations: usize,
+    /// The factor on the prediction's spatial mean (GeoNet: 0.01, [`POSE_OUTPUT_SCALE`]):
+    /// pose vector components per unit of the last convolution's output. Not a weight:
+    /// it comes from [`super::ModelConfig::pose_output_scale`].
+    pub output_scale: f64,
 }
 
 impl PoseNet {
@@ -188,7 +201,7 @@ impl PoseNet {
             None => self.convs.iter().fold(snippet, |x, unit| unit.forward(x)),
         };
         let x = conv2d(&self.pred, x);
-        x.mean_dims(&[2, 3]).reshape([batch, self.seq_len - 1, 6]).mul_scalar(POSE_OUTPUT_SCALE)
+        x.mean_dims(&[2, 3]).reshape([batch, self.seq_len - 1, 6]).mul_scalar(self.output_scale)
     }
 
     /// Calls `trace(name, output)` after every layer, for `model summary`.
@@ -218,6 +231,7 @@ impl PoseNet {
             pred: self.pred.clone(),
             seq_len: self.seq_len,
             refine_iterations: self.refine_iterations,
+            output_scale: self.output_scale,
         }
     }
 
@@ -225,6 +239,13 @@ impl PoseNet {
     /// direct search ([`PoseNet::refine_iterations`]; 0 = none).
     pub fn with_refinement(mut self, iterations: usize) -> Self {
         self.refine_iterations = iterations;
+        self
+    }
+
+    /// The same network with its output multiplied by `scale` instead
+    /// ([`PoseNet::output_scale`]).
+    pub fn with_output_scale(mut self, scale: f64) -> Self {
+        self.output_scale = scale;
         self
     }
 }

@@ -474,3 +474,33 @@ fn configs_written_before_the_pose_batch_norm_switch_read_as_geonets() {
     assert_eq!(back, small_config());
     assert!(back.pose_batch_norm);
 }
+
+#[test]
+fn pose_output_scale_multiplies_the_poses_and_round_trips() {
+    let dev = cpu();
+    let config = small_config();
+    let model = config.init(&dev).valid();
+    let s = Tensor::cat(vec![random_images(2, 64, 96), random_images(2, 64, 96), random_images(2, 64, 96)], 1);
+    let base = to_vec(model.pose.forward_stacked(s.clone()));
+    let scaled = to_vec(model.pose.clone().with_output_scale(0.1).forward_stacked(s.clone()));
+    assert!(base.iter().any(|v| v.abs() > 1e-6));
+    assert_close_slices(&scaled, &base.iter().map(|v| v * 10.0).collect::<Vec<_>>(), 1e-5);
+    // The default is left out of the saved config (older checkpoints read as 0.01), any
+    // other value is kept, and a run expecting the default refuses it by name.
+    let json = serde_json::to_value(&config).unwrap();
+    assert!(json.get("pose_output_scale").is_none());
+    let other = ModelConfig { pose_output_scale: 0.1, ..config.clone() };
+    let back: ModelConfig = serde_json::from_value(serde_json::to_value(&other).unwrap()).unwrap();
+    assert_eq!(back.pose_output_scale, 0.1);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    save_checkpoint(&path, &other.init(&dev), &CheckpointMeta::new(other.clone(), "unsup", 2)).unwrap();
+    let (loaded, _) = load_checkpoint(&path, &dev, Some(&other)).unwrap();
+    assert_eq!(loaded.pose.output_scale, 0.1);
+    let e = load_checkpoint(&path, &dev, Some(&config)).unwrap_err().to_string();
+    assert!(e.contains("pose_output_scale"), "{e}");
+    for bad in [0.0, -0.01, f64::NAN] {
+        let e = ModelConfig { pose_output_scale: bad, ..config.clone() }.validate().unwrap_err().to_string();
+        assert!(e.contains("pose_output_scale"), "{e}");
+    }
+}

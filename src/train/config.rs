@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::Rectification;
+use crate::data::{Augmentation, Rectification};
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
@@ -162,15 +162,18 @@ pub struct ModelOptions {
     /// PoseNet's encoder: `geonet` (the paper's) or `efficientnet-lite0` (Monodepth2's
     /// stacked-frame ImageNet encoder; see [`crate::model::PoseEncoderKind`]).
     pub pose_encoder: PoseEncoderKind,
+    /// The factor on PoseNet's raw output (GeoNet: 0.01): see
+    /// [`ModelConfig::pose_output_scale`].
+    pub pose_output_scale: f64,
 }
 
 impl Default for ModelOptions {
     /// The paper's model ([`ModelConfig::new`] with ResNet-50), the one place its
     /// defaults are written.
     fn default() -> Self {
-        let ModelConfig { depth, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder } =
+        let ModelConfig { depth, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder, pose_output_scale } =
             ModelConfig::new(EncoderKind::Resnet50);
-        Self { encoder: depth.encoder, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder }
+        Self { encoder: depth.encoder, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder, pose_output_scale }
     }
 }
 
@@ -184,6 +187,7 @@ impl ModelOptions {
         c.pose_batch_norm = self.pose_batch_norm;
         c.pose_refine_iterations = self.pose_refine_iterations;
         c.pose_encoder = self.pose_encoder;
+        c.pose_output_scale = self.pose_output_scale;
         c
     }
 }
@@ -315,6 +319,17 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The training loader's augmentation that `augment`, `flip`, `reverse` and
+    /// `rotate_deg` ask for (GeoNet's with `augment`, each other switch alone without
+    /// it; mirror and reversal with probability 0.5), or `None` when all are off.
+    pub fn augmentation(&self) -> Option<Augmentation> {
+        let half = |on: bool| if on { 0.5 } else { 0.0 };
+        (self.augment || self.flip || self.reverse || self.rotate_deg > 0.0).then(|| {
+            let base = if self.augment { Augmentation::default() } else { Augmentation::identity() };
+            Augmentation { flip_prob: half(self.flip), reverse_prob: half(self.reverse), rotate_deg: self.rotate_deg, ..base }
+        })
+    }
+
     /// Reads a TOML file (missing fields take their defaults), then applies `key=value`
     /// overrides (dotted keys, TOML values; bare words are taken as strings).
     /// Errors name the file and line of a bad field (type, unknown key), or the

@@ -34,7 +34,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use serde_json::json;
 
-use crate::data::{Augmentation, Loader, LoaderConfig, SnippetDataset};
+use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
 use crate::model::{CheckpointMeta, GeoNetModel, Precision, import_imagenet, load_checkpoint, load_checkpoint_any_size, save_checkpoint};
@@ -233,11 +233,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let constant_depth_m = val_set.as_ref().and(train_mean_depth_m);
     let mut loader_config = LoaderConfig::new(config.batch_size);
     loader_config.seed = config.seed;
-    let half = |on: bool| if on { 0.5 } else { 0.0 };
-    loader_config.augment = (config.augment || config.flip || config.reverse || config.rotate_deg > 0.0).then(|| {
-        let base = if config.augment { Augmentation::default() } else { Augmentation::identity() };
-        Augmentation { flip_prob: half(config.flip), reverse_prob: half(config.reverse), rotate_deg: config.rotate_deg, ..base }
-    });
+    loader_config.augment = config.augmentation();
     loader_config.resize_to = Some((h, w));
     loader_config.rectify = config.rectify;
     let loader = Loader::new(train_set, loader_config.clone())?;

@@ -11,7 +11,7 @@ use crate::model::depth_net::{IMAGENET_MEAN, IMAGENET_STD};
 use crate::model::efficientnet::{LITE0_TAPS, LiteEncoder};
 use crate::model::layers::ConvBnRelu;
 use crate::model::resnet::{Block, ResNetEncoder};
-use crate::model::{DepthNet, ModelConfig, POSE_OUTPUT_SCALE, PoseNet};
+use crate::model::{DepthNet, ModelConfig, PoseNet};
 
 /// `conv`, then a ReLU.
 fn conv_relu(g: &mut GraphBuilder, hint: &str, conv: &Conv2d, x: &Value) -> Value {
@@ -176,7 +176,7 @@ pub fn pose_graph(net: &PoseNet, config: &ModelConfig) -> GraphProto {
     let x = g.conv("pred", &net.pred, &x);
     let x = g.spatial_mean(&x);
     let x = g.reshape(&x, &[n - 1, 6]);
-    let pose = g.with_constant("Mul", &x, &[1], &[POSE_OUTPUT_SCALE as f32]);
+    let pose = g.with_constant("Mul", &x, &[1], &[net.output_scale as f32]);
     g.output(&pose, "pose");
     g.finish("pose_net", "PoseNet (GeoNet layout), batch norms folded")
 }
