@@ -126,6 +126,32 @@ mod tests {
     ];
 
     #[test]
+    fn euler_angles_and_axis_angle_agree_at_small_turns() {
+        // Issue 38 asks whether GeoNet's Euler angles against an axis-angle vector could
+        // be why PoseNet misreads turns. Both read a vector v as a rotation whose
+        // derivative at zero is the identity; they differ at second order, by at most
+        // 0.14 degree for components within 3 degrees (about 0.14 = |v|^2 / 2 terms), and
+        // by a median 0.025 degree at the 7-Scenes recipe's neighbour turns (median 2.5
+        // degrees; docs/diagnostics.md item 30): far below PoseNet's 1.8-degree errors.
+        let mut largest: f64 = 0.0;
+        let grid: Vec<f64> = (-6..=6).map(|k| (k as f64 * 0.5).to_radians()).collect();
+        for &a in &grid {
+            for &b in &grid {
+                for &c in &grid {
+                    let euler = euler_to_rotation(a, b, c);
+                    let axis_angle = nalgebra::Rotation3::new(Vector3::new(a, b, c)).into_inner();
+                    let between = nalgebra::Rotation3::from_matrix_unchecked(axis_angle.transpose() * euler).angle();
+                    largest = largest.max(between.to_degrees());
+                }
+            }
+        }
+        assert!((0.10..0.15).contains(&largest), "largest difference {largest} degrees");
+        // One axis at a time the two are the same rotation.
+        let one = euler_to_rotation(0.0, 0.05, 0.0);
+        assert!((one - nalgebra::Rotation3::new(Vector3::new(0.0, 0.05, 0.0)).into_inner()).norm() < 1e-12);
+    }
+
+    #[test]
     fn elementary_rotations_are_right_handed() {
         // Rz(90 deg) maps the x axis to the y axis.
         let r = euler_to_rotation(0.0, 0.0, PI / 2.0);
