@@ -34,11 +34,13 @@ CASES = [
     "depth_infer_resnet50_b4_bf16",
     "depth_infer_tiny_b1_bf16",
     "depth_infer_tiny_b4_bf16",
+    "depth_infer_lite0_b1",
     "loss_layer_fwd_bwd",
     "train_step_resnet50_n5_b4",
     "train_step_tiny_n3_b4",
     "train_step_resnet50_n5_b4_bf16",
     "train_step_tiny_n3_b4_bf16",
+    "train_step_lite0_n3_b4",
     "adam_step_resnet50_n5",
 ]
 DATA_CASE = "data_loading"
@@ -80,6 +82,17 @@ def worker_peak_mib(loader):
     return best
 
 
+def case_model(case: str):
+    """src/bench.rs case_model: (encoder, N, pose encoder) of a depth_infer_* or train_step_*
+    case: ResNet-50 with N = 5, the tiny encoder with N = 3, or EfficientNet-Lite0 for
+    DepthNet and PoseNet with N = 3."""
+    if "resnet50" in case:
+        return "resnet50", 5, "geonet"
+    if "lite0" in case:
+        return "efficientnet-lite0", 3, "efficientnet-lite0"
+    return "tiny", 3, "geonet"
+
+
 def timed(iterations: int, f):
     f()
     t = []
@@ -91,9 +104,20 @@ def timed(iterations: int, f):
     return t[len(t) // 2]
 
 
+def conv_backward_flop(grad_out_shape, x_shape, w_shape, _bias, _stride, _padding, _dilation, transposed, _output_padding, _groups,
+                       output_mask, out_shape=None, **kwargs) -> int:
+    """The products of aten.convolution_backward: the input gradient and the weight gradient
+    each as many as the forward. PyTorch's own formula counts the weight gradient of a
+    grouped convolution as if it were not grouped (`groups` times too many: up to 1152x for
+    EfficientNet-Lite0's depthwise convolutions); for groups = 1 both give the same count."""
+    from torch.utils.flop_counter import conv_flop_count
+    return conv_flop_count(x_shape, w_shape, grad_out_shape, transposed) * (int(output_mask[0]) + int(output_mask[1]))
+
+
 def count_gflop(f) -> float:
+    import torch
     from torch.utils.flop_counter import FlopCounterMode
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False, custom_mapping={torch.ops.aten.convolution_backward: conv_backward_flop}) as counter:
         f()
     return counter.get_total_flops() / 1e9
 
@@ -109,12 +133,13 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
     # Resident memory of the interpreter with torch imported, before the case builds anything.
     extra = {"import_rss_mib": rss_mib()}
     if case.startswith("depth_infer_"):
-        encoder = "resnet50" if "resnet50" in case else "tiny"
+        encoder, n, pose_encoder = case_model(case)
         b = 4 if "_b4" in case else 1
         # `_bf16`: CPU autocast to bfloat16 (convolutions in bf16 through oneDNN, on AMX
         # where the CPU has it), the counterpart of `predict --precision bf16`.
         bf16 = case.endswith("_bf16")
-        model = g.GeoNetModel(encoder, 5, H, W).eval()
+        # Both networks built (and folded) as the Rust case does; only DepthNet runs.
+        model = g.GeoNetModel(encoder, n, H, W, pose_encoder=pose_encoder).eval()
         if fold_bn:
             model.fold_()
         x = torch.rand(b, 3, H, W) * 2.0 - 1.0
@@ -147,11 +172,11 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
         peak = peak_mib()
         gflop = count_gflop(step)
     elif case in ("train_step_resnet50_n5_b4", "train_step_tiny_n3_b4", "train_step_resnet50_n5_b4_bf16",
-                  "train_step_tiny_n3_b4_bf16"):
-        encoder, n = ("resnet50", 5) if "resnet50" in case else ("tiny", 3)
+                  "train_step_tiny_n3_b4_bf16", "train_step_lite0_n3_b4"):
+        encoder, n, pose_encoder = case_model(case)
         bf16 = case.endswith("_bf16")
         extra["autocast_bf16"] = bf16
-        model = g.GeoNetModel(encoder, n, H, W).train()
+        model = g.GeoNetModel(encoder, n, H, W, pose_encoder=pose_encoder).train()
         optim = g.make_adam(model, 2e-4, adam_impl)
         extra["adam"] = adam_impl
         frames, k_full = g.snippet_batch(n, 4, H, W)

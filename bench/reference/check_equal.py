@@ -3,10 +3,11 @@
 
     python check_equal.py [--bin target/release/indoor-geonet] [--counts-only] [--work DIR]
 
-1. counts: for several configurations, the totals and every row (name, output shape,
-   parameters) of `indoor-geonet model summary` against the PyTorch model; the paper
-   model's totals also against the fixed numbers (encoder 23,508,032; DepthNet 32,524,132;
-   PoseNet N=5 1,599,464).
+1. counts: for several configurations (EfficientNet-Lite0 DepthNet + Lite0 PoseNet among
+   them), the totals and every row (name, output shape, parameters) of `indoor-geonet model
+   summary` against the PyTorch model; the paper model's totals also against the fixed
+   numbers (encoder 23,508,032; DepthNet 32,524,132; PoseNet N=5 1,599,464), the Lite0
+   encoder's against the ImageNet file's count without its classifier (2,958,848).
 2. predict: a checkpoint from `indoor-geonet model init` loaded into PyTorch; depth of a
    synthetic frame from `indoor-geonet predict` (BN folded, Rust) against PyTorch (eval,
    BN unfolded).
@@ -36,6 +37,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 PAPER = {"encoder": 23_508_032, "depth": 32_524_132, "pose5": 1_599_464}
+# efficientnet_lite0.py's count over the ImageNet file (4,652,008) less the classifier
+# (1280*320 + 2*1280 + 1280*1000 + 1000), as src/model/efficientnet.rs's test pins it.
+LITE0_ENCODER = 4_652_008 - 409_600 - 2_560 - 1_281_000
 FAILURES = []
 
 
@@ -56,8 +60,8 @@ def run(cmd, **kw):
 # 1. parameter counts and layer summary
 # ---------------------------------------------------------------------------------------
 
-def rust_summary(binary, encoder, seq_len):
-    text = run([binary, "model", "summary", "--encoder", encoder, "--seq-len", str(seq_len)])
+def rust_summary(binary, encoder, seq_len, pose_encoder="geonet"):
+    text = run([binary, "model", "summary", "--encoder", encoder, "--seq-len", str(seq_len), "--pose-encoder", pose_encoder])
     rows = []
     for line in text.splitlines():
         m = re.match(r"^(\S+)\s+\[([\d, ]+)\]\s+(\d+)$", line.strip())
@@ -69,14 +73,17 @@ def rust_summary(binary, encoder, seq_len):
     return rows, tuple(int(v) for v in m.groups())
 
 
-def torch_summary(encoder, seq_len):
+def torch_summary(encoder, seq_len, pose_encoder="geonet"):
     import torch
     import geonet_ref as g
-    model = g.GeoNetModel(encoder, seq_len).eval()
+    model = g.GeoNetModel(encoder, seq_len, pose_encoder=pose_encoder).eval()
     d, p = model.depth, model.pose
     cp = g.count_parameters
-    stage = {"encoder.x0": cp(d.encoder.conv1) + cp(d.encoder.bn1), "encoder.x1": cp(d.encoder.layer1),
-             "encoder.x2": cp(d.encoder.layer2), "encoder.x3": cp(d.encoder.layer3), "encoder.x4": cp(d.encoder.layer4)}
+    if isinstance(d.encoder, g.LiteEncoder):
+        stage = {f"encoder.x{i}": d.encoder.stage_parameters(i) for i in range(5)}
+    else:
+        stage = {"encoder.x0": cp(d.encoder.conv1) + cp(d.encoder.bn1), "encoder.x1": cp(d.encoder.layer1),
+                 "encoder.x2": cp(d.encoder.layer2), "encoder.x3": cp(d.encoder.layer3), "encoder.x4": cp(d.encoder.layer4)}
     rows = []
 
     def trace(name, x):
@@ -86,6 +93,9 @@ def torch_summary(encoder, seq_len):
     with torch.no_grad():
         d(torch.zeros(1, 3, model.height, model.width), trace=trace)
         x = torch.zeros(1, 3 * seq_len, model.height, model.width)
+        if p.lite is not None:
+            x = p.lite(x)
+            rows.append(("pose.lite", tuple(x.shape), cp(p.lite)))
         for i, unit in enumerate(p.convs):
             x = unit(x)
             rows.append((f"pose.convs.{i}", tuple(x.shape), cp(unit)))
@@ -94,18 +104,24 @@ def torch_summary(encoder, seq_len):
 
 
 def check_counts(binary):
-    for encoder, n in [("resnet50", 5), ("resnet50", 3), ("tiny", 3), ("tiny", 5), ("resnet18", 5), ("resnet34", 5)]:
-        r_rows, r_tot = rust_summary(binary, encoder, n)
-        t_rows, t_tot = torch_summary(encoder, n)
+    lite = "efficientnet-lite0"
+    configs = [("resnet50", 5, "geonet"), ("resnet50", 3, "geonet"), ("tiny", 3, "geonet"), ("tiny", 5, "geonet"),
+               ("resnet18", 5, "geonet"), ("resnet34", 5, "geonet"), (lite, 3, lite), (lite, 5, lite)]
+    for encoder, n, pose_encoder in configs:
+        r_rows, r_tot = rust_summary(binary, encoder, n, pose_encoder)
+        t_rows, t_tot = torch_summary(encoder, n, pose_encoder)
         diff = [f"{a} vs {b}" for a, b in zip(r_rows, t_rows) if a != b]
         if len(r_rows) != len(t_rows):
             diff.append(f"{len(r_rows)} rows vs {len(t_rows)}")
-        report(f"counts {encoder} N={n}", r_tot == t_tot and not diff,
+        label = f"{encoder} N={n}" + (f" (pose {pose_encoder})" if pose_encoder != "geonet" else "")
+        report(f"counts {label}", r_tot == t_tot and not diff,
                f"Rust DepthNet {r_tot[0]:,} (encoder {r_tot[1]:,}) PoseNet {r_tot[2]:,}; PyTorch {t_tot[0]:,} ({t_tot[1]:,}) {t_tot[2]:,}; "
                f"{len(r_rows)} summary rows (name, shape, params) {'all equal' if not diff else 'differ: ' + '; '.join(diff[:3])}")
         if encoder == "resnet50" and n == 5:
             want = (PAPER["depth"], PAPER["encoder"], PAPER["pose5"])
             report("counts resnet50 N=5 vs the pinned numbers", t_tot == want, f"{t_tot} vs {want}")
+        if encoder == lite and n == 3:
+            report("counts efficientnet-lite0 encoder vs the ImageNet file's", t_tot[1] == LITE0_ENCODER, f"{t_tot[1]:,} vs {LITE0_ENCODER:,}")
 
 
 # ---------------------------------------------------------------------------------------

@@ -27,13 +27,19 @@ MEAN = np.array([0.485, 0.456, 0.406]) * 255
 STD = np.array([0.229, 0.224, 0.225]) * 255
 
 
+def same_padding(h, wd, k, stride):
+    """TensorFlow's static "same" padding of a k x k convolution with `stride` on an h x wd
+    input, as F.pad's (left, right, top, bottom): the total that gives ceil(size / stride)
+    outputs, half of it (floored) before and the rest after (burn's PaddingConfig2d::Same)."""
+    ph = max((-(-h // stride) - 1) * stride + k - h, 0)
+    pw = max((-(-wd // stride) - 1) * stride + k - wd, 0)
+    return pw // 2, pw - pw // 2, ph // 2, ph - ph // 2
+
+
 def conv(x, w, stride, groups, padding):
     k = w.shape[-1]
     if padding == 'same' and stride > 1:
-        h, wd = x.shape[-2:]
-        ph = max((-(-h // stride) - 1) * stride + k - h, 0)
-        pw = max((-(-wd // stride) - 1) * stride + k - wd, 0)
-        x = F.pad(x, (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2))
+        x = F.pad(x, same_padding(*x.shape[-2:], k, stride))
         return F.conv2d(x, w, stride=stride, groups=groups)
     return F.conv2d(x, w, stride=stride, padding=k // 2, groups=groups)
 

@@ -6,6 +6,10 @@ check that both compute the same thing (check_equal.py). Module names follow the
 parameter paths, so an indoor-geonet checkpoint loads with `load_checkpoint` (burn's
 batch-norm `gamma`/`beta` become `weight`/`bias`).
 
+Encoders: the torchvision-layout ResNets and EfficientNet-Lite0 (src/model/efficientnet.rs,
+its stage table taken from efficientnet_lite0.py, the ImageNet known-answer reference), the
+latter also as PoseNet's stacked-snippet encoder (pose_net.rs LitePose).
+
 Conventions (as in src/geometry/mod.rs): pixel (row i, col j) has its centre at x = j, y = i;
 pose vectors [tx, ty, tz, rx, ry, rz] describe src_from_ref with R = Rx Ry Rz; depth is
 camera z in metres and disp = 1/depth; images are in [-1, 1].
@@ -21,6 +25,9 @@ from typing import Optional
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+# Lite0's stages and its block sequence: the same as the ImageNet known-answer reference's.
+from efficientnet_lite0 import EPS as LITE_BN_EPSILON, blocks as lite0_blocks, same_padding
 
 # ----------------------------------------------------------------------------------------
 # Networks (src/model)
@@ -42,6 +49,14 @@ DEFAULT_DECODER_WIDTHS = (256, 128, 64, 32, 16)
 POSE_CHANNELS = (16, 32, 64, 128, 256, 256, 256)
 POSE_KERNELS = (7, 5, 3, 3, 3, 3, 3)
 POSE_OUTPUT_SCALE = 0.01
+
+# src/model/efficientnet.rs
+LITE0 = "efficientnet-lite0"
+LITE0_STEM = 32
+LITE0_TAPS = (0, 2, 4, 10, 15)
+LITE0_FEATURES = (16, 24, 40, 112, 320)
+LITE_BN_MOMENTUM = 0.01
+LITE_POSE_WIDTH = 256  # pose_net.rs: Monodepth2's pose decoder
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -145,6 +160,8 @@ class Bottleneck(nn.Module):
 
 
 def feature_channels(encoder: str):
+    if encoder == LITE0:
+        return LITE0_FEATURES
     bottleneck, _, stem, widths = ENCODER_SPECS[encoder]
     e = 4 if bottleneck else 1
     return (stem, widths[0] * e, widths[1] * e, widths[2] * e, widths[3] * e)
@@ -186,6 +203,104 @@ class ResNetEncoder(nn.Module):
                 block.fold_()
 
 
+def lite_bn(c: int) -> nn.BatchNorm2d:
+    """efficientnet.rs lite_bn: epsilon 1e-3, momentum 0.01 (TensorFlow's decay 0.99)."""
+    return nn.BatchNorm2d(c, eps=LITE_BN_EPSILON, momentum=LITE_BN_MOMENTUM)
+
+
+class LiteConv2d(nn.Conv2d):
+    """efficientnet.rs lite_conv: no bias (one after folding); stride 2 pads TensorFlow's
+    "same" (`padding="tf-same"`: the total that gives ceil(size / 2) outputs, the odd one
+    after, so 3x3 on an even size pads only after) or k // 2 on every side
+    (`"symmetric"`); stride 1 pads k // 2 either way."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int, groups: int = 1, padding: str = "tf-same"):
+        assert padding in ("tf-same", "symmetric"), padding
+        tf_same = stride > 1 and padding == "tf-same"
+        super().__init__(cin, cout, kernel, stride=stride, padding=0 if tf_same else kernel // 2, groups=groups, bias=False)
+        self.tf_same = tf_same
+
+    def forward(self, x):
+        if not self.tf_same:
+            return super().forward(x)
+        left, right, top, bottom = same_padding(x.shape[-2], x.shape[-1], self.kernel_size[0], self.stride[0])
+        if left == right and top == bottom:  # an odd size: symmetric after all
+            return F.conv2d(x, self.weight, self.bias, self.stride, (top, left), 1, self.groups)
+        return F.conv2d(F.pad(x, (left, right, top, bottom)), self.weight, self.bias, self.stride, 0, 1, self.groups)
+
+
+class MbConv(nn.Module):
+    """efficientnet.rs MbConv: 1x1 expansion + BN + ReLU6 (absent at expansion 1), depthwise
+    k x k (the stride) + BN + ReLU6, 1x1 projection + BN, identity shortcut at stride 1 and
+    the same width; no squeeze-excitation."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int, expand: int, padding: str):
+        super().__init__()
+        mid = cin * expand
+        self.expand_conv = LiteConv2d(cin, mid, 1, 1, 1, padding) if expand != 1 else None
+        self.bn0 = lite_bn(mid) if expand != 1 else None
+        self.depthwise_conv = LiteConv2d(mid, mid, kernel, stride, mid, padding)
+        self.bn1 = lite_bn(mid)
+        self.project_conv = LiteConv2d(mid, cout, 1, 1, 1, padding)
+        self.bn2 = lite_bn(cout)
+        self.skip = stride == 1 and cin == cout
+
+    def forward(self, x):
+        y = F.relu6(self.bn0(self.expand_conv(x))) if self.expand_conv is not None else x
+        y = F.relu6(self.bn1(self.depthwise_conv(y)))
+        y = self.bn2(self.project_conv(y))
+        return y + x if self.skip else y
+
+    def fold_(self):
+        if self.expand_conv is not None:
+            self.expand_conv, self.bn0 = _fold(self.expand_conv, self.bn0), nn.Identity()
+        self.depthwise_conv, self.bn1 = _fold(self.depthwise_conv, self.bn1), nn.Identity()
+        self.project_conv, self.bn2 = _fold(self.project_conv, self.bn2), nn.Identity()
+
+
+class LiteEncoder(nn.Module):
+    """efficientnet.rs LiteEncoder without the classifier: 3x3/2 stem + BN + ReLU6, the 16
+    MBConv blocks; returns the features after blocks 0, 2, 4, 10, 15 (16/24/40/112/320
+    channels at H/2 .. H/32, sizes rounded up)."""
+
+    def __init__(self, channels_in: int = 3, padding: str = "tf-same"):
+        super().__init__()
+        self.conv_stem = LiteConv2d(channels_in, LITE0_STEM, 3, 2, 1, padding)
+        self.bn0 = lite_bn(LITE0_STEM)
+        self.blocks = nn.ModuleList(MbConv(cin, out, k, s, e, padding) for _, k, s, e, cin, out in lite0_blocks())
+
+    def forward(self, x):
+        x = F.relu6(self.bn0(self.conv_stem(x)))
+        taps = []
+        for i, block in enumerate(self.blocks):
+            x = block(x)
+            if i in LITE0_TAPS:
+                taps.append(x)
+        return taps
+
+    def stacked_(self, frames: int):
+        """LiteEncoder::stacked: the stem for `frames` images stacked on channels, its
+        weights repeated `frames` times along the input channels and divided by `frames`."""
+        old = self.conv_stem
+        stem = LiteConv2d(old.in_channels * frames, LITE0_STEM, 3, 2, 1, "tf-same" if old.tf_same else "symmetric")
+        with torch.no_grad():
+            stem.weight.copy_(torch.cat([old.weight] * frames, 1) / frames)
+        self.conv_stem = stem
+        return self
+
+    def stage_parameters(self, tap: int) -> int:
+        """summary.rs encoder_stage_params: the blocks after the previous tap up to this one
+        (and the stem for x0)."""
+        first = 0 if tap == 0 else LITE0_TAPS[tap - 1] + 1
+        n = sum(count_parameters(b) for b in self.blocks[first:LITE0_TAPS[tap] + 1])
+        return n + (count_parameters(self.conv_stem) + count_parameters(self.bn0) if tap == 0 else 0)
+
+    def fold_(self):
+        self.conv_stem, self.bn0 = _fold(self.conv_stem, self.bn0), nn.Identity()
+        for block in self.blocks:
+            block.fold_()
+
+
 def resize_nearest(x, size):
     """layers.rs resize_nearest: burn's nearest (source index floor(o * in / out)), the
     same as PyTorch's mode="nearest"; a no-op at the same size."""
@@ -202,11 +317,11 @@ class DepthNet(nn.Module):
     """depth_net.rs DepthNet: encoder + GeoNet decoder, disparities at 4 scales."""
 
     def __init__(self, encoder: str = "resnet50", decoder_widths=None, disp_scale: float = 5.0,
-                 min_disp: float = 0.01, imagenet_input: bool = False):
+                 min_disp: float = 0.01, imagenet_input: bool = False, lite_padding: str = "tf-same"):
         super().__init__()
         f = feature_channels(encoder)
         w = tuple(decoder_widths) if decoder_widths is not None else DECODER_WIDTHS.get(encoder, DEFAULT_DECODER_WIDTHS)
-        self.encoder = ResNetEncoder(encoder)
+        self.encoder = LiteEncoder(3, lite_padding) if encoder == LITE0 else ResNetEncoder(encoder)
         self.upconv5 = ConvBnRelu(f[4], w[0], 3, 1)
         self.iconv5 = ConvBnRelu(w[0] + f[3], w[0], 3, 1)
         self.upconv4 = ConvBnRelu(w[0], w[1], 3, 1)
@@ -271,24 +386,55 @@ class DepthNet(nn.Module):
         return self
 
 
-class PoseNet(nn.Module):
-    """pose_net.rs PoseNet: 7 stride-2 conv+BN+ReLU, 1x1 conv to 6(N-1), spatial mean, x0.01."""
+class LitePose(nn.Module):
+    """pose_net.rs LitePose: Lite0 on the snippet stacked on channels (stem 3N channels,
+    always TF "same" padding), then Monodepth2's pose decoder up to the prediction: 1x1
+    squeeze of the H/32 feature to 256, two 3x3 convs of 256, each with bias + ReLU."""
 
-    def __init__(self, seq_len: int = 5):
+    def __init__(self, seq_len: int):
+        super().__init__()
+        self.encoder = LiteEncoder(3, "tf-same").stacked_(seq_len)
+        self.squeeze = conv(LITE0_FEATURES[4], LITE_POSE_WIDTH, 1, 1, True)
+        self.pose0 = conv(LITE_POSE_WIDTH, LITE_POSE_WIDTH, 3, 1, True)
+        self.pose1 = conv(LITE_POSE_WIDTH, LITE_POSE_WIDTH, 3, 1, True)
+
+    def forward(self, snippet):
+        x = self.encoder(snippet)[-1]
+        x = F.relu(self.squeeze(x))
+        x = F.relu(self.pose0(x))
+        return F.relu(self.pose1(x))
+
+    def fold_(self):
+        self.encoder.fold_()
+
+
+class PoseNet(nn.Module):
+    """pose_net.rs PoseNet: 7 stride-2 conv+BN+ReLU, 1x1 conv to 6(N-1), spatial mean, x0.01.
+    With `encoder="efficientnet-lite0"` the seven units are replaced by LitePose (`convs`
+    empty); the prediction, mean and scale stay."""
+
+    def __init__(self, seq_len: int = 5, encoder: str = "geonet"):
         super().__init__()
         assert seq_len in (3, 5), f"PoseNet takes snippets of 3 or 5 frames, got {seq_len}"
+        assert encoder in ("geonet", LITE0), f"unknown pose encoder {encoder!r}"
         channels = 3 * seq_len
         units = []
-        for c, k in zip(POSE_CHANNELS, POSE_KERNELS):
-            units.append(ConvBnRelu(channels, c, k, 2))
-            channels = c
+        if encoder == LITE0:
+            channels = LITE_POSE_WIDTH
+        else:
+            for c, k in zip(POSE_CHANNELS, POSE_KERNELS):
+                units.append(ConvBnRelu(channels, c, k, 2))
+                channels = c
         self.convs = nn.ModuleList(units)
+        self.lite = LitePose(seq_len) if encoder == LITE0 else None
         self.pred = conv(channels, 6 * (seq_len - 1), 1, 1, True)
         self.seq_len = seq_len
 
     def forward_stacked(self, snippet):
         b = snippet.shape[0]
         x = snippet
+        if self.lite is not None:
+            x = self.lite(x)
         for unit in self.convs:
             x = unit(x)
         x = self.pred(x)
@@ -299,17 +445,21 @@ class PoseNet(nn.Module):
         return self.forward_stacked(torch.cat([reference, *neighbours], 1))
 
     def fold_(self):
+        if self.lite is not None:
+            self.lite.fold_()
         for u in self.convs:
             u.fold_()
         return self
 
 
 class GeoNetModel(nn.Module):
-    def __init__(self, encoder: str = "resnet50", seq_len: int = 5, height: int = 144, width: int = 256, **depth_kwargs):
+    def __init__(self, encoder: str = "resnet50", seq_len: int = 5, height: int = 144, width: int = 256,
+                 pose_encoder: str = "geonet", **depth_kwargs):
         super().__init__()
         self.depth = DepthNet(encoder, **depth_kwargs)
-        self.pose = PoseNet(seq_len)
+        self.pose = PoseNet(seq_len, pose_encoder)
         self.encoder_name, self.seq_len, self.height, self.width = encoder, seq_len, height, width
+        self.pose_encoder = pose_encoder
 
     def predict_depth(self, images):
         """mod.rs GeoNetModel::predict_depth: 1 / disp of scale 0."""
@@ -352,9 +502,10 @@ def load_checkpoint(path: str) -> tuple[GeoNetModel, dict]:
     meta = read_checkpoint_meta(path)
     cfg = meta["model"]
     d = cfg["depth"]
-    model = GeoNetModel(d["encoder"], cfg["seq_len"], cfg["height"], cfg["width"],
+    model = GeoNetModel(d["encoder"], cfg["seq_len"], cfg["height"], cfg["width"], pose_encoder=cfg.get("pose_encoder", "geonet"),
                         decoder_widths=d["decoder_widths"], disp_scale=d["disp_scale"],
-                        min_disp=d["min_disp"], imagenet_input=d.get("imagenet_input", False))
+                        min_disp=d["min_disp"], imagenet_input=d.get("imagenet_input", False),
+                        lite_padding=d.get("lite_padding", "tf-same"))
     tensors = {burn_to_torch_name(k): v for k, v in load_file(path).items()}
     state = model.state_dict()
     expected = {k for k in state if not k.endswith("num_batches_tracked")}
