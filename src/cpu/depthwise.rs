@@ -118,6 +118,47 @@ trait Arith: Real + std::ops::Mul<Output = Self> + std::ops::AddAssign {}
 impl Arith for f32 {}
 impl Arith for f64 {}
 
+/// `sum a[i] * b[i]` (or `sum a[i]` without `b`) in eight interleaved partial sums:
+/// a single running sum is one dependent add per element (the float add's latency,
+/// about 4 cycles, per element), and the compiler may not reorder float sums itself.
+/// The weight gradient's row sums ran that way and took 17% of `train_step_lite0_n3_b4`
+/// (perf).
+fn dot_lanes<T: Arith>(a: &[T], b: Option<&[T]>) -> T {
+    const LANES: usize = 8;
+    let mut acc = [T::default(); LANES];
+    let mut total = T::default();
+    match b {
+        Some(b) => {
+            let b = &b[..a.len()];
+            let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+            let (ra, rb) = (ca.remainder(), cb.remainder());
+            for (x, y) in ca.zip(cb) {
+                for l in 0..LANES {
+                    acc[l] += x[l] * y[l];
+                }
+            }
+            for (&x, &y) in ra.iter().zip(rb) {
+                total += x * y;
+            }
+        }
+        None => {
+            let ca = a.chunks_exact(LANES);
+            for &x in ca.remainder() {
+                total += x;
+            }
+            for x in ca {
+                for l in 0..LANES {
+                    acc[l] += x[l];
+                }
+            }
+        }
+    }
+    for v in acc {
+        total += v;
+    }
+    total
+}
+
 fn dims4(t: &FlexTensor) -> [usize; 4] {
     let s = t.layout().shape();
     assert!(s.num_dims() == 4, "depthwise convolution needs [B, C, H, W], got {s:?}");
@@ -185,13 +226,13 @@ fn backward_typed<T: Arith>(
             let mut dw = vec![T::default(); k * k];
             let mut db = T::default();
             let mut dx = vec![T::default(); if want[0] { b * h * w } else { 0 }];
+            // The input row under a tap, gathered at the stride (stride 2 only).
+            let mut strided = vec![T::default(); ow];
             for img in 0..b {
                 let plane = img * c + ch;
                 let (x, dy) = (&xs[plane * h * w..][..h * w], &dys[plane * oh * ow..][..oh * ow]);
                 if want[2] {
-                    for &v in dy {
-                        db += v;
-                    }
+                    db += dot_lanes(dy, None);
                 }
                 for (oy, dy_row) in dy.chunks_exact(ow).enumerate() {
                     for i in 0..k {
@@ -203,17 +244,28 @@ fn backward_typed<T: Arith>(
                             let first = r * w + cols.start * g.stride + j - g.pad[1];
                             let grads = &dy_row[cols.clone()];
                             if want[1] {
-                                let mut acc = T::default();
-                                for (&d, &v) in grads.iter().zip(x[first..].iter().step_by(g.stride)) {
-                                    acc += d * v;
-                                }
-                                dw[i * k + j] += acc;
+                                let under = if g.stride == 1 {
+                                    &x[first..first + grads.len()]
+                                } else {
+                                    let under = &mut strided[..grads.len()];
+                                    for (u, &v) in under.iter_mut().zip(x[first..].iter().step_by(g.stride)) {
+                                        *u = v;
+                                    }
+                                    &*under
+                                };
+                                dw[i * k + j] += dot_lanes(grads, Some(under));
                             }
                             if want[0] {
                                 let t = taps[i * k + j];
                                 let dx_plane = &mut dx[img * h * w..][..h * w];
-                                for (o, &d) in dx_plane[first..].iter_mut().step_by(g.stride).zip(grads) {
-                                    *o += t * d;
+                                if g.stride == 1 {
+                                    for (o, &d) in dx_plane[first..first + grads.len()].iter_mut().zip(grads) {
+                                        *o += t * d;
+                                    }
+                                } else {
+                                    for (o, &d) in dx_plane[first..].iter_mut().step_by(g.stride).zip(grads) {
+                                        *o += t * d;
+                                    }
                                 }
                             }
                         }
@@ -316,6 +368,9 @@ mod tests {
             (5, 2, PaddingConfig2d::Same, [9, 7], DType::F64),
             (3, 2, PaddingConfig2d::Explicit(1, 1, 1, 1), [5, 6], DType::F64),
             (5, 2, PaddingConfig2d::Same, [12, 16], DType::F32),
+            // Rows of several 8-wide partial-sum blocks and a remainder (`dot_lanes`).
+            (3, 1, PaddingConfig2d::Explicit(1, 1, 1, 1), [4, 21], DType::F64),
+            (5, 2, PaddingConfig2d::Same, [6, 43], DType::F64),
         ];
         for (k, s, padding, [h, w], dtype) in cases {
             let c = 4;
