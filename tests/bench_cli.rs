@@ -1,13 +1,13 @@
 //! `indoor-geonet bench` runs a case in a child process and writes JSON (no timing is
 //! asserted: speed targets live in the benchmark itself).
 
-use std::process::Command;
+mod common;
 
 #[test]
 fn bench_writes_json_per_case() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bench.json");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["bench", "--cases", "depth_infer_tiny_b1,data_loading", "--iterations", "1", "--out"])
         .arg(&out)
         .output()
@@ -19,7 +19,7 @@ fn bench_writes_json_per_case() {
     assert_eq!(v[0]["samples"], 1);
     assert_eq!(v[1]["case"], "data_loading");
     assert!(v[1]["seconds"].as_f64().unwrap() > 0.0);
-    let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["bench", "--cases", "nope"]).output().unwrap();
+    let bad = common::bin().args(["bench", "--cases", "nope"]).output().unwrap();
     assert_eq!(bad.status.code(), Some(2));
     // Named once, with the list (bench/reference/run.sh reads it), before anything runs.
     let err = String::from_utf8_lossy(&bad.stderr);

@@ -1,8 +1,9 @@
 //! End-to-end tests of the data layer: `synth`, the readers, `prepare` and the loader.
 //! Every fixture is written to a temporary folder by the test itself.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use indoor_geonet::data::snippet::{SnippetPaths, rigid_inverse, src_from_ref};
@@ -14,39 +15,13 @@ use indoor_geonet::geometry::{Intrinsics, WarpOptions, inverse_warp};
 use indoor_geonet::io::{DepthMap, read_depth_png, read_rgb, write_depth_png, write_rgb};
 use nalgebra::{Matrix4, Vector3};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("run indoor-geonet")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-#[track_caller]
-fn run_ok(args: &[&str]) -> String {
-    let o = run(args);
-    assert!(o.status.success(), "indoor-geonet {args:?} failed: {}", stderr(&o));
-    stderr(&o)
-}
-
-#[track_caller]
-fn run_err(args: &[&str]) -> String {
-    let o = run(args);
-    assert_eq!(o.status.code(), Some(2), "indoor-geonet {args:?} should fail: {}", stderr(&o));
-    stderr(&o)
-}
-
 fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
 /// Renders a tiny synthetic sequence with the CLI.
 fn synth(out: &Path, scene: &str, seed: u64, frames: usize) {
-    run_ok(&[
+    common::run_args_ok(&[
         "synth",
         "--out",
         p(out),
@@ -173,11 +148,11 @@ fn synth_is_deterministic_and_writes_the_tum_layout() {
     assert_eq!((k[2], k[3]), (31.5, 23.5));
     let gt = std::fs::read_to_string(a.join("groundtruth.txt")).unwrap();
     assert_eq!(gt.lines().filter(|l| !l.starts_with('#')).count(), 3);
-    let e = run_err(&["synth", "--out", p(&dir.path().join("c")), "--scene", "garden"]);
+    let e = common::run_args_err(&["synth", "--out", p(&dir.path().join("c")), "--scene", "garden"]);
     assert!(e.contains("garden"), "{e}");
     // Never over an existing recording: its frames would mix with the new ones.
     let before = std::fs::read(a.join("rgb.txt")).unwrap();
-    let e = run_err(&["synth", "--out", p(&a), "--frames", "2", "--seed", "1"]);
+    let e = common::run_args_err(&["synth", "--out", p(&a), "--frames", "2", "--seed", "1"]);
     assert!(e.contains("rgb.txt") && e.contains("already holds a recording"), "{e}");
     assert_eq!(std::fs::read(a.join("rgb.txt")).unwrap(), before);
 }
@@ -256,7 +231,7 @@ fn tum_reader_reports_malformed_files_with_their_line() {
     assert!(e.contains("rgb.txt") && e.contains("no frames"), "{e}");
     // Through the CLI: exit status 2 and the file and line in the message.
     std::fs::write(dir.path().join("rgb.txt"), "1.0 rgb/1.000000.png\n1.1 rgb/1.100000.png 7\n").unwrap();
-    let e = run_err(&["prepare", "--input", p(dir.path()), "--out", p(&dir.path().join("out")), "--snippet-len", "3"]);
+    let e = common::run_args_err(&["prepare", "--input", p(dir.path()), "--out", p(&dir.path().join("out")), "--snippet-len", "3"]);
     assert!(e.contains("rgb.txt:2"), "{e}");
 }
 
@@ -332,7 +307,7 @@ fn seven_scenes_sample_reads_and_prepares() {
     assert!((m[(0, 0)] - 0.9093129).abs() < 1e-6 && (m[(2, 3)] - 0.29656917).abs() < 1e-6);
     // prepare: stride 5, a few snippets only.
     let out = tempfile::tempdir().unwrap();
-    let log = run_ok(&[
+    let log = common::run_args_ok(&[
         "prepare",
         "--input",
         p(&dir),
@@ -398,8 +373,17 @@ fn folder_reader_orders_images_and_matches_depth_and_poses() {
     assert!(e.contains("no intrinsics"), "{e}");
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let e =
-        run_err(&["prepare", "--format", "folder", "--input", p(&empty), "--out", p(&dir.path().join("out")), "--intrinsics", "4 4 1.5 1"]);
+    let e = common::run_args_err(&[
+        "prepare",
+        "--format",
+        "folder",
+        "--input",
+        p(&empty),
+        "--out",
+        p(&dir.path().join("out")),
+        "--intrinsics",
+        "4 4 1.5 1",
+    ]);
     assert!(e.contains("empty") && e.contains("no images"), "{e}");
 }
 
@@ -428,7 +412,7 @@ fn prepare_round_trip_resume_and_loader() {
         "--val-fraction",
         "0.25",
     ];
-    let log = run_ok(&args);
+    let log = common::run_args_ok(&args);
     // 8 candidates (refs 1..=8): the last 2 go to val; refs 5 and 6 share frames with
     // the first val snippet (ref 7, frames 6-8) and are dropped.
     assert!(
@@ -469,36 +453,36 @@ fn prepare_round_trip_resume_and_loader() {
     assert_eq!(src_from_ref(&s.poses.as_ref().unwrap().iter().map(|p| p.1).collect::<Vec<_>>()).len(), 2);
 
     // Resume: nothing rewritten; a removed snippet is written again.
-    let log = run_ok(&args);
+    let log = common::run_args_ok(&args);
     assert!(log.contains("0 snippets written, 6 already complete") && log.contains("6 with depth, 6 with poses"), "{log}");
     std::fs::remove_file(&paths.image).unwrap();
     // As a run killed mid-write leaves it: the resume clears its temporary file too.
     let stale = paths.image.with_file_name(".000004.png.x7Yq2a.tmp");
     std::fs::write(&stale, b"partial").unwrap();
-    let log = run_ok(&args);
+    let log = common::run_args_ok(&args);
     assert!(log.contains("1 snippets written, 5 already complete"), "{log}");
     assert!(!stale.exists());
     // Other settings into the same folder are refused.
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "5"]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "5"]);
     assert!(e.contains("snippets.json") && e.contains("other settings") && e.contains("snippet_len 3 there, 5 now"), "{e}");
     // A held-out sequence name that no input has, a frame size beyond any use and an
     // output that is the input are refused before anything is written.
     let fresh = dir.path().join("fresh");
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--val-sequence", "nosuch"]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--val-sequence", "nosuch"]);
     assert!(e.contains("--val-sequence") && e.contains("\"nosuch\"") && e.contains("syn"), "{e}");
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--height", "100000", "--width", "100000"]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--height", "100000", "--width", "100000"]);
     assert!(e.contains("--height/--width") && e.contains("8192"), "{e}");
     assert!(!fresh.join("snippets.json").exists());
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&src)]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&src)]);
     assert!(e.contains("--out") && e.contains("--input"), "{e}");
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--stride", "100"]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&fresh), "--stride", "100"]);
     assert!(e.contains("--stride") && e.contains("no sequence is long enough") && e.contains("syn 10"), "{e}");
     assert!(!fresh.join("snippets.json").exists());
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(src.parent().unwrap())]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(src.parent().unwrap())]);
     assert!(e.contains("--out") && e.contains("recording's own folder"), "{e}");
     // A report written over one of the dataset's own files is refused.
     let list = std::fs::read(out.join("train.txt")).unwrap();
-    let e = run_err(&["diagnose", "rotation", "--data", p(&out), "--json", p(&out.join("train.txt"))]);
+    let e = common::run_args_err(&["diagnose", "rotation", "--data", p(&out), "--json", p(&out.join("train.txt"))]);
     assert!(e.contains("--json") && e.contains("--data"), "{e}");
     assert_eq!(std::fs::read(out.join("train.txt")).unwrap(), list);
 
@@ -562,7 +546,7 @@ fn prepare_records_the_depth_range_and_validation_uses_it() {
     synth(&src, "corridor", 3, 8);
     let read_meta =
         |out: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(out.join("snippets.json")).unwrap()).unwrap() };
-    let common = |out: &Path| {
+    let base_args = |out: &Path| {
         vec![
             "prepare".to_string(),
             "--input".into(),
@@ -579,15 +563,15 @@ fn prepare_records_the_depth_range_and_validation_uses_it() {
     };
     // Indoor default: 10 m, millimetres.
     let indoor = dir.path().join("indoor");
-    let args = common(&indoor);
-    run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let args = base_args(&indoor);
+    common::run_args_ok(&args);
     let m = read_meta(&indoor);
     assert_eq!((m["max_depth_m"].as_f64(), m["depth_units_per_m"].as_f64()), (Some(10.0), Some(1000.0)), "{m}");
     // An outdoor range: KITTI's 1/256 m units, the same depths within their resolution.
     let far = dir.path().join("far");
-    let mut args = common(&far);
+    let mut args = base_args(&far);
     args.extend(["--max-depth".into(), "80".into()]);
-    let log = run_ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let log = common::run_args_ok(&args);
     assert!(log.contains("depth range 80 m"), "{log}");
     let m = read_meta(&far);
     assert_eq!((m["max_depth_m"].as_f64(), m["depth_units_per_m"].as_f64()), (Some(80.0), Some(256.0)), "{m}");
@@ -600,7 +584,7 @@ fn prepare_records_the_depth_range_and_validation_uses_it() {
     assert_eq!(indoor_geonet::train::validation_caps(&config, &a).max_depth_m, 10.0);
     config.val_max_depth_m = Some(20.0);
     assert_eq!(indoor_geonet::train::validation_caps(&config, &b).max_depth_m, 20.0);
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&dir.path().join("bad")), "--max-depth=-1"]);
+    let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&dir.path().join("bad")), "--max-depth=-1"]);
     assert!(e.contains("--max-depth") && e.contains("positive"), "{e}");
     // A depth map of zeros is named, and its frame used without depth.
     let mut depth_files: Vec<PathBuf> = std::fs::read_dir(src.join("depth")).unwrap().map(|e| e.unwrap().path()).collect();
@@ -611,7 +595,7 @@ fn prepare_records_the_depth_range_and_validation_uses_it() {
     };
     write_depth_png(&depth_files[0], &DepthMap { width: w, height: h, data_m: vec![0.0; w * h] }, 5000.0).unwrap();
     let holes = dir.path().join("holes");
-    let log = run_ok(&common(&holes).iter().map(String::as_str).collect::<Vec<_>>());
+    let log = common::run_args_ok(&base_args(&holes));
     let name = depth_files[0].file_name().unwrap().to_string_lossy().to_string();
     assert!(log.contains("warning:") && log.contains(&name) && log.contains("no valid depth pixel"), "{log}");
 }
@@ -628,7 +612,7 @@ fn prepare_skips_bad_frames_with_a_warning() {
     write_rgb(&files[8], &vec![0.5; 3 * 32 * 20], 32, 20).unwrap(); // another size
     let out = dir.path().join("out");
     // Nothing is left to train on: an error (status 2) after the warnings, not a success.
-    let log = run_err(&[
+    let log = common::run_args_err(&[
         "prepare",
         "--input",
         p(&src),
@@ -667,7 +651,7 @@ fn prepare_drops_static_snippets() {
         write_rgb(&src.join(format!("{k:03}.png")), &vec![v; 3 * 8 * 6], 8, 6).unwrap();
     }
     let out = dir.path().join("out");
-    let log = run_ok(&[
+    let log = common::run_args_ok(&[
         "prepare",
         "--format",
         "folder",
@@ -705,28 +689,6 @@ fn relative_pose_convention_matches_the_warp() {
     assert!((p.z - 1.5).abs() < 1e-12);
 }
 
-/// Loader throughput at the paper's size (run with `--ignored --nocapture`): 300
-/// synthetic frames prepared at 144x256, N = 5, batches of 4 with augmentation.
-#[test]
-#[ignore]
-fn loader_throughput() {
-    let dir = tempfile::tempdir().unwrap();
-    let src = dir.path().join("syn");
-    run_ok(&["synth", "--out", p(&src), "--frames", "300", "--samples", "1"]);
-    let out = dir.path().join("prepared");
-    let t0 = std::time::Instant::now();
-    run_ok(&["prepare", "--input", p(&src), "--out", p(&out)]);
-    eprintln!("prepare: {:.2} s", t0.elapsed().as_secs_f64());
-    let ds = SnippetDataset::open(&out, "train", None).unwrap();
-    let mut cfg = LoaderConfig::new(4);
-    cfg.augment = Some(Augmentation::default());
-    let loader = Loader::new(ds, cfg).unwrap();
-    let t0 = std::time::Instant::now();
-    let n: usize = loader.epoch(0).map(|b| b.unwrap().batch_size).sum();
-    let s = t0.elapsed().as_secs_f64();
-    eprintln!("loader: {n} snippets in {s:.2} s = {:.0} snippets/s", n as f64 / s);
-}
-
 /// `prepare --frames START:END` keeps those frame positions of each recording; a
 /// malformed range is refused naming the flag.
 #[test]
@@ -735,16 +697,38 @@ fn prepare_keeps_the_frame_range_and_names_a_bad_one() {
     let src = dir.path().join("src");
     synth(&src, "corridor", 3, 12);
     let out = dir.path().join("out");
-    let log = run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--frames", "2:9", "--val-fraction", "0"]);
+    let log = common::run_args_ok(&[
+        "prepare",
+        "--input",
+        p(&src),
+        "--out",
+        p(&out),
+        "--snippet-len",
+        "3",
+        "--frames",
+        "2:9",
+        "--val-fraction",
+        "0",
+    ]);
     // Frames 2..9 are 7 frames: 5 three-frame snippets, all in train.txt.
     assert!(log.contains("5 snippets written") && log.contains("train 5, val 0"), "{log}");
     let listed = std::fs::read_to_string(out.join("train.txt")).unwrap();
     assert_eq!(listed.lines().count(), 5, "{listed}");
     for (bad, why) in [("9:3", "START must be below END"), ("a:5", "is not a frame position"), ("12", "no ':'")] {
-        let e = run_err(&["prepare", "--input", p(&src), "--out", p(&out), "--frames", bad]);
+        let e = common::run_args_err(&["prepare", "--input", p(&src), "--out", p(&out), "--frames", bad]);
         assert!(e.contains("--frames") && e.contains(why), "{bad}: {e}");
     }
-    let e = run_err(&["prepare", "--input", p(&src), "--out", p(&dir.path().join("none")), "--snippet-len", "3", "--frames", "40:"]);
+    let e = common::run_args_err(&[
+        "prepare",
+        "--input",
+        p(&src),
+        "--out",
+        p(&dir.path().join("none")),
+        "--snippet-len",
+        "3",
+        "--frames",
+        "40:",
+    ]);
     assert!(e.contains("--frames") && e.contains("no recording has a frame in that range"), "{e}");
 }
 
@@ -762,7 +746,19 @@ fn first_batches(
     let src = dir.path().join("syn");
     synth(&src, scene, seed, frames);
     let out = dir.path().join("prep");
-    run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--stride", stride, "--val-fraction", "0"]);
+    common::run_args_ok(&[
+        "prepare",
+        "--input",
+        p(&src),
+        "--out",
+        p(&out),
+        "--snippet-len",
+        "3",
+        "--stride",
+        stride,
+        "--val-fraction",
+        "0",
+    ]);
     let ds = SnippetDataset::open(&out, "train", None).unwrap();
     variants
         .iter()
@@ -959,7 +955,7 @@ fn prepare_chooses_the_stride_from_the_recorded_parallax() {
     let seq = dir.path().join("corridor");
     synth(&seq, "corridor", 2, 40);
     let prepare = |out: &Path, stride: &str| {
-        run_ok(&[
+        common::run_args_ok(&[
             "prepare",
             "--input",
             p(&seq),
@@ -1002,7 +998,7 @@ fn prepare_chooses_the_stride_from_the_recorded_parallax() {
     for k in 0..4 {
         write_rgb(&plain.join(format!("{k:03}.png")), &[0.1 * k as f32; 3 * 8 * 6], 8, 6).unwrap();
     }
-    let e = run_err(&[
+    let e = common::run_args_err(&[
         "prepare",
         "--format",
         "folder",
@@ -1016,9 +1012,19 @@ fn prepare_chooses_the_stride_from_the_recorded_parallax() {
         "auto",
     ]);
     assert!(e.contains("--stride") && e.contains("poses") && e.contains("give a number of frames"), "{e}");
-    let e = run_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "auto", "--target-parallax", "0"]);
+    let e = common::run_args_err(&[
+        "prepare",
+        "--input",
+        p(&seq),
+        "--out",
+        p(&dir.path().join("o")),
+        "--stride",
+        "auto",
+        "--target-parallax",
+        "0",
+    ]);
     assert!(e.contains("--target-parallax") && e.contains("positive number of pixels"), "{e}");
-    let e = run_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "fast"]);
+    let e = common::run_args_err(&["prepare", "--input", p(&seq), "--out", p(&dir.path().join("o")), "--stride", "fast"]);
     assert!(e.contains("neither `auto` nor a number"), "{e}");
 }
 
@@ -1042,7 +1048,8 @@ fn tum_lists_that_pair_with_no_frame_are_warned_about() {
         std::fs::write(&path, shifted).unwrap();
     }
     let out = dir.path().join("out");
-    let log = run_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32"]);
+    let log =
+        common::run_args_ok(&["prepare", "--input", p(&src), "--out", p(&out), "--snippet-len", "3", "--height", "24", "--width", "32"]);
     assert!(log.contains("depth.txt: none of its 6 depth maps lies within 20 ms"), "{log}");
     assert!(log.contains("groundtruth.txt: none of its 6 poses lies within 20 ms"), "{log}");
     assert!(log.contains("0 with depth, 0 with poses"), "{log}");

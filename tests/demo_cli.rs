@@ -2,14 +2,14 @@
 //! and the report, metrics and figures are written (the full demo's results are in the
 //! README).
 
-use std::process::Command;
+mod common;
 
 #[test]
 fn demo_writes_report_metrics_and_figures() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
     let run = || {
-        Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        common::bin()
             .args(["demo", "--quiet", "--unsup-steps", "6", "--wsup-steps", "6", "--frames", "40", "--out"])
             .arg(&out)
             .output()

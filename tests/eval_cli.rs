@@ -1,11 +1,8 @@
 //! End-to-end tests of `indoor-geonet eval depth|pose` against values computed by hand.
 
-use std::path::Path;
-use std::process::Command;
+mod common;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
+use std::path::Path;
 
 fn write_npy(path: &Path, shape: &[u64], values: &[f32]) {
     use npyz::WriterBuilder;
@@ -17,7 +14,7 @@ fn write_npy(path: &Path, shape: &[u64], values: &[f32]) {
 }
 
 fn eval_json(args: &[&str]) -> serde_json::Value {
-    let out = bin().args(args).output().unwrap();
+    let out = common::bin().args(args).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
@@ -67,7 +64,7 @@ fn ground_truth_without_a_valid_pixel_is_named_not_passed_silently() {
     // Image 1's ground truth: a hole, NaN, beyond the range: nothing to score.
     write_npy(&p, &[2, 1, 3], &[2.0, 2.0, 2.0, 2.0, 2.0, 2.0]);
     write_npy(&g, &[2, 1, 3], &[1.0, 2.0, 4.0, 0.0, f32::NAN, 30.0]);
-    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--json"]).output().unwrap();
+    let out = common::bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--json"]).output().unwrap();
     assert!(out.status.success());
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let gt1 = format!("{}[1]", g.display());
@@ -127,17 +124,19 @@ fn depth_bad_input_is_reported() {
     let (p, g) = (dir.path().join("pred.npy"), dir.path().join("gt.npy"));
     write_npy(&p, &[3, 2, 2], &[1.0; 12]);
     write_npy(&g, &[2, 2, 2], &[1.0; 8]);
-    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
+    let out = common::bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("3 predictions for 2"), "{}", String::from_utf8_lossy(&out.stderr));
     write_npy(&p, &[2, 2, 2], &[f32::NAN; 8]);
-    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
+    let out = common::bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("no finite value"));
     write_npy(&p, &[0, 2, 2], &[]);
-    let out = bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
+    let out = common::bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap()]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("empty"));
-    let out =
-        bin().args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--png-scale", "0"]).output().unwrap();
+    let out = common::bin()
+        .args(["eval", "depth", "--pred", p.to_str().unwrap(), "--gt", g.to_str().unwrap(), "--png-scale", "0"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--png-scale"), "{}", String::from_utf8_lossy(&out.stderr));
 }
@@ -160,7 +159,7 @@ fn depth_folders_pair_by_name() {
     let v = eval_json(&args);
     assert!((v["abs_rel"].as_f64().unwrap() - 0.25).abs() < 1e-6, "{v}");
     std::fs::rename(gt.join("b.png"), gt.join("c.png")).unwrap();
-    let out = bin().args(args).output().unwrap();
+    let out = common::bin().args(args).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("b_depth.png") && stderr.contains("paired by file name"), "{stderr}");
@@ -204,7 +203,7 @@ fn pose_ate_of_scaled_copies_is_zero_and_known_cases_match() {
     assert!((v["ate_std"].as_f64().unwrap() - b / 2.0).abs() < 1e-9, "{v}");
     // Unpaired files are refused by name.
     write_tum(&pd.join("c.txt"), &gt);
-    let out = bin().args(["eval", "pose", "--pred", pd.to_str().unwrap(), "--gt", gd.to_str().unwrap()]).output().unwrap();
+    let out = common::bin().args(["eval", "pose", "--pred", pd.to_str().unwrap(), "--gt", gd.to_str().unwrap()]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("c.txt"));
 }
@@ -239,7 +238,7 @@ fn trajectory_ate_and_rpe_after_alignment() {
     assert!(v["ate_rmse"].as_f64().unwrap() > 0.05, "SE(3) cannot undo the scale: {v}");
     // A pose gap of 0, or of at least the trajectory's length, is refused.
     for (delta, expect) in [("0", "at least 1"), ("10", "found 10")] {
-        let out = bin()
+        let out = common::bin()
             .args(["eval", "trajectory", "--delta", delta, "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap()])
             .output()
             .unwrap();
@@ -249,7 +248,7 @@ fn trajectory_ate_and_rpe_after_alignment() {
     }
     // Nothing pairs within 20 ms: a clear error.
     std::fs::write(&pf, line(100.0, &gt[0])).unwrap();
-    let out = bin().args(["eval", "trajectory", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap()]).output().unwrap();
+    let out = common::bin().args(["eval", "trajectory", "--pred", pf.to_str().unwrap(), "--gt", gf.to_str().unwrap()]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("within 20 ms"));
 }

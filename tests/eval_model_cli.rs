@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use indoor_geonet::train::{TrainInvocation, train};
 
 #[test]
@@ -11,13 +9,7 @@ fn eval_model_reports_depth_pose_and_reconstruction() {
     let dir = tempfile::tempdir().unwrap();
     let data = common::tiny_dataset(dir.path(), 24);
     let model = train(&common::fast_config(&data, &dir.path().join("run"), 3), &TrainInvocation::default()).unwrap().model_path;
-    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["eval", "model", "--json", "--checkpoint"])
-        .arg(&model)
-        .arg("--data")
-        .arg(&data)
-        .output()
-        .unwrap();
+    let out = common::bin().args(["eval", "model", "--json", "--checkpoint"]).arg(&model).arg("--data").arg(&data).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["depth_count"].as_u64().unwrap() > 0);
@@ -32,25 +24,14 @@ fn eval_model_reports_depth_pose_and_reconstruction() {
     assert!(ssim > -1.0 && ssim <= 1.0, "{ssim}");
     assert!(v["ate_mean"].as_f64().unwrap() >= 0.0);
     // eval recon reports the same reconstruction scores alone.
-    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["eval", "recon", "--json", "--checkpoint"])
-        .arg(&model)
-        .arg("--data")
-        .arg(&data)
-        .output()
-        .unwrap();
+    let out = common::bin().args(["eval", "recon", "--json", "--checkpoint"]).arg(&model).arg("--data").arg(&data).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["recon_rmse"], v["recon_rmse"]);
     assert_eq!(r["recon_ssim"], v["recon_ssim"]);
     // A split that does not exist is reported by name.
-    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["eval", "model", "--split", "test", "--checkpoint"])
-        .arg(&model)
-        .arg("--data")
-        .arg(&data)
-        .output()
-        .unwrap();
+    let out =
+        common::bin().args(["eval", "model", "--split", "test", "--checkpoint"]).arg(&model).arg("--data").arg(&data).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("test"), "{}", String::from_utf8_lossy(&out.stderr));
 }

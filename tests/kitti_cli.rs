@@ -1,6 +1,6 @@
 //! `prepare` on a KITTI odometry sequence written by the test in the exact layout.
 
-use std::process::Command;
+mod common;
 
 #[test]
 fn prepare_reads_a_kitti_odometry_sequence() {
@@ -20,7 +20,7 @@ fn prepare_reads_a_kitti_odometry_sequence() {
     std::fs::write(seq.join("times.txt"), times).unwrap();
     std::fs::write(root.join("poses/09.txt"), poses).unwrap();
     let out = dir.path().join("prepared");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["prepare", "--snippet-len", "3", "--val-fraction", "0", "--input"])
         .arg(&seq)
         .arg("--out")
@@ -60,19 +60,13 @@ fn write_drive(date: &std::path::Path, name: &str, frames: usize, depth_m: impl 
     drive
 }
 
-fn run_ok(args: &[&std::ffi::OsStr]) -> String {
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(args).output().unwrap();
-    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
-    String::from_utf8_lossy(&result.stdout).into_owned() + &String::from_utf8_lossy(&result.stderr)
-}
-
 #[test]
 fn prepare_reads_a_kitti_raw_drive_with_velodyne_depth() {
     let dir = tempfile::tempdir().unwrap();
     let date = dir.path().join("2011_09_26");
     write_drive(&date, "2011_09_26_drive_0002_sync", 4, |_| 4.0);
     let out = dir.path().join("prepared");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["prepare", "--snippet-len", "3", "--height", "16", "--width", "32", "--val-fraction", "0", "--input"])
         .arg(&date)
         .arg("--out")
@@ -109,7 +103,7 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
     // Training snippets: drive 0002 left out; drive 0009 keeps 5 of its 6 frames: 3
     // snippets of 3.
     let out = dir.path().join("train");
-    let log = run_ok(&[
+    let log = common::run_args_ok::<&std::ffi::OsStr>(&[
         "prepare".as_ref(),
         "--snippet-len".as_ref(),
         "3".as_ref(),
@@ -135,7 +129,7 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
 
     // The evaluation set of the test list, then scoring predictions twice the truth.
     let test = dir.path().join("eigen_test");
-    run_ok(&[
+    common::run_args_ok::<&std::ffi::OsStr>(&[
         "prepare".as_ref(),
         "--input".as_ref(),
         root.as_os_str(),
@@ -161,7 +155,7 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
         indoor_geonet::io::write_depth_npy(&pred.join(format!("{k:04}.npy")), &map).unwrap();
     }
     let eval = |scaling: &str| {
-        let out = run_ok(&[
+        let out = common::run_args_ok::<&std::ffi::OsStr>(&[
             "eval".as_ref(),
             "depth".as_ref(),
             "--pred".as_ref(),
@@ -185,7 +179,7 @@ fn eigen_split_lists_exclude_test_drives_remove_static_frames_and_build_the_test
 
     // A frame that is not there is named.
     std::fs::write(&test_list, "2011_09_26/2011_09_26_drive_0002_sync 7 l\n").unwrap();
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["prepare", "--input"])
         .arg(&root)
         .arg("--test-files")

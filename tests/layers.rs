@@ -1,6 +1,6 @@
 //! The library's modules form layers: each may use only the modules below it (no cycles,
 //! no reaching up). Read from the `crate::` paths of every non-test source file, with
-//! comments and `#[cfg(test)]` modules left out.
+//! comments and `#[cfg(test)]` items left out (the rest of each file is read to its end).
 
 mod common;
 
@@ -10,6 +10,7 @@ use std::path::Path;
 /// Lowest first: a module may use the modules listed before it.
 const LAYERS: &[&str] = &[
     "error",
+    "switches",
     "cpu",
     "device",
     "io",
@@ -24,16 +25,57 @@ const LAYERS: &[&str] = &[
     "train",
     "diagnose",
     "report",
+    "recipe",
     "demo",
     "experiment",
     "bench",
     "cli",
 ];
 
-/// The top-level modules `text` names through `crate::`, outside comments and test modules.
+/// `text` without its comments and the items under `#[cfg(test)]` (a test module, a
+/// test helper function, a test-only `use`), read to the end of the file: code after a
+/// test module is scanned like the rest.
+fn without_test_code(text: &str) -> String {
+    let code: String = text.lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n");
+    let mut out = String::with_capacity(code.len());
+    let mut rest = code.as_str();
+    while let Some(at) = rest.find("#[cfg(test)]") {
+        out.push_str(&rest[..at]);
+        rest = &rest[at + "#[cfg(test)]".len()..];
+        // The item ends at its first `;` when that comes before any `{` (`mod tests;`,
+        // `use ...;`), else at the brace that closes its first `{`.
+        let semicolon = rest.find(';');
+        let brace = rest.find('{');
+        match (semicolon, brace) {
+            (Some(s), b) if b.is_none_or(|b| s < b) => rest = &rest[s + 1..],
+            (_, Some(b)) => {
+                let mut depth = 0usize;
+                let mut end = rest.len();
+                for (i, c) in rest[b..].char_indices() {
+                    match c {
+                        '{' => depth += 1,
+                        '}' => {
+                            depth -= 1;
+                            if depth == 0 {
+                                end = b + i + 1;
+                                break;
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+                rest = &rest[end..];
+            }
+            _ => rest = "",
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+/// The top-level modules `text` names through `crate::`, outside comments and test code.
 fn used_modules(text: &str) -> BTreeSet<String> {
-    let code: String =
-        text.split("#[cfg(test)]").next().unwrap_or("").lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n");
+    let code = without_test_code(text);
     let mut used = BTreeSet::new();
     let mut rest = code.as_str();
     while let Some(at) = rest.find("crate::") {
@@ -85,9 +127,16 @@ fn modules_use_only_the_layers_below_them() {
 
 #[test]
 fn the_scan_sees_grouped_and_inline_paths_and_skips_comments_and_tests() {
-    let text = "use crate::{io, geometry::Intrinsics};\nfn f() { crate::train::x(); }\n// crate::cli in a comment\n#[cfg(test)]\nmod tests { use crate::demo; }";
+    let text = "use crate::{io, geometry::Intrinsics};\nfn f() { crate::train::x(); }\n// crate::cli in a comment\n#[cfg(test)]\nmod tests { use crate::demo; fn g() { if x { crate::bench::y() } } }";
     let used: Vec<String> = used_modules(text).into_iter().collect();
     assert_eq!(used, ["geometry", "io", "train"]);
+}
+
+#[test]
+fn the_scan_reads_past_test_items_to_the_end_of_the_file() {
+    let text = "#[cfg(test)]\nmod tests;\n#[cfg(test)]\nuse crate::demo::X;\n#[cfg(test)]\npub(crate) fn helper() -> u8 { crate::bench::z() }\nfn late() { crate::report::w(); }\n#[cfg(test)]\nmod more { fn h() { crate::cli::v() } }\nfn later() { crate::eval::u(); }";
+    let used: Vec<String> = used_modules(text).into_iter().collect();
+    assert_eq!(used, ["eval", "report"]);
 }
 
 /// Every `unsafe` block and `unsafe impl` under `src/cpu/` (the one module allowed them)

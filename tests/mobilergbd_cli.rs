@@ -1,7 +1,8 @@
 //! `prepare` on a MobileRGBD recording written by the test in the SDK's raw layout.
 
+mod common;
+
 use std::path::Path;
-use std::process::Command;
 
 /// 16x8 colour (K 16, 16, 7.5, 3.5) and 8x4 depth (K 8, 8, 3.5, 1.5) cameras with
 /// identity extrinsics: depth pixel (i, j) lands on colour pixel (2i, 2j).
@@ -45,7 +46,7 @@ fn prepare_reads_a_raw_mobilergbd_recording() {
     let rec = dir.path().join("traj_1");
     write_recording(&rec, 7);
     let out = dir.path().join("prepared");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["prepare", "--snippet-len", "3", "--height", "8", "--width", "16", "--val-fraction", "0", "--input"])
         .arg(&rec)
         .arg("--out")
@@ -72,13 +73,7 @@ fn prepare_reads_a_raw_mobilergbd_recording() {
     // A short depth stream is refused with the file named.
     let bytes = std::fs::read(rec.join("depth/depth.raw")).unwrap();
     std::fs::write(rec.join("depth/depth.raw"), &bytes[..bytes.len() - 10]).unwrap();
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["prepare", "--input"])
-        .arg(&rec)
-        .arg("--out")
-        .arg(dir.path().join("p2"))
-        .output()
-        .unwrap();
+    let result = common::bin().args(["prepare", "--input"]).arg(&rec).arg("--out").arg(dir.path().join("p2")).output().unwrap();
     assert_eq!(result.status.code(), Some(2));
     let err = String::from_utf8_lossy(&result.stderr);
     assert!(err.contains("depth.raw") && err.contains("short"), "{err}");

@@ -1,17 +1,13 @@
 //! End-to-end tests of `indoor-geonet model`.
 
-use std::process::Command;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
+mod common;
 
 #[test]
 fn init_then_summary_of_the_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("tiny.safetensors");
     let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/resnet_basic_state.safetensors");
-    let out = bin()
+    let out = common::bin()
         .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "64", "--width", "96", "--imagenet"])
         .arg(&fixture)
         .arg("--out")
@@ -21,7 +17,7 @@ fn init_then_summary_of_the_checkpoint() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("loaded") && stderr.contains("0 missing"), "{stderr}");
-    let out = bin().args(["model", "summary", "--checkpoint"]).arg(&ckpt).output().unwrap();
+    let out = common::bin().args(["model", "summary", "--checkpoint"]).arg(&ckpt).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("encoder tiny") && stdout.contains("init-imagenet"), "{stdout}");
@@ -30,7 +26,7 @@ fn init_then_summary_of_the_checkpoint() {
     // An existing file is never overwritten, whether a checkpoint or the import's input.
     let before = std::fs::read(&ckpt).unwrap();
     for out_path in [&ckpt, &fixture] {
-        let out = bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--out"]).arg(out_path).output().unwrap();
+        let out = common::bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--out"]).arg(out_path).output().unwrap();
         assert_eq!(out.status.code(), Some(2));
         assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"), "{}", String::from_utf8_lossy(&out.stderr));
     }
@@ -46,7 +42,7 @@ fn an_import_that_matches_nothing_is_refused() {
     let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![2], &data).unwrap();
     std::fs::write(&foreign, safetensors::serialize([("classifier.weight", view)], None).unwrap()).unwrap();
     let ckpt = dir.path().join("init.safetensors");
-    let out = bin()
+    let out = common::bin()
         .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--imagenet"])
         .arg(&foreign)
         .arg("--out")
@@ -64,7 +60,7 @@ fn an_import_that_matches_nothing_is_refused() {
 
 #[test]
 fn summary_of_the_paper_configuration() {
-    let out = bin().args(["model", "summary", "--encoder", "resnet50"]).output().unwrap();
+    let out = common::bin().args(["model", "summary", "--encoder", "resnet50"]).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("encoder 23508032"), "{stdout}");
@@ -73,10 +69,10 @@ fn summary_of_the_paper_configuration() {
 
 #[test]
 fn bad_options_are_reported() {
-    let out = bin().args(["model", "summary", "--encoder", "vgg"]).output().unwrap();
+    let out = common::bin().args(["model", "summary", "--encoder", "vgg"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("resnet50"));
-    let out = bin().args(["model", "summary", "--encoder", "tiny", "--seq-len", "4"]).output().unwrap();
+    let out = common::bin().args(["model", "summary", "--encoder", "tiny", "--seq-len", "4"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("seq_len"));
 }

@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use indoor_geonet::eval::read_tum_trajectory;
 use indoor_geonet::train::{TrainInvocation, train};
 
@@ -14,7 +12,7 @@ fn odometry_writes_tum_kitti_plot_and_metrics() {
     let model = train(&common::fast_config(&data, &dir.path().join("run"), 3), &TrainInvocation::default()).unwrap().model_path;
     let seq = dir.path().join("seq0"); // 24 frames, written by tiny_dataset
     let out = dir.path().join("odo");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["odometry", "--stride", "2", "--checkpoint"])
         .arg(&model)
         .arg("--input")
@@ -49,7 +47,7 @@ fn odometry_writes_tum_kitti_plot_and_metrics() {
 
     // bf16 convolutions: the same trajectory to bf16's rounding.
     let half = dir.path().join("odo_bf16");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["odometry", "--stride", "2", "--precision", "bf16", "--checkpoint"])
         .arg(&model)
         .arg("--input")
@@ -67,7 +65,7 @@ fn odometry_writes_tum_kitti_plot_and_metrics() {
     }
 
     // Too few frames for one snippet: a clear error.
-    let short = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let short = common::bin()
         .args(["odometry", "--stride", "20", "--checkpoint"])
         .arg(&model)
         .arg("--input")

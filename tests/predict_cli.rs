@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use indoor_geonet::io::{read_depth_npy, read_depth_png, read_rgb, write_rgb};
 use indoor_geonet::train::{TrainInvocation, train};
 
@@ -20,7 +18,7 @@ fn predict_writes_every_output_at_the_input_size() {
         write_rgb(&images.join(format!("frame{k}.png")), &planar, w, h).unwrap();
     }
     let out = dir.path().join("out");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["predict", "--quiet", "--outputs", "npy,png16,color,ply", "--intrinsics", "60 60 39.5 29.5", "--checkpoint"])
         .arg(&model)
         .arg("--input")
@@ -51,7 +49,7 @@ fn predict_writes_every_output_at_the_input_size() {
     }
     // bf16 convolutions: the same depth maps to bf16's rounding.
     let half = dir.path().join("out_bf16");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["predict", "--quiet", "--precision", "bf16", "--outputs", "npy", "--checkpoint"])
         .arg(&model)
         .arg("--input")
@@ -71,7 +69,7 @@ fn predict_writes_every_output_at_the_input_size() {
     let black = dir.path().join("black");
     std::fs::create_dir_all(&black).unwrap();
     write_rgb(&black.join("dark.png"), &vec![0.0; 3 * w * h], w, h).unwrap();
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["predict", "--quiet", "--outputs", "npy", "--checkpoint"])
         .arg(&model)
         .arg("--input")
@@ -83,7 +81,7 @@ fn predict_writes_every_output_at_the_input_size() {
     assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
     let stderr = String::from_utf8_lossy(&result.stderr);
     assert!(stderr.contains("warning:") && stderr.contains("dark.png") && stderr.contains("same value"), "{stderr}");
-    let missing = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let missing = common::bin()
         .args(["predict", "--checkpoint"])
         .arg(&model)
         .arg("--input")
@@ -102,7 +100,7 @@ fn predict_writes_every_output_at_the_input_size() {
         (vec!["--max-depth", "0"], dir.path().join("out_zero"), "--max-depth"),
         (vec!["--max-depth", "NaN"], dir.path().join("out_nan"), "--max-depth"),
     ] {
-        let refused = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        let refused = common::bin()
             .args(["predict", "--quiet", "--outputs", "npy,png16", "--checkpoint"])
             .arg(&model)
             .arg("--input")
@@ -141,7 +139,7 @@ fn predict_decodes_videos_with_ffmpeg_and_says_when_it_is_missing() {
     std::fs::write(&fake, script).unwrap();
     std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
     let run = |path: &str| {
-        Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        common::bin()
             .env("PATH", path)
             .args(["predict", "--quiet", "--frame-step", "5", "--checkpoint"])
             .arg(&model)
@@ -173,7 +171,7 @@ fn rerun_without_the_feature_says_how_to_get_it() {
     let ckpt = common::init_tiny_checkpoint(&dir.path().join("m.safetensors"), [32, 32]);
     let image = dir.path().join("a.png");
     write_rgb(&image, &[0.5; 3 * 32 * 32], 32, 32).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let out = common::bin()
         .args(["predict", "--quiet", "--checkpoint"])
         .arg(&ckpt)
         .arg("--input")

@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use indoor_geonet::train::{TrainInvocation, TrainMode, train};
 
 #[test]
@@ -16,7 +14,7 @@ fn report_writes_markdown_html_and_every_figure() {
     w.init_from = Some(unsup.clone());
     let wsup = train(&w, &TrainInvocation::default()).unwrap().model_path;
     let out = dir.path().join("report");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .arg("report")
         .arg("--model")
         .arg(format!("UnSup={}", unsup.display()))
@@ -44,15 +42,11 @@ fn report_writes_markdown_html_and_every_figure() {
         let img = image::open(out.join("figures").join(name)).unwrap();
         assert_eq!(img.width(), 4 * 192 + 12, "{name}: 4 panels of 3x64 px");
     }
-    let bad = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-        .args(["report", "--model", "just-a-path", "--data", "x=y", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let bad = common::bin().args(["report", "--model", "just-a-path", "--data", "x=y", "--out"]).arg(&out).output().unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("NAME=PATH"));
     // Two models of one name would share their figures' files.
-    let twice = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let twice = common::bin()
         .args(["report", "--model", "U=a.safetensors", "--model", "u=b.safetensors", "--data", "x=y", "--out"])
         .arg(&out)
         .output()

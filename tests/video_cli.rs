@@ -1,6 +1,8 @@
 //! `prepare` on videos in the RSM Hallway layout (`C1..C6/videos/<n>/*.mp4`), decoded by
 //! a stand-in `ffmpeg` so that the test needs no codec.
 
+mod common;
+
 use std::os::unix::fs::PermissionsExt;
 use std::process::Command;
 
@@ -30,7 +32,7 @@ fn prepare_decodes_rsm_hallway_videos_every_fifth_frame() {
     std::fs::set_permissions(bin.join("ffmpeg"), std::fs::Permissions::from_mode(0o755)).unwrap();
     let out = dir.path().join("prepared");
     let run = || {
-        Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+        common::bin()
             .env("PATH", format!("{}:/usr/bin:/bin", bin.display()))
             .args(["prepare", "--snippet-len", "3", "--height", "16", "--width", "32", "--val-fraction", "0", "--input"])
             .arg(&root)
@@ -82,7 +84,7 @@ fn real_ffmpeg_round_trip_when_available() {
     assert!(enc.status.success(), "{}", String::from_utf8_lossy(&enc.stderr));
     std::fs::write(dir.path().join("seq/calibration.txt"), "50 50 31.5 23.5\n").unwrap();
     let out = dir.path().join("prepared");
-    let result = Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
+    let result = common::bin()
         .args(["prepare", "--snippet-len", "3", "--height", "48", "--width", "64", "--val-fraction", "0", "--frame-step", "2", "--input"])
         .arg(dir.path().join("seq"))
         .arg("--out")

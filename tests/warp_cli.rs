@@ -1,16 +1,13 @@
 //! End-to-end tests of `indoor-geonet warp` on rendered cases with known answers.
 
+mod common;
+
 use std::path::Path;
-use std::process::Command;
 
 use indoor_geonet::io::{DepthMap, read_rgb, write_depth_npy, write_depth_png, write_rgb};
 
 const W: usize = 20;
 const H: usize = 10;
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
 
 /// A source image whose every pixel differs, 8-bit exact.
 fn source_image(dir: &Path) -> Vec<f32> {
@@ -21,7 +18,7 @@ fn source_image(dir: &Path) -> Vec<f32> {
 }
 
 fn run_warp(dir: &Path, depth: &str, extra: &[&str]) -> std::process::Output {
-    bin()
+    common::bin()
         .args(["warp", "--source"])
         .arg(dir.join("src.png"))
         .arg("--depth")
@@ -81,7 +78,7 @@ fn warp_reports_bad_input_clearly() {
     let dir = tempfile::tempdir().unwrap();
     source_image(dir.path());
     write_depth_npy(&dir.path().join("d.npy"), &DepthMap { width: W, height: H, data_m: vec![2.0; W * H] }).unwrap();
-    let bad_pose = bin()
+    let bad_pose = common::bin()
         .args(["warp", "--source"])
         .arg(dir.path().join("src.png"))
         .arg("--depth")
@@ -109,7 +106,7 @@ fn warp_reports_bad_input_clearly() {
     for (out, mask, expect) in
         [("src.png", "m.png", "--source"), ("d.npy", "m.png", "--depth"), ("o.png", "src.png", "--source"), ("o.png", "o.png", "--out")]
     {
-        let refused = bin()
+        let refused = common::bin()
             .args(["warp", "--source"])
             .arg(dir.path().join("src.png"))
             .arg("--depth")

@@ -6,26 +6,15 @@
 //! reductions), so results agree to rounding, not bit for bit: depth and loss terms to
 //! 1e-4 relative, gradients to 1e-3 of the largest gradient.
 
+mod common;
+
 use std::path::Path;
-use std::process::Command;
 
 use indoor_geonet::bench::compare_devices;
 use indoor_geonet::device::DeviceSpec;
 
 fn wgpu_spec() -> DeviceSpec {
     std::env::var("INDOOR_GEONET_TEST_DEVICE").ok().map(|s| s.parse().expect("INDOOR_GEONET_TEST_DEVICE")).unwrap_or(DeviceSpec::WgpuCpu)
-}
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_indoor-geonet"))
-}
-
-#[track_caller]
-fn run_ok(args: &[&str]) -> String {
-    let o = bin().args(args).output().expect("run indoor-geonet");
-    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(o.status.success(), "indoor-geonet {args:?} failed: {stderr}");
-    stderr
 }
 
 /// `max |a_i - b_i|`, NaN where any difference is NaN (so that NaN fails a tolerance).
@@ -59,9 +48,9 @@ fn train_and_predict_run_on_wgpu() {
     let spec = wgpu_spec().to_string();
     let dir = tempfile::tempdir().unwrap();
     let (src, data, run) = (dir.path().join("src"), dir.path().join("data"), dir.path().join("run"));
-    run_ok(&["synth", "--out", p(&src), "--frames", "12", "--width", "64", "--height", "48", "--samples", "1"]);
-    run_ok(&["prepare", "--input", p(&src), "--out", p(&data), "--snippet-len", "3", "--height", "48", "--width", "64"]);
-    let log = run_ok(&[
+    common::run_args_ok(&["synth", "--out", p(&src), "--frames", "12", "--width", "64", "--height", "48", "--samples", "1"]);
+    common::run_args_ok(&["prepare", "--input", p(&src), "--out", p(&data), "--snippet-len", "3", "--height", "48", "--width", "64"]);
+    let log = common::run_args_ok(&[
         "train",
         "--quiet",
         "--device",
@@ -88,8 +77,8 @@ fn train_and_predict_run_on_wgpu() {
     assert!(model.is_file(), "{log}");
     let frames = src.join("rgb");
     let (a, b) = (dir.path().join("pred_cpu"), dir.path().join("pred_gpu"));
-    run_ok(&["predict", "--quiet", "--checkpoint", p(&model), "--input", p(&frames), "--out", p(&a), "--outputs", "npy"]);
-    run_ok(&[
+    common::run_args_ok(&["predict", "--quiet", "--checkpoint", p(&model), "--input", p(&frames), "--out", p(&a), "--outputs", "npy"]);
+    common::run_args_ok(&[
         "predict",
         "--quiet",
         "--device",

@@ -3,6 +3,7 @@
 
 #![allow(dead_code)]
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -68,10 +69,34 @@ pub fn bin() -> Command {
 }
 
 /// Runs `cmd`, asserting success; returns its standard error.
+#[track_caller]
 pub fn run_ok(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(out.status.success(), "{cmd:?} failed: {stderr}");
+    stderr
+}
+
+/// Runs the binary with `args`, asserting success; returns its standard output followed
+/// by its standard error (the commands print results on the one, progress and warnings
+/// on the other).
+#[track_caller]
+pub fn run_args_ok<S: AsRef<OsStr>>(args: &[S]) -> String {
+    let out = bin().args(args).output().expect("run indoor-geonet");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let shown: Vec<_> = args.iter().map(|a| a.as_ref().to_string_lossy()).collect();
+    assert!(out.status.success(), "indoor-geonet {shown:?} failed: {stderr}");
+    String::from_utf8_lossy(&out.stdout).into_owned() + &stderr
+}
+
+/// Runs the binary with `args`, asserting that it refuses them (exit status 2, the
+/// status of every error a user can mend); returns its standard error.
+#[track_caller]
+pub fn run_args_err<S: AsRef<OsStr>>(args: &[S]) -> String {
+    let out = bin().args(args).output().expect("run indoor-geonet");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    let shown: Vec<_> = args.iter().map(|a| a.as_ref().to_string_lossy()).collect();
+    assert_eq!(out.status.code(), Some(2), "indoor-geonet {shown:?} should fail: {stderr}");
     stderr
 }
 
