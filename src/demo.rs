@@ -19,6 +19,7 @@ use crate::eval::{
     DepthEvalOptions, Finding, SnippetEvaluation, ate_finding, depth_findings, evaluate_snippets, findings_markdown, print_findings,
 };
 use crate::model::load_checkpoint;
+use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread};
 use crate::report;
 use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
 
@@ -88,20 +89,6 @@ pub fn demo_loss() -> crate::loss::LossConfig {
 const H: usize = 48;
 const W: usize = 64;
 
-/// The scores the demo reports for one model (the `metrics.json` entries).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct DemoScores {
-    /// Reference-frame depth RMSE in metres, unscaled.
-    pub depth_rmse: f64,
-    /// Depth RMSE after per-image median scaling.
-    pub depth_rmse_median_scaled: f64,
-    /// Mean snippet ATE (SfMLearner), metres.
-    pub pose_ate: f64,
-    /// Reference-frame abs_rel after per-image median scaling.
-    #[serde(default)]
-    pub abs_rel_median_scaled: f64,
-}
-
 /// What the demo produced.
 #[derive(Debug, Clone)]
 pub struct DemoOutcome {
@@ -110,13 +97,13 @@ pub struct DemoOutcome {
     /// `<out>/metrics.json`.
     pub metrics: PathBuf,
     /// Scores of the unsupervised model.
-    pub unsup: DemoScores,
+    pub unsup: ModelScores,
     /// Scores of the weakly supervised model.
-    pub wsup: DemoScores,
+    pub wsup: ModelScores,
     /// The constant-depth predictor's scores (its ATE: zero motion's).
-    pub constant: DemoScores,
+    pub constant: ModelScores,
     /// The UnSup and WSup scores of every seed, seed 0 first.
-    pub per_seed: Vec<(DemoScores, DemoScores)>,
+    pub per_seed: Vec<(ModelScores, ModelScores)>,
     /// What the scores say against the baselines, checked in every seed
     /// ([`demo_findings`]).
     pub findings: Vec<Finding>,
@@ -126,7 +113,7 @@ pub struct DemoOutcome {
 /// ([`depth_findings`]), WSup ahead of UnSup on metric RMSE, median-scaled RMSE and ATE
 /// (what the weak supervision should add), and a warning where a model's poses are no
 /// better than zero motion. `per_seed`: (UnSup, WSup) of each seed.
-pub fn demo_findings(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> Vec<Finding> {
+pub fn demo_findings(per_seed: &[(ModelScores, ModelScores)], constant: &ModelScores) -> Vec<Finding> {
     let c = constant.abs_rel_median_scaled;
     let mut out = depth_findings("unsup", "UnSup", &per_seed.iter().map(|p| p.0.abs_rel_median_scaled).collect::<Vec<_>>(), c);
     out.extend(depth_findings("wsup", "WSup", &per_seed.iter().map(|p| p.1.abs_rel_median_scaled).collect::<Vec<_>>(), c));
@@ -226,76 +213,38 @@ fn prepare_split(sequences: &[PathBuf], out: &Path, all_val: bool, progress: boo
     Ok(())
 }
 
-/// PoseNet's learning rate in a weakly supervised run from a self-supervised model, as a
-/// multiple of DepthNet's (`optim.pose_lr_scale`), in the demo and `experiment`: UnSup's
-/// PoseNet is refined, not retrained (docs/diagnostics.md, item 23).
-pub const WSUP_POSE_LR_SCALE: f64 = 0.1;
+/// The demo's settings for each run: lambda_D 0.05 ([`demo_loss`]); the finest loss
+/// scale alone (a constant depth scores 83% above the recorded one there, 32% over four
+/// scales) and GeoNet's augmentation against memorising two corridors; the weights'
+/// moving average validated and reported (decay 0.99, about the last 100 steps: one
+/// validation's scores move by 30-60% from the next on these short runs); WSup starting
+/// from UnSup brought to metric depth (`init_metric_scale`) rather than spending its
+/// steps moving UnSup's free depth scale, and refining UnSup's PoseNet at a tenth of the
+/// rate (at the full rate its validation ATE rises over WSup's steps). Measured in
+/// docs/diagnostics.md.
+pub const DEMO_RUN: RunSettings = RunSettings {
+    lr: 1e-3,
+    smoothness_weight: 0.05,
+    num_scales: 1,
+    augment: true,
+    ema_decay: 0.99,
+    init_metric_scale: true,
+    wsup_pose_lr_scale: WSUP_POSE_LR_SCALE,
+    log_every: 10,
+    checkpoint_every: 50,
+    validations: 6,
+};
 
 fn run_config(data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -> TrainConfig {
     let mut c = TrainConfig::small(data, out, steps);
-    c.mode = mode;
     c.seed = seed;
     c.loss = demo_loss();
-    // The finest scale alone (a constant depth scores 83% above the recorded one there,
-    // 32% over four scales) and GeoNet's augmentation against memorising two corridors:
-    // UnSup 0.77-0.81x the constant's abs_rel before, 0.74-0.87x after, WSup 0.70-0.94x
-    // before, 0.66-0.71x after (3 seeds; docs/diagnostics.md).
-    c.loss.num_scales = 1;
-    c.augment = true;
-    // Validate and report the weights' moving average (decay 0.99, about the last 100
-    // steps): one validation's scores move by 30-60% from the next on these short runs.
-    // 3 seeds: UnSup's held-out abs_rel 0.246 / 0.292 / 0.262 -> 0.280 / 0.244 / 0.244,
-    // and WSup's ATE now beats UnSup's in every seed (0.0147 / 0.0168 / 0.0190 against
-    // 0.0156 / 0.0153 / 0.0149 before; docs/diagnostics.md, item 17).
-    c.optim.ema_decay = 0.99;
-    c.log_every = 10;
-    c.checkpoint_every = 50;
-    c.validate_every = (steps / 6).max(1);
-    // WSup starts from UnSup brought to metric depth (`init_metric_scale`) rather than
-    // moving the scale itself, which took lr 3e-3 to finish in 300 steps: WSup's
-    // held-out abs_rel went from 0.230 / 0.236 / 0.219 (3 seeds) to 0.195 / 0.207 /
-    // 0.187 (docs/diagnostics.md, item 15).
-    c.init_metric_scale = mode == TrainMode::Wsup;
-    // WSup refines UnSup's PoseNet at a tenth of the rate rather than retraining it: at
-    // the full rate its validation ATE rose by half over the 300 steps in every seed
-    // (0.0095 -> 0.0149, 0.0092 -> 0.0157, 0.0095 -> 0.0141), at 0.1x it held (0.0101,
-    // 0.0086, 0.0093; docs/diagnostics.md, item 23).
-    if mode == TrainMode::Wsup {
-        c.optim.pose_lr_scale = WSUP_POSE_LR_SCALE;
-    }
+    DEMO_RUN.apply(&mut c, mode, steps, true);
     c
 }
 
-impl DemoScores {
-    /// A model's scores from its evaluation (`baseline`: the constant-depth, zero-motion
-    /// predictor's scores of the same evaluation instead). `context` names the data in
-    /// the error when ground truth is missing.
-    pub fn from_evaluation(e: &SnippetEvaluation, baseline: bool, context: &str) -> Result<Self> {
-        let missing = || Error::invalid(context, "the evaluated snippets lack ground-truth depth or poses");
-        let (metric, med, ate) = if baseline {
-            (e.constant_metric, e.constant_median_scaled, e.zero_motion_ate)
-        } else {
-            (e.depth_metric, e.depth_median_scaled, e.ate_mean)
-        };
-        let (metric, med) = (metric.ok_or_else(missing)?, med.ok_or_else(missing)?);
-        Ok(DemoScores {
-            depth_rmse: metric.rmse,
-            depth_rmse_median_scaled: med.rmse,
-            pose_ate: ate.ok_or_else(missing)?,
-            abs_rel_median_scaled: med.abs_rel,
-        })
-    }
-}
-
-fn scores(e: &SnippetEvaluation) -> Result<DemoScores> {
-    DemoScores::from_evaluation(e, false, "demo")
-}
-
-/// Mean, minimum and maximum of one score over seeds.
-pub(crate) fn spread(values: impl Iterator<Item = f64>) -> serde_json::Value {
-    let v: Vec<f64> = values.collect();
-    let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
-    json!({"mean": mean, "min": v.iter().copied().fold(f64::INFINITY, f64::min), "max": v.iter().copied().fold(f64::NEG_INFINITY, f64::max)})
+fn scores(e: &SnippetEvaluation) -> Result<ModelScores> {
+    ModelScores::from_evaluation(e, false, "demo")
 }
 
 /// Runs the demo.
@@ -377,7 +326,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     }
     let (unsup_model, wsup_model, eval_u, eval_w, unsup_path, wsup_path) = first.expect("at least one seed");
     let (su, sw) = per_seed[0].clone();
-    let sc = DemoScores::from_evaluation(&eval_u, true, "demo")?;
+    let sc = ModelScores::from_evaluation(&eval_u, true, "demo")?;
 
     let models = [("IndoorGeoNet-UnSup", &unsup_model), ("IndoorGeoNet-WSup", &wsup_model)];
     let section =
@@ -393,7 +342,7 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     }
     metrics["depth_metrics"] = crate::eval::depth_metrics_json(&[("unsup", &eval_u), ("wsup", &eval_w)]);
     if per_seed.len() > 1 {
-        type Score = fn(&DemoScores) -> f64;
+        type Score = fn(&ModelScores) -> f64;
         let keys: [(&str, Score); 4] = [
             ("depth_rmse", |s| s.depth_rmse),
             ("depth_rmse_median_scaled", |s| s.depth_rmse_median_scaled),
@@ -446,10 +395,10 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
 }
 
 /// The report's table of every seed's held-out scores, with the baseline's last.
-fn seed_table(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> String {
+fn seed_table(per_seed: &[(ModelScores, ModelScores)], constant: &ModelScores) -> String {
     let mut t = format!("\n\nTables and figures below are seed 0's. Held-out scores of each of {} training seeds:\n\n", per_seed.len());
     t.push_str("| seed | abs_rel, median-scaled (UnSup / WSup) | RMSE m (UnSup / WSup) | RMSE, median-scaled (UnSup / WSup) | ATE m (UnSup / WSup) |\n|---|---|---|---|---|\n");
-    let row = |name: String, u: &DemoScores, w: &DemoScores| {
+    let row = |name: String, u: &ModelScores, w: &ModelScores| {
         format!(
             "| {name} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} | {:.4} / {:.4} |\n",
             u.abs_rel_median_scaled,
@@ -473,8 +422,8 @@ fn seed_table(per_seed: &[(DemoScores, DemoScores)], constant: &DemoScores) -> S
 mod tests {
     use super::*;
 
-    fn s(rmse: f64, rmse_ms: f64, abs_rel: f64, ate: f64) -> DemoScores {
-        DemoScores { depth_rmse: rmse, depth_rmse_median_scaled: rmse_ms, pose_ate: ate, abs_rel_median_scaled: abs_rel }
+    fn s(rmse: f64, rmse_ms: f64, abs_rel: f64, ate: f64) -> ModelScores {
+        ModelScores { depth_rmse: rmse, depth_rmse_median_scaled: rmse_ms, pose_ate: ate, abs_rel_median_scaled: abs_rel }
     }
 
     #[test]

@@ -27,7 +27,9 @@ pub mod infer;
 pub mod io;
 pub mod loss;
 pub mod model;
+pub mod recipe;
 pub mod report;
+pub mod switches;
 pub mod train;
 
 #[cfg(test)]

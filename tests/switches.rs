@@ -1,5 +1,5 @@
 //! Every `INDOOR_GEONET_*` variable the code names is in the one registry
-//! (`cpu::switches`), the documentation's table lists each, and `bench --list-switches`
+//! (`switches`), the documentation's table lists each, and `bench --list-switches`
 //! prints them.
 
 mod common;
@@ -7,7 +7,7 @@ mod common;
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use indoor_geonet::cpu::switches::Switch;
+use indoor_geonet::switches::Switch;
 
 fn names_in(text: &str) -> BTreeSet<String> {
     let mut out = BTreeSet::new();
@@ -30,11 +30,11 @@ fn the_registry_holds_every_switch_the_code_and_docs_name() {
     let code: String = common::rust_files(&root.join("src"), true).iter().map(|f| std::fs::read_to_string(f).unwrap()).collect();
     let named = names_in(&code);
     let unknown: Vec<&String> = named.difference(&registry).collect();
-    assert!(unknown.is_empty(), "switches named in src/ but missing from cpu::switches: {unknown:?}");
+    assert!(unknown.is_empty(), "switches named in src/ but missing from switches: {unknown:?}");
     let docs = std::fs::read_to_string(root.join("docs/performance.md")).unwrap();
     let undocumented: Vec<&String> = registry.iter().filter(|n| !docs.contains(&format!("| `{n}` |"))).collect();
     assert!(undocumented.is_empty(), "switches without a row in docs/performance.md: {undocumented:?}");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_indoor-geonet")).args(["bench", "--list-switches"]).output().unwrap();
+    let out = common::bin().args(["bench", "--list-switches"]).output().unwrap();
     assert!(out.status.success());
     let listed = String::from_utf8_lossy(&out.stdout);
     assert!(registry.iter().all(|n| listed.contains(n.as_str())), "{listed}");

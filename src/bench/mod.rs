@@ -106,7 +106,7 @@ fn loading_dataset(data: Option<&Path>) -> Result<(SnippetDataset, Option<tempfi
 /// The training optimizer (fused Adam); `INDOOR_GEONET_BURN_ADAM=1` selects burn's Adam
 /// for comparison.
 fn adam_for_bench() -> burn::optim::ModuleOptimizer {
-    if crate::cpu::switches::Switch::BurnAdam.is_set() {
+    if crate::switches::Switch::BurnAdam.is_set() {
         AdamConfig::new().with_epsilon(1e-8).init()
     } else {
         FusedAdam::new(0.9, 0.999, 1e-8).init()
@@ -159,7 +159,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             // Batch norm folded into the convolutions, as `predict` runs it (and the
             // convolution weights in bf16 for the `_bf16` cases, as `predict --precision
             // bf16`); INDOOR_GEONET_BENCH_NO_FOLD=1 times the unfolded f32 network.
-            let model = if crate::cpu::switches::Switch::BenchNoFold.is_set() {
+            let model = if crate::switches::Switch::BenchNoFold.is_set() {
                 model
             } else {
                 model.for_inference(if case.ends_with("_bf16") { Precision::Bf16 } else { Precision::F32 })

@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use super::shared::DeviceArg;
 use crate::bench::{BenchResult, CASES, run_case};
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
@@ -26,9 +27,8 @@ pub struct BenchArgs {
     /// runs when not) and exit.
     #[arg(long)]
     pub list_switches: bool,
-    /// The device the cases run on: cpu, wgpu, wgpu:N, wgpu:cpu, cuda:N.
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceSpec,
+    #[command(flatten)]
+    pub device: DeviceArg,
     /// Instead of timing, compare this device with `--device` (the reference, default
     /// cpu): depth predictions, one step's loss terms and gradients, and checkpoints
     /// carried across, from the same weights and batch; prints JSON (also to `--out`).
@@ -45,19 +45,19 @@ pub struct BenchArgs {
 /// Runs `indoor-geonet bench`.
 pub fn run(args: &BenchArgs) -> Result<()> {
     if args.list_switches {
-        print!("{}", crate::cpu::switches::switch_table());
+        print!("{}", crate::switches::switch_table());
         return Ok(());
     }
     if let (Some(out), Some(data)) = (&args.out, &args.data) {
         crate::io::refuse_overwriting_inside(("--out", out), ("--data", data), &crate::data::DATASET_FILES)?;
     }
     if let Some(case) = &args.child {
-        let device = args.device.device()?;
+        let device = args.device.spec.device()?;
         println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1), args.data.as_deref(), &device)?).expect("serialises"));
         return Ok(());
     }
     if let Some(other) = args.compare_device {
-        let (reference, reference_name) = args.device.open()?;
+        let (reference, reference_name) = args.device.spec.open()?;
         let (device, name) = other.open()?;
         eprintln!("comparing {name} with {reference_name}");
         let scratch = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
@@ -75,13 +75,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(bad) = cases.iter().find(|c| !CASES.contains(&c.as_str())) {
         return Err(Error::invalid("--cases", format!("unknown case {bad:?}; expected one of {}", CASES.join(", "))));
     }
-    eprintln!("device: {}", args.device.open()?.1);
+    eprintln!("device: {}", args.device.spec.open()?.1);
     let exe = std::env::current_exe().map_err(|e| Error::io("indoor-geonet", e))?;
     let mut results: Vec<BenchResult> = Vec::new();
     println!("{:<28} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
     for case in &cases {
         let mut child = std::process::Command::new(&exe);
-        child.args(["bench", "--iterations", &args.iterations.to_string(), "--device", &args.device.to_string(), "--child", case]);
+        child.args(["bench", "--iterations", &args.iterations.to_string(), "--device", &args.device.spec.to_string(), "--child", case]);
         if let Some(d) = &args.data {
             child.arg("--data").arg(d);
         }

@@ -59,7 +59,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     };
     let outcome = run_demo(&options)?;
     println!("{:<40} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
-    let row = |name: &str, s: &crate::demo::DemoScores| {
+    let row = |name: &str, s: &crate::recipe::ModelScores| {
         println!(
             "{name:<40} {:>12.3} {:>22.3} {:>24.3} {:>10.4}",
             s.depth_rmse, s.depth_rmse_median_scaled, s.abs_rel_median_scaled, s.pose_ate

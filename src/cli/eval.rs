@@ -2,13 +2,9 @@
 
 use std::path::PathBuf;
 
-use serde_json::json;
-
-use crate::device::DeviceSpec;
+use super::shared::{DeviceArg, RerunArg};
 use crate::error::Result;
-use crate::eval::{
-    Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_files, evaluate_pose_files, evaluate_trajectory_files, read_depth_stack,
-};
+use crate::eval::{Crop, DepthEvalOptions, evaluate_checkpoint, evaluate_depth_paths, evaluate_pose_files, evaluate_trajectory_files};
 use crate::infer::recording::record_batch;
 use crate::io::recording::Recording;
 
@@ -50,14 +46,10 @@ pub struct ModelEvalArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
-    /// The device: cpu (default), wgpu, wgpu:N, wgpu:cpu, cuda:N.
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceSpec,
-    /// Also write a Rerun recording (.rrd) of every snippet's reference view: image,
-    /// predicted and ground-truth depth, points, placed by the ground-truth pose (needs a
-    /// build with `--features rerun`).
-    #[arg(long, value_name = "FILE.rrd")]
-    pub rerun: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: DeviceArg,
+    #[command(flatten)]
+    pub rerun: RerunArg,
     /// Refine PoseNet's poses at test time by the direct photometric search through the
     /// model's depth, this many iterations per pyramid level (0 = PoseNet's poses as they
     /// are); default: as the checkpoint was trained (`model.pose_refine_iterations`).
@@ -69,11 +61,11 @@ impl ModelEvalArgs {
     /// Runs the evaluation these arguments name.
     fn evaluate(&self) -> Result<crate::eval::SnippetEvaluation> {
         let options = DepthEvalOptions { min_depth_m: self.min_depth, max_depth_m: self.max_depth, median_scaling: false };
-        let (device, name) = self.device.open()?;
-        if !self.device.is_cpu() {
+        let (device, name) = self.device.spec.open()?;
+        if !self.device.spec.is_cpu() {
             eprintln!("device: {name}");
         }
-        let Some(path) = &self.rerun else {
+        let Some(path) = &self.rerun.file else {
             return evaluate_checkpoint(&self.checkpoint, &self.data, &self.split, &options, self.pose_refine, &device, &mut |_, _| Ok(()));
         };
         let rec = Recording::create(path, "indoor-geonet eval", "snippet")?;
@@ -154,7 +146,7 @@ pub enum EvalWhat {
         /// Ground-truth trajectories of the same names.
         #[arg(long)]
         gt: PathBuf,
-        /// Print `{"ate_mean", "ate_std", "count"}` as JSON.
+        /// Print `{"ate_mean", "ate_std", "count", "rot_err_deg"}` as JSON.
         #[arg(long)]
         json: bool,
     },
@@ -166,29 +158,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         EvalWhat::Depth { pred, gt, scaling, min_depth, max_depth, crop, png_scale, json } => {
             let options =
                 DepthEvalOptions { min_depth_m: *min_depth, max_depth_m: *max_depth, median_scaling: *scaling == Scaling::Median };
-            options.validate()?;
-            crate::io::check_units_per_m("--png-scale", *png_scale)?;
-            let p = read_depth_stack(pred, *png_scale)?;
-            let mut g = read_depth_stack(gt, *png_scale)?;
-            if pred.is_dir() && gt.is_dir() {
-                g = crate::eval::pair_by_name(&p, g, pred, gt)?;
-            }
-            let r = evaluate_depth_files(&p, &g, &options, *crop, pred)?;
-            if !r.skipped.is_empty() {
-                let shown: Vec<&str> = r.skipped.iter().take(5).map(String::as_str).collect();
-                let more = if r.skipped.len() > 5 { format!(" and {} more", r.skipped.len() - 5) } else { String::new() };
-                eprintln!(
-                    "warning: {} ground-truth map(s) have no valid pixel within {min_depth}-{max_depth} m and the crop, and were skipped: {}{more}",
-                    r.skipped.len(),
-                    shown.join(", ")
-                );
-            }
+            let r = evaluate_depth_paths(pred, gt, *png_scale, &options, *crop)?;
             let m = r.metrics;
             if *json {
-                println!(
-                    "{}",
-                    json!({"abs_rel": m.abs_rel, "sq_rel": m.sq_rel, "rmse": m.rmse, "rmse_log": m.rmse_log, "a1": m.a1, "a2": m.a2, "a3": m.a3, "count": r.count, "skipped": r.skipped})
-                );
+                println!("{}", serde_json::to_string(&r).expect("serialises"));
             } else {
                 println!("{:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}", "abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3");
                 println!(
@@ -240,10 +213,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         EvalWhat::Recon(a) => {
             let e = a.evaluate()?;
             if a.json {
-                println!(
-                    "{}",
-                    json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim, "no_warp_recon_rmse": e.no_warp_recon_rmse, "no_warp_recon_ssim": e.no_warp_recon_ssim})
-                );
+                println!("{}", serde_json::to_string(&e.recon_scores()).expect("serialises"));
             } else {
                 println!("reconstruction RMSE {:.2} (0-255), SSIM {:.4}", e.recon_rmse, e.recon_ssim);
             }
@@ -253,7 +223,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             let t = evaluate_trajectory_files(pred, gt, !*se3, *delta)?;
             let (ate, scale, rpe_t, rpe_r) = (t.ate_rmse, t.alignment.scale, t.rpe_trans_rmse, t.rpe_rot_deg);
             if *json {
-                println!("{}", json!({"ate_rmse": ate, "scale": scale, "rpe_trans_rmse": rpe_t, "rpe_rot_deg": rpe_r, "count": t.count}));
+                println!("{}", serde_json::to_string(&t).expect("serialises"));
             } else {
                 println!(
                     "ATE {ate:.4} m ({} alignment, scale {scale:.4}), RPE {rpe_t:.4} m / {rpe_r:.3} deg at delta {delta}, {} poses",
@@ -266,7 +236,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         EvalWhat::Pose { pred, gt, json } => {
             let r = evaluate_pose_files(pred, gt)?;
             if *json {
-                println!("{}", json!({"ate_mean": r.ate_mean, "ate_std": r.ate_std, "count": r.count}));
+                println!("{}", serde_json::to_string(&r).expect("serialises"));
             } else {
                 println!(
                     "snippet ATE {:.4} +- {:.4} m over {} snippets; mean rotation error {:.3} deg",

@@ -3,10 +3,8 @@
 use std::path::PathBuf;
 
 use crate::data::{DEFAULT_TARGET_PARALLAX_PX, FrameRange, StrideSetting};
-use crate::error::{Error, Result};
-use crate::experiment::{
-    ExperimentRecipe, FALLBACK_STRIDE, OpenRecordings, choose_recipe_stride, open_recordings, prepare_recordings, run_experiment,
-};
+use crate::error::Result;
+use crate::experiment::{ExperimentInputs, ExperimentRecipe, run_on_recordings};
 use crate::model::EncoderKind;
 
 /// Arguments of `indoor-geonet experiment`.
@@ -75,7 +73,7 @@ pub struct ExperimentArgs {
     pub seed: u64,
     /// Train this many seeds (`--seed`, `--seed` + 1, ...), each its own three models, and
     /// report every seed's scores with their mean and range: on a few hundred frames of
-    /// one room the seeds differ by as much as the models (docs/diagnostics.md, item 25).
+    /// one room the seeds differ by as much as the models.
     #[arg(long, default_value_t = ExperimentRecipe::default().seeds, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
     /// Override a training-configuration field of every run, as `train --set` (e.g.
@@ -101,77 +99,9 @@ fn experiment_overrides(args: &ExperimentArgs) -> Vec<String> {
     out
 }
 
-/// `--stride auto`: measures the training recordings and prints what each stride gives.
-fn auto_stride(args: &ExperimentArgs, train: &OpenRecordings, recipe: &mut ExperimentRecipe) -> Result<usize> {
-    eprintln!("==> choosing the stride: median translation parallax at {} px wide, target {} px", recipe.width, args.target_parallax);
-    let Some(choice) = choose_recipe_stride(train, recipe, args.target_parallax)? else {
-        eprintln!("warning: no training frame has both a pose and a depth map to measure parallax on; using --stride {FALLBACK_STRIDE}");
-        return Ok(FALLBACK_STRIDE);
-    };
-    for line in choice.table() {
-        eprintln!("{line}");
-    }
-    recipe.target_parallax_px = Some(args.target_parallax);
-    recipe.stride_parallax = Some(choice.chosen);
-    Ok(choice.chosen.stride)
-}
-
-/// `paths` made absolute with links resolved (as given where that fails), for the recipe.
-fn absolute(paths: &[PathBuf]) -> Vec<String> {
-    paths.iter().map(|p| p.canonicalize().unwrap_or_else(|_| p.clone()).display().to_string()).collect()
-}
-
-/// Warns where a recording is both trained and tested on with overlapping frames: its
-/// test scores are then partly scores on training frames.
-fn warn_of_overlap(args: &ExperimentArgs) {
-    let range = |f: &Option<FrameRange>| f.as_ref().map_or(0..usize::MAX, |f| f.0.clone());
-    let (a, b) = (range(&args.train_frames), range(&args.test_frames));
-    if a.start.max(b.start) >= a.end.min(b.end) {
-        return;
-    }
-    for test in &args.test {
-        if args.train.iter().any(|train| crate::io::same_path(train, test)) {
-            let show = |f: &Option<FrameRange>| f.as_ref().map_or("all".to_string(), |f| f.to_string());
-            eprintln!(
-                "warning: {} is trained on (frames {}) and tested on (frames {}) with frames in common: its test scores are \
-                 partly scores on training frames; give --train-frames and --test-frames that do not overlap",
-                test.display(),
-                show(&args.train_frames),
-                show(&args.test_frames)
-            );
-        }
-    }
-}
-
-/// Refuses an `out` that holds an experiment of another recipe: its prepared data and
-/// models would be resumed as if they were this one's. The number of seeds may grow or
-/// shrink (each seed trains into its own folder).
-fn refuse_another_recipe(out: &std::path::Path, recipe: &ExperimentRecipe) -> Result<()> {
-    let path = out.join("recipe.toml");
-    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
-    let mut old: ExperimentRecipe = toml::from_str(&text).map_err(|e| Error::format(&path, e.message().to_string()))?;
-    old.seeds = recipe.seeds;
-    if &old != recipe {
-        let (old_t, new_t) = (toml::to_string(&old).unwrap_or_default(), toml::to_string(recipe).unwrap_or_default());
-        let only_in = |a: &str, b: &str| -> String {
-            let lines: Vec<&str> = a.lines().filter(|l| !b.lines().any(|o| o == *l)).collect();
-            if lines.is_empty() { "-".to_string() } else { lines.join("; ") }
-        };
-        return Err(Error::format(
-            &path,
-            format!(
-                "this folder holds an experiment with another recipe (was: {}; now: {}); rerun with its settings to resume it, or use a new --out",
-                only_in(&old_t, &new_t),
-                only_in(&new_t, &old_t)
-            ),
-        ));
-    }
-    Ok(())
-}
-
 /// Runs `indoor-geonet experiment`.
 pub fn run(args: &ExperimentArgs) -> Result<()> {
-    let mut recipe = ExperimentRecipe {
+    let recipe = ExperimentRecipe {
         seq_len: args.snippet_len,
         min_baseline_m: args.min_baseline,
         height: args.height,
@@ -183,37 +113,19 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         seed: args.seed,
         seeds: args.seeds,
         overrides: experiment_overrides(args),
-        train: absolute(&args.train),
-        test: absolute(&args.test),
-        train_frames: args.train_frames.as_ref().map(|f| f.to_string()),
-        test_frames: args.test_frames.as_ref().map(|f| f.to_string()),
         ..Default::default()
     };
-    warn_of_overlap(args);
-    let (train_dir, test_dir) = (args.out.join("prepared/train"), args.out.join("prepared/test"));
-    let train = open_recordings(&args.train, args.train_frames.clone(), &train_dir)?;
-    recipe.stride = match args.stride {
-        StrideSetting::Frames(n) => n,
-        StrideSetting::Auto => auto_stride(args, &train, &mut recipe)?,
+    let inputs = ExperimentInputs {
+        train: args.train.clone(),
+        test: args.test.clone(),
+        train_frames: args.train_frames.clone(),
+        test_frames: args.test_frames.clone(),
+        stride: args.stride,
+        target_parallax_px: args.target_parallax,
+        out: args.out.clone(),
+        progress: !args.quiet,
     };
-    refuse_another_recipe(&args.out, &recipe)?;
-    eprintln!("==> preparing the training recording(s) into {}", train_dir.display());
-    let s = prepare_recordings(&train, &train_dir, &recipe, 0.1)?;
-    eprintln!("prepared {} sequence(s): {s}", s.sequences);
-    eprintln!("==> preparing the test recording(s) into {}", test_dir.display());
-    // Every test snippet lands in train.txt (no validation cut): that split is scored.
-    let s = prepare_recordings(&open_recordings(&args.test, args.test_frames.clone(), &test_dir)?, &test_dir, &recipe, 0.0)?;
-    eprintln!("prepared {} sequence(s): {s}", s.sequences);
-    // Scored against recorded depth and poses: found out now, not after the training.
-    if s.with_depth == 0 || s.with_poses == 0 {
-        let lacks = if s.with_depth == 0 { "recorded depth" } else { "recorded poses" };
-        let names: Vec<String> = args.test.iter().map(|p| p.display().to_string()).collect();
-        return Err(Error::invalid(
-            "--test",
-            format!("no test snippet of {} has {lacks}: experiment scores depth and poses against them", names.join(", ")),
-        ));
-    }
-    let outcome = run_experiment(&train_dir, &test_dir, "train", &args.out, &recipe, !args.quiet)?;
+    let outcome = run_on_recordings(&inputs, &recipe)?;
     println!("{:<14} {:>12} {:>22} {:>24} {:>10}", "model", "depth RMSE", "RMSE (median-scaled)", "abs_rel (median-scaled)", "pose ATE");
     for (name, s) in &outcome.scores {
         println!(

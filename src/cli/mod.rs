@@ -13,17 +13,12 @@ mod odometry;
 mod predict;
 mod prepare;
 mod report;
+mod shared;
 mod synth;
 mod train;
 mod warp;
 
 use clap::{Parser, Subcommand};
-
-pub use crate::data::InputFormat;
-pub use model::{ArchArgs, ModelAction, ModelArgs};
-pub use prepare::PrepareArgs;
-pub use synth::SynthArgs;
-pub use warp::WarpArgs;
 
 /// Depth and camera motion from indoor video (Indoor GeoNet).
 #[derive(Debug, Parser)]
@@ -39,15 +34,15 @@ pub struct Cli {
 pub enum Command {
     /// Synthesise a reference view from a neighbour image, the reference depth and the
     /// relative pose (rigid view synthesis, the geometry that training uses).
-    Warp(WarpArgs),
+    Warp(warp::WarpArgs),
     /// Inspect networks and checkpoints, or write a freshly initialised checkpoint.
-    Model(ModelArgs),
+    Model(model::ModelArgs),
     /// Render a synthetic indoor sequence (corridor or room) with exact depth, poses and
     /// intrinsics, in the TUM RGB-D layout.
-    Synth(SynthArgs),
+    Synth(synth::SynthArgs),
     /// Cut recordings (TUM RGB-D, 7-Scenes, image folders) into training snippets in the
     /// GeoNet / SfMLearner layout.
-    Prepare(PrepareArgs),
+    Prepare(prepare::PrepareArgs),
     /// Train DepthNet and PoseNet (unsupervised or weakly supervised) on prepared snippets.
     Train(train::TrainArgs),
     /// The main job on built-in data: synthesise indoor sequences, train an unsupervised
@@ -93,19 +88,15 @@ pub fn run(cli: Cli) -> crate::Result<()> {
     }
 }
 
-/// The checkpoint at `path` as an inference network at `precision` (batch norms folded,
-/// bf16 weights for `bf16`), with a note when `bf16` cannot run on the bf16 units here.
-pub(crate) fn load_inference_model(
-    path: &std::path::Path,
-    device: &burn::tensor::Device,
-    precision: crate::model::Precision,
-) -> crate::Result<(crate::model::GeoNetModel, crate::model::CheckpointMeta)> {
-    use burn::module::Module;
-    let (model, meta) = crate::model::load_checkpoint(path, device, None)?;
-    if precision == crate::model::Precision::Bf16 && !crate::model::bf16_available() {
-        eprintln!(
-            "note: --precision bf16: this CPU (or OS, or INDOOR_GEONET_NO_AMX) gives no AMX bf16 units; the convolutions run in f32 on bf16-rounded weights, slower than --precision f32"
-        );
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// clap's own consistency checks over every subcommand: unique argument ids (a
+    /// flattened group's field named like a command's own option fails here, not at a
+    /// user's first run), defaults that parse, valid value names.
+    #[test]
+    fn the_command_line_definition_is_consistent() {
+        super::Cli::command().debug_assert();
     }
-    Ok((model.valid().for_inference(precision), meta))
 }

@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use crate::data::{
-    DEFAULT_TARGET_PARALLAX_PX, FrameLists, FrameRange, InputFormat, InputOptions, PrepareConfig, SequenceReader, StrideSetting,
-    apply_frame_lists, open_inputs, prepare, read_frame_list, stride_for_parallax, write_kitti_test_set,
+    DEFAULT_TARGET_PARALLAX_PX, FrameLists, FrameRange, InputFormat, InputOptions, PrepareConfig, StrideSetting, prepare_inputs,
+    read_frame_list, write_kitti_test_set,
 };
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -177,22 +177,6 @@ impl PrepareArgs {
     }
 }
 
-/// `--stride auto`: the stride for `target_px` pixels of translation parallax, with
-/// what the strides around it measure on stderr.
-fn auto_stride(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig, target_px: f64) -> Result<usize> {
-    let Some(choice) = stride_for_parallax(readers, config.snippet_len, config.width, target_px)? else {
-        return Err(Error::invalid(
-            "--stride",
-            "`auto` measures parallax from the recordings' poses and depth maps, and no frame has both; give a number of frames",
-        ));
-    };
-    eprintln!("--stride auto: median translation parallax at {} px wide, target {target_px} px", config.width);
-    for line in choice.table() {
-        eprintln!("{line}");
-    }
-    Ok(choice.chosen.stride)
-}
-
 /// Runs `indoor-geonet prepare`.
 pub fn run(args: &PrepareArgs) -> Result<()> {
     let start = std::time::Instant::now();
@@ -214,12 +198,8 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         return Ok(());
     }
     let inputs = args.input_options()?;
-    let mut config = args.prepare_config(inputs.all_kitti());
-    let readers = apply_frame_lists(open_inputs(&inputs)?, &args.frame_lists())?;
-    if args.stride == StrideSetting::Auto {
-        config.stride = auto_stride(&readers, &config, args.target_parallax)?;
-    }
-    let s = prepare(&readers, &config)?;
+    let config = args.prepare_config(inputs.all_kitti());
+    let (s, _) = prepare_inputs(&inputs, &args.frame_lists(), &config, args.stride, args.target_parallax)?;
     eprintln!(
         "prepared {} sequence(s) into {} in {:.1} s: {s}; depth range {} m",
         s.sequences,

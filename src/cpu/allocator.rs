@@ -15,8 +15,8 @@
 //! available offline here and the policy is three settings of the system allocator.
 
 /// Environment variable that keeps glibc's default policy (set to anything but `0`),
-/// for before/after timing: [`super::switches::Switch::DefaultMalloc`].
-pub const KEEP_DEFAULTS_ENV: &str = super::switches::Switch::DefaultMalloc.name();
+/// for before/after timing: [`crate::switches::Switch::DefaultMalloc`].
+pub const KEEP_DEFAULTS_ENV: &str = crate::switches::Switch::DefaultMalloc.name();
 
 /// glibc's own environment variables for the settings changed here: when the user set
 /// any of them, theirs stand and nothing is changed.
@@ -33,7 +33,7 @@ const TOP_PAD_BYTES: i32 = 64 << 20;
 /// [`KEEP_DEFAULTS_ENV`] is set, or where the user set glibc's own `MALLOC_*` variables.
 /// Memory the process freed stays counted in its resident size until it exits.
 pub fn retain_freed_memory() -> bool {
-    if super::switches::Switch::DefaultMalloc.is_set() || GLIBC_SETTINGS_ENV.iter().any(|name| std::env::var_os(name).is_some()) {
+    if crate::switches::Switch::DefaultMalloc.is_set() || GLIBC_SETTINGS_ENV.iter().any(|name| std::env::var_os(name).is_some()) {
         return false;
     }
     apply()

@@ -81,7 +81,7 @@ pub fn try_batch_norm(bn: &BatchNorm, x: &Tensor<4>) -> Option<Tensor<4>> {
 /// device and dtype), `None` elsewhere and where `INDOOR_GEONET_UNFUSED_BN_RELU` asks
 /// for the separate add and ReLU (for before/after timing).
 pub fn try_batch_norm_relu(bn: &BatchNorm, x: &Tensor<4>, residual: Option<&Tensor<4>>) -> Option<Tensor<4>> {
-    if !dedicated(bn, x, residual) || crate::cpu::switches::Switch::UnfusedBnRelu.is_set() {
+    if !dedicated(bn, x, residual) || crate::switches::Switch::UnfusedBnRelu.is_set() {
         return None;
     }
     let (x, gamma, beta) = (x.clone().into_dispatch(), bn.gamma.val().into_dispatch(), bn.beta.val().into_dispatch());
@@ -106,7 +106,7 @@ fn dedicated(bn: &BatchNorm, x: &Tensor<4>, residual: Option<&Tensor<4>>) -> boo
     let residual_fits = residual.is_none_or(|r| r.dims() == x.dims() && r.dtype() == x.dtype() && runs_on_cpu_kernels(&[x, r]));
     training
         && !generic_forced()
-        && !crate::cpu::switches::Switch::BurnBn.is_set()
+        && !crate::switches::Switch::BurnBn.is_set()
         && runs_on_cpu_kernels(&[x])
         && bn.gamma.val().dtype() == x.dtype()
         && residual_fits

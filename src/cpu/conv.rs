@@ -160,7 +160,7 @@ fn dedicated(conv: &Conv2d, x: &Tensor<4>, weight: &Tensor<4>, residual: Option<
 
 /// Whether `INDOOR_GEONET_BURN_CONV` (not `0`) asks for burn's convolution.
 fn burn_conv_selected() -> bool {
-    crate::cpu::switches::Switch::BurnConv.is_set()
+    crate::switches::Switch::BurnConv.is_set()
 }
 
 fn forward(

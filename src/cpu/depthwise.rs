@@ -81,7 +81,7 @@ fn dedicated(conv: &Conv2d, x: &Tensor<4>) -> Option<DepthwiseGeom> {
     let [c_out, c_in_per_group, kh, kw] = conv.weight.dims();
     let [_, c, h, w] = x.dims();
     let depthwise = conv.groups == c && c_out == c && c_in_per_group == 1 && kh == kw && conv.stride[0] == conv.stride[1];
-    let plain = conv.dilation == [1, 1] && !crate::cpu::generic_forced() && !crate::cpu::switches::Switch::BurnConv.is_set();
+    let plain = conv.dilation == [1, 1] && !crate::cpu::generic_forced() && !crate::switches::Switch::BurnConv.is_set();
     if !(depthwise && plain && runs_on_cpu_kernels(&[x, &conv.weight.val()])) {
         return None;
     }

@@ -50,7 +50,7 @@ pub fn try_max_pool2d(pool: &MaxPool2d, x: &Tensor<4>) -> Option<Tensor<4>> {
     // alone, which burn answers with -inf and no winner: left to burn.
     let [_, _, h, w] = x.dims();
     let fits = h > 0 && w > 0 && (0..2).all(|a| pool.kernel_size[a] > 0 && pool.stride[a] > 0 && 2 * padding[a] <= pool.kernel_size[a]);
-    let dedicated = !crate::cpu::generic_forced() && !crate::cpu::switches::Switch::BurnPool.is_set() && runs_on_cpu_kernels(&[x]);
+    let dedicated = !crate::cpu::generic_forced() && !crate::switches::Switch::BurnPool.is_set() && runs_on_cpu_kernels(&[x]);
     (dedicated && fits && pool.dilation == [1, 1] && !pool.ceil_mode).then(|| {
         Tensor::from_dispatch(<Dispatch as MaxPool2dBackend>::max_pool2d_dedicated(
             x.clone().into_dispatch(),

@@ -37,7 +37,6 @@ pub mod max_pool;
 pub mod mean_filter;
 pub mod photometric;
 pub mod sampler;
-pub mod switches;
 pub mod upsample;
 
 use burn::backend::flex::{FlexTensor, Layout};
@@ -81,7 +80,7 @@ pub fn force_generic(generic: Option<bool>) {
 
 /// Whether the generic paths are selected for this thread (see [`force_generic`]).
 pub fn generic_forced() -> bool {
-    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| crate::cpu::switches::Switch::GenericKernels.is_set())
+    FORCE_GENERIC.with(|f| f.get()).unwrap_or_else(|| crate::switches::Switch::GenericKernels.is_set())
 }
 
 /// f32 and f64, the element types the kernels run on (their arithmetic is in f64).

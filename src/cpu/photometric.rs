@@ -62,7 +62,7 @@ pub fn supported(target: &Tensor<4>, synthesised: &Tensor<4>) -> bool {
 /// not forced, `INDOOR_GEONET_UNFUSED_PHOTOMETRIC` unset), `None` where the caller
 /// composes it from tensor operations.
 pub fn try_photometric_error(target: &Tensor<4>, synthesised: &Tensor<4>, ssim_weight: f64) -> Option<Tensor<4>> {
-    let runs = !super::generic_forced() && !super::switches::Switch::UnfusedPhotometric.is_set() && supported(target, synthesised);
+    let runs = !super::generic_forced() && !crate::switches::Switch::UnfusedPhotometric.is_set() && supported(target, synthesised);
     runs.then(|| photometric_error_fused(target.clone(), synthesised.clone(), ssim_weight))
 }
 

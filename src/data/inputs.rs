@@ -126,10 +126,22 @@ pub fn open_inputs(options: &InputOptions) -> Result<Vec<Box<dyn SequenceReader>
     Ok(readers)
 }
 
-/// `prepare`'s whole job: opens `inputs`, thins them by `lists` and cuts and writes the
-/// snippets of [`prepare`] with `config`.
-pub fn prepare_inputs(inputs: &InputOptions, lists: &FrameLists, config: &PrepareConfig) -> Result<PrepareSummary> {
-    prepare(&apply_frame_lists(open_inputs(inputs)?, lists)?, config)
+/// `prepare`'s whole job: opens `inputs`, thins them by `lists`, sets `config.stride`
+/// from `stride` on them ([`super::resolve_stride`] for `target_px` pixels of parallax;
+/// an `auto` with nothing to measure is refused) and cuts and writes the snippets of
+/// [`prepare`]. Returns the summary and the stride used.
+pub fn prepare_inputs(
+    inputs: &InputOptions,
+    lists: &FrameLists,
+    config: &PrepareConfig,
+    stride: super::StrideSetting,
+    target_px: f64,
+) -> Result<(PrepareSummary, usize)> {
+    let readers = apply_frame_lists(open_inputs(inputs)?, lists)?;
+    let (stride, _) =
+        super::resolve_stride(stride, &readers, config.snippet_len, config.width, target_px, super::UnmeasuredStride::Refuse)?;
+    let config = PrepareConfig { stride, ..config.clone() };
+    Ok((prepare(&readers, &config)?, stride))
 }
 
 /// Videos below `dir` (up to 4 folders deep), sorted.

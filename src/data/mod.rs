@@ -19,50 +19,45 @@
 //! coordinate in metres, 0 = no measurement. Poses of recordings are `world_from_cam`
 //! (camera-to-world, the TUM and 7-Scenes convention).
 
-mod folder;
-mod formats;
 mod frame_list;
 mod inputs;
-mod kitti_odometry;
-mod kitti_raw;
-mod kitti_test_set;
 mod loader;
-pub mod mobilergbd;
 mod prepare;
 mod reader;
+mod readers;
 mod rectify;
 mod register;
 mod resize;
 mod rng;
-mod seven_scenes;
 pub mod snippet;
 mod stride;
 pub mod synth;
-mod tum;
 
-pub use folder::{FolderOptions, FolderReader};
-pub use formats::{InputFormat, detect_format, is_kitti_input, open_recording, recording_subfolders};
 pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
 pub use inputs::{FrameLists, FrameRange, InputOptions, apply_frame_lists, open_inputs, prepare_inputs};
-pub use kitti_odometry::{
-    KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, format_kitti_pose_line, parse_kitti_pose, read_kitti_odometry_calib,
-};
-pub use kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
-pub use kitti_test_set::{KITTI_GT_UNITS_PER_M, write_kitti_test_set};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
-pub use mobilergbd::MobileRgbdReader;
 pub use prepare::{MAX_SIDE, PrepareConfig, PrepareSummary, prepare};
 pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
+pub use readers::folder::{FolderOptions, FolderReader};
+pub use readers::formats::{InputFormat, detect_format, is_kitti_input, open_recording, recording_subfolders};
+pub use readers::kitti_odometry::{
+    KITTI_ODOMETRY_TEST, KITTI_ODOMETRY_TRAIN, KittiOdometryReader, format_kitti_pose_line, parse_kitti_pose, read_kitti_odometry_calib,
+};
+pub use readers::kitti_raw::{KittiRawCalib, KittiRawReader, read_velodyne};
+pub use readers::kitti_test_set::{KITTI_GT_UNITS_PER_M, write_kitti_test_set};
+pub use readers::mobilergbd;
+pub use readers::mobilergbd::MobileRgbdReader;
+pub use readers::seven_scenes::{SEVEN_SCENES_COLOUR_INTRINSICS, SEVEN_SCENES_INTRINSICS, SevenScenesReader};
+pub use readers::tum::{TumReader, tum_default_intrinsics};
 pub use rectify::{Rectification, rectify_snippet, snippet_rotations};
 pub use register::{DepthRays, register_depth};
 pub use resize::{resize_depth_valid_mean, resize_rgb_area};
 pub use rng::SplitMix64;
-pub use seven_scenes::{SEVEN_SCENES_COLOUR_INTRINSICS, SEVEN_SCENES_INTRINSICS, SevenScenesReader};
 pub use snippet::{
     DATASET_FILES, INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetDataset, SnippetMeta, depth_units_for_range,
     write_snippet,
 };
 pub use stride::{
-    DEFAULT_TARGET_PARALLAX_PX, MAX_AUTO_STRIDE, StrideChoice, StrideParallax, StrideSetting, measure_stride_parallax, stride_for_parallax,
+    DEFAULT_TARGET_PARALLAX_PX, MAX_AUTO_STRIDE, StrideChoice, StrideParallax, StrideSetting, UnmeasuredStride, measure_stride_parallax,
+    resolve_stride, stride_for_parallax,
 };
-pub use tum::{TumReader, tum_default_intrinsics};

@@ -13,6 +13,7 @@ use super::snippet::{
     INDOOR_MAX_DEPTH_M, KITTI_MAX_DEPTH_M, META_FILE, Snippet, SnippetMeta, depth_units_for_range, is_written, rigid_inverse, write_snippet,
 };
 use crate::error::{Error, Result};
+use crate::geometry::Intrinsics;
 use crate::io::write_atomic;
 
 /// What `_pose.txt` files hold (recorded in `snippets.json`).
@@ -451,24 +452,7 @@ fn prepare_sequence(
     }
     let refs: Vec<usize> = snippets.iter().map(|f| f[f.len() / 2]).collect();
     let frames_of: HashMap<usize, &Vec<usize>> = refs.iter().copied().zip(&snippets).collect();
-    // Split: the last val_fraction of the snippets go to val; training snippets must end
-    // before the first validation frame.
-    let mut split: Vec<Option<&'static str>> = vec![Some("train"); refs.len()];
-    if config.val_sequences.iter().any(|s| s == name || *s == seq.name) {
-        split.iter_mut().for_each(|s| *s = Some("val"));
-    } else if config.val_fraction > 0.0 {
-        let n_val = ((refs.len() as f64 * config.val_fraction).ceil() as usize).min(refs.len());
-        let first_val = refs.len() - n_val;
-        let cut = snippets[first_val][0];
-        for (k, frames) in snippets.iter().enumerate() {
-            if k >= first_val {
-                split[k] = Some("val");
-            } else if frames[frames.len() - 1] >= cut {
-                split[k] = None;
-                summary.dropped_split_gap += 1;
-            }
-        }
-    }
+    let split = assign_splits(&snippets, name, &seq.name, config, summary);
     // The size every frame must have: that of the first frame whose header reads.
     let size = (0..seq.frames.len()).find_map(|i| reader.image_size(i).ok());
     let Some((w0, h0)) = size else {
@@ -506,71 +490,11 @@ fn prepare_sequence(
             set.retain(|i| !cache.contains_key(i));
             set
         };
-        let warnings = Mutex::new(Vec::new());
-        let decoded: Vec<(usize, Option<PreparedFrame>)> = needed
-            .par_iter()
-            .map(|&i| match load_resized(reader, i, (w0, h0), config) {
-                Ok(f) => (i, Some(f)),
-                Err(e) => {
-                    warnings.lock().expect("warnings lock").push((i, format!("skipped frame {i} of {name}: {e}")));
-                    (i, None)
-                }
-            })
-            .collect();
-        let mut warnings = warnings.into_inner().expect("warnings lock");
-        warnings.sort();
-        for (_, w) in warnings {
-            summary.bad_frames += 1;
-            warn(bar, summary, w);
-        }
-        for (i, f) in &decoded {
-            if f.as_ref().is_some_and(|f| f.empty_depth) {
-                summary.frames_without_valid_depth += 1;
-                if summary.frames_without_valid_depth <= MAX_EMPTY_DEPTH_WARNINGS {
-                    let entry = &seq.frames[*i];
-                    let file = entry.depth_path.as_ref().unwrap_or(&entry.rgb_path);
-                    warn(
-                        bar,
-                        summary,
-                        format!(
-                            "{}: no valid depth pixel (every value 0 or non-finite); frame {i} of {name} is used without depth",
-                            file.display()
-                        ),
-                    );
-                }
-            }
-        }
+        let decoded = decode_frames(reader, &needed, (w0, h0), config, name, bar, summary);
         cache.extend(decoded);
         // Assemble, test and write the snippets in parallel.
-        let results: Vec<Result<Outcome>> = todo
-            .par_iter()
-            .map(|&(r, _)| {
-                let frames: Option<Vec<&PreparedFrame>> = frames_of[&r].iter().map(|i| cache.get(i).and_then(|f| f.as_ref())).collect();
-                let Some(frames) = frames else { return Ok(Outcome::BadFrame) };
-                if config.drop_static && is_static(&frames, config) {
-                    return Ok(Outcome::Static);
-                }
-                let n = frames.len();
-                let any_depth = frames.iter().any(|f| f.depth_m.is_some());
-                let plane = config.height * config.width;
-                let depth_m = any_depth
-                    .then(|| frames.iter().flat_map(|f| f.depth_m.clone().unwrap_or_else(|| vec![0.0; plane])).collect::<Vec<f32>>());
-                let poses: Option<Vec<(f64, Matrix4<f64>)>> = frames.iter().map(|f| f.world_from_cam.map(|m| (f.timestamp_s, m))).collect();
-                let snippet = Snippet {
-                    seq: name.to_string(),
-                    id: id_of(r),
-                    height: config.height,
-                    width: config.width,
-                    frames: frames.iter().flat_map(|f| f.rgb.iter().copied()).collect(),
-                    intrinsics: k_out,
-                    depth_m,
-                    poses,
-                };
-                debug_assert_eq!(snippet.len(), n);
-                let out_of_range = write_snippet(&config.out, &snippet, meta.depth_units_per_m)?;
-                Ok(Outcome::Written { depth: snippet.depth_m.is_some(), poses: snippet.poses.is_some(), out_of_range })
-            })
-            .collect();
+        let results: Vec<Result<Outcome>> =
+            todo.par_iter().map(|&(r, _)| assemble_and_write(frames_of[&r], &cache, &id_of(r), name, k_out, config, meta)).collect();
         for (&(r, s), res) in todo.iter().zip(results) {
             match res? {
                 Outcome::BadFrame => summary.dropped_bad_frames += 1,
@@ -587,6 +511,125 @@ fn prepare_sequence(
         }
     }
     Ok(())
+}
+
+/// Each snippet's split (`train`, `val`, or `None` where a training snippet would reach
+/// into the validation frames, counted in `dropped_split_gap`): every snippet of a
+/// `val_sequences` recording in val, else the last `val_fraction` of the snippets, the
+/// training snippets ending before the first validation frame.
+fn assign_splits(
+    snippets: &[Vec<usize>],
+    name: &str,
+    seq_name: &str,
+    config: &PrepareConfig,
+    summary: &mut PrepareSummary,
+) -> Vec<Option<&'static str>> {
+    let mut split: Vec<Option<&'static str>> = vec![Some("train"); snippets.len()];
+    if config.val_sequences.iter().any(|s| s == name || s == seq_name) {
+        split.iter_mut().for_each(|s| *s = Some("val"));
+    } else if config.val_fraction > 0.0 {
+        let n_val = ((snippets.len() as f64 * config.val_fraction).ceil() as usize).min(snippets.len());
+        let first_val = snippets.len() - n_val;
+        let cut = snippets[first_val][0];
+        for (k, frames) in snippets.iter().enumerate() {
+            if k >= first_val {
+                split[k] = Some("val");
+            } else if frames[frames.len() - 1] >= cut {
+                split[k] = None;
+                summary.dropped_split_gap += 1;
+            }
+        }
+    }
+    split
+}
+
+/// Decodes frames `needed` of `reader` in parallel, resized to the snippets' size
+/// (`size`: the sequence's frame size); a frame that cannot be read is `None`, counted
+/// in `bad_frames` and warned of, as is (up to a limit) a frame without a valid depth
+/// pixel, which is kept without depth.
+fn decode_frames(
+    reader: &dyn SequenceReader,
+    needed: &[usize],
+    size: (usize, usize),
+    config: &PrepareConfig,
+    name: &str,
+    bar: &indicatif::ProgressBar,
+    summary: &mut PrepareSummary,
+) -> Vec<(usize, Option<PreparedFrame>)> {
+    let seq = reader.sequence();
+    let warnings = Mutex::new(Vec::new());
+    let decoded: Vec<(usize, Option<PreparedFrame>)> = needed
+        .par_iter()
+        .map(|&i| match load_resized(reader, i, size, config) {
+            Ok(f) => (i, Some(f)),
+            Err(e) => {
+                warnings.lock().expect("warnings lock").push((i, format!("skipped frame {i} of {name}: {e}")));
+                (i, None)
+            }
+        })
+        .collect();
+    let mut warnings = warnings.into_inner().expect("warnings lock");
+    warnings.sort();
+    for (_, w) in warnings {
+        summary.bad_frames += 1;
+        warn(bar, summary, w);
+    }
+    for (i, f) in &decoded {
+        if f.as_ref().is_some_and(|f| f.empty_depth) {
+            summary.frames_without_valid_depth += 1;
+            if summary.frames_without_valid_depth <= MAX_EMPTY_DEPTH_WARNINGS {
+                let entry = &seq.frames[*i];
+                let file = entry.depth_path.as_ref().unwrap_or(&entry.rgb_path);
+                warn(
+                    bar,
+                    summary,
+                    format!(
+                        "{}: no valid depth pixel (every value 0 or non-finite); frame {i} of {name} is used without depth",
+                        file.display()
+                    ),
+                );
+            }
+        }
+    }
+    decoded
+}
+
+/// Assembles the snippet of frames `snippet_frames` from the decoded `cache` and writes
+/// it as `name`/`id` (unless a frame is bad, or the snippet static where static snippets
+/// are dropped).
+fn assemble_and_write(
+    snippet_frames: &[usize],
+    cache: &HashMap<usize, Option<PreparedFrame>>,
+    id: &str,
+    name: &str,
+    intrinsics: Intrinsics,
+    config: &PrepareConfig,
+    meta: &SnippetMeta,
+) -> Result<Outcome> {
+    let frames: Option<Vec<&PreparedFrame>> = snippet_frames.iter().map(|i| cache.get(i).and_then(|f| f.as_ref())).collect();
+    let Some(frames) = frames else { return Ok(Outcome::BadFrame) };
+    if config.drop_static && is_static(&frames, config) {
+        return Ok(Outcome::Static);
+    }
+    let n = frames.len();
+    let any_depth = frames.iter().any(|f| f.depth_m.is_some());
+    let plane = config.height * config.width;
+    let depth_m =
+        any_depth.then(|| frames.iter().flat_map(|f| f.depth_m.clone().unwrap_or_else(|| vec![0.0; plane])).collect::<Vec<f32>>());
+    let poses: Option<Vec<(f64, Matrix4<f64>)>> = frames.iter().map(|f| f.world_from_cam.map(|m| (f.timestamp_s, m))).collect();
+    let snippet = Snippet {
+        seq: name.to_string(),
+        id: id.to_string(),
+        height: config.height,
+        width: config.width,
+        frames: frames.iter().flat_map(|f| f.rgb.iter().copied()).collect(),
+        intrinsics,
+        depth_m,
+        poses,
+    };
+    debug_assert_eq!(snippet.len(), n);
+    let out_of_range = write_snippet(&config.out, &snippet, meta.depth_units_per_m)?;
+    Ok(Outcome::Written { depth: snippet.depth_m.is_some(), poses: snippet.poses.is_some(), out_of_range })
 }
 
 enum Outcome {

@@ -7,7 +7,7 @@
 //! (one pixel wide) no longer reaches the right match. How many frames give a useful
 //! parallax depends on the camera's speed, the frame rate, the scene's depth and the
 //! training resolution, so a fixed stride suits one kind of recording only
-//! (docs/diagnostics.md, item 25).
+//! (measured in docs/diagnostics.md).
 
 use crate::error::{Error, Result};
 use crate::geometry::split_image_motion;
@@ -94,7 +94,7 @@ pub fn measure_stride_parallax(
 /// both recordings measured: 1.31 px on the 7-Scenes excerpt (stride 10 at 64x48) and
 /// 1.43 px on the demo's corridors (stride 6). At 0.5-0.6 px (strides 5 and 2) UnSup
 /// stayed at the constant; at 2.6-2.8 px (strides 20 and 10) it learned less
-/// (docs/diagnostics.md, item 25).
+/// (docs/diagnostics.md).
 pub const DEFAULT_TARGET_PARALLAX_PX: f64 = 1.3;
 
 /// How `prepare` and `experiment` set the stride: `auto` (chosen for a target parallax) or a number
@@ -197,6 +197,50 @@ pub fn stride_for_parallax(
         .or_else(|| measured.iter().max_by(|a, b| a.translation_px.total_cmp(&b.translation_px)))
         .copied();
     Ok(chosen.map(|chosen| StrideChoice { chosen, measured, target_px }))
+}
+
+/// What [`resolve_stride`] does where `auto` finds no frame with both a pose and a depth
+/// map to measure parallax on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnmeasuredStride {
+    /// An error naming `--stride` (`prepare`: the user asked for a measured stride).
+    Refuse,
+    /// This stride, with a warning (`experiment`: a recipe that runs on any recording).
+    Fallback(usize),
+}
+
+/// A [`StrideSetting`] resolved on `readers`: the frames given, or for `auto` the stride
+/// of [`stride_for_parallax`] (its table printed on stderr, and its measurement
+/// returned), or `unmeasured`'s answer where nothing can be measured. `prepare` and
+/// `experiment` both set their stride here.
+pub fn resolve_stride(
+    setting: StrideSetting,
+    readers: &[Box<dyn SequenceReader>],
+    snippet_len: usize,
+    width: usize,
+    target_px: f64,
+    unmeasured: UnmeasuredStride,
+) -> Result<(usize, Option<StrideParallax>)> {
+    if let StrideSetting::Frames(n) = setting {
+        return Ok((n, None));
+    }
+    eprintln!("--stride auto: median translation parallax at {width} px wide, target {target_px} px");
+    let Some(choice) = stride_for_parallax(readers, snippet_len, width, target_px)? else {
+        return match unmeasured {
+            UnmeasuredStride::Refuse => Err(Error::invalid(
+                "--stride",
+                "`auto` measures parallax from the recordings' poses and depth maps, and no frame has both; give a number of frames",
+            )),
+            UnmeasuredStride::Fallback(stride) => {
+                eprintln!("warning: no training frame has both a pose and a depth map to measure parallax on; using --stride {stride}");
+                Ok((stride, None))
+            }
+        };
+    };
+    for line in choice.table() {
+        eprintln!("{line}");
+    }
+    Ok((choice.chosen.stride, Some(choice.chosen)))
 }
 
 /// The middle value of a non-empty slice (reordered in place).

@@ -130,16 +130,51 @@ pub fn pair_by_name(pred: &DepthStack, gt: DepthStack, pred_dir: &Path, gt_dir: 
     Ok(paired)
 }
 
-/// The result of [`evaluate_depth_files`].
-#[derive(Debug, Clone, PartialEq)]
+/// The result of [`evaluate_depth_files`]; serialised as one object, the metrics'
+/// fields beside `count` and `skipped` (`eval depth --json`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct DepthFileReport {
     /// Mean of the per-image metrics.
+    #[serde(flatten)]
     pub metrics: DepthMetrics,
     /// Images with at least one valid pixel.
     pub count: usize,
     /// The ground-truth maps skipped because no pixel of theirs is valid within the
     /// depth range and crop (their sources, in order).
     pub skipped: Vec<String>,
+}
+
+/// `eval depth`: the depth maps at `pred` scored against those at `gt` (each a `.npy`
+/// stack or map, or a folder of maps as [`read_depth_stack`] reads them; two folders
+/// are paired by file name, [`pair_by_name`]), PNGs at `png_units_per_m`, with a
+/// warning naming the ground-truth maps that have no valid pixel.
+pub fn evaluate_depth_paths(
+    pred: &Path,
+    gt: &Path,
+    png_units_per_m: f64,
+    options: &DepthEvalOptions,
+    crop: Crop,
+) -> Result<DepthFileReport> {
+    options.validate()?;
+    crate::io::check_units_per_m("--png-scale", png_units_per_m)?;
+    let p = read_depth_stack(pred, png_units_per_m)?;
+    let mut g = read_depth_stack(gt, png_units_per_m)?;
+    if pred.is_dir() && gt.is_dir() {
+        g = pair_by_name(&p, g, pred, gt)?;
+    }
+    let report = evaluate_depth_files(&p, &g, options, crop, pred)?;
+    if !report.skipped.is_empty() {
+        let shown: Vec<&str> = report.skipped.iter().take(5).map(String::as_str).collect();
+        let more = if report.skipped.len() > 5 { format!(" and {} more", report.skipped.len() - 5) } else { String::new() };
+        eprintln!(
+            "warning: {} ground-truth map(s) have no valid pixel within {}-{} m and the crop, and were skipped: {}{more}",
+            report.skipped.len(),
+            options.min_depth_m,
+            options.max_depth_m,
+            shown.join(", ")
+        );
+    }
+    Ok(report)
 }
 
 /// Scores predictions against ground truth image by image (predictions of another

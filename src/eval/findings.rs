@@ -34,7 +34,7 @@ pub fn reads_motion_statement(name: &str) -> String {
 /// Below this share (above 0.9x the constant's median-scaled abs_rel) a model is *near
 /// the constant*: it has learned little or no depth structure, and no claim should rest
 /// on its depth. On the 7-Scenes excerpt seeds of one recipe differ by about 0.1x
-/// (docs/diagnostics.md, item 25), so a gain under 10% is within one seed's spread of
+/// (docs/diagnostics.md), so a gain under 10% is within one seed's spread of
 /// none.
 pub const NEAR_CONSTANT_GAIN: f64 = 0.1;
 

@@ -83,6 +83,32 @@ pub struct SnippetEvaluation {
     pub mean_map_median_scaled: Option<DepthMetrics>,
 }
 
+/// The novel-view-synthesis scores of a [`SnippetEvaluation`] (the paper's Table 2
+/// alone, `eval recon --json`): RMSE in 0-255 units and SSIM, the model's and no warp's.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ReconScores {
+    /// [`SnippetEvaluation::recon_rmse`].
+    pub recon_rmse: f64,
+    /// [`SnippetEvaluation::recon_ssim`].
+    pub recon_ssim: f64,
+    /// [`SnippetEvaluation::no_warp_recon_rmse`].
+    pub no_warp_recon_rmse: Option<f64>,
+    /// [`SnippetEvaluation::no_warp_recon_ssim`].
+    pub no_warp_recon_ssim: Option<f64>,
+}
+
+impl SnippetEvaluation {
+    /// The view-synthesis scores alone.
+    pub fn recon_scores(&self) -> ReconScores {
+        ReconScores {
+            recon_rmse: self.recon_rmse,
+            recon_ssim: self.recon_ssim,
+            no_warp_recon_rmse: self.no_warp_recon_rmse,
+            no_warp_recon_ssim: self.no_warp_recon_ssim,
+        }
+    }
+}
+
 /// Per-sample scores of one batch.
 #[derive(Debug, Clone, Default)]
 pub struct BatchScores {

@@ -81,11 +81,13 @@ pub fn absolute_trajectory_error(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], wit
 }
 
 /// The scores of a whole trajectory against the ground truth ([`score_trajectory`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Serialised as `eval trajectory --json` prints it: the alignment as its `scale`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct TrajectoryScores {
     /// ATE after alignment, ground-truth units (metres).
     pub ate_rmse: f64,
     /// The alignment of the prediction onto the ground truth (its scale 1 for SE(3)).
+    #[serde(rename = "scale", serialize_with = "serialize_scale")]
     pub alignment: Similarity,
     /// RPE translation RMSE at the frame distance, ground-truth units.
     pub rpe_trans_rmse: f64,
@@ -93,6 +95,11 @@ pub struct TrajectoryScores {
     pub rpe_rot_deg: f64,
     /// Poses scored.
     pub count: usize,
+}
+
+/// An alignment written as its scale alone.
+fn serialize_scale<S: serde::Serializer>(alignment: &Similarity, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_f64(alignment.scale)
 }
 
 /// ATE ([`absolute_trajectory_error`], sim(3) with `with_scale`) and RPE over `delta`

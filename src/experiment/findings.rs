@@ -4,14 +4,14 @@
 //! synthesis are worse than not moving at all.
 
 use super::SeedScores;
-use crate::demo::DemoScores;
 use crate::eval::{Finding, ate_finding, depth_findings};
+use crate::recipe::ModelScores;
 
 /// The baselines every finding compares with, on the test snippets.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Baselines {
     /// The constant-depth, zero-motion predictor's Table 1 scores.
-    pub constant: DemoScores,
+    pub constant: ModelScores,
     /// Reconstruction RMSE (0-255) of each neighbour compared with its reference as it is.
     pub no_warp_recon_rmse: Option<f64>,
     /// Rotation error of zero motion, degrees.
@@ -117,7 +117,7 @@ mod tests {
 
     fn scores(abs_rel: f64, rmse_ms: f64, rmse: f64, ate: f64, recon: f64, rot: f64) -> SeedScores {
         SeedScores {
-            depth_pose: DemoScores { depth_rmse: rmse, depth_rmse_median_scaled: rmse_ms, pose_ate: ate, abs_rel_median_scaled: abs_rel },
+            depth_pose: ModelScores { depth_rmse: rmse, depth_rmse_median_scaled: rmse_ms, pose_ate: ate, abs_rel_median_scaled: abs_rel },
             recon_rmse: recon,
             recon_ssim: 0.5,
             recon_rmse_recorded_poses: 15.0,
@@ -127,7 +127,7 @@ mod tests {
 
     fn base() -> Baselines {
         Baselines {
-            constant: DemoScores { depth_rmse: 0.7, depth_rmse_median_scaled: 0.7, pose_ate: 0.05, abs_rel_median_scaled: 0.4 },
+            constant: ModelScores { depth_rmse: 0.7, depth_rmse_median_scaled: 0.7, pose_ate: 0.05, abs_rel_median_scaled: 0.4 },
             no_warp_recon_rmse: Some(40.0),
             zero_motion_rotation_error_deg: Some(2.0),
             mean_map_abs_rel: Some(0.35),

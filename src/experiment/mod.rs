@@ -12,65 +12,18 @@ use burn::module::Module;
 use burn::tensor::Device;
 use serde_json::json;
 
-use crate::data::{
-    FrameLists, FrameRange, InputOptions, Loader, LoaderConfig, PrepareConfig, PrepareSummary, SequenceReader, SnippetDataset,
-    StrideChoice, StrideParallax, apply_frame_lists, open_inputs, prepare, stride_for_parallax,
-};
-use crate::demo::DemoScores;
+use crate::data::{Loader, LoaderConfig, SnippetDataset, StrideParallax};
 use crate::error::{Error, Result};
 use crate::eval::{DepthEvalOptions, Finding, SnippetEvaluation, evaluate_snippets, findings_markdown, print_findings};
 use crate::model::{EncoderKind, load_checkpoint};
+use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread};
 use crate::report;
 use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
 
 mod findings;
+mod recordings;
 pub use findings::{Baselines, findings};
-
-/// Recordings opened once for `experiment`: their readers, thinned to the frames asked
-/// for, and whether every one is KITTI (which sets `prepare`'s default depth range).
-pub struct OpenRecordings {
-    /// One reader per recording.
-    pub readers: Vec<Box<dyn SequenceReader>>,
-    /// Every input is KITTI.
-    pub kitti: bool,
-}
-
-/// Opens the recordings `inputs` (any `prepare` reads, formats detected), their frames at
-/// `frames` only where given; videos are decoded into `<out>/frames`.
-pub fn open_recordings(inputs: &[PathBuf], frames: Option<FrameRange>, out: &Path) -> Result<OpenRecordings> {
-    let inputs = InputOptions::new(inputs.to_vec(), out.join("frames"));
-    let readers = apply_frame_lists(open_inputs(&inputs)?, &FrameLists { frames, ..Default::default() })?;
-    Ok(OpenRecordings { readers, kitti: inputs.all_kitti() })
-}
-
-/// Prepares `recordings` into snippets at `out` with the recipe's snippet length, stride
-/// and size: what `indoor-geonet prepare` with those options writes. `val_fraction` of
-/// each recording's snippets go to `val.txt` (0: all in `train.txt`).
-pub fn prepare_recordings(recordings: &OpenRecordings, out: &Path, recipe: &ExperimentRecipe, val_fraction: f64) -> Result<PrepareSummary> {
-    let config = PrepareConfig {
-        snippet_len: recipe.seq_len,
-        stride: recipe.stride,
-        min_baseline_m: recipe.min_baseline_m,
-        height: recipe.height,
-        width: recipe.width,
-        val_fraction,
-        progress: true,
-        ..PrepareConfig::for_dataset(out, recordings.kitti)
-    };
-    prepare(&recordings.readers, &config)
-}
-
-/// The stride where it cannot be measured (recordings without poses or depth): 10
-/// frames, what a hand-held camera at 30 Hz needs (5-10 mm a frame).
-pub const FALLBACK_STRIDE: usize = 10;
-
-/// Chooses the stride for `recipe` from the training recordings: the fewest frames
-/// between snippet frames whose median translation parallax reaches `target_px` pixels
-/// at the recipe's width ([`stride_for_parallax`]). `None` when nothing can be
-/// measured: no frame has both a pose and a depth map.
-pub fn choose_recipe_stride(recordings: &OpenRecordings, recipe: &ExperimentRecipe, target_px: f64) -> Result<Option<StrideChoice>> {
-    stride_for_parallax(&recordings.readers, recipe.seq_len, recipe.width, target_px)
-}
+pub use recordings::{ExperimentInputs, FALLBACK_STRIDE, OpenRecordings, open_recordings, prepare_recordings, run_on_recordings};
 
 /// The recipe's settings (written to `<out>/recipe.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -81,7 +34,7 @@ pub struct ExperimentRecipe {
     /// one given, or the one chosen for `target_parallax_px`.
     pub stride: usize,
     /// Where the stride was chosen from the training recordings
-    /// ([`choose_recipe_stride`]): the target translation parallax, pixels at the
+    /// ([`ExperimentRecipe::choose_stride`]): the target translation parallax, pixels at the
     /// recipe's width. None: the stride was given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target_parallax_px: Option<f64>,
@@ -130,19 +83,17 @@ pub struct ExperimentRecipe {
     /// Polyak averaging of the weights (`optim.ema_decay`; validation and the written
     /// models use the average), as the demo: without it UnSup's depth did not carry over
     /// from two synthetic corridors to two others (held-out abs_rel 1.27x the
-    /// constant's, seed 0); with it 0.69-0.74x over 3 seeds, and on the 7-Scenes excerpt
-    /// WSup 0.308 against 0.333 (3-seed means; docs/diagnostics.md, item 25).
+    /// constant's, seed 0); with it 0.69-0.74x over 3 seeds (docs/diagnostics.md).
     #[serde(default)]
     pub ema_decay: f64,
     /// WSup starts from UnSup rescaled to the training split's recorded depth
     /// (`init_metric_scale`): without it, the weak supervision spends WSup's steps
     /// moving the depth scale while PoseNet's translations lag (measured in
-    /// docs/diagnostics.md, item 15).
+    /// docs/diagnostics.md).
     pub init_metric_scale: bool,
     /// PoseNet's learning rate in WSup as a multiple of DepthNet's
     /// (`optim.pose_lr_scale`): UnSup's PoseNet is already trained, and at the full rate
-    /// WSup's fresh Adam retrains it worse (7-Scenes test ATE 0.0203 after UnSup, 0.0413
-    /// after WSup; at 0.1x, 0.0251; docs/diagnostics.md, item 23).
+    /// WSup's fresh Adam retrains it worse (its test ATE doubles; docs/diagnostics.md).
     #[serde(default = "default_wsup_pose_lr_scale")]
     pub wsup_pose_lr_scale: f64,
     /// Test-time refinement of every model's poses by the direct photometric search
@@ -217,7 +168,7 @@ fn one() -> u64 {
 }
 
 fn default_wsup_pose_lr_scale() -> f64 {
-    crate::demo::WSUP_POSE_LR_SCALE
+    WSUP_POSE_LR_SCALE
 }
 
 impl ExperimentRecipe {
@@ -229,9 +180,6 @@ impl ExperimentRecipe {
             seed,
             batch_size: self.batch_size,
             max_steps: steps,
-            log_every: 10,
-            checkpoint_every: 100,
-            validate_every: (steps / 5).max(1),
             model: ModelOptions {
                 encoder: self.encoder,
                 seq_len: self.seq_len,
@@ -241,15 +189,19 @@ impl ExperimentRecipe {
             },
             ..Default::default()
         };
-        c.optim.lr = self.lr;
-        c.loss.smoothness_weight = self.smoothness_weight;
-        c.loss.num_scales = self.num_scales;
-        c.augment = self.augment;
-        c.optim.ema_decay = self.ema_decay;
-        c.init_metric_scale = self.init_metric_scale;
-        if mode == TrainMode::Wsup {
-            c.optim.pose_lr_scale = self.wsup_pose_lr_scale;
-        }
+        let settings = RunSettings {
+            lr: self.lr,
+            smoothness_weight: self.smoothness_weight,
+            num_scales: self.num_scales,
+            augment: self.augment,
+            ema_decay: self.ema_decay,
+            init_metric_scale: self.init_metric_scale,
+            wsup_pose_lr_scale: self.wsup_pose_lr_scale,
+            log_every: 10,
+            checkpoint_every: 100,
+            validations: 5,
+        };
+        settings.apply(&mut c, mode, steps, false);
         c.with_overrides(&self.overrides)
     }
 }
@@ -263,7 +215,7 @@ pub struct ExperimentOutcome {
     pub metrics: PathBuf,
     /// Scores of the constant-depth, zero-motion baseline, UnSup, WSup and
     /// supervised-only on the test snippets, the first seed's.
-    pub scores: Vec<(String, DemoScores)>,
+    pub scores: Vec<(String, ModelScores)>,
     /// Every seed's scores of UnSup, WSup and supervised-only (keys `unsup`, `wsup`,
     /// `supervised`), in seed order.
     pub per_seed: Vec<Vec<(String, SeedScores)>>,
@@ -276,7 +228,7 @@ pub struct ExperimentOutcome {
 pub struct SeedScores {
     /// Table 1's scores.
     #[serde(flatten)]
-    pub depth_pose: DemoScores,
+    pub depth_pose: ModelScores,
     /// Table 2's reconstruction RMSE (0-255) with the model's own depth and poses.
     pub recon_rmse: f64,
     /// Table 2's SSIM with the model's own depth and poses.
@@ -292,8 +244,96 @@ pub struct SeedScores {
 /// The keys of the three trained models, in the order they train.
 const MODEL_KEYS: [&str; 3] = ["unsup", "wsup", "supervised"];
 
-fn scores(e: &SnippetEvaluation, constant: bool) -> Result<DemoScores> {
-    DemoScores::from_evaluation(e, constant, "experiment")
+fn scores(e: &SnippetEvaluation, constant: bool) -> Result<ModelScores> {
+    ModelScores::from_evaluation(e, constant, "experiment")
+}
+
+/// `metrics.json` (its `findings` added by the caller): every model's scores beside the
+/// constant's and the mean depth map's, the full depth metrics, view synthesis, rotation
+/// errors, PoseNet alone (unrefined, first seed), the recipe, and with several seeds each
+/// seed's scores and their spread.
+fn metrics_json(
+    all: &[(String, ModelScores)],
+    evals: &[SnippetEvaluation],
+    alone: &[SnippetEvaluation],
+    mean_map_scores: (Option<crate::eval::DepthMetrics>, Option<crate::eval::DepthMetrics>),
+    per_seed: &[(u64, Vec<(String, SeedScores)>)],
+    recipe: &ExperimentRecipe,
+    test_snippets: usize,
+) -> serde_json::Value {
+    let mut recon: serde_json::Map<String, serde_json::Value> = MODEL_KEYS
+        .iter()
+        .zip(evals)
+        .map(|(k, e)| {
+            (
+                k.to_string(),
+                json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim, "recon_rmse_recorded_poses": e.recon_rmse_recorded_poses}),
+            )
+        })
+        .collect();
+    recon.insert("no_warp".into(), json!({"recon_rmse": evals[0].no_warp_recon_rmse, "recon_ssim": evals[0].no_warp_recon_ssim}));
+    recon.insert("constant".into(), json!({"recon_rmse_recorded_poses": evals[0].constant_recon_rmse_recorded_poses}));
+    let mut rotation: serde_json::Map<String, serde_json::Value> =
+        MODEL_KEYS.iter().zip(evals).map(|(k, e)| (k.to_string(), json!(e.rotation_error_deg))).collect();
+    rotation.insert("zero_motion".into(), json!(evals[0].zero_motion_rotation_error_deg));
+    // PoseNet's own poses, unrefined (what PoseNet learned), beside the refined ones.
+    let posenet_alone: serde_json::Map<String, serde_json::Value> = MODEL_KEYS
+        .iter()
+        .zip(alone)
+        .map(|(k, e)| (k.to_string(), json!({"rotation_error_deg": e.rotation_error_deg, "ate": e.ate_mean, "recon_rmse": e.recon_rmse})))
+        .collect();
+    let mut models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
+    if let Some(summary) = crate::eval::mean_map_summary(mean_map_scores) {
+        models_json.insert("mean_map".into(), summary);
+    }
+    let mut metrics = json!({
+        "models": models_json, "depth_metrics": crate::eval::depth_metrics_json(&MODEL_KEYS.iter().copied().zip(evals).collect::<Vec<_>>()), "view_synthesis": recon, "rotation_error_deg": rotation,
+        "posenet_alone": posenet_alone, "test_pose_refine": recipe.test_pose_refine,
+        "test_snippets": test_snippets, "recipe": recipe,
+    });
+    if per_seed.len() > 1 {
+        metrics["seeds"] = json!(
+            per_seed
+                .iter()
+                .map(|(seed, scored)| {
+                    let mut m: serde_json::Map<String, serde_json::Value> = scored.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
+                    m.insert("seed".into(), json!(seed));
+                    m
+                })
+                .collect::<Vec<_>>()
+        );
+        metrics["over_seeds"] = over_seeds(per_seed);
+    }
+    metrics
+}
+
+/// Trains one seed's three models into `runs` (UnSup; WSup from it; supervised-only,
+/// L_W alone, for both their steps) and loads each one's reported weights for scoring.
+fn train_models(
+    recipe: &ExperimentRecipe,
+    train_data: &Path,
+    runs: &Path,
+    seed: u64,
+    of: &str,
+    invocation: &TrainInvocation,
+    device: &Device,
+) -> Result<Vec<crate::model::GeoNetModel>> {
+    let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
+    eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps{of})", recipe.unsup_steps);
+    let unsup = train(&recipe.run(train_data, &runs.join("unsup"), TrainMode::Unsup, recipe.unsup_steps, seed)?, invocation)?;
+    eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps{of})", recipe.wsup_steps);
+    let mut wsup_config = recipe.run(train_data, &runs.join("wsup"), TrainMode::Wsup, recipe.wsup_steps, seed)?;
+    wsup_config.init_from = Some(unsup.model_path.clone());
+    let wsup = train(&wsup_config, invocation)?;
+    eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps{of})");
+    let mut sup_config = recipe.run(train_data, &runs.join("supervised"), TrainMode::Wsup, sup_steps, seed)?;
+    (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
+    let sup = train(&sup_config, invocation)?;
+    let mut models = Vec::new();
+    for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
+        models.push(load_checkpoint(&o.reported_model(mode), device, None)?.0.valid());
+    }
+    Ok(models)
 }
 
 /// Runs the recipe on prepared snippets: `train_data` (its `train` split trains, its
@@ -333,20 +373,7 @@ pub fn run_experiment(
         let seed = recipe.seed + k;
         let runs = if k == 0 { out.join("runs") } else { out.join(format!("runs/seed{seed}")) };
         let of = if recipe.seeds > 1 { format!(", seed {seed}") } else { String::new() };
-        eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps{of})", recipe.unsup_steps);
-        let unsup = train(&recipe.run(train_data, &runs.join("unsup"), TrainMode::Unsup, recipe.unsup_steps, seed)?, &invocation)?;
-        eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps{of})", recipe.wsup_steps);
-        let mut wsup_config = recipe.run(train_data, &runs.join("wsup"), TrainMode::Wsup, recipe.wsup_steps, seed)?;
-        wsup_config.init_from = Some(unsup.model_path.clone());
-        let wsup = train(&wsup_config, &invocation)?;
-        eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps{of})");
-        let mut sup_config = recipe.run(train_data, &runs.join("supervised"), TrainMode::Wsup, sup_steps, seed)?;
-        (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
-        let sup = train(&sup_config, &invocation)?;
-        let mut models = Vec::new();
-        for (o, mode) in [(&unsup, TrainMode::Unsup), (&wsup, TrainMode::Wsup), (&sup, TrainMode::Wsup)] {
-            models.push(load_checkpoint(&o.reported_model(mode), &device, None)?.0.valid());
-        }
+        let mut models = train_models(recipe, train_data, &runs, seed, &of, &invocation, &device)?;
         // PoseNet alone (reported for the first seed), then the poses refined at test
         // time (what every seed reports).
         let alone = if first.is_none() {
@@ -403,49 +430,7 @@ pub fn run_experiment(
     for (key, e) in MODEL_KEYS.iter().zip(&evals) {
         all.push((key.to_string(), scores(e, false)?));
     }
-    let mut recon: serde_json::Map<String, serde_json::Value> = MODEL_KEYS
-        .iter()
-        .zip(&evals)
-        .map(|(k, e)| {
-            (
-                k.to_string(),
-                json!({"recon_rmse": e.recon_rmse, "recon_ssim": e.recon_ssim, "recon_rmse_recorded_poses": e.recon_rmse_recorded_poses}),
-            )
-        })
-        .collect();
-    recon.insert("no_warp".into(), json!({"recon_rmse": evals[0].no_warp_recon_rmse, "recon_ssim": evals[0].no_warp_recon_ssim}));
-    recon.insert("constant".into(), json!({"recon_rmse_recorded_poses": evals[0].constant_recon_rmse_recorded_poses}));
-    let mut rotation: serde_json::Map<String, serde_json::Value> =
-        MODEL_KEYS.iter().zip(&evals).map(|(k, e)| (k.to_string(), json!(e.rotation_error_deg))).collect();
-    rotation.insert("zero_motion".into(), json!(evals[0].zero_motion_rotation_error_deg));
-    // PoseNet's own poses, unrefined (what PoseNet learned), beside the refined ones.
-    let posenet_alone: serde_json::Map<String, serde_json::Value> = MODEL_KEYS
-        .iter()
-        .zip(&alone)
-        .map(|(k, e)| (k.to_string(), json!({"rotation_error_deg": e.rotation_error_deg, "ate": e.ate_mean, "recon_rmse": e.recon_rmse})))
-        .collect();
-    let mut models_json: serde_json::Map<String, serde_json::Value> = all.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
-    if let Some(summary) = crate::eval::mean_map_summary(mean_map_scores) {
-        models_json.insert("mean_map".into(), summary);
-    }
-    let mut metrics = json!({
-        "models": models_json, "depth_metrics": crate::eval::depth_metrics_json(&MODEL_KEYS.iter().copied().zip(&evals).collect::<Vec<_>>()), "view_synthesis": recon, "rotation_error_deg": rotation,
-        "posenet_alone": posenet_alone, "test_pose_refine": recipe.test_pose_refine,
-        "test_snippets": loader.dataset().len(), "recipe": recipe,
-    });
-    if per_seed.len() > 1 {
-        metrics["seeds"] = json!(
-            per_seed
-                .iter()
-                .map(|(seed, scored)| {
-                    let mut m: serde_json::Map<String, serde_json::Value> = scored.iter().map(|(k, s)| (k.clone(), json!(s))).collect();
-                    m.insert("seed".into(), json!(seed));
-                    m
-                })
-                .collect::<Vec<_>>()
-        );
-        metrics["over_seeds"] = over_seeds(&per_seed);
-    }
+    let mut metrics = metrics_json(&all, &evals, &alone, mean_map_scores, &per_seed, recipe, loader.dataset().len());
     let baselines = Baselines {
         constant: all[0].1.clone(),
         no_warp_recon_rmse: evals[0].no_warp_recon_rmse,
@@ -546,14 +531,14 @@ const SEED_SCORES: [(&str, SeedScore); 8] = [
 /// `metrics.json`'s `over_seeds`: per model, each score's mean, minimum and maximum.
 fn over_seeds(per_seed: &[(u64, Vec<(String, SeedScores)>)]) -> serde_json::Value {
     let model = |i: usize| -> serde_json::Map<String, serde_json::Value> {
-        SEED_SCORES.iter().map(|(k, f)| (k.to_string(), crate::demo::spread(per_seed.iter().map(|(_, s)| f(&s[i].1))))).collect()
+        SEED_SCORES.iter().map(|(k, f)| (k.to_string(), spread(per_seed.iter().map(|(_, s)| f(&s[i].1))))).collect()
     };
     MODEL_KEYS.iter().enumerate().map(|(i, k)| (k.to_string(), json!(model(i)))).collect::<serde_json::Map<_, _>>().into()
 }
 
 /// The report's table of every seed's test scores (UnSup / WSup / supervised-only), their
 /// means, and the baseline's.
-fn seed_table(per_seed: &[(u64, Vec<(String, SeedScores)>)], constant: &DemoScores, no_warp_recon: Option<f64>) -> String {
+fn seed_table(per_seed: &[(u64, Vec<(String, SeedScores)>)], constant: &ModelScores, no_warp_recon: Option<f64>) -> String {
     let mut t = format!(
         "\n\nTables and figures below are seed {}'s. Test scores of each of {} training seeds (UnSup / WSup / supervised-only):\n\n\
          | seed | abs_rel, median-scaled | RMSE (m) | RMSE, median-scaled (m) | ATE (m) | recon. RMSE (0-255) |\n|---|---|---|---|---|---|\n",

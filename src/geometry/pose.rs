@@ -132,7 +132,7 @@ mod tests {
         // derivative at zero is the identity; they differ at second order, by at most
         // 0.14 degree for components within 3 degrees (about 0.14 = |v|^2 / 2 terms), and
         // by a median 0.025 degree at the 7-Scenes recipe's neighbour turns (median 2.5
-        // degrees; docs/diagnostics.md item 30): far below PoseNet's 1.8-degree errors.
+        // degrees): far below PoseNet's 1.8-degree errors.
         let mut largest: f64 = 0.0;
         let grid: Vec<f64> = (-6..=6).map(|k| (k as f64 * 0.5).to_radians()).collect();
         for &a in &grid {

@@ -1,10 +1,12 @@
 //! The inference layer shared by evaluation, reports, diagnostics, validation, training
 //! and the commands: snippet batches as tensors, both networks' predictions on them,
-//! point clouds, trajectories chained from PoseNet, and view synthesis from files'
-//! contents. It depends on `model`, `geometry`, `data`
-//! and `io` only; `eval` reaches the networks through it, never through `train`.
+//! point clouds, trajectories chained from PoseNet, view synthesis from files'
+//! contents, and `predict`'s pipeline over images, folders and videos. It depends on
+//! `model`, `geometry`, `data`, `io` and `device` only; `eval` reaches the networks
+//! through it, never through `train`.
 
 mod batch;
+mod images;
 mod point_cloud;
 mod pose_refine;
 mod predict;
@@ -12,6 +14,7 @@ mod trajectory;
 mod view;
 
 pub use batch::SnippetBatch;
+pub use images::{DepthOutput, PredictOptions, load_inference_model, predict_images};
 pub use point_cloud::{ASSUMED_HFOV_DEG, PointCloud, point_cloud};
 pub use pose_refine::{pose_tensors, pose_vec_matrices, refine_batch_poses, refine_prediction};
 pub use predict::{Prediction, depth_of_image, predict, predict_batch, predict_poses, refined_as_asked};

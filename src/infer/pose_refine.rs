@@ -66,7 +66,7 @@ pub fn pose_tensors(poses: &[Matrix4<f64>], batch: usize, n_src: usize, device: 
 /// (which keeps its gradient): the depth's free scale stays tied to PoseNet's
 /// translation as without refinement. Taking the searched translation whole let the
 /// depth grow without bound on real frames (the search re-scales its translation to
-/// any depth; docs/diagnostics.md, item 28). [`Prediction::pose_vecs`] are the searched
+/// any depth). [`Prediction::pose_vecs`] are the searched
 /// poses (what is scored).
 pub fn refine_prediction(prediction: &Prediction, batch: &SnippetBatch, search: &PoseSearch) -> Prediction {
     let r = batch.frames.len() / 2;

@@ -86,9 +86,11 @@ impl DepthNetConfig {
     }
 }
 
-/// ImageNet channel means and standard deviations (torchvision).
-pub(crate) const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
-pub(crate) const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
+/// ImageNet channel means (torchvision's), RGB, on [0, 1] images: what an encoder with
+/// ImageNet weights subtracts.
+pub const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
+/// ImageNet channel standard deviations (torchvision's), RGB, on [0, 1] images.
+pub const IMAGENET_STD: [f64; 3] = [0.229, 0.224, 0.225];
 
 /// DepthNet (SPEC "Networks"): encoder features x0..x4, then at each resolution an
 /// upconv (nearest 2x upsample + 3x3 conv), resized to the skip's size when sizes are

@@ -8,7 +8,6 @@ mod efficientnet;
 mod encoder;
 mod import;
 mod layers;
-pub mod onnx;
 mod pose_net;
 mod rescale;
 mod resnet;
@@ -16,8 +15,8 @@ mod summary;
 
 pub use crate::cpu::conv::{bf16_available, bf16_products_supported, with_bf16_products};
 pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, load_checkpoint_any_size, read_checkpoint_meta, save_checkpoint};
-pub use depth_net::{DepthNet, DepthNetConfig, NUM_SCALES};
-pub use efficientnet::{LiteEncoder, LitePadding, MbConv};
+pub use depth_net::{DepthNet, DepthNetConfig, IMAGENET_MEAN, IMAGENET_STD, NUM_SCALES};
+pub use efficientnet::{LITE0_TAPS, LiteEncoder, LitePadding, MbConv};
 pub use encoder::{Encoder, EncoderKind};
 pub use import::{ImportReport, import_imagenet, import_imagenet_encoder, import_lite0, import_torchvision_encoder};
 pub use layers::{ConvBnRelu, fold_batch_norm};

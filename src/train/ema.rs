@@ -2,7 +2,7 @@
 //! validates and writes when `optim.ema_decay > 0`.
 //!
 //! On the short CPU runs of the demo and `experiment`, one validation's depth and pose
-//! scores differ from the next by 30-60% (docs/diagnostics.md, item 15): the weights a
+//! scores differ from the next by 30-60% (docs/diagnostics.md): the weights a
 //! run stops at are a draw from that spread. The average over the last few hundred steps
 //! is not. Training itself (gradients, Adam) runs on the raw weights, as in TensorFlow's
 //! `ExponentialMovingAverage` and timm's `ModelEmaV2`; batch-norm running statistics are

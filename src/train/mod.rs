@@ -14,6 +14,7 @@ mod log;
 mod metric_scale;
 mod plots;
 pub mod run_state;
+mod setup;
 mod step;
 mod validate;
 
@@ -23,6 +24,7 @@ pub use ema::WeightAverage;
 pub use log::RunLog;
 pub use metric_scale::{MetricRescale, rescale_to_recorded_depth};
 pub use plots::write_run_plots;
+use setup::RunData;
 pub use step::{batch_losses, block_gradient_norms, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction};
 pub use validate::{Validation, validate};
 
@@ -34,11 +36,11 @@ use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 use serde_json::json;
 
-use crate::data::{Loader, LoaderConfig, SnippetDataset};
+use crate::data::SnippetDataset;
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
-use crate::model::{CheckpointMeta, GeoNetModel, Precision, import_imagenet, load_checkpoint, load_checkpoint_any_size, save_checkpoint};
-use run_state::{RunPosition, average_path, load_latest, prune, save_run_checkpoint};
+use crate::model::{CheckpointMeta, GeoNetModel, Precision, save_checkpoint};
+use run_state::{prune, save_run_checkpoint};
 
 /// What a finished run left behind.
 #[derive(Debug, Clone)]
@@ -171,193 +173,19 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     }
     let out = &config.out_dir;
     let ckpt_dir = out.join("checkpoints");
-    // A fresh run would overwrite an earlier run's model, log and configuration.
-    if !invocation.resume {
-        let last = run_state::complete_checkpoints(&ckpt_dir).last().copied();
-        let model_path = out.join("model.safetensors");
-        if last.is_some() || model_path.exists() {
-            let what = last.map_or_else(|| model_path.display().to_string(), |s| format!("checkpoints up to step {s}"));
-            return Err(Error::invalid(
-                "out_dir",
-                format!(
-                    "{} already holds a run ({what}): resume it (train --resume), or choose another out_dir or remove that folder",
-                    out.display()
-                ),
-            ));
-        }
-    }
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let config_path = out.join("config.toml");
-    crate::io::write_atomic(&config_path, |w| w.write_all(config.to_toml().as_bytes()))?;
-
-    let mut model_config = config.model.model_config();
-    // ImageNet weights expect ImageNet-normalised input; a run initialised from such a
-    // model keeps its input normalisation.
-    model_config.depth.imagenet_input = config.imagenet.is_some() && model_config.depth.imagenet_weights_normalise();
-    if let Some(p) = &config.init_from {
-        let init = crate::model::read_checkpoint_meta(p)?.model.depth;
-        model_config.depth.imagenet_input |= init.imagenet_input;
-        // The disparity heads' range is the initial model's (a model rescaled by
-        // `init_metric_scale` has its own).
-        (model_config.depth.disp_scale, model_config.depth.min_disp) = (init.disp_scale, init.min_disp);
-    }
-    let (h, w) = (model_config.height, model_config.width);
-    let n = model_config.seq_len;
-    let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
-    if train_set.is_empty() {
-        return Err(Error::format(config.data.join("train.txt"), "the training split is empty"));
-    }
-    let val_set = SnippetDataset::open(&config.data, "val", Some(n)).ok().filter(|d| !d.is_empty());
-    let val_caps = validation_caps(config, &train_set);
-    let supervised = config.mode == TrainMode::Wsup && config.loss.supervision_weight > 0.0;
-    // Read (up to 200 snippets, once) only where used: the validation lines' constant
-    // and mean-depth-map baselines, and the check that weak supervision has depth to
-    // learn from.
-    let (train_mean_depth_m, mean_map) = match (&val_set, supervised) {
-        (Some(_), _) => crate::eval::mean_depth_and_map(&train_set, &val_caps, [h, w])?,
-        (None, true) => (crate::eval::mean_gt_depth(&train_set, &val_caps)?, None),
-        (None, false) => (None, None),
-    };
-    if supervised && train_mean_depth_m.is_none() {
-        return Err(Error::format(
-            config.data.join("train.txt"),
-            format!(
-                "weak supervision needs recorded depth, and no sampled training snippet has a depth pixel within {}-{} m \
-                 (missing _depth.png strips, or maps of zeros or NaN); train with mode = \"unsup\" or prepare a recording with depth",
-                val_caps.min_depth_m, val_caps.max_depth_m
-            ),
-        ));
-    }
-    // The constant-depth baseline of the validation lines knows the training split's
-    // mean depth and nothing else.
-    let constant_depth_m = val_set.as_ref().and(train_mean_depth_m);
-    let mut loader_config = LoaderConfig::new(config.batch_size);
-    loader_config.seed = config.seed;
-    loader_config.augment = config.augmentation();
-    loader_config.resize_to = Some((h, w));
-    loader_config.rectify = config.rectify;
-    let loader = Loader::new(train_set, loader_config.clone())?;
-    let val_loader = match val_set {
-        Some(v) => {
-            let c = LoaderConfig::in_order(config.batch_size.min(v.len()), Some((h, w)));
-            Some(Loader::new(v, c)?)
-        }
-        None => {
-            eprintln!("note: {} has no val.txt split: validation is skipped", config.data.display());
-            None
-        }
-    };
-    // The mean-depth-map baseline of the validation lines: scored once, on the snippets
-    // every validation scores.
-    let mean_map_abs_rel = match (&mean_map, &val_loader) {
-        (Some(map), Some(vl)) => crate::eval::score_mean_map_upto(vl, map, &val_caps, config.max_val_samples)?.1.map(|m| m.abs_rel),
-        _ => None,
-    };
-
+    setup::prepare_out_dir(config, invocation, &ckpt_dir)?;
+    let mut model_config = setup::start_model_config(config)?;
+    let data = setup::open_run_data(config, &model_config)?;
+    let RunData { loader, val_loader, val_caps, constant_depth_m, mean_map_abs_rel, .. } = &data;
     let (device, device_name) = config.device.open()?;
     let (scoring, device) = (device.clone(), device.autodiff());
     if invocation.progress || !config.device.is_cpu() {
         eprintln!("device: {device_name}");
     }
-    if config.precision == Precision::Bf16 {
-        if !crate::model::bf16_products_supported() {
-            return Err(Error::invalid(
-                "precision",
-                "bf16 needs the dedicated convolution, which INDOOR_GEONET_GENERIC_KERNELS or INDOOR_GEONET_BURN_CONV switches off",
-            ));
-        }
-        eprintln!(
-            "note: precision bf16: the convolutions' products use bf16-rounded operands on the f32 kernels (the \
-             numerics of bf16 training; no AMX training kernels yet, so not faster than f32)"
-        );
-    }
+    setup::check_precision(config)?;
     device.seed(config.seed);
-    let mut model = model_config.init(&device);
-    let mut rescaled_init = None;
-    if let Some(path) = &config.init_from {
-        let mut init = path.clone();
-        // A resumed run keeps the heads its own checkpoints were written with (the
-        // rescale below is not recomputed, so a changed `init_from` cannot slip in).
-        let resumed = match run_state::complete_checkpoints(&ckpt_dir).last() {
-            Some(&step) if invocation.resume => {
-                Some(crate::model::read_checkpoint_meta(&run_state::checkpoint_paths(&ckpt_dir, step)[0])?.model)
-            }
-            _ => None,
-        };
-        if let Some(c) = resumed {
-            // The weights come from the run's checkpoint below.
-            if c != model_config {
-                model_config = c;
-                model = model_config.init(&device);
-            }
-        } else {
-            if config.init_metric_scale && supervised {
-                let (m, _) = load_checkpoint_any_size(path, &scoring, &model_config)?;
-                match rescale_to_recorded_depth(&m, &model_config, loader.dataset(), (h, w), &val_caps, &scoring)? {
-                    Some((m, c, r)) => {
-                        init = out.join("init_metric_scale.safetensors");
-                        save_checkpoint(&init, &m, &CheckpointMeta::new(c.clone(), "init-metric-scale", 0))?;
-                        eprintln!(
-                            "init_metric_scale: depth and translations of {} multiplied by {:.3} (median over {} frames)",
-                            path.display(),
-                            r.scale,
-                            r.frames
-                        );
-                        model_config = c;
-                        rescaled_init = Some(r);
-                    }
-                    None => {
-                        eprintln!("warning: init_metric_scale: no sampled training frame has recorded depth; the model is not rescaled")
-                    }
-                }
-            }
-            // The initial model may have been trained at another input size.
-            model = load_checkpoint_any_size(&init, &device, &model_config)?.0;
-            eprintln!("initialised from {}", path.display());
-        }
-    }
-    if config.init_metric_scale && config.init_from.is_some() && !supervised {
-        eprintln!("note: init_metric_scale rescales the initial model of a weakly supervised run only; it does nothing here");
-    }
-    if let (Some(path), Some(init)) = (&config.imagenet, &config.init_from) {
-        eprintln!(
-            "note: imagenet {} not imported: the run starts from {} (init_from), whose weights it keeps",
-            path.display(),
-            init.display()
-        );
-    } else if let Some(path) = &config.imagenet {
-        for line in import_imagenet(&mut model, path)? {
-            eprintln!("imported {}: {line}", path.display());
-        }
-    }
-    let mut optim = FusedAdam::new(config.optim.beta1 as f32, config.optim.beta2 as f32, config.optim.epsilon as f32).init();
-    let mut position = RunPosition { step: 0, epoch: 0, batch_in_epoch: 0, best_score: None };
-    if invocation.resume {
-        for dir in [out.as_path(), ckpt_dir.as_path()] {
-            crate::io::remove_stale_temporaries(dir);
-        }
-        match load_latest(&ckpt_dir, model.clone(), optim.clone())? {
-            Some((m, o, p)) => {
-                eprintln!("resuming from step {} (epoch {}, batch {})", p.step, p.epoch + 1, p.batch_in_epoch);
-                (model, optim, position) = (m, o, p);
-            }
-            None => eprintln!("note: no checkpoint in {} to resume from: starting at step 0", ckpt_dir.display()),
-        }
-    }
-    let mut average = if config.optim.ema_decay > 0.0 {
-        let saved = average_path(&ckpt_dir, position.step);
-        let start = if position.step > 0 && saved.exists() {
-            load_checkpoint(&saved, &scoring, Some(&model_config))?.0
-        } else {
-            if position.step > 0 {
-                eprintln!("warning: {} is missing: the weight average restarts from the step-{} weights", saved.display(), position.step);
-            }
-            model.valid()
-        };
-        Some(WeightAverage::new(config.optim.ema_decay, start, position.step))
-    } else {
-        None
-    };
+    let (model, rescaled_init) = setup::initial_model(config, invocation, &ckpt_dir, &mut model_config, &data, &device, &scoring)?;
+    let (mut model, mut optim, mut position, mut average) = setup::resume(config, invocation, &ckpt_dir, model, &model_config, &scoring)?;
 
     let per_epoch = loader.batches_per_epoch() as u64;
     let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
@@ -442,10 +270,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 0 => end_of_epoch,
                 every => position.step.is_multiple_of(every),
             } || position.step == total_steps;
-            if validate_now && let Some(vl) = &val_loader {
+            if validate_now && let Some(vl) = val_loader {
                 let scored = reported_weights(&model, average.as_ref());
-                let mut v = validate(&scored, vl, &loss_config, &scoring, config.max_val_samples, constant_depth_m, &val_caps)?;
-                v.mean_map_abs_rel_median_scaled = mean_map_abs_rel;
+                let mut v = validate(&scored, vl, &loss_config, &scoring, config.max_val_samples, *constant_depth_m, val_caps)?;
+                v.mean_map_abs_rel_median_scaled = *mean_map_abs_rel;
                 match &bar {
                     Some(bar) => bar.println(v.line(position.step)),
                     None => eprintln!("{}", v.line(position.step)),

@@ -16,7 +16,7 @@ use std::sync::OnceLock;
 /// `INDOOR_GEONET_NO_AMX` is unset (or `0`). Checked once per process.
 pub(crate) fn available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    !crate::cpu::switches::Switch::NoAmx.is_set()
+    !crate::switches::Switch::NoAmx.is_set()
         && *AVAILABLE.get_or_init(|| {
             cpu_has_amx()
                 && std::is_x86_feature_detected!("avx512f")

@@ -113,7 +113,7 @@ impl Isa {
 /// the direct kernels off, for before/after timing.
 fn isa() -> Option<Isa> {
     static ISA: OnceLock<Option<Isa>> = OnceLock::new();
-    if crate::cpu::switches::Switch::NoDirect.is_set() {
+    if crate::switches::Switch::NoDirect.is_set() {
         return None;
     }
     *ISA.get_or_init(|| Isa::detected().first().copied())

@@ -221,7 +221,7 @@ impl SynthSequence {
         (0..self.config.frames).into_par_iter().try_for_each(|i| -> Result<()> {
             let (rgb, depth) = self.render(i);
             write_rgb(&out.join(format!("rgb/{}.png", stamp(i))), &rgb.data, rgb.width, rgb.height)?;
-            write_depth_png(&out.join(format!("depth/{}.png", stamp(i))), &depth, super::tum::TUM_DEPTH_UNITS_PER_M)?;
+            write_depth_png(&out.join(format!("depth/{}.png", stamp(i))), &depth, super::readers::tum::TUM_DEPTH_UNITS_PER_M)?;
             bar.inc(1);
             Ok(())
         })?;

@@ -2,7 +2,7 @@
 //! and this program's outputs for them) that any ONNX runtime can be checked against.
 //!
 //! The folder it writes:
-//! - `depth_net.onnx`, `pose_net.onnx` (see [`crate::model::onnx`] for their inputs,
+//! - `depth_net.onnx`, `pose_net.onnx` (see [`onnx`] for their inputs,
 //!   outputs and conventions);
 //! - `reference/frames.npy`: float32 `[S, N, 3, H, W]`, S snippets of N frames in time
 //!   order, prepared as `predict` prepares an image (area resize to H x W, `2 v - 1`);
@@ -17,11 +17,13 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use protobuf::Message;
 
+pub mod onnx;
+use onnx::{OnnxModels, onnx_models};
+
 use crate::data::synth::{SynthConfig, SynthSequence};
 use crate::error::{Error, Result};
 use crate::infer::{network_input, predict_poses};
 use crate::io::{RgbImage, list_files, read_rgb, write_atomic, write_npy_f32};
-use crate::model::onnx::{OnnxModels, onnx_models};
 use crate::model::{CheckpointMeta, GeoNetModel, Precision, load_checkpoint};
 
 /// File name of the exported DepthNet.

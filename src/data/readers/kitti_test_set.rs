@@ -4,9 +4,9 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use super::frame_list::{FrameRef, frame_number};
 use super::kitti_raw::KittiRawReader;
-use super::reader::SequenceReader;
+use crate::data::frame_list::{FrameRef, frame_number};
+use crate::data::reader::SequenceReader;
 use crate::error::{Error, Result};
 use crate::io::{write_atomic, write_depth_png};
 

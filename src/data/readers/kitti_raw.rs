@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector4};
 
-use super::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, keyed_numbers};
+use crate::data::reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, keyed_numbers};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, read_rgb};

@@ -174,7 +174,7 @@ impl MobileRgbdCalibration {
 /// Reads the `P_rect:` line of a `calib_cam.txt` (12 numbers, a 3x4 row-major
 /// projection; other lines are ignored) as intrinsics. Errors name the file and line.
 pub fn read_p_rect(path: &Path) -> Result<Intrinsics> {
-    let (line, v) = super::super::reader::keyed_numbers(path, "P_rect", 12)?;
+    let (line, v) = crate::data::reader::keyed_numbers(path, "P_rect", 12)?;
     if !(v[0] > 0.0 && v[5] > 0.0) {
         return Err(Error::format_at(path, line, format!("P_rect's focal lengths must be positive, found fx={} fy={}", v[0], v[5])));
     }

@@ -9,23 +9,23 @@ use std::sync::OnceLock;
 /// One environment switch of the project.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Switch {
-    /// burn's convolution instead of [`super::conv`].
+    /// burn's convolution instead of [`crate::cpu::conv`].
     BurnConv,
-    /// burn's batch norm instead of [`super::batch_norm`] in training mode.
+    /// burn's batch norm instead of [`crate::cpu::batch_norm`] in training mode.
     BurnBn,
     /// burn's add and ReLU after the dedicated batch norm.
     UnfusedBnRelu,
-    /// burn's max-pool instead of [`super::max_pool`].
+    /// burn's max-pool instead of [`crate::cpu::max_pool`].
     BurnPool,
     /// The im2col + GEMM route for every convolution (no direct AVX-512 kernel).
     NoDirect,
     /// No AMX bf16 convolutions.
     NoAmx,
-    /// The photometric error composed from tensor ops instead of [`super::photometric`].
+    /// The photometric error composed from tensor ops instead of [`crate::cpu::photometric`].
     UnfusedPhotometric,
     /// Every dedicated kernel off: burn's generic operations.
     GenericKernels,
-    /// glibc's allocator defaults instead of [`super::allocator::retain_freed_memory`].
+    /// glibc's allocator defaults instead of [`crate::cpu::allocator::retain_freed_memory`].
     DefaultMalloc,
     /// `bench` only: burn's Adam instead of the fused one.
     BurnAdam,

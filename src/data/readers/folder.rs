@@ -16,11 +16,11 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
-use super::reader::{
+use super::seven_scenes::check_rigid;
+use crate::data::reader::{
     DepthFormat, FrameEntry, Sequence, SequenceReader, parse_numbers_at, parse_pose_line, read_calibration, read_text_lines, require_dir,
     sequence_name,
 };
-use super::seven_scenes::check_rigid;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 

@@ -63,7 +63,7 @@ pub struct StampedFrame {
 /// Errors name the file and line: not two fields, a bad number, a timestamp earlier than
 /// the previous line's, or a frame number not above the previous one.
 pub fn read_timestamps(path: &Path) -> Result<Vec<StampedFrame>> {
-    let lines = super::super::reader::read_text_lines(path)?;
+    let lines = crate::data::reader::read_text_lines(path)?;
     let mut out: Vec<StampedFrame> = Vec::with_capacity(lines.len());
     for (n, text) in &lines {
         let fields: Vec<&str> = text.split_whitespace().collect();
@@ -103,7 +103,7 @@ pub fn read_timestamps(path: &Path) -> Result<Vec<StampedFrame>> {
 /// For each time in `times`, the index into `candidates` (sorted by time) of the nearest
 /// one within `tolerance_s`, if any.
 pub fn pair_nearest(times: &[f64], candidates: &[f64], tolerance_s: f64) -> Vec<Option<usize>> {
-    times.iter().map(|&t| super::super::reader::nearest_in_time(candidates, t, tolerance_s, |c| *c)).collect()
+    times.iter().map(|&t| crate::data::reader::nearest_in_time(candidates, t, tolerance_s, |c| *c)).collect()
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
-use super::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, keyed_numbers, whitespace_numbers};
+use crate::data::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, keyed_numbers, whitespace_numbers};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 

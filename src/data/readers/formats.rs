@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{
+use crate::data::{
     FolderOptions, FolderReader, KittiOdometryReader, KittiRawReader, MobileRgbdReader, SequenceReader, SevenScenesReader, TumReader,
 };
 use crate::error::{Error, Result};

@@ -32,11 +32,11 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix4, Rotation3, Vector3};
 
-pub use super::register::{DepthRays, register_depth};
+pub use crate::data::register::{DepthRays, register_depth};
 pub use calib::{CameraCalibration, MobileRgbdCalibration, RigidCalibration, TimingCalibration, read_p_rect};
 pub use streams::{StampedFrame, depth_mm_to_m, pair_nearest, read_raw_frame, read_timestamps, yuy2_to_rgb};
 
-use super::reader::{
+use crate::data::reader::{
     DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, image_header_size, read_text_lines, require_dir, sequence_name,
 };
 use crate::error::{Error, Result};

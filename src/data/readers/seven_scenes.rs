@@ -25,11 +25,11 @@ use std::path::Path;
 
 use nalgebra::Matrix4;
 
-use super::reader::{
+use crate::data::reader::{
     DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, decode_listed_frame, image_header_size, read_calibration, read_text_lines,
     require_dir, sequence_name,
 };
-use super::register::{DepthRays, register_depth};
+use crate::data::register::{DepthRays, register_depth};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 

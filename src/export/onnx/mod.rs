@@ -22,7 +22,7 @@ pub use builder::{BATCH_DIM, nearest_index_map};
 
 use onnx_protobuf::{ModelProto, OperatorSetIdProto, StringStringEntryProto};
 
-use super::{CheckpointMeta, GeoNetModel};
+use crate::model::{CheckpointMeta, GeoNetModel};
 
 /// The ONNX operator set the graphs are written for.
 pub const OPSET: i64 = 17;

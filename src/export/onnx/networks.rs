@@ -6,12 +6,12 @@ use onnx_protobuf::GraphProto;
 
 use super::builder::{GraphBuilder, Value};
 use super::{DEPTH_INPUT, POSE_INPUT};
+use crate::model::ConvBnRelu;
 use crate::model::Encoder;
-use crate::model::depth_net::{IMAGENET_MEAN, IMAGENET_STD};
-use crate::model::efficientnet::{LITE0_TAPS, LiteEncoder};
-use crate::model::layers::ConvBnRelu;
-use crate::model::resnet::{Block, ResNetEncoder};
+use crate::model::{Block, ResNetEncoder};
 use crate::model::{DepthNet, ModelConfig, PoseNet};
+use crate::model::{IMAGENET_MEAN, IMAGENET_STD};
+use crate::model::{LITE0_TAPS, LiteEncoder};
 
 /// `conv`, then a ReLU.
 fn conv_relu(g: &mut GraphBuilder, hint: &str, conv: &Conv2d, x: &Value) -> Value {

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, UnitQuaternion, Vector3};
 
-use super::reader::{
+use crate::data::reader::{
     DepthFormat, FrameEntry, Sequence, SequenceReader, nearest_in_time, parse_numbers_at, parse_pose_line, pose_matrix, read_calibration,
     read_text_lines, require_dir, sequence_name,
 };
