@@ -152,6 +152,7 @@ fn grouped_dilated_and_generic_forced_convolutions_are_left_to_burn() {
 #[test]
 fn fused_residual_and_relu_match_the_separate_operations() {
     let ad = cpu().autodiff();
+    let mut positives = 0;
     for (ci, co, k, s, p, bias, h, w) in CASES {
         let conv = make(ci, co, k, s, p, bias, DType::F64, &ad);
         let x0 = Tensor::<4>::random([2, ci, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, DType::F64));
@@ -178,7 +179,10 @@ fn fused_residual_and_relu_match_the_separate_operations() {
             };
             let (a, b) = (run(true), run(false));
             let label = format!("case {ci} {co} {k:?} {s} {p:?}, residual {with_residual}");
-            assert!(a.0.iter().all(|v| *v >= 0.0) && a.0.iter().any(|v| *v > 0.0), "{label}: not a ReLU output");
+            // Non-negative in every case; positive somewhere over all cases (a case's
+            // dozen outputs of random data may all be clipped, about once in 4000 runs).
+            assert!(a.0.iter().all(|v| *v >= 0.0), "{label}: not a ReLU output");
+            positives += a.0.iter().filter(|v| **v > 0.0).count();
             for (name, x, y) in [("output", &a.0, &b.0), ("input gradient", &a.1, &b.1), ("weight gradient", &a.2, &b.2)] {
                 assert!(max_diff(x, y) < 1e-11, "{label}: {name} differs by {}", max_diff(x, y));
             }
@@ -187,6 +191,7 @@ fn fused_residual_and_relu_match_the_separate_operations() {
             }
         }
     }
+    assert!(positives > 0, "the fused ReLU passed nothing positive in any case");
 }
 
 /// (C_in, C_out, kernel, stride, padding, B, H, W) for the bf16 kernel: the f32 cases'
