@@ -19,9 +19,9 @@ use crate::eval::{
     DepthEvalOptions, Finding, SnippetEvaluation, ate_finding, depth_findings, evaluate_snippets, findings_markdown, print_findings,
 };
 use crate::model::load_checkpoint;
-use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread};
+use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread, train_unsup_then_wsup};
 use crate::report;
-use crate::train::{TrainConfig, TrainInvocation, TrainMode, train};
+use crate::train::{TrainConfig, TrainInvocation, TrainMode};
 
 /// Options of the demo; the defaults take a few minutes on 2 CPU cores.
 #[derive(Debug, Clone)]
@@ -295,15 +295,15 @@ pub fn run_demo(options: &DemoOptions) -> Result<DemoOutcome> {
     for seed in 0..options.seeds.max(1) {
         let runs = if seed == 0 { out.join("runs") } else { out.join(format!("runs/seed{seed}")) };
         let of = if options.seeds > 1 { format!(", seed {seed}") } else { String::new() };
-        stage(&format!("3/5 training the unsupervised model ({} steps{of})", options.unsup_steps));
         let unsup =
             run_config(&train_data, &runs.join("unsup"), TrainMode::Unsup, options.unsup_steps, seed).with_overrides(&options.overrides)?;
-        let unsup_out = train(&unsup, &invocation)?;
-        stage(&format!("4/5 training the weakly supervised model from it ({} steps{of})", options.wsup_steps));
-        let mut wsup =
+        let wsup =
             run_config(&train_data, &runs.join("wsup"), TrainMode::Wsup, options.wsup_steps, seed).with_overrides(&options.overrides)?;
-        wsup.init_from = Some(unsup_out.model_path.clone());
-        let wsup_out = train(&wsup, &invocation)?;
+        let announce = |k: usize| match k {
+            0 => stage(&format!("3/5 training the unsupervised model ({} steps{of})", options.unsup_steps)),
+            _ => stage(&format!("4/5 training the weakly supervised model from it ({} steps{of})", options.wsup_steps)),
+        };
+        let (unsup_out, wsup_out) = train_unsup_then_wsup(&unsup, &wsup, &invocation, &announce)?;
 
         stage(&format!("5/5 evaluating both on the held-out sequences{of}"));
         let (unsup_path, wsup_path) = (unsup_out.reported_model(TrainMode::Unsup), wsup_out.reported_model(TrainMode::Wsup));

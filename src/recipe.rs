@@ -6,7 +6,7 @@ use serde_json::json;
 
 use crate::error::{Error, Result};
 use crate::eval::SnippetEvaluation;
-use crate::train::{TrainConfig, TrainMode};
+use crate::train::{TrainConfig, TrainInvocation, TrainMode, TrainOutcome, train};
 
 /// The scores a recipe reports for one model (the `metrics.json` entries).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -104,4 +104,22 @@ impl RunSettings {
             c.optim.pose_lr_scale = self.wsup_pose_lr_scale;
         }
     }
+}
+
+/// The paper's sequence as both recipes run it: `unsup` trained, then `wsup` from
+/// UnSup's final model (its `init_from` set here). Each run resumes where an earlier one
+/// stopped. `announce(0)` is called before UnSup, `announce(1)` before WSup (the
+/// recipes' progress lines).
+pub fn train_unsup_then_wsup(
+    unsup: &TrainConfig,
+    wsup: &TrainConfig,
+    invocation: &TrainInvocation,
+    announce: &dyn Fn(usize),
+) -> Result<(TrainOutcome, TrainOutcome)> {
+    announce(0);
+    let unsup_out = train(unsup, invocation)?;
+    announce(1);
+    let wsup = TrainConfig { init_from: Some(unsup_out.model_path.clone()), ..wsup.clone() };
+    let wsup_out = train(&wsup, invocation)?;
+    Ok((unsup_out, wsup_out))
 }

@@ -353,12 +353,12 @@ pub fn report_checkpoints(
     };
     for (name, path, _, meta) in &loaded[1..] {
         let m = &meta.model;
-        if (m.seq_len, m.height, m.width) != (first.seq_len, first.height, first.width) {
+        if (m.snippet_len, m.height, m.width) != (first.snippet_len, first.height, first.width) {
             return Err(Error::format(
                 path,
                 format!(
                     "model {name} takes {}-frame snippets at {}x{}, the first model {}-frame at {}x{}: report models on one input size",
-                    m.seq_len, m.height, m.width, first.seq_len, first.height, first.width
+                    m.snippet_len, m.height, m.width, first.snippet_len, first.height, first.width
                 ),
             ));
         }
@@ -367,11 +367,11 @@ pub fn report_checkpoints(
     let options = crate::eval::DepthEvalOptions::default();
     let mut sections = Vec::new();
     for (i, (name, dir)) in datasets.iter().enumerate() {
-        let (loader, constant) = crate::eval::evaluation_loader(dir, split, first.seq_len, [first.height, first.width], &options)?;
+        let (loader, constant) = crate::eval::evaluation_loader(dir, split, first.snippet_len, [first.height, first.width], &options)?;
         let mean_map = if split == "train" {
             (None, None)
         } else {
-            crate::eval::score_mean_map_of(dir, first.seq_len, &options, [first.height, first.width], &loader)?
+            crate::eval::score_mean_map_of(dir, first.snippet_len, &options, [first.height, first.width], &loader)?
         };
         let evals = named
             .iter()

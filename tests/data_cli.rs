@@ -269,10 +269,13 @@ fn seven_scenes_reader_reads_depth_poses_and_default_intrinsics() {
     let d = f.depth.unwrap().data_m;
     assert_eq!((d[0], d[1]), (0.0, 0.0), "0 and 65535 are no depth");
     assert!((d[2] - 1.5).abs() < 1e-6);
-    // A malformed pose file names its line; a folder without frames is refused.
+    // A malformed pose file makes its frame a bad frame, named with its line; a folder
+    // without frames is refused.
     std::fs::write(seq_dir.join("frame-000002.pose.txt"), "1 0 0 0\n0 1 0 0\n0 0 1\n0 0 0 1\n").unwrap();
-    let e = SevenScenesReader::open(&seq_dir, None).unwrap_err().to_string();
-    assert!(e.contains("frame-000002.pose.txt:4") && e.contains("found 15"), "{e}");
+    let reader = SevenScenesReader::open(&seq_dir, None).unwrap();
+    let e = reader.load_frame(2).unwrap_err().to_string();
+    assert!(e.contains("frame-000002.pose.txt:4") && e.contains("found 15") && e.contains("bad frame"), "{e}");
+    assert!(reader.load_frame(1).is_ok(), "the other frames load");
     let e = SevenScenesReader::open(dir.path(), None).unwrap_err().to_string();
     assert!(e.contains("no 7-Scenes frames"), "{e}");
 }
@@ -1053,4 +1056,98 @@ fn tum_lists_that_pair_with_no_frame_are_warned_about() {
     assert!(log.contains("depth.txt: none of its 6 depth maps lies within 20 ms"), "{log}");
     assert!(log.contains("groundtruth.txt: none of its 6 poses lies within 20 ms"), "{log}");
     assert!(log.contains("0 with depth, 0 with poses"), "{log}");
+}
+
+/// Damaged files of a 7-Scenes folder are bad frames, each named and counted, and the
+/// snippets that need them are dropped: a JPEG cut short (its decoder would fill the
+/// rest with grey) and a pose with NaN in its first row (it had dropped snippets without
+/// a word).
+#[test]
+fn a_cut_jpeg_and_a_nan_pose_are_named_and_counted_as_bad_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq-01");
+    std::fs::create_dir_all(&seq).unwrap();
+    let (w, h) = (160u32, 120u32);
+    for i in 0..12u32 {
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([((x * 7 + i * 3) % 256) as u8, ((y * 5 + x) % 256) as u8, ((x ^ y) % 256) as u8])
+        });
+        img.save(seq.join(format!("frame-{i:06}.color.jpg"))).unwrap();
+        let depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_pixel(w, h, image::Luma([2000]));
+        depth.save(seq.join(format!("frame-{i:06}.depth.png"))).unwrap();
+        let z = 0.01 * i as f64;
+        std::fs::write(seq.join(format!("frame-{i:06}.pose.txt")), format!("1 0 0 0\n0 1 0 0\n0 0 1 {z}\n0 0 0 1\n")).unwrap();
+    }
+    let cut = seq.join("frame-000006.color.jpg");
+    let bytes = std::fs::read(&cut).unwrap();
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::write(seq.join("frame-000003.pose.txt"), "nan 0 0 0\n0 1 0 0\n0 0 1 0.03\n0 0 0 1\n").unwrap();
+    let out = dir.path().join("out");
+    let log = common::run_args_ok(&[
+        "prepare",
+        "--input",
+        p(&seq),
+        "--format",
+        "7scenes",
+        "--out",
+        p(&out),
+        "--snippet-len",
+        "3",
+        "--stride",
+        "1",
+        "--height",
+        "24",
+        "--width",
+        "32",
+        "--val-fraction",
+        "0",
+    ]);
+    assert!(log.contains("frame-000006.color.jpg") && log.contains("incomplete or corrupt JPEG"), "{log}");
+    assert!(log.contains("frame-000003.pose.txt:1") && log.contains("non-finite"), "{log}");
+    // 10 snippets of 12 frames; frames 3 and 6 are each in 3 of them (references 2-4, 5-7).
+    assert!(log.contains("4 snippets written") && log.contains("6 dropped for bad frames (2 bad frames skipped)"), "{log}");
+}
+
+/// `prepare` writes `manifest.sha256` (sha256sum's format) over every snippet file;
+/// `prepare --verify` checks it, and the loader refuses a snippet file changed since,
+/// naming it, rather than training on it.
+#[test]
+fn the_manifest_catches_a_changed_snippet_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src");
+    synth(&src, "corridor", 3, 12);
+    let out = dir.path().join("out");
+    common::run_args_ok(&[
+        "prepare",
+        "--input",
+        p(&src),
+        "--out",
+        p(&out),
+        "--snippet-len",
+        "3",
+        "--height",
+        "24",
+        "--width",
+        "32",
+        "--val-fraction",
+        "0",
+    ]);
+    let manifest = std::fs::read_to_string(out.join("manifest.sha256")).unwrap();
+    let ds = SnippetDataset::open(&out, "train", None).unwrap();
+    assert_eq!(manifest.lines().count(), 4 * ds.len(), "strip, depth, cam and pose of each snippet: {manifest}");
+    let ok = common::run_args_ok(&["prepare", "--verify", "--out", p(&out)]);
+    assert!(ok.contains("ok:"), "{ok}");
+    // One byte of one pose file changed: a valid number still, so only the digest sees it.
+    let (seq, id) = ds.entries()[1].clone();
+    let pose = SnippetPaths::new(&out, &seq, &id).pose;
+    let text = std::fs::read_to_string(&pose).unwrap();
+    let changed = text.replacen('0', "1", 1);
+    assert_ne!(text, changed);
+    std::fs::write(&pose, changed).unwrap();
+    let name = pose.file_name().unwrap().to_string_lossy().to_string();
+    let e = common::run_args_err(&["prepare", "--verify", "--out", p(&out)]);
+    assert!(e.contains(&name) && e.contains("damaged snippet file"), "{e}");
+    let e = SnippetDataset::open(&out, "train", None).unwrap().load(1).unwrap_err().to_string();
+    assert!(e.contains(&name) && e.contains("SHA-256"), "{e}");
+    assert!(SnippetDataset::open(&out, "train", None).unwrap().load(0).is_ok(), "the other snippets load");
 }

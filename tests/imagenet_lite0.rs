@@ -108,7 +108,7 @@ fn imagenet_import_fills_depth_and_stacked_pose_encoders() {
     let Some(path) = weights() else { return };
     let device = Device::flex();
     let mut config = ModelConfig::new(EncoderKind::EfficientnetLite0);
-    (config.seq_len, config.height, config.width, config.pose_encoder) = (3, 64, 96, PoseEncoderKind::EfficientnetLite0);
+    (config.snippet_len, config.height, config.width, config.pose_encoder) = (3, 64, 96, PoseEncoderKind::EfficientnetLite0);
     let mut model = config.init(&device);
     let lines = import_imagenet(&mut model, &path).unwrap();
     assert_eq!(lines.len(), 2, "{lines:?}");
@@ -131,7 +131,7 @@ fn imagenet_import_fills_depth_and_stacked_pose_encoders() {
     assert_eq!(max_abs(depth_stem - stem), 0.0);
     // A tiny DepthNet with the Lite0 pose encoder: PoseNet's is imported, DepthNet's kept.
     let mut mixed = ModelConfig { pose_encoder: PoseEncoderKind::EfficientnetLite0, ..ModelConfig::new(EncoderKind::Tiny) };
-    (mixed.seq_len, mixed.height, mixed.width) = (3, 64, 96);
+    (mixed.snippet_len, mixed.height, mixed.width) = (3, 64, 96);
     let lines = import_imagenet(&mut mixed.init(&device), &path).unwrap();
     assert!(lines[0].starts_with("PoseNet encoder: loaded 240") && lines[1].contains("not imported"), "{lines:?}");
 }

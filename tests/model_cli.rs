@@ -8,7 +8,7 @@ fn init_then_summary_of_the_checkpoint() {
     let ckpt = dir.path().join("tiny.safetensors");
     let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/resnet_basic_state.safetensors");
     let out = common::bin()
-        .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", "64", "--width", "96", "--imagenet"])
+        .args(["model", "init", "--encoder", "tiny", "--snippet-len", "3", "--height", "64", "--width", "96", "--imagenet"])
         .arg(&fixture)
         .arg("--out")
         .arg(&ckpt)
@@ -26,7 +26,7 @@ fn init_then_summary_of_the_checkpoint() {
     // An existing file is never overwritten, whether a checkpoint or the import's input.
     let before = std::fs::read(&ckpt).unwrap();
     for out_path in [&ckpt, &fixture] {
-        let out = common::bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--out"]).arg(out_path).output().unwrap();
+        let out = common::bin().args(["model", "init", "--encoder", "tiny", "--snippet-len", "3", "--out"]).arg(out_path).output().unwrap();
         assert_eq!(out.status.code(), Some(2));
         assert!(String::from_utf8_lossy(&out.stderr).contains("already exists"), "{}", String::from_utf8_lossy(&out.stderr));
     }
@@ -43,7 +43,7 @@ fn an_import_that_matches_nothing_is_refused() {
     std::fs::write(&foreign, safetensors::serialize([("classifier.weight", view)], None).unwrap()).unwrap();
     let ckpt = dir.path().join("init.safetensors");
     let out = common::bin()
-        .args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--imagenet"])
+        .args(["model", "init", "--encoder", "tiny", "--snippet-len", "3", "--imagenet"])
         .arg(&foreign)
         .arg("--out")
         .arg(&ckpt)
@@ -72,7 +72,37 @@ fn bad_options_are_reported() {
     let out = common::bin().args(["model", "summary", "--encoder", "vgg"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("resnet50"));
-    let out = common::bin().args(["model", "summary", "--encoder", "tiny", "--seq-len", "4"]).output().unwrap();
+    let out = common::bin().args(["model", "summary", "--encoder", "tiny", "--snippet-len", "4"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("seq_len"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("snippet_len"));
+}
+
+/// `model verify` passes a checkpoint as written and refuses one with a changed byte,
+/// naming it; exit status 2 as every refused input.
+#[test]
+fn verify_passes_a_checkpoint_and_refuses_a_changed_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = common::init_tiny_checkpoint(&dir.path().join("tiny.safetensors"), [48, 64]);
+    let ok = common::run_args_ok::<&std::ffi::OsStr>(&["model".as_ref(), "verify".as_ref(), ckpt.as_os_str()]);
+    assert!(ok.contains("ok:") && ok.contains("matches") && ok.contains("3-frame snippets"), "{ok}");
+    let mut bytes = std::fs::read(&ckpt).unwrap();
+    let last = bytes.len() - 3;
+    bytes[last] ^= 0x01;
+    let damaged = dir.path().join("damaged.safetensors");
+    std::fs::write(&damaged, &bytes).unwrap();
+    let e = common::run_args_err::<&std::ffi::OsStr>(&["model".as_ref(), "verify".as_ref(), damaged.as_os_str()]);
+    assert!(e.contains("damaged.safetensors") && e.contains("SHA-256"), "{e}");
+    // Prediction refuses it too, rather than giving wrong depth.
+    let frame = dir.path().join("frame.png");
+    indoor_geonet::io::write_rgb(&frame, &vec![0.5; 3 * 48 * 64], 64, 48).unwrap();
+    let e = common::run_args_err::<&std::ffi::OsStr>(&[
+        "predict".as_ref(),
+        "--checkpoint".as_ref(),
+        damaged.as_os_str(),
+        "--input".as_ref(),
+        frame.as_os_str(),
+        "--out".as_ref(),
+        dir.path().join("out").as_os_str(),
+    ]);
+    assert!(e.contains("damaged checkpoint"), "{e}");
 }

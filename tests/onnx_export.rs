@@ -60,7 +60,12 @@ impl Lcg {
 fn perturb_checkpoint(path: &Path) {
     let bytes = std::fs::read(path).unwrap();
     let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let metadata = header.metadata().clone();
+    // Rewritten tensors no longer match the digest recorded at save: the file is
+    // written as a checkpoint from before digests (it loads, with a note).
+    let mut metadata = header.metadata().clone();
+    if let Some(m) = metadata.as_mut() {
+        m.remove(indoor_geonet::model::DIGEST_KEY);
+    }
     let tensors = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let mut rng = Lcg(7);
     let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
@@ -125,17 +130,17 @@ fn dims(info: &onnx_protobuf::ValueInfoProto) -> Vec<i64> {
 
 /// Exports a perturbed fresh model of `encoder` and checks the files; with a Python, runs
 /// ONNX Runtime on them and on two wrong graphs.
-fn export_and_check(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet: Option<&str>) {
-    export_and_check_with(encoder, seq_len, [h, w], imagenet, &[]);
+fn export_and_check(encoder: &str, snippet_len: usize, [h, w]: [usize; 2], imagenet: Option<&str>) {
+    export_and_check_with(encoder, snippet_len, [h, w], imagenet, &[]);
 }
 
 /// [`export_and_check`] with more `model init` options.
-fn export_and_check_with(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imagenet: Option<&str>, init_options: &[&str]) {
+fn export_and_check_with(encoder: &str, snippet_len: usize, [h, w]: [usize; 2], imagenet: Option<&str>, init_options: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let ckpt = tmp.path().join("model.safetensors");
     run_ok(
         bin()
-            .args(["model", "init", "--encoder", encoder, "--seq-len", &seq_len.to_string()])
+            .args(["model", "init", "--encoder", encoder, "--snippet-len", &snippet_len.to_string()])
             .args(["--height", &h.to_string(), "--width", &w.to_string(), "--out"])
             .arg(&ckpt)
             .args(init_options)
@@ -147,7 +152,7 @@ fn export_and_check_with(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imag
     let images = tmp.path().join("images");
     std::fs::create_dir_all(&images).unwrap();
     let mut rng = Lcg(11);
-    for i in 0..2 * seq_len {
+    for i in 0..2 * snippet_len {
         image::RgbImage::from_fn(w as u32, h as u32, |_, _| image::Rgb([0, 0, 0].map(|_: u8| (rng.next() * 255.0) as u8)))
             .save(images.join(format!("{i:02}.png")))
             .unwrap();
@@ -182,12 +187,12 @@ fn export_and_check_with(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imag
     let outputs: Vec<(&str, Vec<i64>)> = g.output.iter().map(|o| (o.name.as_str(), dims(o))).collect();
     assert_eq!(outputs, vec![("disparity", vec![-1, 1, h as i64, w as i64]), ("depth", vec![-1, 1, h as i64, w as i64])]);
     let g = &pose.graph;
-    assert_eq!(dims(&g.input[0]), vec![-1, seq_len as i64, 3, h as i64, w as i64]);
-    assert_eq!((g.output[0].name.as_str(), dims(&g.output[0])), ("pose", vec![-1, seq_len as i64 - 1, 6]));
+    assert_eq!(dims(&g.input[0]), vec![-1, snippet_len as i64, 3, h as i64, w as i64]);
+    assert_eq!((g.output[0].name.as_str(), dims(&g.output[0])), ("pose", vec![-1, snippet_len as i64 - 1, 6]));
     let (shape, _) = indoor_geonet::io::read_npy_f32(&out.join("reference/frames.npy")).unwrap();
-    assert_eq!(shape, vec![2, seq_len, 3, h, w]);
+    assert_eq!(shape, vec![2, snippet_len, 3, h, w]);
     let (shape, pose_ref) = indoor_geonet::io::read_npy_f32(&out.join("reference/pose.npy")).unwrap();
-    assert_eq!(shape, vec![2, seq_len - 1, 6]);
+    assert_eq!(shape, vec![2, snippet_len - 1, 6]);
     let largest = pose_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
     assert!(largest > 1e-3, "the perturbed PoseNet should move: largest |pose| {largest}");
 
@@ -200,7 +205,7 @@ fn export_and_check_with(encoder: &str, seq_len: usize, [h, w]: [usize; 2], imag
     let mut wrong = pose.clone();
     let gather = wrong.graph.node.iter().find(|n| n.op_type == "Gather").unwrap().input[1].clone();
     let indices = wrong.graph.mut_or_insert_default().initializer.iter_mut().find(|t| t.name == gather).unwrap();
-    indices.raw_data = (0..seq_len as i64).flat_map(|i| i.to_le_bytes()).collect();
+    indices.raw_data = (0..snippet_len as i64).flat_map(|i| i.to_le_bytes()).collect();
     write_model(&out.join("pose_net.onnx"), &wrong);
     let (ok, text) = check(&python, &out);
     assert!(!ok && text.contains("PoseNet pose_abs"), "a PoseNet with the frames out of order passed:\n{text}");

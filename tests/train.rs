@@ -164,6 +164,15 @@ fn weak_supervision_without_recorded_depth_is_refused_naming_the_split() {
             }
         }
     }
+    // Its manifest listed them: a dataset prepared without depth has it rewritten.
+    let mut entries = Vec::new();
+    for split in ["train", "val"] {
+        for line in std::fs::read_to_string(data.join(format!("{split}.txt"))).unwrap().lines() {
+            let (seq, id) = line.split_once(' ').unwrap();
+            entries.push((seq.to_string(), id.to_string()));
+        }
+    }
+    indoor_geonet::data::write_manifest(&data, &entries).unwrap();
     let mut config = common::fast_config(&data, &dir.path().join("wsup"), 2);
     config.mode = TrainMode::Wsup;
     let e = train(&config, &TrainInvocation::default()).unwrap_err().to_string();

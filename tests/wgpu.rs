@@ -62,7 +62,7 @@ fn train_and_predict_run_on_wgpu() {
         "--set",
         "model.encoder=\"tiny\"",
         "--set",
-        "model.seq_len=3",
+        "model.snippet_len=3",
         "--set",
         "model.height=48",
         "--set",

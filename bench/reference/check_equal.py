@@ -60,8 +60,13 @@ def run(cmd, **kw):
 # 1. parameter counts and layer summary
 # ---------------------------------------------------------------------------------------
 
+def snippet_len_of(model_meta):
+    """A checkpoint's snippet length (`seq_len` in checkpoints written before the name was unified)."""
+    return model_meta.get("snippet_len", model_meta.get("seq_len"))
+
+
 def rust_summary(binary, encoder, seq_len, pose_encoder="geonet"):
-    text = run([binary, "model", "summary", "--encoder", encoder, "--seq-len", str(seq_len), "--pose-encoder", pose_encoder])
+    text = run([binary, "model", "summary", "--encoder", encoder, "--snippet-len", str(seq_len), "--pose-encoder", pose_encoder])
     rows = []
     for line in text.splitlines():
         m = re.match(r"^(\S+)\s+\[([\d, ]+)\]\s+(\d+)$", line.strip())
@@ -164,7 +169,7 @@ def check_odometry(binary, work, ckpt, frames, calibration, label):
     import torch
     import geonet_ref as g
     model, meta = g.load_checkpoint(ckpt)
-    n = meta["model"]["seq_len"]
+    n = snippet_len_of(meta["model"])
     folder = os.path.join(work, f"odo_{label}")
     os.makedirs(folder, exist_ok=True)
     for i, f in enumerate(frames[:n]):
@@ -238,7 +243,7 @@ def check_train(binary, work, ckpt, data, batch_size, label, threads=2):
     sets = {"mode": '"wsup"', "data": json.dumps(data), "out_dir": json.dumps(run_dir), "init_from": json.dumps(ckpt),
             "batch_size": str(batch_size), "max_steps": "1", "log_every": "1", "threads": str(threads), "augment": "true", "seed": "0"}
     meta = g.read_checkpoint_meta(ckpt)["model"]
-    sets.update({"model.encoder": json.dumps(meta["depth"]["encoder"]), "model.seq_len": str(meta["seq_len"])})
+    sets.update({"model.encoder": json.dumps(meta["depth"]["encoder"]), "model.snippet_len": str(snippet_len_of(meta))})
     cmd = [binary, "train", "--quiet"]
     for k, v in sets.items():
         cmd += ["--set", f"{k}={v}"]
@@ -252,10 +257,10 @@ def check_train(binary, work, ckpt, data, batch_size, label, threads=2):
     # The Rust optimiser's betas and epsilon are f32 (0.9 -> 0.8999999761581421, ...).
     f32 = lambda v: float(np.float32(v))
     optim = torch.optim.Adam(model.parameters(), lr=2e-4, betas=(f32(0.9), f32(0.999)), eps=f32(1e-8))
-    ds = sd.BatchDataset(sd.SnippetDataset(data, "train", meta["seq_len"]), batch_size, seed=0, epoch=0,
+    ds = sd.BatchDataset(sd.SnippetDataset(data, "train", snippet_len_of(meta)), batch_size, seed=0, epoch=0,
                          augment=sd.Augmentation(), resize_to=(meta["height"], meta["width"]))
     batch = ds[0]
-    n = meta["seq_len"]
+    n = snippet_len_of(meta)
     frames = [batch["frames"][:, i].contiguous() for i in range(n)]
     depth_gt = [batch["depth_m"][:, i:i + 1].contiguous() for i in range(n)] if "depth_m" in batch else None
     config = g.LossConfig()
@@ -357,7 +362,7 @@ def main():
         for encoder, n in configs:
             label = f"{encoder}_n{n}"
             ckpt = os.path.join(work, f"init_{label}.safetensors")
-            run([b, "model", "init", "--encoder", encoder, "--seq-len", str(n), "--out", ckpt])
+            run([b, "model", "init", "--encoder", encoder, "--snippet-len", str(n), "--out", ckpt])
             check_predict(b, work, ckpt, frames[7], f"{label} (fresh init)")
             check_odometry(b, work, ckpt, frames[4:4 + 2 * n:2], calib, label)
         check_warp(b, work, frames[10])

@@ -502,7 +502,7 @@ def load_checkpoint(path: str) -> tuple[GeoNetModel, dict]:
     meta = read_checkpoint_meta(path)
     cfg = meta["model"]
     d = cfg["depth"]
-    model = GeoNetModel(d["encoder"], cfg["seq_len"], cfg["height"], cfg["width"], pose_encoder=cfg.get("pose_encoder", "geonet"),
+    model = GeoNetModel(d["encoder"], cfg.get("snippet_len", cfg.get("seq_len")), cfg["height"], cfg["width"], pose_encoder=cfg.get("pose_encoder", "geonet"),
                         decoder_widths=d["decoder_widths"], disp_scale=d["disp_scale"],
                         min_disp=d["min_disp"], imagenet_input=d.get("imagenet_input", False),
                         lite_padding=d.get("lite_padding", "tf-same"))

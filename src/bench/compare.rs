@@ -52,7 +52,7 @@ pub struct DeviceComparison {
 }
 
 /// Compares `other` against `reference` (both without autodiff) on a tiny-encoder model
-/// of `seq_len`-frame snippets at `[height, width]`, batch `batch`, initialised from
+/// of `snippet_len`-frame snippets at `[height, width]`, batch `batch`, initialised from
 /// `seed` on the reference device and carried to the other through a checkpoint in
 /// `scratch`; frames are smooth deterministic patterns.
 pub fn compare_devices(
@@ -62,9 +62,9 @@ pub fn compare_devices(
     batch: usize,
     scratch: &Path,
 ) -> Result<DeviceComparison> {
-    let (seq_len, seed) = (3, 0);
+    let (snippet_len, seed) = (3, 0);
     let mut config = ModelConfig::new(EncoderKind::Tiny);
-    (config.seq_len, config.height, config.width) = (seq_len, height, width);
+    (config.snippet_len, config.height, config.width) = (snippet_len, height, width);
     config.validate()?;
     reference.0.seed(seed);
     let initial = scratch.join("compare-initial.safetensors");
@@ -79,10 +79,10 @@ pub fn compare_devices(
     };
     let depth_rel_diff = relative_diff(&depth(reference.0)?, &depth(other.0)?);
 
-    let frames = pattern(batch * seq_len * 3 * height * width, 1);
+    let frames = pattern(batch * snippet_len * 3 * height * width, 1);
     let k = vec![Intrinsics::new(0.58 * width as f64, 0.77 * height as f64, width as f64 / 2.0, height as f64 / 2.0); batch];
     let recon = |device: &Device| -> Result<Vec<f64>> {
-        let b = SnippetBatch::from_host(&frames, [batch, seq_len, 3, height, width], &k, None, device);
+        let b = SnippetBatch::from_host(&frames, [batch, snippet_len, 3, height, width], &k, None, device);
         let (rmse, ssim) = crate::eval::reconstruction_scores(&crate::infer::predict(&load(device)?.valid(), &b.frames), &b);
         Ok(rmse.into_iter().chain(ssim).collect())
     };
@@ -93,7 +93,7 @@ pub fn compare_devices(
     let step = |device: &Device| -> Result<([f64; 4], Vec<Vec<f64>>)> {
         let ad = device.clone().autodiff();
         let model = load(&ad)?;
-        let b = SnippetBatch::from_host(&frames, [batch, seq_len, 3, height, width], &k, None, &ad);
+        let b = SnippetBatch::from_host(&frames, [batch, snippet_len, 3, height, width], &k, None, &ad);
         let terms = batch_losses(&model, &b, &LossConfig::default());
         let scalar = |t: &Tensor<1>| t.clone().into_scalar::<f64>();
         let losses = [scalar(&terms.total), scalar(&terms.photometric), scalar(&terms.smoothness), scalar(&terms.consistency)];
@@ -121,7 +121,7 @@ pub fn compare_devices(
     Ok(DeviceComparison {
         reference: reference.1.to_string(),
         other: other.1.to_string(),
-        setting: format!("tiny encoder, {seq_len}-frame snippets, {height}x{width}, batch {batch}"),
+        setting: format!("tiny encoder, {snippet_len}-frame snippets, {height}x{width}, batch {batch}"),
         depth_rel_diff,
         recon_rel_diff,
         loss_reference,

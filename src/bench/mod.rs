@@ -140,7 +140,7 @@ fn case_model(case: &str) -> ModelConfig {
     }
     let lite = case.contains("lite0");
     let mut config = ModelConfig::new(if lite { EncoderKind::EfficientnetLite0 } else { EncoderKind::Tiny });
-    config.seq_len = 3;
+    config.snippet_len = 3;
     if lite {
         config.pose_encoder = crate::model::PoseEncoderKind::EfficientnetLite0;
     }
@@ -214,7 +214,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             }
             let ad = device.clone().autodiff();
             let config = case_model(case);
-            let n = config.seq_len;
+            let n = config.snippet_len;
             let mut model = Some(config.init(&ad));
             let mut optim = adam_for_bench();
             let batch = snippet_batch(n, 4, h, w, &ad);
@@ -241,7 +241,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             // model (DepthNet ResNet-50 + PoseNet N = 5, 34.1M), random gradients.
             let ad = device.clone().autodiff();
             let mut config = ModelConfig::new(EncoderKind::Resnet50);
-            config.seq_len = 5;
+            config.snippet_len = 5;
             let mut model = Some(config.init(&ad));
             let mut optim = adam_for_bench();
             // Gradients drawn before timing (one set per iteration and the warm-up).

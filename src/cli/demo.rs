@@ -11,9 +11,8 @@ pub struct DemoArgs {
     /// Output folder (sequences, snippets, runs, report.md, metrics.json, figures/).
     #[arg(long, default_value = "demo-output")]
     pub out: PathBuf,
-    /// Steps of the unsupervised run (600 left UnSup at 0.84x the constant's held-out
-    /// abs_rel in one seed of three; 1200 at 0.74-0.76x in all three when chosen, and at
-    /// 0.67-0.74x in the README's run).
+    /// Steps of the unsupervised run (fewer leave UnSup near the constant in some seeds;
+    /// docs/diagnostics.md).
     #[arg(long, default_value_t = 1200, value_parser = clap::value_parser!(u64).range(1..))]
     pub unsup_steps: u64,
     /// Steps of the weakly supervised run.

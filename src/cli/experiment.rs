@@ -2,13 +2,25 @@
 
 use std::path::PathBuf;
 
-use crate::data::{DEFAULT_TARGET_PARALLAX_PX, FrameRange, StrideSetting};
+use super::shared::SnippetArgs;
+use crate::data::FrameRange;
 use crate::error::Result;
 use crate::experiment::{ExperimentInputs, ExperimentRecipe, run_on_recordings};
 use crate::model::EncoderKind;
 
-/// Arguments of `indoor-geonet experiment`.
+/// `--snippet-len`'s default in `experiment`: [`ExperimentRecipe`]'s (checked by a test).
+const RECIPE_SNIPPET_LEN: &str = "3";
+
+/// Arguments of `indoor-geonet experiment`: the snippet options are `prepare`'s, with
+/// the recipe's defaults (3-frame snippets, the stride measured on the recordings).
 #[derive(Debug, clap::Args)]
+#[command(
+    mut_arg("snippet_len", |a| a.default_value(RECIPE_SNIPPET_LEN)),
+    mut_arg("stride", |a| a.default_value("auto").help(
+        "Source frames between snippet frames, or `auto`: the fewest frames at which the training recordings' camera travel \
+         moves the image by --target-parallax pixels at --width (measured from their poses and depth; 10 where they have none)"
+    ))
+)]
 pub struct ExperimentArgs {
     /// The training recording(s): any folder `prepare` reads (TUM, 7-Scenes, ...).
     #[arg(long, required = true)]
@@ -25,21 +37,9 @@ pub struct ExperimentArgs {
     /// Frame positions of the test recordings to use, `START:END`.
     #[arg(long, value_name = "START:END")]
     pub test_frames: Option<FrameRange>,
-    /// Frames per snippet (3 or 5): the reference and its neighbours.
-    #[arg(long, default_value_t = ExperimentRecipe::default().seq_len)]
-    pub snippet_len: usize,
-    /// Source frames between snippet frames, or `auto`: the fewest frames at which the
-    /// training recordings' camera travel moves the image by `--target-parallax` pixels
-    /// (measured from their poses and depth; 10 where they have none).
-    #[arg(long, default_value = "auto", value_name = "FRAMES|auto")]
-    pub stride: StrideSetting,
-    /// The median translation parallax, pixels at `--width`, that `--stride auto` aims for.
-    #[arg(long, default_value_t = DEFAULT_TARGET_PARALLAX_PX, value_name = "PIXELS")]
-    pub target_parallax: f64,
-    /// Choose snippet frames by camera travel instead, metres per step (see `prepare
-    /// --min-baseline`; recordings with poses only).
-    #[arg(long, value_name = "METRES")]
-    pub min_baseline: Option<f64>,
+    /// How the recordings are cut into snippets.
+    #[command(flatten)]
+    pub snippet: SnippetArgs,
     /// Snippet height, pixels.
     #[arg(long, default_value_t = ExperimentRecipe::default().height)]
     pub height: usize,
@@ -102,8 +102,8 @@ fn experiment_overrides(args: &ExperimentArgs) -> Vec<String> {
 /// Runs `indoor-geonet experiment`.
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let recipe = ExperimentRecipe {
-        seq_len: args.snippet_len,
-        min_baseline_m: args.min_baseline,
+        snippet_len: args.snippet.snippet_len,
+        min_baseline_m: args.snippet.min_baseline,
         height: args.height,
         width: args.width,
         encoder: args.encoder,
@@ -120,8 +120,8 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         test: args.test.clone(),
         train_frames: args.train_frames.clone(),
         test_frames: args.test_frames.clone(),
-        stride: args.stride,
-        target_parallax_px: args.target_parallax,
+        stride: args.snippet.stride,
+        target_parallax_px: args.snippet.target_parallax,
         out: args.out.clone(),
         progress: !args.quiet,
     };

@@ -99,4 +99,27 @@ mod tests {
     fn the_command_line_definition_is_consistent() {
         super::Cli::command().debug_assert();
     }
+
+    /// `prepare` and `experiment` share their snippet options with their own defaults:
+    /// the paper's 5 frames at stride 1, and the recipe's 3 frames at a measured stride.
+    #[test]
+    fn the_snippet_options_keep_each_command_s_defaults() {
+        use super::{Cli, Command};
+        use crate::data::StrideSetting;
+        use clap::Parser;
+        let parse = |args: &[&str]| Cli::try_parse_from(std::iter::once("indoor-geonet").chain(args.iter().copied())).unwrap();
+        let Command::Prepare(p) = parse(&["prepare", "--input", "a", "--out", "b"]).command else { panic!("prepare") };
+        assert_eq!((p.snippet.snippet_len, p.snippet.stride), (5, StrideSetting::Frames(1)));
+        let Command::Experiment(e) = parse(&["experiment", "--train", "a", "--test", "b", "--out", "c"]).command else {
+            panic!("experiment")
+        };
+        let recipe = crate::experiment::ExperimentRecipe::default();
+        assert_eq!((e.snippet.snippet_len, e.snippet.stride), (recipe.snippet_len, StrideSetting::Auto));
+        let Command::Experiment(e) =
+            parse(&["experiment", "--train", "a", "--test", "b", "--out", "c", "--seq-len", "5", "--stride", "4"]).command
+        else {
+            panic!("experiment")
+        };
+        assert_eq!((e.snippet.snippet_len, e.snippet.stride), (5, StrideSetting::Frames(4)));
+    }
 }

@@ -31,8 +31,8 @@ pub struct ArchArgs {
     #[arg(long, default_value = "geonet")]
     pub pose_encoder: PoseEncoderKind,
     /// Frames per snippet (3 or 5).
-    #[arg(long, default_value_t = 5)]
-    pub seq_len: usize,
+    #[arg(long, alias = "seq-len", default_value_t = 5)]
+    pub snippet_len: usize,
     /// Input height, pixels (a multiple of 8, >= 32).
     #[arg(long, default_value_t = 144)]
     pub height: usize,
@@ -45,7 +45,7 @@ impl ArchArgs {
     /// The model configuration these options describe.
     pub fn config(&self) -> Result<ModelConfig> {
         let mut c = ModelConfig::new(self.encoder);
-        c.seq_len = self.seq_len;
+        c.snippet_len = self.snippet_len;
         c.height = self.height;
         c.width = self.width;
         c.pose_encoder = self.pose_encoder;
@@ -101,6 +101,13 @@ pub enum ModelAction {
         #[arg(long, default_value_t = 2)]
         reference_snippets: usize,
     },
+    /// Check checkpoints: the header, the tensor data against the SHA-256 recorded at
+    /// save (a byte changed on disk or in transfer fails), and that the networks load.
+    Verify {
+        /// The checkpoints (.safetensors) to check.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
 }
 
 /// File formats of `model export`.
@@ -128,7 +135,7 @@ pub fn run(args: &ModelArgs) -> Result<()> {
             };
             println!(
                 "{header}: encoder {}, input {}x{} (HxW), {} frames per snippet",
-                config.depth.encoder, config.height, config.width, config.seq_len
+                config.depth.encoder, config.height, config.width, config.snippet_len
             );
             println!("{:<22} {:>24} {:>12}", "layer", "output [B,C,H,W]", "parameters");
             for row in summarize(&model, &config, &device) {
@@ -182,6 +189,28 @@ pub fn run(args: &ModelArgs) -> Result<()> {
                 summary.snippets,
                 out.display()
             );
+            Ok(())
+        }
+        ModelAction::Verify { files } => {
+            for file in files {
+                let c = crate::model::verify_checkpoint(file)?;
+                let digest = match &c.digest {
+                    Some(d) => format!("SHA-256 {d} matches"),
+                    None => "no digest recorded (written before digests): the data is unchecked".to_string(),
+                };
+                println!(
+                    "{}: ok: {} tensors, {:.1} MiB; {}; {} model, {}x{}, {}-frame snippets, step {}",
+                    file.display(),
+                    c.tensors,
+                    c.data_bytes as f64 / (1024.0 * 1024.0),
+                    digest,
+                    c.meta.training_mode,
+                    c.meta.model.width,
+                    c.meta.model.height,
+                    c.meta.model.snippet_len,
+                    c.meta.step
+                );
+            }
             Ok(())
         }
     }

@@ -2,9 +2,9 @@
 
 use std::path::PathBuf;
 
+use super::shared::SnippetArgs;
 use crate::data::{
-    DEFAULT_TARGET_PARALLAX_PX, FrameLists, FrameRange, InputFormat, InputOptions, PrepareConfig, StrideSetting, prepare_inputs,
-    read_frame_list, write_kitti_test_set,
+    FrameLists, FrameRange, InputFormat, InputOptions, PrepareConfig, StrideSetting, prepare_inputs, read_frame_list, write_kitti_test_set,
 };
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -13,8 +13,13 @@ use crate::geometry::Intrinsics;
 #[derive(Debug, clap::Args)]
 pub struct PrepareArgs {
     /// A recording folder, or a folder of recording folders; repeat for more.
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present = "verify")]
     pub input: Vec<PathBuf>,
+    /// Instead of preparing, check the prepared dataset at --out: every snippet file
+    /// against the SHA-256 its `manifest.sha256` records (a file changed, cut or lost
+    /// since `prepare` wrote it is named).
+    #[arg(long)]
+    pub verify: bool,
     /// The dataset format of the inputs.
     #[arg(long, value_enum, default_value_t = InputFormat::Auto)]
     pub format: InputFormat,
@@ -22,24 +27,9 @@ pub struct PrepareArgs {
     /// with the same settings resumes: complete snippets are not rewritten.
     #[arg(long)]
     pub out: PathBuf,
-    /// Frames per snippet: 3 or 5 (paper: 5).
-    #[arg(long, default_value_t = 5)]
-    pub snippet_len: usize,
-    /// Source frames between consecutive frames of a snippet (7-Scenes at 30 Hz: 5-10),
-    /// or `auto`: the fewest frames at which the camera's travel moves the image by
-    /// `--target-parallax` pixels at `--width`, measured from the recordings' poses and
-    /// depth (see docs/data.md).
-    #[arg(long, default_value = "1", value_name = "FRAMES|auto")]
-    pub stride: StrideSetting,
-    /// The median translation parallax, pixels at the snippet width, that `--stride auto`
-    /// aims for.
-    #[arg(long, default_value_t = DEFAULT_TARGET_PARALLAX_PX, value_name = "PIXELS")]
-    pub target_parallax: f64,
-    /// Choose the neighbours by camera travel instead: neighbour k on each side is the
-    /// first frame (at least k strides away) whose camera lies k times this many metres
-    /// from the reference's. Needs every frame's pose (else the stride, with a warning).
-    #[arg(long, value_name = "METRES")]
-    pub min_baseline: Option<f64>,
+    /// How the recordings are cut into snippets.
+    #[command(flatten)]
+    pub snippet: SnippetArgs,
     /// With --min-baseline: search at most this many frames per neighbour step.
     #[arg(long, default_value_t = 60)]
     pub max_gap: usize,
@@ -154,12 +144,12 @@ impl PrepareArgs {
     pub fn prepare_config(&self, kitti: bool) -> PrepareConfig {
         let defaults = PrepareConfig::for_dataset(&self.out, kitti);
         PrepareConfig {
-            snippet_len: self.snippet_len,
-            stride: match self.stride {
+            snippet_len: self.snippet.snippet_len,
+            stride: match self.snippet.stride {
                 StrideSetting::Frames(n) => n,
                 StrideSetting::Auto => 1,
             },
-            min_baseline_m: self.min_baseline,
+            min_baseline_m: self.snippet.min_baseline,
             max_gap: self.max_gap,
             step: self.step,
             height: self.height.unwrap_or(defaults.height),
@@ -180,6 +170,20 @@ impl PrepareArgs {
 /// Runs `indoor-geonet prepare`.
 pub fn run(args: &PrepareArgs) -> Result<()> {
     let start = std::time::Instant::now();
+    if args.verify {
+        let Some(manifest) = crate::data::Manifest::read(&args.out)? else {
+            return Err(Error::format(
+                &args.out,
+                format!(
+                    "no {} here: not a prepared dataset, or one prepared before manifests (re-run prepare into it to write one)",
+                    crate::data::MANIFEST_FILE
+                ),
+            ));
+        };
+        let n = manifest.verify(&args.out)?;
+        println!("{}: ok: {n} snippet files match {}", args.out.display(), crate::data::MANIFEST_FILE);
+        return Ok(());
+    }
     let inputs: Vec<(&str, &std::path::Path)> = args.input.iter().map(|p| ("--input", p.as_path())).collect();
     crate::io::refuse_aliased_outputs(&inputs, &[("--out", &args.out)])?;
     if let Some(list) = &args.test_files {
@@ -199,7 +203,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
     }
     let inputs = args.input_options()?;
     let config = args.prepare_config(inputs.all_kitti());
-    let (s, _) = prepare_inputs(&inputs, &args.frame_lists(), &config, args.stride, args.target_parallax)?;
+    let (s, _) = prepare_inputs(&inputs, &args.frame_lists(), &config, args.snippet.stride, args.snippet.target_parallax)?;
     eprintln!(
         "prepared {} sequence(s) into {} in {:.1} s: {s}; depth range {} m",
         s.sequences,

@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use crate::data::{DEFAULT_TARGET_PARALLAX_PX, StrideSetting};
 use crate::device::DeviceSpec;
 use crate::model::Precision;
 
@@ -33,4 +34,28 @@ pub struct RerunArg {
     /// Needs a build with `--features rerun`.
     #[arg(id = "rerun", long = "rerun", value_name = "FILE.rrd")]
     pub file: Option<PathBuf>,
+}
+
+/// How recordings are cut into snippets: `prepare`'s options, which `experiment` takes
+/// with the recipe's defaults.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SnippetArgs {
+    /// Frames per snippet: 3 or 5, the reference and its neighbours (paper: 5).
+    #[arg(id = "snippet_len", long = "snippet-len", alias = "seq-len", default_value_t = 5)]
+    pub snippet_len: usize,
+    /// Source frames between consecutive frames of a snippet (7-Scenes at 30 Hz: 5-10),
+    /// or `auto`: the fewest frames at which the camera's travel moves the image by
+    /// `--target-parallax` pixels at `--width`, measured from the recordings' poses and
+    /// depth (see docs/data.md).
+    #[arg(id = "stride", long = "stride", default_value = "1", value_name = "FRAMES|auto")]
+    pub stride: StrideSetting,
+    /// The median translation parallax, pixels at the snippet width, that `--stride auto`
+    /// aims for.
+    #[arg(id = "target_parallax", long = "target-parallax", default_value_t = DEFAULT_TARGET_PARALLAX_PX, value_name = "PIXELS")]
+    pub target_parallax: f64,
+    /// Choose the neighbours by camera travel instead: neighbour k on each side is the
+    /// first frame (at least k strides away) whose camera lies k times this many metres
+    /// from the reference's. Needs every frame's pose (else the stride, with a warning).
+    #[arg(id = "min_baseline", long = "min-baseline", value_name = "METRES")]
+    pub min_baseline: Option<f64>,
 }

@@ -22,6 +22,7 @@
 mod frame_list;
 mod inputs;
 mod loader;
+mod manifest;
 mod prepare;
 mod reader;
 mod readers;
@@ -36,6 +37,7 @@ pub mod synth;
 pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
 pub use inputs::{FrameLists, FrameRange, InputOptions, apply_frame_lists, open_inputs, prepare_inputs};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
+pub use manifest::{MANIFEST_FILE, Manifest, write_manifest};
 pub use prepare::{MAX_SIDE, PrepareConfig, PrepareSummary, prepare};
 pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
 pub use readers::folder::{FolderOptions, FolderReader};

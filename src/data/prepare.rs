@@ -333,13 +333,21 @@ pub fn prepare(readers: &[Box<dyn SequenceReader>], config: &PrepareConfig) -> R
         );
         warn(&bar, &mut summary, msg);
     }
+    let mut listed = Vec::new();
     for split in ["train", "val"] {
         let mut entries = lists.remove(split).unwrap_or_default();
         entries.sort();
         let text: String = entries.iter().map(|(s, i)| format!("{s} {i}\n")).collect();
         write_atomic(&out.join(format!("{split}.txt")), |f| f.write_all(text.as_bytes()))?;
-        if split == "train" { summary.train = entries.len() } else { summary.val = entries.len() }
+        if split == "train" {
+            summary.train = entries.len()
+        } else {
+            summary.val = entries.len()
+        }
+        listed.extend(entries);
     }
+    // Digests of every listed snippet's files, which the loader checks them against.
+    super::write_manifest(out, &listed)?;
     if summary.train + summary.val == 0 {
         // A folder this run made holds nothing worth keeping: its metadata would only
         // refuse a retry with other settings.

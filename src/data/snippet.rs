@@ -58,7 +58,7 @@ pub const META_FILE: &str = "snippets.json";
 
 /// The files a prepared dataset holds directly in its folder (its snippets lie in one
 /// subfolder per sequence).
-pub const DATASET_FILES: [&str; 3] = [META_FILE, "train.txt", "val.txt"];
+pub const DATASET_FILES: [&str; 4] = [META_FILE, "train.txt", "val.txt", super::MANIFEST_FILE];
 
 /// What a prepared dataset holds, written by `prepare` as `snippets.json`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -243,6 +243,9 @@ pub struct SnippetDataset {
     entries: Vec<(String, String)>,
     snippet_len: usize,
     meta: Option<SnippetMeta>,
+    /// The dataset's `manifest.sha256`, where it has one: each snippet's files are
+    /// checked against it when loaded.
+    manifest: Option<std::sync::Arc<super::Manifest>>,
 }
 
 impl SnippetDataset {
@@ -280,7 +283,7 @@ impl SnippetDataset {
                     &meta_path,
                     format!(
                         "snippet_len is {m}: the data was prepared as {m}-frame snippets, but {n}-frame ones are asked for \
-                         (the model's seq_len); prepare it with --snippet-len {n}, or use a model with seq_len = {m}",
+                         (the model's snippet_len); prepare it with --snippet-len {n}, or use a model with snippet_len = {m}",
                         m = m.snippet_len
                     ),
                 ));
@@ -308,7 +311,8 @@ impl SnippetDataset {
         if entries.is_empty() {
             return Err(Error::format(&list, "lists no snippets"));
         }
-        Ok(Self { root: root.to_path_buf(), entries, snippet_len, meta })
+        let manifest = super::Manifest::read(root)?.map(std::sync::Arc::new);
+        Ok(Self { root: root.to_path_buf(), entries, snippet_len, meta, manifest })
     }
 
     /// Number of snippets.
@@ -338,9 +342,12 @@ impl SnippetDataset {
 
     /// Decodes snippet `index`. Errors name the file: a missing or undecodable strip, a
     /// strip width not divisible by N, a depth strip of another size, a malformed
-    /// `_cam.txt` or `_pose.txt` line.
+    /// `_cam.txt` or `_pose.txt` line, a file that differs from the dataset's manifest.
     pub fn load(&self, index: usize) -> Result<Snippet> {
         let (seq, id) = &self.entries[index];
+        if let Some(manifest) = &self.manifest {
+            manifest.check_snippet(&self.root, seq, id)?;
+        }
         let paths = SnippetPaths::new(&self.root, seq, id);
         let n = self.snippet_len;
         let strip = read_rgb(&paths.image)?;

@@ -151,7 +151,7 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     })?;
     let constant = crate::eval::mean_gt_depth(&train_set, &DepthEvalOptions::default())?;
     let mut config = ModelConfig::new(encoder);
-    (config.seq_len, config.height, config.width) = (meta.snippet_len, meta.height, meta.width);
+    (config.snippet_len, config.height, config.width) = (meta.snippet_len, meta.height, meta.width);
     config.pose_refine_iterations = options.pose_refine_iterations;
     config.pose_batch_norm = options.pose_batch_norm;
     config.pose_encoder = options.pose_encoder;

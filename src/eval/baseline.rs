@@ -106,10 +106,10 @@ pub fn improvement(model: f64, baseline: f64) -> f64 {
 pub fn constant_depth_for(
     data: &std::path::Path,
     evaluated: &SnippetDataset,
-    seq_len: usize,
+    snippet_len: usize,
     caps: &DepthEvalOptions,
 ) -> Result<Option<f64>> {
-    if let Ok(train) = SnippetDataset::open(data, "train", Some(seq_len))
+    if let Ok(train) = SnippetDataset::open(data, "train", Some(snippet_len))
         && !train.is_empty()
         && let Some(d) = mean_gt_depth(&train, caps)?
     {
@@ -178,12 +178,12 @@ pub fn score_mean_map_upto(
 /// median-scaled)`, both `None` where that split has no recorded depth.
 pub fn score_mean_map_of(
     train_data: &std::path::Path,
-    seq_len: usize,
+    snippet_len: usize,
     caps: &DepthEvalOptions,
     size: [usize; 2],
     loader: &crate::data::Loader,
 ) -> Result<(Option<super::DepthMetrics>, Option<super::DepthMetrics>)> {
-    score_mean_map_if(loader, mean_map_for(train_data, seq_len, caps, size)?.as_deref(), caps)
+    score_mean_map_if(loader, mean_map_for(train_data, snippet_len, caps, size)?.as_deref(), caps)
 }
 
 /// [`score_mean_map`] of `map` where there is one (the training split had recorded
@@ -210,8 +210,8 @@ pub fn mean_map_summary((metric, scaled): (Option<super::DepthMetrics>, Option<s
 /// `[height, width]`, for scoring another split of it: `None` (say so) where it has no
 /// training split with recorded depth. Never the evaluated split's own mean: that would
 /// be the test frames' layout.
-pub fn mean_map_for(data: &std::path::Path, seq_len: usize, caps: &DepthEvalOptions, size: [usize; 2]) -> Result<Option<Vec<f32>>> {
-    match SnippetDataset::open(data, "train", Some(seq_len)) {
+pub fn mean_map_for(data: &std::path::Path, snippet_len: usize, caps: &DepthEvalOptions, size: [usize; 2]) -> Result<Option<Vec<f32>>> {
+    match SnippetDataset::open(data, "train", Some(snippet_len)) {
         Ok(train) if !train.is_empty() => mean_depth_map(&train, caps, size),
         _ => Ok(None),
     }

@@ -79,7 +79,7 @@ pub fn run_odometry(options: &OdometryOptions) -> Result<OdometryOutcome> {
     let (model, meta) = load_inference_model(&options.checkpoint, &device, options.precision)?;
     // Opened first: a recording that cannot be written fails before the work.
     let rec = options.rerun.as_deref().map(|p| Recording::create(p, "indoor-geonet odometry", "frame")).transpose()?;
-    let (n, h, w) = (meta.model.seq_len, meta.model.height, meta.model.width);
+    let (n, h, w) = (meta.model.snippet_len, meta.model.height, meta.model.width);
     let k = options.intrinsics;
     let folder = FolderOptions { intrinsics: k, ..FolderOptions::new(&options.input) };
     let reader = open_recording(&options.input, options.format, k, folder)?;

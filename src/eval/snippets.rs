@@ -424,22 +424,22 @@ pub fn evaluate_predictions(
     Ok(e)
 }
 
-/// Split `split` (`train` or `val`) of the prepared dataset `data` of `seq_len`-frame
+/// Split `split` (`train` or `val`) of the prepared dataset `data` of `snippet_len`-frame
 /// snippets, ready to evaluate: its loader (in order, four snippets a batch, resized to
 /// `[height, width]`) and the constant predictor's depth ([`super::constant_depth_for`]:
 /// the training split's mean). Errors naming the split's list where it is empty.
 pub fn evaluation_loader(
     data: &std::path::Path,
     split: &str,
-    seq_len: usize,
+    snippet_len: usize,
     [height, width]: [usize; 2],
     options: &DepthEvalOptions,
 ) -> Result<(Loader, Option<f64>)> {
-    let set = crate::data::SnippetDataset::open(data, split, Some(seq_len))?;
+    let set = crate::data::SnippetDataset::open(data, split, Some(snippet_len))?;
     if set.is_empty() {
         return Err(crate::Error::format(data.join(format!("{split}.txt")), "the split is empty"));
     }
-    let constant = super::constant_depth_for(data, &set, seq_len, options)?;
+    let constant = super::constant_depth_for(data, &set, snippet_len, options)?;
     Ok((Loader::new(set, crate::data::LoaderConfig::in_order(4, Some((height, width))))?, constant))
 }
 
@@ -465,10 +465,11 @@ pub fn evaluate_checkpoint(
         model.pose.refine_iterations = iterations;
     }
     let m = &meta.model;
-    let (loader, constant) = evaluation_loader(data, split, m.seq_len, [m.height, m.width], options)?;
+    let (loader, constant) = evaluation_loader(data, split, m.snippet_len, [m.height, m.width], options)?;
     let mut e = evaluate_snippets_observed(&model.valid(), &loader, options, constant, device, observe)?;
     if split != "train" {
-        (e.mean_map_metric, e.mean_map_median_scaled) = super::score_mean_map_of(data, m.seq_len, options, [m.height, m.width], &loader)?;
+        (e.mean_map_metric, e.mean_map_median_scaled) =
+            super::score_mean_map_of(data, m.snippet_len, options, [m.height, m.width], &loader)?;
     }
     Ok(e)
 }

@@ -16,7 +16,7 @@ use crate::data::{Loader, LoaderConfig, SnippetDataset, StrideParallax};
 use crate::error::{Error, Result};
 use crate::eval::{DepthEvalOptions, Finding, SnippetEvaluation, evaluate_snippets, findings_markdown, print_findings};
 use crate::model::{EncoderKind, load_checkpoint};
-use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread};
+use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread, train_unsup_then_wsup};
 use crate::report;
 use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
 
@@ -28,8 +28,9 @@ pub use recordings::{ExperimentInputs, FALLBACK_STRIDE, OpenRecordings, open_rec
 /// The recipe's settings (written to `<out>/recipe.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ExperimentRecipe {
-    /// Frames per snippet.
-    pub seq_len: usize,
+    /// Frames per snippet (read as `seq_len` too, in recipes written before).
+    #[serde(alias = "seq_len")]
+    pub snippet_len: usize,
     /// Source frames between snippet frames (with `min_baseline_m`, the fewest): the
     /// one given, or the one chosen for `target_parallax_px`.
     pub stride: usize,
@@ -129,7 +130,7 @@ impl Default for ExperimentRecipe {
     /// averaged (decay 0.99), one seed.
     fn default() -> Self {
         Self {
-            seq_len: 3,
+            snippet_len: 3,
             stride: FALLBACK_STRIDE,
             target_parallax_px: None,
             stride_parallax: None,
@@ -172,7 +173,9 @@ fn default_wsup_pose_lr_scale() -> f64 {
 }
 
 impl ExperimentRecipe {
-    fn run(&self, data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -> Result<TrainConfig> {
+    /// The training configuration of one of the recipe's runs: `mode` on `data` into
+    /// `out` for `steps` steps with `seed`, the recipe's settings and `--set` overrides.
+    fn run_config(&self, data: &Path, out: &Path, mode: TrainMode, steps: u64, seed: u64) -> Result<TrainConfig> {
         let mut c = TrainConfig {
             data: data.to_path_buf(),
             out_dir: out.to_path_buf(),
@@ -182,7 +185,7 @@ impl ExperimentRecipe {
             max_steps: steps,
             model: ModelOptions {
                 encoder: self.encoder,
-                seq_len: self.seq_len,
+                snippet_len: self.snippet_len,
                 height: self.height,
                 width: self.width,
                 ..Default::default()
@@ -319,14 +322,15 @@ fn train_models(
     device: &Device,
 ) -> Result<Vec<crate::model::GeoNetModel>> {
     let sup_steps = recipe.unsup_steps + recipe.wsup_steps;
-    eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps{of})", recipe.unsup_steps);
-    let unsup = train(&recipe.run(train_data, &runs.join("unsup"), TrainMode::Unsup, recipe.unsup_steps, seed)?, invocation)?;
-    eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps{of})", recipe.wsup_steps);
-    let mut wsup_config = recipe.run(train_data, &runs.join("wsup"), TrainMode::Wsup, recipe.wsup_steps, seed)?;
-    wsup_config.init_from = Some(unsup.model_path.clone());
-    let wsup = train(&wsup_config, invocation)?;
+    let unsup_config = recipe.run_config(train_data, &runs.join("unsup"), TrainMode::Unsup, recipe.unsup_steps, seed)?;
+    let wsup_config = recipe.run_config(train_data, &runs.join("wsup"), TrainMode::Wsup, recipe.wsup_steps, seed)?;
+    let announce = |k: usize| match k {
+        0 => eprintln!("==> 1/3 IndoorGeoNet-UnSup ({} steps{of})", recipe.unsup_steps),
+        _ => eprintln!("==> 2/3 IndoorGeoNet-WSup from it ({} steps{of})", recipe.wsup_steps),
+    };
+    let (unsup, wsup) = train_unsup_then_wsup(&unsup_config, &wsup_config, invocation, &announce)?;
     eprintln!("==> 3/3 supervised-only, L_W alone ({sup_steps} steps{of})");
-    let mut sup_config = recipe.run(train_data, &runs.join("supervised"), TrainMode::Wsup, sup_steps, seed)?;
+    let mut sup_config = recipe.run_config(train_data, &runs.join("supervised"), TrainMode::Wsup, sup_steps, seed)?;
     (sup_config.loss.photometric_weight, sup_config.loss.smoothness_weight, sup_config.loss.consistency_weight) = (0.0, 0.0, 0.0);
     let sup = train(&sup_config, invocation)?;
     let mut models = Vec::new();
@@ -352,7 +356,7 @@ pub fn run_experiment(
     crate::io::write_atomic(&out.join("recipe.toml"), |w| w.write_all(recipe_text.as_bytes()))?;
     let invocation = TrainInvocation { resume: true, progress };
     let device = Device::flex();
-    let test = SnippetDataset::open(test_data, split, Some(recipe.seq_len))?;
+    let test = SnippetDataset::open(test_data, split, Some(recipe.snippet_len))?;
     if test.is_empty() {
         return Err(Error::format(test_data.join(format!("{split}.txt")), "the test split is empty"));
     }
@@ -360,7 +364,7 @@ pub fn run_experiment(
     // The constant's depth and the mean-depth-map predictor (the training frames'
     // per-pixel mean depth for every test frame), from one read of the training split;
     // the map is scored once (it does not depend on the models).
-    let train_split = SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?;
+    let train_split = SnippetDataset::open(train_data, "train", Some(recipe.snippet_len))?;
     let (constant, map) = crate::eval::mean_depth_and_map(&train_split, &DepthEvalOptions::default(), [recipe.height, recipe.width])?;
     let mean_map_scores = crate::eval::score_mean_map_if(&loader, map.as_deref(), &DepthEvalOptions::default())?;
     if mean_map_scores.1.is_none() {
@@ -447,10 +451,10 @@ pub fn run_experiment(
          {:?} encoder, lr {}, lambda_D {}{}; UnSup {} steps, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
          training recording's validation split.",
         train_data.display(),
-        SnippetDataset::open(train_data, "train", Some(recipe.seq_len))?.len(),
+        SnippetDataset::open(train_data, "train", Some(recipe.snippet_len))?.len(),
         test_data.display(),
         loader.dataset().len(),
-        recipe.seq_len,
+        recipe.snippet_len,
         recipe.stride,
         match (recipe.target_parallax_px, recipe.stride_parallax) {
             (Some(t), Some(m)) => format!(" (chosen for a {t} px translation parallax; measured {:.2} px)", m.translation_px),

@@ -56,7 +56,7 @@ pub fn open_recordings(inputs: &[PathBuf], frames: Option<FrameRange>, out: &Pat
 /// each recording's snippets go to `val.txt` (0: all in `train.txt`).
 pub fn prepare_recordings(recordings: &OpenRecordings, out: &Path, recipe: &ExperimentRecipe, val_fraction: f64) -> Result<PrepareSummary> {
     let config = PrepareConfig {
-        snippet_len: recipe.seq_len,
+        snippet_len: recipe.snippet_len,
         stride: recipe.stride,
         min_baseline_m: recipe.min_baseline_m,
         height: recipe.height,
@@ -81,7 +81,7 @@ impl ExperimentRecipe {
     /// a pose and a depth map.
     pub fn choose_stride(&mut self, setting: StrideSetting, train: &OpenRecordings, target_px: f64) -> Result<()> {
         let fallback = UnmeasuredStride::Fallback(FALLBACK_STRIDE);
-        let (stride, measured) = resolve_stride(setting, &train.readers, self.seq_len, self.width, target_px, fallback)?;
+        let (stride, measured) = resolve_stride(setting, &train.readers, self.snippet_len, self.width, target_px, fallback)?;
         self.stride = stride;
         if measured.is_some() {
             self.target_parallax_px = Some(target_px);
@@ -183,4 +183,24 @@ fn refuse_another_recipe(out: &Path, recipe: &ExperimentRecipe) -> Result<()> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A recipe.toml written when the snippet length was `seq_len` reads the same, so
+    /// that `experiment` resumes it rather than refusing it as another recipe.
+    #[test]
+    fn a_recipe_with_the_old_snippet_length_name_reads_the_same() {
+        let recipe = ExperimentRecipe { snippet_len: 5, ..Default::default() };
+        let text = toml::to_string(&recipe).unwrap();
+        let old: ExperimentRecipe = toml::from_str(&text.replace("snippet_len", "seq_len")).unwrap();
+        assert_eq!(old, recipe);
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("recipe.toml"), text.replace("snippet_len", "seq_len")).unwrap();
+        refuse_another_recipe(dir.path(), &recipe).unwrap();
+        let other = ExperimentRecipe { snippet_len: 3, ..recipe };
+        assert!(refuse_another_recipe(dir.path(), &other).is_err(), "another snippet length is another recipe");
+    }
 }

@@ -93,7 +93,7 @@ fn reference_arrays(
     snippets: usize,
     device: &Device,
 ) -> Result<Vec<(&'static str, Vec<usize>, Vec<f32>)>> {
-    let (h, w, n) = (meta.model.height, meta.model.width, meta.model.seq_len);
+    let (h, w, n) = (meta.model.height, meta.model.width, meta.model.snippet_len);
     let frames: Vec<Vec<f32>> = reference_images(images, snippets, n, [h, w])?.iter().map(|img| network_input(img, h, w)).collect();
     let flat: Vec<f32> = frames.concat();
     let all = Tensor::<4>::from_data(TensorData::new(flat.clone(), [snippets * n, 3, h, w]), device);

@@ -12,17 +12,17 @@ const BATCH: usize = 8;
 /// PoseNet's `T_{t -> t+1}` (the next frame's camera from the current one's, `src_from_ref`
 /// with the next frame as source) for every pair of consecutive frames that is the
 /// centre of a full snippet: `frames` are the model's inputs (planar RGB in [-1, 1],
-/// `[3, H, W]` each), `seq_len` the model's snippet length N. Returns one transform per
+/// `[3, H, W]` each), `snippet_len` the model's snippet length N. Returns one transform per
 /// centre `r..len-r` (r = N/2): snippet `c` gives the motion from frame `c` to `c + 1`.
 pub fn consecutive_poses(
     model: &GeoNetModel,
     frames: &[Vec<f32>],
-    seq_len: usize,
+    snippet_len: usize,
     height: usize,
     width: usize,
     device: &Device,
 ) -> Vec<Matrix4<f64>> {
-    let (n, r) = (seq_len, seq_len / 2);
+    let (n, r) = (snippet_len, snippet_len / 2);
     if frames.len() < n {
         return Vec::new();
     }
@@ -59,7 +59,7 @@ pub struct Odometry {
 
 /// Visual odometry on `reader`'s recording: every `stride`-th frame, resized to the
 /// model's `[height, width]` input (frames decoded in parallel), cut into snippets of
-/// the model's `seq_len`, PoseNet's motion between consecutive centres chained
+/// the model's `snippet_len`, PoseNet's motion between consecutive centres chained
 /// ([`consecutive_poses`], [`chain_poses`]). The poses belong to the frames
 /// `r, r + 1, ...` of that thinned list (r = N/2). Errors naming `source` (the
 /// recording's folder) where it has fewer frames than one snippet needs.
@@ -67,7 +67,7 @@ pub fn odometry(
     model: &GeoNetModel,
     reader: &dyn crate::data::SequenceReader,
     source: &std::path::Path,
-    seq_len: usize,
+    snippet_len: usize,
     stride: usize,
     [height, width]: [usize; 2],
     device: &Device,
@@ -78,18 +78,18 @@ pub fn odometry(
     }
     let seq = reader.sequence();
     let count = seq.frames.len();
-    let needed = (seq_len - 1) * stride + 1;
+    let needed = (snippet_len - 1) * stride + 1;
     if count < needed {
         return Err(crate::Error::format(
             source,
-            format!("{count} frames: at least {needed} are needed for {seq_len}-frame snippets with stride {stride}"),
+            format!("{count} frames: at least {needed} are needed for {snippet_len}-frame snippets with stride {stride}"),
         ));
     }
     let indices: Vec<usize> = (0..count).step_by(stride).collect();
     let frames: Vec<Vec<f32>> =
         indices.par_iter().map(|&i| Ok(network_input(&reader.load_frame(i)?.rgb, height, width))).collect::<crate::Result<_>>()?;
-    let world_from_cam = chain_poses(&consecutive_poses(model, &frames, seq_len, height, width, device));
-    let frame_ids = (seq_len / 2..seq_len / 2 + world_from_cam.len()).map(|k| indices[k]).collect();
+    let world_from_cam = chain_poses(&consecutive_poses(model, &frames, snippet_len, height, width, device));
+    let frame_ids = (snippet_len / 2..snippet_len / 2 + world_from_cam.len()).map(|k| indices[k]).collect();
     Ok(Odometry { frame_ids, world_from_cam })
 }
 

@@ -87,17 +87,11 @@ pub fn check_units_per_m(option: &str, units_per_m: f64) -> Result<()> {
 }
 
 /// Reads a 16-bit grey PNG depth map with `units_per_m` units per metre; 0 stays 0
-/// (no depth). Commands whose option is not `--depth-scale` check it first with
+/// (no depth). An incomplete or damaged PNG is an error naming the file. Commands whose option is not `--depth-scale` check it first with
 /// [`check_units_per_m`].
 pub fn read_depth_png(path: &Path, units_per_m: f64) -> Result<DepthMap> {
     check_units_per_m("--depth-scale", units_per_m)?;
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::Image { path: path.to_path_buf(), source: e })?;
-    let img = match img {
+    let img = match super::image::decode_complete(path)? {
         image::DynamicImage::ImageLuma16(g) => g,
         other => {
             return Err(Error::format(path, format!("expected a 16-bit single-channel PNG depth map, found {:?}", other.color())));

@@ -33,14 +33,10 @@ fn planar_to_rgb8(planar: &[f32], n: usize) -> Vec<u8> {
 }
 
 /// Reads any 8- or 16-bit PNG or JPEG as RGB (grey is replicated, alpha dropped).
+/// A JPEG or PNG that is incomplete or damaged (cut short, a failed chunk CRC) is an
+/// error naming the file ([`super::check_complete_image`]), not a partly grey image.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::Image { path: path.to_path_buf(), source: e })?
-        .into_rgb8();
+    let img = decode_complete(path)?.into_rgb8();
     let (width, height) = (img.width() as usize, img.height() as usize);
     let n = width * height;
     let mut data = vec![0f32; 3 * n];
@@ -50,6 +46,18 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
         }
     }
     Ok(RgbImage { width, height, data })
+}
+
+/// Reads and decodes the image at `path` once its bytes have passed
+/// [`super::check_complete_image`].
+pub(crate) fn decode_complete(path: &Path) -> Result<image::DynamicImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    super::check_complete_image(path, &bytes)?;
+    image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .decode()
+        .map_err(|e| Error::Image { path: path.to_path_buf(), source: e })
 }
 
 /// Writes planar RGB in [0, 1] (values clamped, rounded) as an 8-bit PNG, atomically.

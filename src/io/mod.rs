@@ -4,6 +4,7 @@
 mod aliasing;
 mod atomic;
 mod colormap;
+mod complete;
 mod depth;
 mod image;
 mod listing;
@@ -19,6 +20,7 @@ mod video;
 pub use aliasing::{is_inside, refuse_aliased_outputs, refuse_overwriting_inside, same_path};
 pub use atomic::{remove_stale_temporaries, write_atomic};
 pub use colormap::{ColourMap, colour_range, colourize_depth};
+pub use complete::check_complete_image;
 pub use depth::{
     DEPTH_PNG_MAX_UNITS, DepthMap, check_units_per_m, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32,
     write_depth_npy, write_depth_png, write_npy_f32,

@@ -12,6 +12,10 @@ use crate::error::{Error, Result};
 pub const CHECKPOINT_FORMAT: &str = "indoor-geonet-checkpoint-v1";
 /// The safetensors metadata key holding [`CheckpointMeta`] as JSON.
 const META_KEY: &str = "indoor_geonet";
+/// The safetensors metadata key holding the SHA-256 of the tensor data (every byte after
+/// the header), lower-case hex: safetensors has no checksum of its own, so a byte
+/// flipped on disk or in transfer would otherwise load and predict.
+pub const DIGEST_KEY: &str = "indoor_geonet_sha256";
 
 /// The metadata header of a checkpoint.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -43,9 +47,77 @@ pub fn save_checkpoint(path: &Path, model: &GeoNetModel, meta: &CheckpointMeta) 
     crate::io::write_atomic(path, |w| w.write_all(&bytes))
 }
 
+/// The SHA-256 of `data`, lower-case hex.
+fn sha256_hex(data: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(data).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The tensor data of a safetensors file: every byte after its 8-byte length and JSON
+/// header (`None` where the header's length runs past the file).
+fn tensor_data(bytes: &[u8]) -> Option<&[u8]> {
+    let n = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?);
+    bytes.get(8usize.checked_add(usize::try_from(n).ok()?)?..)
+}
+
+/// What [`verify_checkpoint`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckpointCheck {
+    /// The checkpoint's header.
+    pub meta: CheckpointMeta,
+    /// The digest the file records, where it records one (checkpoints written before
+    /// digests have none).
+    pub digest: Option<String>,
+    /// Tensors in the file.
+    pub tensors: usize,
+    /// Bytes of tensor data.
+    pub data_bytes: usize,
+}
+
+/// Checks a checkpoint: its header, its tensor data against the recorded digest, and
+/// that the networks its header describes load from it. Errors name the file and what
+/// is wrong (a digest mismatch: the data changed after it was written).
+pub fn verify_checkpoint(path: &Path) -> Result<CheckpointCheck> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let meta = meta_from_bytes(path, &bytes)?;
+    let digest = recorded_digest(path, &bytes)?;
+    let tensors = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated safetensors): {e}")))?
+        .len();
+    let data_bytes = tensor_data(&bytes).map_or(0, <[u8]>::len);
+    weights_from_bytes(path, bytes, &meta, &Device::flex())?;
+    Ok(CheckpointCheck { meta, digest, tensors, data_bytes })
+}
+
+/// The digest `bytes` record, checked against their tensor data: `Ok(None)` for a file
+/// written before digests, an error where the data does not match.
+fn recorded_digest(path: &Path, bytes: &[u8]) -> Result<Option<String>> {
+    // The layout first (a truncated file is named as one, not as a digest mismatch).
+    safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated safetensors): {e}")))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::format(path, format!("not a readable checkpoint (corrupt or truncated safetensors): {e}")))?;
+    let Some(recorded) = header.metadata().as_ref().and_then(|m| m.get(DIGEST_KEY)).cloned() else {
+        return Ok(None);
+    };
+    let data = tensor_data(bytes).ok_or_else(|| Error::format(path, "truncated: the header runs past the end of the file"))?;
+    let actual = sha256_hex(data);
+    if actual != recorded {
+        return Err(Error::format(
+            path,
+            format!(
+                "damaged checkpoint: its tensor data's SHA-256 is {actual}, the file records {recorded} (changed on disk or in transfer \
+                 since it was written); use another copy"
+            ),
+        ));
+    }
+    Ok(Some(recorded))
+}
+
 /// The safetensors file `bytes` with its JSON header's keys sorted, so that identical
 /// weights give identical files: burn's store writes the `__metadata__` map in hash
-/// order, which differs from one process (and one map) to the next. The tensor data
+/// order, which differs from one process (and one map) to the next. The tensor data's
+/// SHA-256 is recorded in the metadata ([`DIGEST_KEY`]). The tensor data
 /// and their offsets are untouched; the header is padded with spaces to 8 bytes as the
 /// format recommends. Written here because neither burn nor the safetensors crate
 /// offers a canonical header order.
@@ -54,7 +126,11 @@ fn with_sorted_header(bytes: &[u8]) -> std::result::Result<Vec<u8>, String> {
     let n = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|e| e.to_string())?;
     let header = bytes.get(8..8 + n).ok_or("header longer than the file")?;
     // serde_json's map is a BTreeMap (no `preserve_order`): parsing sorts every level.
-    let value: serde_json::Value = serde_json::from_slice(header).map_err(|e| e.to_string())?;
+    let mut value: serde_json::Value = serde_json::from_slice(header).map_err(|e| e.to_string())?;
+    let hex = sha256_hex(&bytes[8 + n..]);
+    let metadata =
+        value.as_object_mut().ok_or("a header that is not a JSON object")?.entry("__metadata__").or_insert(serde_json::json!({}));
+    metadata.as_object_mut().ok_or("a __metadata__ that is not a JSON object")?.insert(DIGEST_KEY.to_string(), hex.into());
     let mut sorted = serde_json::to_vec(&value).map_err(|e| e.to_string())?;
     sorted.resize(sorted.len().div_ceil(8) * 8, b' ');
     let mut out = Vec::with_capacity(8 + sorted.len() + bytes.len() - 8 - n);
@@ -88,6 +164,7 @@ fn meta_from_bytes(path: &Path, bytes: &[u8]) -> Result<CheckpointMeta> {
 pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConfig>) -> Result<(GeoNetModel, CheckpointMeta)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let meta = meta_from_bytes(path, &bytes)?;
+    check_digest(path, &bytes)?;
     if let Some(expected) = expected {
         refuse_other_architecture(path, expected, &meta.model)?;
     }
@@ -103,10 +180,20 @@ pub fn load_checkpoint(path: &Path, device: &Device, expected: Option<&ModelConf
 pub fn load_checkpoint_any_size(path: &Path, device: &Device, expected: &ModelConfig) -> Result<(GeoNetModel, CheckpointMeta)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let mut meta = meta_from_bytes(path, &bytes)?;
+    check_digest(path, &bytes)?;
     refuse_other_architecture(path, &ModelConfig { height: meta.model.height, width: meta.model.width, ..expected.clone() }, &meta.model)?;
     let model = weights_from_bytes(path, bytes, &meta, device)?;
     (meta.model.height, meta.model.width) = (expected.height, expected.width);
     Ok((model, meta))
+}
+
+/// Refuses a checkpoint whose tensor data does not match its recorded digest; one
+/// without a digest (written before them) loads, with a note.
+fn check_digest(path: &Path, bytes: &[u8]) -> Result<()> {
+    if recorded_digest(path, bytes)?.is_none() {
+        eprintln!("note: {} records no digest of its tensor data (written before digests): loaded unchecked", path.display());
+    }
+    Ok(())
 }
 
 /// An error naming each field in which `found` (the checkpoint's) differs from `expected`.

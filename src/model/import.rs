@@ -107,13 +107,13 @@ pub fn import_imagenet_encoder(encoder: &mut Encoder, path: &Path) -> Result<Imp
 /// a line per encoder.
 pub fn import_imagenet(model: &mut GeoNetModel, path: &Path) -> Result<Vec<String>> {
     let mut lines = Vec::new();
-    let seq_len = model.pose.seq_len;
+    let snippet_len = model.pose.snippet_len;
     if let Some(lite) = model.pose.lite.as_mut() {
         let device = lite.encoder.conv_stem.weight.device();
         let mut single = LiteEncoder::new(3, Default::default(), false, &device);
         let report = import_lite0(&mut single, path)?;
-        lite.encoder = single.stacked(seq_len);
-        lines.push(format!("PoseNet encoder: {report} (stem stacked over {seq_len} frames)"));
+        lite.encoder = single.stacked(snippet_len);
+        lines.push(format!("PoseNet encoder: {report} (stem stacked over {snippet_len} frames)"));
         if !matches!(model.depth.encoder, Encoder::Lite(_)) {
             lines.push("DepthNet encoder: not imported (an EfficientNet-Lite0 file; DepthNet's encoder is not Lite0)".to_string());
             return Ok(lines);

@@ -14,7 +14,10 @@ mod resnet;
 mod summary;
 
 pub use crate::cpu::conv::{bf16_available, bf16_products_supported, with_bf16_products};
-pub use checkpoint::{CHECKPOINT_FORMAT, CheckpointMeta, load_checkpoint, load_checkpoint_any_size, read_checkpoint_meta, save_checkpoint};
+pub use checkpoint::{
+    CHECKPOINT_FORMAT, CheckpointCheck, CheckpointMeta, DIGEST_KEY, load_checkpoint, load_checkpoint_any_size, read_checkpoint_meta,
+    save_checkpoint, verify_checkpoint,
+};
 pub use depth_net::{DepthNet, DepthNetConfig, IMAGENET_MEAN, IMAGENET_STD, NUM_SCALES};
 pub use efficientnet::{LITE0_TAPS, LiteEncoder, LitePadding, MbConv};
 pub use encoder::{Encoder, EncoderKind};
@@ -35,8 +38,10 @@ use burn::tensor::{Device, Tensor};
 pub struct ModelConfig {
     /// DepthNet's configuration.
     pub depth: DepthNetConfig,
-    /// Frames per snippet N (3 or 5).
-    pub seq_len: usize,
+    /// Frames per snippet N (3 or 5). Read as `seq_len` too: checkpoints written before
+    /// the name was unified.
+    #[serde(alias = "seq_len")]
+    pub snippet_len: usize,
     /// Input height the model is trained for, pixels (paper: 144).
     pub height: usize,
     /// Input width the model is trained for, pixels (paper: 256).
@@ -82,7 +87,7 @@ impl ModelConfig {
     pub fn new(encoder: EncoderKind) -> Self {
         Self {
             depth: DepthNetConfig::new(encoder),
-            seq_len: 5,
+            snippet_len: 5,
             height: 144,
             width: 256,
             pose_batch_norm: true,
@@ -104,8 +109,8 @@ impl ModelConfig {
                 format!("must be a positive number (GeoNet's is 0.01), found {}", self.pose_output_scale),
             ));
         }
-        if self.seq_len != 3 && self.seq_len != 5 {
-            return Err(crate::Error::invalid("seq_len", format!("must be 3 or 5, found {}", self.seq_len)));
+        if self.snippet_len != 3 && self.snippet_len != 5 {
+            return Err(crate::Error::invalid("snippet_len", format!("must be 3 or 5, found {}", self.snippet_len)));
         }
         for (name, v) in [("height", self.height), ("width", self.width)] {
             if v > MAX_INPUT_SIDE {
@@ -132,7 +137,7 @@ impl ModelConfig {
     pub fn init(&self, device: &Device) -> GeoNetModel {
         GeoNetModel {
             depth: self.depth.init(device),
-            pose: PoseNetConfig { seq_len: self.seq_len, batch_norm: self.pose_batch_norm, encoder: self.pose_encoder }
+            pose: PoseNetConfig { snippet_len: self.snippet_len, batch_norm: self.pose_batch_norm, encoder: self.pose_encoder }
                 .init(device)
                 .with_refinement(self.pose_refine_iterations)
                 .with_output_scale(self.pose_output_scale),
@@ -148,7 +153,7 @@ pub const MAX_INPUT_SIDE: usize = 4096;
 /// `height x width`, GeoNet's PoseNet.
 #[cfg(test)]
 pub(crate) fn tiny_test_model(height: usize, width: usize) -> ModelConfig {
-    ModelConfig { seq_len: 3, height, width, ..ModelConfig::new(EncoderKind::Tiny) }
+    ModelConfig { snippet_len: 3, height, width, ..ModelConfig::new(EncoderKind::Tiny) }
 }
 
 /// DepthNet and PoseNet together, as trained and checkpointed.

@@ -64,8 +64,9 @@ pub const LITE_POSE_WIDTH: usize = 256;
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PoseNetConfig {
-    /// Frames per snippet N (3 or 5; the paper: 5).
-    pub seq_len: usize,
+    /// Frames per snippet N (3 or 5; the paper: 5); read as `seq_len` too.
+    #[serde(alias = "seq_len")]
+    pub snippet_len: usize,
     /// Batch norm after each of the seven convolutions (GeoNet's PoseNet, the default);
     /// `false` gives SfMLearner's PoseNet, whose convolutions have biases instead. No
     /// effect with the EfficientNet-Lite0 encoder (its batch norms are the encoder's).
@@ -80,14 +81,14 @@ impl PoseNetConfig {
     /// Builds PoseNet with random weights.
     ///
     /// # Panics
-    /// If `seq_len` is not 3 or 5.
+    /// If `snippet_len` is not 3 or 5.
     pub fn init(&self, device: &Device) -> PoseNet {
-        assert!(self.seq_len == 3 || self.seq_len == 5, "PoseNet takes snippets of 3 or 5 frames, got {}", self.seq_len);
-        let outputs = 6 * (self.seq_len - 1);
+        assert!(self.snippet_len == 3 || self.snippet_len == 5, "PoseNet takes snippets of 3 or 5 frames, got {}", self.snippet_len);
+        let outputs = 6 * (self.snippet_len - 1);
         if self.encoder == PoseEncoderKind::EfficientnetLite0 {
             let w = LITE_POSE_WIDTH;
             let lite = LitePose {
-                encoder: LiteEncoder::new(3, LitePadding::default(), false, device).stacked(self.seq_len),
+                encoder: LiteEncoder::new(3, LitePadding::default(), false, device).stacked(self.snippet_len),
                 squeeze: conv(LITE0_FEATURES[4], w, 1, 1, true, device),
                 pose0: conv(w, w, 3, 1, true, device),
                 pose1: conv(w, w, 3, 1, true, device),
@@ -96,12 +97,12 @@ impl PoseNetConfig {
                 convs: Vec::new(),
                 lite: Some(lite),
                 pred: conv(w, outputs, 1, 1, true, device),
-                seq_len: self.seq_len,
+                snippet_len: self.snippet_len,
                 refine_iterations: 0,
                 output_scale: POSE_OUTPUT_SCALE,
             };
         }
-        let mut channels = 3 * self.seq_len;
+        let mut channels = 3 * self.snippet_len;
         let convs = POSE_CHANNELS
             .iter()
             .zip(POSE_KERNELS)
@@ -119,7 +120,7 @@ impl PoseNetConfig {
             convs,
             lite: None,
             pred: conv(channels, outputs, 1, 1, true, device),
-            seq_len: self.seq_len,
+            snippet_len: self.snippet_len,
             refine_iterations: 0,
             output_scale: POSE_OUTPUT_SCALE,
         }
@@ -162,7 +163,7 @@ pub struct PoseNet {
     /// The 1x1 prediction conv.
     pub pred: Conv2d,
     /// Frames per snippet.
-    pub seq_len: usize,
+    pub snippet_len: usize,
     /// Iterations per pyramid level of the direct photometric search
     /// ([`crate::geometry::align_pose`]) that refines this network's poses through the
     /// reference depth wherever a snippet's frames and intrinsics are at hand
@@ -184,7 +185,7 @@ impl PoseNet {
     /// - output: `[batch, N-1, 6]`, `[tx, ty, tz, rx, ry, rz]` of each `src_from_ref`
     ///   (metres in the model's units, radians)
     pub fn forward(&self, reference: Tensor<4>, neighbours: &[Tensor<4>]) -> Tensor<3> {
-        assert_eq!(neighbours.len() + 1, self.seq_len, "PoseNet was built for {} frames", self.seq_len);
+        assert_eq!(neighbours.len() + 1, self.snippet_len, "PoseNet was built for {} frames", self.snippet_len);
         let mut stacked = vec![reference];
         stacked.extend(neighbours.iter().cloned());
         self.forward_stacked(Tensor::cat(stacked, 1))
@@ -201,7 +202,7 @@ impl PoseNet {
             None => self.convs.iter().fold(snippet, |x, unit| unit.forward(x)),
         };
         let x = conv2d(&self.pred, x);
-        x.mean_dims(&[2, 3]).reshape([batch, self.seq_len - 1, 6]).mul_scalar(self.output_scale)
+        x.mean_dims(&[2, 3]).reshape([batch, self.snippet_len - 1, 6]).mul_scalar(self.output_scale)
     }
 
     /// Calls `trace(name, output)` after every layer, for `model summary`.
@@ -229,7 +230,7 @@ impl PoseNet {
                 pose1: l.pose1.clone(),
             }),
             pred: self.pred.clone(),
-            seq_len: self.seq_len,
+            snippet_len: self.snippet_len,
             refine_iterations: self.refine_iterations,
             output_scale: self.output_scale,
         }

@@ -74,7 +74,7 @@ mod tests {
         let device = Device::flex();
         device.seed(3);
         let mut config = ModelConfig::new(EncoderKind::Tiny);
-        (config.seq_len, config.height, config.width) = (3, 32, 48);
+        (config.snippet_len, config.height, config.width) = (3, 32, 48);
         let model = config.init(&device).valid();
         let images = Tensor::<4>::random([2, 3, 32, 48], Distribution::Uniform(-1.0, 1.0), &device);
         let snippet = Tensor::<4>::random([2, 9, 32, 48], Distribution::Uniform(-1.0, 1.0), &device);

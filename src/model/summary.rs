@@ -50,7 +50,7 @@ pub fn summarize(model: &GeoNetModel, config: &ModelConfig, device: &Device) -> 
     depth.forward_traced(input, &mut |name, t| {
         rows.push(LayerSummary { name: format!("depth.{name}"), output: t.dims(), params: stage_params(name) });
     });
-    let snippet = Tensor::<4>::zeros([1, 3 * config.seq_len, config.height, config.width], device);
+    let snippet = Tensor::<4>::zeros([1, 3 * config.snippet_len, config.height, config.width], device);
     let pose = &model.pose;
     pose.trace(snippet, &mut |name, t| {
         let params = match name.strip_prefix("convs.").and_then(|i| i.parse::<usize>().ok()) {

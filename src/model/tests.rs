@@ -66,7 +66,7 @@ fn parameter_counts() {
     assert_eq!(count_parameters(&net), 23_508_032 + decoder_params(f, cfg.decoder_widths));
     // PoseNet: seven conv + BN units and the 1x1 prediction with bias.
     for n in [3usize, 5] {
-        let pose = PoseNetConfig { seq_len: n, batch_norm: true, encoder: Default::default() }.init(&dev);
+        let pose = PoseNetConfig { snippet_len: n, batch_norm: true, encoder: Default::default() }.init(&dev);
         let mut cin = 3 * n;
         let mut expect = 0;
         for (c, k) in POSE_CHANNELS.iter().zip(POSE_KERNELS) {
@@ -82,7 +82,7 @@ fn parameter_counts() {
 fn pose_net_shapes_for_both_snippet_lengths() {
     let dev = cpu();
     for n in [3usize, 5] {
-        let pose = PoseNetConfig { seq_len: n, batch_norm: true, encoder: Default::default() }.init(&dev).valid();
+        let pose = PoseNetConfig { snippet_len: n, batch_norm: true, encoder: Default::default() }.init(&dev).valid();
         let frames: Vec<_> = (0..n).map(|_| random_images(2, 144, 256)).collect();
         let out = pose.forward(frames[n / 2].clone(), &[&frames[..n / 2], &frames[n / 2 + 1..]].concat());
         assert_eq!(out.dims(), [2, n - 1, 6]);
@@ -119,7 +119,7 @@ fn folded_networks_equal_unfolded_in_inference() {
 #[test]
 fn bf16_inference_stays_close_to_f32() {
     for (encoder, [h, w]) in [(EncoderKind::Tiny, [64, 96]), (EncoderKind::Resnet50, [64, 96])] {
-        let config = ModelConfig { seq_len: 3, height: h, width: w, ..ModelConfig::new(encoder) };
+        let config = ModelConfig { snippet_len: 3, height: h, width: w, ..ModelConfig::new(encoder) };
         let f32_net = config.init(&cpu()).for_inference(crate::model::Precision::F32);
         let bf16_net = f32_net.to_bf16();
         let x = random_images(2, h, w);
@@ -229,10 +229,10 @@ fn corrupt_truncated_and_foreign_checkpoints_are_refused() {
     assert!(e.contains("garbage.safetensors"), "{e}");
 
     let mut other = small_config();
-    other.seq_len = 5;
+    other.snippet_len = 5;
     other.depth.encoder = EncoderKind::Resnet18;
     let e = load_checkpoint(&path, &dev, Some(&other)).unwrap_err().to_string();
-    assert!(e.contains("another architecture") && e.contains("seq_len") && e.contains("depth.encoder"), "{e}");
+    assert!(e.contains("another architecture") && e.contains("snippet_len") && e.contains("depth.encoder"), "{e}");
 
     let e = load_checkpoint(&dir.path().join("absent.safetensors"), &dev, None).unwrap_err().to_string();
     assert!(e.contains("absent.safetensors"), "{e}");
@@ -312,7 +312,7 @@ fn summary_lists_every_layer_with_shapes() {
     assert_eq!(total, count_parameters(&model));
     // EfficientNet-Lite0 in both networks: every parameter counted once too.
     let config = ModelConfig {
-        seq_len: 3,
+        snippet_len: 3,
         height: 64,
         width: 96,
         pose_encoder: PoseEncoderKind::EfficientnetLite0,
@@ -381,7 +381,7 @@ fn dedicated_kernels_give_the_generic_networks_outputs_and_gradients() {
     // f64, where batch norm over a few pixels per channel (the deepest layers) does not
     // amplify f32 rounding.
     for (encoder, [b, h, w]) in [(EncoderKind::Tiny, [2, 64, 96]), (EncoderKind::Resnet50, [1, 64, 64])] {
-        let config = ModelConfig { seq_len: 3, height: h, width: w, ..ModelConfig::new(encoder) };
+        let config = ModelConfig { snippet_len: 3, height: h, width: w, ..ModelConfig::new(encoder) };
         let model = config.init(&ad).map(&mut ToF64);
         let x = Tensor::<4>::random([b, 3, h, w], Distribution::Uniform(-1.0, 1.0), (&ad, burn::tensor::DType::F64));
         let snippet = Tensor::cat(vec![x.clone(), x.clone().flip([3]), x.clone().flip([2])], 1);
@@ -431,9 +431,9 @@ fn a_checkpoint_initialises_a_model_of_another_input_size() {
     let x = random_images(1, 128, 192);
     assert_eq!(to_vec(model.valid().depth.forward(x.clone()).swap_remove(0)), to_vec(back.valid().depth.forward(x).swap_remove(0)));
     // Every other field still has to match.
-    let other = ModelConfig { seq_len: 5, ..larger };
+    let other = ModelConfig { snippet_len: 5, ..larger };
     let e = load_checkpoint_any_size(&path, &dev, &other).unwrap_err().to_string();
-    assert!(e.contains("another architecture") && e.contains("seq_len") && !e.contains("height"), "{e}");
+    assert!(e.contains("another architecture") && e.contains("snippet_len") && !e.contains("height"), "{e}");
 }
 
 #[test]
@@ -442,8 +442,8 @@ fn pose_net_without_batch_norm_has_biases_and_round_trips() {
     // beta (2C) for a conv bias (C), and folding leaves it as it is.
     let dev = cpu();
     for n in [3usize, 5] {
-        let with = PoseNetConfig { seq_len: n, batch_norm: true, encoder: Default::default() }.init(&dev);
-        let without = PoseNetConfig { seq_len: n, batch_norm: false, encoder: Default::default() }.init(&dev);
+        let with = PoseNetConfig { snippet_len: n, batch_norm: true, encoder: Default::default() }.init(&dev);
+        let without = PoseNetConfig { snippet_len: n, batch_norm: false, encoder: Default::default() }.init(&dev);
         assert!(without.convs.iter().all(|u| u.bn.is_none() && u.conv.bias.is_some()));
         assert_eq!(count_parameters(&with) - count_parameters(&without), POSE_CHANNELS.iter().sum::<usize>(), "N = {n}");
     }
@@ -503,4 +503,57 @@ fn pose_output_scale_multiplies_the_poses_and_round_trips() {
         let e = ModelConfig { pose_output_scale: bad, ..config.clone() }.validate().unwrap_err().to_string();
         assert!(e.contains("pose_output_scale"), "{e}");
     }
+}
+
+/// The snippet length was `seq_len` in checkpoints written before the name
+/// was unified: such metadata still reads, to the same configuration.
+#[test]
+fn checkpoint_metadata_with_the_old_snippet_length_name_reads() {
+    let config = crate::model::tiny_test_model(48, 64);
+    let json = serde_json::to_string(&config).unwrap();
+    assert!(json.contains("\"snippet_len\":3"), "{json}");
+    let old: ModelConfig = serde_json::from_str(&json.replace("snippet_len", "seq_len")).unwrap();
+    assert_eq!(old, config);
+}
+
+/// safetensors carries no checksum: a checkpoint records its tensor data's SHA-256 at
+/// save, and a byte changed afterwards is refused at load (and by `verify_checkpoint`),
+/// naming the file; a checkpoint written before digests still loads.
+#[test]
+fn a_changed_byte_in_a_checkpoint_is_refused_and_one_without_a_digest_loads() {
+    let dev = cpu();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.safetensors");
+    let model = small_config().init(&dev);
+    save_checkpoint(&path, &model, &CheckpointMeta::new(small_config(), "init", 0)).unwrap();
+    let check = verify_checkpoint(&path).unwrap();
+    assert_eq!(check.digest.as_ref().map(String::len), Some(64), "a SHA-256 in hex");
+    assert!(check.tensors > 10 && check.data_bytes > 1000, "{check:?}");
+    let bytes = std::fs::read(&path).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+
+    // One bit of one weight, in the middle of the tensor data.
+    let mut flipped = bytes.clone();
+    flipped[8 + header_len + (bytes.len() - 8 - header_len) / 2] ^= 0x10;
+    let damaged = dir.path().join("damaged.safetensors");
+    std::fs::write(&damaged, &flipped).unwrap();
+    for e in [load_checkpoint(&damaged, &dev, None).unwrap_err(), verify_checkpoint(&damaged).unwrap_err()] {
+        let e = e.to_string();
+        assert!(e.contains("damaged.safetensors") && e.contains("SHA-256") && e.contains("damaged checkpoint"), "{e}");
+    }
+
+    // The same file as an older build wrote it: no digest in the header.
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+    header["__metadata__"].as_object_mut().unwrap().remove(DIGEST_KEY).unwrap();
+    let mut text = serde_json::to_vec(&header).unwrap();
+    text.resize(text.len().div_ceil(8) * 8, b' ');
+    let mut old = (text.len() as u64).to_le_bytes().to_vec();
+    old.extend_from_slice(&text);
+    old.extend_from_slice(&bytes[8 + header_len..]);
+    let old_path = dir.path().join("old.safetensors");
+    std::fs::write(&old_path, &old).unwrap();
+    let (back, _) = load_checkpoint(&old_path, &dev, None).unwrap();
+    let s = Tensor::<4>::random([1, 9, 64, 96], Distribution::Uniform(-1.0, 1.0), &dev);
+    assert_eq!(to_vec(model.valid().pose.forward_stacked(s.clone())), to_vec(back.valid().pose.forward_stacked(s)));
+    assert_eq!(verify_checkpoint(&old_path).unwrap().digest, None);
 }

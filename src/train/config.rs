@@ -148,8 +148,10 @@ impl OptimConfig {
 pub struct ModelOptions {
     /// DepthNet encoder (paper: resnet50).
     pub encoder: EncoderKind,
-    /// Frames per snippet (paper: 5).
-    pub seq_len: usize,
+    /// Frames per snippet (paper: 5). Read as `seq_len` too (configurations written
+    /// before the name was unified).
+    #[serde(alias = "seq_len")]
+    pub snippet_len: usize,
     /// Input height (paper: 144).
     pub height: usize,
     /// Input width (paper: 256).
@@ -171,9 +173,18 @@ impl Default for ModelOptions {
     /// The paper's model ([`ModelConfig::new`] with ResNet-50), the one place its
     /// defaults are written.
     fn default() -> Self {
-        let ModelConfig { depth, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder, pose_output_scale } =
+        let ModelConfig { depth, snippet_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder, pose_output_scale } =
             ModelConfig::new(EncoderKind::Resnet50);
-        Self { encoder: depth.encoder, seq_len, height, width, pose_batch_norm, pose_refine_iterations, pose_encoder, pose_output_scale }
+        Self {
+            encoder: depth.encoder,
+            snippet_len,
+            height,
+            width,
+            pose_batch_norm,
+            pose_refine_iterations,
+            pose_encoder,
+            pose_output_scale,
+        }
     }
 }
 
@@ -181,7 +192,7 @@ impl ModelOptions {
     /// The full model configuration.
     pub fn model_config(&self) -> ModelConfig {
         let mut c = ModelConfig::new(self.encoder);
-        c.seq_len = self.seq_len;
+        c.snippet_len = self.snippet_len;
         c.height = self.height;
         c.width = self.width;
         c.pose_batch_norm = self.pose_batch_norm;
@@ -359,7 +370,7 @@ impl TrainConfig {
         Self {
             data: data.to_path_buf(),
             out_dir: out_dir.to_path_buf(),
-            model: ModelOptions { encoder: EncoderKind::Tiny, seq_len: 3, height: 48, width: 64, ..Default::default() },
+            model: ModelOptions { encoder: EncoderKind::Tiny, snippet_len: 3, height: 48, width: 64, ..Default::default() },
             max_steps: steps,
             log_every: 5,
             checkpoint_every: steps.max(1),
@@ -501,6 +512,8 @@ fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<()> {
         Ok(mut t) => t.remove("v").expect("parsed key"),
         Err(_) => toml::Value::String(raw.to_string()),
     };
+    // The snippet length's earlier name in the model's options.
+    let key = if key == "model.seq_len" { "model.snippet_len" } else { key };
     let parts: Vec<&str> = key.split('.').collect();
     let mut node = table;
     for part in &parts[..parts.len() - 1] {
@@ -529,6 +542,11 @@ mod tests {
         let e = set(&["loss.full_resolution=true", "loss.no_such_field=1"]).unwrap_err().to_string();
         assert!(e.contains("--set loss.no_such_field=1") && e.contains("no_such_field"), "{e}");
         assert!(set(&["batch_size=0"]).is_err(), "validated");
+        // The snippet length's earlier name still sets it, in `--set` and in a file.
+        assert_eq!(set(&["model.seq_len=5"]).unwrap().model.snippet_len, 5);
+        let old_file = base.to_toml().replace("snippet_len", "seq_len");
+        let read: TrainConfig = toml::from_str(&old_file).unwrap();
+        assert_eq!(read, base, "a configuration written with seq_len reads the same");
         for bad in ["loss.ssim_weight=2", "loss.consistency_alpha=-1", "loss.smoothness_weight=nan"] {
             let e = set(&[bad]).unwrap_err().to_string();
             assert!(e.contains(bad.split('=').next().unwrap()), "{bad}: {e}");
@@ -621,7 +639,7 @@ mod tests {
     #[test]
     fn defaults_are_the_papers() {
         let c = TrainConfig::default();
-        assert_eq!((c.batch_size, c.epochs, c.model.seq_len, c.model.height, c.model.width), (4, 20, 5, 144, 256));
+        assert_eq!((c.batch_size, c.epochs, c.model.snippet_len, c.model.height, c.model.width), (4, 20, 5, 144, 256));
         assert_eq!(
             c.optim,
             OptimConfig {
@@ -677,8 +695,8 @@ mod tests {
         assert_eq!(c.data, PathBuf::from("/tmp/x"));
         let e = TrainConfig::load(None, &["optim.learning_rate=1".into()]).unwrap_err().to_string();
         assert!(e.contains("learning_rate"), "{e}");
-        let e = TrainConfig::load(None, &["model.seq_len=4".into()]).unwrap_err().to_string();
-        assert!(e.contains("seq_len"), "{e}");
+        let e = TrainConfig::load(None, &["model.snippet_len=4".into()]).unwrap_err().to_string();
+        assert!(e.contains("snippet_len"), "{e}");
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("bad.toml");
         std::fs::write(&p, "batch_size = [").unwrap();

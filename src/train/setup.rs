@@ -81,7 +81,7 @@ pub(super) struct RunData {
 /// baselines once.
 pub(super) fn open_run_data(config: &TrainConfig, model_config: &ModelConfig) -> Result<RunData> {
     let (h, w) = (model_config.height, model_config.width);
-    let n = model_config.seq_len;
+    let n = model_config.snippet_len;
     let train_set = SnippetDataset::open(&config.data, "train", Some(n))?;
     if train_set.is_empty() {
         return Err(Error::format(config.data.join("train.txt"), "the training split is empty"));

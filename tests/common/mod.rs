@@ -104,6 +104,6 @@ pub fn run_args_err<S: AsRef<OsStr>>(args: &[S]) -> String {
 /// input) to `path` with `model init`, and returns the path.
 pub fn init_tiny_checkpoint(path: &Path, [height, width]: [usize; 2]) -> PathBuf {
     let (h, w) = (height.to_string(), width.to_string());
-    run_ok(bin().args(["model", "init", "--encoder", "tiny", "--seq-len", "3", "--height", &h, "--width", &w, "--out"]).arg(path));
+    run_ok(bin().args(["model", "init", "--encoder", "tiny", "--snippet-len", "3", "--height", &h, "--width", &w, "--out"]).arg(path));
     path.to_path_buf()
 }

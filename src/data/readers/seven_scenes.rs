@@ -3,8 +3,11 @@
 //! Layout of a sequence folder (e.g. `redkitchen/seq-01/`), per frame `frame-XXXXXX`:
 //! - `frame-XXXXXX.color.png` (or `.jpg`): 640x480 colour;
 //! - `frame-XXXXXX.depth.png` (optional): 16-bit, millimetres, 0 and 65535 = no depth;
-//! - `frame-XXXXXX.pose.txt` (optional): 4x4 camera-to-world matrix, row-major, metres
-//!   (a matrix with non-finite entries is read as "pose unknown").
+//! - `frame-XXXXXX.pose.txt` (optional): 4x4 camera-to-world matrix, row-major, metres.
+//!   A pose file that cannot be read, holds a non-finite entry (lost tracking, or a
+//!   damaged file) or is not a rigid transform makes its frame a bad frame: the reader
+//!   opens, and loading that frame fails with the file and line (`prepare` counts and
+//!   names it, and drops the snippets that need it).
 //!
 //! Two cameras. The dataset publishes one set of intrinsics, fx = fy = 585, cx = 320,
 //! cy = 240: the *depth* camera's (`camera-intrinsics.txt` when present). The Kinect v1
@@ -50,6 +53,9 @@ pub struct SevenScenesReader {
     sequence: Sequence,
     /// The depth camera's intrinsics; `sequence.intrinsics` are the colour camera's.
     depth_intrinsics: Intrinsics,
+    /// Frames (positions in `sequence.frames`) whose pose file is unusable: the file,
+    /// its line and what is wrong.
+    bad_poses: std::collections::HashMap<usize, (std::path::PathBuf, Option<usize>, String)>,
 }
 
 impl SevenScenesReader {
@@ -68,20 +74,25 @@ impl SevenScenesReader {
             let stem = format!("frame-{}", &file["frame-".len()..file.find('.').unwrap_or(file.len())]);
             let depth = dir.join(format!("{stem}.depth.png"));
             let pose = dir.join(format!("{stem}.pose.txt"));
-            frames.push((
-                index,
-                FrameEntry {
-                    timestamp_s: index as f64 / SEVEN_SCENES_FPS,
-                    rgb_path: entry.path(),
-                    depth_path: depth.exists().then_some(depth),
-                    world_from_cam: if pose.exists() { read_pose_matrix(&pose)? } else { None },
-                },
-            ));
+            let (world_from_cam, bad) = match pose.exists().then(|| read_pose_matrix(&pose)) {
+                None => (None, None),
+                Some(Ok(m)) => (Some(m), None),
+                Some(Err(Error::Format { path, line, message })) => (None, Some((path, line, message))),
+                Some(Err(e)) => (None, Some((pose.clone(), None, e.to_string()))),
+            };
+            let entry = FrameEntry {
+                timestamp_s: index as f64 / SEVEN_SCENES_FPS,
+                rgb_path: entry.path(),
+                depth_path: depth.exists().then_some(depth),
+                world_from_cam,
+            };
+            frames.push((index, entry, bad));
         }
         if frames.is_empty() {
             return Err(Error::format(dir, "no 7-Scenes frames (frame-XXXXXX.color.png or .jpg) in this folder"));
         }
-        frames.sort_by_key(|(i, _)| *i);
+        frames.sort_by_key(|(i, _, _)| *i);
+        let bad_poses = frames.iter_mut().enumerate().filter_map(|(k, (_, _, bad))| bad.take().map(|b| (k, b))).collect();
         let calib = dir.join("camera-intrinsics.txt");
         // The built-in intrinsics are for 640x480 frames; a resized copy of the dataset
         // gets them scaled to its size.
@@ -101,9 +112,10 @@ impl SevenScenesReader {
                 name,
                 intrinsics,
                 depth_format: DepthFormat { units_per_m: 1000.0, invalid_raw: vec![65535] },
-                frames: frames.into_iter().map(|(_, f)| f).collect(),
+                frames: frames.into_iter().map(|(_, f, _)| f).collect(),
             },
             depth_intrinsics,
+            bad_poses,
         })
     }
 
@@ -121,6 +133,9 @@ impl SequenceReader for SevenScenesReader {
     /// Decodes the frame's files, then registers its depth into the colour camera
     /// (unless both cameras have the same intrinsics).
     fn load_frame(&self, index: usize) -> Result<Frame> {
+        if let Some((path, line, message)) = self.bad_poses.get(&index) {
+            return Err(Error::Format { path: path.clone(), line: *line, message: format!("{message}: a bad frame") });
+        }
         let mut frame = decode_listed_frame(&self.sequence, index)?;
         if self.depth_intrinsics != self.sequence.intrinsics
             && let Some(depth) = &mut frame.depth
@@ -149,14 +164,18 @@ fn color_frame_index(file: &str) -> Option<u64> {
     digits.parse().ok()
 }
 
-/// Reads a 4x4 row-major matrix (16 numbers over any number of lines). Non-finite
-/// entries (`inf`, `nan`, as in frames with lost tracking) give `None`.
-pub(crate) fn read_pose_matrix(path: &Path) -> Result<Option<Matrix4<f64>>> {
+/// Reads a 4x4 row-major rigid transform (16 numbers over any number of lines). A
+/// non-finite entry (`inf`, `nan`: lost tracking or a damaged file) is an error naming
+/// its line, as are a wrong count and a matrix that is not rigid.
+pub(crate) fn read_pose_matrix(path: &Path) -> Result<Matrix4<f64>> {
     let mut values = Vec::with_capacity(16);
     let lines = read_text_lines(path)?;
     for (n, text) in &lines {
         for token in text.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()) {
             let v: f64 = token.parse().map_err(|_| Error::format_at(path, *n, format!("{token:?} is not a number")))?;
+            if !v.is_finite() {
+                return Err(Error::format_at(path, *n, format!("non-finite pose entry {token:?} (lost tracking, or a damaged file)")));
+            }
             values.push(v);
         }
         if values.len() > 16 {
@@ -167,12 +186,9 @@ pub(crate) fn read_pose_matrix(path: &Path) -> Result<Option<Matrix4<f64>>> {
     if values.len() != 16 {
         return Err(Error::format_at(path, last, format!("expected a 4x4 matrix (16 numbers), found {}", values.len())));
     }
-    if values.iter().any(|v| !v.is_finite()) {
-        return Ok(None);
-    }
     let m = Matrix4::from_row_slice(&values);
     check_rigid(&m).map_err(|msg| Error::format_at(path, last, msg))?;
-    Ok(Some(m))
+    Ok(m)
 }
 
 /// Checks that a 4x4 matrix is a rigid transform (bottom row 0 0 0 1, rotation
@@ -234,10 +250,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("frame-000000.pose.txt");
         std::fs::write(&p, "1 0 0 1\n0 1 0 2\n0 0 1 3\n0 0 0 1\n").unwrap();
-        let m = read_pose_matrix(&p).unwrap().unwrap();
+        let m = read_pose_matrix(&p).unwrap();
         assert_eq!((m[(0, 3)], m[(1, 3)], m[(2, 3)]), (1.0, 2.0, 3.0));
-        std::fs::write(&p, "-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n0 0 0 1\n").unwrap();
-        assert!(read_pose_matrix(&p).unwrap().is_none());
+        std::fs::write(&p, "1 0 0 1\nnan 1 0 2\n0 0 1 3\n0 0 0 1\n").unwrap();
+        let e = read_pose_matrix(&p).unwrap_err().to_string();
+        assert!(e.contains("frame-000000.pose.txt:2") && e.contains("non-finite"), "{e}");
         std::fs::write(&p, "1 0 0 1\n0 1 0 2\n0 0 1 3\n").unwrap();
         let e = read_pose_matrix(&p).unwrap_err().to_string();
         assert!(e.contains("frame-000000.pose.txt:3") && e.contains("found 12"), "{e}");

@@ -68,7 +68,7 @@ pub fn onnx_models(model: &GeoNetModel, meta: &CheckpointMeta) -> OnnxModels {
         }
         m
     };
-    let (h, w, n) = (config.height, config.width, config.seq_len);
+    let (h, w, n) = (config.height, config.width, config.snippet_len);
     OnnxModels {
         depth: wrap(
             depth,
@@ -127,8 +127,8 @@ pub fn metadata(meta: &CheckpointMeta) -> Vec<(String, String)> {
             "pose_convention",
             "src_from_ref: p_src = R p_ref + t for points in camera frames (x right, y down, z forward); [tx, ty, tz] in model units, [rx, ry, rz] in radians, R = Rx(rx) Ry(ry) Rz(rz), angles clipped to [-pi, pi]".to_string(),
         ),
-        ("seq_len", c.seq_len.to_string()),
-        ("reference_frame", (c.seq_len / 2).to_string()),
+        ("snippet_len", c.snippet_len.to_string()),
+        ("reference_frame", (c.snippet_len / 2).to_string()),
         ("encoder", c.depth.encoder.to_string()),
         ("disp_scale", c.depth.disp_scale.to_string()),
         ("min_disp", c.depth.min_disp.to_string()),

@@ -156,7 +156,7 @@ pub fn depth_graph(net: &DepthNet, config: &ModelConfig) -> GraphProto {
 /// PoseNet's graph: `frames` (time order) -> `pose`. The graph moves the reference
 /// (frame N / 2) first and stacks the frames on channels, as `infer::predict_poses` does.
 pub fn pose_graph(net: &PoseNet, config: &ModelConfig) -> GraphProto {
-    let (h, w, n) = (config.height, config.width, config.seq_len);
+    let (h, w, n) = (config.height, config.width, config.snippet_len);
     let mut g = GraphBuilder::default();
     let frames = g.input(POSE_INPUT, &[n, 3, h, w]);
     let reference = n / 2;

@@ -6,9 +6,9 @@ use super::*;
 use crate::model::{EncoderKind, ModelConfig};
 use crate::test_util::cpu;
 
-fn exported(encoder: EncoderKind, seq_len: usize, [h, w]: [usize; 2]) -> OnnxModels {
+fn exported(encoder: EncoderKind, snippet_len: usize, [h, w]: [usize; 2]) -> OnnxModels {
     let mut config = ModelConfig::new(encoder);
-    config.seq_len = seq_len;
+    config.snippet_len = snippet_len;
     config.height = h;
     config.width = w;
     let model = config.init(&cpu());
@@ -93,7 +93,7 @@ fn pose_graph_puts_the_reference_first() {
 
 #[test]
 fn pose_net_without_batch_norm_exports_the_same_graph_shape() {
-    let config = ModelConfig { seq_len: 3, height: 48, width: 64, pose_batch_norm: false, ..ModelConfig::new(EncoderKind::Tiny) };
+    let config = ModelConfig { snippet_len: 3, height: 48, width: 64, pose_batch_norm: false, ..ModelConfig::new(EncoderKind::Tiny) };
     let models = onnx_models(&config.init(&cpu()), &CheckpointMeta::new(config, "unsup", 1));
     assert_well_formed(&models.pose);
     assert_eq!(models.pose.graph.node.iter().filter(|n| n.op_type == "Conv").count(), 8);
