@@ -10,15 +10,10 @@ use std::path::{Path, PathBuf};
 
 use super::snippet::SnippetPaths;
 use crate::error::{Error, Result};
+use crate::io::sha256_hex;
 
 /// File name of the manifest at a prepared dataset's root.
 pub const MANIFEST_FILE: &str = "manifest.sha256";
-
-/// The SHA-256 of `data`, lower-case hex.
-pub(crate) fn sha256_hex(data: &[u8]) -> String {
-    use sha2::Digest;
-    sha2::Sha256::digest(data).iter().map(|b| format!("{b:02x}")).collect()
-}
 
 /// The files of snippet `seq id` under `root` that exist, with their paths relative to
 /// `root` (`/`-separated).

@@ -6,6 +6,7 @@ mod atomic;
 mod colormap;
 mod complete;
 mod depth;
+mod digest;
 mod image;
 mod listing;
 mod plot;
@@ -25,6 +26,7 @@ pub use depth::{
     DEPTH_PNG_MAX_UNITS, DepthMap, check_units_per_m, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32,
     write_depth_npy, write_depth_png, write_npy_f32,
 };
+pub use digest::sha256_hex;
 pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
 pub use listing::list_files;
 pub use plot::{

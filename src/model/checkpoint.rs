@@ -7,6 +7,7 @@ use burn::tensor::Device;
 
 use super::{GeoNetModel, ModelConfig};
 use crate::error::{Error, Result};
+use crate::io::sha256_hex;
 
 /// The `format` field of every indoor-geonet checkpoint.
 pub const CHECKPOINT_FORMAT: &str = "indoor-geonet-checkpoint-v1";
@@ -45,12 +46,6 @@ pub fn save_checkpoint(path: &Path, model: &GeoNetModel, meta: &CheckpointMeta) 
     let bytes = store.get_bytes().map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
     let bytes = with_sorted_header(&bytes).map_err(|e| Error::format(path, format!("could not serialise the model: {e}")))?;
     crate::io::write_atomic(path, |w| w.write_all(&bytes))
-}
-
-/// The SHA-256 of `data`, lower-case hex.
-fn sha256_hex(data: &[u8]) -> String {
-    use sha2::Digest;
-    sha2::Sha256::digest(data).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// The tensor data of a safetensors file: every byte after its 8-byte length and JSON
