@@ -1108,6 +1108,65 @@ fn a_cut_jpeg_and_a_nan_pose_are_named_and_counted_as_bad_frames() {
     assert!(log.contains("4 snippets written") && log.contains("6 dropped for bad frames (2 bad frames skipped)"), "{log}");
 }
 
+/// Runs `prepare` on 12 frames cut into 3-frame snippets at stride 1 (10 candidates),
+/// with `extra` arguments; returns the log.
+fn prepare_twelve(input: &Path, out: &Path, extra: &[&str]) -> String {
+    let mut args = vec!["prepare", "--input", p(input), "--out", p(out), "--snippet-len", "3", "--stride", "1"];
+    args.extend(["--height", "24", "--width", "32", "--val-fraction", "0"]);
+    args.extend(extra);
+    common::run_args_ok(&args)
+}
+
+/// Damaged poses in a TUM `groundtruth.txt` and in a folder's poses file are bad frames
+/// named with FILE:LINE and counted, like 7-Scenes' (they had refused the whole
+/// recording): a NaN entry, a zero quaternion, a rotation that is not orthonormal, an
+/// infinite translation.
+#[test]
+fn damaged_tum_and_folder_poses_are_named_and_counted_as_bad_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src");
+    synth(&src, "corridor", 3, 12);
+    // Frames 3 and 8: groundtruth.txt lines 7 and 12 (three comment lines first).
+    let gt = src.join("groundtruth.txt");
+    let mut lines: Vec<String> = std::fs::read_to_string(&gt).unwrap().lines().map(String::from).collect();
+    let t3 = lines[6].split_whitespace().next().unwrap().to_string();
+    lines[6] = format!("{t3} nan 0 0 0 0 0 1");
+    let t8 = lines[11].split_whitespace().next().unwrap().to_string();
+    lines[11] = format!("{t8} 0 0 0 0 0 0 0");
+    std::fs::write(&gt, lines.join("\n") + "\n").unwrap();
+    let log = prepare_twelve(&src, &dir.path().join("tum"), &[]);
+    assert!(log.contains("groundtruth.txt:7") && log.contains("non-finite"), "{log}");
+    assert!(log.contains("groundtruth.txt:12") && log.contains("norm 0.0000"), "{log}");
+    // Frames 3 and 8 are each in 3 of the 10 snippets (references 2-4 and 7-9).
+    assert!(log.contains("4 snippets written") && log.contains("6 dropped for bad frames (2 bad frames skipped)"), "{log}");
+
+    let poses = dir.path().join("poses.txt");
+    let line = |i: usize| match i {
+        3 => "1 0 0 0 0 1 0 0 0 0 1.5 0.15".to_string(),
+        8 => "1 0 0 inf 0 1 0 0 0 0 1 0.4".to_string(),
+        _ => format!("1 0 0 0 0 1 0 0 0 0 1 {}", 0.05 * i as f64),
+    };
+    std::fs::write(&poses, (0..12).map(|i| line(i) + "\n").collect::<String>()).unwrap();
+    let log = prepare_twelve(&src.join("rgb"), &dir.path().join("folder"), &["--format", "folder", "--poses", p(&poses)]);
+    assert!(log.contains("poses.txt:4") && log.contains("orthonormal"), "{log}");
+    assert!(log.contains("poses.txt:9") && log.contains("\"inf\""), "{log}");
+    assert!(log.contains("4 snippets written") && log.contains("6 dropped for bad frames (2 bad frames skipped)"), "{log}");
+    // A line no pose format has still refuses the file, naming the line.
+    std::fs::write(&poses, (0..12).map(|i| if i == 5 { "1 2 3\n".to_string() } else { line(i) + "\n" }).collect::<String>()).unwrap();
+    let e = common::run_args_err(&[
+        "prepare",
+        "--input",
+        p(&src.join("rgb")),
+        "--format",
+        "folder",
+        "--poses",
+        p(&poses),
+        "--out",
+        p(&dir.path().join("refused")),
+    ]);
+    assert!(e.contains("poses.txt:6") && e.contains("found 3 numbers"), "{e}");
+}
+
 /// `prepare` writes `manifest.sha256` (sha256sum's format) over every snippet file;
 /// `prepare --verify` checks it, and the loader refuses a snippet file changed since,
 /// naming it, rather than training on it.

@@ -23,6 +23,7 @@ mod frame_list;
 mod inputs;
 mod loader;
 mod manifest;
+mod pose_text;
 mod prepare;
 mod reader;
 mod readers;
@@ -38,8 +39,9 @@ pub use frame_list::{FrameRef, FrameSubset, frame_number, read_frame_list};
 pub use inputs::{FrameLists, FrameRange, InputOptions, apply_frame_lists, open_inputs, prepare_inputs};
 pub use loader::{Augmentation, Batch, BatchIter, BatchTensors, Loader, LoaderConfig};
 pub use manifest::{MANIFEST_FILE, Manifest, write_manifest};
+pub use pose_text::{PoseDefect, RIGID_TOLERANCE, ReadPose, format_pose_line, parse_pose_line, read_matrix_pose_line, read_tum_pose_line};
 pub use prepare::{MAX_SIDE, PrepareConfig, PrepareSummary, prepare};
-pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, format_pose_line, parse_pose_line, read_calibration};
+pub use reader::{DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, read_calibration};
 pub use readers::folder::{FolderOptions, FolderReader};
 pub use readers::formats::{InputFormat, detect_format, is_kitti_input, open_recording, recording_subfolders};
 pub use readers::kitti_odometry::{

@@ -712,7 +712,13 @@ mod tests {
                 x += speed(i);
                 let mut pose = Matrix4::identity();
                 pose[(0, 3)] = x;
-                FrameEntry { timestamp_s: i as f64, rgb_path: format!("{i}.png").into(), depth_path: None, world_from_cam: Some(pose) }
+                FrameEntry {
+                    timestamp_s: i as f64,
+                    rgb_path: format!("{i}.png").into(),
+                    depth_path: None,
+                    world_from_cam: Some(pose),
+                    pose_defect: None,
+                }
             })
             .collect();
         Sequence { name: "s".into(), intrinsics: Intrinsics::new(1.0, 1.0, 0.5, 0.5), depth_format: DepthFormat::millimetres(), frames }

@@ -2,8 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix4, Quaternion, UnitQuaternion, Vector3};
+use nalgebra::Matrix4;
 
+use super::pose_text::PoseDefect;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, RgbImage, read_depth_npy, read_depth_png, read_rgb};
@@ -36,6 +37,9 @@ pub struct FrameEntry {
     pub depth_path: Option<PathBuf>,
     /// Camera-to-world pose (`world_from_cam`, metres), if known.
     pub world_from_cam: Option<Matrix4<f64>>,
+    /// Why the recorded pose of this frame is unusable, if it is (then `world_from_cam`
+    /// is `None` and [`SequenceReader::load_frame`] fails with it: a bad frame).
+    pub pose_defect: Option<PoseDefect>,
 }
 
 /// A recording: an ordered list of frames from one camera.
@@ -81,8 +85,9 @@ pub trait SequenceReader: Send + Sync {
     }
 
     /// Decodes frame `index`: colour in [0, 1], depth in metres with invalid raw values
-    /// set to 0. Errors name the file: missing, truncated or undecodable images, and a
-    /// depth map whose size differs from the colour image.
+    /// set to 0. Errors name the file: missing, truncated or undecodable images, a
+    /// depth map whose size differs from the colour image, and a damaged recorded pose
+    /// ([`FrameEntry::pose_defect`], with its line).
     ///
     /// Panics if `index` is out of range (a programming error).
     fn load_frame(&self, index: usize) -> Result<Frame> {
@@ -93,6 +98,9 @@ pub trait SequenceReader: Send + Sync {
 /// The default [`SequenceReader::load_frame`]: decodes frame `index`'s listed files.
 pub(crate) fn decode_listed_frame(seq: &Sequence, index: usize) -> Result<Frame> {
     let entry = &seq.frames[index];
+    if let Some(defect) = &entry.pose_defect {
+        return Err(defect.to_error());
+    }
     let rgb = read_rgb(&entry.rgb_path)?;
     let depth = match &entry.depth_path {
         None => None,
@@ -206,42 +214,6 @@ pub(crate) fn keyed_numbers(path: &Path, key: &str, count: usize) -> Result<(usi
     Err(Error::format(path, format!("no \"{key}:\" line")))
 }
 
-/// Parses a TUM trajectory line `timestamp tx ty tz qx qy qz qw` (seconds, metres, unit
-/// quaternion of the camera-to-world rotation) into the timestamp and `world_from_cam`.
-///
-/// `path` and `line` (1-based) only label errors: not 8 numbers, a non-finite value,
-/// or a quaternion whose norm is not close to 1.
-pub fn parse_pose_line(text: &str, path: &Path, line: usize) -> Result<(f64, Matrix4<f64>)> {
-    let v = parse_numbers_at(text, path, line)?;
-    if v.len() != 8 {
-        return Err(Error::format_at(path, line, format!("expected 8 numbers \"timestamp tx ty tz qx qy qz qw\", found {}", v.len())));
-    }
-    let q = Quaternion::new(v[7], v[4], v[5], v[6]);
-    let norm = q.norm();
-    if !(0.9..=1.1).contains(&norm) {
-        return Err(Error::format_at(path, line, format!("the quaternion (qx qy qz qw) has norm {norm:.4}, expected 1")));
-    }
-    let rot = UnitQuaternion::from_quaternion(q);
-    let m = pose_matrix(&rot, &Vector3::new(v[1], v[2], v[3]));
-    Ok((v[0], m))
-}
-
-/// `[[R, t], [0, 1]]` from a rotation and a translation.
-pub(crate) fn pose_matrix(rot: &UnitQuaternion<f64>, t: &Vector3<f64>) -> Matrix4<f64> {
-    let mut m = Matrix4::identity();
-    m.fixed_view_mut::<3, 3>(0, 0).copy_from(rot.to_rotation_matrix().matrix());
-    m.fixed_view_mut::<3, 1>(0, 3).copy_from(t);
-    m
-}
-
-/// Formats a camera-to-world pose as a TUM line `timestamp tx ty tz qx qy qz qw`.
-pub fn format_pose_line(timestamp_s: f64, world_from_cam: &Matrix4<f64>) -> String {
-    let r: nalgebra::Matrix3<f64> = world_from_cam.fixed_view::<3, 3>(0, 0).into_owned();
-    let q = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix(&r));
-    let t = world_from_cam.fixed_view::<3, 1>(0, 3);
-    format!("{timestamp_s:.6} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}", t[0], t[1], t[2], q.i, q.j, q.k, q.w)
-}
-
 /// Reads intrinsics from a calibration file: the numbers of its non-comment lines are
 /// either `fx fy cx cy` (the project's `calibration.txt`) or the 9 entries of K
 /// row-major (e.g. 7-Scenes' `camera-intrinsics.txt`, GeoNet's `_cam.txt`), in pixels.
@@ -291,27 +263,6 @@ pub(crate) fn require_dir(dir: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn pose_lines_round_trip() {
-        let rot = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3);
-        let m = pose_matrix(&rot, &Vector3::new(1.0, -2.0, 0.5));
-        let line = format_pose_line(12.5, &m);
-        let (t, back) = parse_pose_line(&line, Path::new("gt.txt"), 1).unwrap();
-        assert_eq!(t, 12.5);
-        assert!((back - m).norm() < 1e-8);
-    }
-
-    #[test]
-    fn bad_pose_lines_name_file_and_line() {
-        let p = Path::new("groundtruth.txt");
-        let e = parse_pose_line("1 2 3 4 0 0 0", p, 7).unwrap_err().to_string();
-        assert!(e.starts_with("groundtruth.txt:7:") && e.contains("found 7"), "{e}");
-        let e = parse_pose_line("1 2 3 4 0 0 x 1", p, 3).unwrap_err().to_string();
-        assert!(e.starts_with("groundtruth.txt:3:") && e.contains("\"x\""), "{e}");
-        let e = parse_pose_line("1 2 3 4 0 0 0 0", p, 2).unwrap_err().to_string();
-        assert!(e.contains("norm"), "{e}");
-    }
 
     #[test]
     fn calibration_accepts_four_numbers_or_k() {

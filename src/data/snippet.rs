@@ -20,7 +20,8 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
-use super::reader::{format_pose_line, parse_pose_line, read_text_lines};
+use super::pose_text::{format_pose_line, parse_pose_line};
+use super::reader::read_text_lines;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::io::{DepthMap, read_depth_png, read_rgb, write_atomic, write_depth_png, write_rgb};

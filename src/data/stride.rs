@@ -274,6 +274,7 @@ mod tests {
                     rgb_path: PathBuf::from(format!("{i}.png")),
                     depth_path: Some(PathBuf::from(format!("{i}.depth.png"))),
                     world_from_cam: with_poses.then(|| Matrix4::new_translation(&nalgebra::Vector3::new(i as f64 * step_m, 0.0, 0.0))),
+                    pose_defect: None,
                 })
                 .collect();
             let intrinsics = Intrinsics::new(50.0, 50.0, 49.5, 37.0);

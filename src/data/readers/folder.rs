@@ -14,12 +14,9 @@
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::Matrix4;
-
-use super::seven_scenes::check_rigid;
+use crate::data::pose_text::{ReadPose, pose_numbers, read_matrix_pose_line, read_tum_pose_line};
 use crate::data::reader::{
-    DepthFormat, FrameEntry, Sequence, SequenceReader, parse_numbers_at, parse_pose_line, read_calibration, read_text_lines, require_dir,
-    sequence_name,
+    DepthFormat, FrameEntry, Sequence, SequenceReader, read_calibration, read_text_lines, require_dir, sequence_name,
 };
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -107,10 +104,16 @@ impl FolderReader {
                     ["png", "npy"].iter().map(|ext| d.join(stem).with_extension(ext)).find(|p| p.exists())
                 });
                 let (t, pose) = match &poses {
-                    Some(p) => (p[i].0.unwrap_or(i as f64 / options.fps), Some(p[i].1)),
+                    Some(p) => (p[i].0.unwrap_or(i as f64 / options.fps), Some(p[i].1.clone())),
                     None => (i as f64 / options.fps, None),
                 };
-                FrameEntry { timestamp_s: t, rgb_path, depth_path, world_from_cam: pose }
+                FrameEntry {
+                    timestamp_s: t,
+                    rgb_path,
+                    depth_path,
+                    world_from_cam: pose.clone().and_then(|p| p.ok()),
+                    pose_defect: pose.and_then(|p| p.err()),
+                }
             })
             .collect();
         Ok(Self {
@@ -130,26 +133,20 @@ impl SequenceReader for FolderReader {
     }
 }
 
-/// Reads a poses file: per line an optional timestamp and `world_from_cam`.
-fn read_poses_file(path: &Path, expected: usize) -> Result<Vec<(Option<f64>, Matrix4<f64>)>> {
+/// Reads a poses file: per line an optional timestamp and `world_from_cam`, or why that
+/// line's pose is damaged (its image is then a bad frame). Errors: a line with a count of
+/// numbers no format has, or a line count other than `expected`.
+fn read_poses_file(path: &Path, expected: usize) -> Result<Vec<(Option<f64>, ReadPose)>> {
     let lines = read_text_lines(path)?;
     let mut out = Vec::with_capacity(lines.len());
     for (n, text) in &lines {
-        let count = parse_numbers_at(text, path, *n)?.len();
+        let (count, _) = pose_numbers(text);
         let pose = match count {
             8 => {
-                let (t, m) = parse_pose_line(text, path, *n)?;
-                (Some(t), m)
+                let (t, pose) = read_tum_pose_line(text, path, *n)?;
+                (Some(t), pose)
             }
-            12 | 16 => {
-                let v = parse_numbers_at(text, path, *n)?;
-                let mut m = Matrix4::identity();
-                for (k, value) in v.iter().enumerate() {
-                    m[(k / 4, k % 4)] = *value;
-                }
-                check_rigid(&m).map_err(|msg| Error::format_at(path, *n, msg))?;
-                (None, m)
-            }
+            12 | 16 => (None, read_matrix_pose_line(text, count, path, *n)?),
             other => {
                 return Err(Error::format_at(
                     path,

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
+use crate::data::pose_text::{ReadPose, read_matrix_pose_line};
 use crate::data::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, keyed_numbers, whitespace_numbers};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -26,19 +27,11 @@ pub struct KittiOdometryReader {
     sequence: Sequence,
 }
 
-/// Parses a KITTI pose line (12 numbers, 3x4 row-major) into a 4x4 matrix.
+/// Parses a KITTI pose line (12 numbers, 3x4 row-major) into a 4x4 rigid transform.
+/// Errors name the line: another count of numbers, a non-finite entry, a rotation that
+/// is not orthonormal (see [`read_matrix_pose_line`], which tells the last two apart).
 pub fn parse_kitti_pose(text: &str, path: &Path, line: usize) -> Result<Matrix4<f64>> {
-    let v = whitespace_numbers(text, path, line)?;
-    if v.len() != 12 {
-        return Err(Error::format_at(path, line, format!("expected 12 numbers (3x4 [R|t] row-major), found {}", v.len())));
-    }
-    let mut m = Matrix4::identity();
-    for r in 0..3 {
-        for c in 0..4 {
-            m[(r, c)] = v[r * 4 + c];
-        }
-    }
-    Ok(m)
+    read_matrix_pose_line(text, 12, path, line)?.map_err(|d| Error::format_at(&d.path, d.line, d.message))
 }
 
 /// A KITTI pose line: the top 3x4 `[R|t]` of `m`, row-major, 12 numbers in `%.9e`
@@ -89,11 +82,13 @@ impl KittiOdometryReader {
         let pose_path = root.join("poses").join(format!("{seq}.txt"));
         let poses = if pose_path.exists() {
             let text = std::fs::read_to_string(&pose_path).map_err(|e| Error::io(&pose_path, e))?;
-            let poses: Vec<Matrix4<f64>> = text
+            // A damaged pose (non-finite, not rigid) makes its frame a bad frame; a line
+            // with another count of numbers refuses the file.
+            let poses: Vec<ReadPose> = text
                 .lines()
                 .enumerate()
                 .filter(|(_, l)| !l.trim().is_empty())
-                .map(|(i, l)| parse_kitti_pose(l, &pose_path, i + 1))
+                .map(|(i, l)| read_matrix_pose_line(l, 12, &pose_path, i + 1))
                 .collect::<Result<_>>()?;
             if poses.len() != times.len() {
                 return Err(Error::format(
@@ -125,11 +120,15 @@ impl KittiOdometryReader {
         let frames = times
             .iter()
             .enumerate()
-            .map(|(i, &t)| FrameEntry {
-                timestamp_s: t,
-                rgb_path: image(i),
-                depth_path: None,
-                world_from_cam: poses.as_ref().map(|p| p[i] * cam0_from_cam2),
+            .map(|(i, &t)| {
+                let pose = poses.as_ref().map(|p| p[i].clone().map(|m| m * cam0_from_cam2));
+                FrameEntry {
+                    timestamp_s: t,
+                    rgb_path: image(i),
+                    depth_path: None,
+                    world_from_cam: pose.clone().and_then(|p| p.ok()),
+                    pose_defect: pose.and_then(|p| p.err()),
+                }
             })
             .collect();
         Ok(Self {
@@ -204,6 +203,16 @@ mod tests {
         fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 0\n", "0.2\n0.1\n");
         let e = KittiOdometryReader::open(dir.path(), "09").unwrap_err().to_string();
         assert!(e.contains("times.txt:2") && e.contains("backwards"), "{e}");
+        // A damaged pose makes only its frame a bad frame, named with its line.
+        fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 nan 0 1 0 0 0 0 1 0\n", "0\n0.1\n");
+        let r = KittiOdometryReader::open(dir.path(), "09").unwrap();
+        assert!(r.sequence().frames[1].world_from_cam.is_none());
+        assert!(r.load_frame(0).is_ok());
+        let e = r.load_frame(1).unwrap_err().to_string();
+        assert!(e.contains("09.txt:2") && e.contains("non-finite") && e.contains("bad frame"), "{e}");
+        fixture(dir.path(), "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 3 0\n", "0\n0.1\n");
+        let e = KittiOdometryReader::open(dir.path(), "09").unwrap().load_frame(1).unwrap_err().to_string();
+        assert!(e.contains("09.txt:2") && e.contains("orthonormal"), "{e}");
         std::fs::write(dir.path().join("sequences/09/calib.txt"), "P0: 1 2 3\n").unwrap();
         let e = KittiOdometryReader::open(dir.path(), "09").unwrap_err().to_string();
         assert!(e.contains("calib.txt") && e.contains("P2"), "{e}");

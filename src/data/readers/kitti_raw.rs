@@ -153,7 +153,7 @@ impl KittiRawReader {
         let frames = images
             .iter()
             .zip(&times)
-            .map(|(p, &t)| FrameEntry { timestamp_s: t, rgb_path: p.clone(), depth_path: None, world_from_cam: None })
+            .map(|(p, &t)| FrameEntry { timestamp_s: t, rgb_path: p.clone(), depth_path: None, world_from_cam: None, pose_defect: None })
             .collect();
         let name = drive.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "kitti_raw".into());
         Ok(Self {

@@ -28,6 +28,7 @@ use std::path::Path;
 
 use nalgebra::Matrix4;
 
+use crate::data::pose_text::{PoseDefect, pose_numbers, rigid_from_rows};
 use crate::data::reader::{
     DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, decode_listed_frame, image_header_size, read_calibration, read_text_lines,
     require_dir, sequence_name,
@@ -53,9 +54,6 @@ pub struct SevenScenesReader {
     sequence: Sequence,
     /// The depth camera's intrinsics; `sequence.intrinsics` are the colour camera's.
     depth_intrinsics: Intrinsics,
-    /// Frames (positions in `sequence.frames`) whose pose file is unusable: the file,
-    /// its line and what is wrong.
-    bad_poses: std::collections::HashMap<usize, (std::path::PathBuf, Option<usize>, String)>,
 }
 
 impl SevenScenesReader {
@@ -74,25 +72,25 @@ impl SevenScenesReader {
             let stem = format!("frame-{}", &file["frame-".len()..file.find('.').unwrap_or(file.len())]);
             let depth = dir.join(format!("{stem}.depth.png"));
             let pose = dir.join(format!("{stem}.pose.txt"));
-            let (world_from_cam, bad) = match pose.exists().then(|| read_pose_matrix(&pose)) {
+            let (world_from_cam, pose_defect) = match pose.exists().then(|| read_pose_matrix(&pose)) {
                 None => (None, None),
                 Some(Ok(m)) => (Some(m), None),
-                Some(Err(Error::Format { path, line, message })) => (None, Some((path, line, message))),
-                Some(Err(e)) => (None, Some((pose.clone(), None, e.to_string()))),
+                Some(Err(Error::Format { path, line, message })) => (None, Some(PoseDefect::at(&path, line.unwrap_or(1), message))),
+                Some(Err(e)) => (None, Some(PoseDefect::at(&pose, 1, e.to_string()))),
             };
             let entry = FrameEntry {
                 timestamp_s: index as f64 / SEVEN_SCENES_FPS,
                 rgb_path: entry.path(),
                 depth_path: depth.exists().then_some(depth),
                 world_from_cam,
+                pose_defect,
             };
-            frames.push((index, entry, bad));
+            frames.push((index, entry));
         }
         if frames.is_empty() {
             return Err(Error::format(dir, "no 7-Scenes frames (frame-XXXXXX.color.png or .jpg) in this folder"));
         }
-        frames.sort_by_key(|(i, _, _)| *i);
-        let bad_poses = frames.iter_mut().enumerate().filter_map(|(k, (_, _, bad))| bad.take().map(|b| (k, b))).collect();
+        frames.sort_by_key(|(i, _)| *i);
         let calib = dir.join("camera-intrinsics.txt");
         // The built-in intrinsics are for 640x480 frames; a resized copy of the dataset
         // gets them scaled to its size.
@@ -112,10 +110,9 @@ impl SevenScenesReader {
                 name,
                 intrinsics,
                 depth_format: DepthFormat { units_per_m: 1000.0, invalid_raw: vec![65535] },
-                frames: frames.into_iter().map(|(_, f, _)| f).collect(),
+                frames: frames.into_iter().map(|(_, f)| f).collect(),
             },
             depth_intrinsics,
-            bad_poses,
         })
     }
 
@@ -133,9 +130,6 @@ impl SequenceReader for SevenScenesReader {
     /// Decodes the frame's files, then registers its depth into the colour camera
     /// (unless both cameras have the same intrinsics).
     fn load_frame(&self, index: usize) -> Result<Frame> {
-        if let Some((path, line, message)) = self.bad_poses.get(&index) {
-            return Err(Error::Format { path: path.clone(), line: *line, message: format!("{message}: a bad frame") });
-        }
         let mut frame = decode_listed_frame(&self.sequence, index)?;
         if self.depth_intrinsics != self.sequence.intrinsics
             && let Some(depth) = &mut frame.depth
@@ -171,13 +165,8 @@ pub(crate) fn read_pose_matrix(path: &Path) -> Result<Matrix4<f64>> {
     let mut values = Vec::with_capacity(16);
     let lines = read_text_lines(path)?;
     for (n, text) in &lines {
-        for token in text.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()) {
-            let v: f64 = token.parse().map_err(|_| Error::format_at(path, *n, format!("{token:?} is not a number")))?;
-            if !v.is_finite() {
-                return Err(Error::format_at(path, *n, format!("non-finite pose entry {token:?} (lost tracking, or a damaged file)")));
-            }
-            values.push(v);
-        }
+        let (_, numbers) = pose_numbers(text);
+        values.extend(numbers.map_err(|m| Error::format_at(path, *n, m))?);
         if values.len() > 16 {
             return Err(Error::format_at(path, *n, "more than 16 numbers: expected a 4x4 matrix"));
         }
@@ -186,24 +175,7 @@ pub(crate) fn read_pose_matrix(path: &Path) -> Result<Matrix4<f64>> {
     if values.len() != 16 {
         return Err(Error::format_at(path, last, format!("expected a 4x4 matrix (16 numbers), found {}", values.len())));
     }
-    let m = Matrix4::from_row_slice(&values);
-    check_rigid(&m).map_err(|msg| Error::format_at(path, last, msg))?;
-    Ok(m)
-}
-
-/// Checks that a 4x4 matrix is a rigid transform (bottom row 0 0 0 1, rotation
-/// orthonormal to 1e-2).
-pub(crate) fn check_rigid(m: &Matrix4<f64>) -> std::result::Result<(), String> {
-    let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
-    if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs()) > 1e-6 {
-        return Err(format!("the last row of a rigid transform must be 0 0 0 1, found {bottom:?}"));
-    }
-    let r = m.fixed_view::<3, 3>(0, 0);
-    let err = (r.transpose() * r - nalgebra::Matrix3::identity()).abs().max();
-    if err > 1e-2 {
-        return Err(format!("the rotation part is not orthonormal (|R^T R - I| = {err:.3})"));
-    }
-    Ok(())
+    rigid_from_rows(&values).map_err(|msg| Error::format_at(path, last, msg))
 }
 
 #[cfg(test)]

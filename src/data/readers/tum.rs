@@ -14,9 +14,10 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, UnitQuaternion, Vector3};
 
+use crate::data::pose_text::{ReadPose, pose_matrix, read_tum_pose_line};
 use crate::data::reader::{
-    DepthFormat, FrameEntry, Sequence, SequenceReader, nearest_in_time, parse_numbers_at, parse_pose_line, pose_matrix, read_calibration,
-    read_text_lines, require_dir, sequence_name,
+    DepthFormat, FrameEntry, Sequence, SequenceReader, nearest_in_time, parse_numbers_at, read_calibration, read_text_lines, require_dir,
+    sequence_name,
 };
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -70,7 +71,7 @@ impl TumReader {
         let mut poses = Vec::new();
         if gt_path.exists() {
             for (n, text) in read_text_lines(&gt_path)? {
-                poses.push(parse_pose_line(&text, &gt_path, n)?);
+                poses.push(read_tum_pose_line(&text, &gt_path, n)?);
             }
         }
         poses.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -84,11 +85,15 @@ impl TumReader {
         };
         let mut frames: Vec<FrameEntry> = rgb
             .into_iter()
-            .map(|(t, path)| FrameEntry {
-                timestamp_s: t,
-                rgb_path: path,
-                depth_path: nearest(&depth, t, |d| d.0).map(|i| depth[i].1.clone()),
-                world_from_cam: interpolate_pose(&poses, t),
+            .map(|(t, path)| {
+                let pose = interpolate_pose(&poses, t);
+                FrameEntry {
+                    timestamp_s: t,
+                    rgb_path: path,
+                    depth_path: nearest(&depth, t, |d| d.0).map(|i| depth[i].1.clone()),
+                    world_from_cam: pose.clone().and_then(|p| p.ok()),
+                    pose_defect: pose.and_then(|p| p.err()),
+                }
             })
             .collect();
         frames.sort_by(|a, b| a.timestamp_s.total_cmp(&b.timestamp_s));
@@ -110,7 +115,7 @@ impl TumReader {
         if !depth.is_empty() && frames.iter().all(|f| f.depth_path.is_none()) {
             unpaired(&depth_list, depth.len(), "depth maps", span(&mut depth.iter().map(|d| d.0)));
         }
-        if !poses.is_empty() && frames.iter().all(|f| f.world_from_cam.is_none()) {
+        if !poses.is_empty() && frames.iter().all(|f| f.world_from_cam.is_none() && f.pose_defect.is_none()) {
             unpaired(&gt_path, poses.len(), "poses", span(&mut poses.iter().map(|p| p.0)));
         }
         Ok(Self {
@@ -150,13 +155,18 @@ fn nearest<T>(sorted: &[T], t: f64, key: impl Fn(&T) -> f64) -> Option<usize> {
 }
 
 /// The pose at time `t`: interpolated between the two samples around it when both are
-/// within the tolerance, else the nearest one within it, else `None`.
-fn interpolate_pose(sorted: &[(f64, Matrix4<f64>)], t: f64) -> Option<Matrix4<f64>> {
+/// within the tolerance, else the nearest one within it, else `None`. A damaged sample
+/// it would use makes the pose that sample's [`PoseDefect`](crate::data::PoseDefect).
+fn interpolate_pose(sorted: &[(f64, ReadPose)], t: f64) -> Option<ReadPose> {
     let after = sorted.partition_point(|x| x.0 < t);
     if after > 0 && after < sorted.len() {
         let (ta, a) = &sorted[after - 1];
         let (tb, b) = &sorted[after];
         if t - ta <= TUM_MAX_TIME_DIFFERENCE_S && tb - t <= TUM_MAX_TIME_DIFFERENCE_S && tb > ta {
+            let (a, b) = match (a, b) {
+                (Ok(a), Ok(b)) => (a, b),
+                (Err(d), _) | (_, Err(d)) => return Some(Err(d.clone())),
+            };
             let w = (t - ta) / (tb - ta);
             let rot = |m: &Matrix4<f64>| {
                 let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
@@ -164,10 +174,10 @@ fn interpolate_pose(sorted: &[(f64, Matrix4<f64>)], t: f64) -> Option<Matrix4<f6
             };
             let trans = |m: &Matrix4<f64>| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
             let q = rot(a).slerp(&rot(b), w);
-            return Some(pose_matrix(&q, &(trans(a) * (1.0 - w) + trans(b) * w)));
+            return Some(Ok(pose_matrix(&q, &(trans(a) * (1.0 - w) + trans(b) * w))));
         }
     }
-    nearest(sorted, t, |p| p.0).map(|i| sorted[i].1)
+    nearest(sorted, t, |p| p.0).map(|i| sorted[i].1.clone())
 }
 
 #[cfg(test)]
@@ -188,12 +198,18 @@ mod tests {
         let a = Matrix4::identity();
         let mut b = pose_matrix(&UnitQuaternion::from_euler_angles(0.0, 0.0, 0.2), &Vector3::new(0.2, 0.0, 0.0));
         b[(3, 3)] = 1.0;
-        let poses = [(1.0, a), (1.01, b)];
-        let m = interpolate_pose(&poses, 1.005).unwrap();
+        let poses = [(1.0, Ok(a)), (1.01, Ok(b))];
+        let m = interpolate_pose(&poses, 1.005).unwrap().unwrap();
         assert!((m[(0, 3)] - 0.1).abs() < 1e-9);
         let expect = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1);
         let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
         assert!((r - expect.to_rotation_matrix().matrix()).norm() < 1e-9);
         assert!(interpolate_pose(&poses, 1.2).is_none());
+        // A damaged sample poisons the frames that would use it, and only those.
+        let bad = crate::data::PoseDefect::at(Path::new("groundtruth.txt"), 2, "nan");
+        let poses = [(1.0, Ok(a)), (1.01, Err(bad.clone())), (1.05, Ok(b))];
+        assert_eq!(interpolate_pose(&poses, 1.005), Some(Err(bad.clone())));
+        assert_eq!(interpolate_pose(&poses, 1.015), Some(Err(bad)));
+        assert!(interpolate_pose(&poses, 1.05).unwrap().is_ok());
     }
 }

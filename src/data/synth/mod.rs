@@ -30,7 +30,7 @@ use std::path::Path;
 use nalgebra::{Matrix4, Vector3};
 use rayon::prelude::*;
 
-use super::reader::format_pose_line;
+use super::pose_text::format_pose_line;
 use super::rng::SplitMix64;
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;

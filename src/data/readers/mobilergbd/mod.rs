@@ -146,6 +146,7 @@ impl MobileRgbdReader {
                 rgb_path: video.clone(),
                 depth_path: dp.map(|_| depth.clone()),
                 world_from_cam: pose,
+                pose_defect: None,
             })
             .collect();
         let sequence =
@@ -170,6 +171,7 @@ impl MobileRgbdReader {
                 rgb_path: p,
                 depth_path: depth.is_file().then_some(depth),
                 world_from_cam: None,
+                pose_defect: None,
             });
         }
         let sequence = Sequence { name: sequence_name(dir), intrinsics, depth_format: DepthFormat::millimetres(), frames };
