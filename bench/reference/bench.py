@@ -41,10 +41,25 @@ CASES = [
     "train_step_resnet50_n5_b4_bf16",
     "train_step_tiny_n3_b4_bf16",
     "train_step_lite0_n3_b4",
+    "train_step_tiny_n3_b4_48x64",
+    "train_step_tiny_n3_b4_96x128",
+    "train_step_lite0_n3_b4_96x128",
     "adam_step_resnet50_n5",
+    "sgemm_2048",
 ]
 DATA_CASE = "data_loading"
 H, W = 144, 256
+# The sgemm_2048 case: one 2048x2048 by 2048x2048 product, the machine's practical ceiling.
+SGEMM_N = 2048
+
+
+def case_size(case: str):
+    """src/bench case_size: (height, width) of a case, from a `_HxW` suffix, else 144x256."""
+    last = case.rsplit("_", 1)[-1]
+    if "x" in last and all(part.isdigit() for part in last.split("x", 1)):
+        h, w = last.split("x", 1)
+        return int(h), int(w)
+    return H, W
 
 
 def peak_mib():
@@ -171,16 +186,22 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
         seconds, samples = timed(iterations, step), b
         peak = peak_mib()
         gflop = count_gflop(step)
-    elif case in ("train_step_resnet50_n5_b4", "train_step_tiny_n3_b4", "train_step_resnet50_n5_b4_bf16",
-                  "train_step_tiny_n3_b4_bf16", "train_step_lite0_n3_b4"):
+    elif case.startswith("train_step_") and case in CASES:
         encoder, n, pose_encoder = case_model(case)
         bf16 = case.endswith("_bf16")
         extra["autocast_bf16"] = bf16
-        model = g.GeoNetModel(encoder, n, H, W, pose_encoder=pose_encoder).train()
+        h, w = case_size(case)
+        extra["size"] = [h, w]
+        model = g.GeoNetModel(encoder, n, h, w, pose_encoder=pose_encoder).train()
         optim = g.make_adam(model, 2e-4, adam_impl)
         extra["adam"] = adam_impl
-        frames, k_full = g.snippet_batch(n, 4, H, W)
+        frames, k_full = g.snippet_batch(n, 4, h, w)
         config = g.LossConfig()
+        if (h, w) != (H, W):
+            # The recipe's step at its own size (docs/7scenes/recipe.toml): the loss at the
+            # finest scale only, smoothness weight 0.05 (src/bench.rs case_loss).
+            config.num_scales = 1
+            config.smoothness_weight = 0.05
 
         def step():
             g.optimisation_step(model, optim, frames, k_full, config, bf16=bf16)
@@ -213,6 +234,17 @@ def run_case(case: str, iterations: int, threads: int, data: str | None, fold_bn
         peak = peak_mib()
         gflop = 0.0
         extra["adam"] = adam_impl
+    elif case == "sgemm_2048":
+        # The machine's practical ceiling for the convolutions' products (src/bench.rs).
+        a = torch.rand(SGEMM_N, SGEMM_N) * 2.0 - 1.0
+        b = torch.rand(SGEMM_N, SGEMM_N) * 2.0 - 1.0
+
+        def step():
+            torch.mm(a, b).sum().item()
+
+        seconds, samples = timed(iterations, step), 1
+        peak = peak_mib()
+        gflop = 2.0 * SGEMM_N ** 3 / 1e9
     elif case == DATA_CASE:
         # src/bench.rs data_loading: the train split in batches of 4 with GeoNet's
         # augmentation, min(8, batches per epoch) batches per iteration (a new epoch, i.e. a

@@ -10,6 +10,9 @@ of both columns divide the same number. When a case's samples per iteration diff
 (data_loading, if the two sides read different numbers of batches), seconds are compared
 per sample and the row says so.
 
+When both sides ran `sgemm_2048` (one 2048x2048 product, each side's practical ceiling
+on this machine), each case's GFLOP/s is also given as a share of its own side's SGEMM rate.
+
 With several records per case (run.sh --rounds R: each tagged with its `round`), each side's
 seconds are the median over its rounds, the ratio is the median of the per-round ratios (each
 round's two runs were back to back, so the machine's drift cancels in it), and a column gives
@@ -70,10 +73,18 @@ def table(ours, ref, note=None):
                  f"median of {sorted({r.get('iterations') for r in ours + ref})} iterations after one warm-up."
                  + (f" {rounds} interleaved rounds: seconds are each side's median round, ours/PyTorch the median of the per-round ratios, with their range." if rounds > 1 else "")
                  + (f" {note}" if note else ""))
+    def sgemm_rate(side):
+        r = side.get("sgemm_2048")
+        gflop = (r or {}).get("gflop") or (2.0 * 2048 ** 3 / 1e9)
+        return gflop / r["seconds"] if r and r.get("seconds") else None
+
+    ceiling_o, ceiling_p = sgemm_rate(o), sgemm_rate(p)
+    if ceiling_o or ceiling_p:
+        lines.append(f"SGEMM ceiling (sgemm_2048): ours {fmt(ceiling_o, '.1f')} GFLOP/s, PyTorch {fmt(ceiling_p, '.1f')} GFLOP/s.")
     lines.append("")
     extra = " ratio range |" if rounds > 1 else ""
-    lines.append("| case | ours (s) | PyTorch (s) | ours/PyTorch |" + extra + " GFLOP | ours GFLOP/s | PyTorch GFLOP/s | ours peak MiB | PyTorch peak MiB |")
-    lines.append("|---|---:|---:|---:|" + ("---:|" if rounds > 1 else "") + "---:|---:|---:|---:|---:|")
+    lines.append("| case | ours (s) | PyTorch (s) | ours/PyTorch |" + extra + " GFLOP | ours GFLOP/s | PyTorch GFLOP/s | ours % of SGEMM | PyTorch % of SGEMM | ours peak MiB | PyTorch peak MiB |")
+    lines.append("|---|---:|---:|---:|" + ("---:|" if rounds > 1 else "") + "---:|---:|---:|---:|---:|---:|---:|")
     footnotes = []
     for c in cases:
         a, b = o.get(c), p.get(c)
@@ -97,8 +108,11 @@ def table(ours, ref, note=None):
         spread = f" {min(ratios):.2f}-{max(ratios):.2f} |" if len(ratios) > 1 else (" - |" if rounds > 1 else "")
         gps_o = gflop / so if (gflop and so and (not b or a["samples"] == b["samples"])) else None
         gps_p = gflop / sp if (gflop and sp) else None
+        share_o = 100.0 * gps_o / ceiling_o if (gps_o and ceiling_o) else None
+        share_p = 100.0 * gps_p / ceiling_p if (gps_p and ceiling_p) else None
         lines.append(f"| {name} | {fmt(so, '.4f')} | {fmt(sp, '.4f')} | {fmt(ratio, '.2f')} |{spread} {fmt(gflop, '.2f')} | "
-                     f"{fmt(gps_o, '.1f')} | {fmt(gps_p, '.1f')} | {fmt(a.get('peak_mib') if a else None, '.0f')} | {fmt(b.get('peak_mib') if b else None, '.0f')} |")
+                     f"{fmt(gps_o, '.1f')} | {fmt(gps_p, '.1f')} | {fmt(share_o, '.0f')} | {fmt(share_p, '.0f')} | "
+                     f"{fmt(a.get('peak_mib') if a else None, '.0f')} | {fmt(b.get('peak_mib') if b else None, '.0f')} |")
     if footnotes:
         lines.append("")
         lines.extend(footnotes)

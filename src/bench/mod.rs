@@ -23,8 +23,11 @@ use crate::train::{FusedAdam, LearningRates, intrinsics_at_scale, optimisation_s
 mod compare;
 pub use compare::{DeviceComparison, compare_devices};
 
-/// The benchmark cases.
-pub const CASES: [&str; 17] = [
+/// The benchmark cases. A `_HxW` suffix sets the image size (default 144x256); the
+/// training steps at the recipe's sizes (`_48x64`, `_96x128`) use the recipe's loss (see
+/// [`case_loss`]). `sgemm_2048` times one 2048x2048 product: the machine's practical
+/// ceiling for the products convolutions are lowered to.
+pub const CASES: [&str; 21] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
@@ -40,9 +43,16 @@ pub const CASES: [&str; 17] = [
     "train_step_resnet50_n5_b4_bf16",
     "train_step_tiny_n3_b4_bf16",
     "train_step_lite0_n3_b4",
+    "train_step_tiny_n3_b4_48x64",
+    "train_step_tiny_n3_b4_96x128",
+    "train_step_lite0_n3_b4_96x128",
     "adam_step_resnet50_n5",
     "data_loading",
+    "sgemm_2048",
 ];
+
+/// The side of the `sgemm_2048` case's square matrices.
+const SGEMM_N: usize = 2048;
 
 /// One case's result.
 #[derive(Debug, Clone, Serialize)]
@@ -59,6 +69,29 @@ pub struct BenchResult {
     pub peak_mib: Option<f64>,
     /// Worker threads of the CPU backend.
     pub threads: usize,
+    /// Floating-point operations per iteration, GFLOP, where this side counts them
+    /// (`sgemm_2048`: 2 n^3); the PyTorch reference counts every case's.
+    pub gflop: Option<f64>,
+}
+
+/// The image size `(height, width)` of a case: its `_HxW` suffix, else 144x256.
+pub fn case_size(case: &str) -> (usize, usize) {
+    let last = case.rsplit('_').next().unwrap_or_default();
+    match last.split_once('x').map(|(h, w)| (h.parse(), w.parse())) {
+        Some((Ok(h), Ok(w))) => (h, w),
+        _ => (144, 256),
+    }
+}
+
+/// The loss of a training-step case: the paper's at 144x256; at the recipe's sizes the
+/// recipe's (docs/7scenes/recipe.toml: the finest scale only, smoothness weight 0.05).
+pub fn case_loss(case: &str) -> LossConfig {
+    let mut loss = LossConfig::default();
+    if case_size(case) != (144, 256) {
+        loss.num_scales = 1;
+        loss.smoothness_weight = 0.05;
+    }
+    loss
 }
 
 fn peak_mib() -> Option<f64> {
@@ -150,8 +183,9 @@ fn case_model(case: &str) -> ModelConfig {
 /// Runs one case in this process on `device` (the loader case on the CPU whatever it
 /// is); `data` is the prepared dataset of `data_loading`.
 pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Device) -> Result<BenchResult> {
-    let (h, w) = (144, 256);
+    let (h, w) = case_size(case);
     let device = device.clone();
+    let mut gflop = None;
     let (seconds, samples) = match case {
         _ if case.starts_with("depth_infer_") && CASES.contains(&case) => {
             let b = if case.contains("_b4") { 4 } else { 1 };
@@ -199,11 +233,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             });
             (s, b)
         }
-        "train_step_resnet50_n5_b4"
-        | "train_step_tiny_n3_b4"
-        | "train_step_resnet50_n5_b4_bf16"
-        | "train_step_tiny_n3_b4_bf16"
-        | "train_step_lite0_n3_b4" => {
+        _ if case.starts_with("train_step_") && CASES.contains(&case) => {
             // `_bf16`: the products in bf16, as `train --precision bf16`.
             let bf16 = case.ends_with("_bf16");
             if bf16 && !(crate::model::bf16_products_supported() && crate::cpu::is_flex(&device)) {
@@ -218,7 +248,7 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             let mut model = Some(config.init(&ad));
             let mut optim = adam_for_bench();
             let batch = snippet_batch(n, 4, h, w, &ad);
-            let loss = LossConfig::default();
+            let loss = case_loss(case);
             let mut failure = None;
             let s = time(iterations, || {
                 let m = model.take().expect("model");
@@ -279,7 +309,42 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
             }
             (s / batches as f64, 4)
         }
+        "sgemm_2048" => {
+            let a = Tensor::<2>::random([SGEMM_N, SGEMM_N], Distribution::Uniform(-1.0, 1.0), &device);
+            let b = Tensor::<2>::random([SGEMM_N, SGEMM_N], Distribution::Uniform(-1.0, 1.0), &device);
+            gflop = Some(2.0 * (SGEMM_N as f64).powi(3) / 1e9);
+            (time(iterations, || drop(a.clone().matmul(b.clone()).sum().into_data())), 1)
+        }
         other => return Err(Error::invalid("--case", format!("unknown case {other:?}; expected one of {}", CASES.join(", ")))),
     };
-    Ok(BenchResult { case: case.to_string(), seconds, iterations, samples, peak_mib: peak_mib(), threads: rayon::current_num_threads() })
+    Ok(BenchResult {
+        case: case.to_string(),
+        seconds,
+        iterations,
+        samples,
+        peak_mib: peak_mib(),
+        threads: rayon::current_num_threads(),
+        gflop,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn case_sizes_and_losses() {
+        assert_eq!(case_size("train_step_tiny_n3_b4_48x64"), (48, 64));
+        assert_eq!(case_size("train_step_lite0_n3_b4_96x128"), (96, 128));
+        assert_eq!(case_size("train_step_tiny_n3_b4"), (144, 256));
+        assert_eq!(case_size("depth_infer_tiny_b4_bf16"), (144, 256));
+        let recipe = case_loss("train_step_tiny_n3_b4_48x64");
+        assert_eq!((recipe.num_scales, recipe.smoothness_weight), (1, 0.05));
+        assert_eq!(case_loss("train_step_tiny_n3_b4").num_scales, LossConfig::default().num_scales);
+        // Every training case has a size its networks accept (a multiple of 16).
+        for case in CASES.iter().filter(|c| c.starts_with("train_step_")) {
+            let (h, w) = case_size(case);
+            assert!(h % 16 == 0 && w % 16 == 0, "{case}");
+        }
+    }
 }

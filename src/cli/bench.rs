@@ -78,7 +78,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     eprintln!("device: {}", args.device.spec.open()?.1);
     let exe = std::env::current_exe().map_err(|e| Error::io("indoor-geonet", e))?;
     let mut results: Vec<BenchResult> = Vec::new();
-    println!("{:<28} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
+    println!("{:<30} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
     for case in &cases {
         let mut child = std::process::Command::new(&exe);
         child.args(["bench", "--iterations", &args.iterations.to_string(), "--device", &args.device.spec.to_string(), "--child", case]);
@@ -102,15 +102,21 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             samples: v["samples"].as_u64().unwrap_or(0) as usize,
             peak_mib: v["peak_mib"].as_f64(),
             threads: v["threads"].as_u64().unwrap_or(0) as usize,
+            gflop: v["gflop"].as_f64(),
         };
         println!(
-            "{:<28} {:>10.4} {:>12.2} {:>10}",
+            "{:<30} {:>10.4} {:>12.2} {:>10}",
             r.case,
             r.seconds,
             r.samples as f64 / r.seconds,
             r.peak_mib.map(|m| format!("{m:.0}")).unwrap_or_else(|| "-".into())
         );
         results.push(r);
+    }
+    if let Some(r) = results.iter().find(|r| r.gflop.is_some() && r.seconds > 0.0) {
+        // The ceiling the convolutions' products can reach here (bench/reference/compare.py
+        // divides every case's GFLOP/s by it).
+        println!("SGEMM ceiling ({}): {:.1} GFLOP/s", r.case, r.gflop.unwrap_or(0.0) / r.seconds);
     }
     if let Some(path) = &args.out {
         let json = serde_json::to_string_pretty(&results).expect("serialises");
