@@ -85,13 +85,22 @@ step() {
 step compare 150 "$bin" bench --compare-device "$device" --compare-size "${size[@]}" --out "$out/compare.json"
 step bench_gpu 240 "$bin" bench --device "$device" --cases "$cases" --iterations "$iterations" --out "$out/bench_gpu.json"
 step bench_cpu 150 "$bin" bench --device cpu --cases "$cases" --iterations "$iterations" --out "$out/bench_cpu.json"
+# Data-parallel training where the machine has several GPUs (docs/training.md): the tiny
+# step on the first two discrete GPUs against the first alone; skipped (-1) otherwise.
+gpus=$( (nvidia-smi -L 2>/dev/null || true) | grep -c '^GPU ' || true)
+if [ "${gpus:-0}" -ge 2 ]; then
+    step bench_multi 240 "$bin" bench --devices wgpu:0,wgpu:1 --cases train_step_tiny_n3_b4,train_step_tiny_n3_b4_multi --iterations "$iterations" --out "$out/bench_multi.json"
+else
+    status[bench_multi]=-1
+fi
 
 json_or_null() { if [ -s "$1" ]; then cat "$1"; echo; else echo null; fi; }
 adapter=$(grep -h -m1 '^comparing ' "$out/compare.err" 2>/dev/null | sed 's/^comparing //; s/ with .*//')
 {
     echo "{"
     echo "  \"device\": \"$device\", \"adapter\": \"${adapter//\"/}\", \"seconds\": $(($(date +%s) - start)),"
-    echo "  \"exit\": {\"compare\": ${status[compare]}, \"bench_gpu\": ${status[bench_gpu]}, \"bench_cpu\": ${status[bench_cpu]}},"
+    echo "  \"exit\": {\"compare\": ${status[compare]}, \"bench_gpu\": ${status[bench_gpu]}, \"bench_cpu\": ${status[bench_cpu]}, \"bench_multi\": ${status[bench_multi]}},"
+    echo "  \"gpus\": ${gpus:-0}, \"bench_multi\": $(json_or_null "$out/bench_multi.json"),"
     echo "  \"compare\": $(json_or_null "$out/compare.json"),"
     echo "  \"bench_gpu\": $(json_or_null "$out/bench_gpu.json"),"
     echo "  \"bench_cpu\": $(json_or_null "$out/bench_cpu.json")"
@@ -107,7 +116,8 @@ adapter=$(grep -h -m1 '^comparing ' "$out/compare.err" 2>/dev/null | sed 's/^com
     echo '```json'
     json_or_null "$out/compare.json"
     echo '```'
-    for part in gpu cpu; do
+    for part in gpu cpu multi; do
+        [ -e "$out/bench_$part.txt" ] || continue
         echo
         echo "## Bench on the ${part^^}"
         echo

@@ -182,3 +182,27 @@ fn weak_supervision_without_recorded_depth_is_refused_naming_the_split() {
     config.out_dir = dir.path().join("unsup");
     assert!(train(&config, &TrainInvocation::default()).is_ok());
 }
+
+/// `--devices` is checked before anything runs: each device once, a batch at least as
+/// large as the device count, no bf16 with several devices, and devices this build has.
+#[test]
+fn several_devices_are_checked_before_training() {
+    let err = |args: &[&str]| {
+        let mut all = vec!["train", "--print-config"];
+        all.extend(args);
+        common::run_args_err(&all)
+    };
+    let e = err(&["--devices", "cpu,cpu"]);
+    assert!(e.contains("device cpu is listed twice (entries 1 and 2)"), "{e}");
+    let e = err(&["--devices", "cpu,wgpu:cpu", "--set", "batch_size=1"]);
+    assert!(e.contains("a batch of 1 cannot be split over 2 devices"), "{e}");
+    let e = err(&["--devices", "cpu,wgpu:cpu", "--precision", "bf16"]);
+    assert!(e.contains("bf16 training runs on one cpu device"), "{e}");
+    let e = err(&["--devices", "cpu,tpu:0"]);
+    assert!(e.contains("tpu:0"), "{e}");
+    // Accepted, and written to the configuration as a list.
+    let out = common::run_args_ok(&["train", "--print-config", "--devices", "cpu,wgpu:cpu"]);
+    assert!(out.contains("devices = [\n    \"cpu\",\n    \"wgpu:cpu\",\n]"), "{out}");
+    let out = common::run_args_ok(&["train", "--print-config"]);
+    assert!(!out.contains("devices"), "one device: no list: {out}");
+}

@@ -128,3 +128,58 @@ fn bilinear_sampling_agrees_with_the_cpu() {
         assert!(d < 1e-5, "{name}: differs by {d}: {:?} vs {:?}", &reference[..8], &got[..8]);
     }
 }
+
+/// `train --devices cpu,WGPU`: each batch split over the CPU and the wgpu device, the
+/// run checkpointed, resumed on the CPU alone, and the reverse (a CPU run resumed on both).
+#[test]
+fn training_over_two_devices_resumes_on_one_and_the_reverse() {
+    let spec = wgpu_spec().to_string();
+    let both = format!("cpu,{spec}");
+    let dir = tempfile::tempdir().unwrap();
+    let (src, data) = (dir.path().join("src"), dir.path().join("data"));
+    common::run_args_ok(&["synth", "--out", p(&src), "--frames", "12", "--width", "64", "--height", "48", "--samples", "1"]);
+    common::run_args_ok(&["prepare", "--input", p(&src), "--out", p(&data), "--snippet-len", "3", "--height", "48", "--width", "64"]);
+    let train = |run: &Path, devices: &[&str], steps: u64, resume: bool| {
+        let mut args: Vec<String> = vec!["train".into(), "--quiet".into()];
+        args.extend(devices.iter().map(|s| s.to_string()));
+        for set in [
+            format!("data={:?}", p(&data)),
+            format!("out_dir={:?}", p(run)),
+            "model.encoder=\"tiny\"".into(),
+            "model.snippet_len=3".into(),
+            "model.height=48".into(),
+            "model.width=64".into(),
+            format!("max_steps={steps}"),
+            "batch_size=3".into(),
+            "checkpoint_every=1".into(),
+            "log_every=1".into(),
+        ] {
+            args.extend(["--set".into(), set]);
+        }
+        if resume {
+            args.push("--resume".into());
+        }
+        common::run_args_ok(&args)
+    };
+    let steps_logged = |run: &Path| -> Vec<u64> {
+        std::fs::read_to_string(run.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["kind"] == "train")
+            .map(|v| v["step"].as_u64().unwrap())
+            .collect()
+    };
+    let run = dir.path().join("two_then_one");
+    let log = train(&run, &["--devices", &both], 2, false);
+    assert!(log.matches("device: ").count() >= 2, "both devices named: {log}");
+    let log = train(&run, &["--device", "cpu"], 4, true);
+    assert!(log.contains("trained 4 steps"), "{log}");
+    assert_eq!(steps_logged(&run), vec![1, 2, 3, 4]);
+    let run = dir.path().join("one_then_two");
+    train(&run, &["--device", "cpu"], 2, false);
+    let log = train(&run, &["--devices", &both], 4, true);
+    assert!(log.contains("trained 4 steps"), "{log}");
+    assert_eq!(steps_logged(&run), vec![1, 2, 3, 4]);
+    assert!(run.join("model.safetensors").is_file());
+}

@@ -96,7 +96,8 @@ if [ -z "$KNOWN" ]; then
   KNOWN="depth_infer_resnet50_b1,depth_infer_resnet50_b4,depth_infer_tiny_b1,depth_infer_tiny_b4,loss_layer_fwd_bwd,train_step_resnet50_n5_b4,train_step_tiny_n3_b4"
 fi
 if [ -z "$CASES" ]; then
-  CASES=$(echo "$KNOWN" | tr ',' '\n' | paste -sd, -)
+  # The multi-device case needs `indoor-geonet bench --devices` (and PyTorch has none).
+  CASES=$(echo "$KNOWN" | tr ',' '\n' | grep -v '_multi$' | paste -sd, -)
   # Without AMX, PyTorch's autocast emulates bf16 convolutions (30-90x slower than f32,
   # a ResNet-50 training step for minutes): the bf16 training cases only where asked.
   if ! grep -qw amx_bf16 /proc/cpuinfo 2>/dev/null; then

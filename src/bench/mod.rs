@@ -25,9 +25,11 @@ pub use compare::{DeviceComparison, compare_devices};
 
 /// The benchmark cases. A `_HxW` suffix sets the image size (default 144x256); the
 /// training steps at the recipe's sizes (`_48x64`, `_96x128`) use the recipe's loss (see
-/// [`case_loss`]). `sgemm_2048` times one 2048x2048 product: the machine's practical
+/// [`case_loss`]). `train_step_tiny_n3_b4_multi` is `train_step_tiny_n3_b4` with each
+/// batch split over the devices of `bench --devices` (at least two; [`run_case_on`]).
+/// `sgemm_2048` times one 2048x2048 product: the machine's practical
 /// ceiling for the products convolutions are lowered to.
-pub const CASES: [&str; 21] = [
+pub const CASES: [&str; 22] = [
     "depth_infer_resnet50_b1",
     "depth_infer_resnet50_b4",
     "depth_infer_tiny_b1",
@@ -46,6 +48,7 @@ pub const CASES: [&str; 21] = [
     "train_step_tiny_n3_b4_48x64",
     "train_step_tiny_n3_b4_96x128",
     "train_step_lite0_n3_b4_96x128",
+    "train_step_tiny_n3_b4_multi",
     "adam_step_resnet50_n5",
     "data_loading",
     "sgemm_2048",
@@ -183,8 +186,16 @@ fn case_model(case: &str) -> ModelConfig {
 /// Runs one case in this process on `device` (the loader case on the CPU whatever it
 /// is); `data` is the prepared dataset of `data_loading`.
 pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Device) -> Result<BenchResult> {
+    run_case_on(case, iterations, data, std::slice::from_ref(device))
+}
+
+/// [`run_case`] with several devices: `train_step_tiny_n3_b4_multi` splits each batch
+/// over all of them (the first the main device); every other case runs on the first.
+pub fn run_case_on(case: &str, iterations: usize, data: Option<&Path>, devices: &[Device]) -> Result<BenchResult> {
     let (h, w) = case_size(case);
-    let device = device.clone();
+    let Some(device) = devices.first().cloned() else {
+        return Err(Error::invalid("--devices", "no device"));
+    };
     let mut gflop = None;
     let (seconds, samples) = match case {
         _ if case.starts_with("depth_infer_") && CASES.contains(&case) => {
@@ -232,6 +243,49 @@ pub fn run_case(case: &str, iterations: usize, data: Option<&Path>, device: &Dev
                 drop(terms.total.backward());
             });
             (s, b)
+        }
+        "train_step_tiny_n3_b4_multi" => {
+            if devices.len() < 2 {
+                return Err(Error::invalid(
+                    "--devices",
+                    format!("{case} splits each batch over several devices: give at least two, e.g. --devices cpu,wgpu"),
+                ));
+            }
+            let ad: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
+            let config = case_model(case);
+            let mut model = Some(config.init(&ad[0]));
+            let mut optim = adam_for_bench();
+            let batch = snippet_batch(config.snippet_len, 4, h, w, &ad[0]);
+            let ranges = crate::train::split_batch(4, ad.len())?;
+            let shares: Vec<f64> = ranges.iter().map(|r| r.len() as f64 / 4.0).collect();
+            let loss = case_loss(case);
+            let mut failure = None;
+            let s = time(iterations, || {
+                let m = model.take().expect("model");
+                // The split is part of the step (as in `train`).
+                let parts: Vec<SnippetBatch> = ranges.iter().zip(&ad).map(|(r, d)| batch.part(r.clone(), d)).collect();
+                match crate::train::multi_device_step(
+                    m.clone(),
+                    &mut optim,
+                    &parts,
+                    &ad,
+                    &shares,
+                    &loss,
+                    LearningRates::uniform(2e-4),
+                    1,
+                    "bench",
+                ) {
+                    Ok((next, _)) => model = Some(next),
+                    Err(e) => {
+                        failure = Some(e);
+                        model = Some(m);
+                    }
+                }
+            });
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            (s, 4)
         }
         _ if case.starts_with("train_step_") && CASES.contains(&case) => {
             // `_bf16`: the products in bf16, as `train --precision bf16`.

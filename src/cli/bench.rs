@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use super::shared::DeviceArg;
-use crate::bench::{BenchResult, CASES, run_case};
+use crate::bench::{BenchResult, CASES, run_case_on};
 use crate::device::DeviceSpec;
 use crate::error::{Error, Result};
 
@@ -29,6 +29,10 @@ pub struct BenchArgs {
     pub list_switches: bool,
     #[command(flatten)]
     pub device: DeviceArg,
+    /// The devices of `train_step_tiny_n3_b4_multi` (each batch split over them, the
+    /// first the main device), e.g. `--devices cpu,wgpu:cpu`; other cases run on the first.
+    #[arg(long, value_delimiter = ',', value_name = "D1,D2,...", conflicts_with = "device")]
+    pub devices: Vec<DeviceSpec>,
     /// Instead of timing, compare this device with `--device` (the reference, default
     /// cpu): depth predictions, one step's loss terms and gradients, and checkpoints
     /// carried across, from the same weights and batch; prints JSON (also to `--out`).
@@ -51,9 +55,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if let (Some(out), Some(data)) = (&args.out, &args.data) {
         crate::io::refuse_overwriting_inside(("--out", out), ("--data", data), &crate::data::DATASET_FILES)?;
     }
+    let specs = if args.devices.is_empty() { vec![args.device.spec] } else { args.devices.clone() };
     if let Some(case) = &args.child {
-        let device = args.device.spec.device()?;
-        println!("{}", serde_json::to_string(&run_case(case, args.iterations.max(1), args.data.as_deref(), &device)?).expect("serialises"));
+        let devices = specs.iter().map(|s| s.device()).collect::<Result<Vec<_>>>()?;
+        let result = run_case_on(case, args.iterations.max(1), args.data.as_deref(), &devices)?;
+        println!("{}", serde_json::to_string(&result).expect("serialises"));
         return Ok(());
     }
     if let Some(other) = args.compare_device {
@@ -70,18 +76,26 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         }
         return Ok(());
     }
-    let cases: Vec<String> = if args.cases.is_empty() { CASES.iter().map(|c| c.to_string()).collect() } else { args.cases.clone() };
+    // By default every case, the multi-device one where there are several devices.
+    let cases: Vec<String> = if args.cases.is_empty() {
+        CASES.iter().filter(|c| specs.len() > 1 || !c.ends_with("_multi")).map(|c| c.to_string()).collect()
+    } else {
+        args.cases.clone()
+    };
     // Checked before anything runs (a child's own error would say `--case`, nested).
     if let Some(bad) = cases.iter().find(|c| !CASES.contains(&c.as_str())) {
         return Err(Error::invalid("--cases", format!("unknown case {bad:?}; expected one of {}", CASES.join(", "))));
     }
-    eprintln!("device: {}", args.device.spec.open()?.1);
+    for spec in &specs {
+        eprintln!("device: {}", spec.open()?.1);
+    }
     let exe = std::env::current_exe().map_err(|e| Error::io("indoor-geonet", e))?;
     let mut results: Vec<BenchResult> = Vec::new();
     println!("{:<30} {:>10} {:>12} {:>10}", "case", "seconds", "samples/s", "peak MiB");
     for case in &cases {
         let mut child = std::process::Command::new(&exe);
-        child.args(["bench", "--iterations", &args.iterations.to_string(), "--device", &args.device.spec.to_string(), "--child", case]);
+        let devices: Vec<String> = specs.iter().map(|d| d.to_string()).collect();
+        child.args(["bench", "--iterations", &args.iterations.to_string(), "--devices", &devices.join(","), "--child", case]);
         if let Some(d) = &args.data {
             child.arg("--data").arg(d);
         }

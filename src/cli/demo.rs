@@ -40,6 +40,8 @@ pub struct DemoArgs {
     /// are); PoseNet alone is in `metrics.json` (`motion`).
     #[arg(long, default_value_t = crate::geometry::DEFAULT_SEARCH_ITERATIONS)]
     pub pose_refine: usize,
+    #[command(flatten)]
+    pub devices: super::shared::DevicesArg,
 }
 
 /// Runs `indoor-geonet demo`.
@@ -51,7 +53,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
         seeds: args.seeds,
-        overrides: args.overrides.clone(),
+        // `--devices` first, so that a later `--set devices=...` wins.
+        overrides: args.devices.as_override().into_iter().chain(args.overrides.iter().cloned()).collect(),
         pose_refine: args.pose_refine,
         progress: !args.quiet,
         ..Default::default()

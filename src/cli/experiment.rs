@@ -83,11 +83,14 @@ pub struct ExperimentArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    #[command(flatten)]
+    pub devices: super::shared::DevicesArg,
 }
 
-/// `--set` overrides with `--pose-encoder` and `--imagenet` first (a later `--set` wins).
-fn experiment_overrides(args: &ExperimentArgs) -> Vec<String> {
-    let mut out = Vec::new();
+/// `--set` overrides with `--devices`, `--pose-encoder` and `--imagenet` first (a later
+/// `--set` wins).
+pub(super) fn experiment_overrides(args: &ExperimentArgs) -> Vec<String> {
+    let mut out: Vec<String> = args.devices.as_override().into_iter().collect();
     if args.pose_encoder != crate::model::PoseEncoderKind::Geonet {
         out.push(format!("model.pose_encoder={}", args.pose_encoder));
     }

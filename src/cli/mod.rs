@@ -100,6 +100,25 @@ mod tests {
         super::Cli::command().debug_assert();
     }
 
+    /// `demo` and `experiment` take `--devices` as an override of every run's
+    /// configuration, before the user's own `--set`s.
+    #[test]
+    fn demo_and_experiment_train_over_the_devices_given() {
+        use super::{Cli, Command};
+        use clap::Parser;
+        let parse = |args: &[&str]| Cli::try_parse_from(std::iter::once("indoor-geonet").chain(args.iter().copied())).unwrap();
+        let Command::Demo(d) = parse(&["demo", "--devices", "cpu,wgpu:cpu"]).command else { panic!("demo") };
+        assert_eq!(d.devices.as_override().as_deref(), Some(r#"devices=["cpu", "wgpu:cpu"]"#));
+        let Command::Experiment(e) =
+            parse(&["experiment", "--train", "a", "--test", "b", "--out", "c", "--devices", "wgpu:0,wgpu:1", "--set", "seed=3"]).command
+        else {
+            panic!("experiment")
+        };
+        assert_eq!(super::experiment::experiment_overrides(&e), vec![r#"devices=["wgpu:0", "wgpu:1"]"#.to_string(), "seed=3".into()]);
+        let Command::Demo(d) = parse(&["demo"]).command else { panic!("demo") };
+        assert!(d.devices.as_override().is_none());
+    }
+
     /// `prepare` and `experiment` share their snippet options with their own defaults:
     /// the paper's 5 frames at stride 1, and the recipe's 3 frames at a measured stride.
     #[test]

@@ -15,6 +15,28 @@ pub struct DeviceArg {
     pub spec: DeviceSpec,
 }
 
+/// `--devices`: data-parallel training of every run over several devices (`demo`,
+/// `experiment`; `train` has its own, beside `--device`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct DevicesArg {
+    /// Train every run over several devices, e.g. `--devices wgpu:0,wgpu:1`: each batch
+    /// split over them, the first the main device (as `train --devices`; docs/training.md).
+    /// Default: the cpu device alone.
+    #[arg(id = "devices", long = "devices", value_delimiter = ',', value_name = "D1,D2,...")]
+    pub specs: Vec<DeviceSpec>,
+}
+
+impl DevicesArg {
+    /// The training-configuration override that sets them (`devices=["D1", ...]`), none
+    /// when not given.
+    pub fn as_override(&self) -> Option<String> {
+        (!self.specs.is_empty()).then(|| {
+            let quoted: Vec<String> = self.specs.iter().map(|d| format!("{:?}", d.to_string())).collect();
+            format!("devices=[{}]", quoted.join(", "))
+        })
+    }
+}
+
 /// `--precision`: the convolutions' number format at inference.
 #[derive(Debug, Clone, Copy, clap::Args)]
 pub struct PrecisionArg {
@@ -58,4 +80,20 @@ pub struct SnippetArgs {
     /// from the reference's. Needs every frame's pose (else the stride, with a warning).
     #[arg(id = "min_baseline", long = "min-baseline", value_name = "METRES")]
     pub min_baseline: Option<f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn devices_become_a_configuration_override() {
+        let none = DevicesArg { specs: Vec::new() };
+        assert_eq!(none.as_override(), None);
+        let two = DevicesArg { specs: vec![DeviceSpec::Cpu, DeviceSpec::WgpuCpu] };
+        let o = two.as_override().unwrap();
+        assert_eq!(o, r#"devices=["cpu", "wgpu:cpu"]"#);
+        let c = crate::train::TrainConfig::load(None, &[o]).unwrap();
+        assert_eq!(c.training_devices(), vec![DeviceSpec::Cpu, DeviceSpec::WgpuCpu]);
+    }
 }

@@ -28,8 +28,13 @@ pub struct TrainArgs {
     pub resume: bool,
     /// The device (overrides the configuration's `device`): cpu, wgpu, wgpu:N,
     /// wgpu:cpu, cuda:N.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "devices")]
     pub device: Option<crate::device::DeviceSpec>,
+    /// Data-parallel training over several devices, e.g. `--devices wgpu:0,wgpu:1`
+    /// (overrides the configuration's `devices`): each batch split over them, the first
+    /// the main device (docs/training.md).
+    #[arg(long, value_delimiter = ',', value_name = "D1,D2,...")]
+    pub devices: Option<Vec<crate::device::DeviceSpec>>,
     /// The convolutions' arithmetic (overrides the configuration's `precision`): f32,
     /// or bf16 mixed precision (cpu device only).
     #[arg(long, value_enum)]
@@ -44,6 +49,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let mut config = TrainConfig::load(args.config.as_deref(), &args.overrides)?;
     if let Some(device) = args.device {
         config.device = device;
+        config.devices.clear();
+    }
+    if let Some(devices) = &args.devices {
+        config.devices = devices.clone();
     }
     if let Some(precision) = args.precision {
         config.precision = precision;

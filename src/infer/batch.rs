@@ -53,6 +53,19 @@ impl SnippetBatch {
 }
 
 impl SnippetBatch {
+    /// The samples `samples` of this batch, moved to `device` (one device's part of a
+    /// batch split for data-parallel training).
+    pub fn part(&self, samples: std::ops::Range<usize>, device: &burn::tensor::Device) -> Self {
+        let (start, len) = (samples.start, samples.len());
+        let cut4 = |t: &Tensor<4>| t.clone().narrow(0, start, len).to_device(device);
+        Self {
+            frames: self.frames.iter().map(cut4).collect(),
+            intrinsics: self.intrinsics.clone().narrow(0, start, len).to_device(device),
+            depth_gt: self.depth_gt.as_ref().map(|d| d.iter().map(cut4).collect()),
+            intrinsics_host: self.intrinsics_host[samples].to_vec(),
+        }
+    }
+
     /// A loader batch on `device`; its ground-truth depth only `with_depth` (weakly
     /// supervised training and evaluation, not unsupervised training).
     pub fn from_batch(batch: &crate::data::Batch, with_depth: bool, device: &burn::tensor::Device) -> Self {

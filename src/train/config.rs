@@ -218,6 +218,12 @@ pub struct TrainConfig {
     /// The device to train on: `cpu` (burn's flex backend with this crate's kernels),
     /// `wgpu`, `wgpu:N`, `wgpu:cpu` or `cuda:N` (see [`crate::device::DeviceSpec`]).
     pub device: DeviceSpec,
+    /// Data-parallel training over several devices (e.g. `["wgpu:0", "wgpu:1"]`): each
+    /// batch split over them, the first the main device that holds the weights and the
+    /// optimiser (see [`TrainConfig::training_devices`]; docs/training.md). Empty (the
+    /// default): `device` alone.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub devices: Vec<DeviceSpec>,
     /// Worker threads for the tensor backend and data loading (0 = all cores).
     pub threads: usize,
     /// The convolutions' arithmetic: `f32`, or `bf16` mixed precision (products of
@@ -302,6 +308,7 @@ impl Default for TrainConfig {
             out_dir: PathBuf::from("runs/unsup"),
             seed: 0,
             device: DeviceSpec::Cpu,
+            devices: Vec::new(),
             threads: 0,
             precision: Precision::F32,
             batch_size: 4,
@@ -454,16 +461,46 @@ impl TrainConfig {
                 format!("must be 0 (off) to 30 degrees, the largest extra turn of a neighbour about each axis; found {}", self.rotate_deg),
             ));
         }
-        if self.precision == Precision::Bf16 && !self.device.is_cpu() {
+        let devices = self.training_devices();
+        if let Some((i, d)) = devices.iter().enumerate().find(|(i, d)| devices[..*i].contains(d)) {
+            return Err(Error::invalid(
+                "devices",
+                format!(
+                    "device {d} is listed twice (entries {} and {}): name each device once",
+                    devices.iter().position(|x| x == d).unwrap_or(0) + 1,
+                    i + 1
+                ),
+            ));
+        }
+        if devices.len() > 1 && self.batch_size < devices.len() {
+            return Err(Error::invalid(
+                "devices",
+                format!(
+                    "a batch of {} cannot be split over {} devices: batch_size must be at least the number of devices",
+                    self.batch_size,
+                    devices.len()
+                ),
+            ));
+        }
+        if devices.len() > 1 && self.precision == Precision::Bf16 {
+            return Err(Error::invalid("precision", "bf16 training runs on one cpu device: it cannot be combined with several devices"));
+        }
+        if self.precision == Precision::Bf16 && !devices[0].is_cpu() {
             return Err(Error::invalid(
                 "precision",
-                format!("bf16 training runs on the cpu device's kernels only; found device {}", self.device),
+                format!("bf16 training runs on the cpu device's kernels only; found device {}", devices[0]),
             ));
         }
         if !(0.0..1.0).contains(&self.optim.ema_decay) {
             return Err(Error::invalid("optim.ema_decay", format!("must be in [0, 1) (0 = off), found {}", self.optim.ema_decay)));
         }
         Ok(())
+    }
+
+    /// The devices a run trains on, the main device first: `devices` when given, else
+    /// `device` alone.
+    pub fn training_devices(&self) -> Vec<DeviceSpec> {
+        if self.devices.is_empty() { vec![self.device] } else { self.devices.clone() }
     }
 
     /// The loss configuration with lambda_W set by the mode.

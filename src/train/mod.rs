@@ -12,6 +12,7 @@ mod config;
 mod ema;
 mod log;
 mod metric_scale;
+mod multi_device;
 mod plots;
 pub mod run_state;
 mod setup;
@@ -23,6 +24,7 @@ pub use config::{LearningRates, LrSchedule, ModelOptions, OptimConfig, TrainConf
 pub use ema::WeightAverage;
 pub use log::RunLog;
 pub use metric_scale::{MetricRescale, rescale_to_recorded_depth};
+pub use multi_device::{multi_device_step, split_batch};
 pub use plots::write_run_plots;
 use setup::RunData;
 pub use step::{batch_losses, block_gradient_norms, gradient_sq_norm, intrinsics_at_scale, losses_of_prediction};
@@ -177,10 +179,18 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let mut model_config = setup::start_model_config(config)?;
     let data = setup::open_run_data(config, &model_config)?;
     let RunData { loader, val_loader, val_caps, constant_depth_m, mean_map_abs_rel, .. } = &data;
-    let (device, device_name) = config.device.open()?;
+    let specs = config.training_devices();
+    let (device, device_name) = specs[0].open()?;
     let (scoring, device) = (device.clone(), device.autodiff());
-    if invocation.progress || !config.device.is_cpu() {
+    if invocation.progress || !specs[0].is_cpu() || specs.len() > 1 {
         eprintln!("device: {device_name}");
+    }
+    // The other devices of data-parallel training, each opened (and named) up front.
+    let mut devices = vec![device.clone()];
+    for spec in &specs[1..] {
+        let (d, name) = spec.open()?;
+        eprintln!("device: {name}");
+        devices.push(d.autodiff());
     }
     setup::check_precision(config)?;
     device.seed(config.seed);
@@ -218,9 +228,16 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             let tb = SnippetBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
             let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
             let rates = config.optim.rates_at(position.step + 1, total_steps);
-            let (next, values) = crate::model::with_bf16_products(config.precision == Precision::Bf16, || {
-                optimisation_step(model, &mut optim, &tb, &loss_config, rates, position.step + 1, &ids)
-            })?;
+            let (next, values) = if devices.len() > 1 {
+                let parts = split_batch(batch.batch_size, devices.len())?;
+                let shares: Vec<f64> = parts.iter().map(|r| r.len() as f64 / batch.batch_size as f64).collect();
+                let split: Vec<SnippetBatch> = parts.iter().zip(&devices).map(|(r, d)| tb.part(r.clone(), d)).collect();
+                multi_device_step(model, &mut optim, &split, &devices, &shares, &loss_config, rates, position.step + 1, &ids)?
+            } else {
+                crate::model::with_bf16_products(config.precision == Precision::Bf16, || {
+                    optimisation_step(model, &mut optim, &tb, &loss_config, rates, position.step + 1, &ids)
+                })?
+            };
             model = next;
             if let Some(a) = average.as_mut() {
                 // The inference copy: it carries the batch-norm running statistics as
