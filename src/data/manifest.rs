@@ -85,12 +85,33 @@ impl Manifest {
     pub fn check_snippet(&self, root: &Path, seq: &str, id: &str) -> Result<()> {
         let p = SnippetPaths::new(root, seq, id);
         for path in [p.image, p.cam, p.depth, p.pose] {
-            let rel = format!("{seq}/{}", path.file_name().expect("a snippet file name").to_string_lossy());
-            if let Some(expected) = self.digests.get(&rel) {
-                check_file(&path, expected)?;
+            if self.lists(seq, &path) {
+                self.read_checked(seq, &path)?;
             }
         }
         Ok(())
+    }
+
+    /// The manifest's name of sequence `seq`'s file `path` (`<seq>/<file name>`).
+    fn relative(seq: &str, path: &Path) -> String {
+        format!("{seq}/{}", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())
+    }
+
+    /// Whether the manifest lists sequence `seq`'s file `path`.
+    pub fn lists(&self, seq: &str, path: &Path) -> bool {
+        self.digests.contains_key(&Self::relative(seq, path))
+    }
+
+    /// Reads sequence `seq`'s file `path` and checks the bytes read against the
+    /// manifest where it lists the file (an error naming it when they differ): the
+    /// loader decodes the very bytes it checked, so a file changed between a check and
+    /// a second read cannot slip through.
+    pub fn read_checked(&self, seq: &str, path: &Path) -> Result<Vec<u8>> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        if let Some(expected) = self.digests.get(&Self::relative(seq, path)) {
+            check_bytes(path, &bytes, expected)?;
+        }
+        Ok(bytes)
     }
 
     /// Checks every listed file under `root`; the first missing or changed one is an
@@ -108,7 +129,12 @@ impl Manifest {
 /// An error naming `path` where its contents' SHA-256 is not `expected`.
 fn check_file(path: &Path, expected: &str) -> Result<()> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let actual = sha256_hex(&bytes);
+    check_bytes(path, &bytes, expected)
+}
+
+/// An error naming `path` where the SHA-256 of `bytes`, read from it, is not `expected`.
+fn check_bytes(path: &Path, bytes: &[u8], expected: &str) -> Result<()> {
+    let actual = sha256_hex(bytes);
     if actual != expected {
         return Err(Error::format(
             path,
@@ -140,6 +166,15 @@ mod tests {
         let m = Manifest::read(root).unwrap().unwrap();
         assert_eq!((m.len(), m.verify(root).unwrap()), (2, 2));
         m.check_snippet(root, "seq", "000001").unwrap();
+        // The bytes checked are the bytes handed back; unlisted files are read unchecked.
+        assert_eq!(m.read_checked("seq", &root.join("seq/000001.png")).unwrap(), b"strip");
+        assert!(m.lists("seq", &root.join("seq/000001.png")) && !m.lists("seq", &root.join("seq/000001_depth.png")));
+        std::fs::write(root.join("seq/000001_depth.png"), b"unlisted").unwrap();
+        assert_eq!(m.read_checked("seq", &root.join("seq/000001_depth.png")).unwrap(), b"unlisted");
+        std::fs::write(root.join("seq/000001.png"), b"strip!").unwrap();
+        let e = m.read_checked("seq", &root.join("seq/000001.png")).unwrap_err().to_string();
+        assert!(e.contains("000001.png") && e.contains("damaged snippet file"), "{e}");
+        std::fs::write(root.join("seq/000001.png"), b"strip").unwrap();
         std::fs::write(root.join("seq/000001_cam.txt"), b"1 0 0\n0 1 0\n0 0 2\n").unwrap();
         let e = m.check_snippet(root, "seq", "000001").unwrap_err().to_string();
         assert!(e.contains("000001_cam.txt") && e.contains("damaged snippet file"), "{e}");

@@ -153,7 +153,12 @@ pub(crate) fn decode_depth(path: &Path, format: &DepthFormat) -> Result<DepthMap
 /// The non-blank, non-comment (`#`) lines of a text file with their 1-based numbers.
 pub(crate) fn read_text_lines(path: &Path) -> Result<Vec<(usize, String)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    Ok(text.lines().enumerate().map(|(i, l)| (i + 1, l.trim().to_string())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#')).collect())
+    Ok(text_lines(&text))
+}
+
+/// The non-blank, non-comment (`#`) lines of `text` with their 1-based numbers.
+pub(crate) fn text_lines(text: &str) -> Vec<(usize, String)> {
+    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim().to_string())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#')).collect()
 }
 
 /// Parses whitespace- or comma-separated finite numbers of line `line` of `path`.
@@ -218,9 +223,14 @@ pub(crate) fn keyed_numbers(path: &Path, key: &str, count: usize) -> Result<(usi
 /// either `fx fy cx cy` (the project's `calibration.txt`) or the 9 entries of K
 /// row-major (e.g. 7-Scenes' `camera-intrinsics.txt`, GeoNet's `_cam.txt`), in pixels.
 pub fn read_calibration(path: &Path) -> Result<Intrinsics> {
-    let lines = read_text_lines(path)?;
+    calibration_of_lines(path, &read_text_lines(path)?)
+}
+
+/// [`read_calibration`] of the lines ([`text_lines`]) of a file already read from
+/// `path` (which only labels errors).
+pub(crate) fn calibration_of_lines(path: &Path, lines: &[(usize, String)]) -> Result<Intrinsics> {
     let mut values = Vec::new();
-    for (n, text) in &lines {
+    for (n, text) in lines {
         values.extend(parse_numbers_at(text, path, *n)?);
     }
     let first = lines.first().map(|(n, _)| *n).unwrap_or(1);

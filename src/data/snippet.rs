@@ -21,10 +21,10 @@ use std::path::{Path, PathBuf};
 use nalgebra::Matrix4;
 
 use super::pose_text::{format_pose_line, parse_pose_line};
-use super::reader::read_text_lines;
+use super::reader::{calibration_of_lines, read_text_lines, text_lines};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
-use crate::io::{DepthMap, read_depth_png, read_rgb, write_atomic, write_depth_png, write_rgb};
+use crate::io::{DepthMap, read_depth_png_bytes, read_rgb_bytes, write_atomic, write_depth_png, write_rgb};
 
 /// Units per metre of the snippet depth strips of indoor data (millimetres: up to 65.535
 /// m), and of folders without `snippets.json`.
@@ -346,20 +346,32 @@ impl SnippetDataset {
     /// `_cam.txt` or `_pose.txt` line, a file that differs from the dataset's manifest.
     pub fn load(&self, index: usize) -> Result<Snippet> {
         let (seq, id) = &self.entries[index];
-        if let Some(manifest) = &self.manifest {
-            manifest.check_snippet(&self.root, seq, id)?;
-        }
         let paths = SnippetPaths::new(&self.root, seq, id);
+        // Each file read once: checked against the manifest (where the dataset has one
+        // and it lists the file), then decoded from the same bytes.
+        let read = |path: &Path| -> Result<Vec<u8>> {
+            match &self.manifest {
+                Some(m) => m.read_checked(seq, path),
+                None => std::fs::read(path).map_err(|e| Error::io(path, e)),
+            }
+        };
+        let text = |path: &Path| -> Result<Vec<(usize, String)>> {
+            let bytes = read(path)?;
+            let text = String::from_utf8(bytes).map_err(|_| Error::format(path, "not UTF-8 text"))?;
+            Ok(text_lines(&text))
+        };
+        // A file the manifest lists is expected even where it is missing (an error naming it).
+        let present = |path: &Path| path.is_file() || self.manifest.as_ref().is_some_and(|m| m.lists(seq, path));
         let n = self.snippet_len;
-        let strip = read_rgb(&paths.image)?;
+        let strip = read_rgb_bytes(&paths.image, read(&paths.image)?)?;
         if strip.width % n != 0 || strip.width == 0 {
             return Err(Error::format(&paths.image, format!("strip width {} is not a multiple of the snippet length {n}", strip.width)));
         }
         let (h, w) = (strip.height, strip.width / n);
-        let intrinsics = read_cam(&paths.cam)?;
-        let depth_m = if paths.depth.is_file() {
+        let intrinsics = calibration_of_lines(&paths.cam, &text(&paths.cam)?)?;
+        let depth_m = if present(&paths.depth) {
             let units = self.meta.as_ref().map_or(SNIPPET_DEPTH_UNITS_PER_M, |m| m.depth_units_per_m);
-            let d = read_depth_png(&paths.depth, units)?;
+            let d = read_depth_png_bytes(&paths.depth, read(&paths.depth)?, units)?;
             if (d.width, d.height) != (strip.width, strip.height) {
                 return Err(Error::format(
                     &paths.depth,
@@ -377,8 +389,8 @@ impl SnippetDataset {
         } else {
             None
         };
-        let poses = if paths.pose.is_file() {
-            let lines = read_text_lines(&paths.pose)?;
+        let poses = if present(&paths.pose) {
+            let lines = text(&paths.pose)?;
             if lines.len() != n {
                 return Err(Error::format(&paths.pose, format!("expected {n} poses (one per frame), found {}", lines.len())));
             }

@@ -90,8 +90,14 @@ pub fn check_units_per_m(option: &str, units_per_m: f64) -> Result<()> {
 /// (no depth). An incomplete or damaged PNG is an error naming the file. Commands whose option is not `--depth-scale` check it first with
 /// [`check_units_per_m`].
 pub fn read_depth_png(path: &Path, units_per_m: f64) -> Result<DepthMap> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    read_depth_png_bytes(path, bytes, units_per_m)
+}
+
+/// [`read_depth_png`] of bytes already read from `path` (which only labels errors).
+pub fn read_depth_png_bytes(path: &Path, bytes: Vec<u8>, units_per_m: f64) -> Result<DepthMap> {
     check_units_per_m("--depth-scale", units_per_m)?;
-    let img = match super::image::decode_complete(path)? {
+    let img = match super::image::decode_complete_bytes(path, bytes)? {
         image::DynamicImage::ImageLuma16(g) => g,
         other => {
             return Err(Error::format(path, format!("expected a 16-bit single-channel PNG depth map, found {:?}", other.color())));

@@ -36,7 +36,14 @@ fn planar_to_rgb8(planar: &[f32], n: usize) -> Vec<u8> {
 /// A JPEG or PNG that is incomplete or damaged (cut short, a failed chunk CRC) is an
 /// error naming the file ([`super::check_complete_image`]), not a partly grey image.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
-    let img = decode_complete(path)?.into_rgb8();
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    read_rgb_bytes(path, bytes)
+}
+
+/// [`read_rgb`] of bytes already read from `path` (which only labels errors): a caller
+/// that checks a file's digest decodes the very bytes it checked.
+pub fn read_rgb_bytes(path: &Path, bytes: Vec<u8>) -> Result<RgbImage> {
+    let img = decode_complete_bytes(path, bytes)?.into_rgb8();
     let (width, height) = (img.width() as usize, img.height() as usize);
     let n = width * height;
     let mut data = vec![0f32; 3 * n];
@@ -48,10 +55,9 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     Ok(RgbImage { width, height, data })
 }
 
-/// Reads and decodes the image at `path` once its bytes have passed
-/// [`super::check_complete_image`].
-pub(crate) fn decode_complete(path: &Path) -> Result<image::DynamicImage> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+/// Decodes an image's bytes, read from `path` (which only labels errors), once they have
+/// passed [`super::check_complete_image`].
+pub(crate) fn decode_complete_bytes(path: &Path, bytes: Vec<u8>) -> Result<image::DynamicImage> {
     super::check_complete_image(path, &bytes)?;
     image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()

@@ -23,11 +23,11 @@ pub use atomic::{remove_stale_temporaries, write_atomic};
 pub use colormap::{ColourMap, colour_range, colourize_depth};
 pub use complete::check_complete_image;
 pub use depth::{
-    DEPTH_PNG_MAX_UNITS, DepthMap, check_units_per_m, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_npy_f32,
-    write_depth_npy, write_depth_png, write_npy_f32,
+    DEPTH_PNG_MAX_UNITS, DepthMap, check_units_per_m, is_valid_depth, read_depth, read_depth_npy, read_depth_png, read_depth_png_bytes,
+    read_npy_f32, write_depth_npy, write_depth_png, write_npy_f32,
 };
 pub use digest::sha256_hex;
-pub use image::{RgbImage, read_rgb, write_gray, write_png_bytes, write_rgb};
+pub use image::{RgbImage, read_rgb, read_rgb_bytes, write_gray, write_png_bytes, write_rgb};
 pub use listing::list_files;
 pub use plot::{
     Chart, Series, Stroke, draw_column_titles, render_rgb, render_svg, smoothed, smoothing_window, svg_texts, write_chart, write_charts,
