@@ -119,31 +119,46 @@ pub fn optimisation_step(
     batch_ids: &str,
 ) -> Result<(crate::model::GeoNetModel, StepValues)> {
     let terms = batch_losses(&model, batch, loss);
-    let values: Vec<f64> = Tensor::cat(
-        vec![
-            terms.total.clone(),
-            terms.photometric.clone(),
-            terms.smoothness.clone(),
-            terms.consistency.clone(),
-            terms.supervision.clone(),
-        ],
-        0,
-    )
-    .into_data()
-    .try_into_vec_as::<f64>()
-    .expect("float data");
-    // Name the individual term that failed first; the total only when none did.
-    if let Some(bad) = (1..5).chain([0]).find(|&i| !values[i].is_finite()) {
-        return Err(Error::Diverged {
-            step,
-            message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], values[bad]),
-        });
-    }
+    let values = term_values(&terms);
+    check_terms(&values, step, batch_ids)?;
     let mut raw = terms.total.backward();
     // Each network's gradients on their own, so that each can take its own rate (Adam's
     // moments are per parameter either way).
     let pose_grads = GradientsParams::from_module(&mut raw, &model.pose);
     let depth_grads = GradientsParams::from_module(&mut raw, &model.depth);
+    apply_gradients(model, optim, (depth_grads, pose_grads), lr, values, step, batch_ids)
+}
+
+/// A step's five loss terms read back, in [`TERM_NAMES`]' order.
+fn term_values(terms: &crate::loss::LossTerms) -> [f64; 5] {
+    let all = [&terms.total, &terms.photometric, &terms.smoothness, &terms.consistency, &terms.supervision];
+    let values: Vec<f64> = Tensor::cat(all.map(|t| t.clone()).to_vec(), 0).into_data().try_into_vec_as::<f64>().expect("float data");
+    values.try_into().expect("5 terms")
+}
+
+/// [`Error::Diverged`] naming the first non-finite term (the total only when no single
+/// term is) of step `step` on batch `batch_ids`.
+fn check_terms(values: &[f64; 5], step: u64, batch_ids: &str) -> Result<()> {
+    match (1..5).chain([0]).find(|&i| !values[i].is_finite()) {
+        Some(bad) => Err(Error::Diverged {
+            step,
+            message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], values[bad]),
+        }),
+        None => Ok(()),
+    }
+}
+
+/// The end of every step: the gradient norms (DepthNet's encoder and decoder, PoseNet),
+/// [`Error::Diverged`] where one is non-finite, then Adam on each network at its rate.
+fn apply_gradients(
+    model: GeoNetModel,
+    optim: &mut burn::optim::ModuleOptimizer,
+    (depth_grads, pose_grads): (GradientsParams, GradientsParams),
+    lr: LearningRates,
+    terms: [f64; 5],
+    step: u64,
+    batch_ids: &str,
+) -> Result<(GeoNetModel, StepValues)> {
     let [encoder, decoder, _] = block_gradient_norms(&model, &depth_grads);
     let blocks = [encoder, decoder, gradient_sq_norm(&model.pose, &pose_grads).sqrt()];
     let grad_sq: f64 = blocks.iter().map(|g| g * g).sum();
@@ -155,7 +170,7 @@ pub fn optimisation_step(
     }
     let model = optim.step(lr.depth, model, depth_grads);
     let model = if lr.pose > 0.0 { optim.step(lr.pose, model, pose_grads) } else { model };
-    Ok((model, StepValues { terms: values.try_into().expect("5 terms"), grad_norm: grad_sq.sqrt(), block_grad_norms: blocks }))
+    Ok((model, StepValues { terms, grad_norm: grad_sq.sqrt(), block_grad_norms: blocks }))
 }
 
 /// The depth range validation scores: `val_max_depth_m`, else the dataset's recorded

@@ -31,7 +31,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, MultiGradientsParams};
 use burn::tensor::{Device, Tensor};
 
-use super::{LearningRates, StepValues, TERM_NAMES, batch_losses, block_gradient_norms, gradient_sq_norm};
+use super::{LearningRates, StepValues, apply_gradients, batch_losses, check_terms, term_values};
 use crate::error::{Error, Result};
 use crate::infer::SnippetBatch;
 use crate::loss::LossConfig;
@@ -70,23 +70,11 @@ struct PartResult {
 /// Forward and backward of `replica` on its part, the loss weighted by `share`.
 fn part_gradients(replica: &GeoNetModel, part: &SnippetBatch, loss: &LossConfig, share: f64) -> PartResult {
     let terms = batch_losses(replica, part, loss);
-    let values: Vec<f64> = Tensor::cat(
-        vec![
-            terms.total.clone(),
-            terms.photometric.clone(),
-            terms.smoothness.clone(),
-            terms.consistency.clone(),
-            terms.supervision.clone(),
-        ],
-        0,
-    )
-    .into_data()
-    .try_into_vec_as::<f64>()
-    .expect("float data");
+    let values = term_values(&terms);
     let mut raw = terms.total.mul_scalar(share).backward();
     let pose = GradientsParams::from_module(&mut raw, &replica.pose);
     let depth = GradientsParams::from_module(&mut raw, &replica.depth);
-    PartResult { depth, pose, terms: values.try_into().expect("5 terms") }
+    PartResult { depth, pose, terms: values }
 }
 
 /// Gathers every trainable parameter's gradients of `module` from all devices (summed
@@ -178,27 +166,11 @@ pub fn multi_device_step(
     step: u64,
     batch_ids: &str,
 ) -> Result<(GeoNetModel, StepValues)> {
-    let Gathered { depth: depth_grads, pose: pose_grads, terms } = gathered_gradients(&model, parts, devices, shares, loss)?;
-    if let Some(bad) = (1..5).chain([0]).find(|&i| !terms[i].is_finite()) {
-        return Err(Error::Diverged {
-            step,
-            message: format!("the {} loss is {} on batch [{batch_ids}]; weights left as they were", TERM_NAMES[bad], terms[bad]),
-        });
-    }
-    let [encoder, decoder, _] = block_gradient_norms(&model, &depth_grads);
-    let blocks = [encoder, decoder, gradient_sq_norm(&model.pose, &pose_grads).sqrt()];
-    let grad_sq: f64 = blocks.iter().map(|g| g * g).sum();
-    if !grad_sq.is_finite() {
-        return Err(Error::Diverged {
-            step,
-            message: format!("a gradient is non-finite on batch [{batch_ids}]; weights left as they were"),
-        });
-    }
-    let model = optim.step(lr.depth, model, depth_grads);
-    let model = if lr.pose > 0.0 { optim.step(lr.pose, model, pose_grads) } else { model };
+    let Gathered { depth, pose, terms } = gathered_gradients(&model, parts, devices, shares, loss)?;
+    check_terms(&terms, step, batch_ids)?;
+    let (model, values) = apply_gradients(model, optim, (depth, pose), lr, terms, step, batch_ids)?;
     // Back onto the main device whatever the replicas moved (the running statistics).
-    let model = model.fork(&devices[0]);
-    Ok((model, StepValues { terms, grad_norm: grad_sq.sqrt(), block_grad_norms: blocks }))
+    Ok((model.fork(&devices[0]), values))
 }
 
 #[cfg(test)]
