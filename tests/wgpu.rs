@@ -176,6 +176,15 @@ fn training_over_two_devices_resumes_on_one_and_the_reverse() {
     let log = train(&run, &["--device", "cpu"], 4, true);
     assert!(log.contains("trained 4 steps"), "{log}");
     assert_eq!(steps_logged(&run), vec![1, 2, 3, 4]);
+    // The two-device steps record their split (a batch of 3: 2 and 1), the one-device ones none.
+    let parts: Vec<serde_json::Value> = std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "train")
+        .map(|v| v["device_parts"].clone())
+        .collect();
+    assert_eq!(parts, vec![serde_json::json!([2, 1]), serde_json::json!([2, 1]), serde_json::Value::Null, serde_json::Value::Null]);
     let run = dir.path().join("one_then_two");
     train(&run, &["--device", "cpu"], 2, false);
     let log = train(&run, &["--devices", &both], 4, true);

@@ -243,8 +243,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             let tb = SnippetBatch::from_batch(&batch, config.mode == TrainMode::Wsup, &device);
             let ids = batch.ids.iter().map(|(s, i)| format!("{s}/{i}")).collect::<Vec<_>>().join(", ");
             let rates = config.optim.rates_at(position.step + 1, total_steps);
+            let mut part_sizes = Vec::new();
             let (next, values) = if devices.len() > 1 {
                 let parts = split_batch(batch.batch_size, devices.len())?;
+                part_sizes = parts.iter().map(|r| r.len()).collect();
                 let shares: Vec<f64> = parts.iter().map(|r| r.len() as f64 / batch.batch_size as f64).collect();
                 let split: Vec<SnippetBatch> = parts.iter().zip(&devices).map(|(r, d)| tb.part(r.clone(), d)).collect();
                 multi_device_step(model, &mut optim, &split, &devices, &shares, &loss_config, rates, position.step + 1, &ids)?
@@ -269,7 +271,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
 
             if position.step.is_multiple_of(config.log_every) || position.step == total_steps {
                 let rate = samples_since as f64 / since.elapsed().as_secs_f64().max(1e-9);
-                log.write(&json!({
+                let mut line = json!({
                     "kind": "train", "step": position.step, "epoch": epoch + 1,
                     "lr": config.optim.lr_at(position.step, total_steps),
                     "total": values[0], "photometric": values[1], "smoothness": values[2],
@@ -278,7 +280,12 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                     "grad_norm_depth_decoder": block_norms[1], "grad_norm_pose": block_norms[2],
                     "samples_per_s": rate,
                     "elapsed_s": started.elapsed().as_secs_f64(),
-                }))?;
+                });
+                if !part_sizes.is_empty() {
+                    // Data-parallel: the samples of this step's batch on each device.
+                    line["device_parts"] = json!(part_sizes);
+                }
+                log.write(&line)?;
                 if let Some(bar) = &bar {
                     bar.set_message(format!(
                         "epoch {} loss {:.4} (P {:.4} D {:.4} C {:.4} W {:.4}) {:.2} samples/s",
