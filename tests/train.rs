@@ -206,3 +206,17 @@ fn several_devices_are_checked_before_training() {
     let out = common::run_args_ok(&["train", "--print-config"]);
     assert!(!out.contains("devices"), "one device: no list: {out}");
 }
+
+/// A device of `--devices` this build lacks is refused at start, named as one of
+/// `devices`, before any step.
+#[cfg(not(feature = "wgpu"))]
+#[test]
+fn a_device_this_build_lacks_is_refused_naming_devices() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::tiny_dataset(dir.path(), 12);
+    let mut config = common::fast_config(&data, &dir.path().join("run"), 2);
+    config.devices = vec![indoor_geonet::device::DeviceSpec::Cpu, indoor_geonet::device::DeviceSpec::WgpuCpu];
+    let e = train(&config, &TrainInvocation::default()).unwrap_err().to_string();
+    assert!(e.contains("invalid devices: wgpu:cpu: this build has no wgpu backend"), "{e}");
+    assert!(!dir.path().join("run/model.safetensors").exists());
+}

@@ -195,7 +195,14 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     let data = setup::open_run_data(config, &model_config)?;
     let RunData { loader, val_loader, val_caps, constant_depth_m, mean_map_abs_rel, .. } = &data;
     let specs = config.training_devices();
-    let (device, device_name) = specs[0].open()?;
+    // A device of `devices` that cannot be opened is named as one of `devices`.
+    let open = |spec: crate::device::DeviceSpec| {
+        spec.open().map_err(|e| match e {
+            Error::Invalid { message, .. } if !config.devices.is_empty() => Error::Invalid { field: "devices".into(), message },
+            other => other,
+        })
+    };
+    let (device, device_name) = open(specs[0])?;
     let (scoring, device) = (device.clone(), device.autodiff());
     if invocation.progress || !specs[0].is_cpu() || specs.len() > 1 {
         eprintln!("device: {device_name}");
@@ -203,7 +210,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
     // The other devices of data-parallel training, each opened (and named) up front.
     let mut devices = vec![device.clone()];
     for spec in &specs[1..] {
-        let (d, name) = spec.open()?;
+        let (d, name) = open(*spec)?;
         eprintln!("device: {name}");
         devices.push(d.autodiff());
     }
