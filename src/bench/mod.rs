@@ -117,6 +117,29 @@ fn time(iterations: usize, mut f: impl FnMut()) -> f64 {
     t[t.len() / 2]
 }
 
+/// Times `iterations` training steps (after one warm-up) from `model`, each `step`
+/// taking the model and returning the next; a failure is returned after the timing (the
+/// step after it restarts from the model it failed on; the last failure is the one kept).
+fn time_steps(
+    iterations: usize,
+    model: crate::model::GeoNetModel,
+    mut step: impl FnMut(crate::model::GeoNetModel) -> Result<crate::model::GeoNetModel>,
+) -> Result<f64> {
+    let mut model = Some(model);
+    let mut failure = None;
+    let s = time(iterations, || {
+        let m = model.take().expect("model");
+        match step(m.clone()) {
+            Ok(next) => model = Some(next),
+            Err(e) => {
+                failure = Some(e);
+                model = Some(m);
+            }
+        }
+    });
+    failure.map_or(Ok(s), Err)
+}
+
 fn snippet_batch(n: usize, b: usize, h: usize, w: usize, device: &Device) -> SnippetBatch {
     let frames: Vec<f32> = (0..b * n * 3 * h * w).map(|i| ((i * 2654435761usize) % 1000) as f32 / 500.0 - 1.0).collect();
     let k = vec![Intrinsics::new(0.58 * w as f64, 1.92 * h as f64, w as f64 / 2.0, h as f64 / 2.0); b];
@@ -253,38 +276,15 @@ pub fn run_case_on(case: &str, iterations: usize, data: Option<&Path>, devices: 
             }
             let ad: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
             let config = case_model(case);
-            let mut model = Some(config.init(&ad[0]));
-            let mut optim = adam_for_bench();
             let batch = snippet_batch(config.snippet_len, 4, h, w, &ad[0]);
             let ranges = crate::train::split_batch(4, ad.len())?;
             let shares: Vec<f64> = ranges.iter().map(|r| r.len() as f64 / 4.0).collect();
-            let loss = case_loss(case);
-            let mut failure = None;
-            let s = time(iterations, || {
-                let m = model.take().expect("model");
+            let (loss, rates, mut optim) = (case_loss(case), LearningRates::uniform(2e-4), adam_for_bench());
+            let s = time_steps(iterations, config.init(&ad[0]), |m| {
                 // The split is part of the step (as in `train`).
                 let parts: Vec<SnippetBatch> = ranges.iter().zip(&ad).map(|(r, d)| batch.part(r.clone(), d)).collect();
-                match crate::train::multi_device_step(
-                    m.clone(),
-                    &mut optim,
-                    &parts,
-                    &ad,
-                    &shares,
-                    &loss,
-                    LearningRates::uniform(2e-4),
-                    1,
-                    "bench",
-                ) {
-                    Ok((next, _)) => model = Some(next),
-                    Err(e) => {
-                        failure = Some(e);
-                        model = Some(m);
-                    }
-                }
-            });
-            if let Some(e) = failure {
-                return Err(e);
-            }
+                crate::train::multi_device_step(m, &mut optim, &parts, &ad, &shares, &loss, rates, 1, "bench").map(|(next, _)| next)
+            })?;
             (s, 4)
         }
         _ if case.starts_with("train_step_") && CASES.contains(&case) => {
@@ -298,26 +298,12 @@ pub fn run_case_on(case: &str, iterations: usize, data: Option<&Path>, devices: 
             }
             let ad = device.clone().autodiff();
             let config = case_model(case);
-            let n = config.snippet_len;
-            let mut model = Some(config.init(&ad));
-            let mut optim = adam_for_bench();
-            let batch = snippet_batch(n, 4, h, w, &ad);
-            let loss = case_loss(case);
-            let mut failure = None;
-            let s = time(iterations, || {
-                let m = model.take().expect("model");
-                let step = || optimisation_step(m.clone(), &mut optim, &batch, &loss, LearningRates::uniform(2e-4), 1, "bench");
-                match crate::model::with_bf16_products(bf16, step) {
-                    Ok((next, _)) => model = Some(next),
-                    Err(e) => {
-                        failure = Some(e);
-                        model = Some(m);
-                    }
-                }
-            });
-            if let Some(e) = failure {
-                return Err(e);
-            }
+            let batch = snippet_batch(config.snippet_len, 4, h, w, &ad);
+            let (loss, rates, mut optim) = (case_loss(case), LearningRates::uniform(2e-4), adam_for_bench());
+            let s = time_steps(iterations, config.init(&ad), |m| {
+                crate::model::with_bf16_products(bf16, || optimisation_step(m, &mut optim, &batch, &loss, rates, 1, "bench"))
+                    .map(|(next, _)| next)
+            })?;
             (s, 4)
         }
         "adam_step_resnet50_n5" => {
