@@ -43,15 +43,36 @@ impl PoseDefect {
     pub fn to_error(&self) -> Error {
         Error::format_at(&self.path, self.line, format!("{}: a bad frame", self.message))
     }
+
+    /// The error of a strict reader, for which a damaged pose is malformed input
+    /// (`FILE:LINE: ...`).
+    pub(crate) fn into_format_error(self) -> Error {
+        Error::format_at(&self.path, self.line, self.message)
+    }
 }
 
 /// A pose as read from its line: usable, or damaged.
 pub type ReadPose = std::result::Result<Matrix4<f64>, PoseDefect>;
 
-/// The tokens of a pose line (split on whitespace and commas): their count, and their
-/// values or what is wrong with the first that is not a finite number.
+/// A frame's two pose fields from what its reader read: the pose where it is usable,
+/// the defect where it is damaged, neither where the recording has no pose for it.
+pub(crate) fn pose_fields(pose: Option<ReadPose>) -> (Option<Matrix4<f64>>, Option<PoseDefect>) {
+    match pose {
+        None => (None, None),
+        Some(Ok(m)) => (Some(m), None),
+        Some(Err(d)) => (None, Some(d)),
+    }
+}
+
+/// The tokens of a pose line: split on whitespace and commas.
+pub(crate) fn pose_tokens(text: &str) -> impl Iterator<Item = &str> {
+    text.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty())
+}
+
+/// The tokens of a pose line ([`pose_tokens`]): their count, and their values or what
+/// is wrong with the first that is not a finite number.
 pub(crate) fn pose_numbers(text: &str) -> (usize, std::result::Result<Vec<f64>, String>) {
-    let tokens: Vec<&str> = text.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()).collect();
+    let tokens: Vec<&str> = pose_tokens(text).collect();
     let values = tokens
         .iter()
         .map(|s| match s.parse::<f64>() {
@@ -74,7 +95,7 @@ pub fn read_tum_pose_line(text: &str, path: &Path, line: usize) -> Result<(f64, 
     if count != 8 {
         return Err(Error::format_at(path, line, format!("expected 8 numbers \"timestamp tx ty tz qx qy qz qw\", found {count}")));
     }
-    let first = text.split(|c: char| c.is_whitespace() || c == ',').find(|s| !s.is_empty()).unwrap_or_default();
+    let first = pose_tokens(text).next().unwrap_or_default();
     let t = first
         .parse::<f64>()
         .ok()
@@ -95,7 +116,7 @@ pub fn read_tum_pose_line(text: &str, path: &Path, line: usize) -> Result<(f64, 
 /// error too. `path` and `line` (1-based) only label errors.
 pub fn parse_pose_line(text: &str, path: &Path, line: usize) -> Result<(f64, Matrix4<f64>)> {
     let (t, pose) = read_tum_pose_line(text, path, line)?;
-    Ok((t, pose.map_err(|d| Error::format_at(&d.path, d.line, d.message))?))
+    Ok((t, pose.map_err(PoseDefect::into_format_error)?))
 }
 
 /// Reads a row-major pose of `count` numbers on one line (12: the 3x4 `[R | t]` of

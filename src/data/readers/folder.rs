@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::data::pose_text::{ReadPose, pose_numbers, read_matrix_pose_line, read_tum_pose_line};
+use crate::data::pose_text::{ReadPose, pose_fields, pose_tokens, read_matrix_pose_line, read_tum_pose_line};
 use crate::data::reader::{
     DepthFormat, FrameEntry, Sequence, SequenceReader, read_calibration, read_text_lines, require_dir, sequence_name,
 };
@@ -107,13 +107,8 @@ impl FolderReader {
                     Some(p) => (p[i].0.unwrap_or(i as f64 / options.fps), Some(p[i].1.clone())),
                     None => (i as f64 / options.fps, None),
                 };
-                FrameEntry {
-                    timestamp_s: t,
-                    rgb_path,
-                    depth_path,
-                    world_from_cam: pose.clone().and_then(|p| p.ok()),
-                    pose_defect: pose.and_then(|p| p.err()),
-                }
+                let (world_from_cam, pose_defect) = pose_fields(pose);
+                FrameEntry { timestamp_s: t, rgb_path, depth_path, world_from_cam, pose_defect }
             })
             .collect();
         Ok(Self {
@@ -140,7 +135,7 @@ fn read_poses_file(path: &Path, expected: usize) -> Result<Vec<(Option<f64>, Rea
     let lines = read_text_lines(path)?;
     let mut out = Vec::with_capacity(lines.len());
     for (n, text) in &lines {
-        let (count, _) = pose_numbers(text);
+        let count = pose_tokens(text).count();
         let pose = match count {
             8 => {
                 let (t, pose) = read_tum_pose_line(text, path, *n)?;

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Matrix4;
 
-use crate::data::pose_text::{ReadPose, read_matrix_pose_line};
+use crate::data::pose_text::{PoseDefect, ReadPose, pose_fields, read_matrix_pose_line};
 use crate::data::reader::{DepthFormat, FrameEntry, Sequence, SequenceReader, keyed_numbers, whitespace_numbers};
 use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
@@ -31,7 +31,7 @@ pub struct KittiOdometryReader {
 /// Errors name the line: another count of numbers, a non-finite entry, a rotation that
 /// is not orthonormal (see [`read_matrix_pose_line`], which tells the last two apart).
 pub fn parse_kitti_pose(text: &str, path: &Path, line: usize) -> Result<Matrix4<f64>> {
-    read_matrix_pose_line(text, 12, path, line)?.map_err(|d| Error::format_at(&d.path, d.line, d.message))
+    read_matrix_pose_line(text, 12, path, line)?.map_err(PoseDefect::into_format_error)
 }
 
 /// A KITTI pose line: the top 3x4 `[R|t]` of `m`, row-major, 12 numbers in `%.9e`
@@ -121,14 +121,8 @@ impl KittiOdometryReader {
             .iter()
             .enumerate()
             .map(|(i, &t)| {
-                let pose = poses.as_ref().map(|p| p[i].clone().map(|m| m * cam0_from_cam2));
-                FrameEntry {
-                    timestamp_s: t,
-                    rgb_path: image(i),
-                    depth_path: None,
-                    world_from_cam: pose.clone().and_then(|p| p.ok()),
-                    pose_defect: pose.and_then(|p| p.err()),
-                }
+                let (world_from_cam, pose_defect) = pose_fields(poses.as_ref().map(|p| p[i].clone().map(|m| m * cam0_from_cam2)));
+                FrameEntry { timestamp_s: t, rgb_path: image(i), depth_path: None, world_from_cam, pose_defect }
             })
             .collect();
         Ok(Self {

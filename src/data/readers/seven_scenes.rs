@@ -28,7 +28,7 @@ use std::path::Path;
 
 use nalgebra::Matrix4;
 
-use crate::data::pose_text::{PoseDefect, pose_numbers, rigid_from_rows};
+use crate::data::pose_text::{PoseDefect, pose_fields, pose_numbers, rigid_from_rows};
 use crate::data::reader::{
     DepthFormat, Frame, FrameEntry, Sequence, SequenceReader, decode_listed_frame, image_header_size, read_calibration, read_text_lines,
     require_dir, sequence_name,
@@ -72,12 +72,12 @@ impl SevenScenesReader {
             let stem = format!("frame-{}", &file["frame-".len()..file.find('.').unwrap_or(file.len())]);
             let depth = dir.join(format!("{stem}.depth.png"));
             let pose = dir.join(format!("{stem}.pose.txt"));
-            let (world_from_cam, pose_defect) = match pose.exists().then(|| read_pose_matrix(&pose)) {
-                None => (None, None),
-                Some(Ok(m)) => (Some(m), None),
-                Some(Err(Error::Format { path, line, message })) => (None, Some(PoseDefect::at(&path, line.unwrap_or(1), message))),
-                Some(Err(e)) => (None, Some(PoseDefect::at(&pose, 1, e.to_string()))),
-            };
+            let (world_from_cam, pose_defect) = pose_fields(pose.exists().then(|| {
+                read_pose_matrix(&pose).map_err(|e| match e {
+                    Error::Format { path, line, message } => PoseDefect::at(&path, line.unwrap_or(1), message),
+                    e => PoseDefect::at(&pose, 1, e.to_string()),
+                })
+            }));
             let entry = FrameEntry {
                 timestamp_s: index as f64 / SEVEN_SCENES_FPS,
                 rgb_path: entry.path(),

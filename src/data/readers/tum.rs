@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, UnitQuaternion, Vector3};
 
-use crate::data::pose_text::{ReadPose, pose_matrix, read_tum_pose_line};
+use crate::data::pose_text::{ReadPose, pose_fields, pose_matrix, read_tum_pose_line};
 use crate::data::reader::{
     DepthFormat, FrameEntry, Sequence, SequenceReader, nearest_in_time, parse_numbers_at, read_calibration, read_text_lines, require_dir,
     sequence_name,
@@ -86,14 +86,9 @@ impl TumReader {
         let mut frames: Vec<FrameEntry> = rgb
             .into_iter()
             .map(|(t, path)| {
-                let pose = interpolate_pose(&poses, t);
-                FrameEntry {
-                    timestamp_s: t,
-                    rgb_path: path,
-                    depth_path: nearest(&depth, t, |d| d.0).map(|i| depth[i].1.clone()),
-                    world_from_cam: pose.clone().and_then(|p| p.ok()),
-                    pose_defect: pose.and_then(|p| p.err()),
-                }
+                let (world_from_cam, pose_defect) = pose_fields(interpolate_pose(&poses, t));
+                let depth_path = nearest(&depth, t, |d| d.0).map(|i| depth[i].1.clone());
+                FrameEntry { timestamp_s: t, rgb_path: path, depth_path, world_from_cam, pose_defect }
             })
             .collect();
         frames.sort_by(|a, b| a.timestamp_s.total_cmp(&b.timestamp_s));
