@@ -19,6 +19,15 @@ fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
+/// `prepare`'s arguments for `input` into `out` as 3-frame snippets at 24x32, every
+/// snippet in the training split, then `extra`.
+fn small_prepare_args(input: &Path, out: &Path, extra: &[&str]) -> Vec<String> {
+    let mut args = vec!["prepare", "--input", p(input), "--out", p(out), "--snippet-len", "3"];
+    args.extend(["--height", "24", "--width", "32", "--val-fraction", "0"]);
+    args.extend(extra);
+    args.into_iter().map(String::from).collect()
+}
+
 /// Renders a tiny synthetic sequence with the CLI.
 fn synth(out: &Path, scene: &str, seed: u64, frames: usize) {
     common::run_args_ok(&[
@@ -615,21 +624,7 @@ fn prepare_skips_bad_frames_with_a_warning() {
     write_rgb(&files[8], &vec![0.5; 3 * 32 * 20], 32, 20).unwrap(); // another size
     let out = dir.path().join("out");
     // Nothing is left to train on: an error (status 2) after the warnings, not a success.
-    let log = common::run_args_err(&[
-        "prepare",
-        "--input",
-        p(&src),
-        "--out",
-        p(&out),
-        "--snippet-len",
-        "3",
-        "--height",
-        "24",
-        "--width",
-        "32",
-        "--val-fraction",
-        "0",
-    ]);
+    let log = common::run_args_err(&small_prepare_args(&src, &out, &[]));
     assert!(log.contains("prepared no snippet") && log.contains("of 8 candidate snippets none was kept"), "{log}");
     assert!(!out.join("snippets.json").exists(), "a folder this run made keeps no metadata that would refuse a retry");
     assert!(
@@ -1083,25 +1078,7 @@ fn a_cut_jpeg_and_a_nan_pose_are_named_and_counted_as_bad_frames() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     std::fs::write(seq.join("frame-000003.pose.txt"), "nan 0 0 0\n0 1 0 0\n0 0 1 0.03\n0 0 0 1\n").unwrap();
     let out = dir.path().join("out");
-    let log = common::run_args_ok(&[
-        "prepare",
-        "--input",
-        p(&seq),
-        "--format",
-        "7scenes",
-        "--out",
-        p(&out),
-        "--snippet-len",
-        "3",
-        "--stride",
-        "1",
-        "--height",
-        "24",
-        "--width",
-        "32",
-        "--val-fraction",
-        "0",
-    ]);
+    let log = common::run_args_ok(&small_prepare_args(&seq, &out, &["--format", "7scenes", "--stride", "1"]));
     assert!(log.contains("frame-000006.color.jpg") && log.contains("incomplete or corrupt JPEG"), "{log}");
     assert!(log.contains("frame-000003.pose.txt:1") && log.contains("non-finite"), "{log}");
     // 10 snippets of 12 frames; frames 3 and 6 are each in 3 of them (references 2-4, 5-7).
@@ -1111,10 +1088,7 @@ fn a_cut_jpeg_and_a_nan_pose_are_named_and_counted_as_bad_frames() {
 /// Runs `prepare` on 12 frames cut into 3-frame snippets at stride 1 (10 candidates),
 /// with `extra` arguments; returns the log.
 fn prepare_twelve(input: &Path, out: &Path, extra: &[&str]) -> String {
-    let mut args = vec!["prepare", "--input", p(input), "--out", p(out), "--snippet-len", "3", "--stride", "1"];
-    args.extend(["--height", "24", "--width", "32", "--val-fraction", "0"]);
-    args.extend(extra);
-    common::run_args_ok(&args)
+    common::run_args_ok(&small_prepare_args(input, out, &[&["--stride", "1"], extra].concat()))
 }
 
 /// Damaged poses in a TUM `groundtruth.txt` and in a folder's poses file are bad frames
@@ -1176,21 +1150,7 @@ fn the_manifest_catches_a_changed_snippet_file() {
     let src = dir.path().join("src");
     synth(&src, "corridor", 3, 12);
     let out = dir.path().join("out");
-    common::run_args_ok(&[
-        "prepare",
-        "--input",
-        p(&src),
-        "--out",
-        p(&out),
-        "--snippet-len",
-        "3",
-        "--height",
-        "24",
-        "--width",
-        "32",
-        "--val-fraction",
-        "0",
-    ]);
+    common::run_args_ok(&small_prepare_args(&src, &out, &[]));
     let manifest = std::fs::read_to_string(out.join("manifest.sha256")).unwrap();
     let ds = SnippetDataset::open(&out, "train", None).unwrap();
     assert_eq!(manifest.lines().count(), 4 * ds.len(), "strip, depth, cam and pose of each snippet: {manifest}");

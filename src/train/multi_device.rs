@@ -232,6 +232,19 @@ mod tests {
         assert_eq!(sv.grad_norm, mv.grad_norm);
     }
 
+    /// The reference of the tests below, gradient accumulation computed independently of
+    /// the module: both halves through one graph on one device, each loss weighted 0.5;
+    /// DepthNet's and PoseNet's gradients and the weighted total loss.
+    fn accumulated_halves(model: &GeoNetModel, halves: &[SnippetBatch], loss: &LossConfig) -> (GradientsParams, GradientsParams, f64) {
+        let terms: Vec<_> = halves.iter().map(|p| batch_losses(model, p, loss)).collect();
+        let total = terms[0].total.clone().mul_scalar(0.5) + terms[1].total.clone().mul_scalar(0.5);
+        let total_value = total.clone().into_scalar::<f64>();
+        let mut raw = total.backward();
+        let pose = GradientsParams::from_module(&mut raw, &model.pose);
+        let depth = GradientsParams::from_module(&mut raw, &model.depth);
+        (depth, pose, total_value)
+    }
+
     /// Two replicas, each with half the batch, sum to the gradient of the share-weighted
     /// losses of the same halves in one graph on `devices[0]` (gradient accumulation): the
     /// split, the weighting, the threads and burn's gather, checked against an
@@ -245,11 +258,7 @@ mod tests {
         let got = gathered_gradients(&model, &parts, &devices, &[0.5, 0.5], &loss).unwrap();
         // The reference: both halves through one graph on the main device.
         let here: Vec<SnippetBatch> = ranges.iter().map(|r| b.part(r.clone(), &devices[0])).collect();
-        let terms: Vec<_> = here.iter().map(|p| batch_losses(&model, p, &loss)).collect();
-        let total = terms[0].total.clone().mul_scalar(0.5) + terms[1].total.clone().mul_scalar(0.5);
-        let mut raw = total.backward();
-        let pose = GradientsParams::from_module(&mut raw, &model.pose);
-        let depth = GradientsParams::from_module(&mut raw, &model.depth);
+        let (depth, pose, expect_total) = accumulated_halves(&model, &here, &loss);
         let compared = [
             ("depth", gradients_of(&model.depth, &got.depth), gradients_of(&model.depth, &depth)),
             ("pose", gradients_of(&model.pose, &got.pose), gradients_of(&model.pose, &pose)),
@@ -263,7 +272,6 @@ mod tests {
                 assert!(diff <= tol * scale, "{name}: gradients differ by {diff} (the network's largest {scale})");
             }
         }
-        let expect_total = 0.5 * (terms[0].total.clone().into_scalar::<f64>() + terms[1].total.clone().into_scalar::<f64>());
         assert!((got.terms[0] - expect_total).abs() < 1e-4 * expect_total.abs(), "{} vs {expect_total}", got.terms[0]);
     }
 
@@ -284,11 +292,7 @@ mod tests {
             multi = multi_device_step(multi, &mut optim_multi, &parts, &[cpu.clone(), cpu.clone()], &[0.5, 0.5], &loss, rates, step, "x")
                 .unwrap()
                 .0;
-            let terms: Vec<_> = parts.iter().map(|p| batch_losses(&single, p, &loss)).collect();
-            let total = terms[0].total.clone().mul_scalar(0.5) + terms[1].total.clone().mul_scalar(0.5);
-            let mut raw = total.backward();
-            let pose = GradientsParams::from_module(&mut raw, &single.pose);
-            let depth = GradientsParams::from_module(&mut raw, &single.depth);
+            let (depth, pose, _) = accumulated_halves(&single, &parts, &loss);
             single = optim_single.step(rates.depth, single, depth);
             single = optim_single.step(rates.pose, single, pose);
         }
