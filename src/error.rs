@@ -52,6 +52,12 @@ pub enum Error {
         /// What was found and what was expected.
         message: String,
     },
+    /// Work stopped at a safe point because a stop was requested ([`crate::stop`]).
+    #[error("stopped on request: {message}")]
+    Interrupted {
+        /// Where the work stopped and how to go on.
+        message: String,
+    },
 }
 
 /// Result alias used across the library.

@@ -29,6 +29,7 @@ pub mod loss;
 pub mod model;
 pub mod recipe;
 pub mod report;
+pub mod stop;
 pub mod switches;
 pub mod train;
 

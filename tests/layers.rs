@@ -10,6 +10,7 @@ use std::path::Path;
 /// Lowest first: a module may use the modules listed before it.
 const LAYERS: &[&str] = &[
     "error",
+    "stop",
     "switches",
     "cpu",
     "device",

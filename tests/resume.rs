@@ -3,8 +3,6 @@
 
 mod common;
 
-use burn::tensor::Device;
-use indoor_geonet::model::load_checkpoint;
 use indoor_geonet::train::run_state::{checkpoint_paths, complete_checkpoints};
 use indoor_geonet::train::{TrainInvocation, train};
 
@@ -12,26 +10,6 @@ use indoor_geonet::train::{TrainInvocation, train};
 /// parallel test threads would draw their initial weights from it in turn, and neither
 /// would be reproducible. The tests of this file train one at a time.
 static ONE_RUN_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn weights(path: &std::path::Path) -> Vec<f32> {
-    load_checkpoint(path, &Device::flex(), None).unwrap();
-    let bytes = std::fs::read(path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
-    names.sort();
-    names
-        .iter()
-        .flat_map(|n| {
-            st.tensor(n).unwrap().data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>()
-        })
-        .collect()
-}
-
-/// The largest absolute difference between two weight lists of one model.
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
-}
 
 /// An 8-step run on a tiny dataset in `dir`, checkpointing every 4 steps, never
 /// validating before its end: the run the tests interrupt and resume.
@@ -89,7 +67,7 @@ fn resume_continues_where_the_run_stopped() {
 
     // Same data order and the Adam moments restored: the same weights as the
     // uninterrupted run.
-    let max_diff = max_abs_diff(&weights(&a.model_path), &weights(&b.model_path));
+    let max_diff = common::max_abs_diff(&common::weights(&a.model_path), &common::weights(&b.model_path));
     assert!(max_diff < 1e-4, "resumed weights differ from the uninterrupted run by {max_diff}");
 }
 
@@ -103,9 +81,9 @@ fn resume_restores_the_weight_average() {
     let mut straight = eight_step_config(dir.path());
     straight.optim.ema_decay = 0.9;
     let a = train(&straight, &TrainInvocation::default()).unwrap();
-    let raw = weights(&checkpoint_paths(&straight.out_dir.join("checkpoints"), 8)[0]);
-    let averaged = weights(&a.model_path);
-    let moved = max_abs_diff(&raw, &averaged);
+    let raw = common::weights(&checkpoint_paths(&straight.out_dir.join("checkpoints"), 8)[0]);
+    let averaged = common::weights(&a.model_path);
+    let moved = common::max_abs_diff(&raw, &averaged);
     assert!(moved > 1e-4, "the average equals the last weights (largest difference {moved})");
 
     let mut first = straight.clone();
@@ -117,8 +95,8 @@ fn resume_restores_the_weight_average() {
     let mut second = first.clone();
     second.max_steps = 8;
     let b = train(&second, &TrainInvocation { resume: true, progress: false }).unwrap();
-    let resumed = weights(&b.model_path);
-    let max_diff = max_abs_diff(&averaged, &resumed);
+    let resumed = common::weights(&b.model_path);
+    let max_diff = common::max_abs_diff(&averaged, &resumed);
     assert!(max_diff < 1e-4, "the resumed average differs from the uninterrupted run's by {max_diff}");
 }
 
@@ -136,10 +114,10 @@ fn bf16_training_resumes_and_stays_near_the_f32_run() {
     let b = train(&straight, &TrainInvocation::default()).unwrap();
     let recorded = std::fs::read_to_string(straight.out_dir.join("config.toml")).unwrap();
     assert!(recorded.lines().any(|l| l.trim() == "precision = \"bf16\""), "{recorded}");
-    let (w32, w16) = (weights(&a.model_path), weights(&b.model_path));
+    let (w32, w16) = (common::weights(&a.model_path), common::weights(&b.model_path));
     let rms = |a: &[f32], b: &[f32]| (a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
     let apart = rms(&w32, &w16);
-    let moved = rms(&w32, &weights(&checkpoint_paths(&f32_run.out_dir.join("checkpoints"), 4)[0]));
+    let moved = rms(&w32, &common::weights(&checkpoint_paths(&f32_run.out_dir.join("checkpoints"), 4)[0]));
     // bf16's weights differ from f32's, by less than f32's last four steps moved them.
     assert!(apart > 0.0 && apart < moved, "bf16 and f32 weights differ by {apart} (RMS); four steps move them by {moved}");
 
@@ -150,6 +128,6 @@ fn bf16_training_resumes_and_stays_near_the_f32_run() {
     let mut second = first.clone();
     second.max_steps = 8;
     let c = train(&second, &TrainInvocation { resume: true, progress: false }).unwrap();
-    let max_diff = max_abs_diff(&w16, &weights(&c.model_path));
+    let max_diff = common::max_abs_diff(&w16, &common::weights(&c.model_path));
     assert!(max_diff < 1e-4, "the resumed bf16 run differs from the uninterrupted one by {max_diff}");
 }

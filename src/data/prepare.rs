@@ -154,7 +154,7 @@ impl std::fmt::Display for PrepareSummary {
 }
 
 /// Counts of what [`prepare`] did.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct PrepareSummary {
     /// Sequences processed.
     pub sequences: usize,
@@ -472,6 +472,16 @@ fn prepare_sequence(
     let id_of = |r: usize| format!("{r:06}");
     let work: Vec<(usize, &'static str)> = refs.iter().zip(&split).filter_map(|(r, s)| s.map(|s| (*r, s))).collect();
     for chunk in work.chunks(CHUNK) {
+        if crate::stop::stop_requested() {
+            // Every snippet written so far is complete (atomic writes): a second run
+            // with the same settings lists them and goes on.
+            return Err(Error::Interrupted {
+                message: format!(
+                    "prepare stopped in sequence {name} of {}: run it again with the same settings to go on",
+                    config.out.display()
+                ),
+            });
+        }
         let mut todo = Vec::new();
         for &(r, s) in chunk {
             if is_written(&config.out, name, &id_of(r)) {

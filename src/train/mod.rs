@@ -352,6 +352,29 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             if position.step >= total_steps {
                 break 'epochs;
             }
+            if crate::stop::stop_requested() {
+                if !position.step.is_multiple_of(config.checkpoint_every) {
+                    save_run_checkpoint(
+                        &ckpt_dir,
+                        &model,
+                        &optim,
+                        average.as_ref().map(WeightAverage::model).as_ref(),
+                        &meta(position.step),
+                        &position,
+                    )?;
+                    prune(&ckpt_dir, config.keep_last.max(1));
+                }
+                if let Some(bar) = &bar {
+                    bar.abandon();
+                }
+                return Err(Error::Interrupted {
+                    message: format!(
+                        "training stopped after step {} of {total_steps}, checkpoint in {}; run it again with `--resume` (Python: `resume=True`) to go on",
+                        position.step,
+                        ckpt_dir.display()
+                    ),
+                });
+            }
         }
         if position.batch_in_epoch != 0 {
             // The loader's epoch ended early (incomplete last batch dropped).

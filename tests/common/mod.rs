@@ -107,3 +107,25 @@ pub fn init_tiny_checkpoint(path: &Path, [height, width]: [usize; 2]) -> PathBuf
     run_ok(bin().args(["model", "init", "--encoder", "tiny", "--snippet-len", "3", "--height", &h, "--width", &w, "--out"]).arg(path));
     path.to_path_buf()
 }
+
+/// Every tensor of the checkpoint at `path` (loaded first, so that it is a valid one),
+/// flattened in the order of the sorted tensor names.
+pub fn weights(path: &Path) -> Vec<f32> {
+    indoor_geonet::model::load_checkpoint(path, &burn::tensor::Device::flex(), None).unwrap();
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
+    names.sort();
+    names
+        .iter()
+        .flat_map(|n| {
+            st.tensor(n).unwrap().data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// The largest absolute difference between two weight lists of one model.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+}
