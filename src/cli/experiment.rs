@@ -83,6 +83,7 @@ pub struct ExperimentArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// The devices every run trains over (`--devices`).
     #[command(flatten)]
     pub devices: super::shared::DevicesArg,
 }

@@ -169,6 +169,12 @@ impl PrepareArgs {
 
 /// Runs `indoor-geonet prepare`.
 pub fn run(args: &PrepareArgs) -> Result<()> {
+    prepare(args).map(|_| ())
+}
+
+/// `indoor-geonet prepare` as a job: what [`run`] does, returning the summary of the
+/// snippets cut (`None` for `--verify` and `--test-files`, which cut none).
+pub fn prepare(args: &PrepareArgs) -> Result<Option<crate::data::PrepareSummary>> {
     let start = std::time::Instant::now();
     if args.verify {
         let Some(manifest) = crate::data::Manifest::read(&args.out)? else {
@@ -182,7 +188,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         };
         let n = manifest.verify(&args.out)?;
         println!("{}: ok: {n} snippet files match {}", args.out.display(), crate::data::MANIFEST_FILE);
-        return Ok(());
+        return Ok(None);
     }
     let inputs: Vec<(&str, &std::path::Path)> = args.input.iter().map(|p| ("--input", p.as_path())).collect();
     crate::io::refuse_aliased_outputs(&inputs, &[("--out", &args.out)])?;
@@ -199,7 +205,7 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
             args.out.display(),
             start.elapsed().as_secs_f64()
         );
-        return Ok(());
+        return Ok(None);
     }
     let inputs = args.input_options()?;
     let config = args.prepare_config(inputs.all_kitti());
@@ -211,5 +217,5 @@ pub fn run(args: &PrepareArgs) -> Result<()> {
         start.elapsed().as_secs_f64(),
         config.max_depth_m
     );
-    Ok(())
+    Ok(Some(s))
 }

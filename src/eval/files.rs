@@ -248,10 +248,31 @@ pub fn evaluate_trajectory_files(pred: &Path, gt: &Path, with_scale: bool, delta
     if p.len() < 3 {
         return Err(Error::format(pred, format!("only {} poses pair with the ground truth within 20 ms; at least 3 are needed", p.len())));
     }
-    if delta >= p.len() {
-        return Err(Error::invalid("--delta", format!("{delta} needs more than {delta} paired poses, found {}", p.len())));
+    score_paired_trajectory(&p, &g, with_scale, delta)
+}
+
+/// [`score_trajectory`] of poses already paired (camera-to-world, `pred[i]` with
+/// `gt[i]`), after the checks `eval trajectory` makes: as many predictions as ground
+/// truth, at least 3 of them, every entry finite, and `1 <= delta < len`.
+pub fn score_paired_trajectory(pred: &[Matrix4<f64>], gt: &[Matrix4<f64>], with_scale: bool, delta: usize) -> Result<TrajectoryScores> {
+    if delta == 0 {
+        return Err(Error::invalid("--delta", "must be at least 1 (poses between the two ends of each relative motion)"));
     }
-    Ok(score_trajectory(&p, &g, with_scale, delta))
+    if pred.len() != gt.len() {
+        return Err(Error::invalid("trajectory", format!("{} predicted poses for {} ground-truth poses", pred.len(), gt.len())));
+    }
+    if pred.len() < 3 {
+        return Err(Error::invalid("trajectory", format!("{} poses: at least 3 are needed (a sim(3) alignment fits any two)", pred.len())));
+    }
+    for (side, poses) in [("predicted", pred), ("ground-truth", gt)] {
+        if let Some(i) = poses.iter().position(|m| m.iter().any(|v| !v.is_finite())) {
+            return Err(Error::invalid("trajectory", format!("{side} pose {i} has a non-finite entry")));
+        }
+    }
+    if delta >= pred.len() {
+        return Err(Error::invalid("--delta", format!("{delta} needs more than {delta} paired poses, found {}", pred.len())));
+    }
+    Ok(score_trajectory(pred, gt, with_scale, delta))
 }
 
 /// The snippet pose scores of [`evaluate_pose_files`].

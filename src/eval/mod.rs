@@ -17,7 +17,7 @@ pub use depth_metrics::{DepthEvalOptions, DepthMetrics, depth_metrics, mean_metr
 pub(crate) use depth_metrics::{median, upper_median};
 pub use files::{
     Crop, DepthFileReport, DepthStack, PoseFileReport, evaluate_depth_files, evaluate_depth_paths, evaluate_pose_files,
-    evaluate_trajectory_files, pair_by_name, read_depth_stack, read_tum_trajectory,
+    evaluate_trajectory_files, pair_by_name, read_depth_stack, read_tum_trajectory, score_paired_trajectory,
 };
 pub use findings::{
     Finding, LEARNED_GAIN, LEARNED_MOTION_GAIN, NEAR_CONSTANT_GAIN, ate_finding, depth_findings, findings_markdown, print_findings,

@@ -80,3 +80,30 @@ pub fn predict_poses(model: &GeoNetModel, frames: &[Tensor<4>]) -> (Vec<Tensor<3
     let src_from_ref = (0..n - 1).map(|i| pose_vec_to_transform(pose_vecs.clone().slice([0..b, i..i + 1, 0..6]).reshape([b, 6]))).collect();
     (src_from_ref, pose_vecs)
 }
+
+/// PoseNet alone on whole snippets of images: `snippets` holds each snippet's N frames
+/// in time order (N the model's snippet length, the reference in the middle), each image
+/// resized to the model's `[height, width]` input as [`depth_of_image`] resizes it.
+/// Returns per snippet the N-1 transforms `src_from_ref` (the neighbour's camera from
+/// the reference's, model units), snippet order without the reference.
+pub fn poses_of_snippets(
+    model: &GeoNetModel,
+    snippets: &[Vec<crate::io::RgbImage>],
+    [height, width]: [usize; 2],
+    device: &burn::tensor::Device,
+) -> Vec<Vec<nalgebra::Matrix4<f64>>> {
+    let Some(n) = snippets.first().map(Vec::len) else {
+        return Vec::new();
+    };
+    assert!(snippets.iter().all(|s| s.len() == n), "every snippet has the same length");
+    let b = snippets.len();
+    let frames: Vec<Tensor<4>> = (0..n)
+        .map(|i| {
+            let data: Vec<f32> = snippets.iter().flat_map(|s| super::network_input(&s[i], height, width)).collect();
+            Tensor::<4>::from_data(burn::tensor::TensorData::new(data, [b, 3, height, width]), device)
+        })
+        .collect();
+    let (_, pose_vecs) = predict_poses(model, &frames);
+    let flat = super::pose_vec_matrices(&pose_vecs);
+    flat.chunks(n - 1).map(<[_]>::to_vec).collect()
+}

@@ -370,6 +370,15 @@ impl TrainConfig {
         Ok(config)
     }
 
+    /// A configuration from a TOML table (e.g. built from a Python dict; missing
+    /// fields take their defaults), then `key=value` overrides as [`Self::load`] applies
+    /// them, validated. Errors name the bad field.
+    pub fn from_table(table: toml::Table, overrides: &[String]) -> Result<Self> {
+        let config = with_assignments(table, overrides)?;
+        config.validate()?;
+        Ok(config)
+    }
+
     /// A small CPU setting for demos and tests: the tiny encoder, 3-frame snippets at
     /// 48x64, `steps` steps at lr 1e-3 (short schedules need larger steps than the
     /// paper's 2e-4 over 20 epochs), no checkpoints before the end.
