@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
 
@@ -48,6 +48,11 @@ __version__: str = _native.version()
 
 PathLike = Union[str, "os.PathLike[str]"]
 Intrinsics = Union[Sequence[float], np.ndarray]
+
+
+def _object(text: str) -> Dict[str, Any]:
+    """A JSON object from the library (its results are objects)."""
+    return cast(Dict[str, Any], json.loads(text))
 
 
 def read_image(path: PathLike) -> np.ndarray:
@@ -124,7 +129,7 @@ class Model:
 
     def __init__(self, native: "_native.NativeModel") -> None:
         self._native = native
-        self._meta: Dict[str, Any] = json.loads(native.meta_json)
+        self._meta: Dict[str, Any] = _object(native.meta_json)
 
     @classmethod
     def load(cls, path: PathLike, device: str = "cpu", precision: str = "f32") -> "Model":
@@ -139,7 +144,7 @@ class Model:
     def meta(self) -> Dict[str, Any]:
         """The checkpoint's metadata: ``model`` (``depth`` with the encoder, ``height``,
         ``width``, ``snippet_len``, ...), ``training_mode`` and ``step``."""
-        return json.loads(json.dumps(self._meta))
+        return _object(json.dumps(self._meta))
 
     @property
     def height(self) -> int:
@@ -272,7 +277,7 @@ def evaluate_depth(
     text = _native.evaluate_depth(
         p.tobytes(), list(p.shape), g.tobytes(), list(g.shape), bool(median_scaling), float(min_depth), float(max_depth), crop
     )
-    return json.loads(text)
+    return _object(text)
 
 
 def evaluate_trajectory(
@@ -289,11 +294,11 @@ def evaluate_trajectory(
         raise ValueError(f"alignment: expected 'sim3' or 'se3', found {alignment!r}")
     with_scale = alignment == "sim3"
     if isinstance(pred, (str, os.PathLike)) and isinstance(gt, (str, os.PathLike)):
-        return json.loads(_native.evaluate_trajectory_files(os.fspath(pred), os.fspath(gt), with_scale, int(delta)))
+        return _object(_native.evaluate_trajectory_files(os.fspath(pred), os.fspath(gt), with_scale, int(delta)))
     if isinstance(pred, (str, os.PathLike)) or isinstance(gt, (str, os.PathLike)):
         raise TypeError("pred, gt: give two TUM files or two arrays of poses, not one of each")
     p, g = _poses(pred, "pred"), _poses(gt, "gt")
-    return json.loads(_native.evaluate_trajectory(p.tobytes(), g.tobytes(), with_scale, int(delta)))
+    return _object(_native.evaluate_trajectory(p.tobytes(), g.tobytes(), with_scale, int(delta)))
 
 
 def _argv(options: Mapping[str, Any]) -> List[str]:
@@ -332,7 +337,7 @@ def prepare(input: Union[PathLike, Iterable[PathLike]], out: PathLike, **options
     counts; warnings), or None for ``verify=True``.
     """
     argv = _argv({"input": _paths(input), "out": out, **options})
-    return json.loads(_native.prepare(argv))
+    return cast(Optional[Dict[str, Any]], json.loads(_native.prepare(argv)))
 
 
 def train(
@@ -367,7 +372,7 @@ def train(
         text = _native.train(None, table, overrides, bool(resume), not quiet)
     else:
         raise TypeError(f"config: expected a dict, a TOML file's path or None, found {type(config).__name__}")
-    return json.loads(text)
+    return _object(text)
 
 
 def _without_none(value: Any) -> Any:
@@ -393,4 +398,4 @@ def experiment(
     constant and mean-depth-map baselines, per seed, and the findings).
     """
     argv = _argv({"train": _paths(train), "test": _paths(test), "out": out, **options})
-    return json.loads(_native.experiment(argv))
+    return _object(_native.experiment(argv))
