@@ -160,3 +160,54 @@ fn fit_options_reach_the_optimiser_and_the_loader() {
     assert_ne!(plain.records[0].photometric, augmented.records[0].photometric);
     assert!(augmented.records.iter().all(|r| r.photometric.is_finite()));
 }
+
+/// `diagnose fit --save` writes the fitted model and `init_from` starts a fit from it:
+/// at a learning rate of 0 the learned weights come back unchanged, its first step's
+/// loss is the fitted model's (below a fresh model's), and a checkpoint of another
+/// architecture is refused.
+#[test]
+fn a_fitted_model_is_saved_and_a_fit_starts_from_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path(), 40, 4);
+    let one = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, 0).unwrap();
+    let (fitted, again) = (dir.path().join("fitted.safetensors"), dir.path().join("again.safetensors"));
+    let first = one(FitOptions { lr: 1e-2, save: Some(fitted.clone()), ..fit_options(FitTarget::PoseOnly, 30) });
+    let resumed =
+        one(FitOptions { lr: 0.0, init_from: Some(fitted.clone()), save: Some(again.clone()), ..fit_options(FitTarget::PoseOnly, 1) });
+    let learned = |path: &Path| {
+        let bytes = std::fs::read(path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut named: Vec<(String, Vec<u8>)> = st
+            .names()
+            .into_iter()
+            .filter(|n| !n.contains("running_"))
+            .map(|n| (n.to_string(), st.tensor(n).unwrap().data().to_vec()))
+            .collect();
+        named.sort();
+        named
+    };
+    assert!(learned(&fitted) == learned(&again), "the learned weights changed at learning rate 0");
+    // It starts where the first fit ended, not where a fresh model starts.
+    let (fresh_loss, end_loss) = (first.records[0].photometric, first.records.last().unwrap().photometric);
+    let start_loss = resumed.records[0].photometric;
+    assert!(
+        (start_loss - end_loss).abs() < 0.5 * (fresh_loss - end_loss).abs(),
+        "started at {start_loss}; the first fit went from {fresh_loss} to {end_loss}"
+    );
+    // Another architecture (5-frame snippets) is refused, naming the file.
+    let mut five = indoor_geonet::model::ModelConfig::new(EncoderKind::Tiny);
+    (five.snippet_len, five.height, five.width) = (5, 48, 64);
+    let other = dir.path().join("five.safetensors");
+    let meta = indoor_geonet::model::CheckpointMeta::new(five.clone(), "init", 0);
+    indoor_geonet::model::save_checkpoint(&other, &five.init(&burn::tensor::Device::flex()), &meta).unwrap();
+    let e = run_fit(
+        &data,
+        EncoderKind::Tiny,
+        &FitData::OneSnippet(3),
+        &FitOptions { init_from: Some(other), ..fit_options(FitTarget::PoseOnly, 1) },
+        0,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("five.safetensors"), "{e}");
+}

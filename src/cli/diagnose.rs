@@ -24,8 +24,8 @@ pub struct CommonArgs {
     /// Loss options as in `train`'s configuration, e.g. `--set loss.smoothness_normalised=true`
     /// (repeatable; only `loss.*` keys matter here, and for `fit` also
     /// `model.pose_batch_norm`, `model.pose_encoder`, `model.pose_output_scale`,
-    /// `imagenet`, `optim.epsilon`, `optim.warmup_steps`, `augment`, `flip`, `reverse` and
-    /// `rotate_deg`).
+    /// `imagenet`, `init_from`, `optim.epsilon`, `optim.warmup_steps`, `augment`, `flip`,
+    /// `reverse` and `rotate_deg`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Also write the result as JSON to this file.
@@ -86,6 +86,10 @@ pub enum DiagnoseWhat {
         /// training's (`model.pose_refine_iterations`).
         #[arg(long, default_value_t = crate::train::ModelOptions::default().pose_refine_iterations)]
         pose_refine: usize,
+        /// Write the fitted model to this checkpoint (e.g. a PoseNet fitted on other data,
+        /// to start another fit from with `--set init_from=FILE`).
+        #[arg(long, value_name = "FILE")]
+        save: Option<PathBuf>,
     },
     /// Does the photometric objective carry the cameras' motion, with no network in the
     /// way: each neighbour's 6 pose parameters searched directly (from zero motion,
@@ -158,7 +162,7 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
             print!("{}", landscape.table());
             write_json(&common.json, &landscape)
         }
-        DiagnoseWhat::Fit { common, target, snippet, steps, lr, batch_size, encoder, seed, pose_refine } => {
+        DiagnoseWhat::Fit { common, target, snippet, steps, lr, batch_size, encoder, seed, pose_refine, save } => {
             let train_config = TrainConfig::load(None, &common.overrides)?;
             let options = FitOptions {
                 steps: *steps,
@@ -174,6 +178,8 @@ pub fn run(args: &DiagnoseArgs) -> Result<()> {
                 loss: train_config.loss,
                 record_every: (steps / 10).max(1),
                 pose_refine_iterations: *pose_refine,
+                init_from: train_config.init_from.clone(),
+                save: save.clone(),
             };
             let what = match snippet {
                 Some(i) => FitData::OneSnippet(*i),

@@ -59,6 +59,13 @@ pub struct FitOptions {
     pub adam_epsilon: f64,
     /// Steps of a linear learning-rate warm-up from `lr / warmup_steps` (`optim.warmup_steps`; 0 = none).
     pub warmup_steps: u64,
+    /// Start from this checkpoint's weights instead of fresh ones (`init_from`; the same
+    /// architecture, snippet length and size as the fit's); ImageNet weights are not
+    /// imported then.
+    pub init_from: Option<std::path::PathBuf>,
+    /// Write the fitted model here (a checkpoint `train --set init_from=...`, `eval
+    /// model` and the fit's own `init_from` read).
+    pub save: Option<std::path::PathBuf>,
 }
 
 impl FitOptions {
@@ -80,6 +87,8 @@ impl FitOptions {
             augment: None,
             adam_epsilon: 1e-8,
             warmup_steps: 0,
+            init_from: None,
+            save: None,
         }
     }
 }

@@ -160,11 +160,22 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     let device = Device::flex().autodiff();
     device.seed(seed);
     let mut model = config.init(&device);
-    if let Some(path) = &options.imagenet {
+    if let Some(path) = &options.init_from {
+        model = crate::model::load_checkpoint(path, &device, Some(&config))?.0;
+        eprintln!("initial weights: {}", path.display());
+    } else if let Some(path) = &options.imagenet {
         for line in crate::model::import_imagenet(&mut model, path)? {
             eprintln!("imported {}: {line}", path.display());
         }
     }
+    let save = |model: &GeoNetModel| -> Result<()> {
+        if let Some(path) = &options.save {
+            let meta = crate::model::CheckpointMeta::new(config.clone(), "diagnose-fit", options.steps);
+            crate::model::save_checkpoint(path, &model.valid(), &meta)?;
+            eprintln!("wrote the fitted model to {}", path.display());
+        }
+        Ok(())
+    };
     let scoring = Device::flex();
     match what {
         FitData::OneSnippet(index) => {
@@ -178,6 +189,7 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
             let batch = loader.load_batch(0, *index)?;
             let id = batch.ids.first().map(|(s, i)| format!("{s}/{i}")).unwrap_or_default();
             let (model, records) = fit(model, &mut |_| Ok(batch.clone()), options, &device)?;
+            save(&model)?;
             let scores = score_fit(&train_set.subset(&[*index]), &model.valid(), options.target, constant, &scoring)?;
             Ok(FitReport {
                 target: options.target,
@@ -199,6 +211,7 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
             let per_epoch = loader.batches_per_epoch().max(1) as u64;
             let (model, records) =
                 fit(model, &mut |step| loader.load_batch(step / per_epoch, (step % per_epoch) as usize), options, &device)?;
+            save(&model)?;
             let val = SnippetDataset::open(data, "val", None).ok().filter(|v| !v.is_empty());
             let scored_on = if val.is_some() { "the validation split" } else { "the training split" };
             let has_val = val.is_some();
