@@ -2,6 +2,8 @@
 //! the recorded depth and poses, overfitting one snippet, and each half of the problem
 //! learned with the other half given (see docs/diagnostics.md for the findings).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use indoor_geonet::data::synth::{SceneKind, SynthConfig, SynthSequence};
@@ -174,19 +176,7 @@ fn a_fitted_model_is_saved_and_a_fit_starts_from_it() {
     let first = one(FitOptions { lr: 1e-2, save: Some(fitted.clone()), ..fit_options(FitTarget::PoseOnly, 30) });
     let resumed =
         one(FitOptions { lr: 0.0, init_from: Some(fitted.clone()), save: Some(again.clone()), ..fit_options(FitTarget::PoseOnly, 1) });
-    let learned = |path: &Path| {
-        let bytes = std::fs::read(path).unwrap();
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let mut named: Vec<(String, Vec<u8>)> = st
-            .names()
-            .into_iter()
-            .filter(|n| !n.contains("running_"))
-            .map(|n| (n.to_string(), st.tensor(n).unwrap().data().to_vec()))
-            .collect();
-        named.sort();
-        named
-    };
-    assert!(learned(&fitted) == learned(&again), "the learned weights changed at learning rate 0");
+    assert!(common::learned_tensors(&fitted) == common::learned_tensors(&again), "the learned weights changed at learning rate 0");
     // It starts where the first fit ended, not where a fresh model starts.
     let (fresh_loss, end_loss) = (first.records[0].photometric, first.records.last().unwrap().photometric);
     let start_loss = resumed.records[0].photometric;

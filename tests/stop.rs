@@ -34,7 +34,7 @@ fn a_stop_request_ends_work_at_a_safe_point_and_the_work_resumes() {
     // running statistics are not compared: burn's running state is synchronised lazily,
     // when a checkpoint is written, so a run checkpointed at step 1 averages them at
     // another moment than one that was not; tests/resume.rs checkpoints both runs alike.)
-    let (straight_weights, resumed_weights) = (learned_weights(&a.model_path), learned_weights(&b.model_path));
+    let (straight_weights, resumed_weights) = (common::learned_tensors(&a.model_path), common::learned_tensors(&b.model_path));
     let differ: Vec<&str> = straight_weights.iter().zip(&resumed_weights).filter(|(x, y)| x != y).map(|(x, _)| x.0.as_str()).collect();
     assert!(differ.is_empty(), "stopped and resumed, these tensors differ from the uninterrupted run's: {differ:?}");
 
@@ -51,19 +51,4 @@ fn a_stop_request_ends_work_at_a_safe_point_and_the_work_resumes() {
     assert!(matches!(&e, Error::Interrupted { message } if message.contains("run it again")), "{e}");
     let s = indoor_geonet::data::prepare(&reader(), &config).unwrap();
     assert!(s.written > 0 && s.train > 0, "{s}");
-}
-
-/// Every tensor of a checkpoint but the batch-norm running statistics, by name.
-fn learned_weights(path: &std::path::Path) -> Vec<(String, Vec<u8>)> {
-    let bytes = std::fs::read(path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut out: Vec<(String, Vec<u8>)> = st
-        .names()
-        .into_iter()
-        .filter(|n| !n.contains("running_"))
-        .map(|n| (n.to_string(), st.tensor(n).unwrap().data().to_vec()))
-        .collect();
-    out.sort();
-    assert!(out.len() > 10, "{} learned tensors", out.len());
-    out
 }

@@ -338,7 +338,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 position.epoch += 1;
                 position.batch_in_epoch = 0;
             }
-            if position.step.is_multiple_of(config.checkpoint_every) || position.step == total_steps {
+            // A stop request (`crate::stop`) is read once per step: the step that sees it
+            // writes its checkpoint, then the run ends.
+            let stop = crate::stop::stop_requested();
+            if position.step.is_multiple_of(config.checkpoint_every) || position.step == total_steps || stop {
                 save_run_checkpoint(
                     &ckpt_dir,
                     &model,
@@ -352,18 +355,7 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
             if position.step >= total_steps {
                 break 'epochs;
             }
-            if crate::stop::stop_requested() {
-                if !position.step.is_multiple_of(config.checkpoint_every) {
-                    save_run_checkpoint(
-                        &ckpt_dir,
-                        &model,
-                        &optim,
-                        average.as_ref().map(WeightAverage::model).as_ref(),
-                        &meta(position.step),
-                        &position,
-                    )?;
-                    prune(&ckpt_dir, config.keep_last.max(1));
-                }
+            if stop {
                 if let Some(bar) = &bar {
                     bar.abandon();
                 }

@@ -129,3 +129,20 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
 }
+
+/// Every tensor of the checkpoint at `path` but the batch-norm running statistics, by
+/// name, sorted: what training's optimiser changes (burn syncs the running statistics
+/// lazily, when a checkpoint is written).
+pub fn learned_tensors(path: &Path) -> Vec<(String, Vec<u8>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut out: Vec<(String, Vec<u8>)> = st
+        .names()
+        .into_iter()
+        .filter(|n| !n.contains("running_"))
+        .map(|n| (n.to_string(), st.tensor(n).unwrap().data().to_vec()))
+        .collect();
+    out.sort();
+    assert!(out.len() > 10, "{}: {} learned tensors", path.display(), out.len());
+    out
+}
