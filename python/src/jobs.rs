@@ -11,7 +11,7 @@ use clap::Parser;
 use indoor_geonet::cli::{Cli, Command};
 use indoor_geonet::stop::{clear_stop_request, request_stop};
 use indoor_geonet::train::{TrainConfig, TrainInvocation};
-use pyo3::exceptions::PyValueError;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::errors::{panic_to_py, to_py};
@@ -19,12 +19,20 @@ use crate::errors::{panic_to_py, to_py};
 /// How often the calling thread looks for a pending Ctrl-C while a job runs.
 const SIGNAL_POLL: Duration = Duration::from_millis(50);
 
+/// The job thread's stack, bytes: what the command line's main thread has on Linux.
+const JOB_STACK_BYTES: usize = 8 << 20;
+
 /// Runs `job` on a thread of its own, interruptible from Python (see the module's doc).
 fn run_job<T: Send>(py: Python<'_>, job: impl FnOnce() -> indoor_geonet::Result<T> + Send) -> PyResult<T> {
     clear_stop_request();
     let mut interrupt: Option<PyErr> = None;
-    let joined = std::thread::scope(|scope| {
-        let handle = scope.spawn(job);
+    let joined: PyResult<_> = std::thread::scope(|scope| {
+        // The job gets the main thread's usual stack (8 MiB), not a spawned thread's 2.
+        let handle = std::thread::Builder::new()
+            .name("indoor-geonet job".into())
+            .stack_size(JOB_STACK_BYTES)
+            .spawn_scoped(scope, job)
+            .map_err(|e| PyRuntimeError::new_err(format!("could not start the job's thread: {e}")))?;
         while !handle.is_finished() {
             py.detach(|| std::thread::sleep(SIGNAL_POLL));
             if interrupt.is_none()
@@ -35,13 +43,12 @@ fn run_job<T: Send>(py: Python<'_>, job: impl FnOnce() -> indoor_geonet::Result<
                 interrupt = Some(e);
             }
         }
-        handle.join()
+        Ok(handle.join())
     });
     clear_stop_request();
-    let result = joined.map_err(panic_to_py)?;
+    let result = joined?.map_err(panic_to_py)?;
     match (result, interrupt) {
-        // The job's own message says where it stopped and how to go on.
-        (Err(e @ indoor_geonet::Error::Interrupted { .. }), _) => Err(to_py(e)),
+        // An interrupted job's own message says where it stopped and how to go on.
         (Err(e), _) => Err(to_py(e)),
         // Finished before it reached a safe point: the work is whole, the signal stands.
         (Ok(_), Some(signal)) => Err(signal),
