@@ -43,7 +43,12 @@ def test_ctrl_c_stops_training_with_a_checkpoint_and_resume_goes_on(prepared, wo
     out = workdir / "run_interrupted"
     config = train_config(prepared, out, steps=100000)
     config["checkpoint_every"] = 100000
+    # Python's own Ctrl-C handler, installed even where the test runs with SIGINT
+    # ignored (a process started in the background by a non-interactive shell inherits
+    # that, and Python then leaves SIGINT alone).
     script = textwrap.dedent(f"""
+        import signal
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         import indoor_geonet as ig
         ig.train({config!r}, quiet=True)
     """)
