@@ -365,9 +365,7 @@ impl TrainConfig {
             }
             None => toml::Table::new(),
         };
-        let config = with_assignments(value, overrides)?;
-        config.validate()?;
-        Ok(config)
+        Self::from_table(value, overrides)
     }
 
     /// A configuration from a TOML table (e.g. built from a Python dict; missing
@@ -407,9 +405,7 @@ impl TrainConfig {
             return Ok(self.clone());
         }
         let table: toml::Table = self.to_toml().parse().expect("a serialised configuration parses");
-        let config = with_assignments(table, overrides)?;
-        config.validate()?;
-        Ok(config)
+        Self::from_table(table, overrides)
     }
 
     /// Checks values that TOML types cannot.
