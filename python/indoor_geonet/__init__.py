@@ -251,7 +251,7 @@ def odometry(model: Model, frames: Any, intrinsics: Optional[Intrinsics] = None,
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
         raise ValueError(f"stride: expected a whole number of frames >= 1, found {stride!r}")
     data, kind, shape = _images(frames, "frames", (4,))
-    raw, _ids = model._native.odometry(data, kind, list(shape), int(stride))
+    raw = model._native.odometry(data, kind, list(shape), int(stride))
     return np.frombuffer(raw, dtype=np.float64).reshape(-1, 4, 4).copy()
 
 

@@ -23,8 +23,8 @@ class NativeModel:
         """float32 [count, height, width] metres of images [count, height, width, 3]."""
     def predict_poses(self, data: bytes, kind: str, shape: Sequence[int]) -> bytes:
         """float64 [batch, N-1, 4, 4] src_from_ref of snippets [batch, N, height, width, 3]."""
-    def odometry(self, data: bytes, kind: str, shape: Sequence[int], stride: int) -> Tuple[bytes, List[int]]:
-        """float64 [M, 4, 4] camera-to-world poses and the frame index of each."""
+    def odometry(self, data: bytes, kind: str, shape: Sequence[int], stride: int) -> bytes:
+        """float64 [M, 4, 4] camera-to-world poses."""
 
 def version() -> str: ...
 def read_image(path: str) -> Tuple[bytes, int, int]: ...

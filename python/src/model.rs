@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use indoor_geonet::infer::{chain_poses, consecutive_poses, depth_of_image, load_inference_model, network_input, poses_of_snippets};
+use indoor_geonet::infer::{depth_of_image, load_inference_model, odometry_of_frames, poses_of_snippets};
 use indoor_geonet::model::{CheckpointMeta, GeoNetModel, Precision};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -77,18 +77,11 @@ impl NativeModel {
         Ok(matrix_bytes(py, &poses.concat()))
     }
 
-    /// Visual odometry as `indoor-geonet odometry` runs it on a recording's frames:
-    /// every `stride`-th of `count` frames, PoseNet's motion between consecutive centres
-    /// of its snippets chained. Returns the camera-to-world poses (float64 `[M, 4, 4]`,
-    /// the first camera the world) and the index among the `count` frames of each.
-    fn odometry<'py>(
-        &self,
-        py: Python<'py>,
-        data: &[u8],
-        kind: &str,
-        shape: [usize; 3],
-        stride: usize,
-    ) -> PyResult<(Bound<'py, PyBytes>, Vec<usize>)> {
+    /// Visual odometry as `indoor-geonet odometry` runs it on a recording's frames
+    /// ([`odometry_of_frames`]): every `stride`-th of `count` frames, PoseNet's motion
+    /// between consecutive centres of its snippets chained. Returns the camera-to-world
+    /// poses (float64 `[M, 4, 4]`, the first camera the world).
+    fn odometry<'py>(&self, py: Python<'py>, data: &[u8], kind: &str, shape: [usize; 3], stride: usize) -> PyResult<Bound<'py, PyBytes>> {
         if stride == 0 {
             return Err(PyValueError::new_err("stride: must be at least 1"));
         }
@@ -101,12 +94,8 @@ impl NativeModel {
             )));
         }
         let imgs = images(data, kind, shape)?;
-        let indices: Vec<usize> = (0..shape[0]).step_by(stride).collect();
-        let trajectory = guarded(py, || {
-            let inputs: Vec<Vec<f32>> = indices.iter().map(|&i| network_input(&imgs[i], h, w)).collect();
-            Ok(chain_poses(&consecutive_poses(&self.model, &inputs, n, h, w, &self.device)))
-        })?;
-        let frame_ids = (n / 2..n / 2 + trajectory.len()).map(|k| indices[k]).collect();
-        Ok((matrix_bytes(py, &trajectory), frame_ids))
+        let odometry =
+            guarded(py, || odometry_of_frames(&self.model, shape[0], &|i| Ok(imgs[i].clone()), n, stride, [h, w], &self.device))?;
+        Ok(matrix_bytes(py, &odometry.world_from_cam))
     }
 }

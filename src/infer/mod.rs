@@ -18,7 +18,7 @@ pub use images::{DepthOutput, PredictOptions, load_inference_model, predict_imag
 pub use point_cloud::{ASSUMED_HFOV_DEG, PointCloud, point_cloud};
 pub use pose_refine::{pose_tensors, pose_vec_matrices, refine_batch_poses, refine_prediction};
 pub use predict::{Prediction, depth_of_image, poses_of_snippets, predict, predict_batch, predict_poses, refined_as_asked};
-pub use trajectory::{Odometry, chain_poses, consecutive_poses, network_input, odometry};
+pub use trajectory::{Odometry, chain_poses, consecutive_poses, network_input, odometry, odometry_of_frames};
 pub use view::synthesize_view;
 
 pub mod recording;

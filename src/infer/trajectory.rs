@@ -72,7 +72,6 @@ pub fn odometry(
     [height, width]: [usize; 2],
     device: &Device,
 ) -> crate::Result<Odometry> {
-    use rayon::prelude::*;
     if stride == 0 {
         return Err(crate::Error::invalid("--stride", "must be at least 1"));
     }
@@ -85,9 +84,25 @@ pub fn odometry(
             format!("{count} frames: at least {needed} are needed for {snippet_len}-frame snippets with stride {stride}"),
         ));
     }
+    odometry_of_frames(model, count, &|i| Ok(reader.load_frame(i)?.rgb), snippet_len, stride, [height, width], device)
+}
+
+/// The pipeline of [`odometry`] on any `count` frames, frame `i` given by `image(i)`
+/// (loaded in parallel), once the caller has checked that `stride >= 1` and that
+/// `count` holds one snippet: every `stride`-th frame, PoseNet's motion between
+/// consecutive snippet centres chained; [`Odometry::frame_ids`] index `0..count`.
+pub fn odometry_of_frames(
+    model: &GeoNetModel,
+    count: usize,
+    image: &(dyn Fn(usize) -> crate::Result<crate::io::RgbImage> + Sync),
+    snippet_len: usize,
+    stride: usize,
+    [height, width]: [usize; 2],
+    device: &Device,
+) -> crate::Result<Odometry> {
+    use rayon::prelude::*;
     let indices: Vec<usize> = (0..count).step_by(stride).collect();
-    let frames: Vec<Vec<f32>> =
-        indices.par_iter().map(|&i| Ok(network_input(&reader.load_frame(i)?.rgb, height, width))).collect::<crate::Result<_>>()?;
+    let frames: Vec<Vec<f32>> = indices.par_iter().map(|&i| Ok(network_input(&image(i)?, height, width))).collect::<crate::Result<_>>()?;
     let world_from_cam = chain_poses(&consecutive_poses(model, &frames, snippet_len, height, width, device));
     let frame_ids = (snippet_len / 2..snippet_len / 2 + world_from_cam.len()).map(|k| indices[k]).collect();
     Ok(Odometry { frame_ids, world_from_cam })
