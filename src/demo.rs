@@ -21,7 +21,7 @@ use crate::eval::{
 use crate::model::load_checkpoint;
 use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread, train_unsup_then_wsup};
 use crate::report;
-use crate::train::{TrainConfig, TrainInvocation, TrainMode};
+use crate::train::{LrSchedule, TrainConfig, TrainInvocation, TrainMode};
 
 /// Options of the demo; the defaults take a few minutes on 2 CPU cores.
 #[derive(Debug, Clone)]
@@ -230,6 +230,9 @@ pub const DEMO_RUN: RunSettings = RunSettings {
     ema_decay: 0.99,
     init_metric_scale: true,
     wsup_pose_lr_scale: WSUP_POSE_LR_SCALE,
+    // Constant: a cosine decay made the demo's UnSup slightly worse in every seed
+    // (docs/diagnostics.md, item 12), unlike `experiment`'s on real frames (item 32).
+    unsup_schedule: LrSchedule::Constant,
     log_every: 10,
     checkpoint_every: 50,
     validations: 6,

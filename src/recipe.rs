@@ -6,7 +6,7 @@ use serde_json::json;
 
 use crate::error::{Error, Result};
 use crate::eval::SnippetEvaluation;
-use crate::train::{TrainConfig, TrainInvocation, TrainMode, TrainOutcome, train};
+use crate::train::{LrSchedule, TrainConfig, TrainInvocation, TrainMode, TrainOutcome, train};
 
 /// The scores a recipe reports for one model (the `metrics.json` entries).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -76,6 +76,9 @@ pub struct RunSettings {
     pub init_metric_scale: bool,
     /// PoseNet's learning rate in a weakly supervised run, a multiple of DepthNet's.
     pub wsup_pose_lr_scale: f64,
+    /// The learning-rate schedule of an unsupervised run (the other runs keep the
+    /// configuration's, constant by default).
+    pub unsup_schedule: LrSchedule,
     /// Steps between log lines.
     pub log_every: u64,
     /// Steps between checkpoints.
@@ -103,6 +106,9 @@ impl RunSettings {
         if mode == TrainMode::Wsup {
             c.optim.pose_lr_scale = self.wsup_pose_lr_scale;
         }
+        if mode == TrainMode::Unsup {
+            c.optim.schedule = self.unsup_schedule;
+        }
     }
 }
 
@@ -122,4 +128,39 @@ pub fn train_unsup_then_wsup(
     let wsup = TrainConfig { init_from: Some(unsup_out.model_path.clone()), ..wsup.clone() };
     let wsup_out = train(&wsup, invocation)?;
     Ok((unsup_out, wsup_out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The unsupervised run alone takes the recipe's schedule; the weakly supervised run
+    /// alone takes PoseNet's reduced rate.
+    #[test]
+    fn the_schedule_reaches_the_unsupervised_run_only() {
+        let settings = RunSettings {
+            lr: 1e-3,
+            smoothness_weight: 0.05,
+            num_scales: 1,
+            augment: true,
+            ema_decay: 0.99,
+            init_metric_scale: true,
+            wsup_pose_lr_scale: 0.1,
+            unsup_schedule: LrSchedule::Cosine,
+            log_every: 10,
+            checkpoint_every: 100,
+            validations: 5,
+        };
+        let configured = |mode| {
+            let mut c = TrainConfig::default();
+            settings.apply(&mut c, mode, 800, false);
+            c
+        };
+        let (unsup, wsup) = (configured(TrainMode::Unsup), configured(TrainMode::Wsup));
+        assert_eq!((unsup.optim.schedule, unsup.optim.pose_lr_scale), (LrSchedule::Cosine, 1.0));
+        assert_eq!((wsup.optim.schedule, wsup.optim.pose_lr_scale), (LrSchedule::Constant, 0.1));
+        assert_eq!(unsup.validate_every, 160);
+        // The decay ends at a hundredth of the rate.
+        assert!((unsup.optim.lr_at(800, 800) - 1e-5).abs() < 1e-12 && unsup.optim.lr_at(1, 800) > 0.99e-3);
+    }
 }

@@ -49,6 +49,12 @@ fn experiment_trains_three_models_and_scores_them_beside_the_baseline() {
     assert_eq!(metrics["test_snippets"].as_u64(), Some(18 - 2 * stride as u64), "{metrics}");
     assert!(recipe["unsup_steps"].as_integer() == Some(3) && recipe["seeds"].as_integer() == Some(2), "{recipe}");
     assert!(recipe["num_scales"].as_integer() == Some(1) && recipe["augment"].as_bool() == Some(true), "{recipe}");
+    // UnSup alone trains on the cosine decay; WSup and supervised-only at a constant rate.
+    assert_eq!(recipe["unsup_schedule"].as_str(), Some("cosine"), "{recipe}");
+    for (run, schedule) in [("unsup", "cosine"), ("wsup", "constant"), ("supervised", "constant")] {
+        let config: toml::Table = std::fs::read_to_string(out.join("runs").join(run).join("config.toml")).unwrap().parse().unwrap();
+        assert_eq!(config["optim"]["schedule"].as_str(), Some(schedule), "{run}: {config}");
+    }
     // Two seeds: each seed's scores and their spread, and the seed table in the report.
     assert_eq!(metrics["seeds"].as_array().map(Vec::len), Some(2), "{metrics}");
     assert_eq!(metrics["seeds"][1]["seed"].as_u64(), Some(1), "{metrics}");

@@ -60,6 +60,11 @@ pub struct ExperimentArgs {
     /// Steps of the unsupervised run (supervised-only trains for both runs' steps).
     #[arg(long, default_value_t = ExperimentRecipe::default().unsup_steps, value_parser = clap::value_parser!(u64).range(1..))]
     pub unsup_steps: u64,
+    /// The unsupervised run's learning-rate schedule: constant (the paper's), step or
+    /// cosine (the default: decaying to a hundredth of the rate, which steadies UnSup's
+    /// depth over seeds; docs/diagnostics.md, item 32). The other runs keep a constant rate.
+    #[arg(long, default_value_t = ExperimentRecipe::default().unsup_schedule)]
+    pub unsup_schedule: crate::train::LrSchedule,
     /// Steps of the weakly supervised run.
     #[arg(long, default_value_t = ExperimentRecipe::default().wsup_steps, value_parser = clap::value_parser!(u64).range(1..))]
     pub wsup_steps: u64,
@@ -113,6 +118,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         encoder: args.encoder,
         unsup_steps: args.unsup_steps,
         wsup_steps: args.wsup_steps,
+        unsup_schedule: args.unsup_schedule,
         test_pose_refine: args.pose_refine,
         seed: args.seed,
         seeds: args.seeds,

@@ -18,7 +18,7 @@ use crate::eval::{DepthEvalOptions, Finding, SnippetEvaluation, evaluate_snippet
 use crate::model::{EncoderKind, load_checkpoint};
 use crate::recipe::{ModelScores, RunSettings, WSUP_POSE_LR_SCALE, spread, train_unsup_then_wsup};
 use crate::report;
-use crate::train::{ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
+use crate::train::{LrSchedule, ModelOptions, TrainConfig, TrainInvocation, TrainMode, train};
 
 mod findings;
 mod recordings;
@@ -97,6 +97,14 @@ pub struct ExperimentRecipe {
     /// WSup's fresh Adam retrains it worse (its test ATE doubles; docs/diagnostics.md).
     #[serde(default = "default_wsup_pose_lr_scale")]
     pub wsup_pose_lr_scale: f64,
+    /// The unsupervised run's learning-rate schedule (`optim.schedule` of UnSup alone):
+    /// cosine, decaying to a hundredth of `lr` at its last step. At a constant rate the
+    /// final model is one draw from weights that still wander: on the 7-Scenes excerpt
+    /// UnSup's test abs_rel moved by up to 0.07 between its last checkpoints, and over
+    /// six seeds it ranged 0.12-0.32 (0.15-0.21 with the decay; docs/diagnostics.md, item
+    /// 32). Recipes written before the field existed read as constant.
+    #[serde(default = "constant_schedule")]
+    pub unsup_schedule: LrSchedule,
     /// Test-time refinement of every model's poses by the direct photometric search
     /// through its own depth, iterations per pyramid level (0 = PoseNet's poses as they
     /// are; `model.pose_refine_iterations` at evaluation, `experiment --pose-refine`).
@@ -127,7 +135,7 @@ impl Default for ExperimentRecipe {
     /// frame; `experiment --stride auto`, its default, measures the recording instead),
     /// 64x48, tiny encoder, 800 + 400 steps (supervised-only: 1200), lr 1e-3, lambda_D
     /// 0.05, batch 4, the loss at the finest scale only, augmentation on, the weights
-    /// averaged (decay 0.99), one seed.
+    /// averaged (decay 0.99), UnSup's learning rate on a cosine decay, one seed.
     fn default() -> Self {
         Self {
             snippet_len: 3,
@@ -150,6 +158,7 @@ impl Default for ExperimentRecipe {
             ema_decay: 0.99,
             init_metric_scale: true,
             wsup_pose_lr_scale: default_wsup_pose_lr_scale(),
+            unsup_schedule: LrSchedule::Cosine,
             test_pose_refine: DEFAULT_TEST_POSE_REFINE,
             overrides: Vec::new(),
             train: Vec::new(),
@@ -166,6 +175,10 @@ pub const DEFAULT_TEST_POSE_REFINE: usize = crate::geometry::DEFAULT_SEARCH_ITER
 
 fn one() -> u64 {
     1
+}
+
+fn constant_schedule() -> LrSchedule {
+    LrSchedule::Constant
 }
 
 fn default_wsup_pose_lr_scale() -> f64 {
@@ -200,6 +213,7 @@ impl ExperimentRecipe {
             ema_decay: self.ema_decay,
             init_metric_scale: self.init_metric_scale,
             wsup_pose_lr_scale: self.wsup_pose_lr_scale,
+            unsup_schedule: self.unsup_schedule,
             log_every: 10,
             checkpoint_every: 100,
             validations: 5,
@@ -448,7 +462,7 @@ pub fn run_experiment(
     crate::io::write_atomic(&metrics_path, |w| w.write_all(serde_json::to_string_pretty(&metrics).expect("json").as_bytes()))?;
     let mut intro = format!(
         "Training snippets: `{}` ({} train); test snippets: `{}` ({}, split `{split}`). Recipe (`recipe.toml`): {}-frame snippets {} frames apart{} at {}x{}, \
-         {:?} encoder, lr {}, lambda_D {}{}; UnSup {} steps, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
+         {:?} encoder, lr {}, lambda_D {}{}; UnSup {} steps{}, WSup {} steps from it (PoseNet at {}x the rate), supervised-only (L_W alone) {} steps; checkpoints chosen on the \
          training recording's validation split.",
         train_data.display(),
         SnippetDataset::open(train_data, "train", Some(recipe.snippet_len))?.len(),
@@ -467,6 +481,11 @@ pub fn run_experiment(
         recipe.smoothness_weight,
         if recipe.ema_decay > 0.0 { format!(", the weights averaged (decay {})", recipe.ema_decay) } else { String::new() },
         recipe.unsup_steps,
+        match recipe.unsup_schedule {
+            LrSchedule::Constant => "",
+            LrSchedule::Step => " (the rate a tenth for the last quarter)",
+            LrSchedule::Cosine => " (the rate on a cosine decay)",
+        },
         recipe.wsup_steps,
         recipe.wsup_pose_lr_scale,
         sup_steps

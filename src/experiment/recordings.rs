@@ -203,4 +203,21 @@ mod tests {
         let other = ExperimentRecipe { snippet_len: 3, ..recipe };
         assert!(refuse_another_recipe(dir.path(), &other).is_err(), "another snippet length is another recipe");
     }
+
+    /// A recipe.toml written before UnSup's schedule was recorded reads as the constant
+    /// rate it trained with: the cosine recipe is another recipe, the constant one the same.
+    #[test]
+    fn a_recipe_without_a_schedule_reads_as_constant() {
+        let cosine = ExperimentRecipe::default();
+        assert_eq!(cosine.unsup_schedule, crate::train::LrSchedule::Cosine);
+        let text = toml::to_string(&cosine).unwrap();
+        let old_text: String = text.lines().filter(|l| !l.starts_with("unsup_schedule")).map(|l| format!("{l}\n")).collect();
+        assert_ne!(old_text, text);
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("recipe.toml"), old_text).unwrap();
+        let err = refuse_another_recipe(dir.path(), &cosine).unwrap_err().to_string();
+        assert!(err.contains("unsup_schedule = \"cosine\""), "{err}");
+        let constant = ExperimentRecipe { unsup_schedule: crate::train::LrSchedule::Constant, ..cosine };
+        refuse_another_recipe(dir.path(), &constant).unwrap();
+    }
 }

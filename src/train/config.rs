@@ -108,6 +108,36 @@ pub enum LrSchedule {
     Cosine,
 }
 
+impl LrSchedule {
+    /// Every schedule, in the order `--help` lists them.
+    pub const ALL: [LrSchedule; 3] = [LrSchedule::Constant, LrSchedule::Step, LrSchedule::Cosine];
+
+    /// The name configurations and the command line use (`constant`, `step`, `cosine`).
+    pub fn name(self) -> &'static str {
+        match self {
+            LrSchedule::Constant => "constant",
+            LrSchedule::Step => "step",
+            LrSchedule::Cosine => "cosine",
+        }
+    }
+}
+
+impl std::str::FromStr for LrSchedule {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|e| e.name() == s)
+            .ok_or_else(|| format!("unknown learning-rate schedule {s:?}; expected one of {}", Self::ALL.map(|e| e.name()).join(", ")))
+    }
+}
+
+impl std::fmt::Display for LrSchedule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl OptimConfig {
     /// The learning rate of step `step` (1-based) of a run of `total_steps` steps.
     pub fn lr_at(&self, step: u64, total_steps: u64) -> f64 {
@@ -744,5 +774,15 @@ mod tests {
         std::fs::write(&p, "batch_size = [").unwrap();
         let e = TrainConfig::load(Some(&p), &[]).unwrap_err().to_string();
         assert!(e.contains("bad.toml"), "{e}");
+    }
+
+    #[test]
+    fn schedules_read_and_print_their_names() {
+        for s in LrSchedule::ALL {
+            assert_eq!(s.name().parse::<LrSchedule>(), Ok(s));
+            assert_eq!(toml::Value::try_from(s).unwrap().as_str(), Some(s.name()), "the configuration's spelling");
+        }
+        let err = "linear".parse::<LrSchedule>().unwrap_err();
+        assert!(err.contains("linear") && err.contains("constant, step, cosine"), "{err}");
     }
 }
