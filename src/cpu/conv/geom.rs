@@ -177,3 +177,58 @@ pub(super) fn col2im_row_add<T: Real>(src: &[T], g: &Geom, r: usize, pixels: std
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `x[c, oy sy + ky - py, ox sx + kx - px]`, 0 outside: the definition of an im2col entry.
+    fn naive(x: &[f64], g: &Geom, r: usize, p: usize) -> f64 {
+        let (c, ky, kx) = g.row(r);
+        let (oy, ox) = (p / g.wo, p % g.wo);
+        let (iy, ix) = ((oy * g.stride[0] + ky) as isize - g.pad[0] as isize, (ox * g.stride[1] + kx) as isize - g.pad[1] as isize);
+        if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+            return 0.0;
+        }
+        x[(c * g.h + iy as usize) * g.w + ix as usize]
+    }
+
+    /// Every im2col row over tiles that start and end mid-row equals its definition, for
+    /// output rows of 1 to 40 values, kernels of 1 to 7, strides 1 to 3 and paddings 0
+    /// to 3; and col2im is its adjoint (`<im2col x, y> = <x, col2im y>`).
+    #[test]
+    fn im2col_rows_match_their_definition_and_col2im_is_their_adjoint() {
+        let mut checked = 0;
+        for (h, w, k, stride, pad) in [
+            (5, 1, 1, 1, 0),
+            (6, 7, 3, 1, 1),
+            (9, 40, 3, 1, 1),
+            (8, 37, 5, 2, 2),
+            (7, 64, 7, 2, 3),
+            (11, 23, 3, 3, 0),
+            (4, 33, 3, 1, 2),
+            (3, 18, 1, 2, 0),
+        ] {
+            let g = Geom::from_sizes([1, 2, h, w], [1, k, k], [stride, stride], [pad, pad]);
+            let x: Vec<f64> = (0..g.image_len()).map(|i| (i as f64 * 0.37).sin() + 1.5).collect();
+            let n = g.n();
+            for pixels in [0..n, 0..n.min(16), n / 3..n, n / 5..(n / 5 + 21).min(n), 1.min(n)..n.saturating_sub(1).max(1.min(n))] {
+                for r in 0..g.k() {
+                    let mut row = vec![f64::NAN; pixels.len()];
+                    im2col_row(&x, &g, r, pixels.clone(), &mut row);
+                    for (i, &v) in row.iter().enumerate() {
+                        assert_eq!(v, naive(&x, &g, r, pixels.start + i), "{g:?} row {r} pixel {}", pixels.start + i);
+                    }
+                    let y: Vec<f64> = (0..pixels.len()).map(|i| (i as f64 * 0.91).cos()).collect();
+                    let mut dx = vec![0.0; g.image_len()];
+                    col2im_row_add(&y, &g, r, pixels.clone(), &mut dx);
+                    let lhs: f64 = row.iter().zip(&y).map(|(a, b)| a * b).sum();
+                    let rhs: f64 = x.iter().zip(&dx).map(|(a, b)| a * b).sum();
+                    assert!((lhs - rhs).abs() < 1e-9 * (1.0 + lhs.abs()), "{g:?} row {r}: {lhs} against {rhs}");
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 500, "{checked}");
+    }
+}
