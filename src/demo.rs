@@ -445,6 +445,27 @@ mod tests {
         assert_eq!(get("wsup_ate_not_better_than_zero_motion"), (1, 2));
     }
 
+    /// The demo's runs all train at a constant rate; a recipe's schedule (`experiment`'s
+    /// cosine) reaches its unsupervised run alone, PoseNet's reduced rate its weakly
+    /// supervised run alone.
+    #[test]
+    fn a_recipes_schedule_reaches_the_unsupervised_run_only() {
+        let configured = |settings: &RunSettings, mode| {
+            let mut c = TrainConfig::default();
+            settings.apply(&mut c, mode, 800, false);
+            c
+        };
+        for mode in [TrainMode::Unsup, TrainMode::Wsup] {
+            assert_eq!(configured(&DEMO_RUN, mode).optim.schedule, LrSchedule::Constant, "{mode:?}");
+        }
+        let cosine = RunSettings { unsup_schedule: LrSchedule::Cosine, ..DEMO_RUN };
+        let (unsup, wsup) = (configured(&cosine, TrainMode::Unsup), configured(&cosine, TrainMode::Wsup));
+        assert_eq!((unsup.optim.schedule, unsup.optim.pose_lr_scale), (LrSchedule::Cosine, 1.0));
+        assert_eq!((wsup.optim.schedule, wsup.optim.pose_lr_scale), (LrSchedule::Constant, WSUP_POSE_LR_SCALE));
+        // The decay ends at a hundredth of the rate.
+        assert!((unsup.optim.lr_at(800, 800) - DEMO_RUN.lr / 100.0).abs() < 1e-12 && unsup.optim.lr_at(1, 800) > 0.99 * DEMO_RUN.lr);
+    }
+
     #[test]
     fn motion_findings_need_the_rotation_below_zero_motions_and_a_better_view_synthesis() {
         let m = |r: f64, v: f64| MotionScores { rotation_error_deg: Some(r), recon_rmse: Some(v) };

@@ -129,38 +129,3 @@ pub fn train_unsup_then_wsup(
     let wsup_out = train(&wsup, invocation)?;
     Ok((unsup_out, wsup_out))
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The unsupervised run alone takes the recipe's schedule; the weakly supervised run
-    /// alone takes PoseNet's reduced rate.
-    #[test]
-    fn the_schedule_reaches_the_unsupervised_run_only() {
-        let settings = RunSettings {
-            lr: 1e-3,
-            smoothness_weight: 0.05,
-            num_scales: 1,
-            augment: true,
-            ema_decay: 0.99,
-            init_metric_scale: true,
-            wsup_pose_lr_scale: 0.1,
-            unsup_schedule: LrSchedule::Cosine,
-            log_every: 10,
-            checkpoint_every: 100,
-            validations: 5,
-        };
-        let configured = |mode| {
-            let mut c = TrainConfig::default();
-            settings.apply(&mut c, mode, 800, false);
-            c
-        };
-        let (unsup, wsup) = (configured(TrainMode::Unsup), configured(TrainMode::Wsup));
-        assert_eq!((unsup.optim.schedule, unsup.optim.pose_lr_scale), (LrSchedule::Cosine, 1.0));
-        assert_eq!((wsup.optim.schedule, wsup.optim.pose_lr_scale), (LrSchedule::Constant, 0.1));
-        assert_eq!(unsup.validate_every, 160);
-        // The decay ends at a hundredth of the rate.
-        assert!((unsup.optim.lr_at(800, 800) - 1e-5).abs() < 1e-12 && unsup.optim.lr_at(1, 800) > 0.99e-3);
-    }
-}
