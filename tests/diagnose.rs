@@ -61,29 +61,34 @@ fn one_snippet_overfits_and_each_half_learns_with_the_other_given() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path(), 60, 6);
     // Overfitting one snippet. DepthNet alone, with the recorded poses: the photometric
-    // error falls by far more than half and the depth has structure.
+    // error falls by far more than half (0.17-0.30 of its start over 18 seeds). Its
+    // depth is not asserted: one snippet pins it in some seeds only (abs_rel below 0.8x
+    // the constant's in 7 of 18, 0.83-0.91x in 5, 1.2-2.9x in 6; docs/diagnostics.md
+    // item 33).
     let one = |target, lr, smoothness_weight| {
         let mut options = FitOptions { lr, ..fit_options(target, 200) };
         options.loss.smoothness_weight = smoothness_weight;
-        run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, 0).unwrap()
+        run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, common::test_seed()).unwrap()
     };
     let r = one(FitTarget::DepthOnly, 1e-3, 0.5);
-    assert!(r.photometric_ratio() < 0.3, "{}", r.summary());
-    assert!(r.abs_rel_ratio().unwrap() < 0.8, "{}", r.summary());
+    assert!(r.photometric_ratio() < 0.35, "{}", r.summary());
     // Both networks can fit the snippet's images (at a larger step, with the demo's
     // lambda_D), but one snippet does
     // not pin the depth down: depth and motion trade off (docs/diagnostics.md), so only
     // the fit is asserted.
     let j = one(FitTarget::Joint, 1e-2, 0.05);
     assert!(j.photometric_ratio() < 0.7, "{}", j.summary());
-    // DepthNet alone, with the recorded poses: depth structure on held-out snippets (the
-    // validation split is another stretch of each corridor; 0.86x the constant's
-    // abs_rel measured at this size, where a joint model stays at 1.00x).
-    let d = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &fit_options(FitTarget::DepthOnly, 150), 0).unwrap();
-    assert!(d.abs_rel_ratio().unwrap() < 0.95, "{}", d.summary());
+    // DepthNet alone, with the recorded poses: better than a constant depth on held-out
+    // snippets (the validation split is another stretch of each corridor). Measured over
+    // 12 seeds: 0.62-0.96x the constant's abs_rel, where the untrained network and a
+    // joint model stay at 1.00x; a weak signal at this size (item 33).
+    let d =
+        run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &fit_options(FitTarget::DepthOnly, 150), common::test_seed()).unwrap();
+    assert!(d.abs_rel_ratio().unwrap() < 1.0, "{}", d.summary());
     assert!(d.records.iter().all(|r| r.grad_norms[2] == 0.0 && r.grad_norms[0] > 0.0), "{}", d.summary());
     // PoseNet alone, with the recorded depth: poses well below zero motion's error.
-    let p = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &fit_options(FitTarget::PoseOnly, 150), 0).unwrap();
+    let p =
+        run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &fit_options(FitTarget::PoseOnly, 150), common::test_seed()).unwrap();
     let (ate, still) = (p.scores.ate_mean.unwrap(), p.scores.zero_motion_ate.unwrap());
     assert!(ate < 0.6 * still, "{}", p.summary());
     assert!(p.records.iter().all(|r| r.grad_norms[0] == 0.0 && r.grad_norms[1] == 0.0 && r.grad_norms[2] > 0.0), "{}", p.summary());
@@ -128,7 +133,7 @@ fn the_direct_pose_search_recovers_the_motion_and_refines_posenet() {
     assert!(e.contains("nowhere"), "{e}");
     // Pose-only, refined: the poses scored are the refined ones; PoseNet alone is kept.
     let options = FitOptions { pose_refine_iterations: 20, ..fit_options(FitTarget::PoseOnly, 40) };
-    let p = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &options, 0).unwrap();
+    let p = run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &options, common::test_seed()).unwrap();
     let (rot, still) = (p.scores.rotation_error_deg.unwrap(), p.scores.zero_motion_rotation_error_deg.unwrap());
     assert!(rot < 0.3 * still, "{}", p.summary());
     let alone = p.posenet_alone.as_ref().expect("PoseNet alone is scored beside the refined poses");
@@ -146,16 +151,17 @@ fn the_direct_pose_search_recovers_the_motion_and_refines_posenet() {
 fn fit_options_reach_the_optimiser_and_the_loader() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path(), 40, 4);
-    let one = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, 0).unwrap();
+    let one = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, common::test_seed()).unwrap();
     let fast = FitOptions { lr: 1e-2, ..fit_options(FitTarget::PoseOnly, 40) };
     let base = one(fast.clone());
     let stalled = one(FitOptions { adam_epsilon: 1e3, ..fast.clone() });
     let warm = one(FitOptions { warmup_steps: 40, ..fast });
-    // Measured: 0.956, 0.99999 and 0.970.
-    assert!(base.photometric_ratio() < 0.97, "{}", base.summary());
-    assert!(stalled.photometric_ratio() > 0.9999, "{}", stalled.summary());
+    // Measured over seeds 0-7: 0.956-0.970, 0.99999-1.00003 and 0.967-0.984 (each
+    // seed's warm-up above its base).
+    assert!(base.photometric_ratio() < 0.99, "{}", base.summary());
+    assert!(stalled.photometric_ratio() > 0.999, "{}", stalled.summary());
     assert!(warm.photometric_ratio() > base.photometric_ratio(), "{} {}", warm.summary(), base.summary());
-    let split = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &options, 0).unwrap();
+    let split = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::TrainSplit(4), &options, common::test_seed()).unwrap();
     let plain = split(fit_options(FitTarget::PoseOnly, 3));
     let augment = Some(indoor_geonet::data::Augmentation::default());
     let augmented = split(FitOptions { augment, ..fit_options(FitTarget::PoseOnly, 3) });
@@ -171,7 +177,7 @@ fn fit_options_reach_the_optimiser_and_the_loader() {
 fn a_fitted_model_is_saved_and_a_fit_starts_from_it() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path(), 40, 4);
-    let one = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, 0).unwrap();
+    let one = |options: FitOptions| run_fit(&data, EncoderKind::Tiny, &FitData::OneSnippet(3), &options, common::test_seed()).unwrap();
     let (fitted, again) = (dir.path().join("fitted.safetensors"), dir.path().join("again.safetensors"));
     let first = one(FitOptions { lr: 1e-2, save: Some(fitted.clone()), ..fit_options(FitTarget::PoseOnly, 30) });
     let resumed =
@@ -195,7 +201,7 @@ fn a_fitted_model_is_saved_and_a_fit_starts_from_it() {
         EncoderKind::Tiny,
         &FitData::OneSnippet(3),
         &FitOptions { init_from: Some(other), ..fit_options(FitTarget::PoseOnly, 1) },
-        0,
+        common::test_seed(),
     )
     .unwrap_err()
     .to_string();

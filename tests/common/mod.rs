@@ -55,9 +55,22 @@ pub fn rust_files(dir: &Path, with_tests: bool) -> Vec<PathBuf> {
     out
 }
 
-/// A fast configuration: [`TrainConfig::small`] on 2 threads.
+/// The seed of the tests that assert what a model learned: 0, or
+/// `INDOOR_GEONET_TEST_SEED` when it is set (`scripts/seed-sweep.sh` runs those tests
+/// on several). A CPU that takes other SIMD paths (AVX-512 against AVX2) rounds
+/// differently and so trains like another seed: such a test must hold on every seed of
+/// the sweep, not only on the one this machine draws.
+pub fn test_seed() -> u64 {
+    match std::env::var("INDOOR_GEONET_TEST_SEED") {
+        Ok(s) => s.trim().parse().unwrap_or_else(|_| panic!("INDOOR_GEONET_TEST_SEED={s:?}: expected a non-negative integer")),
+        Err(_) => 0,
+    }
+}
+
+/// A fast configuration: [`TrainConfig::small`] on 2 threads, seeded by [`test_seed`].
 pub fn fast_config(data: &Path, out: &Path, steps: u64) -> TrainConfig {
     let mut c = TrainConfig::small(data, out, steps);
+    c.seed = test_seed();
     c.checkpoint_every = 1000;
     c.threads = 2;
     c
