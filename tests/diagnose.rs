@@ -195,7 +195,9 @@ fn a_fitted_model_is_saved_and_a_fit_starts_from_it() {
     (five.snippet_len, five.height, five.width) = (5, 48, 64);
     let other = dir.path().join("five.safetensors");
     let meta = indoor_geonet::model::CheckpointMeta::new(five.clone(), "init", 0);
-    indoor_geonet::model::save_checkpoint(&other, &five.init(&burn::tensor::Device::flex()), &meta).unwrap();
+    let (model, draws) = five.init_seeded(&burn::tensor::Device::flex(), 0);
+    draws.finish(&model);
+    indoor_geonet::model::save_checkpoint(&other, &model, &meta).unwrap();
     let e = run_fit(
         &data,
         EncoderKind::Tiny,

@@ -22,11 +22,13 @@ fn val_loader(data: &std::path::Path) -> Loader {
 /// Validation of a checkpoint (or of an untrained model with `None`).
 fn validation_of(path: Option<&std::path::Path>, config: &indoor_geonet::train::TrainConfig) -> Validation {
     let dev = Device::flex();
-    let model = match path {
-        Some(p) => load_checkpoint(p, &dev, None).unwrap().0,
+    // An untrained model's weights are drawn during the validation, under the lock that
+    // keeps them its seed's while other tests train (`ModelConfig::init_seeded`).
+    let (model, _draws) = match path {
+        Some(p) => (load_checkpoint(p, &dev, None).unwrap().0, None),
         None => {
-            dev.seed(config.seed);
-            config.model.model_config().init(&dev)
+            let (model, draws) = config.model.model_config().init_seeded(&dev, config.seed);
+            (model, Some(draws))
         }
     };
     validate(
@@ -220,4 +222,26 @@ fn a_device_this_build_lacks_is_refused_naming_devices() {
     let e = train(&config, &TrainInvocation::default()).unwrap_err().to_string();
     assert!(e.contains("invalid devices: wgpu:cpu: this build has no wgpu backend"), "{e}");
     assert!(!dir.path().join("run/model.safetensors").exists());
+}
+
+/// Runs trained at once in one process (tests in one binary, the Python package's jobs)
+/// get the weights each gets alone: burn's random generator is process-wide, and their
+/// seeded initialisations no longer interleave their draws from it.
+#[test]
+fn runs_trained_at_once_get_the_weights_of_a_run_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny_dataset(dir.path(), 40);
+    let run = |name: &str, seed: u64| {
+        let mut c = fast_config(&data, &dir.path().join(name), 3);
+        c.seed = seed;
+        c.validate_every = 1000;
+        common::learned_tensors(&train(&c, &TrainInvocation::default()).unwrap().model_path)
+    };
+    let together: Vec<_> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4u64).map(|i| s.spawn(move || run(&format!("together{i}"), i % 2))).collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let alone = run("alone", 0);
+    assert!(together[0] == alone && together[2] == alone, "seed 0 trained beside other runs differs from seed 0 alone");
+    assert!(together[1] == together[3] && together[1] != alone);
 }

@@ -66,9 +66,10 @@ pub fn compare_devices(
     let mut config = ModelConfig::new(EncoderKind::Tiny);
     (config.snippet_len, config.height, config.width) = (snippet_len, height, width);
     config.validate()?;
-    reference.0.seed(seed);
     let initial = scratch.join("compare-initial.safetensors");
-    save_checkpoint(&initial, &config.init(reference.0), &CheckpointMeta::new(config.clone(), "init", 0))?;
+    let (model, draws) = config.init_seeded(reference.0, seed);
+    draws.finish(&model);
+    save_checkpoint(&initial, &model, &CheckpointMeta::new(config.clone(), "init", 0))?;
     let load = |device: &Device| load_checkpoint(&initial, device, Some(&config)).map(|(m, _)| m);
 
     // Inference, batch norm folded as `predict` runs it.

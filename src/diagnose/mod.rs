@@ -158,8 +158,9 @@ pub fn run_fit(data: &std::path::Path, encoder: EncoderKind, what: &FitData, opt
     config.pose_output_scale = options.pose_output_scale;
     config.validate()?;
     let device = Device::flex().autodiff();
-    device.seed(seed);
-    let mut model = config.init(&device);
+    // Held for the whole fit (its first step draws the weights; see `init_seeded`), so
+    // concurrent fits in one process run one after another.
+    let (mut model, _draws) = config.init_seeded(&device, seed);
     if let Some(path) = &options.init_from {
         model = crate::model::load_checkpoint(path, &device, Some(&config))?.0;
         eprintln!("initial weights: {}", path.display());

@@ -133,7 +133,28 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// Builds both networks with random weights.
+    /// Both networks with random weights drawn from `seed`, and the lock on burn's
+    /// random generator that keeps those draws the seed's own.
+    ///
+    /// burn keeps one generator per process (burn-flex's, whichever device is
+    /// seeded), and a parameter draws from it lazily, at its first use: in training,
+    /// during the first step. Two models initialised at once (tests in one binary, the
+    /// Python package's jobs) interleaved their draws, so each got weights that depended
+    /// on timing. Keep the returned [`SeededDraws`] until the model's first forward pass
+    /// has run (the draws then happen in the order they always did, so a seed gives the
+    /// weights it gave before the lock), then [`SeededDraws::finish`] it. Every seeded
+    /// initialisation takes the lock; taking it twice on one thread deadlocks.
+    pub fn init_seeded(&self, device: &Device, seed: u64) -> (GeoNetModel, SeededDraws) {
+        let guard = SEEDED_INIT.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        device.seed(seed);
+        (self.init(device), SeededDraws { _guard: guard })
+    }
+
+    /// Builds both networks with random weights, drawn lazily from burn's process-wide
+    /// generator at each parameter's first use, without the lock: for a model whose
+    /// weights are loaded over them (loading draws nothing). A model whose random
+    /// weights are used takes [`ModelConfig::init_seeded`], or it draws from under a
+    /// seeded initialisation that another thread holds.
     pub fn init(&self, device: &Device) -> GeoNetModel {
         GeoNetModel {
             depth: self.depth.init(device),
@@ -142,6 +163,32 @@ impl ModelConfig {
                 .with_refinement(self.pose_refine_iterations)
                 .with_output_scale(self.pose_output_scale),
         }
+    }
+}
+
+/// Held from seeding burn's generator until a model's weights are drawn from it
+/// ([`ModelConfig::init_seeded`]).
+static SEEDED_INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// The lock of a seeded initialisation ([`ModelConfig::init_seeded`]): while it is held,
+/// nothing else in the process draws from burn's generator through a seeded
+/// initialisation.
+#[must_use = "dropping it at once lets another initialisation draw the model's weights; finish it after the first forward pass"]
+pub struct SeededDraws {
+    _guard: std::sync::MutexGuard<'static, ()>,
+}
+
+impl SeededDraws {
+    /// Draws every parameter of `model` not drawn yet (in visiting order), then
+    /// releases the lock.
+    pub fn finish(self, model: &GeoNetModel) {
+        struct Draw;
+        impl burn::module::ModuleVisitor for Draw {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
+        model.visit(&mut Draw);
     }
 }
 

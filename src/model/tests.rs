@@ -557,3 +557,59 @@ fn a_changed_byte_in_a_checkpoint_is_refused_and_one_without_a_digest_loads() {
     assert_eq!(to_vec(model.valid().pose.forward_stacked(s.clone())), to_vec(back.valid().pose.forward_stacked(s)));
     assert_eq!(verify_checkpoint(&old_path).unwrap().digest, None);
 }
+
+/// Every float parameter of `model`, flattened in visiting order.
+fn parameter_values(model: &GeoNetModel) -> Vec<f64> {
+    struct Collect(Vec<f64>);
+    impl burn::module::ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.0.extend(to_vec(param.val()));
+        }
+    }
+    let mut c = Collect(Vec::new());
+    model.visit(&mut c);
+    c.0
+}
+
+/// A seeded initialisation holds burn's process-wide generator until it is finished:
+/// another one waits meanwhile, and a seed gives the same weights however many other
+/// models are initialised at once (they interleaved their lazy draws before).
+#[test]
+fn seeded_initialisations_do_not_interleave() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let config = crate::model::tiny_test_model(32, 32);
+    let dev = cpu();
+    // DepthNet's weights drawn at its first forward pass, PoseNet's by `finish`.
+    let first_use = |model: &GeoNetModel, draws: SeededDraws| {
+        let _ = model.depth.forward(Tensor::<4>::zeros([1, 3, 32, 32], &dev));
+        draws.finish(model);
+        parameter_values(model)
+    };
+    let drawn = |seed: u64| {
+        let (model, draws) = config.init_seeded(&dev, seed);
+        first_use(&model, draws)
+    };
+    let alone = drawn(7);
+    assert!(alone != drawn(8), "another seed, other weights");
+    let (held, draws) = config.init_seeded(&dev, 7);
+    let acquired = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let other = s.spawn(|| {
+            let (model, draws) = config.init_seeded(&dev, 8);
+            acquired.store(true, Ordering::SeqCst);
+            draws.finish(&model);
+        });
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        assert!(!acquired.load(Ordering::SeqCst), "a second seeded initialisation drew while the first was held");
+        // `held` draws its weights now, lazily, while the other waits.
+        let held = first_use(&held, draws);
+        other.join().unwrap();
+        assert!(held == alone, "seed 7 drawn while another initialisation waited differs from seed 7 alone");
+    });
+    assert!(acquired.load(Ordering::SeqCst));
+    let together: Vec<Vec<f64>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4).map(|i| s.spawn(move || drawn(7 + i % 2))).collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(together.iter().step_by(2).all(|w| *w == alone), "seed 7 drawn beside others differs from seed 7 alone");
+}

@@ -215,9 +215,9 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
         devices.push(d.autodiff());
     }
     setup::check_precision(config)?;
-    device.seed(config.seed);
-    let (model, rescaled_init) = setup::initial_model(config, invocation, &ckpt_dir, &mut model_config, &data, &device, &scoring)?;
+    let (model, draws, rescaled_init) = setup::initial_model(config, invocation, &ckpt_dir, &mut model_config, &data, &device, &scoring)?;
     let (mut model, mut optim, mut position, mut average) = setup::resume(config, invocation, &ckpt_dir, model, &model_config, &scoring)?;
+    let mut draws = Some(draws);
 
     let per_epoch = loader.batches_per_epoch() as u64;
     let total_steps = if config.max_steps > 0 { config.max_steps } else { per_epoch * config.epochs as u64 };
@@ -263,6 +263,10 @@ pub fn train(config: &TrainConfig, invocation: &TrainInvocation) -> Result<Train
                 })?
             };
             model = next;
+            if let Some(draws) = draws.take() {
+                // The first step drew the fresh model's weights from its seed.
+                draws.finish(&model);
+            }
             if let Some(a) = average.as_mut() {
                 // The inference copy: it carries the batch-norm running statistics as
                 // validation sees them (visiting the training model reads them otherwise

@@ -14,7 +14,8 @@ use crate::data::{Loader, LoaderConfig, SnippetDataset};
 use crate::error::{Error, Result};
 use crate::eval::DepthEvalOptions;
 use crate::model::{
-    CheckpointMeta, GeoNetModel, ModelConfig, Precision, import_imagenet, load_checkpoint, load_checkpoint_any_size, save_checkpoint,
+    CheckpointMeta, GeoNetModel, ModelConfig, Precision, SeededDraws, import_imagenet, load_checkpoint, load_checkpoint_any_size,
+    save_checkpoint,
 };
 
 /// Refuses an `out_dir` that holds a run unless resuming (a fresh run would overwrite an
@@ -157,7 +158,8 @@ pub(super) fn check_precision(config: &TrainConfig) -> Result<()> {
 /// the recorded depth first where `init_metric_scale` asks, written to
 /// `init_metric_scale.safetensors`; a resumed run keeps the heads of its own
 /// checkpoints), or fresh with ImageNet's encoder weights imported. `model_config`
-/// becomes the initial model's. Returns the model and the rescale applied.
+/// becomes the initial model's. Returns the model, the lock on its random draws (to be
+/// finished after the first step) and the rescale applied.
 pub(super) fn initial_model(
     config: &TrainConfig,
     invocation: &TrainInvocation,
@@ -166,9 +168,9 @@ pub(super) fn initial_model(
     data: &RunData,
     device: &Device,
     scoring: &Device,
-) -> Result<(GeoNetModel, Option<MetricRescale>)> {
+) -> Result<(GeoNetModel, SeededDraws, Option<MetricRescale>)> {
     let (h, w) = (model_config.height, model_config.width);
-    let mut model = model_config.init(device);
+    let (mut model, mut draws) = model_config.init_seeded(device, config.seed);
     let mut rescaled_init = None;
     if let Some(path) = &config.init_from {
         let mut init = path.clone();
@@ -184,7 +186,8 @@ pub(super) fn initial_model(
             // The weights come from the run's checkpoint below.
             if c != *model_config {
                 *model_config = c;
-                model = model_config.init(device);
+                draws.finish(&model);
+                (model, draws) = model_config.init_seeded(device, config.seed);
             }
         } else {
             if config.init_metric_scale && data.supervised {
@@ -226,7 +229,7 @@ pub(super) fn initial_model(
             eprintln!("imported {}: {line}", path.display());
         }
     }
-    Ok((model, rescaled_init))
+    Ok((model, draws, rescaled_init))
 }
 
 /// The model, optimiser, position and weight average the loop starts from: `model` with
