@@ -186,7 +186,9 @@ pub(super) fn initial_model(
             // The weights come from the run's checkpoint below.
             if c != *model_config {
                 *model_config = c;
-                draws.finish(&model);
+                // The discarded model drew nothing; release its lock before the new
+                // one takes it (the assignment would take it first and deadlock).
+                drop(draws);
                 (model, draws) = model_config.init_seeded(device, config.seed);
             }
         } else {
