@@ -22,6 +22,19 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f64> {
     t.into_data().try_into_vec_as::<f64>().expect("float tensor data")
 }
 
+/// Every float parameter of `module`, flattened in visiting order, as f64.
+pub fn parameter_values<M: burn::module::Module>(module: &M) -> Vec<f64> {
+    struct Collect(Vec<f64>);
+    impl burn::module::ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            self.0.extend(to_vec(param.val()));
+        }
+    }
+    let mut c = Collect(Vec::new());
+    module.visit(&mut c);
+    c.0
+}
+
 /// Asserts `|a - b| <= tol * max(1, |b|)` elementwise.
 #[track_caller]
 pub fn assert_close_slices(a: &[f64], b: &[f64], tol: f64) {

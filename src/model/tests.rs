@@ -4,7 +4,7 @@ use burn::module::Module;
 use burn::tensor::{Distribution, Tensor, TensorData};
 
 use super::*;
-use crate::test_util::{assert_close_slices, cpu, max_abs_diff, to_vec};
+use crate::test_util::{assert_close_slices, cpu, max_abs_diff, parameter_values, to_vec};
 
 fn random_images(batch: usize, h: usize, w: usize) -> Tensor<4> {
     Tensor::<4>::random([batch, 3, h, w], Distribution::Uniform(-1.0, 1.0), &cpu())
@@ -556,19 +556,6 @@ fn a_changed_byte_in_a_checkpoint_is_refused_and_one_without_a_digest_loads() {
     let s = Tensor::<4>::random([1, 9, 64, 96], Distribution::Uniform(-1.0, 1.0), &dev);
     assert_eq!(to_vec(model.valid().pose.forward_stacked(s.clone())), to_vec(back.valid().pose.forward_stacked(s)));
     assert_eq!(verify_checkpoint(&old_path).unwrap().digest, None);
-}
-
-/// Every float parameter of `model`, flattened in visiting order.
-fn parameter_values(model: &GeoNetModel) -> Vec<f64> {
-    struct Collect(Vec<f64>);
-    impl burn::module::ModuleVisitor for Collect {
-        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
-            self.0.extend(to_vec(param.val()));
-        }
-    }
-    let mut c = Collect(Vec::new());
-    model.visit(&mut c);
-    c.0
 }
 
 /// A seeded initialisation holds burn's process-wide generator until it is finished:

@@ -398,22 +398,7 @@ mod tests {
     use crate::geometry::Intrinsics;
     use burn::tensor::Device;
 
-    /// Every float parameter of `m`, flattened in visiting order.
-    fn parameters<M: Module>(m: &M) -> Vec<f32> {
-        struct Collect(Vec<f32>);
-        impl burn::module::ModuleVisitor for Collect {
-            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
-                self.0.extend(param.val().into_data().try_into_vec_as::<f32>().expect("float data"));
-            }
-        }
-        let mut c = Collect(Vec::new());
-        m.visit(&mut c);
-        c.0
-    }
-
-    fn largest_change(before: &[f32], after: &[f32]) -> f32 {
-        before.iter().zip(after).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
-    }
+    use crate::test_util::{max_abs_diff, parameter_values as parameters};
 
     #[test]
     fn each_network_moves_by_its_own_learning_rate() {
@@ -432,9 +417,9 @@ mod tests {
             let (model, _) =
                 optimisation_step(model, &mut optim, &batch, &loss, LearningRates { depth: 1e-3, pose: pose_lr }, 1, "x").unwrap();
             let (depth_moved, pose_moved) =
-                (largest_change(&depth0, &parameters(&model.depth)), largest_change(&pose0, &parameters(&model.pose)));
+                (max_abs_diff(&depth0, &parameters(&model.depth)), max_abs_diff(&pose0, &parameters(&model.pose)));
             assert!((depth_moved - 1e-3).abs() < 1e-5, "DepthNet moved by {depth_moved}");
-            assert!((pose_moved - pose_lr as f32).abs() < 1e-6, "PoseNet moved by {pose_moved} at rate {pose_lr}");
+            assert!((pose_moved - pose_lr).abs() < 1e-6, "PoseNet moved by {pose_moved} at rate {pose_lr}");
         }
     }
 
