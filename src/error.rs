@@ -85,6 +85,17 @@ impl Error {
     }
 }
 
+/// The one of `all` whose `name` is `s`, for the `FromStr` of an enum chosen by name
+/// (`--encoder`, `--unsup-schedule`); else a message naming `what` and every name.
+pub fn parse_by_name<T: Copy, const N: usize>(
+    s: &str,
+    all: [T; N],
+    name: fn(T) -> &'static str,
+    what: &str,
+) -> std::result::Result<T, String> {
+    all.into_iter().find(|&e| name(e) == s).ok_or_else(|| format!("unknown {what} {s:?}; expected one of {}", all.map(name).join(", ")))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -75,10 +75,7 @@ impl EncoderKind {
 impl std::str::FromStr for EncoderKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|e| e.name() == s)
-            .ok_or_else(|| format!("unknown encoder {s:?}; expected one of {}", Self::ALL.map(|e| e.name()).join(", ")))
+        crate::error::parse_by_name(s, Self::ALL, |e| e.name(), "encoder")
     }
 }
 

@@ -125,10 +125,7 @@ impl LrSchedule {
 impl std::str::FromStr for LrSchedule {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|e| e.name() == s)
-            .ok_or_else(|| format!("unknown learning-rate schedule {s:?}; expected one of {}", Self::ALL.map(|e| e.name()).join(", ")))
+        crate::error::parse_by_name(s, Self::ALL, Self::name, "learning-rate schedule")
     }
 }
 
